@@ -1,0 +1,76 @@
+"""The one ``retinject`` entry point. Each subcommand lives in ``retinject/commands/<name>.py`` with
+``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``; modules are imported lazily so that
+``retinject --help`` stays fast and the real-time commands never import training code.
+
+Machine-readable output (``--json``): one JSON object on the last line of stdout. Errors: one line on
+stderr, non-zero exit, no traceback (set RETINJECT_DEBUG=1 to see one).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# name -> (module, one-line help). Order is the order of ``retinject --help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("retinject.commands.run", "run the real-time daemon (no config: a whole simulated autonomous insertion)"),
+    "sim": ("retinject.commands.sim", "run the embedded-default simulated insertion; --json prints the summary"),
+    "bench": ("retinject.commands.bench", "real-time figures of the whole daemon in simulation, with the machine's floor"),
+    "ctl": ("retinject.commands.ctl", "operator commands to a running daemon: start|pause|resume|stop|retract|estop|status"),
+    "simulate": ("retinject.commands.simulate", "write a recorded simulated insertion (images, labels, ground truth)"),
+    "analyze": ("retinject.commands.analyze", "geometry (and segmentation) of one B5 volume (.npy)"),
+    "drive-sim": ("retinject.commands.drive_sim", "simulated CiA 402 drives on a CAN bus"),
+    "report": ("retinject.commands.report", "plots and an HTML page of a recorded run (MCAP)"),
+    "experiment": ("retinject.commands.experiment", "the paper's protocols and the fault suite: accuracy|targeting|faults"),
+    "train": ("retinject.commands.train", "train the segmenter on simulated (or Supervisely) data (needs the [train] extra)"),
+    "config": ("retinject.commands.config", "validate a configuration file, print the effective values or the key table"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="retinject", description="Autonomous subretinal injection under iOCT guidance.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (mod, helptext) in COMMANDS.items():
+        sp = sub.add_parser(name, help=helptext, description=helptext)
+        sp.set_defaults(_module=mod)
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:
+                sp.set_defaults(_missing=True)
+                continue
+            raise
+        m.add_arguments(sp)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from retinject.config import ConfigError
+    from retinject.errors import UserError
+    from rt.scan import ScanError
+
+    argv = sys.argv[1:] if argv is None else argv
+    # Build only the chosen subcommand's parser fully (fast --help, lazy imports).
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    if getattr(args, "_missing", False):
+        print(f"retinject: command {args.command!r} is not available in this build", file=sys.stderr)
+        return 2
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except (ConfigError, UserError, ScanError) as e:
+        if os.environ.get("RETINJECT_DEBUG"):
+            raise
+        print(f"retinject {args.command}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"retinject {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,326 @@
+"""The one validated configuration of retinject: a TOML file plus ``--set section.key=value`` overrides.
+
+Every key is declared here once (section, name, type, default, allowed range, unit, doc). The TOML keys
+carry their unit in their name (``v_max_mm_s``); the loaded ``Config`` exposes each value twice: as written
+(``cfg.control.v_max_mm_s``) and, for keys with a unit scale, in SI under the name without the unit suffix
+(``cfg.control.v_max`` in m/s). An unknown key, a wrong type or a value out of range is rejected with a
+``ConfigError`` naming the key and the allowed range; ``retinject`` turns it into a one-line message.
+
+Run ``retinject config --doc`` for the table of all keys.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the key, the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class Key:
+    name: str  # TOML name, with unit suffix where it has one
+    type: type  # int, float, bool, str, list (see ``item``)
+    default: Any
+    doc: str
+    lo: float | None = None  # inclusive bounds (numbers, list items, or list length for str lists)
+    hi: float | None = None
+    unit: str = ""
+    si: str | None = None  # attribute name of the SI value (e.g. "v_max")
+    scale: float = 1.0  # SI value = value * scale
+    choices: tuple | None = None
+    item: type | None = None  # list item type
+    length: tuple[int, int] | None = None  # allowed list length (min, max)
+
+
+_UM = 1e-6
+_MM = 1e-3
+_MS = 1e-3
+
+SCHEMA: dict[str, list[Key]] = {
+    "scan": [
+        Key("n_slices", int, 5, "B-scans per volume", 1, 64),
+        Key("n_rows", int, 1024, "depth rows per A-scan", 16, 8192),
+        Key("n_ascans", int, 1000, "A-scans per B-scan", 16, 8192),
+        Key("axial_um", float, 3.379e3 / 1024, "axial spacing per row", 0.1, 50.0, "um", "axial", _UM),
+        Key("lateral_um", float, 4.0, "lateral spacing per A-scan", 0.1, 100.0, "um", "lateral", _UM),
+        Key("slice_um", float, 25.0, "spacing between B-scans", 0.1, 1000.0, "um", "slice", _UM),
+    ],
+    "sim": [
+        Key("seed", int, 0, "seed of the simulated eye, OCT noise and faults", 0, 2**31 - 1),
+        Key("randomize_eye", bool, False, "draw the eye's parameters from their ranges (False: the default eye)"),
+        Key("frame_period_ms", float, 115.0, "OCT frame period (B5-scan acquisition)", 10.0, 2000.0, "ms", "frame_period", _MS),
+        Key("breathing_amp_um", float, 0.0, "axial breathing motion amplitude (0 = off)", 0.0, 500.0, "um", "breathing_amp", _UM),
+        Key("breathing_hz", float, 0.25, "breathing frequency", 0.05, 2.0, "Hz"),
+        Key("heartbeat_amp_um", float, 0.0, "axial heartbeat motion amplitude (0 = off)", 0.0, 200.0, "um", "heartbeat_amp", _UM),
+        Key("heartbeat_hz", float, 1.2, "heartbeat frequency", 0.3, 4.0, "Hz"),
+        Key("bounce_back", bool, True, "tissue recoil after puncture"),
+    ],
+    "segmenter": [
+        Key("model", str, "models/onnx/segmenter.onnx", "ONNX model path (relative to the repository/package root or absolute)"),
+        Key("threads", int, 1, "ONNX Runtime intra-op threads", 1, 16),
+    ],
+    "geometry": [
+        Key("ransac_trials", int, 64, "RANSAC trials for the needle line (bounds the cost)", 1, 4096),
+        Key("ransac_threshold_rows", float, 3.0, "RANSAC inlier residual", 0.1, 100.0, "rows"),
+        Key("ransac_seed", int, 12345, "RANSAC seed (deterministic per frame)", 0, 2**31 - 1),
+        Key("refine", bool, True, "sub-pixel refinement of surfaces on full-resolution intensities"),
+        Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
+    ],
+    "control": [
+        Key("method", str, "virtual_layer", "targeting method", choices=("virtual_layer", "fixed_point")),
+        Key("target_p", float, 0.6, "relative depth p of the virtual target layer (0 ILM, 1 RPE)", 0.05, 0.95),
+        Key("v_max_mm_s", float, 0.3, "insertion speed v_max (paper eq. 3)", 0.01, 1.0, "mm/s", "v_max", _MM),
+        Key("alpha", float, 0.1, "stop when |dist|/thickness <= alpha (paper eq. 3)", 0.0, 0.5),
+        Key("v_min_mm_s", float, 0.03, "minimum insertion speed while the law says move", 0.0, 0.5, "mm/s", "v_min", _MM),
+        Key("a_max_mm_s2", float, 2.0, "acceleration limit (Ruckig)", 0.01, 100.0, "mm/s^2", "a_max", _MM),
+        Key("j_max_mm_s3", float, 40.0, "jerk limit (Ruckig)", 0.1, 10000.0, "mm/s^3", "j_max", _MM),
+        Key("rate_hz", float, 500.0, "control loop rate", 50.0, 2000.0, "Hz"),
+        Key("latency_compensation", bool, True, "predict the tip's current depth from drive feedback since acquisition"),
+        Key("hold_s", float, 2.0, "hold on the layer before injecting", 0.0, 60.0, "s"),
+        Key("hold_gain", float, 2.0, "hold: corrective speed = gain * error (1/s)", 0.0, 50.0, "1/s"),
+        Key("auto_inject", bool, True, "start the injection after the hold without an operator command"),
+        Key("retract_mm", float, 1.0, "retraction distance along the needle axis", 0.0, 20.0, "mm", "retract", _MM),
+        Key("retract_speed_mm_s", float, 0.5, "retraction speed", 0.01, 2.0, "mm/s", "retract_speed", _MM),
+        Key("motion_compensation", bool, False, "follow the median ILM depth with a Z-only motion"),
+        Key("auto_start", bool, False, "start the insertion without an operator command (simulation default run sets it)"),
+    ],
+    "safety": [
+        Key("max_estimate_age_frames", float, 3.0, "stop when the newest estimate is older than this many frame periods", 1.0, 20.0, "frames"),
+        Key("max_invalid_frames", int, 3, "stop after this many consecutive invalid estimates", 1, 100),
+        Key("max_rel_depth", float, 0.9, "stop and back off when the predicted tip is deeper than this", 0.1, 1.0),
+        Key("min_rpe_distance_um", float, 30.0, "stop and back off within this distance of the RPE", 0.0, 500.0, "um", "min_rpe_distance", _UM),
+        Key("max_insertion_um", float, 800.0, "maximum travel along the needle axis past the ILM contact point", 10.0, 5000.0, "um", "max_insertion", _UM),
+        Key("v_limit_mm_s", float, 0.5, "absolute speed limit of any commanded motion", 0.01, 2.0, "mm/s", "v_limit", _MM),
+        Key("max_overruns_per_s", int, 50, "overrun storm: stop when more control periods than this are missed in one second", 1, 1000),
+        Key("max_eye_jump_um", float, 150.0, "stop when the retina moves more than this between two frames", 10.0, 2000.0, "um", "max_eye_jump", _UM),
+    ],
+    "pump": [
+        Key("url", str, "sim://", "pyserial URL of the syringe pump (sim:// = built-in simulated pump)"),
+        Key("volume_ul", float, 100.0, "injection volume", 0.1, 1000.0, "ul"),
+        Key("rate_ul_min", float, 1000.0, "infusion rate", 1.0, 10000.0, "ul/min"),
+        Key("timeout_s", float, 2.0, "pump reply timeout", 0.05, 30.0, "s"),
+    ],
+    "can": [
+        Key("interface", str, "retinject_uds", "python-can interface (socketcan, pcan, kvaser, virtual, retinject_uds ...)"),
+        Key("channel", str, "retinject0", "python-can channel"),
+        Key("bitrate", int, 1000000, "CAN bitrate", 10000, 1000000, "bit/s"),
+        Key("nodes", list, [1, 2, 3], "CANopen node ids of the axes (x, y, z)", 1, 127, item=int, length=(1, 8)),
+        Key("heartbeat_producer_ms", int, 50, "drives' heartbeat producer time", 10, 5000, "ms"),
+        Key("heartbeat_consumer_ms", int, 250, "master declares a drive lost after this", 20, 20000, "ms"),
+        Key("tpdo_timeout_cycles", int, 10, "TPDOs missing this many cycles -> fault", 1, 1000, "cycles"),
+        Key("startup_timeout_s", float, 3.0, "each start-up step's timeout", 0.1, 60.0, "s"),
+        Key("sync_producer", bool, True, "the master produces SYNC"),
+    ],
+    "robot": [
+        Key("counts_per_mm", float, 10000.0, "drive position units per mm of axis travel", 1.0, 1e7, "counts/mm"),
+        Key("kinematics", list, [[0.70710678, 0.0], [0.0, 0.0], [0.70710678, 1.0]],
+            "axis velocity = K @ [v_insert, v_z]; rows are axes, columns insertion and axial (Z) motion", -10.0, 10.0, item=list),
+        Key("axis_v_limit_mm_s", float, 1.0, "per-axis velocity limit checked in the driver", 0.01, 10.0, "mm/s", "axis_v_limit", _MM),
+        Key("axis_travel_mm", float, 10.0, "per-axis position limit (+/-) checked in the driver", 0.1, 100.0, "mm", "axis_travel", _MM),
+        Key("insertion_angle_deg", float, 45.0, "needle axis angle to the retina plane (sim: needle direction in x-z)", 10.0, 80.0, "deg"),
+    ],
+    "daemon": [
+        Key("rt", bool, True, "SCHED_FIFO, CPU pinning and mlockall where the OS allows (warn otherwise)"),
+        Key("control_cpu", int, 0, "CPU of the control process", 0, 255),
+        Key("perception_cpu", int, 1, "CPU of the perception process", 0, 255),
+        Key("fifo_priority", int, 80, "SCHED_FIFO priority of the control process", 1, 99),
+        Key("socket", str, "/tmp/retinject.sock", "operator Unix socket path"),
+        Key("run_dir", str, "runs", "where telemetry (MCAP) is written"),
+        Key("max_duration_s", float, 120.0, "give up and stop after this long", 1.0, 86400.0, "s"),
+        Key("spin_us", float, 150.0, "scheduler: sleep until this long before the deadline, then spin", 0.0, 2000.0, "us"),
+        Key("record_frames_every", int, 10, "record every n-th B5-scan (decimated) in telemetry, 0 = never", 0, 10000),
+    ],
+}
+
+
+class Section:
+    """Attribute access to one section's values (as written, plus SI aliases)."""
+
+    def __init__(self, name: str, values: dict[str, Any]):
+        self._name = name
+        self._values = dict(values)
+        for key in SCHEMA[name]:
+            v = self._values[key.name]
+            object.__setattr__(self, key.name, v)
+            if key.si:
+                object.__setattr__(self, key.si, v * key.scale)
+
+    def __setattr__(self, k, v):
+        if k.startswith("_"):
+            object.__setattr__(self, k, v)
+        else:
+            raise AttributeError("configuration is read-only; use Config.with_overrides")
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self._values)
+
+    def __repr__(self) -> str:
+        return f"Section({self._name}, {self._values})"
+
+
+@dataclass
+class Config:
+    """Validated configuration; sections are attributes (``cfg.control.v_max``)."""
+
+    raw: dict[str, dict[str, Any]] = field(default_factory=dict)
+    source: str = "<defaults>"
+
+    def __post_init__(self) -> None:
+        self.raw = _validate(self.raw, self.source)
+        for sec in SCHEMA:
+            object.__setattr__(self, sec, Section(sec, self.raw[sec]))
+
+    def with_overrides(self, overrides: list[str] | dict[str, Any]) -> "Config":
+        raw = {s: dict(v) for s, v in self.raw.items()}
+        items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in overrides)
+        for dotted, value in items:
+            sec, _, key = dotted.partition(".")
+            if sec not in SCHEMA or not key:
+                raise ConfigError(f"override {dotted!r}: expected section.key with section one of {', '.join(SCHEMA)}")
+            raw.setdefault(sec, {})[key] = value
+        return Config(raw, self.source + " + overrides")
+
+    def as_dict(self) -> dict[str, dict[str, Any]]:
+        return {s: dict(v) for s, v in self.raw.items()}
+
+    def scan_geometry(self):
+        from rt.scan import ScanGeometry, Spacing
+
+        s = self.scan
+        return ScanGeometry(s.n_slices, s.n_rows, s.n_ascans, Spacing(s.axial, s.lateral, s.slice))
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``section.key=value`` with the value parsed as TOML (bare words are taken as strings)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected section.key=value")
+    k, v = text.split("=", 1)
+    k, v = k.strip(), v.strip()
+    try:
+        val = tomllib.loads(f"v = {v}")["v"]
+    except tomllib.TOMLDecodeError:
+        val = v
+    return k, val
+
+
+def _check_number(where: str, key: Key, v: Any, typ: type) -> Any:
+    if typ is float and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if typ is int and isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if not isinstance(v, typ) or isinstance(v, bool):
+        raise ConfigError(f"{where}: expected {typ.__name__}, got {type(v).__name__} {v!r}")
+    if v != v:  # NaN
+        raise ConfigError(f"{where}: NaN is not allowed{_range(key)}")
+    if (key.lo is not None and v < key.lo) or (key.hi is not None and v > key.hi):
+        raise ConfigError(f"{where}: {v!r} is out of range{_range(key)}")
+    return v
+
+
+def _range(key: Key) -> str:
+    if key.lo is None and key.hi is None:
+        return ""
+    unit = f" {key.unit}" if key.unit else ""
+    return f" (allowed {key.lo} .. {key.hi}{unit})"
+
+
+def _check(section: str, key: Key, v: Any) -> Any:
+    where = f"{section}.{key.name}"
+    if key.type is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"{where}: expected true or false, got {type(v).__name__} {v!r}")
+        return v
+    if key.type is str:
+        if not isinstance(v, str):
+            raise ConfigError(f"{where}: expected a string, got {type(v).__name__} {v!r}")
+        if key.choices and v not in key.choices:
+            raise ConfigError(f"{where}: {v!r} is not one of {', '.join(key.choices)}")
+        return v
+    if key.type in (int, float):
+        return _check_number(where, key, v, key.type)
+    if key.type is list:
+        if not isinstance(v, list):
+            raise ConfigError(f"{where}: expected a list, got {type(v).__name__} {v!r}")
+        if key.length and not (key.length[0] <= len(v) <= key.length[1]):
+            raise ConfigError(f"{where}: expected {key.length[0]}..{key.length[1]} items, got {len(v)}")
+        if key.item is list:  # matrix of floats
+            if not v or not all(isinstance(r, list) and len(r) == len(v[0]) and r for r in v):
+                raise ConfigError(f"{where}: expected a non-empty matrix (list of equal-length lists of numbers)")
+            return [[_check_number(f"{where}[{i}][{j}]", key, x, float) for j, x in enumerate(r)] for i, r in enumerate(v)]
+        return [_check_number(f"{where}[{i}]", key, x, key.item) for i, x in enumerate(v)]
+    raise AssertionError(key)
+
+
+def _validate(raw: dict[str, Any], source: str) -> dict[str, dict[str, Any]]:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: expected a table of sections")
+    out: dict[str, dict[str, Any]] = {}
+    for sec in raw:
+        if sec not in SCHEMA:
+            raise ConfigError(f"{source}: unknown section [{sec}] (known: {', '.join(SCHEMA)})")
+        if not isinstance(raw[sec], dict):
+            raise ConfigError(f"{source}: [{sec}] must be a table")
+    for sec, keys in SCHEMA.items():
+        given = dict(raw.get(sec, {}))
+        known = {k.name: k for k in keys}
+        for name in given:
+            if name not in known:
+                raise ConfigError(f"{source}: unknown key {sec}.{name} (known in [{sec}]: {', '.join(known)})")
+        vals = {}
+        for key in keys:
+            vals[key.name] = _check(sec, key, given[key.name]) if key.name in given else key.default
+        out[sec] = vals
+    _cross_checks(out)
+    return out
+
+
+def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
+    ctl, saf, can, rob = c["control"], c["safety"], c["can"], c["robot"]
+    if ctl["v_max_mm_s"] > saf["v_limit_mm_s"]:
+        raise ConfigError(f"control.v_max_mm_s={ctl['v_max_mm_s']} exceeds safety.v_limit_mm_s={saf['v_limit_mm_s']}")
+    if ctl["v_min_mm_s"] > ctl["v_max_mm_s"]:
+        raise ConfigError(f"control.v_min_mm_s={ctl['v_min_mm_s']} exceeds control.v_max_mm_s={ctl['v_max_mm_s']}")
+    if ctl["target_p"] >= saf["max_rel_depth"]:
+        raise ConfigError(f"control.target_p={ctl['target_p']} must be below safety.max_rel_depth={saf['max_rel_depth']}")
+    if len(rob["kinematics"]) != len(can["nodes"]) or len(rob["kinematics"][0]) != 2:
+        raise ConfigError(f"robot.kinematics must have one row per axis in can.nodes ({len(can['nodes'])}) and 2 columns")
+    if len(set(can["nodes"])) != len(can["nodes"]):
+        raise ConfigError(f"can.nodes has duplicate node ids: {can['nodes']}")
+    if can["heartbeat_consumer_ms"] <= can["heartbeat_producer_ms"]:
+        raise ConfigError("can.heartbeat_consumer_ms must exceed can.heartbeat_producer_ms")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load and validate. ``path=None``: embedded defaults. Raises ConfigError with a clear message."""
+    if path is None:
+        cfg = Config({}, "<defaults>")
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"config file {p} cannot be read: {e}") from None
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+        cfg = Config(raw, str(p))
+    if overrides:
+        cfg = cfg.with_overrides(overrides)
+    return cfg
+
+
+def doc_table() -> str:
+    """Markdown table of every key."""
+    lines = ["| key | type | default | range | unit | meaning |", "|---|---|---|---|---|---|"]
+    for sec, keys in SCHEMA.items():
+        for k in keys:
+            rng = f"{k.lo} .. {k.hi}" if (k.lo is not None or k.hi is not None) else (" / ".join(k.choices) if k.choices else "")
+            lines.append(f"| `{sec}.{k.name}` | {k.type.__name__} | `{k.default}` | {rng} | {k.unit} | {k.doc} |")
+    return "\n".join(lines)

@@ -1,0 +1,68 @@
+"""The estimate record: what perception publishes per B5-scan and control consumes.
+
+A fixed-layout numpy structured dtype so one record can live in a shared-memory seqlock slot.
+Depths ``*_z_m`` are scan coordinates in metres (+z deeper, see ``rt.scan``); rows are in
+(sub-pixel) row units of the scan. Times are ``time.monotonic_ns`` (or the injected clock's) ns.
+``t_acq_ns`` is the middle of the frame's acquisition: every consumer judges age from it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# flags (bit field in ``flags``)
+F_NEEDLE_FOUND = 1 << 0  # a needle line was fitted and a tip picked
+F_LAYERS_FOUND = 1 << 1  # ILM and RPE found (observed or inpainted) at the tip A-scan
+F_ILM_INPAINTED = 1 << 2  # ILM at the tip A-scan is filled, not observed
+F_RPE_INPAINTED = 1 << 3  # RPE at the tip A-scan is filled, not observed
+F_BAD_INPUT = 1 << 4  # frame rejected (shape/dtype/NaN/blank/saturated)
+F_SEG_EMPTY = 1 << 5  # segmentation produced no usable classes
+F_TIP_ABOVE_ILM = 1 << 6  # tip is above the ILM (relative depth < 0)
+
+ESTIMATE_DTYPE = np.dtype(
+    [
+        ("frame_seq", np.int64),  # frame number from the OCT source (monotonic)
+        ("t_acq_ns", np.int64),  # middle of acquisition
+        ("t_frame_done_ns", np.int64),  # frame fully available to perception
+        ("t_seg_done_ns", np.int64),  # segmentation finished
+        ("t_geom_done_ns", np.int64),  # geometry finished
+        ("t_pub_ns", np.int64),  # published
+        ("flags", np.uint32),
+        ("tip_slice", np.int32),
+        ("tip_ascan", np.float64),  # A-scan index of the tip (sub-pixel)
+        ("tip_row", np.float64),  # row of the tip
+        ("ilm_row", np.float64),  # ILM row at the tip A-scan (of the tip slice)
+        ("rpe_row", np.float64),  # RPE row at the tip A-scan
+        ("tip_z_m", np.float64),
+        ("ilm_z_m", np.float64),
+        ("rpe_z_m", np.float64),
+        ("thickness_m", np.float64),  # rpe_z - ilm_z at the tip A-scan
+        ("rel_depth", np.float64),  # (tip - ilm) / (rpe - ilm); < 0 above the ILM
+        ("target_p", np.float64),  # p used for target fields below (perception's configured p)
+        ("target_z_m", np.float64),  # L_target = ilm + p * (rpe - ilm)
+        ("dist_m", np.float64),  # signed target_z - tip_z: > 0 target still below the tip
+        ("ilm_median_z_m", np.float64),  # median ILM depth over the frame (motion compensation)
+        ("ilm_conf_m", np.float64),  # distance from the tip A-scan to the nearest observed ILM point (0 = observed)
+        ("rpe_conf_m", np.float64),  # same for the RPE
+        ("confidence", np.float64),  # 0..1 overall
+        ("n_needle_points", np.int32),
+        ("n_inliers", np.int32),
+    ],
+    align=True,
+)
+
+
+def empty_estimate() -> np.ndarray:
+    """One zeroed record (shape ()), NaN for all float fields, frame_seq -1."""
+    rec = np.zeros((), dtype=ESTIMATE_DTYPE)
+    for name in ESTIMATE_DTYPE.names:
+        if ESTIMATE_DTYPE[name].kind == "f":
+            rec[name] = np.nan
+    rec["frame_seq"] = -1
+    rec["tip_slice"] = -1
+    return rec
+
+
+def estimate_valid(rec) -> bool:
+    """Needle and layers found and the frame not rejected."""
+    f = int(rec["flags"])
+    return bool(f & F_NEEDLE_FOUND) and bool(f & F_LAYERS_FOUND) and not (f & F_BAD_INPUT)

@@ -1,0 +1,78 @@
+"""Supervisor states, operator commands and stop/fault reasons: small integers that go through shared
+memory and telemetry. Names are what the operator and the logs see."""
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class State(IntEnum):
+    INIT = 0  # drives not yet enabled
+    IDLE = 1  # drives enabled, holding still, waiting for 'start'
+    APPROACH = 2  # tip above the ILM, advancing at v_max
+    INSERT = 3  # inside the retina, slowing down on the target layer
+    PAUSED = 4  # operator pause: holding position
+    HOLD = 5  # arrived at the target layer, holding while tissue settles
+    INJECT = 6  # pump infusing, position held
+    INJECTED = 7  # injection finished, waiting for the operator to retract
+    RETRACT = 8  # backing out along the needle axis
+    DONE = 9  # retracted, stopped
+    STOPPING = 10  # controlled jerk-limited stop in progress (after a stop command or a fault)
+    FAULT = 11  # stopped after a fault; needs operator acknowledgement/retract
+    ESTOP = 12  # quick stop issued on the drives
+
+
+class Command(IntEnum):
+    NONE = 0
+    START = 1
+    PAUSE = 2
+    RESUME = 3
+    STOP = 4
+    RETRACT = 5
+    ESTOP = 6
+    INJECT = 7  # start the injection manually (when auto-inject is off)
+
+
+class Reason(IntEnum):
+    NONE = 0
+    OPERATOR_START = 1
+    OPERATOR_PAUSE = 2
+    OPERATOR_RESUME = 3
+    OPERATOR_STOP = 4
+    OPERATOR_RETRACT = 5
+    OPERATOR_ESTOP = 6
+    ILM_CONTACT = 10  # tip reached the ILM: APPROACH -> INSERT
+    TARGET_REACHED = 11
+    HOLD_SETTLED = 12
+    INJECTION_DONE = 13
+    RETRACT_DONE = 14
+    STOPPED = 15
+    # faults (>= 32)
+    ESTIMATE_STALE = 32
+    ESTIMATE_INVALID = 33
+    NO_NEEDLE = 34
+    NO_LAYERS = 35
+    MAX_REL_DEPTH = 36
+    RPE_PROXIMITY = 37
+    MAX_INSERTION = 38
+    SPEED_LIMIT = 39
+    RUCKIG_ERROR = 40
+    DRIVE_FAULT = 41
+    DRIVE_EMCY = 42
+    HEARTBEAT_LOST = 43
+    TPDO_TIMEOUT = 44
+    CAN_ERROR = 45
+    BUS_OFF = 46
+    OVERRUN = 47
+    SIGNAL = 48
+    PERCEPTION_DEAD = 49
+    POSITION_JUMP = 50
+    EYE_JUMP = 51
+    PUMP_FAULT = 52
+    TELEMETRY_FAULT = 53
+    WATCHDOG = 54
+    BAD_FRAME = 55
+    POSITION_LIMIT = 56
+
+    @property
+    def is_fault(self) -> bool:
+        return self >= 32
