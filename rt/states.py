@@ -72,6 +72,10 @@ class Reason(IntEnum):
     WATCHDOG = 54
     BAD_FRAME = 55
     POSITION_LIMIT = 56
+    # non-fault reasons added after the first release (values below 32 that were free)
+    OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
+    DRIVES_READY = 17  # drives enabled: INIT -> IDLE
+    AUTO_RETRACT = 18  # retract started automatically after the injection (control.auto_retract)
 
     @property
     def is_fault(self) -> bool:

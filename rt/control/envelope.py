@@ -1,0 +1,93 @@
+"""The safety envelope: checked every control cycle, independent of the velocity law.
+
+``Envelope.check`` returns a ``Reason`` (0 = inside the envelope) and whether the stop must back off;
+the controller turns a non-zero reason into a jerk-limited stop (STOPPING -> FAULT). Rules, in order:
+
+1. drives: feedback says a drive is not enabled / faulted (the drive's own reason is kept), or the
+   feedback is not finite;
+2. overrun storm: more missed control periods in the last second than ``safety.max_overruns_per_s``;
+3. image-guided states only: no estimate, or the estimate in use older than
+   ``max_estimate_age_frames`` frame periods -> ESTIMATE_STALE; ``max_invalid_frames`` consecutive
+   invalid estimates -> the invalidity's reason (NO_NEEDLE, NO_LAYERS, BAD_FRAME, ESTIMATE_INVALID);
+   the retina jumped more than ``max_eye_jump`` between frames -> EYE_JUMP;
+4. in tissue: predicted relative depth beyond ``max_rel_depth`` -> MAX_REL_DEPTH, or predicted tip within
+   ``min_rpe_distance`` of the RPE -> RPE_PROXIMITY (both back off);
+5. travel beyond ``max_insertion`` past the ILM contact point -> MAX_INSERTION.
+
+Speed clamping (``clamp``) is the sixth rule: any commanded speed above ``v_limit`` is clamped and the
+clamp recorded in the command flags.
+"""
+from __future__ import annotations
+
+from rt.states import Reason, State
+
+from .supervisor import IMAGE_GUIDED, IN_TISSUE
+
+_R_DRIVE = int(Reason.DRIVE_FAULT)
+_R_OVERRUN = int(Reason.OVERRUN)
+_R_STALE = int(Reason.ESTIMATE_STALE)
+_R_EYE = int(Reason.EYE_JUMP)
+_R_DEPTH = int(Reason.MAX_REL_DEPTH)
+_R_RPE = int(Reason.RPE_PROXIMITY)
+_R_INS = int(Reason.MAX_INSERTION)
+_INIT = int(State.INIT)
+
+
+class Envelope:
+    """Limits from ``cfg.safety`` (SI) and the frame period (s) that the age limit is counted in."""
+
+    def __init__(self, cfg, frame_period_s: float) -> None:
+        sf = cfg.safety
+        if not (frame_period_s > 0):
+            raise ValueError(f"frame period must be positive, got {frame_period_s!r} s")
+        self.max_age_ns = int(round(sf.max_estimate_age_frames * frame_period_s * 1e9))
+        self.max_invalid = int(sf.max_invalid_frames)
+        self.max_rel_depth = float(sf.max_rel_depth)
+        self.min_rpe_distance = float(sf.min_rpe_distance)
+        self.max_insertion = float(sf.max_insertion)
+        self.v_limit = float(sf.v_limit)
+        self.max_overruns = int(sf.max_overruns_per_s)
+
+    def check(self, state: int, drives_ok: int, drive_reason: int, fb_finite: bool, overruns: int,
+              has_est: bool, age_ns: int, invalid_count: int, invalid_reason: int, eye_jump: bool,
+              rel_depth: float, rpe_gap_m: float, contacted: bool, travel_m: float):
+        """(reason, back_off) for this cycle; reason 0 when every rule holds."""
+        if state != _INIT:
+            if not drives_ok:
+                return (drive_reason if drive_reason else _R_DRIVE), False
+            if not fb_finite:
+                return _R_DRIVE, False
+        if overruns > self.max_overruns:
+            return _R_OVERRUN, False
+        if state in IMAGE_GUIDED:
+            if not has_est or age_ns > self.max_age_ns:
+                return _R_STALE, False
+            if invalid_count >= self.max_invalid:
+                return invalid_reason, False
+            if eye_jump:
+                return _R_EYE, False
+        if state in IN_TISSUE and has_est:
+            if rel_depth > self.max_rel_depth:
+                return _R_DEPTH, True
+            if rpe_gap_m < self.min_rpe_distance:
+                return _R_RPE, True
+        if contacted and state in IN_TISSUE and travel_m > self.max_insertion:
+            return _R_INS, False
+        return 0, False
+
+    def depth_violated(self, rel_depth: float, rpe_gap_m: float) -> int:
+        """Rule 4 alone (used while already stopping): the reason, or 0."""
+        if rel_depth > self.max_rel_depth:
+            return _R_DEPTH
+        if rpe_gap_m < self.min_rpe_distance:
+            return _R_RPE
+        return 0
+
+    def clamp(self, v: float) -> float:
+        """``v`` limited to +/- v_limit (m/s)."""
+        lim = self.v_limit
+        if v > lim:
+            return lim
+        if v < -lim:
+            return -lim
+        return v
