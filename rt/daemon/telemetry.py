@@ -1,0 +1,429 @@
+"""Telemetry to MCAP: every control cycle, every frame, events and (decimated) B-scans.
+
+Encoding: **JSON messages with a JSON Schema per channel** (MCAP ``message_encoding="json"``, schema
+encoding ``jsonschema``), the combination Foxglove and every ``mcap`` reader open without plugins. The
+schema is generated from the record's numpy structured dtype (so any dtype can be logged: the control
+process's command/feedback records, ``ESTIMATE_DTYPE`` ...) and carries the exact dtype
+(``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Cost, measured on this 2-core
+VM: ~10-20 us per 25-field record to encode (500 Hz = ~1 % of one core in the parent) and ~70-100 B per
+record on disk after zstd (5 min at 500 Hz ~ 15 MB). A binary flat record would be ~10x cheaper to
+encode but needs a custom decoder in Foxglove; at 500 Hz JSON is comfortably fast enough.
+
+Non-finite floats (NaN = "not measured") are written as JSON ``null`` and read back as NaN.
+
+Crash safety: the current chunk is closed, written, flushed and ``fsync``-ed every ``flush_interval_s``
+(default 0.5 s; call :meth:`TelemetryWriter.tick` from the drain loop), so a crash or SIGKILL loses at
+most that much; :func:`read_run` reads a truncated file up to its last complete chunk. :meth:`close`
+writes the summary and index. A write error (disk full, directory gone) never raises from ``write_*``:
+it sets :attr:`TelemetryWriter.fault` (a one-line reason; the daemon raises ``Reason.TELEMETRY_FAULT``),
+counts the dropped messages and ignores further writes.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import re
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from retinject.errors import UserError
+from rt.estimate import ESTIMATE_DTYPE
+
+# -- record layouts ------------------------------------------------------------------------------------
+#: One control cycle (what the control process pushes into its telemetry ring each period). Speeds in
+#: m/s, positions in m, times in ns of the injected clock. The daemon may log any other structured
+#: dtype instead (the writer is generic); this is the default layout.
+CYCLE_DTYPE = np.dtype(
+    [
+        ("cycle", np.int64),  # consecutive cycle number (no gaps in a complete log)
+        ("t_ns", np.int64),  # the cycle's deadline
+        ("lateness_ns", np.int64),  # wake-up minus deadline
+        ("cost_ns", np.int64),  # previous cycle's work time
+        ("missed", np.int64),  # periods skipped so far (overrun policy)
+        ("state", np.int32),  # rt.states.State
+        ("reason", np.int32),  # rt.states.Reason of the last transition
+        ("v_cmd_m_s", np.float64),  # commanded insertion speed (after Ruckig)
+        ("vz_cmd_m_s", np.float64),  # commanded axial (motion compensation) speed
+        ("v_meas_m_s", np.float64),  # measured insertion speed (drive feedback)
+        ("s_meas_m", np.float64),  # measured insertion travel
+        ("z_meas_m", np.float64),  # measured axial offset
+        ("tip_z_pred_m", np.float64),  # predicted current tip depth (latency-compensated)
+        ("target_z_m", np.float64),  # target layer depth used
+        ("ilm_z_m", np.float64),
+        ("rpe_z_m", np.float64),
+        ("dist_m", np.float64),  # target minus predicted tip (> 0: still above the target)
+        ("est_age_ns", np.int64),  # now minus the estimate's t_acq_ns
+        ("est_frame_seq", np.int64),  # frame_seq of the estimate used (-1 none)
+        ("drives_ok", np.uint8),
+        ("quick_stop", np.uint8),
+    ],
+    align=True,
+)
+
+#: One processed frame: the estimate (with its acquisition/segmentation/geometry/publication times) plus
+#: the simulator's ground truth where known (NaN otherwise).
+FRAME_DTYPE = np.dtype(
+    [(n, ESTIMATE_DTYPE.fields[n][0]) for n in ESTIMATE_DTYPE.names]
+    + [("gt_tip_z_m", np.float64), ("gt_ilm_z_m", np.float64), ("gt_rpe_z_m", np.float64)],
+    align=True,
+)
+
+TOPIC_CYCLE = "/control/cycle"
+TOPIC_FRAME = "/perception/frame"
+TOPIC_EVENTS = "/events"
+TOPIC_BSCAN = "/oct/bscan"
+TOPIC_LABELS = "/oct/labels"
+
+_NONFINITE = re.compile(r"(?<=[:\[,\s])(?:-?Infinity|NaN)(?=[,\]\}\s])")
+
+
+class TelemetryError(UserError):
+    """Telemetry file cannot be created/read; the message says which file and why."""
+
+
+def _json_type(dt: np.dtype) -> dict:
+    if dt.subdtype is not None:
+        base, shape = dt.subdtype
+        item = _json_type(base)
+        for n in reversed(shape):
+            item = {"type": "array", "items": item, "minItems": n, "maxItems": n}
+        return item
+    k = dt.kind
+    if k == "b":
+        return {"type": "boolean"}
+    if k in "iu":
+        return {"type": "integer"}
+    if k == "f":
+        return {"type": ["number", "null"]}
+    if k in "SU":
+        return {"type": "string"}
+    raise TelemetryError(f"field type {dt} cannot be logged (numbers, bools, fixed strings and arrays of them only)")
+
+
+def schema_for(dtype: np.dtype, title: str) -> dict:
+    """JSON Schema of one record of a structured ``dtype``; ``x-numpy-dtype`` holds the exact layout."""
+    dtype = np.dtype(dtype)
+    if dtype.names is None:
+        raise TelemetryError(f"{title}: expected a structured dtype, got {dtype}")
+    props = {n: _json_type(dtype.fields[n][0]) for n in dtype.names}
+    return {
+        "title": title,
+        "type": "object",
+        "properties": props,
+        "required": list(dtype.names),
+        "x-numpy-dtype": {"names": list(dtype.names), "formats": [dtype.fields[n][0].str if dtype.fields[n][0].subdtype is None
+                                                                  else [dtype.fields[n][0].subdtype[0].str, list(dtype.fields[n][0].subdtype[1])]
+                                                                  for n in dtype.names],
+                          "offsets": [dtype.fields[n][1] for n in dtype.names], "itemsize": dtype.itemsize},
+    }
+
+
+def dtype_from_schema(schema: dict) -> np.dtype:
+    """Inverse of :func:`schema_for`."""
+    d = schema["x-numpy-dtype"]
+    fmts = [f if isinstance(f, str) else (f[0], tuple(f[1])) for f in d["formats"]]
+    return np.dtype({"names": d["names"], "formats": fmts, "offsets": d["offsets"], "itemsize": d["itemsize"]})
+
+
+_EVENT_SCHEMA = {
+    "title": "retinject.Event",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "kind": {"type": "string", "description": "state | fault | operator | process | info"},
+        "text": {"type": "string"},
+        "state": {"type": ["string", "null"]},
+        "reason": {"type": ["string", "null"]},
+    },
+    "required": ["t_ns", "kind", "text"],
+}
+_IMAGE_SCHEMA = {  # foxglove.RawImage (JSON: bytes as base64), plus our own fields
+    "title": "foxglove.RawImage",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer"},
+        "height": {"type": "integer"},
+        "encoding": {"type": "string"},
+        "step": {"type": "integer"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "t_ns": {"type": "integer"},
+        "frame_seq": {"type": "integer"},
+        "slice": {"type": "integer"},
+        "row_step": {"type": "integer", "description": "rows of the full-resolution scan per image row"},
+        "col_step": {"type": "integer", "description": "A-scans of the full-resolution scan per image column"},
+    },
+}
+
+
+class TelemetryWriter:
+    """MCAP writer of numpy records, events and images; see the module doc for encoding and flushing.
+
+    ``time_offset_ns`` is added to record times to form the MCAP log times (default: wall minus
+    monotonic at open, so Foxglove shows wall-clock times); record payloads keep their own ns."""
+
+    def __init__(self, path, flush_interval_s: float = 0.5, compression: str = "zstd", fsync: bool = True,
+                 time_offset_ns: int | None = None, metadata: dict | None = None):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.flush_interval_ns = int(flush_interval_s * 1e9)
+        self.fsync = fsync
+        self.fault: str | None = None
+        self.dropped = 0
+        self.counts: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, np.dtype, str, list, bool]] = {}
+        self._last_flush = time.monotonic_ns()
+        self._closed = False
+        self.time_offset_ns = (time.time_ns() - time.monotonic_ns()) if time_offset_ns is None else int(time_offset_ns)
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
+        if comp is None:
+            raise TelemetryError(f"telemetry compression {compression!r}: expected zstd, lz4 or none")
+        try:
+            if not self.path.parent.exists():
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "wb")
+        except OSError as e:
+            raise TelemetryError(f"cannot create telemetry file {self.path}: {e.strerror or e}") from None
+        self._w = Writer(self._f, chunk_size=4 << 20, compression=comp)
+        self._guard(self._w.start, "retinject", "retinject telemetry")
+        meta = {"host": socket.gethostname(), "started_wall": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "time_offset_ns": str(self.time_offset_ns)}
+        meta.update({k: str(v) for k, v in (metadata or {}).items()})
+        self._guard(self._w.add_metadata, "retinject.run", meta)
+        self._event_ch = self._register(TOPIC_EVENTS, _EVENT_SCHEMA, "retinject.Event")
+        self._img_ch: dict[str, int] = {}
+        self.flush()
+        if self.fault:
+            raise TelemetryError(self.fault)
+
+    # -- internals ---------------------------------------------------------------------------------
+    def _guard(self, fn, *a, **kw):
+        """Run a writer call; on an OS error record the fault (first one wins) and return None."""
+        if self.fault is not None:
+            return None
+        try:
+            return fn(*a, **kw)
+        except (OSError, ValueError) as e:  # ValueError: write to a closed file
+            self.fault = f"telemetry write to {self.path} failed: {getattr(e, 'strerror', None) or e}"
+            return None
+
+    def _register(self, topic: str, schema: dict, name: str) -> int:
+        sid = self._guard(self._w.register_schema, name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+        cid = self._guard(self._w.register_channel, topic=topic, message_encoding="json", schema_id=sid or 0)
+        self.counts[topic] = 0
+        return cid or 0
+
+    def _add(self, cid: int, topic: str, t_ns: int, data: bytes, seq: int = 0) -> None:
+        if self.fault is not None or self._closed:
+            self.dropped += 1
+            return
+        lt = max(0, int(t_ns) + self.time_offset_ns)
+        if self._guard(self._w.add_message, channel_id=cid, log_time=lt, publish_time=lt, data=data,
+                       sequence=seq & 0xFFFFFFFF) is None and self.fault:
+            self.dropped += 1
+            return
+        self.counts[topic] += 1
+
+    # -- public ------------------------------------------------------------------------------------
+    def add_channel(self, topic: str, dtype, time_field: str = "t_ns", title: str | None = None) -> None:
+        """Declare a record channel of structured ``dtype``; ``time_field`` (int ns) gives each message's time."""
+        dtype = np.dtype(dtype)
+        if topic in self._channels or topic in self.counts:
+            raise TelemetryError(f"telemetry channel {topic} declared twice")
+        schema = schema_for(dtype, title or topic.strip("/").replace("/", "."))
+        if time_field not in dtype.names or dtype.fields[time_field][0].kind not in "iu":
+            raise TelemetryError(f"{topic}: time field {time_field!r} must be an integer field of the dtype")
+        names = list(dtype.names)
+        convert = any(dtype.fields[n][0].kind in "SU" or dtype.fields[n][0].subdtype is not None for n in names)
+        cid = self._register(topic, schema, schema["title"])
+        self._channels[topic] = (cid, dtype, time_field, names, convert)
+
+    def write_records(self, topic: str, recs: np.ndarray) -> int:
+        """Write a batch of records (1-d array of the channel's dtype, e.g. drained from a Ring)."""
+        try:
+            cid, dtype, tf, names, convert = self._channels[topic]
+        except KeyError:
+            raise TelemetryError(f"telemetry channel {topic} was not declared (add_channel)") from None
+        recs = np.atleast_1d(recs)
+        if recs.dtype != dtype:
+            raise TelemetryError(f"{topic}: records of dtype {recs.dtype} do not match the channel's {dtype}")
+        times = recs[tf].tolist()
+        seqs = recs[names[0]].tolist() if recs.dtype.fields[names[0]][0].kind in "iu" else [0] * len(recs)
+        dumps = json.dumps
+        for row, t, sq in zip(recs.tolist(), times, seqs):
+            if convert:
+                row = [v.decode("utf-8", "replace") if isinstance(v, bytes) else
+                       (v.tolist() if isinstance(v, np.ndarray) else v) for v in row]
+            s = dumps(dict(zip(names, row)), separators=(",", ":"))
+            if "N" in s or "I" in s:
+                s = _NONFINITE.sub("null", s)
+            self._add(cid, topic, t, s.encode(), sq)
+        self.tick()
+        return len(recs)
+
+    def write_event(self, t_ns: int, kind: str, text: str, state: str | None = None, reason: str | None = None,
+                    **extra) -> None:
+        """An event on ``/events``: state transitions, faults, operator commands, process reports."""
+        msg = {"t_ns": int(t_ns), "kind": str(kind), "text": str(text), "state": state, "reason": reason}
+        msg.update(extra)
+        self._add(self._event_ch, TOPIC_EVENTS, t_ns, json.dumps(msg, default=str).encode())
+        self.tick()
+
+    def write_image(self, topic: str, t_ns: int, frame_seq: int, img: np.ndarray, slice_index: int = 0,
+                    row_step: int = 1, col_step: int = 1) -> None:
+        """A 2-D uint8 image (a B-scan, or its labels) as ``foxglove.RawImage`` mono8."""
+        img = np.ascontiguousarray(img)
+        if img.ndim != 2 or img.dtype != np.uint8:
+            raise TelemetryError(f"{topic}: expected a 2-D uint8 image, got {img.dtype} {img.shape}")
+        if topic not in self._img_ch:
+            self._img_ch[topic] = self._register(topic, _IMAGE_SCHEMA, "foxglove.RawImage")
+        lt = int(t_ns) + self.time_offset_ns
+        msg = {"timestamp": {"sec": lt // 1_000_000_000, "nsec": lt % 1_000_000_000}, "frame_id": "oct",
+               "width": int(img.shape[1]), "height": int(img.shape[0]), "encoding": "mono8", "step": int(img.shape[1]),
+               "data": base64.b64encode(img.tobytes()).decode("ascii"), "t_ns": int(t_ns), "frame_seq": int(frame_seq),
+               "slice": int(slice_index), "row_step": int(row_step), "col_step": int(col_step)}
+        self._add(self._img_ch[topic], topic, t_ns, json.dumps(msg).encode(), frame_seq)
+        self.tick()
+
+    def tick(self, now_ns: int | None = None) -> None:
+        """Flush if ``flush_interval_s`` has passed since the last flush (call at >= 2 Hz)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        if now - self._last_flush >= self.flush_interval_ns:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress, write it, flush and fsync: everything so far survives a crash."""
+        self._last_flush = time.monotonic_ns()
+        if self.fault is not None or self._closed:
+            return
+        fl = getattr(self._w, "flush", None) or getattr(self._w, "_Writer__finalize_chunk")
+        self._guard(fl)
+        self._guard(self._f.flush)
+        if self.fsync:
+            self._guard(os.fsync, self._f.fileno())
+
+    def close(self) -> dict:
+        """Write summary and index, close the file. Returns ``summary()``. Idempotent; never raises."""
+        if not self._closed:
+            self._guard(self._w.finish)
+            self._guard(self._f.flush)
+            if self.fsync:
+                self._guard(os.fsync, self._f.fileno())
+            self._closed = True
+            try:
+                self._f.close()
+            except OSError as e:
+                self.fault = self.fault or f"telemetry close of {self.path} failed: {e.strerror or e}"
+        return self.summary()
+
+    def summary(self) -> dict:
+        return {"path": str(self.path), "messages": dict(self.counts), "dropped": self.dropped, "fault": self.fault,
+                "closed": self._closed}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class RingDrain:
+    """Moves records from shared-memory rings to a writer: ``drain_once()`` from the parent at >= 10 Hz.
+
+    ``channels`` maps topic -> (Ring, time_field). Buffers are preallocated at the ring's capacity."""
+
+    def __init__(self, writer: TelemetryWriter, channels: dict):
+        self.writer = writer
+        self._items = []
+        for topic, (ring, tf) in channels.items():
+            writer.add_channel(topic, ring.dtype, time_field=tf)
+            self._items.append((topic, ring, np.zeros(ring.capacity, ring.dtype)))
+
+    def drain_once(self) -> int:
+        """Drain every ring completely; returns the number of records written."""
+        total = 0
+        for topic, ring, buf in self._items:
+            n = ring.drain(buf)
+            if n:
+                self.writer.write_records(topic, buf[:n])
+                total += n
+        self.writer.tick()
+        return total
+
+    def drops(self) -> dict:
+        """Records each producer could not push (ring full): should stay 0."""
+        return {topic: ring.drops for topic, ring, _ in self._items}
+
+
+# -- reading -------------------------------------------------------------------------------------------
+def read_run(path, topics: set[str] | None = None) -> dict:
+    """Read a telemetry file (complete or truncated by a crash) into numpy.
+
+    Returns ``{topic: structured array}`` for record channels, ``{"/events": [dict, ...]}``, image topics
+    as lists of ``{"t_ns", "frame_seq", "slice", "row_step", "col_step", "image"}``, and ``"_meta"``:
+    ``{"truncated": bool, "metadata": {...}, "error": str|None}``."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise TelemetryError(f"cannot open telemetry file {path}: {e.strerror or e}") from None
+    schemas, channels, msgs, meta = {}, {}, {}, {}
+    truncated, error, header = False, None, False
+    with f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Header):
+                    header = True
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is not None and (topics is None or ch.topic in topics):
+                        msgs.setdefault(ch.topic, []).append(rec.data)
+                elif isinstance(rec, Metadata):
+                    meta[rec.name] = dict(rec.metadata)
+        except (McapError, EOFError, OSError, ValueError, KeyError) as e:
+            truncated, error = True, f"{type(e).__name__}: {e}"
+        except Exception as e:  # zstd/struct errors on a torn tail: keep what was read
+            truncated, error = True, f"{type(e).__name__}: {e}"
+    if not header:
+        raise TelemetryError(f"{path} is not a readable MCAP telemetry file ({error or 'no channels'})")
+    out: dict = {"_meta": {"truncated": truncated, "metadata": meta, "error": error}}
+    by_topic = {c.topic: c for c in channels.values()}
+    for topic, datas in msgs.items():
+        ch = by_topic[topic]
+        sch = schemas.get(ch.schema_id)
+        js = json.loads(sch.data) if sch is not None and sch.data else {}
+        decoded = [json.loads(d) for d in datas]
+        if "x-numpy-dtype" in js:
+            dt = dtype_from_schema(js)
+            arr = np.zeros(len(decoded), dt)
+            for n in dt.names:
+                col = [m.get(n) for m in decoded]
+                if dt.fields[n][0].kind in "SU":
+                    arr[n] = [c if c is not None else "" for c in col]
+                else:
+                    arr[n] = np.array(col, dtype=np.float64 if dt.fields[n][0].kind == "f" else None)
+            out[topic] = arr
+        elif js.get("title") == "foxglove.RawImage":
+            imgs = []
+            for m in decoded:
+                img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"])
+                imgs.append({"t_ns": m.get("t_ns"), "frame_seq": m.get("frame_seq"), "slice": m.get("slice", 0),
+                             "row_step": m.get("row_step", 1), "col_step": m.get("col_step", 1), "image": img})
+            out[topic] = imgs
+        else:
+            out[topic] = decoded
+    return out
