@@ -58,6 +58,9 @@ SCHEMA: dict[str, list[Key]] = {
         Key("heartbeat_amp_um", float, 0.0, "axial heartbeat motion amplitude (0 = off)", 0.0, 200.0, "um", "heartbeat_amp", _UM),
         Key("heartbeat_hz", float, 1.2, "heartbeat frequency", 0.3, 4.0, "Hz"),
         Key("bounce_back", bool, True, "tissue recoil after puncture"),
+        Key("needle_diameter_um", float, 110.0, "outer diameter of the simulated needle (38-41 G subretinal cannula ~100-130 um)", 30.0, 800.0, "um", "needle_diameter", _UM),
+        Key("randomize_appearance", bool, False, "draw the OCT appearance (gain, contrast, speckle, blur ...) anew for every frame"),
+        Key("label_band_rows", int, 4, "thickness of each rendered label band (starts at the surface row)", 1, 16, "rows"),
     ],
     "segmenter": [
         Key("model", str, "models/onnx/segmenter.onnx", "ONNX model path (relative to the repository/package root or absolute)"),

@@ -1,0 +1,131 @@
+"""The simulated world: one eye (``Tissue``), the OCT renderer and the scanner's acquisition timing.
+
+API (stable)::
+
+    w = SimWorld(cfg=None, seed=None)      # cfg: retinject.config.Config (None: embedded defaults)
+    w.geom, w.tissue, w.renderer, w.params, w.frame_period_ns, w.tip0_xyz_m
+    f = w.acquire(t_start_ns, tip_of_t, img_out=None, lab_out=None, labels=True)   # -> SimFrame
+    w.reset()                              # tissue back to rest, frame counter to 0
+
+``tip_of_t(t_ns) -> (3,) xyz m`` gives the needle tip during the acquisition. A B5-scan takes one frame
+period; slice ``s`` is sampled at ``t_start + (s + 0.5) * period / n_slices`` (the tissue is advanced to that
+time with the needle there, then that slice's layers and needle are taken), so motion during the acquisition
+shows up as it does on a real scanner. The frame is time-stamped at mid-acquisition
+``t_acq_ns = t_start_ns + period // 2``, and its ground truth is the state at that instant.
+Consecutive acquisitions must not go back in time (the tissue is stateful).
+
+Eye: ``cfg.sim.randomize_eye`` false -> ``EyeParams.default()``, true -> ``EyeParams.sample`` from the seed;
+``cfg.sim`` motion amplitudes/frequencies and ``bounce_back`` are applied on top. Seed: ``seed`` argument,
+else ``cfg.sim.seed``; the same seed and the same calls give identical frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.sim.oct_render import OctRenderer
+from drivers.sim.tissue import EyeParams, GroundTruth, Tissue
+
+
+@dataclass
+class SimFrame:
+    """One acquired B5-scan. ``labels`` is None when not rendered; ``tips_xyz_m`` per slice (m)."""
+
+    image: np.ndarray  # uint8 (n_slices, n_rows, n_ascans)
+    labels: np.ndarray | None  # uint8, same shape; 0 bg, 1 needle, 2 ILM, 3 RPE
+    t_acq_ns: int  # mid-acquisition time stamp
+    t_start_ns: int
+    frame_seq: int
+    truth: GroundTruth  # state at t_acq_ns
+    tips_xyz_m: np.ndarray  # (n_slices, 3) tip while each slice was acquired
+
+
+class SimWorld:
+    """Tissue + renderer + acquisition timing (see the module docstring)."""
+
+    def __init__(self, cfg=None, seed: int | None = None, *, params: EyeParams | None = None):
+        if cfg is None:
+            from retinject.config import load_config
+
+            cfg = load_config()
+        self.cfg = cfg
+        sim = cfg.sim
+        self.seed = int(sim.seed if seed is None else seed)
+        if not (0 <= self.seed < 2**63):
+            raise ValueError(f"seed={seed!r} must be a non-negative integer")
+        self.geom = cfg.scan_geometry()
+        rng = np.random.default_rng([self.seed, 0xE7E])
+        if params is None:
+            params = EyeParams.sample(rng) if sim.randomize_eye else EyeParams.default()
+        params = params.replace(
+            breathing_amp_m=sim.breathing_amp, breathing_hz=sim.breathing_hz,
+            heartbeat_amp_m=sim.heartbeat_amp, heartbeat_hz=sim.heartbeat_hz,
+        )
+        if not sim.bounce_back:
+            params = params.replace(bounce_fraction=0.0)
+        self.params = params
+        angle = cfg.robot.insertion_angle_deg
+        self.tissue = Tissue(params, self.geom, angle_deg=angle)
+        self.renderer = OctRenderer(self.geom, seed=self.seed, needle_radius_m=0.5 * sim.needle_diameter,
+                                    angle_deg=angle, label_band_rows=sim.label_band_rows,
+                                    randomize=sim.randomize_appearance)
+        self.frame_period_ns = int(round(sim.frame_period * 1e9))
+        ns = self.geom.n_slices
+        self._ilm = np.empty((ns, self.geom.n_ascans), np.float64)
+        self._rpe = np.empty((ns, self.geom.n_ascans), np.float64)
+        self._tips = np.empty((ns, 3), np.float64)
+        self._img = np.empty(self.geom.shape, np.uint8)
+        self._lab = np.empty(self.geom.shape, np.uint8)
+        self.frame_seq = 0
+        self._last_t_ns: int | None = None
+
+    @property
+    def tip0_xyz_m(self) -> np.ndarray:
+        """Initial needle tip (m), above the ILM, shaft entering from the top edge."""
+        return self.tissue.tip0_xyz_m.copy()
+
+    def reset(self) -> None:
+        self.tissue.reset()
+        self.frame_seq = 0
+        self._last_t_ns = None
+
+    def slice_times_ns(self, t_start_ns: int) -> np.ndarray:
+        """Sampling instant of each slice (ns)."""
+        ns = self.geom.n_slices
+        return t_start_ns + ((np.arange(ns) + 0.5) * self.frame_period_ns / ns).astype(np.int64)
+
+    def acquire(self, t_start_ns: int, tip_of_t, img_out: np.ndarray | None = None, lab_out: np.ndarray | None = None,
+                labels: bool = True) -> SimFrame:
+        """Acquire one B5-scan starting at ``t_start_ns``; ``tip_of_t(t_ns)`` -> tip xyz (m).
+
+        Returns a ``SimFrame``. Without ``img_out``/``lab_out`` the world's own buffers are used (overwritten
+        by the next call: copy what you keep)."""
+        t_start_ns = int(t_start_ns)
+        if self._last_t_ns is not None and t_start_ns < self._last_t_ns:
+            raise ValueError(f"SimWorld.acquire: t_start_ns={t_start_ns} is before the previous acquisition's end")
+        ns = self.geom.n_slices
+        t_mid = t_start_ns + self.frame_period_ns // 2
+        times = self.slice_times_ns(t_start_ns)
+        truth = None
+        for s in range(ns):
+            ts = int(times[s])
+            if truth is None and ts > t_mid:
+                self.tissue.advance(t_mid * 1e-9, tip_of_t(t_mid))
+                truth = self.tissue.ground_truth()
+            tip = np.asarray(tip_of_t(ts), dtype=np.float64)
+            self._tips[s] = tip
+            self.tissue.advance(ts * 1e-9, tip)
+            self.tissue.layer_rows(self._ilm, self._rpe, slice_index=s)
+            if ts == t_mid:
+                truth = self.tissue.ground_truth()
+        if truth is None:
+            self.tissue.advance(t_mid * 1e-9, tip_of_t(t_mid))
+            truth = self.tissue.ground_truth()
+        img = self._img if img_out is None else img_out
+        lab = (self._lab if lab_out is None else lab_out) if labels else None
+        self.renderer.render_layers(self._ilm, self._rpe, self._tips, img, lab)
+        self._last_t_ns = t_start_ns + self.frame_period_ns
+        seq = self.frame_seq
+        self.frame_seq += 1
+        return SimFrame(img, lab, t_mid, t_start_ns, seq, truth, self._tips.copy())
