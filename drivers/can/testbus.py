@@ -1,0 +1,345 @@
+"""A CAN bus that crosses processes on one host: python-can interface ``retinject_uds``.
+
+``can.Bus(interface="retinject_uds", channel="retinject0")`` joins channel ``retinject0``; every participant
+(bus instance, in any process of this host) receives every frame the others send, like a real CAN bus
+(not its own frames unless ``receive_own_messages=True``). ``python -m can.logger -i retinject_uds -c X`` and
+``python -m can.player -i retinject_uds -c X file.log`` work unchanged (entry point in pyproject.toml).
+
+Design (why not datagrams or a broker):
+- A channel is a directory, ``$RETINJECT_CAN_DIR/<channel>`` (default ``/tmp/retinject-can/<channel>``), holding
+  one listening ``SOCK_SEQPACKET`` Unix socket per participant (``p-<pid>-<n>.sock``). A new participant connects
+  to every socket it finds; each pair shares one connection. Unix *datagram* sockets were rejected: the kernel
+  limits a receiver's queue to ``net.unix.max_dgram_qlen`` datagrams (10 on these machines), so a receiver
+  delayed by one host pause (~5 ms) would lose frames. Seqpacket connections keep message boundaries and
+  per-connection order and are limited by bytes (the socket buffer, ~hundreds of frames) instead. A broker
+  process was rejected because it adds a scheduling hop to every frame and is a single point of failure.
+- Per-sender order: one connection per pair, in order. No global order across senders is promised.
+- A dead participant never blocks the others: every send is non-blocking (``MSG_DONTWAIT``); a peer whose buffer
+  is full loses that frame (counted in ``dropped``), a peer that closed or crashed (EOF / EPIPE) is forgotten,
+  and a stale socket file of a crashed process (connection refused) is removed by the next participant joining.
+- Receiving waits in one ``epoll`` over all connections plus the listening socket (``fileno()`` is the epoll fd,
+  so python-can's asyncio Notifier works too). ``recv(timeout=0)`` costs one ``epoll_wait`` when idle: cheap
+  enough for a 500 Hz loop.
+- Bus errors are injectable, visible through python-can's ``state`` (``can.BusState``) and error frames in
+  SocketCAN's convention (``is_error_frame``, id bit 0x04 controller problem with data[1] 0x10/0x20 RX/TX error
+  passive, id bit 0x40 bus-off). ``UdsBus.inject_state(channel, state)`` sets it on every participant of a
+  channel (from any process), ``bus.state = ...`` on one. In ``BusState.ERROR`` (bus-off) ``send`` raises
+  ``can.CanOperationError`` and received frames are discarded, as a controller that left the bus would.
+
+Wire format: one fixed 80-byte packet per frame (``_PKT``); kind 0 = CAN frame, kind 1 = state injection.
+"""
+from __future__ import annotations
+
+import collections
+import errno
+import os
+import select
+import socket
+import struct
+import time
+from pathlib import Path
+
+import can
+from can import BusState, CanOperationError, Message
+
+_PKT = struct.Struct("<BBBBId64s")  # kind, flags, dlc, state, arbitration_id, timestamp, data
+_KIND_FRAME = 0
+_KIND_STATE = 1
+_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
+_STATE_CODE = {BusState.ACTIVE: 0, BusState.PASSIVE: 1, BusState.ERROR: 2}
+_CODE_STATE = {v: k for k, v in _STATE_CODE.items()}
+# SocketCAN error frame convention (linux/can/error.h)
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+_SNDBUF = 1 << 20
+_ACCEPT_CHECK_NS = 10_000_000  # a pure sender looks for newly joined peers this often
+
+
+def channel_dir(channel: str) -> Path:
+    """Directory of a channel: ``$RETINJECT_CAN_DIR/<channel>`` or ``/tmp/retinject-can/<channel>``."""
+    name = str(channel)
+    if not name or "/" in name or name in (".", "..") or "\0" in name:
+        raise ValueError(f"retinject_uds: channel {channel!r} must be a plain name (no '/')")
+    base = os.environ.get("RETINJECT_CAN_DIR") or "/tmp/retinject-can"
+    return Path(base) / name
+
+
+class UdsBus(can.BusABC):
+    """python-can bus over Unix seqpacket sockets in a directory (see the module docstring).
+
+    ``channel``: channel name. ``receive_own_messages``: also deliver this participant's own frames to itself.
+    Counters: ``dropped`` (frames a full peer buffer refused), ``peers`` (current connections).
+    """
+
+    _counter = 0
+
+    def __init__(self, channel: str = "retinject0", can_filters=None, receive_own_messages: bool = False,
+                 **kwargs) -> None:
+        self._dir = channel_dir(channel)
+        try:
+            self._dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise can.CanInitializationError(f"retinject_uds: cannot create {self._dir}: {e}") from None
+        UdsBus._counter += 1
+        self._path = self._dir / f"p-{os.getpid()}-{UdsBus._counter}-{time.monotonic_ns() % 1000000}.sock"
+        self.channel_info = f"retinject_uds {channel} ({self._path.name})"
+        self.channel = str(channel)
+        self._own = bool(receive_own_messages)
+        self._local: collections.deque[Message] = collections.deque()
+        self._state = BusState.ACTIVE
+        self._peers: dict[int, socket.socket] = {}
+        self._ready: list[int] = []
+        self.dropped = 0
+        self._next_accept_ns = 0
+        self._ep = select.epoll()
+        self._lsock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self._lsock.bind(str(self._path))
+            self._lsock.listen(128)
+        except OSError as e:
+            self._lsock.close()
+            self._ep.close()
+            raise can.CanInitializationError(f"retinject_uds: cannot listen on {self._path}: {e}") from None
+        self._lsock.setblocking(False)
+        self._lfd = self._lsock.fileno()
+        self._ep.register(self._lfd, select.EPOLLIN)
+        for p in sorted(self._dir.glob("p-*.sock")):
+            if p != self._path:
+                self._connect(p)
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # ---- membership -------------------------------------------------------------------------------------
+    def _add_peer(self, s: socket.socket) -> None:
+        s.setblocking(False)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF)
+        except OSError:
+            pass
+        self._peers[s.fileno()] = s
+        self._ep.register(s.fileno(), select.EPOLLIN)
+
+    def _connect(self, path: Path) -> None:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        s.setblocking(False)
+        try:
+            s.connect(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            s.close()
+            try:  # nobody listens there: a crashed participant's socket file
+                path.unlink()
+            except OSError:
+                pass
+            return
+        except OSError:  # backlog full or other trouble: skip this peer
+            s.close()
+            return
+        self._add_peer(s)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                s, _ = self._lsock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self._add_peer(s)
+
+    def _drop_peer(self, fd: int) -> None:
+        s = self._peers.pop(fd, None)
+        if s is not None:
+            try:
+                self._ep.unregister(fd)
+            except (OSError, ValueError):
+                pass
+            s.close()
+        if fd in self._ready:
+            self._ready.remove(fd)
+
+    @property
+    def peers(self) -> int:
+        return len(self._peers)
+
+    # ---- python-can interface ---------------------------------------------------------------------------
+    @property
+    def state(self) -> BusState:
+        return self._state
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        """Inject a bus state on this participant (queues the matching error frame)."""
+        self._set_state(new_state)
+
+    def _set_state(self, new_state: BusState) -> None:
+        if not isinstance(new_state, BusState):
+            raise ValueError(f"retinject_uds: state must be a can.BusState, got {new_state!r}")
+        old, self._state = self._state, new_state
+        if new_state is old:
+            return
+        if new_state is BusState.PASSIVE:
+            self._local.append(Message(timestamp=time.time(), arbitration_id=CAN_ERR_CRTL, is_error_frame=True,
+                                       data=bytes([0, CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE, 0, 0, 0, 0, 0, 0]),
+                                       channel=self.channel))
+        elif new_state is BusState.ERROR:
+            self._local.clear()
+            self._local.append(Message(timestamp=time.time(), arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
+                                       data=bytes(8), channel=self.channel))
+        elif old is BusState.ERROR:
+            self._local.append(Message(timestamp=time.time(), arbitration_id=CAN_ERR_RESTARTED, is_error_frame=True,
+                                       data=bytes(8), channel=self.channel))
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Non-blocking fan-out to all peers; never waits for a slow or dead peer (``timeout`` is ignored)."""
+        if self._is_shutdown:
+            raise CanOperationError("retinject_uds: bus is shut down")
+        if self._state is BusState.ERROR:
+            raise CanOperationError("retinject_uds: bus-off, frame not sent", errno.ENETDOWN)
+        now = time.monotonic_ns()
+        if now >= self._next_accept_ns:
+            self._next_accept_ns = now + _ACCEPT_CHECK_NS
+            self._accept()
+        flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
+                 | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
+                 | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
+        data = msg.data
+        n = len(data) if data is not None else 0
+        if n > 64:
+            raise ValueError(f"retinject_uds: frame data too long ({n} bytes)")
+        dlc = msg.dlc if msg.is_remote_frame else n
+        pkt = _PKT.pack(_KIND_FRAME, flags, dlc, 0, msg.arbitration_id, time.time(), bytes(data) if n else b"")
+        dead = None
+        for fd, s in self._peers.items():
+            try:
+                s.send(pkt, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                self.dropped += 1
+            except OSError:
+                dead = [fd] if dead is None else dead + [fd]
+        if dead:
+            for fd in dead:
+                self._drop_peer(fd)
+        if self._own:
+            self._local.append(Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
+                                       is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                       is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=dlc,
+                                       data=bytes(data) if n else b"", channel=self.channel, is_rx=False))
+
+    def _recv_internal(self, timeout: float | None):
+        if self._local:
+            return self._local.popleft(), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            while self._ready:
+                fd = self._ready[-1]
+                if fd == self._lfd:
+                    self._ready.pop()
+                    self._accept()
+                    continue
+                s = self._peers.get(fd)
+                if s is None:
+                    self._ready.pop()
+                    continue
+                try:
+                    pkt = s.recv(_PKT.size, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    self._ready.pop()
+                    continue
+                except OSError:
+                    self._drop_peer(fd)
+                    continue
+                if not pkt:  # EOF: the peer left or crashed
+                    self._drop_peer(fd)
+                    continue
+                msg = self._decode(pkt)
+                if msg is not None:
+                    return msg, False
+                if self._local:
+                    return self._local.popleft(), False
+            if deadline is None:
+                wait = -1
+            else:
+                wait = deadline - time.monotonic()
+                if wait < 0:
+                    wait = 0
+            try:
+                events = self._ep.poll(wait, 64)
+            except InterruptedError:
+                events = ()
+            if not events:
+                if wait == 0 or (deadline is not None and time.monotonic() >= deadline):
+                    return None, False
+                continue
+            self._ready = [fd for fd, _ in events]
+
+    def _decode(self, pkt: bytes) -> Message | None:
+        if len(pkt) != _PKT.size:
+            return None
+        kind, flags, dlc, st, arb, _ts, data = _PKT.unpack(pkt)
+        if kind == _KIND_STATE:
+            state = _CODE_STATE.get(st)
+            if state is not None:
+                self._set_state(state)
+            return None
+        if kind != _KIND_FRAME or self._state is BusState.ERROR:
+            return None
+        rtr = bool(flags & _F_RTR)
+        return Message(timestamp=time.time(), arbitration_id=arb, is_extended_id=bool(flags & _F_EXT),
+                       is_remote_frame=rtr, is_error_frame=bool(flags & _F_ERR), is_fd=bool(flags & _F_FD),
+                       bitrate_switch=bool(flags & _F_BRS), error_state_indicator=bool(flags & _F_ESI),
+                       dlc=dlc, data=b"" if rtr else data[:dlc], channel=self.channel, is_rx=True)
+
+    def fileno(self) -> int:
+        return self._ep.fileno()
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        for fd in list(self._peers):
+            self._drop_peer(fd)
+        try:
+            self._ep.unregister(self._lfd)
+        except (OSError, ValueError):
+            pass
+        self._lsock.close()
+        self._ep.close()
+        try:
+            self._path.unlink()
+        except OSError:
+            pass
+
+    @staticmethod
+    def _detect_available_configs():
+        base = Path(os.environ.get("RETINJECT_CAN_DIR") or "/tmp/retinject-can")
+        if not base.is_dir():
+            return []
+        return [{"interface": "retinject_uds", "channel": d.name} for d in sorted(base.iterdir()) if d.is_dir()]
+
+    # ---- fault injection --------------------------------------------------------------------------------
+    def broadcast_state(self, state: BusState) -> None:
+        """Set ``state`` on every other participant of this channel (and on this one)."""
+        pkt = _PKT.pack(_KIND_STATE, 0, 0, _STATE_CODE[state], 0, time.time(), b"")
+        self._accept()
+        for s in list(self._peers.values()):
+            try:
+                s.send(pkt, socket.MSG_DONTWAIT)
+            except OSError:
+                pass
+        self._set_state(state)
+
+    @classmethod
+    def inject_state(cls, channel: str, state: BusState) -> None:
+        """From any process: put every participant of ``channel`` into ``state`` (ERROR = bus-off)."""
+        b = cls(channel)
+        try:
+            pkt = _PKT.pack(_KIND_STATE, 0, 0, _STATE_CODE[state], 0, time.time(), b"")
+            for s in list(b._peers.values()):
+                try:
+                    s.send(pkt, socket.MSG_DONTWAIT)
+                except OSError:
+                    pass
+        finally:
+            b.shutdown()
