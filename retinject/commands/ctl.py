@@ -1,0 +1,44 @@
+"""``retinject ctl``: operator commands to a running daemon over its Unix socket."""
+from __future__ import annotations
+
+import json
+
+HELP = "operator commands to a running daemon: start|pause|resume|stop|retract|estop|inject|status"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("action", metavar="COMMAND", choices=("start", "pause", "resume", "stop", "retract", "estop", "inject", "status"),
+                   help="what to ask the daemon")
+    p.add_argument("--socket", help="operator socket path (default: daemon.socket of the configuration)")
+    p.add_argument("--config", help="TOML configuration to take the socket path from")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the answer (default 3)")
+    p.add_argument("--json", action="store_true", help="print the daemon's reply as one JSON object")
+
+
+def run(args) -> int:
+    import sys
+
+    from retinject.errors import UserError
+    from rt.daemon.operator import send_command
+
+    if not (0 < args.timeout <= 600):
+        raise UserError(f"--timeout {args.timeout}: expected 0 < seconds <= 600")
+    path = args.socket
+    if path is None:
+        from retinject.config import load_config
+
+        path = load_config(args.config).daemon.socket
+    reply = send_command(path, args.action, timeout=args.timeout)
+    if args.json:
+        print(json.dumps(reply))
+    elif reply.get("ok"):
+        rest = {k: v for k, v in reply.items() if k not in ("ok", "cmd")}
+        if args.action == "status":
+            for k, v in rest.items():
+                print(f"{k}: {v}")
+        else:
+            print(f"{args.action}: ok" + (f" ({', '.join(f'{k}={v}' for k, v in rest.items())})" if rest else ""))
+    if not reply.get("ok"):
+        print(f"retinject ctl {args.action}: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        return 1
+    return 0
