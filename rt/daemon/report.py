@@ -1,0 +1,269 @@
+"""Report of a recorded run (MCAP from ``rt.daemon.telemetry``): PNG plots and one HTML page.
+
+Plots: depth of the tip / ILM / RPE / target layer over time (with simulator ground truth when
+recorded), commanded and measured speed with the supervisor state, the state changes, histograms of
+control lateness, cycle cost and perception latency, and a few B-scans with the segmentation overlay
+and the estimate's tip / layers. Works on whatever channels the file holds; fields are looked up by
+name, so a run logged with another record layout still gets the plots whose fields exist.
+Units: the plots show um, mm/s, us and ms; the file holds SI and ns.
+"""
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from rt.daemon.scheduler import percentiles_us
+from rt.daemon.telemetry import TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_LABELS, TelemetryError, read_run
+
+_LABEL_COLOURS = {1: (1.0, 0.2, 0.2), 2: (0.2, 1.0, 0.2), 3: (0.3, 0.5, 1.0)}  # needle, ILM, RPE
+
+
+def _col(arr, *names):
+    if arr is None or arr.dtype.names is None:
+        return None
+    for n in names:
+        if n in arr.dtype.names:
+            return np.asarray(arr[n], dtype=np.float64)
+    return None
+
+
+def _state_name(v) -> str:
+    from rt.states import State
+
+    try:
+        return State(int(v)).name
+    except ValueError:
+        return str(v)
+
+
+def _reason_name(v) -> str:
+    from rt.states import Reason
+
+    try:
+        return Reason(int(v)).name
+    except ValueError:
+        return str(v)
+
+
+def summarize(run: dict) -> dict:
+    """Figures of one run (JSON-friendly): cycles, gaps, lateness, perception latency, final depth."""
+    cyc = run.get(TOPIC_CYCLE)
+    frm = run.get(TOPIC_FRAME)
+    out: dict = {"truncated": bool(run["_meta"]["truncated"])}
+    if cyc is not None and len(cyc):
+        c = _col(cyc, "cycle")
+        t = _col(cyc, "t_ns")
+        out["cycles"] = int(len(cyc))
+        if c is not None:
+            out["cycle_gaps"] = int(np.count_nonzero(np.diff(c) != 1))
+        if t is not None:
+            out["duration_s"] = round(float(t[-1] - t[0]) / 1e9, 3)
+        lat = _col(cyc, "lateness_ns")
+        if lat is not None:
+            out["control_lateness_us"] = percentiles_us(lat)
+        cost = _col(cyc, "cost_ns")
+        if cost is not None:
+            out["control_cost_us"] = percentiles_us(cost)
+        miss = _col(cyc, "missed")
+        if miss is not None:
+            out["missed_periods"] = int(miss[-1])
+        st = _col(cyc, "state")
+        if st is not None:
+            out["final_state"] = _state_name(st[-1])
+    if frm is not None and len(frm):
+        out["frames"] = int(len(frm))
+        done, pub = _col(frm, "t_frame_done_ns"), _col(frm, "t_pub_ns")
+        if done is not None and pub is not None:
+            ok = np.isfinite(done) & np.isfinite(pub) & (pub > 0) & (done > 0)
+            if ok.any():
+                p = np.percentile((pub - done)[ok] / 1e6, [50, 99])
+                out["perception_ms"] = {"p50": round(float(p[0]), 3), "p99": round(float(p[1]), 3)}
+        rd = _col(frm, "rel_depth")
+        if rd is not None and np.isfinite(rd).any():
+            out["final_relative_depth"] = round(float(rd[np.isfinite(rd)][-1]), 4)
+    ev = run.get(TOPIC_EVENTS) or []
+    out["events"] = len(ev)
+    out["faults"] = [e.get("text") for e in ev if e.get("kind") == "fault"]
+    return out
+
+
+def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
+    """Write PNGs and ``index.html`` for ``mcap_path`` into ``out_dir`` (default: ``<run>_report/``).
+
+    Returns ``{"html": path, "images": [paths], "summary": summarize(...)}``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mcap_path = Path(mcap_path)
+    run = read_run(mcap_path)
+    cyc, frm = run.get(TOPIC_CYCLE), run.get(TOPIC_FRAME)
+    if (cyc is None or not len(cyc)) and (frm is None or not len(frm)):
+        raise TelemetryError(f"{mcap_path} holds no control cycles and no frames: nothing to report")
+    out = Path(out_dir) if out_dir else mcap_path.with_name(mcap_path.stem + "_report")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TelemetryError(f"cannot create report directory {out}: {e.strerror or e}") from None
+    t0 = min([float(x[0]) for x in (_col(cyc, "t_ns"), _col(frm, "t_acq_ns")) if x is not None and len(x)])
+    ev = run.get(TOPIC_EVENTS) or []
+    state_ev = [e for e in ev if e.get("kind") == "state"]
+    images = []
+
+    def stamp(ax):
+        for e in state_ev:
+            x = (e["t_ns"] - t0) / 1e9
+            ax.axvline(x, color="0.6", lw=0.7, ls=":")
+            ax.text(x, 1.0, e.get("state") or "", rotation=90, va="top", ha="right", fontsize=7,
+                    transform=ax.get_xaxis_transform(), color="0.35")
+
+    def save(fig, name):
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        images.append(p)
+
+    # 1. depths
+    fig, ax = plt.subplots(figsize=(10, 5), constrained_layout=True)
+    drew = False
+    if frm is not None and len(frm):
+        tf = (_col(frm, "t_acq_ns") - t0) / 1e9
+        for name, label, style in (("tip_z_m", "tip", "C3"), ("ilm_z_m", "ILM", "C2"), ("rpe_z_m", "RPE", "C0"),
+                                   ("target_z_m", "target layer", "C1")):
+            v = _col(frm, name)
+            if v is not None and np.isfinite(v).any():
+                ax.plot(tf, v * 1e6, style, marker=".", ms=3, lw=1, label=f"{label} (estimate)")
+                drew = True
+        for name, label, style in (("gt_tip_z_m", "tip truth", "C3"), ("gt_ilm_z_m", "ILM truth", "C2"),
+                                   ("gt_rpe_z_m", "RPE truth", "C0")):
+            v = _col(frm, name)
+            if v is not None and np.isfinite(v).any():
+                ax.plot(tf, v * 1e6, style, ls="--", lw=0.8, alpha=0.7, label=label)
+    pz = _col(cyc, "tip_z_pred_m")
+    if pz is not None and np.isfinite(pz).any():
+        ax.plot((_col(cyc, "t_ns") - t0) / 1e9, pz * 1e6, "k", lw=0.6, alpha=0.6, label="tip (predicted, control)")
+        drew = True
+    if drew:
+        ax.invert_yaxis()
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("depth z [um] (down = deeper)")
+        ax.set_title("Needle tip, ILM, RPE and target layer")
+        ax.legend(fontsize=7, ncol=2, loc="lower left")
+        stamp(ax)
+        save(fig, "depth.png")
+    else:
+        plt.close(fig)
+
+    # 2. speeds and state
+    if cyc is not None and len(cyc):
+        tc = (_col(cyc, "t_ns") - t0) / 1e9
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True,
+                                     gridspec_kw={"height_ratios": [3, 1]})
+        for name, label, st in (("v_cmd_m_s", "commanded", "C1"), ("v_meas_m_s", "measured", "C0"),
+                                ("vz_cmd_m_s", "axial (Z) commanded", "C2")):
+            v = _col(cyc, name)
+            if v is not None and np.isfinite(v).any() and (name != "vz_cmd_m_s" or np.nanmax(np.abs(v)) > 0):
+                a1.plot(tc, v * 1e3, st, lw=0.9, label=label)
+        a1.set_ylabel("insertion speed [mm/s]")
+        a1.legend(fontsize=8)
+        a1.set_title("Commanded and measured speed")
+        stamp(a1)
+        st = _col(cyc, "state")
+        if st is not None:
+            a2.step(tc, st, where="post", color="k", lw=0.9)
+            used = sorted(set(int(x) for x in np.unique(st)))
+            a2.set_yticks(used)
+            a2.set_yticklabels([_state_name(u) for u in used], fontsize=7)
+        a2.set_xlabel("time [s]")
+        save(fig, "speed_state.png")
+
+    # 3. timing histograms
+    hists = []
+    if cyc is not None and len(cyc):
+        for name, label in (("lateness_ns", "control lateness [us]"), ("cost_ns", "control cycle cost [us]")):
+            v = _col(cyc, name)
+            if v is not None:
+                hists.append((v / 1e3, label))
+    if frm is not None and len(frm):
+        done, pub, acq = _col(frm, "t_frame_done_ns"), _col(frm, "t_pub_ns"), _col(frm, "t_acq_ns")
+        if done is not None and pub is not None:
+            hists.append(((pub - done) / 1e6, "frame complete -> estimate published [ms]"))
+        if acq is not None and pub is not None:
+            hists.append(((pub - acq) / 1e6, "mid-acquisition -> published (estimate age) [ms]"))
+    if hists:
+        fig, axs = plt.subplots(1, len(hists), figsize=(4 * len(hists), 3.4), constrained_layout=True, squeeze=False)
+        for ax, (v, label) in zip(axs[0], hists):
+            v = v[np.isfinite(v)]
+            if len(v):
+                ax.hist(v, bins=60, color="C0", log=True)
+                p = np.percentile(v, [50, 99])
+                ax.set_title(f"p50 {p[0]:.3g}  p99 {p[1]:.3g}  max {v.max():.3g}", fontsize=8)
+            ax.set_xlabel(label, fontsize=8)
+        axs[0][0].set_ylabel("count")
+        save(fig, "timing.png")
+
+    # 4. B-scans with overlays
+    scans = run.get(TOPIC_BSCAN) or []
+    labs = {(d["frame_seq"], d["slice"]): d for d in (run.get(TOPIC_LABELS) or [])}
+    if scans:
+        pick = np.unique(np.linspace(0, len(scans) - 1, min(max_bscans, len(scans))).round().astype(int))
+        fig, axs = plt.subplots(1, len(pick), figsize=(4.2 * len(pick), 4.4), constrained_layout=True, squeeze=False)
+        fseq = _col(frm, "frame_seq")
+        for ax, i in zip(axs[0], pick):
+            b = scans[i]
+            ax.imshow(b["image"], cmap="gray", aspect="auto", interpolation="nearest")
+            lab = labs.get((b["frame_seq"], b["slice"]))
+            if lab is not None and lab["image"].shape == b["image"].shape:
+                rgba = np.zeros(lab["image"].shape + (4,))
+                for k, colour in _LABEL_COLOURS.items():
+                    m = lab["image"] == k
+                    rgba[m, :3] = colour
+                    rgba[m, 3] = 0.55
+                ax.imshow(rgba, aspect="auto", interpolation="nearest")
+            if fseq is not None:
+                j = np.flatnonzero(fseq == b["frame_seq"])
+                if len(j):
+                    e = frm[j[-1]]
+                    rs, cs = b.get("row_step") or 1, b.get("col_step") or 1
+                    x = float(e["tip_ascan"]) / cs
+                    for name, colour, lbl in (("ilm_row", "lime", "ILM"), ("rpe_row", "deepskyblue", "RPE")):
+                        if np.isfinite(e[name]):
+                            ax.plot([x - 25, x + 25], [e[name] / rs] * 2, color=colour, lw=1.2)
+                    if np.isfinite(e["ilm_row"]) and np.isfinite(e["rpe_row"]) and np.isfinite(e["target_p"]):
+                        tr = e["ilm_row"] + e["target_p"] * (e["rpe_row"] - e["ilm_row"])
+                        ax.plot([x - 25, x + 25], [tr / rs] * 2, color="orange", lw=1.2, ls="--")
+                    if np.isfinite(e["tip_row"]):
+                        ax.plot([x], [e["tip_row"] / rs], "r+", ms=12, mew=2)
+                    rd = float(e["rel_depth"])
+                    ax.set_title(f"frame {b['frame_seq']} slice {b['slice']}  rel. depth {rd:.2f}", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        save(fig, "bscans.png")
+
+    summary = summarize(run)
+    html_path = out / "index.html"
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(json.dumps(v))}</td></tr>"
+                   for k, v in summary.items() if k != "faults")
+    evrows = "".join(
+        f"<tr><td>{(e['t_ns'] - t0) / 1e9:.3f}</td><td>{html.escape(str(e.get('kind')))}</td>"
+        f"<td>{html.escape(str(e.get('state') or ''))}</td><td>{html.escape(str(e.get('reason') or ''))}</td>"
+        f"<td>{html.escape(str(e.get('text')))}</td></tr>" for e in ev[:500])
+    imgs = "".join(f'<p><img src="{p.name}" alt="{p.stem}" style="max-width:100%"></p>' for p in images)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>retinject run {html.escape(mcap_path.name)}</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px}}</style></head><body>
+<h1>retinject run: {html.escape(mcap_path.name)}</h1>
+{"<p><b>The file is truncated (the writer did not close it); shown up to its last complete chunk.</b></p>" if summary["truncated"] else ""}
+<h2>Summary</h2><table>{rows}</table>
+{imgs}
+<h2>Events</h2><table><tr><th>t [s]</th><th>kind</th><th>state</th><th>reason</th><th>text</th></tr>{evrows}</table>
+</body></html>"""
+    try:
+        html_path.write_text(page, encoding="utf-8")
+    except OSError as e:
+        raise TelemetryError(f"cannot write {html_path}: {e.strerror or e}") from None
+    return {"html": str(html_path), "images": [str(p) for p in images], "summary": summary}
