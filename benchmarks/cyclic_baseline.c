@@ -1,0 +1,101 @@
+/* cyclic_baseline: the machine's own timer floor, measured like the Python loop measures itself.
+ *
+ * A cyclictest-like loop: clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) to absolute deadlines
+ * (next += period), pinned to one CPU, SCHED_FIFO, mlockall; lateness = wake-up - deadline.
+ * Overrun policy identical to rt/daemon/scheduler.py: a wake-up later than a whole period skips the
+ * passed deadlines (counted), never catches up.
+ *
+ * usage: cyclic_baseline PERIOD_US SECONDS CPU PRIO     (CPU < 0: no pinning, PRIO <= 0: no FIFO)
+ * prints one JSON object: lateness p50/p99/p999/max in us, late_wakeups, missed, cycles, and what
+ * the OS granted (fifo, pinned, mlockall).
+ * build: cc -O2 -o cyclic_baseline cyclic_baseline.c   (benchmarks/bench_scheduler.py does this)
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <sched.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <time.h>
+
+static int64_t now_ns(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (int64_t)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+
+static int cmp64(const void *a, const void *b) {
+    int64_t x = *(const int64_t *)a, y = *(const int64_t *)b;
+    return (x > y) - (x < y);
+}
+
+static double pct(const int64_t *s, size_t n, double p) {
+    if (n == 0) return 0.0;
+    double r = p / 100.0 * (double)(n - 1);
+    size_t i = (size_t)r;
+    double f = r - (double)i;
+    double v = (double)s[i];
+    if (i + 1 < n) v += f * (double)(s[i + 1] - s[i]);
+    return v / 1000.0;
+}
+
+int main(int argc, char **argv) {
+    if (argc != 5) {
+        fprintf(stderr, "usage: %s PERIOD_US SECONDS CPU PRIO\n", argv[0]);
+        return 2;
+    }
+    long period_us = atol(argv[1]);
+    double seconds = atof(argv[2]);
+    int cpu = atoi(argv[3]), prio = atoi(argv[4]);
+    if (period_us <= 0 || seconds <= 0) {
+        fprintf(stderr, "period and seconds must be positive\n");
+        return 2;
+    }
+    int pinned = 0, fifo = 0, locked = 0;
+    if (cpu >= 0) {
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        CPU_SET(cpu, &set);
+        pinned = sched_setaffinity(0, sizeof set, &set) == 0;
+    }
+    size_t n = (size_t)(seconds * 1e6 / (double)period_us) + 1;
+    int64_t *lat = calloc(n, sizeof *lat);
+    if (!lat) {
+        fprintf(stderr, "out of memory\n");
+        return 1;
+    }
+    memset(lat, 0, n * sizeof *lat); /* touch every page before locking */
+    locked = mlockall(MCL_CURRENT | MCL_FUTURE) == 0;
+    if (prio > 0) {
+        struct sched_param sp = {.sched_priority = prio};
+        fifo = sched_setscheduler(0, SCHED_FIFO, &sp) == 0;
+    }
+    const int64_t period = (int64_t)period_us * 1000;
+    int64_t next = now_ns() + period;
+    long late_wakeups = 0, missed = 0;
+    size_t i;
+    for (i = 0; i < n; i++) {
+        struct timespec ts = {.tv_sec = next / 1000000000LL, .tv_nsec = next % 1000000000LL};
+        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {
+        }
+        int64_t t = now_ns();
+        int64_t l = t - next;
+        lat[i] = l;
+        if (l >= period) {
+            late_wakeups++;
+            missed += l / period;
+            next += (l / period) * period;
+        }
+        next += period;
+    }
+    qsort(lat, n, sizeof *lat, cmp64);
+    printf("{\"tool\": \"cyclic_baseline\", \"cycles\": %zu, \"period_us\": %ld, "
+           "\"lateness_us\": {\"p50\": %.3f, \"p99\": %.3f, \"p999\": %.3f, \"max\": %.3f}, "
+           "\"late_wakeups\": %ld, \"missed_periods\": %ld, \"fifo\": %s, \"pinned\": %s, \"mlockall\": %s}\n",
+           n, period_us, pct(lat, n, 50), pct(lat, n, 99), pct(lat, n, 99.9), (double)lat[n - 1] / 1000.0,
+           late_wakeups, missed, fifo ? "true" : "false", pinned ? "true" : "false", locked ? "true" : "false");
+    free(lat);
+    return 0;
+}
