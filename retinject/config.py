@@ -147,6 +147,10 @@ SCHEMA: dict[str, list[Key]] = {
         Key("max_duration_s", float, 120.0, "give up and stop after this long", 1.0, 86400.0, "s"),
         Key("spin_us", float, 150.0, "scheduler: sleep until this long before the deadline, then spin", 0.0, 2000.0, "us"),
         Key("record_frames_every", int, 10, "record every n-th B5-scan (decimated) in telemetry, 0 = never", 0, 10000),
+        Key("telemetry_flush_s", float, 0.5, "telemetry chunk flush + fsync interval (a crash loses at most this much)", 0.05, 1.0, "s"),
+        Key("telemetry_ring_s", float, 10.0, "telemetry ring capacity, in seconds of records (the drain may stall this long)", 1.0, 120.0, "s"),
+        Key("drain_hz", float, 10.0, "rate at which the parent drains telemetry rings and polls the operator socket", 2.0, 200.0, "Hz"),
+        Key("telemetry_compression", str, "zstd", "MCAP chunk compression", choices=("zstd", "lz4", "none")),
     ],
 }
 
