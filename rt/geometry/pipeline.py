@@ -1,0 +1,440 @@
+"""The whole geometry chain: labels (+ full-res intensities) -> one ``ESTIMATE_DTYPE`` record.
+
+    geo = Geometry(geom, cfg)          # preallocates every work buffer for the configured scan
+    geo.warmup()                       # compiles / loads the numba cache for uint8 and float32 inputs
+    geo.run(labels, rec, intensities=vol, row_scale=4, col_scale=4, target_p=0.6)
+
+Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
+-> full-res rows (optionally refined on the full-res intensities) -> needle points in metres -> RANSAC line
+-> per-slice tip candidates and the paper's selection rule -> tip end refined along the line on the full-res
+intensities -> ILM/RPE robust spline fit across slices and gap filling -> values at the tip A-scan,
+relative depth, virtual target layer, median ILM depth, confidences, flags.
+
+Rows and A-scans in the record are FULL-resolution scan units even when the labels are coarser:
+``row_scale`` full rows per label row, ``col_scale`` full A-scans per label column (label pixel centres map
+to ``(i + 0.5) * scale - 0.5``). Depths are metres (``rt.scan`` coordinates, +z deeper).
+
+Never raises for bad frames in ``run``: a label volume of the wrong dtype/shape, or intensities that do not
+match the configured scan, give a record flagged ``F_BAD_INPUT`` with NaN values; a frame with no needle or
+no layers gives the corresponding flags clear and NaN values. Allocation: none after ``warmup`` - every
+array the kernels touch is owned by this object; the Python side only reads attributes (see
+``tests/test_geometry_alloc.py``, which counts NRT allocations and tracemalloc blocks over steady-state runs).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from rt.estimate import (
+    ESTIMATE_DTYPE,
+    F_BAD_INPUT,
+    F_ILM_INPAINTED,
+    F_LAYERS_FOUND,
+    F_NEEDLE_FOUND,
+    F_RPE_INPAINTED,
+    F_TIP_ABOVE_ILM,
+)
+from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
+from rt.geometry.ransac import ransac_line
+from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
+from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
+from rt.scan import ScanGeometry
+
+# float parameters fp[...]
+FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
+FP_LAM, FP_HUBER, FP_DECAY_ASCANS, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
+N_FP = 14
+# int parameters ip[...]
+IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
+IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS = 7, 8, 9, 10, 11, 12
+N_IP = 13
+
+# diagnostics dg[...] (filled by the chain for tests / analyze)
+DG_LOOKED, DG_N_ILM_OBS, DG_N_RPE_OBS, DG_TIP_REFINED, DG_NEEDLE_REFINED, DG_ILM_REFINED, DG_RPE_REFINED = 0, 1, 2, 3, 4, 5, 6
+DG_TIP_SHIFT_PX, DG_N_CAND, DG_LINE0 = 7, 8, 9  # line: 6 values from DG_LINE0
+N_DG = 16
+
+K_NEEDLE, K_ILM, K_RPE = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def _interp_row(filled, s, cf, nc):
+    """Linear interpolation of filled[s, :nc] at fractional label column cf (clamped)."""
+    if cf <= 0.0:
+        return filled[s, 0]
+    if cf >= nc - 1:
+        return filled[s, nc - 1]
+    c0 = int(np.floor(cf))
+    f = cf - c0
+    return filled[s, c0] * (1.0 - f) + filled[s, c0 + 1] * f
+
+
+@njit(cache=True, nogil=True)
+def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
+           first, blk, rows, raw, filled, fitbuf, pts, pt_s, pt_c, mask, line, state, cand, tip_xyz,
+           A, rhs, coef, bb, prof, medbuf, dg, out):
+    ns, nr, nc = labels.shape
+    ax = fp[FP_AXIAL]
+    lat = fp[FP_LATERAL]
+    slm = fp[FP_SLICE]
+    for j in range(dg.shape[0]):
+        dg[j] = 0.0
+    dg[DG_LOOKED] = first_occurrence(labels, first, blk)
+
+    # 1. full-res rows of the three surfaces (refined where intensities are given)
+    refine = has_int and ip[IP_REFINE] != 0
+    for k in range(3):
+        coarse_rows(first[k + 1, :ns, :nc], row_scale, raw[k])
+        if refine:
+            dg[DG_NEEDLE_REFINED + k] = refine_rows(
+                intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW], ip[IP_SMOOTH],
+                fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS], rows[k])
+        else:
+            for s in range(ns):
+                for c in range(nc):
+                    rows[k, s, c] = raw[k, s, c]
+    ilm = rows[K_ILM]
+    rpe = rows[K_RPE]
+    # ordering sanity: an RPE point above (or at) the ILM in the same A-scan is not an RPE point
+    for s in range(ns):
+        for c in range(nc):
+            if np.isfinite(rpe[s, c]) and np.isfinite(ilm[s, c]) and rpe[s, c] <= ilm[s, c]:
+                rpe[s, c] = np.nan
+    despike(ilm, ns, nc, fp[FP_SPIKE])
+    despike(rpe, ns, nc, fp[FP_SPIKE])
+
+    # 2. needle points (metres), ordered by slice then column. The line is fitted in the x-z plane (y = 0
+    #    for every point): the five slices span only 100 um of a needle ~200-300 um wide, so their top-surface
+    #    points lie on a ribbon around the axis, not near one 3D line; a 3D distance would reject every slice
+    #    but one. Per-slice offsets from the common x-z line are what the tip rule compares.
+    n = 0
+    for s in range(ns):
+        for c in range(nc):
+            v = rows[K_NEEDLE, s, c]
+            if np.isfinite(v):
+                pts[n, 0] = ((c + 0.5) * col_scale - 0.5) * lat
+                pts[n, 1] = 0.0
+                pts[n, 2] = v * ax
+                pt_s[n] = s
+                pt_c[n] = c
+                n += 1
+    thr = fp[FP_THR_ROWS] * ax
+    if not refine:
+        thr += 0.5 * (row_scale - 1.0) * ax  # label quantisation
+    n_in = 0
+    if n >= ip[IP_MIN_NEEDLE]:
+        n_in = ransac_line(pts, n, ip[IP_TRIALS], thr, fp[FP_MIN_SEP_PX] * lat, ip[IP_SEED], ip[IP_MAX_SCORE],
+                           state, mask, line)
+    for j in range(6):
+        dg[DG_LINE0 + j] = line[j] if n_in > 0 else np.nan
+
+    # 3. tip
+    tip_s = -1
+    a_tip = np.nan
+    r_tip = np.nan
+    if n_in >= ip[IP_MIN_NEEDLE]:
+        gap = int(fp[FP_GAP_ASCANS] / col_scale + 0.5)
+        if gap < 1:
+            gap = 1
+        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, cand)
+        for s in range(ns):
+            if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
+                dg[DG_N_CAND] += 1
+        tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz)
+    if tip_s >= 0:
+        a_tip = tip_xyz[0] / lat
+        r_tip = tip_xyz[2] / ax
+        if refine:
+            ua = line[3] / lat
+            ur = line[5] / ax
+            nn = np.sqrt(ua * ua + ur * ur)
+            if nn > 0.0:
+                ua /= nn
+                ur /= nn
+                sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, ip[IP_TIP_SEARCH], ip[IP_TIP_BAND],
+                                    ip[IP_SMOOTH], fp[FP_TIP_DROP], prof)
+                if np.isfinite(sh):
+                    a_tip += sh * ua
+                    r_tip += sh * ur
+                    dg[DG_TIP_REFINED] = 1.0
+                    dg[DG_TIP_SHIFT_PX] = sh
+
+    # 4. layers: robust spline fit across slices + gap filling
+    nk = ip[IP_KNOTS]
+    if nk > nc // 4:
+        nk = nc // 4
+    if nk < 1:
+        nk = 1
+    decay = fp[FP_DECAY_ASCANS] / col_scale
+    layers_ok = True
+    n_obs_ilm = 0
+    n_obs_rpe = 0
+    for k in range(1, 3):
+        src = rows[k]
+        nobs = 0
+        for s in range(ns):
+            for c in range(nc):
+                if np.isfinite(src[s, c]):
+                    nobs += 1
+        if k == 1:
+            n_obs_ilm = nobs
+        else:
+            n_obs_rpe = nobs
+        if nobs < ip[IP_MIN_LAYER]:
+            layers_ok = False
+            continue
+        used = fit_surface(src, ns, nc, nk, fp[FP_LAM], fp[FP_HUBER], ip[IP_IRLS], A, rhs, coef, bb, fitbuf[k - 1])
+        if used == 0:
+            layers_ok = False
+            continue
+        fill_gaps(src, fitbuf[k - 1], ns, nc, decay, 3, filled[k - 1])
+    dg[DG_N_ILM_OBS] = n_obs_ilm
+    dg[DG_N_RPE_OBS] = n_obs_rpe
+
+    # median ILM depth of the frame (observed points only)
+    m = 0
+    for s in range(ns):
+        for c in range(nc):
+            if np.isfinite(ilm[s, c]):
+                medbuf[m] = ilm[s, c]
+                m += 1
+    med = quickselect_median(medbuf, m) if n_obs_ilm >= ip[IP_MIN_LAYER] else np.nan
+
+    # 5. the record
+    flags = np.uint32(0)
+    r = out[()]
+    r.flags = 0
+    r.tip_slice = -1
+    r.tip_ascan = np.nan
+    r.tip_row = np.nan
+    r.ilm_row = np.nan
+    r.rpe_row = np.nan
+    r.tip_z_m = np.nan
+    r.ilm_z_m = np.nan
+    r.rpe_z_m = np.nan
+    r.thickness_m = np.nan
+    r.rel_depth = np.nan
+    r.target_p = target_p
+    r.target_z_m = np.nan
+    r.dist_m = np.nan
+    r.ilm_median_z_m = med * ax
+    r.ilm_conf_m = np.nan
+    r.rpe_conf_m = np.nan
+    r.confidence = 0.0
+    r.n_needle_points = n
+    r.n_inliers = n_in
+    if tip_s >= 0:
+        flags |= np.uint32(F_NEEDLE_FOUND)
+        r.tip_slice = tip_s
+        r.tip_ascan = a_tip
+        r.tip_row = r_tip
+        r.tip_z_m = r_tip * ax
+    if layers_ok and tip_s >= 0:
+        cf = (a_tip + 0.5) / col_scale - 0.5
+        ilm_r = _interp_row(filled[0], tip_s, cf, nc)
+        rpe_r = _interp_row(filled[1], tip_s, cf, nc)
+        if np.isfinite(ilm_r) and np.isfinite(rpe_r) and rpe_r > ilm_r:
+            flags |= np.uint32(F_LAYERS_FOUND)
+            ci = int(np.floor(cf + 0.5))
+            if ci < 0:
+                ci = 0
+            if ci > nc - 1:
+                ci = nc - 1
+            if not np.isfinite(ilm[tip_s, ci]):
+                flags |= np.uint32(F_ILM_INPAINTED)
+            if not np.isfinite(rpe[tip_s, ci]):
+                flags |= np.uint32(F_RPE_INPAINTED)
+            zi = ilm_r * ax
+            zr = rpe_r * ax
+            zt = r_tip * ax
+            th = zr - zi
+            rel = (zt - zi) / th
+            tz = zi + target_p * th
+            r.ilm_row = ilm_r
+            r.rpe_row = rpe_r
+            r.ilm_z_m = zi
+            r.rpe_z_m = zr
+            r.thickness_m = th
+            r.rel_depth = rel
+            r.target_z_m = tz
+            r.dist_m = tz - zt
+            if rel < 0.0:
+                flags |= np.uint32(F_TIP_ABOVE_ILM)
+            ci_m = nearest_observed_m(ilm, ns, nc, tip_s, a_tip, col_scale, lat, slm)
+            cr_m = nearest_observed_m(rpe, ns, nc, tip_s, a_tip, col_scale, lat, slm)
+            r.ilm_conf_m = ci_m
+            r.rpe_conf_m = cr_m
+            # confidence: needle support x layer support (1 where observed, decays with distance to data)
+            q_n = n_in / (2.0 * ip[IP_MIN_NEEDLE])
+            if q_n > 1.0:
+                q_n = 1.0
+            q_n *= n_in / n
+            q_s = dg[DG_N_CAND] / 2.0
+            if q_s > 1.0:
+                q_s = 1.0
+            sc = fp[FP_CONF_SCALE_M]
+            r.confidence = q_n * (0.5 + 0.5 * q_s) * np.exp(-ci_m / sc) * np.exp(-cr_m / sc)
+    r.flags = flags
+
+
+class Geometry:
+    """Labels (+ intensities) -> estimate record, allocation-free after ``warmup``. Units: see module doc."""
+
+    def __init__(self, geom: ScanGeometry | None = None, cfg=None) -> None:
+        if cfg is None:
+            from retinject.config import load_config
+
+            cfg = load_config()
+        self.geom = geom or cfg.scan_geometry()
+        g = cfg.geometry
+        sp = self.geom.spacing
+        ns, nr, na = self.geom.shape
+        self.fp = np.zeros(N_FP)
+        self.fp[FP_AXIAL] = sp.axial_m
+        self.fp[FP_LATERAL] = sp.lateral_m
+        self.fp[FP_SLICE] = sp.slice_m
+        self.fp[FP_THR_ROWS] = g.ransac_threshold_rows
+        self.fp[FP_MIN_SEP_PX] = g.ransac_min_sep_ascans
+        self.fp[FP_REF_HW] = g.refine_window_rows
+        self.fp[FP_REF_CONTRAST] = g.refine_min_contrast
+        self.fp[FP_LAM] = g.inpaint_smoothing
+        self.fp[FP_HUBER] = g.inpaint_huber_rows
+        self.fp[FP_DECAY_ASCANS] = g.inpaint_decay_um * 1e-6 / sp.lateral_m
+        self.fp[FP_SPIKE] = g.despike_rows
+        self.fp[FP_TIP_DROP] = g.tip_min_drop
+        self.fp[FP_CONF_SCALE_M] = g.confidence_scale_um * 1e-6
+        self.fp[FP_GAP_ASCANS] = g.tip_max_gap_ascans
+        self.ip = np.zeros(N_IP, np.int64)
+        self.ip[IP_TRIALS] = g.ransac_trials
+        self.ip[IP_SEED] = g.ransac_seed
+        self.ip[IP_MIN_NEEDLE] = g.min_needle_points
+        self.ip[IP_MIN_LAYER] = g.min_layer_points
+        self.ip[IP_KNOTS] = g.inpaint_knots
+        self.ip[IP_REFINE] = 1 if g.refine else 0
+        self.ip[IP_MAX_SCORE] = g.ransac_max_score_points
+        self.ip[IP_MIN_SLICE_PTS] = g.tip_min_slice_points
+        self.ip[IP_SMOOTH] = 2
+        self.ip[IP_TIP_BAND] = 3
+        self.ip[IP_IRLS] = 3
+        self.ip[IP_TIP_SEARCH] = g.tip_search_px
+        self.ip[IP_MAX_ASCANS] = 4
+        # intensity-scale dependent contrast thresholds (uint8 scale in the config)
+        self._fp_float = self.fp.copy()
+        self._fp_float[FP_REF_CONTRAST] /= 255.0
+        self._fp_float[FP_TIP_DROP] /= 255.0
+        # work buffers, sized for labels up to the full scan resolution
+        nb = g.inpaint_knots + 3
+        self.first = np.full((4, ns, na), -1, np.int32)
+        self.blk = np.zeros(512, np.int64)
+        self.raw = np.full((3, ns, na), np.nan)
+        self.rows = np.full((3, ns, na), np.nan)
+        self.filled = np.full((2, ns, na), np.nan)
+        self.fitbuf = np.full((2, ns, na), np.nan)
+        self.pts = np.zeros((ns * na, 3))
+        self.pt_s = np.zeros(ns * na, np.int32)
+        self.pt_c = np.zeros(ns * na, np.int32)
+        self.mask = np.zeros(ns * na, np.uint8)
+        self.line = np.full(6, np.nan)
+        self.state = np.zeros(1, np.uint64)
+        self.cand = np.zeros((ns, N_CAND))
+        self.tip_xyz = np.zeros(3)
+        self.A = np.zeros((2 * nb, 2 * nb))
+        self.rhs = np.zeros(2 * nb)
+        self.coef = np.zeros(2 * nb)
+        self.bb = np.zeros(4)
+        self.prof = np.zeros(2 * g.tip_search_px + 1)
+        self.medbuf = np.zeros(ns * na)
+        self.diag = np.zeros(N_DG)
+        self._no_int = np.zeros((1, 1, 1), np.uint8)
+        self.last_error = ""
+
+    # ------------------------------------------------------------------------------------------------
+    def check(self, labels, intensities, row_scale, col_scale) -> str:
+        """'' if the inputs fit this geometry, else why not (called by ``run``; never raises)."""
+        ns, nr, na = self.geom.shape
+        if not isinstance(labels, np.ndarray) or labels.dtype != np.uint8 or labels.ndim != 3:
+            return "labels must be a uint8 array (slice, row, A-scan)"
+        s0, s1, s2 = labels.shape
+        if s0 != ns or s1 < 2 or s2 < 4:
+            return f"labels shape {labels.shape} does not fit the scan {self.geom.shape}"
+        if not (row_scale >= 1.0 and col_scale >= 1.0) or s1 * row_scale > nr + row_scale or s2 * col_scale > na + col_scale:
+            return f"labels shape {labels.shape} x scale ({row_scale}, {col_scale}) exceeds the scan {self.geom.shape}"
+        if s2 > na or s1 > nr:
+            return f"labels shape {labels.shape} exceeds the scan {self.geom.shape}"
+        if not labels.flags.c_contiguous:
+            return "labels must be C-contiguous"
+        if intensities is not None:
+            if not isinstance(intensities, np.ndarray) or intensities.shape != self.geom.shape:
+                return "intensities must match the configured scan shape"
+            if intensities.dtype != np.uint8 and intensities.dtype != np.float32:
+                return f"intensities dtype {intensities.dtype} is not uint8 or float32"
+            if not intensities.flags.c_contiguous:
+                return "intensities must be C-contiguous"
+        return ""
+
+    def run(self, labels, out_rec, intensities=None, row_scale=1.0, col_scale=1.0, target_p=0.6) -> bool:
+        """Fill ``out_rec`` (ESTIMATE_DTYPE, 0-d array or shared-memory view) in place; True if the frame
+        could be processed (see the record's flags for what was found). Times/frame_seq are left alone."""
+        err = self.check(labels, intensities, row_scale, col_scale)
+        if err:
+            self.last_error = err
+            self._bad(out_rec, target_p)
+            return False
+        if intensities is None:
+            intens, has_int, fp = self._no_int, False, self.fp
+        else:
+            intens, has_int = intensities, True
+            fp = self.fp if intensities.dtype == np.uint8 else self._fp_float
+        _chain(labels, intens, has_int, float(row_scale), float(col_scale), float(target_p), fp, self.ip,
+               self.first, self.blk, self.rows, self.raw, self.filled, self.fitbuf, self.pts, self.pt_s, self.pt_c,
+               self.mask, self.line, self.state, self.cand, self.tip_xyz, self.A, self.rhs, self.coef,
+               self.bb, self.prof, self.medbuf, self.diag, out_rec)
+        return True
+
+    def _bad(self, out_rec, target_p) -> None:
+        for name in ESTIMATE_DTYPE.names:
+            if name.startswith("t_") or name == "frame_seq":
+                continue
+            if ESTIMATE_DTYPE[name].kind == "f":
+                out_rec[name] = np.nan
+        out_rec["target_p"] = target_p
+        out_rec["flags"] = F_BAD_INPUT
+        out_rec["tip_slice"] = -1
+        out_rec["n_needle_points"] = 0
+        out_rec["n_inliers"] = 0
+        out_rec["confidence"] = 0.0
+
+    def warmup(self) -> None:
+        """Compile (or load from the numba cache) every specialisation the daemon uses, on synthetic frames:
+        full-resolution labels alone, and 4x-coarser labels with uint8 and float32 intensities."""
+        from rt.geometry.synth import synth_case
+
+        rec = np.zeros((), ESTIMATE_DTYPE)
+        case = synth_case(self.geom, seed=1)
+        self.run(case.labels, rec)
+        self.run(case.labels, rec, intensities=case.image)
+        ns, nr, na = self.geom.shape
+        rs, cs = 4, 4
+        if nr % rs == 0 and na % cs == 0:
+            coarse = np.ascontiguousarray(case.labels[:, ::rs, ::cs])
+        else:
+            coarse = np.ascontiguousarray(case.labels)
+            rs = cs = 1
+        self.run(coarse, rec, intensities=case.image, row_scale=rs, col_scale=cs)
+        self.run(coarse, rec, intensities=case.image.astype(np.float32) / 255.0, row_scale=rs, col_scale=cs)
+
+    def diagnostics(self) -> dict:
+        """Details of the last run (counts, refinement, fitted line) for analysis tools (allocates)."""
+        d = self.diag
+        return {
+            "label_pixels": int(d[DG_LOOKED]),
+            "ilm_observed": int(d[DG_N_ILM_OBS]),
+            "rpe_observed": int(d[DG_N_RPE_OBS]),
+            "tip_refined": bool(d[DG_TIP_REFINED]),
+            "tip_shift_px": float(d[DG_TIP_SHIFT_PX]),
+            "refined_points": [int(d[DG_NEEDLE_REFINED + k]) for k in range(3)],
+            "tip_candidate_slices": int(d[DG_N_CAND]),
+            "line": [None if not math.isfinite(v) else float(v) for v in d[DG_LINE0:DG_LINE0 + 6]],
+        }

@@ -1,0 +1,199 @@
+"""Needle tip: per-slice candidates along the fitted line, the paper's "highest is nearest the centre" rule,
+and the full-resolution refinement of the tip end along the line.
+
+Per slice, the inlier needle points (in column order) are split into runs separated by more than
+``max_gap`` label columns; the longest run is that slice's needle, its end with the larger line parameter
+``t`` (deeper along the needle) the slice's tip candidate. The needle's cross-section is a circle, so the
+slice nearest its centre sees the top surface highest: among slices with at least ``min_pts`` run points,
+the one whose run lies highest relative to the fitted line (most negative mean z residual) is chosen, and
+the tip is that slice's end on the line shifted by the slice's mean residual. Slices where the needle is
+not visible simply have no candidate. ``@njit(cache=True, nogil=True)``, no allocation.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# columns of the candidate table cand[s, :]
+C_COUNT = 0  # points in the slice's longest run (0: no candidate)
+C_TEND = 1  # line parameter of the tip end (m)
+C_RX = 2  # mean residual vector of the run (m)
+C_RY = 3
+C_RZ = 4
+C_NSL = 5  # inliers in the slice
+N_CAND = 6
+
+
+@njit(cache=True, nogil=True)
+def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, cand):
+    """Fill cand (n_slices, N_CAND). Points must be ordered by slice, then column."""
+    for s in range(n_slices):
+        for j in range(N_CAND):
+            cand[s, j] = 0.0
+    cx, cy, cz, dx, dy, dz = line[0], line[1], line[2], line[3], line[4], line[5]
+    i = 0
+    while i < n:
+        s = pt_s[i]
+        j = i
+        while j < n and pt_s[j] == s:
+            j += 1
+        # points of slice s are [i, j)
+        best_len = 0
+        best_a = -1
+        best_b = -1
+        run_len = 0
+        run_a = -1
+        last = -1
+        nsl = 0
+        for k in range(i, j):
+            if not mask[k]:
+                continue
+            nsl += 1
+            if run_len > 0 and pt_c[k] - pt_c[last] <= max_gap:
+                run_len += 1
+            else:
+                run_len = 1
+                run_a = k
+            last = k
+            if run_len > best_len:
+                best_len = run_len
+                best_a = run_a
+                best_b = k
+        if best_len > 0 and 0 <= s < n_slices:
+            ta = (pts[best_a, 0] - cx) * dx + (pts[best_a, 1] - cy) * dy + (pts[best_a, 2] - cz) * dz
+            tb = (pts[best_b, 0] - cx) * dx + (pts[best_b, 1] - cy) * dy + (pts[best_b, 2] - cz) * dz
+            rx = 0.0
+            ry = 0.0
+            rz = 0.0
+            m = 0
+            for k in range(best_a, best_b + 1):
+                if not mask[k]:
+                    continue
+                ux = pts[k, 0] - cx
+                uy = pts[k, 1] - cy
+                uz = pts[k, 2] - cz
+                t = ux * dx + uy * dy + uz * dz
+                rx += ux - t * dx
+                ry += uy - t * dy
+                rz += uz - t * dz
+                m += 1
+            cand[s, C_COUNT] = best_len
+            cand[s, C_TEND] = ta if ta > tb else tb
+            cand[s, C_RX] = rx / m
+            cand[s, C_RY] = ry / m
+            cand[s, C_RZ] = rz / m
+            cand[s, C_NSL] = nsl
+        i = j
+
+
+@njit(cache=True, nogil=True)
+def select_tip(cand, line, n_slices, min_pts, tip_xyz):
+    """The paper's rule: the highest candidate (relative to the line) is nearest the needle's centre.
+
+    Returns the chosen slice (-1: no slice has >= min_pts run points) and fills tip_xyz (m).
+    """
+    best = -1
+    best_rz = 1e300
+    for s in range(n_slices):
+        if cand[s, C_COUNT] >= min_pts and cand[s, C_RZ] < best_rz:
+            best_rz = cand[s, C_RZ]
+            best = s
+    if best < 0:
+        tip_xyz[0] = np.nan
+        tip_xyz[1] = np.nan
+        tip_xyz[2] = np.nan
+        return -1
+    t = cand[best, C_TEND]
+    tip_xyz[0] = line[0] + t * line[3] + cand[best, C_RX]
+    tip_xyz[1] = line[1] + t * line[4] + cand[best, C_RY]
+    tip_xyz[2] = line[2] + t * line[5] + cand[best, C_RZ]
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _sample_band(intens, s, a, r, band):
+    """Mean intensity of rows [r, r+band) at the nearest A-scan to a (NaN outside the volume)."""
+    nr = intens.shape[1]
+    na = intens.shape[2]
+    ai = int(np.floor(a + 0.5))
+    ri = int(np.floor(r + 0.5))
+    if ai < 0 or ai >= na or ri < 0 or ri + band > nr:
+        return np.nan
+    acc = 0.0
+    for k in range(band):
+        acc += intens[s, ri + k, ai]
+    return acc / band
+
+
+@njit(cache=True, nogil=True)
+def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, smooth, min_drop, prof):
+    """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
+
+    Samples the needle's bright top band along the line from ``-search_px`` to ``+search_px`` around the
+    coarse tip and returns the position of the largest bright-to-dark step (mean of ``smooth`` samples
+    before and including k minus mean of ``smooth`` after), sub-pixel by a parabola; NaN when the step is
+    below ``min_drop`` or the samples leave the volume. ``prof``: work buffer of >= 2*search_px+1 floats.
+    """
+    m = 2 * search_px + 1
+    if prof.shape[0] < m:
+        return np.nan
+    for k in range(m):
+        t = k - search_px
+        v = _sample_band(intens, s, a_tip + t * ua, r_tip + t * ur, band)
+        prof[k] = v
+    best = -1e30
+    bk = -1
+    for k in range(smooth - 1, m - smooth):
+        ok = True
+        sb = 0.0
+        sa = 0.0
+        for q in range(smooth):
+            vb = prof[k - q]
+            va = prof[k + 1 + q]
+            if not (np.isfinite(vb) and np.isfinite(va)):
+                ok = False
+                break
+            sb += vb
+            sa += va
+        if not ok:
+            continue
+        d = (sb - sa) / smooth
+        if d > best:
+            best = d
+            bk = k
+    if bk < 0 or best < min_drop:
+        return np.nan
+    # parabola through the neighbouring scores
+    def_score = best
+    sl = np.nan
+    sr = np.nan
+    for side in range(2):
+        k = bk - 1 if side == 0 else bk + 1
+        if k < smooth - 1 or k >= m - smooth:
+            continue
+        sb = 0.0
+        sa = 0.0
+        ok = True
+        for q in range(smooth):
+            vb = prof[k - q]
+            va = prof[k + 1 + q]
+            if not (np.isfinite(vb) and np.isfinite(va)):
+                ok = False
+                break
+            sb += vb
+            sa += va
+        if ok:
+            if side == 0:
+                sl = (sb - sa) / smooth
+            else:
+                sr = (sb - sa) / smooth
+    delta = 0.0
+    if np.isfinite(sl) and np.isfinite(sr):
+        den = sl - 2.0 * def_score + sr
+        if den < 0.0:
+            delta = 0.5 * (sl - sr) / den
+            if delta > 0.5:
+                delta = 0.5
+            elif delta < -0.5:
+                delta = -0.5
+    return (bk - search_px) + delta
