@@ -76,7 +76,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),
         Key("refine_window_rows", float, 3.0, "surface refinement: search +/- this many full-res rows (plus half a label row)", 0.5, 50.0, "rows"),
         Key("refine_min_contrast", float, 12.0, "surface refinement: minimum edge step (uint8 grey levels) to accept", 0.0, 255.0, "grey"),
-        Key("tip_search_px", int, 14, "tip refinement: search +/- this many full-res pixels along the needle line", 1, 200, "px"),
+        Key("tip_search_px", int, 4, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
         Key("tip_min_slice_points", int, 5, "a slice is a tip candidate with at least this many needle points", 1, 10000),
         Key("tip_max_gap_ascans", float, 12.0, "needle points further apart than this along a slice start a new run", 1.0, 1000.0, "A-scans"),

@@ -153,7 +153,12 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             if nn > 0.0:
                 ua /= nn
                 ur /= nn
-                sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, ip[IP_TIP_SEARCH], ip[IP_TIP_BAND],
+                # search +/- (one and a half label pixels + tip_search_px) along the line
+                srch = int(1.5 * max(row_scale, col_scale) + 0.5) + ip[IP_TIP_SEARCH]
+                if 2 * srch + 1 > prof.shape[0]:
+                    srch = (prof.shape[0] - 1) // 2
+                slack = int(0.5 * row_scale + 0.5) + 3
+                sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, srch, ip[IP_TIP_BAND], slack,
                                     ip[IP_SMOOTH], fp[FP_TIP_DROP], prof)
                 if np.isfinite(sh):
                     a_tip += sh * ua
@@ -344,7 +349,7 @@ class Geometry:
         self.rhs = np.zeros(2 * nb)
         self.coef = np.zeros(2 * nb)
         self.bb = np.zeros(4)
-        self.prof = np.zeros(2 * g.tip_search_px + 1)
+        self.prof = np.zeros(2 * (g.tip_search_px + 64) + 1)
         self.medbuf = np.zeros(ns * na)
         self.diag = np.zeros(N_DG)
         self._no_int = np.zeros((1, 1, 1), np.uint8)

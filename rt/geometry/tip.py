@@ -111,25 +111,38 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz):
 
 
 @njit(cache=True, nogil=True)
-def _sample_band(intens, s, a, r, band):
-    """Mean intensity of rows [r, r+band) at the nearest A-scan to a (NaN outside the volume)."""
+def _sample_band(intens, s, a, r, band, slack):
+    """Brightest mean of ``band`` consecutive rows starting within [r - slack, r + slack] at the nearest
+    A-scan to a (the needle's top echo, robust to a line that is a few rows off). NaN outside the volume."""
     nr = intens.shape[1]
     na = intens.shape[2]
     ai = int(np.floor(a + 0.5))
     ri = int(np.floor(r + 0.5))
-    if ai < 0 or ai >= na or ri < 0 or ri + band > nr:
+    if ai < 0 or ai >= na:
         return np.nan
-    acc = 0.0
-    for k in range(band):
-        acc += intens[s, ri + k, ai]
-    return acc / band
+    lo = ri - slack
+    hi = ri + slack
+    if lo < 0:
+        lo = 0
+    if hi + band > nr:
+        hi = nr - band
+    if hi < lo:
+        return np.nan
+    best = -1.0
+    for r0 in range(lo, hi + 1):
+        acc = 0.0
+        for k in range(band):
+            acc += intens[s, r0 + k, ai]
+        if acc > best:
+            best = acc
+    return best / band
 
 
 @njit(cache=True, nogil=True)
-def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, smooth, min_drop, prof):
+def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof):
     """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
 
-    Samples the needle's bright top band along the line from ``-search_px`` to ``+search_px`` around the
+    Samples the needle's bright top band (brightest ``band``-row mean within +/- ``slack`` rows) along the line from ``-search_px`` to ``+search_px`` around the
     coarse tip and returns the position of the largest bright-to-dark step (mean of ``smooth`` samples
     before and including k minus mean of ``smooth`` after), sub-pixel by a parabola; NaN when the step is
     below ``min_drop`` or the samples leave the volume. ``prof``: work buffer of >= 2*search_px+1 floats.
@@ -139,7 +152,7 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, smooth, min
         return np.nan
     for k in range(m):
         t = k - search_px
-        v = _sample_band(intens, s, a_tip + t * ua, r_tip + t * ur, band)
+        v = _sample_band(intens, s, a_tip + t * ua, r_tip + t * ur, band, slack)
         prof[k] = v
     best = -1e30
     bk = -1
