@@ -200,3 +200,49 @@ def test_ring_sized_for_10hz_drain_loses_nothing_at_500hz():
             if i % 50 == 49:
                 total += ring.drain(out)
         assert ring.drops == 0 and total == 5000
+
+
+def test_hot_paths_do_not_allocate():
+    """Slot write/read and ring push/claim/publish/drain allocate nothing that survives (after warm-up;
+    numpy fills some bounded internal caches on first use)."""
+    import tracemalloc
+
+    with SeqlockSlot(ESTIMATE_DTYPE) as slot, Ring(REC, 1024) as ring:
+        est = empty_estimate()
+        rec = np.zeros((), REC)
+        out = np.zeros(1024, REC)
+        got = []
+
+        def loop(n, keep):
+            for i in range(n):
+                slot.write(est)
+                slot.read(est)
+                ring.push(rec)
+                v = ring.claim()
+                v["i"] = i
+                ring.publish()
+                if i % 200 == 199:
+                    k = ring.drain(out)
+                    if keep:
+                        got.append(k)
+
+        loop(20000, False)
+        tracemalloc.start()
+        try:
+            base, _ = tracemalloc.get_traced_memory()
+            loop(20000, False)
+            cur, _ = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        assert cur - base < 1024, f"hot paths grew memory by {cur - base} B over 20000 cycles"
+        loop(400, True)
+        assert ring.drops == 0 and got == [400, 400]
+
+
+def test_fieldwise_fallback_for_non_contiguous_records():
+    with SeqlockSlot(REC) as slot:
+        arr = np.zeros(4, REC)
+        arr["i"] = [1, 2, 3, 4]
+        slot.write(arr[2])  # a np.void record, not an ndarray: field-wise copy path
+        out = np.zeros(3, REC)[1:2].reshape(())  # 0-d view
+        assert slot.read(out) == 1 and out["i"] == 3

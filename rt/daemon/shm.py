@@ -13,8 +13,9 @@ waits; a reader gives up after ``max_retries`` and says so (returns -1) rather t
 pushed, written only by the producer) and ``tail`` (records consumed, written only by the consumer) are
 free-running 64-bit counters; ``push`` never blocks and counts a drop when the ring is full.
 
-Memory ordering (the assumption this code rests on): counters are 8-byte aligned ``np.uint64`` and are
-written with a single aligned 8-byte store (atomic on x86-64 and AArch64). On x86-64 (TSO) stores are
+Memory ordering (the assumption this code rests on): counters are 8-byte aligned uint64, read and
+written through a ``memoryview`` cast to ``'Q'`` (CPython copies the 8 bytes with a fixed-size memcpy,
+compiled to one aligned 8-byte load/store (atomic on x86-64 and AArch64). On x86-64 (TSO) stores are
 seen by other cores in program order and loads are not reordered with other loads, so "data stores, then
 counter store" on one side and "counter load, then data loads" on the other is enough; every numpy
 operation is an opaque C call, so the compiler cannot reorder across them either. On a weakly ordered
@@ -99,6 +100,39 @@ def _open(name: str | None, create: bool, size: int, what: str) -> shared_memory
             resource_tracker.register = orig
 
 
+def _bytes_of(a, dtype: np.dtype):
+    """A flat uint8 view of a C-contiguous array (any shape) of ``dtype``, or None (then copy field-wise)."""
+    if isinstance(a, np.ndarray) and a.dtype == dtype and a.flags.c_contiguous and a.size >= 1:
+        return a.reshape(-1).view(np.uint8)
+    return None
+
+
+class _ViewCache:
+    """Remembers the byte view of the last record object seen (identity), so the hot path does not
+    build a new view object per call: raw byte copies are ~20x faster than numpy's field-wise copy
+    of an aligned structured dtype."""
+
+    __slots__ = ("obj", "view")
+
+    def __init__(self):
+        self.obj = None
+        self.view = None
+
+    def get(self, a, dtype):
+        if a is self.obj:
+            return self.view
+        v = _bytes_of(a, dtype)
+        if v is not None and v.size == dtype.itemsize:
+            self.obj, self.view = a, v
+            return v
+        return None
+
+
+def _release(m) -> None:
+    if isinstance(m, memoryview):
+        m.release()
+
+
 class _Block:
     """Common owner/attach/close/unlink logic."""
 
@@ -132,6 +166,12 @@ class _Block:
 
     def _release_views(self) -> None:  # pragma: no cover - overridden
         pass
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
 
     def __enter__(self):
         return self
@@ -167,7 +207,7 @@ class SeqlockSlot(_Block):
             self._shm.close()
             raise ShmError(f"seqlock slot {name!r} is too small to be a seqlock slot")
         self._hdr = np.ndarray((8,), np.uint64, self._shm.buf, 0)
-        self._seq = self._hdr[3:4]
+        self._seq = self._shm.buf[24:32].cast("Q")  # counter: one aligned 8-byte load/store
         if not create:
             try:
                 self._check_header(_SLOT_MAGIC, "seqlock slot", self.dtype)
@@ -177,6 +217,9 @@ class SeqlockSlot(_Block):
                 self.close()
                 raise
         self._rec = np.ndarray((), self.dtype, self._shm.buf, _HEADER)
+        self._recb = np.ndarray((self.dtype.itemsize,), np.uint8, self._shm.buf, _HEADER)
+        self._win = _ViewCache()
+        self._rout = _ViewCache()
         if create:
             self._hdr[1] = self.dtype.itemsize
             self._hdr[2] = dtype_hash(self.dtype)
@@ -186,15 +229,21 @@ class SeqlockSlot(_Block):
         self.torn = 0  # torn reads seen (and retried) by this process's reader
 
     def _release_views(self) -> None:
+        _release(getattr(self, "_seq", None))
         self._hdr = self._seq = None
-        self._rec = None
+        self._rec = self._recb = None
+        self._win = self._rout = None
 
     # -- writer ------------------------------------------------------------------------------------
     def write(self, rec) -> int:
         """Publish ``rec`` (a record or 0-d array of ``dtype``); returns the new version. Never waits."""
-        s = int(self._seq[0])
+        s = self._seq[0]
+        b = self._win.get(rec, self.dtype)
         self._seq[0] = s + 1  # odd: write in progress
-        self._rec[...] = rec
+        if b is not None:
+            self._recb[:] = b
+        else:
+            self._rec[...] = rec
         self._seq[0] = s + 2
         return (s + 2) >> 1
 
@@ -203,14 +252,14 @@ class SeqlockSlot(_Block):
         if self._writing:
             raise RuntimeError("SeqlockSlot.begin() called twice without commit()")
         self._writing = True
-        self._seq[0] = int(self._seq[0]) + 1
+        self._seq[0] = self._seq[0] + 1
         return self._rec
 
     def commit(self) -> int:
         """Finish an in-place write; returns the new version."""
         if not self._writing:
             raise RuntimeError("SeqlockSlot.commit() without begin()")
-        s = int(self._seq[0]) + 1
+        s = self._seq[0] + 1
         self._seq[0] = s
         self._writing = False
         return s >> 1
@@ -222,21 +271,23 @@ class SeqlockSlot(_Block):
         Returns the version (completed writes; 0 = never written, ``out`` then holds zeros) or -1 if no
         consistent copy was obtained within ``max_retries`` (``out`` is then undefined)."""
         seq = self._seq
-        rec = self._rec
+        b = self._rout.get(out, self.dtype)
+        src = self._recb if b is not None else self._rec
+        dst = b if b is not None else out
         for _ in range(self.max_retries):
-            s1 = int(seq[0])
+            s1 = seq[0]
             if s1 & 1:
                 self.torn += 1
                 continue
-            out[...] = rec
-            if int(seq[0]) == s1:
+            dst[...] = src
+            if seq[0] == s1:
                 return s1 >> 1
             self.torn += 1
         return -1
 
     def version(self) -> int:
         """Completed writes so far (cheap: reads only the counter)."""
-        return int(self._seq[0]) >> 1
+        return self._seq[0] >> 1
 
 
 class Ring(_Block):
@@ -276,9 +327,11 @@ class Ring(_Block):
             self.close()
             raise ShmError(f"ring {name!r} is smaller than its header says")
         self._buf = np.ndarray((self.capacity,), self.dtype, self._shm.buf, _HEADER)
-        self._head = self._hdr[4:5]
-        self._tail = self._hdr[5:6]
-        self._drops = self._hdr[6:7]
+        self._bufb = np.ndarray((self.capacity, self.dtype.itemsize), np.uint8, self._shm.buf, _HEADER)
+        self._pin = _ViewCache()
+        self._head = self._shm.buf[32:40].cast("Q")  # counters: one aligned 8-byte load/store each
+        self._tail = self._shm.buf[40:48].cast("Q")
+        self._drops = self._shm.buf[48:56].cast("Q")
         self._claimed = -1
 
     @staticmethod
@@ -287,24 +340,31 @@ class Ring(_Block):
         return max(16, int(np.ceil(rate_hz * seconds)))
 
     def _release_views(self) -> None:
-        self._hdr = self._buf = self._head = self._tail = self._drops = None
+        for k in ("_head", "_tail", "_drops"):
+            _release(getattr(self, k, None))
+        self._hdr = self._buf = self._bufb = self._head = self._tail = self._drops = None
+        self._pin = None
 
     # -- producer ----------------------------------------------------------------------------------
     def push(self, rec) -> bool:
         """Append a copy of ``rec``; False (and one more drop counted) if the ring is full. Never waits."""
-        h = int(self._head[0])
-        if h - int(self._tail[0]) >= self.capacity:
-            self._drops[0] = int(self._drops[0]) + 1
+        h = self._head[0]
+        if h - self._tail[0] >= self.capacity:
+            self._drops[0] = self._drops[0] + 1
             return False
-        self._buf[h % self.capacity] = rec
+        b = self._pin.get(rec, self.dtype)
+        if b is not None:
+            self._bufb[h % self.capacity] = b
+        else:
+            self._buf[h % self.capacity] = rec
         self._head[0] = h + 1  # publish after the data (TSO: store order is kept)
         return True
 
     def claim(self):
         """In-place push: the next free record view to fill, or None (drop counted) if full; then ``publish()``."""
-        h = int(self._head[0])
-        if h - int(self._tail[0]) >= self.capacity:
-            self._drops[0] = int(self._drops[0]) + 1
+        h = self._head[0]
+        if h - self._tail[0] >= self.capacity:
+            self._drops[0] = self._drops[0] + 1
             return None
         self._claimed = h
         return self._buf[h % self.capacity]
@@ -319,15 +379,22 @@ class Ring(_Block):
     # -- consumer ----------------------------------------------------------------------------------
     def drain(self, out: np.ndarray) -> int:
         """Move up to ``len(out)`` records, oldest first, into ``out[:n]``; returns n."""
-        t = int(self._tail[0])
-        n = min(int(self._head[0]) - t, len(out))
+        t = self._tail[0]
+        n = min(self._head[0] - t, len(out))
         if n <= 0:
             return 0
         i = t % self.capacity
         first = min(n, self.capacity - i)
-        out[:first] = self._buf[i:i + first]
-        if n > first:
-            out[first:n] = self._buf[:n - first]
+        ob = _bytes_of(out, self.dtype)
+        if ob is not None:
+            ob = ob.reshape(len(out), self.dtype.itemsize)
+            ob[:first] = self._bufb[i:i + first]
+            if n > first:
+                ob[first:n] = self._bufb[:n - first]
+        else:
+            out[:first] = self._buf[i:i + first]
+            if n > first:
+                out[first:n] = self._buf[:n - first]
         self._tail[0] = t + n  # release the slots after copying
         return n
 
@@ -335,12 +402,12 @@ class Ring(_Block):
     @property
     def pushed(self) -> int:
         """Records pushed so far (free-running)."""
-        return int(self._head[0])
+        return self._head[0]
 
     @property
     def drops(self) -> int:
         """Records the producer could not push because the ring was full."""
-        return int(self._drops[0])
+        return self._drops[0]
 
     def __len__(self) -> int:
-        return int(self._head[0]) - int(self._tail[0])
+        return self._head[0] - self._tail[0]
