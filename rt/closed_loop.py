@@ -391,6 +391,15 @@ def make_trial(cfg, frame_period_s: float = 0.115, latency_s=(0.020, 0.040), see
     return ClosedLoop(cfg, tissue, LagAxes(cfg), est, frame_period_s=frame_period_s)
 
 
+def rigid_trial(cfg, frame_period_s: float = 0.115, latency_s=(0.020, 0.040), seed: int = 0, offset_m=0.0,
+                noise_m=(1e-6, 1e-6, 1e-6), **eye) -> ClosedLoop:
+    """A closed loop on the rigid flat eye (``RigidEye``): fast, deterministic, for control tests."""
+    geom = cfg.scan_geometry()
+    tissue = RigidEye(geom, offset_m=offset_m, **eye)
+    est = TruthEstimates(geom, cfg.control.target_p, frame_period_s, latency_s, noise_m, 0.0, seed)
+    return ClosedLoop(cfg, tissue, LagAxes(cfg), est, frame_period_s=frame_period_s)
+
+
 def sim_config(overrides: dict | None = None):
     """Defaults for an unattended simulated insertion (auto start and retract) plus ``overrides``."""
     from retinject.config import load_config

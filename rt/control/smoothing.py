@@ -9,7 +9,7 @@ treats it as a fault and this class falls back to a plain acceleration-limited r
 """
 from __future__ import annotations
 
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
 
 class VelocitySmoother:
@@ -66,14 +66,19 @@ class VelocitySmoother:
         set-points follow an acceleration-limited ramp to zero instead."""
         inp = self._inp
         out = self._out
-        if tv0 != self._last_tv0 or tv1 != self._last_tv1:
-            tv = self._tv
-            tv[0] = tv0
-            tv[1] = tv1
-            inp.target_velocity = tv
-            self._last_tv0 = tv0
-            self._last_tv1 = tv1
-        res = self._otg.update(inp, out)
+        res = Result.ErrorInvalidInput
+        if tv0 - tv0 == 0.0 and tv1 - tv1 == 0.0:  # finite targets only (NaN/inf: error path)
+            if tv0 != self._last_tv0 or tv1 != self._last_tv1:
+                tv = self._tv
+                tv[0] = tv0
+                tv[1] = tv1
+                inp.target_velocity = tv
+                self._last_tv0 = tv0
+                self._last_tv1 = tv1
+            try:
+                res = self._otg.update(inp, out)
+            except RuckigError:  # the binding raises for invalid input instead of returning an error
+                res = Result.ErrorInvalidInput
         self.last_result = res
         if res == Result.Working or res == Result.Finished:
             out.pass_to_input(inp)
@@ -84,7 +89,24 @@ class VelocitySmoother:
             self.a0 = a[0]
             self.a1 = a[1]
             return True
-        # fallback: ramp to zero at a_max; restart Ruckig from that state next cycle
+        # fallback 1: a jerk-limited stop (target velocity 0) from the current state
+        tv = self._tv
+        tv[0] = 0.0
+        tv[1] = 0.0
+        inp.target_velocity = tv
+        self._last_tv0 = 0.0
+        self._last_tv1 = 0.0
+        try:
+            res2 = self._otg.update(inp, out)
+        except RuckigError:
+            res2 = Result.ErrorInvalidInput
+        if res2 == Result.Working or res2 == Result.Finished:
+            out.pass_to_input(inp)
+            v = out.new_velocity
+            a = out.new_acceleration
+            self.v0, self.v1, self.a0, self.a1 = v[0], v[1], a[0], a[1]
+            return False
+        # fallback 2 (Ruckig unusable): ramp to zero at a_max; restart Ruckig from that state next cycle
         dv = self.a_max * self.dt
         self.v0 = _toward_zero(self.v0, dv)
         self.v1 = _toward_zero(self.v1, dv)

@@ -1,0 +1,139 @@
+"""Supervisor: every operator command in every state, allowed and refused, on the real controller."""
+import pytest
+
+from rt.closed_loop import rigid_trial, sim_config
+from rt.control.records import CF_REFUSED
+from rt.control.supervisor import Supervisor, transition_allowed
+from rt.states import Command as C
+from rt.states import Reason as R
+from rt.states import State as S
+
+
+def cfg(**o):
+    base = {"control.auto_start": False, "control.auto_inject": False, "control.auto_retract": False, "control.hold_s": 0.2,
+            "control.v_max_mm_s": 0.4, "pump.volume_ul": 5.0, "control.retract_mm": 0.2}
+    base.update({f"control.{k}": v for k, v in o.items()})
+    return sim_config(base)
+
+
+def loop_in(state):
+    """A closed loop (rigid eye) driven into ``state``."""
+    lp = rigid_trial(cfg(), start_height_m=0.08e-3)
+    lp.begin(60.0, record=False)
+    if state == S.INIT:
+        lp.robot.ok = False
+        lp.cycle()
+        return lp
+    lp.run_until(S.IDLE)
+    lp.run_until(S.IDLE, 0.3)  # let an estimate arrive
+    for _ in range(100):
+        if lp.controller.has_est:
+            break
+        lp.cycle()
+    if state == S.IDLE:
+        return lp
+    if state == S.ESTOP:
+        assert lp.cycle(C.ESTOP) == S.ESTOP
+        return lp
+    assert lp.cycle(C.START) == S.APPROACH
+    if state == S.APPROACH:
+        return lp
+    if state == S.STOPPING:
+        assert lp.cycle(C.STOP) == S.STOPPING
+        return lp
+    if state == S.FAULT:
+        lp.cycle(C.STOP)
+        assert lp.run_until(S.FAULT, 2.0) == S.FAULT
+        return lp
+    assert lp.run_until(S.INSERT, 10.0) == S.INSERT
+    if state == S.INSERT:
+        return lp
+    if state == S.PAUSED:
+        assert lp.cycle(C.PAUSE) == S.PAUSED
+        return lp
+    assert lp.run_until(S.HOLD, 20.0) == S.HOLD
+    if state == S.HOLD:
+        return lp
+    assert lp.cycle(C.INJECT) == S.INJECT
+    if state == S.INJECT:
+        return lp
+    assert lp.run_until(S.INJECTED, 20.0) == S.INJECTED
+    if state == S.INJECTED:
+        return lp
+    assert lp.cycle(C.RETRACT) == S.RETRACT
+    if state == S.RETRACT:
+        return lp
+    assert lp.run_until(S.DONE, 20.0) == S.DONE
+    return lp
+
+
+# (state, command) -> expected state right after, for the accepted ones; written out by hand
+ACCEPTED = {
+    (S.IDLE, C.START): S.APPROACH,
+    (S.APPROACH, C.PAUSE): S.PAUSED, (S.INSERT, C.PAUSE): S.PAUSED, (S.HOLD, C.PAUSE): S.PAUSED,
+    (S.PAUSED, C.RESUME): S.INSERT,  # paused from INSERT
+    # a stop from rest completes in the same cycle (STOPPING -> FAULT at once)
+    (S.APPROACH, C.STOP): S.STOPPING, (S.INSERT, C.STOP): S.STOPPING, (S.PAUSED, C.STOP): S.STOPPING,
+    (S.HOLD, C.STOP): S.STOPPING, (S.INJECT, C.STOP): S.STOPPING, (S.INJECTED, C.STOP): S.STOPPING,
+    (S.RETRACT, C.STOP): S.STOPPING,
+    (S.APPROACH, C.RETRACT): S.RETRACT, (S.INSERT, C.RETRACT): S.RETRACT, (S.PAUSED, C.RETRACT): S.RETRACT,
+    (S.HOLD, C.RETRACT): S.RETRACT, (S.INJECTED, C.RETRACT): S.RETRACT, (S.FAULT, C.RETRACT): S.RETRACT,
+    (S.HOLD, C.INJECT): S.INJECT,
+}
+for st in S:
+    if st != S.ESTOP:
+        ACCEPTED[(st, C.ESTOP)] = S.ESTOP
+
+CASES = [(st, cmd) for st in S for cmd in C if cmd != C.NONE]
+
+
+@pytest.mark.parametrize("state,cmd", CASES, ids=[f"{s.name}-{c.name}" for s, c in CASES])
+def test_command_in_state(state, cmd):
+    lp = loop_in(state)
+    assert lp.controller.state == state
+    at_rest = lp.controller.smoother.at_rest()
+    got = lp.cycle(cmd)
+    out = lp.out
+    if (state, cmd) in ACCEPTED:
+        want = ACCEPTED[(state, cmd)]
+        if want == S.STOPPING and at_rest:
+            want = S.FAULT
+        assert got == want, f"{cmd.name} in {state.name}"
+        assert not out["flags"] & CF_REFUSED and out["refused_cmd"] == 0
+        assert out["reason"] != R.NONE
+        if cmd == C.ESTOP:
+            assert out["quick_stop"] == 1 and out["reason"] == R.OPERATOR_ESTOP
+    else:
+        assert out["flags"] & CF_REFUSED, f"{cmd.name} in {state.name} should be refused"
+        assert out["refused_cmd"] == cmd
+        assert lp.controller.refused_count == 1
+
+
+def test_start_refused_without_fresh_estimate():
+    lp = rigid_trial(cfg())
+    lp.estimates.enabled = False
+    lp.begin(10.0, record=False)
+    lp.run_until(S.IDLE)
+    for _ in range(50):
+        lp.cycle()
+    assert lp.cycle(C.START) == S.IDLE and lp.out["refused_cmd"] == C.START
+
+
+def test_resume_returns_to_paused_state_and_pause_holds_still():
+    lp = loop_in(S.APPROACH)
+    lp.cycle(C.PAUSE)
+    for _ in range(300):
+        lp.cycle()
+    assert abs(lp.out["v_insert_m_s"]) < 1e-12
+    assert lp.cycle(C.RESUME) == S.APPROACH and lp.out["reason"] == R.OPERATOR_RESUME
+
+
+def test_transition_table():
+    assert transition_allowed(S.INSERT, S.HOLD) and not transition_allowed(S.IDLE, S.HOLD)
+    assert not transition_allowed(S.INJECT, S.RETRACT)  # stop the pump first
+    for st in S:
+        assert transition_allowed(st, S.ESTOP) == (st != S.ESTOP)
+    assert not transition_allowed(S.ESTOP, S.IDLE) and not transition_allowed(S.DONE, S.APPROACH)
+    sup = Supervisor()
+    assert not sup.go(S.HOLD, R.TARGET_REACHED, 1) and sup.illegal == 1 and sup.state == S.INIT
+    assert sup.go(S.IDLE, R.DRIVES_READY, 2) and sup.reason == R.DRIVES_READY and sup.since_ns == 2
