@@ -143,7 +143,7 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
             v = _col(frm, name)
             if v is not None and np.isfinite(v).any():
                 ax.plot(tf, v * 1e6, style, ls="--", lw=0.8, alpha=0.7, label=label)
-    pz = _col(cyc, "tip_z_pred_m")
+    pz = _col(cyc, "tip_z_pred_m", "pred_tip_z_m")
     if pz is not None and np.isfinite(pz).any():
         ax.plot((_col(cyc, "t_ns") - t0) / 1e9, pz * 1e6, "k", lw=0.6, alpha=0.6, label="tip (predicted, control)")
         drew = True
@@ -163,9 +163,11 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
         tc = (_col(cyc, "t_ns") - t0) / 1e9
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True,
                                      gridspec_kw={"height_ratios": [3, 1]})
-        for name, label, st in (("v_cmd_m_s", "commanded", "C1"), ("v_meas_m_s", "measured", "C0"),
-                                ("vz_cmd_m_s", "axial (Z) commanded", "C2")):
-            v = _col(cyc, name)
+        for names, label, st in ((("v_cmd_m_s", "v_insert_m_s"), "commanded", "C1"),
+                                 (("v_meas_m_s", "v_s_m_s"), "measured", "C0"),
+                                 (("vz_cmd_m_s", "v_z_m_s"), "axial (Z) commanded", "C2")):
+            name = names[0]
+            v = _col(cyc, *names)
             if v is not None and np.isfinite(v).any() and (name != "vz_cmd_m_s" or np.nanmax(np.abs(v)) > 0):
                 a1.plot(tc, v * 1e3, st, lw=0.9, label=label)
         a1.set_ylabel("insertion speed [mm/s]")
