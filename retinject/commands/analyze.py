@@ -1,0 +1,219 @@
+"""``retinject analyze FILE``: the geometry (and, for intensities, the segmentation) of one B5 volume.
+
+FILE is a ``.npy`` array (slice, row, A-scan): with ``--labels`` a label volume (uint8, 0 background,
+1 needle, 2 ILM, 3 RPE), otherwise intensities (uint8, or float32 in [0, 1]) that the shipped segmenter
+labels first. A ``.npz`` is accepted too (key ``labels`` with ``--labels``, else ``image``/``images``/``vol``;
+a single array is used as is). The scan geometry is the file's shape with ``--spacing-um`` (default the
+reference Leica spacing). Prints a human summary, or with ``--json`` one JSON object on the last line of
+stdout (rows/A-scans are full-resolution scan units, depths um). Exit 0 with a needle found, 1 when no
+needle was found (JSON still printed, message on stderr), 2 on unusable input (message on stderr).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+HELP = "geometry (and segmentation) of one B5 volume (.npy)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("file", metavar="FILE", help=".npy volume (slice, row, A-scan); .npz accepted")
+    p.add_argument("--labels", action="store_true", help="FILE holds labels (0..3), not intensities")
+    p.add_argument("--json", action="store_true", help="print one JSON object (last line of stdout)")
+    p.add_argument("--spacing-um", metavar="AXIAL,LATERAL,SLICE", help="voxel spacing in um (default 3.30,4.0,25.0)")
+    p.add_argument("--p", type=float, default=None, metavar="P",
+                   help="relative depth of the virtual target layer, 0 ILM .. 1 RPE (default control.target_p)")
+    p.add_argument("--png", metavar="OUT", help="also write the five B-scans with surfaces, shadow fills, tip, target")
+    p.add_argument("--config", help="TOML configuration (default: embedded defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config key")
+
+
+def _load(path: str, labels: bool):
+    from pathlib import Path
+
+    import numpy as np
+
+    from retinject.errors import UserError
+
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"{path}: no such file")
+    if not p.is_file():
+        raise UserError(f"{path}: not a file")
+    try:
+        obj = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        raise UserError(f"{path}: not a NumPy .npy/.npz array file (or it is damaged)") from None
+    if isinstance(obj, np.lib.npyio.NpzFile):
+        with obj:
+            keys = list(obj.files)
+            order = ["labels", "label", "lab"] if labels else ["image", "images", "img", "vol", "volume", "intensities"]
+            key = next((k for k in order if k in keys), keys[0] if len(keys) == 1 else None)
+            if key is None:
+                raise UserError(f"{path}: .npz holds {keys}; expected a key named {' or '.join(order)}")
+            arr = obj[key]
+    else:
+        arr = obj
+    if not isinstance(arr, np.ndarray) or arr.dtype == object:
+        raise UserError(f"{path}: does not hold a numeric array")
+    return np.ascontiguousarray(arr)
+
+
+def _spacing(text: str | None):
+    from retinject.errors import UserError
+    from rt.scan import Spacing
+
+    if text is None:
+        return Spacing()
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um") from None
+    if len(vals) != 3:
+        raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um")
+    return Spacing.from_um(*vals)
+
+
+def _num(v, nd=3):
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
+
+
+def result_dict(rec, geom, diag: dict | None = None) -> dict:
+    """JSON-able summary of one estimate record (rows/A-scans full-res, depths um)."""
+    from rt.estimate import (
+        F_ILM_INPAINTED,
+        F_LAYERS_FOUND,
+        F_NEEDLE_FOUND,
+        F_RPE_INPAINTED,
+        F_TIP_ABOVE_ILM,
+    )
+
+    f = int(rec["flags"])
+    um = 1e6
+    found = bool(f & F_NEEDLE_FOUND)
+    d = {
+        "needle_found": found,
+        "layers_found": bool(f & F_LAYERS_FOUND),
+        "tip": {"slice": int(rec["tip_slice"]), "ascan": _num(rec["tip_ascan"]), "row": _num(rec["tip_row"])}
+        if found else None,
+        "ilm_row": _num(rec["ilm_row"]),
+        "rpe_row": _num(rec["rpe_row"]),
+        "relative_depth": _num(rec["rel_depth"], 4),
+        "inpainted": {"ilm": bool(f & F_ILM_INPAINTED), "rpe": bool(f & F_RPE_INPAINTED)},
+        "tip_above_ilm": bool(f & F_TIP_ABOVE_ILM),
+        "tip_depth_um": _num(rec["tip_z_m"] * um, 2),
+        "ilm_depth_um": _num(rec["ilm_z_m"] * um, 2),
+        "rpe_depth_um": _num(rec["rpe_z_m"] * um, 2),
+        "thickness_um": _num(rec["thickness_m"] * um, 2),
+        "target_p": _num(rec["target_p"], 4),
+        "target_depth_um": _num(rec["target_z_m"] * um, 2),
+        "target_row": _num(rec["target_z_m"] / geom.spacing.axial_m),
+        "distance_to_target_um": _num(rec["dist_m"] * um, 2),
+        "ilm_median_depth_um": _num(rec["ilm_median_z_m"] * um, 2),
+        "ilm_nearest_observed_um": _num(rec["ilm_conf_m"] * um, 2),
+        "rpe_nearest_observed_um": _num(rec["rpe_conf_m"] * um, 2),
+        "confidence": _num(rec["confidence"], 4),
+        "n_needle_points": int(rec["n_needle_points"]),
+        "n_inliers": int(rec["n_inliers"]),
+        "flags": f,
+        "spacing_um": [round(v, 4) for v in geom.spacing.as_um()],
+        "shape": list(geom.shape),
+    }
+    if diag is not None:
+        d["diagnostics"] = diag
+    return d
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from retinject.config import load_config
+    from retinject.errors import UserError
+    from rt.estimate import ESTIMATE_DTYPE, empty_estimate
+    from rt.geometry.pipeline import Geometry
+    from rt.scan import ScanGeometry, validate_volume
+
+    cfg = load_config(args.config, args.set)
+    p = cfg.control.target_p if args.p is None else float(args.p)
+    if not (math.isfinite(p) and 0.0 <= p <= 1.0):
+        raise UserError(f"--p {args.p}: must be between 0 (ILM) and 1 (RPE)")
+    spacing = _spacing(args.spacing_um)
+    vol = _load(args.file, args.labels)
+    if vol.ndim != 3:
+        raise UserError(f"{args.file}: expected a 3-D volume (slice, row, A-scan), got shape {vol.shape}")
+    if min(vol.shape) < 1 or vol.shape[1] < 16 or vol.shape[2] < 16:
+        raise UserError(f"{args.file}: shape {vol.shape} is too small for a B5 volume (>= 16 rows and A-scans)")
+    geom = ScanGeometry(vol.shape[0], vol.shape[1], vol.shape[2], spacing)
+    what = "label volume" if args.labels else "intensity volume"
+    vol = validate_volume(vol, geom, labels=args.labels, what=f"{args.file} ({what})")
+    if not args.labels and vol.dtype == np.uint8 and 0 < int(vol.max()) <= 3:
+        print(f"retinject analyze: warning: {args.file} looks like a label volume; did you mean --labels?", file=sys.stderr)
+    geo = Geometry(geom, cfg)
+    rec = empty_estimate()
+    if args.labels:
+        labels, rs, cs, intens = vol, 1.0, 1.0, None
+    else:
+        labels, rs, cs, intens = _segment(cfg, geom, vol)
+    if not geo.run(labels, rec, intensities=intens, row_scale=rs, col_scale=cs, target_p=p):
+        raise UserError(f"{args.file}: {geo.last_error}")
+    out = result_dict(rec, geom, geo.diagnostics())
+    out["file"] = str(args.file)
+    out["input"] = "labels" if args.labels else "intensities"
+    out["label_scale"] = [rs, cs]
+    if args.png:
+        from rt.geometry.plot import plot_analysis
+
+        plot_analysis(args.png, vol if not args.labels else None, labels, rec, geo, rs, cs)
+        out["png"] = str(args.png)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_human(out)
+    if not out["needle_found"]:
+        print(f"retinject analyze: no needle found in {args.file} "
+              f"({out['n_needle_points']} needle points, {out['n_inliers']} on a line)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _segment(cfg, geom, vol):
+    from retinject.errors import UserError
+
+    try:
+        from rt.segmenter import ModelError, Segmenter
+    except ImportError as e:
+        raise UserError(f"the segmenter is not available in this build ({e}); analyze a label volume with --labels") from None
+    c = cfg.with_overrides({"scan.n_slices": geom.n_slices, "scan.n_rows": geom.n_rows, "scan.n_ascans": geom.n_ascans,
+                            "scan.axial_um": geom.spacing.axial_m * 1e6, "scan.lateral_um": geom.spacing.lateral_m * 1e6,
+                            "scan.slice_um": geom.spacing.slice_m * 1e6})
+    from pathlib import Path
+
+    model = Path(c.segmenter.model)
+    if not model.is_absolute():
+        model = Path(__file__).resolve().parents[2] / model
+    if not model.is_file():
+        raise UserError(f"segmenter model {model} does not exist: export one (tools/export) or analyze a label "
+                        "volume with --labels")
+    try:
+        seg = Segmenter(model, c.scan_geometry(), threads=c.segmenter.threads)
+    except ModelError as e:
+        raise UserError(f"{e} (or analyze a label volume with --labels)") from None
+    labels = seg.segment(vol).copy()
+    if not getattr(seg, "usable", True):
+        raise UserError(f"the volume cannot be segmented: {getattr(seg, 'reason', 'unusable frame')}")
+    return labels, float(seg.row_scale), float(seg.col_scale), vol
+
+
+def _print_human(d: dict) -> None:
+    if not d["needle_found"]:
+        print(f"{d['file']}: no needle found; ILM median depth {d['ilm_median_depth_um']} um")
+        return
+    t = d["tip"]
+    inp = [k for k, v in d["inpainted"].items() if v]
+    print(f"{d['file']}: tip slice {t['slice']}, A-scan {t['ascan']}, row {t['row']}")
+    print(f"  ILM row {d['ilm_row']}, RPE row {d['rpe_row']} at the tip A-scan"
+          f"{' (inpainted: ' + ', '.join(inp) + ')' if inp else ''}; thickness {d['thickness_um']} um")
+    print(f"  relative depth {d['relative_depth']} (target p={d['target_p']}: {d['distance_to_target_um']} um to go);"
+          f" confidence {d['confidence']}")
