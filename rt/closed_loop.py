@@ -110,6 +110,7 @@ class TruthEstimates:
         self.seed = int(seed)
         self.enabled = True  # False: nothing is published any more (perception stalled; tests)
         self.tip_bias_m = 0.0  # added to the estimated tip depth (a wrong estimate; tests)
+        self.drop_frames: set = set()  # frame numbers published invalid (tests)
         self._ilm = np.zeros((geom.n_slices, geom.n_ascans))
         self._rpe = np.zeros((geom.n_slices, geom.n_ascans))
         self.reset()
@@ -141,7 +142,7 @@ class TruthEstimates:
         self.seq += 1
         r["frame_seq"] = self.seq
         r["t_acq_ns"] = t_acq_ns
-        if self.dropout and self.rng.random() < self.dropout:
+        if (self.dropout and self.rng.random() < self.dropout) or self.seq in self.drop_frames:
             r["flags"] = 0
             r["confidence"] = 0.0
             return r

@@ -117,3 +117,20 @@ def test_smoother_rejects_bad_limits_and_survives_nan():
         vs.append(sm.v0)
     assert abs(vs[-1]) < 1e-12 and sm.at_rest()
     assert np.all(np.abs(np.diff(vs)) <= 2e-3 * 0.002 * (1 + 1e-9))
+
+
+def test_braking_distance_while_still_accelerating():
+    a, j, dt = 2e-3, 40e-3, 0.002
+    sm = VelocitySmoother(dt, 1e-3, a, j)
+    for _ in range(40):  # speeding up toward 0.5 mm/s, acceleration not yet back to zero
+        sm.update(0.5e-3, 0.0)
+    assert sm.a0 > 1e-3
+    v, acc = sm.v0, sm.a0
+    d = 0.0
+    for _ in range(2000):
+        v_prev = sm.v0
+        sm.update(0.0, 0.0)
+        d += 0.5 * (v_prev + sm.v0) * dt
+    assert d == pytest.approx(law.braking_distance(v, a, j, acc), rel=0.03)
+    assert law.braking_distance(v, a, j, acc) > law.braking_distance(v, a, j)
+    assert law.braking_distance(-v, a, j, -acc) == law.braking_distance(v, a, j, acc)

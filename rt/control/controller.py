@@ -338,7 +338,7 @@ class Controller:
                 if st == _APPROACH:
                     sup.go(_INSERT, int(Reason.ILM_CONTACT), now_ns)
             if self.fixed_point:
-                tv = law.fixed_point_speed(self.s_goal - s, self.smoother.v0, self.v_max, self.a_max, self.j_max)
+                tv = law.fixed_point_speed(self.s_goal - s, self.smoother.v0, self.v_max, self.a_max, self.j_max, self.smoother.a0)
                 if tv == 0.0:
                     sup.go(_HOLD, int(Reason.TARGET_REACHED), now_ns)
             elif sup.state == _INSERT and law.arrived(dist, thick, self.alpha):
@@ -381,7 +381,7 @@ class Controller:
         elif st == _RETRACT:
             pump_cmd = _P_STOP
             rem = s - self.retract_goal
-            if rem > law.braking_distance(self.smoother.v0, self.a_max, self.j_max):
+            if rem > law.braking_distance(self.smoother.v0, self.a_max, self.j_max, self.smoother.a0):
                 tv = -self.retract_speed
             elif self.smoother.at_rest(True):
                 sup.go(_DONE, int(Reason.RETRACT_DONE), now_ns)
@@ -400,9 +400,9 @@ class Controller:
         st = sup.state
         if st == _STOPPING or st == _FAULT:
             pump_cmd = _P_STOP
-            if drives_ok and fb_finite and not self.backoff and self.has_est and self.contacted:
+            if drives_ok and fb_finite and not self.backoff and self.has_est and self.contacted and self.smoother.at_rest(True):
                 r2 = env.depth_violated(rel, rpe_gap)
-                if r2 and self.backoff_dist > 0.0:  # deeper than allowed while stopped: back off
+                if r2 and self.backoff_dist > 0.0:  # still (or again) deeper than allowed once at rest: back off again
                     self._fault(r2, now_ns, s, True)
                     st = sup.state
             if not (drives_ok and fb_finite):
@@ -411,7 +411,7 @@ class Controller:
             if self.backoff:
                 flags |= CF_BACKOFF
                 rem = s - self.backoff_goal
-                if rem > law.braking_distance(self.smoother.v0, self.a_max, self.j_max):
+                if rem > law.braking_distance(self.smoother.v0, self.a_max, self.j_max, self.smoother.a0):
                     tv = -self.retract_speed
                 else:
                     self.backoff = False

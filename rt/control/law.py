@@ -41,19 +41,26 @@ def arrived(dist_m: float, thickness_m: float, alpha: float) -> bool:
     return dist_m <= 0.0 or dist_m / thickness_m <= alpha
 
 
-def braking_distance(v: float, a_max: float, j_max: float) -> float:
-    """Distance (m) a jerk-limited stop from speed ``v`` (zero acceleration) needs, a_max/j_max limits."""
-    v = abs(v)
+def braking_distance(v: float, a_max: float, j_max: float, a_now: float = 0.0) -> float:
+    """Distance (m) a jerk-limited stop from speed ``v`` needs under a_max/j_max limits. ``a_now`` is the
+    current acceleration (signed like ``v``: > 0 still speeding up); it is first brought to zero at j_max."""
+    if v < 0.0:
+        v, a_now = -v, -a_now
+    d = 0.0
+    if a_now > 0.0:  # still accelerating: ramp the acceleration down first
+        t1 = a_now / j_max
+        d = v * t1 + 0.5 * a_now * t1 * t1 - j_max * t1 * t1 * t1 / 6.0
+        v = v + 0.5 * a_now * t1
     if v <= 0.0:
-        return 0.0
+        return d
     if v >= a_max * a_max / j_max:
-        return 0.5 * v * (v / a_max + a_max / j_max)
-    return v * math.sqrt(v / j_max)
+        return d + 0.5 * v * (v / a_max + a_max / j_max)
+    return d + v * math.sqrt(v / j_max)
 
 
-def fixed_point_speed(remaining_m: float, v_cmd: float, v_max: float, a_max: float, j_max: float) -> float:
+def fixed_point_speed(remaining_m: float, v_cmd: float, v_max: float, a_max: float, j_max: float, a_cmd: float = 0.0) -> float:
     """Baseline: constant ``v_max`` until the remaining travel is within the braking distance, then 0."""
-    if remaining_m != remaining_m or remaining_m <= braking_distance(v_cmd, a_max, j_max):
+    if remaining_m != remaining_m or remaining_m <= braking_distance(v_cmd, a_max, j_max, a_cmd):
         return 0.0
     return v_max
 

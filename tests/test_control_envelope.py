@@ -1,0 +1,209 @@
+"""Safety envelope: each rule triggers a jerk-limited stop with its reason (closed loop, rigid eye)."""
+import math
+
+import numpy as np
+import pytest
+
+from retinject.config import load_config
+from rt.closed_loop import rigid_trial, sim_config
+from rt.control.controller import Controller
+from rt.control.envelope import Envelope
+from rt.control.records import CF_BACKOFF, CF_SPEED_CLAMPED, empty_command, empty_feedback
+from rt.estimate import empty_estimate
+from rt.states import Reason as R
+from rt.states import State as S
+
+DT = 0.002
+
+
+def loop(**o):
+    base = {"control.hold_s": 0.3, "pump.volume_ul": 5.0}
+    base.update(o)
+    eye = base.pop("eye", {})
+    return rigid_trial(sim_config(base), **eye)
+
+
+def assert_jerk_limited(lp):
+    log = lp.log
+    c = lp.controller
+    v, a = log[:, 2], log[:, 3]
+    assert np.nanmax(np.abs(v)) <= c.env.v_limit * (1 + 1e-9)
+    assert np.nanmax(np.abs(a)) <= c.a_max * (1 + 1e-6)
+    assert np.nanmax(np.abs(np.diff(a))) / DT <= c.j_max * (1 + 1e-6)
+
+
+def stop_reason(lp, until=S.FAULT, max_s=30.0):
+    st = lp.run_until({until, S.DONE}, max_s)
+    res = lp.finish()
+    return st, res
+
+
+def test_stale_estimate_stops():
+    lp = loop()
+    lp.begin(30.0)
+    assert lp.run_until(S.INSERT, 10.0) == S.INSERT
+    lp.estimates.enabled = False  # perception stalls
+    t0 = lp.clock.now_ns()
+    age0 = lp.out["est_age_ns"].item()
+    while lp.out["state"] == S.INSERT:
+        lp.cycle()
+    assert lp.out["state"] == S.STOPPING and lp.out["reason"] == R.ESTIMATE_STALE
+    limit = lp.controller.env.max_age_ns
+    assert limit == pytest.approx(3 * 0.115e9)
+    waited = lp.clock.now_ns() - t0
+    assert age0 + waited > limit and age0 + waited - 2 * DT * 1e9 <= limit  # stops in the first cycle past the limit
+    st, _ = stop_reason(lp)
+    assert st == S.FAULT and lp.out["reason"] == R.ESTIMATE_STALE
+    assert_jerk_limited(lp)
+
+
+def test_invalid_frames_stop():
+    lp = loop(**{"safety.max_invalid_frames": 2})
+    lp.begin(30.0)
+    lp.run_until(S.INSERT, 10.0)
+    lp.estimates.dropout = 1.0  # every frame from now on: no needle
+    st, _ = stop_reason(lp)
+    assert st == S.FAULT and lp.out["reason"] == R.NO_NEEDLE
+    assert_jerk_limited(lp)
+
+
+def test_single_invalid_frame_is_tolerated():
+    # up to 2 lost frames in a row are tolerated with an age limit of 5 frame periods
+    lp = loop(**{"safety.max_invalid_frames": 3, "safety.max_estimate_age_frames": 5.0})
+    lp.estimates.drop_frames = {8, 12, 13, 20, 21, 25}
+    r = lp.run(30.0, until_state=S.INJECTED)
+    assert r.reached, r.transitions
+
+
+def test_depth_limit_stops_and_backs_off():
+    lp = loop()
+    lp.begin(30.0)
+    lp.run_until(S.INSERT, 10.0)
+    lp.estimates.tip_bias_m = 0.46e-3  # estimates now say the tip is 460 um deeper than it is
+    while lp.out["state"] in (S.INSERT, S.HOLD):
+        lp.cycle()
+    assert lp.out["state"] == S.STOPPING and lp.out["reason"] == R.MAX_REL_DEPTH
+    s0 = lp.fb["s_m"].item()
+    saw_backoff = False
+    while lp.out["state"] == S.STOPPING:
+        lp.cycle()
+        saw_backoff |= bool(lp.out["flags"] & CF_BACKOFF)
+    assert lp.out["state"] == S.FAULT and saw_backoff
+    backed = s0 - lp.fb["s_m"].item()
+    assert backed == pytest.approx(lp.controller.backoff_dist, abs=15e-6)
+    lp.finish()
+    assert_jerk_limited(lp)
+
+
+def test_rpe_proximity_stops_and_backs_off():
+    # min RPE distance 250 um: the p=0.6 layer (196 um above the RPE) cannot be reached
+    lp = loop(**{"safety.min_rpe_distance_um": 250.0})
+    r = lp.run(30.0)
+    assert r.final_state == "FAULT" and r.final_reason == "RPE_PROXIMITY"
+    assert (lp.log[:, 11].astype(int) & CF_BACKOFF).any()
+    assert not r.past_rpe and r.max_rel_depth < 0.6
+    assert_jerk_limited(lp)
+
+
+def test_max_insertion_stops():
+    lp = loop(**{"safety.max_insertion_um": 100.0})
+    r = lp.run(30.0)
+    assert r.final_reason == "MAX_INSERTION" and r.final_state == "FAULT"
+    travel = lp.controller.s_contact
+    assert lp.fb["s_m"].item() - travel < 100e-6 + 20e-6  # stopped within a braking distance of the limit
+    assert_jerk_limited(lp)
+
+
+def test_drive_fault_stops():
+    lp = loop()
+    lp.begin(30.0)
+    lp.run_until(S.INSERT, 10.0)
+    lp.robot.ok = False
+    lp.robot.fault_reason = R.HEARTBEAT_LOST
+    lp.cycle()
+    assert lp.out["state"] in (S.STOPPING, S.FAULT) and lp.out["reason"] == R.HEARTBEAT_LOST
+    lp.cycle(5)  # RETRACT with faulted drives: refused
+    assert lp.out["refused_cmd"] == 5
+
+
+def test_overrun_storm_stops():
+    lp = loop()
+    lp.begin(30.0)
+    lp.run_until(S.APPROACH, 5.0)
+    lp.robot.overruns = 51
+    lp.cycle()
+    assert lp.out["reason"] == R.OVERRUN
+
+
+def test_eye_jump_stops():
+    jump = lambda t: 0.0 if t < 1.0 else 200e-6  # noqa: E731
+    lp = loop(eye={"offset_m": jump})
+    r = lp.run(30.0)
+    assert r.final_reason == "EYE_JUMP"
+
+
+def test_pump_stall_is_a_fault():
+    lp = loop()
+    lp.begin(40.0)
+    assert lp.run_until(S.INJECT, 30.0) == S.INJECT
+    for _ in range(30):
+        lp.cycle()
+    lp.pump_device.stall()
+    st = lp.run_until(S.FAULT, 2.0)
+    assert st == S.FAULT and lp.out["reason"] == R.PUMP_FAULT and lp.out["pump_cmd"] == 2
+
+
+def test_speed_clamp_recorded():
+    # motion compensation asked to follow a 1.3 mm/s eye motion: Z speed clamped to v_limit and recorded
+    fast = lambda t: 200e-6 * math.sin(2 * math.pi * 1.0 * t)  # noqa: E731
+    lp = loop(**{"control.motion_compensation": True, "safety.max_eye_jump_um": 2000.0, "control.mc_gain": 20.0},
+              eye={"offset_m": fast})
+    lp.begin(5.0)
+    for _ in range(1500):
+        lp.cycle()
+    lp.finish()
+    flags = lp.log[:, 11].astype(int)
+    assert (flags & CF_SPEED_CLAMPED).any()
+    assert np.nanmax(np.abs(lp.log[:, 4])) <= lp.controller.env.v_limit * (1 + 1e-9)
+    assert lp.controller.clamp_count > 0
+
+
+def test_envelope_unit_rules():
+    env = Envelope(load_config(), 0.1)
+    ok = dict(state=int(S.INSERT), drives_ok=1, drive_reason=0, fb_finite=True, overruns=0, has_est=True, age_ns=10**8,
+              invalid_count=0, invalid_reason=int(R.NO_LAYERS), eye_jump=False, rel_depth=0.5, rpe_gap_m=100e-6,
+              contacted=True, travel_m=100e-6)
+    assert env.check(**ok) == (0, False)
+    cases = [({"age_ns": 301_000_000}, R.ESTIMATE_STALE, False), ({"has_est": False}, R.ESTIMATE_STALE, False),
+             ({"invalid_count": 3}, R.NO_LAYERS, False), ({"rel_depth": 0.91}, R.MAX_REL_DEPTH, True),
+             ({"rpe_gap_m": 29e-6}, R.RPE_PROXIMITY, True), ({"travel_m": 801e-6}, R.MAX_INSERTION, False),
+             ({"drives_ok": 0}, R.DRIVE_FAULT, False), ({"drives_ok": 0, "drive_reason": int(R.BUS_OFF)}, R.BUS_OFF, False),
+             ({"fb_finite": False}, R.DRIVE_FAULT, False), ({"overruns": 51}, R.OVERRUN, False),
+             ({"eye_jump": True}, R.EYE_JUMP, False)]
+    for change, reason, back in cases:
+        assert env.check(**{**ok, **change}) == (int(reason), back), change
+    # estimate rules do not apply while retracting; depth rules do not either
+    assert env.check(**{**ok, "state": int(S.RETRACT), "age_ns": 10**10, "rel_depth": 0.95}) == (0, False)
+    assert env.clamp(1.0) == env.v_limit and env.clamp(-1.0) == -env.v_limit and env.clamp(1e-4) == 1e-4
+    with pytest.raises(ValueError, match="frame period"):
+        Envelope(load_config(), 0.0)
+
+
+def test_controller_never_raises_on_garbage():
+    c = Controller(sim_config({}))
+    est, fb, out = empty_estimate(), empty_feedback(), empty_command()
+    rng = np.random.default_rng(1)
+    fb["drives_ok"] = 1
+    for k in range(3000):
+        t = (k + 1) * 2_000_000
+        if k % 50 == 0:
+            est["frame_seq"] = k
+            est["flags"] = rng.integers(0, 256)
+            for f in ("tip_z_m", "ilm_z_m", "rpe_z_m", "confidence", "ilm_median_z_m"):
+                est[f] = rng.choice([np.nan, np.inf, -1.0, 0.0, 1e-3, rng.normal(1e-3, 1e-3)])
+            est["t_acq_ns"] = rng.choice([0, t, t + 10**9, t - 10**8])
+        fb["t_ns"] = t
+        fb["s_m"] = rng.choice([np.nan, 0.0, 1e-4, np.inf])
+        fb["drives_ok"] = rng.integers(0, 2)
+        c.step(t, est, fb, int(rng.integers(0, 9)), out)
+        assert np.isfinite(out["v_insert_m_s"]) and abs(out["v_insert_m_s"]) <= c.env.v_limit
