@@ -217,12 +217,6 @@ class SimDrive:
             if need not in self._vars:
                 raise ValueError(f"EDS {path} lacks object 0x{need[0]:04X} (needed by a CiA 402 CSV drive)")
         self.values: dict[tuple[int, int], object] = {}
-        # injection state
-        self.drop_tpdo = False
-        self.heartbeat_stopped = False
-        self.ignore_rpdo = False
-        self.delay_s = 0.0
-        self.bus_off_until = -1.0
         self._t = float(start_s)
         self._out: list[can.Message] = []
         self._delayed: deque[tuple[float, can.Message]] = deque()
@@ -232,6 +226,13 @@ class SimDrive:
     def _power_on(self, now: float) -> None:
         for k, v in self._vars.items():
             self.values[k] = v.default
+        # injected faults are cleared by a power cycle / NMT reset node
+        self.drop_tpdo = False
+        self.heartbeat_stopped = False
+        self.ignore_rpdo = False
+        self.delay_s = 0.0
+        self.bus_off_until = -1.0
+        self._delayed.clear()
         self._reset_comm_state(now)
         self.state = DS402.SWITCH_ON_DISABLED
         self.pos = 0.0
@@ -868,6 +869,16 @@ class DriveSimRunner:
         self._stop = threading.Event()
 
     def _send(self, out: list[can.Message]) -> None:
+        if not out:
+            return
+        many = getattr(self.bus, "send_many", None)
+        try:
+            if many is not None and len(out) > 1:
+                many(out)
+                return
+        except can.CanError:
+            self.send_errors += len(out)
+            return
         for m in out:
             try:
                 self.bus.send(m)
@@ -885,23 +896,39 @@ class DriveSimRunner:
     def poll_once(self, now_s: float, max_frames: int = 1000) -> int:
         """Lockstep: handle every frame waiting on the bus, step every drive, send; returns frames handled."""
         n = 0
+        out: list[can.Message] = []
         while n < max_frames:
             msg = self.bus.recv(0.0)
             if msg is None:
                 break
             n += 1
             for d in self.drives:
-                self._send(d.handle(msg, now_s))
+                out += d.handle(msg, now_s)
         for d in self.drives:
-            self._send(d.step(now_s))
+            out += d.step(now_s)
+        self._send(out)
         self.frames_in += n
         self._publish(now_s)
         return n
 
-    def run(self, stop: threading.Event | None = None) -> None:
-        """Real-time loop until ``stop`` is set: frames are answered as they arrive, timers every step period."""
+    def run(self, stop: threading.Event | None = None, poll_period_s: float = 0.0) -> None:
+        """Real-time loop until ``stop`` is set. ``poll_period_s == 0``: block on the bus and answer every frame
+        as it arrives, timers every step period. ``poll_period_s > 0``: sleep, then handle everything that
+        arrived, step and send, every ``poll_period_s`` (adds up to that much latency, but a sender never has
+        to wake this process: on these KVM guests a cross-CPU wake-up costs the sender ~20-60 us per frame)."""
         stop = stop or self._stop
         clock = self.clock
+        if poll_period_s > 0:
+            nxt = clock()
+            while not stop.is_set():
+                self.poll_once(clock())
+                nxt += poll_period_s
+                dt = nxt - clock()
+                if dt > 0:
+                    time.sleep(dt)
+                else:
+                    nxt = clock()
+            return
         next_step = clock()
         while not stop.is_set():
             now = clock()

@@ -26,7 +26,10 @@ Design (why not datagrams or a broker):
   channel (from any process), ``bus.state = ...`` on one. In ``BusState.ERROR`` (bus-off) ``send`` raises
   ``can.CanOperationError`` and received frames are discarded, as a controller that left the bus would.
 
-Wire format: one fixed 80-byte packet per frame (``_PKT``); kind 0 = CAN frame, kind 1 = state injection.
+Wire format: one fixed 80-byte record per frame (``_PKT``); kind 0 = CAN frame, kind 1 = state injection. A
+packet carries one record, or up to ``MAX_BATCH`` records from ``send_many`` (an extension of this bus: one
+system call for all frames of a control cycle; on these KVM guests a system call after a sleep costs ~10-20 us,
+so this is most of the driver's cost per cycle). Receivers see the frames one by one, in order.
 """
 from __future__ import annotations
 
@@ -56,6 +59,9 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 _SNDBUF = 1 << 20
 _ACCEPT_CHECK_NS = 10_000_000  # a pure sender looks for newly joined peers this often
+MAX_BATCH = 32
+_RECV_SIZE = _PKT.size * MAX_BATCH
+_new_message = object.__new__
 
 
 def channel_dir(channel: str) -> Path:
@@ -161,6 +167,8 @@ class UdsBus(can.BusABC):
 
     @property
     def peers(self) -> int:
+        """Number of other participants connected (accepts pending joiners first)."""
+        self._accept()
         return len(self._peers)
 
     # ---- python-can interface ---------------------------------------------------------------------------
@@ -193,6 +201,17 @@ class UdsBus(can.BusABC):
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         """Non-blocking fan-out to all peers; never waits for a slow or dead peer (``timeout`` is ignored)."""
+        self._fanout(self._encode(msg))
+
+    def send_many(self, msgs) -> None:
+        """Send several frames as one packet (one system call per peer); same semantics as ``send`` each."""
+        if len(msgs) > MAX_BATCH:
+            for k in range(0, len(msgs), MAX_BATCH):
+                self.send_many(msgs[k:k + MAX_BATCH])
+            return
+        self._fanout(b"".join([self._encode(m) for m in msgs]))
+
+    def _fanout(self, pkt: bytes) -> None:
         if self._is_shutdown:
             raise CanOperationError("retinject_uds: bus is shut down")
         if self._state is BusState.ERROR:
@@ -201,15 +220,6 @@ class UdsBus(can.BusABC):
         if now >= self._next_accept_ns:
             self._next_accept_ns = now + _ACCEPT_CHECK_NS
             self._accept()
-        flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
-                 | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
-                 | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
-        data = msg.data
-        n = len(data) if data is not None else 0
-        if n > 64:
-            raise ValueError(f"retinject_uds: frame data too long ({n} bytes)")
-        dlc = msg.dlc if msg.is_remote_frame else n
-        pkt = _PKT.pack(_KIND_FRAME, flags, dlc, 0, msg.arbitration_id, time.time(), bytes(data) if n else b"")
         dead = None
         for fd, s in self._peers.items():
             try:
@@ -221,11 +231,23 @@ class UdsBus(can.BusABC):
         if dead:
             for fd in dead:
                 self._drop_peer(fd)
+
+    def _encode(self, msg: Message) -> bytes:
+        flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
+                 | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
+                 | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
+        data = msg.data
+        n = len(data) if data is not None else 0
+        if n > 64:
+            raise ValueError(f"retinject_uds: frame data too long ({n} bytes)")
+        dlc = msg.dlc if msg.is_remote_frame else n
+        pkt = _PKT.pack(_KIND_FRAME, flags, dlc, 0, msg.arbitration_id, 0.0, bytes(data) if n else b"")
         if self._own:
             self._local.append(Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
                                        is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
                                        is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=dlc,
                                        data=bytes(data) if n else b"", channel=self.channel, is_rx=False))
+        return pkt
 
     def _recv_internal(self, timeout: float | None):
         if self._local:
@@ -243,9 +265,12 @@ class UdsBus(can.BusABC):
                     self._ready.pop()
                     continue
                 try:
-                    pkt = s.recv(_PKT.size, socket.MSG_DONTWAIT)
+                    pkt = s.recv(_RECV_SIZE, socket.MSG_DONTWAIT)
                 except BlockingIOError:
                     self._ready.pop()
+                    if timeout == 0 and not self._ready:
+                        # this peer was drained; anything newer is picked up by the next call's epoll
+                        return None, False
                     continue
                 except OSError:
                     self._drop_peer(fd)
@@ -253,9 +278,15 @@ class UdsBus(can.BusABC):
                 if not pkt:  # EOF: the peer left or crashed
                     self._drop_peer(fd)
                     continue
-                msg = self._decode(pkt)
-                if msg is not None:
-                    return msg, False
+                if len(pkt) == _PKT.size:
+                    msg = self._decode(pkt)
+                    if msg is not None:
+                        return msg, False
+                else:
+                    for k in range(0, len(pkt) - _PKT.size + 1, _PKT.size):
+                        msg = self._decode(pkt, k)
+                        if msg is not None:
+                            self._local.append(msg)
                 if self._local:
                     return self._local.popleft(), False
             if deadline is None:
@@ -274,22 +305,37 @@ class UdsBus(can.BusABC):
                 continue
             self._ready = [fd for fd, _ in events]
 
-    def _decode(self, pkt: bytes) -> Message | None:
-        if len(pkt) != _PKT.size:
-            return None
-        kind, flags, dlc, st, arb, _ts, data = _PKT.unpack(pkt)
+    def _decode(self, pkt: bytes, off: int = 0) -> Message | None:
+        kind, flags, dlc, st, arb, _ts, data = _PKT.unpack_from(pkt, off)
         if kind == _KIND_STATE:
             state = _CODE_STATE.get(st)
             if state is not None:
                 self._set_state(state)
             return None
-        if kind != _KIND_FRAME or self._state is BusState.ERROR:
+        if kind != _KIND_FRAME or self._state is BusState.ERROR or dlc > 64:
             return None
-        rtr = bool(flags & _F_RTR)
-        return Message(timestamp=time.time(), arbitration_id=arb, is_extended_id=bool(flags & _F_EXT),
-                       is_remote_frame=rtr, is_error_frame=bool(flags & _F_ERR), is_fd=bool(flags & _F_FD),
-                       bitrate_switch=bool(flags & _F_BRS), error_state_indicator=bool(flags & _F_ESI),
-                       dlc=dlc, data=b"" if rtr else data[:dlc], channel=self.channel, is_rx=True)
+        # Message.__init__ validates and converts every field (~6 us on a cold cache); the fields here were
+        # validated by the sender's encoder, so fill the slots directly (same object, same types).
+        m = _new_message(Message)
+        m.timestamp = time.time()
+        m.arbitration_id = arb
+        m.is_extended_id = bool(flags & _F_EXT)
+        m.is_remote_frame = rtr = bool(flags & _F_RTR)
+        m.is_error_frame = bool(flags & _F_ERR)
+        m.is_fd = bool(flags & _F_FD)
+        m.bitrate_switch = bool(flags & _F_BRS)
+        m.error_state_indicator = bool(flags & _F_ESI)
+        m.dlc = dlc
+        m.data = bytearray() if rtr else bytearray(data[:dlc])
+        m.channel = self.channel
+        m.is_rx = True
+        return m
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """As ``BusABC.recv`` (software filters honoured), with a short path for ``timeout=0`` and no filters."""
+        if self._filters is None and timeout == 0:
+            return self._recv_internal(0.0)[0]
+        return super().recv(timeout)
 
     def fileno(self) -> int:
         return self._ep.fileno()

@@ -1,0 +1,900 @@
+"""CiA 402 master for the robot axes: start-up over SDO/NMT, then a cyclic CSV exchange of plain CAN frames.
+
+``Cia402Master(cfg, bus=None)``: the bus comes from ``cfg.can`` (``interface``, ``channel``, ``bitrate``) through
+python-can, so a SocketCAN/PEAK/Kvaser adapter, ``virtual`` or the test bus ``retinject_uds`` need no code
+change; or pass an open ``can.BusABC``. Lifecycle (ros2_control style):
+
+- ``UNCONFIGURED`` (no comms) --``configure()``--> ``INACTIVE``: drives in OPERATION ENABLED, feedback flowing,
+  every cycle sends target velocity 0 whatever it is given (a motion command is never sent while inactive).
+- ``INACTIVE`` --``activate()``--> ``ACTIVE``: ``cycle()`` sends the given axis velocities (after the limit checks).
+- ``deactivate()`` back to ``INACTIVE``; ``shutdown()`` from any state: quick stop, wait for standstill, disable
+  voltage (SWITCH ON DISABLED), stop the drives' heartbeat consumers, NMT pre-operational; it never raises and
+  leaves the drives disabled (use ``with Cia402Master(cfg) as m:`` or call it from ``finally``/a signal handler;
+  if the process is SIGKILLed the drives stop themselves: their heartbeat consumer / SYNC watchdog fires).
+
+``configure(pump=None)`` (outside the real-time loop): NMT reset communication, wait for every boot-up, check
+device type 0x1000 (profile 402) and identity 0x1018 (``can.vendor_id``/``product_code`` if set), CSV support
+0x6502, map the PDOs by SDO (RPDO1 = controlword + target velocity, sync; TPDO1 = position + velocity actual,
+every SYNC; TPDO2 = statusword on change + event timer), heartbeat producer 0x1017, heartbeat consumer 0x1016 on
+the master's own heartbeat, SYNC period 0x1006, abort-connection option 0x6007 = quick stop, quick-stop option
+0x605A and deceleration 0x6085, mode 0x6060 = 9, fault reset (fault code 0x603F logged) when a drive starts in
+FAULT, the 402 walk to OPERATION ENABLED, NMT start. All nodes advance in parallel through one small SDO client
+(no threads, no canopen notifier), so 3 drives are up in well under a second. Every failure raises
+``Cia402StartupError`` naming the node, the object and what the drive answered. In a lockstep run, give
+``pump`` (called while waiting for answers, e.g. ``lambda: runner.poll_once(clock.now_s())``) and a simulated
+``clock``.
+
+``cycle(axis_vel_m_s, now_ns=None) -> CanFeedback`` (inside the control cycle, at ``control.rate_hz``): drains the
+received frames without blocking (TPDOs, EMCY, heartbeats, error frames), updates the feedback, checks limits,
+then sends one RPDO per axis (preallocated messages, data rewritten in place) and the SYNC (so the set-points act
+at this SYNC; the TPDOs answering it are read by the next cycle: feedback is one period old), plus the master
+heartbeat. It never raises: faults are facts in the feedback (``reason`` a ``rt.states.Reason``, ``fault_node``,
+``fault_code``), latched until ``recover()``. Facts: drive left OPERATION ENABLED (DRIVE_FAULT, code = statusword,
+or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code), heartbeat lost
+(HEARTBEAT_LOST), TPDO1 missing more than ``can.tpdo_timeout_cycles`` (TPDO_TIMEOUT), error frames / error
+passive / failed send (CAN_ERROR), bus-off (BUS_OFF), a position step larger than the velocity limit allows
+(POSITION_JUMP), position beyond ``robot.axis_travel`` (POSITION_LIMIT), a commanded axis velocity beyond
+``robot.axis_v_limit`` or not finite (SPEED_LIMIT; the set-point is clamped), a malformed frame with one of our
+COB-IDs (BAD_FRAME). With ``can.quick_stop_on_fault`` the driver itself quick-stops all axes on the first fault.
+Limits are checked in drive units (counts, counts/s).
+
+Bus load: computed from the mapping at ``control.rate_hz`` and ``can.bitrate`` (``bus_load``, logged by
+``configure``); a configuration above 50 % is refused with a ``ConfigError``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import time
+from enum import IntEnum
+
+import can
+import numpy as np
+
+from drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
+from drivers.can.drive_sim import DS402, state_of_statusword
+from retinject.config import ConfigError
+from retinject.errors import UserError
+from rt.states import Reason
+
+log = logging.getLogger(__name__)
+
+NMT_OPERATIONAL = 0x05
+TPDO2_EVENT_MS = 100  # statusword TPDO event timer (it is also sent on every change)
+_U16 = struct.Struct("<H")
+_RPDO = struct.Struct("<Hi")  # controlword, target velocity
+_TPDO1 = struct.Struct("<ii")  # position actual, velocity actual
+_EMCY = struct.Struct("<H")
+CW_DISABLE_VOLTAGE = 0x00
+CW_QUICK_STOP = 0x02
+CW_SHUTDOWN = 0x06
+CW_SWITCH_ON = 0x07
+CW_ENABLE_OPERATION = 0x0F
+CW_FAULT_RESET = 0x80
+# plain ints for the cycle (attribute access on an Enum class is slow in Python 3.11)
+_OE = int(DS402.OPERATION_ENABLED)
+_QSA = int(DS402.QUICK_STOP_ACTIVE)
+_R_NONE = int(Reason.NONE)
+_INF = float("inf")
+# statusword & 0x6F -> DS402 state (as int)
+_state_lut = [int(state_of_statusword(k)) for k in range(0x70)]
+_BUS_ERROR = can.BusState.ERROR
+_BUS_PASSIVE = can.BusState.PASSIVE
+_BUS_OFF, _CAN_ERROR, _BAD_FRAME, _POSITION_JUMP = Reason.BUS_OFF, Reason.CAN_ERROR, Reason.BAD_FRAME, Reason.POSITION_JUMP
+_DRIVE_EMCY, _TPDO_TIMEOUT, _HEARTBEAT_LOST = Reason.DRIVE_EMCY, Reason.TPDO_TIMEOUT, Reason.HEARTBEAT_LOST
+_DRIVE_FAULT, _POSITION_LIMIT, _SPEED_LIMIT = Reason.DRIVE_FAULT, Reason.POSITION_LIMIT, Reason.SPEED_LIMIT
+
+_ABORTS = {
+    0x05030000: "toggle bit not alternated", 0x05040000: "SDO protocol timed out",
+    0x05040001: "command specifier not valid", 0x06010000: "unsupported access", 0x06010001: "write-only object",
+    0x06010002: "read-only object", 0x06020000: "object does not exist", 0x06040041: "object cannot be mapped",
+    0x06040042: "PDO length exceeded", 0x06040043: "general parameter incompatibility",
+    0x06070010: "data type length mismatch", 0x06090011: "sub-index does not exist",
+    0x06090030: "value range exceeded", 0x06090031: "value too high", 0x06090032: "value too low",
+    0x08000000: "general error", 0x08000020: "data cannot be stored", 0x08000022: "device state forbids it",
+}
+
+
+class Lifecycle(IntEnum):
+    UNCONFIGURED = 0
+    INACTIVE = 1
+    ACTIVE = 2
+
+
+class Cia402StartupError(UserError):
+    """Start-up/shutdown step failed; the message names the node, the object and the drive's answer."""
+
+
+class _SdoAbort(Exception):
+    def __init__(self, code: int):
+        self.code = code
+
+
+def _abort_text(code: int) -> str:
+    return f"SDO abort 0x{code:08X} ({_ABORTS.get(code, 'unknown abort code')})"
+
+
+class CanFeedback:
+    """What one cycle learned, in preallocated arrays (index = axis, in ``can.nodes`` order).
+
+    Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
+    ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),
+    ``emcy`` (last EMCY code). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
+    fault latched), ``commanding`` (this cycle's set-points were the caller's), ``quick_stop``, ``reason``
+    (first latched fault, ``Reason``), ``fault_node``, ``fault_code``, ``clamped`` (a set-point was limited this
+    cycle), ``bus_state`` (0 active, 1 error passive, 2 bus-off), counters ``rx_frames``, ``bad_frames``,
+    ``send_errors``.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n_axes = n
+        self.pos_m = np.zeros(n)
+        self.vel_m_s = np.zeros(n)
+        self.pos_counts = np.zeros(n, np.int64)
+        self.vel_counts = np.zeros(n, np.int64)
+        self.statusword = np.zeros(n, np.uint16)
+        self.state = np.zeros(n, np.uint8)
+        self.nmt = np.zeros(n, np.uint8)
+        self.fresh = np.zeros(n, np.int64)
+        self.emcy = np.zeros(n, np.uint16)
+        self.cycle = 0
+        self.t_ns = 0
+        self.lifecycle = Lifecycle.UNCONFIGURED
+        self.ok = False
+        self.commanding = False
+        self.quick_stop = False
+        self.reason = Reason.NONE
+        self.fault_node = 0
+        self.fault_code = 0
+        self.clamped = False
+        self.bus_state = 0
+        self.rx_frames = 0
+        self.bad_frames = 0
+        self.send_errors = 0
+
+    def describe(self) -> str:
+        """One line for logs (not for the cycle)."""
+        if self.reason == Reason.NONE:
+            return "ok" if self.ok else "not ok (no fault latched)"
+        return f"{Reason(self.reason).name} node {self.fault_node} code 0x{self.fault_code:04X}"
+
+
+class Cia402Master:
+    """CiA 402 CSV master for ``cfg.can.nodes`` (see the module docstring). ``clock``: an ``rt.clock`` object
+    (``now_ns``); default real time."""
+
+    def __init__(self, cfg, bus: can.BusABC | None = None, clock=None) -> None:
+        c, r = cfg.can, cfg.robot
+        self.cfg = cfg
+        self.nodes = list(c.nodes)
+        n = self.n_axes = len(self.nodes)
+        if c.master_node_id in self.nodes:
+            raise ConfigError(f"can.master_node_id={c.master_node_id} is also a drive in can.nodes {self.nodes}")
+        self.rate_hz = float(cfg.control.rate_hz)
+        self.period_ns = int(round(1e9 / self.rate_hz))
+        self.counts_per_m = float(r.counts_per_mm) * 1e3
+        self.v_limit_counts = float(r.axis_v_limit) * self.counts_per_m
+        self.travel_counts = float(r.axis_travel) * self.counts_per_m
+        self.hb_consumer_ns = int(c.heartbeat_consumer_ms) * 1_000_000
+        self.tpdo_timeout = int(c.tpdo_timeout_cycles)
+        # a position step between two TPDOs larger than this (per cycle elapsed) is a jump
+        self.jump_counts_per_cycle = max(20.0, 3.0 * self.v_limit_counts / self.rate_hz)
+        self.hb_every = max(1, int(round(c.heartbeat_producer_ms * 1e-3 * self.rate_hz)))
+        periodic = [(2, 1000.0 / TPDO2_EVENT_MS)] * n + [(1, 1000.0 / c.heartbeat_producer_ms)] * (n + 1)
+        frames = ([0] if c.sync_producer else []) + [6] * n + [8] * n
+        self.bus_load: BusLoad = cyclic_load(self.rate_hz, int(c.bitrate), frames, periodic)
+        if self.bus_load.load > MAX_LOAD:
+            raise ConfigError(f"refusing the CAN configuration: {self.bus_load} (lower control.rate_hz, raise "
+                              f"can.bitrate or use fewer axes)")
+        if clock is None:
+            from rt.clock import MonotonicClock
+
+            clock = MonotonicClock()
+        self.clock = clock
+        self._own_bus = bus is None
+        self.bus = bus
+        self.fb = CanFeedback(n)
+        self.lifecycle = Lifecycle.UNCONFIGURED
+        self._pump = None
+        # preallocated frames
+        self._sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+        self._hb = can.Message(arbitration_id=0x700 + c.master_node_id, data=bytearray([NMT_OPERATIONAL]),
+                               is_extended_id=False)
+        self._rpdo = [can.Message(arbitration_id=0x200 + nid, data=bytearray(6), is_extended_id=False)
+                      for nid in self.nodes]
+        # COB-ID -> (kind, axis); kinds 1 TPDO1, 2 TPDO2, 3 EMCY, 4 heartbeat
+        self._cob: dict[int, tuple[int, int]] = {}
+        for i, nid in enumerate(self.nodes):
+            self._cob[0x180 + nid] = (1, i)
+            self._cob[0x280 + nid] = (2, i)
+            self._cob[0x80 + nid] = (3, i)
+            self._cob[0x700 + nid] = (4, i)
+        # the truth per axis, as Python lists (cheap in the cycle); published into ``fb``'s arrays each cycle
+        self._last_hb_ns = [0] * n
+        self._have_pos = [False] * n
+        self._pos = [0] * n
+        self._vel = [0] * n
+        self._sw = [0] * n
+        self._st = [0] * n
+        self._nmt = [0] * n
+        self._fresh = [0] * n
+        self._emcy = [0] * n
+        self._inv_cpm = 1.0 / self.counts_per_m
+        self._send_many = None
+        self._jump_lim = [0.0] * n
+        base = list(self._rpdo) + ([self._sync] if c.sync_producer else [])
+        self._out_sync = base
+        self._out_sync_hb = base + [self._hb]
+        self._cmd_counts = [0] * n
+        self._qs = False
+        self._max_drain = 16 + 8 * n
+        self._state_check_every = max(1, int(self.rate_hz // 50))
+        self.startup_s = float("nan")
+
+    @property
+    def lifecycle(self) -> Lifecycle:
+        return self._lifecycle
+
+    @lifecycle.setter
+    def lifecycle(self, v: Lifecycle) -> None:
+        self._lifecycle = v
+        self._configured = v is not Lifecycle.UNCONFIGURED
+        self._active = v is Lifecycle.ACTIVE
+        self.fb.lifecycle = v
+
+    # ---- helpers ------------------------------------------------------------------------------------------
+    def _open_bus(self) -> None:
+        if self.bus is None:
+            c = self.cfg.can
+            try:
+                self.bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+            except Exception as e:  # python-can raises several kinds for a missing adapter
+                raise Cia402StartupError(f"cannot open CAN interface {c.interface!r} channel {c.channel!r}: {e}") from None
+
+    def _now_s(self) -> float:
+        return self.clock.now_ns() * 1e-9
+
+    def _send(self, cob: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        except can.CanError as e:
+            raise Cia402StartupError(f"CAN send of 0x{cob:03X} failed: {e}") from None
+
+    def _recv_wait(self, timeout_s: float):
+        if self._pump is None:
+            return self.bus.recv(timeout_s)
+        m = self.bus.recv(0.0)
+        if m is None:
+            self._pump()
+            m = self.bus.recv(0.0)
+        return m
+
+    def _note_startup_frame(self, m) -> None:
+        """Frames that are not the awaited answer: log EMCY and track heartbeats during start-up."""
+        kind_axis = self._cob.get(m.arbitration_id)
+        if kind_axis is None or m.is_error_frame:
+            return
+        kind, i = kind_axis
+        if kind == 3 and len(m.data) >= 2:
+            code = _EMCY.unpack_from(m.data)[0]
+            if code:
+                log.warning("node %d: EMCY 0x%04X (outside the cycle)", self.nodes[i], code)
+        elif kind == 4 and len(m.data) >= 1:
+            self._last_hb_ns[i] = self.clock.now_ns()
+            self._nmt[i] = m.data[0]
+        elif kind == 2 and len(m.data) == 2:
+            sw = _U16.unpack_from(m.data)[0]
+            self._sw[i] = sw
+            self._st[i] = int(state_of_statusword(sw))
+
+    # ---- SDO client: one generator per node, all nodes advanced together ----------------------------------
+    def _run_jobs(self, jobs: dict[int, object], what: str, timeout: float | None = None) -> dict[int, object]:
+        """Run per-node generators that yield SDO requests (8 bytes) and receive the answer frame."""
+        timeout = float(self.cfg.can.startup_timeout_s) if timeout is None else timeout
+        results: dict[int, object] = {}
+        cur: dict[int, tuple] = {}  # node -> (generator, request, deadline, description)
+
+        def advance(nid, gen, answer):
+            try:
+                req = gen.send(answer)
+            except StopIteration as st:
+                results[nid] = st.value
+                cur.pop(nid, None)
+                return
+            if req[0] == "sdo":
+                self._send(0x600 + nid, req[1])
+                cur[nid] = (gen, req, self._now_s() + timeout, req[2])
+            elif req[0] == "sleep":
+                cur[nid] = (gen, req, self._now_s() + req[1], "sleep")
+
+        for nid, gen in jobs.items():
+            advance(nid, gen, None)
+        while cur:
+            m = self._recv_wait(0.002)
+            now = self._now_s()
+            if m is not None:
+                cob = m.arbitration_id
+                nid = cob - 0x580
+                if 0x581 <= cob <= 0x5FF and nid in cur and cur[nid][1][0] == "sdo" and not m.is_error_frame:
+                    advance(nid, cur[nid][0], m)
+                else:
+                    self._note_startup_frame(m)
+            for nid, (gen, req, deadline, desc) in list(cur.items()):
+                if now >= deadline:
+                    if req[0] == "sleep":
+                        advance(nid, gen, None)
+                    else:
+                        gen.close()
+                        raise Cia402StartupError(f"node {nid}: no SDO answer to {desc} within {timeout:g} s ({what})")
+        return results
+
+    @staticmethod
+    def _sdo_write(nid: int, idx: int, sub: int, fmt: str, value: int, name: str):
+        raw = struct.pack(fmt, value)
+        n = len(raw)
+        req = bytes([0x23 | ((4 - n) << 2), idx & 0xFF, idx >> 8, sub]) + raw + bytes(4 - n)
+        desc = f"writing 0x{idx:04X}:{sub} ({name}) = {value}"
+        ans = yield ("sdo", req, desc)
+        d = ans.data
+        if len(d) >= 8 and d[0] == 0x80:
+            code = struct.unpack_from("<I", d, 4)[0]
+            raise Cia402StartupError(f"node {nid}: {desc}: drive answered {_abort_text(code)}")
+        if len(d) < 4 or d[0] != 0x60 or (d[1] | d[2] << 8) != idx or d[3] != sub:
+            raise Cia402StartupError(f"node {nid}: {desc}: unexpected SDO answer {bytes(d).hex()}")
+
+    @staticmethod
+    def _sdo_read(nid: int, idx: int, sub: int, fmt: str | None, name: str, missing_ok: bool = False):
+        desc = f"reading 0x{idx:04X}:{sub} ({name})"
+        ans = yield ("sdo", bytes([0x40, idx & 0xFF, idx >> 8, sub, 0, 0, 0, 0]), desc)
+        d = ans.data
+        if len(d) >= 8 and d[0] == 0x80:
+            code = struct.unpack_from("<I", d, 4)[0]
+            if missing_ok and code in (0x06020000, 0x06090011):
+                return None
+            raise Cia402StartupError(f"node {nid}: {desc}: drive answered {_abort_text(code)}")
+        if len(d) < 8 or (d[0] & 0xE0) != 0x40 or (d[1] | d[2] << 8) != idx or d[3] != sub:
+            raise Cia402StartupError(f"node {nid}: {desc}: unexpected SDO answer {bytes(d).hex()}")
+        if d[0] & 0x02:  # expedited
+            n = 4 - ((d[0] >> 2) & 3) if d[0] & 0x01 else 4
+            raw = bytes(d[4:4 + n])
+        else:  # segmented
+            size = struct.unpack_from("<I", d, 4)[0] if d[0] & 0x01 else None
+            buf = bytearray()
+            t = 0
+            while True:
+                ans = yield ("sdo", bytes([0x60 | t << 4, 0, 0, 0, 0, 0, 0, 0]), desc + " (segment)")
+                s = ans.data
+                if len(s) >= 8 and s[0] == 0x80:
+                    raise Cia402StartupError(f"node {nid}: {desc}: drive answered {_abort_text(struct.unpack_from('<I', s, 4)[0])}")
+                if len(s) < 8 or (s[0] & 0xE0) != 0 or ((s[0] >> 4) & 1) != t:
+                    raise Cia402StartupError(f"node {nid}: {desc}: bad SDO segment {bytes(s).hex()}")
+                buf += s[1:8 - ((s[0] >> 1) & 7)]
+                t ^= 1
+                if s[0] & 0x01:
+                    break
+                if len(buf) > 4096:
+                    raise Cia402StartupError(f"node {nid}: {desc}: answer longer than 4096 bytes")
+            raw = bytes(buf[:size] if size is not None else buf)
+            if fmt is None:
+                return raw
+        if fmt is None:
+            return raw
+        if len(raw) < struct.calcsize(fmt):
+            raise Cia402StartupError(f"node {nid}: {desc}: answered {len(raw)} bytes, expected {struct.calcsize(fmt)}")
+        return struct.unpack_from(fmt, raw)[0]
+
+    def _wait_state(self, nid: int, want: DS402, step: str):
+        timeout = float(self.cfg.can.startup_timeout_s)
+        t_end = self._now_s() + timeout
+        while True:
+            sw = yield from self._sdo_read(nid, 0x6041, 0, "<H", "statusword")
+            st = state_of_statusword(sw)
+            if st is want:
+                return sw
+            if st in (DS402.FAULT, DS402.FAULT_REACTION_ACTIVE) and want is not DS402.FAULT:
+                code = yield from self._sdo_read(nid, 0x603F, 0, "<H", "error code", missing_ok=True)
+                raise Cia402StartupError(f"node {nid}: {step}: statusword 0x6041 = 0x{sw:04X} ({st.name}), "
+                                         f"error code 0x603F = 0x{(code or 0):04X}, expected {want.name}")
+            if self._now_s() > t_end:
+                raise Cia402StartupError(f"node {nid}: {step}: statusword 0x6041 = 0x{sw:04X} ({st.name}) after "
+                                         f"{timeout:g} s, expected {want.name}")
+            yield ("sleep", 0.001)
+
+    def _enable(self, nid: int):
+        """Fault reset if needed, then the 402 walk to OPERATION ENABLED (all over SDO)."""
+        W = self._sdo_write
+        sw = yield from self._sdo_read(nid, 0x6041, 0, "<H", "statusword")
+        st = state_of_statusword(sw)
+        if st is DS402.FAULT_REACTION_ACTIVE:
+            sw = yield from self._wait_state(nid, DS402.FAULT, "waiting for the fault reaction to end")
+            st = DS402.FAULT
+        if st is DS402.FAULT:
+            code = yield from self._sdo_read(nid, 0x603F, 0, "<H", "error code", missing_ok=True)
+            log.warning("node %d: in FAULT at start-up, error code 0x603F = 0x%04X; fault reset", nid, code or 0)
+            yield from W(nid, 0x6040, 0, "<H", 0x00, "controlword")
+            yield from W(nid, 0x6040, 0, "<H", CW_FAULT_RESET, "controlword (fault reset)")
+            t_end = self._now_s() + float(self.cfg.can.startup_timeout_s)
+            while True:
+                sw = yield from self._sdo_read(nid, 0x6041, 0, "<H", "statusword")
+                st = state_of_statusword(sw)
+                if st is not DS402.FAULT:
+                    break
+                if self._now_s() > t_end:
+                    raise Cia402StartupError(f"node {nid}: fault reset: still FAULT (statusword 0x6041 = 0x{sw:04X}, "
+                                             f"error code 0x603F = 0x{(code or 0):04X})")
+                yield ("sleep", 0.001)
+        yield from W(nid, 0x60FF, 0, "<i", 0, "target velocity")
+        if st is DS402.QUICK_STOP_ACTIVE or st is DS402.OPERATION_ENABLED:
+            yield from W(nid, 0x6040, 0, "<H", CW_DISABLE_VOLTAGE, "controlword (disable voltage)")
+            yield from self._wait_state(nid, DS402.SWITCH_ON_DISABLED, "disable voltage")
+        yield from W(nid, 0x6040, 0, "<H", CW_SHUTDOWN, "controlword (shutdown)")
+        yield from self._wait_state(nid, DS402.READY_TO_SWITCH_ON, "shutdown -> READY TO SWITCH ON")
+        yield from W(nid, 0x6040, 0, "<H", CW_SWITCH_ON, "controlword (switch on)")
+        yield from self._wait_state(nid, DS402.SWITCHED_ON, "switch on -> SWITCHED ON")
+        yield from W(nid, 0x6040, 0, "<H", CW_ENABLE_OPERATION, "controlword (enable operation)")
+        sw = yield from self._wait_state(nid, DS402.OPERATION_ENABLED, "enable operation -> OPERATION ENABLED")
+        pos = yield from self._sdo_read(nid, 0x6064, 0, "<i", "position actual value")
+        return sw, pos
+
+    def _setup_node(self, nid: int):
+        c, r = self.cfg.can, self.cfg.robot
+        W, R = self._sdo_write, self._sdo_read
+        dev = yield from R(nid, 0x1000, 0, "<I", "device type")
+        if dev & 0xFFFF != 402:
+            raise Cia402StartupError(f"node {nid}: device type 0x1000 = 0x{dev:08X} (profile {dev & 0xFFFF}), "
+                                     "expected a CiA 402 drive (profile 402)")
+        ident = []
+        for sub, name in ((1, "vendor-ID"), (2, "product code"), (3, "revision"), (4, "serial number")):
+            ident.append((yield from R(nid, 0x1018, sub, "<I", f"identity {name}", missing_ok=sub > 1)))
+        for want, got, name, sub in ((c.vendor_id, ident[0], "vendor-ID", 1), (c.product_code, ident[1], "product code", 2)):
+            if want and got != want:
+                raise Cia402StartupError(f"node {nid}: identity 0x1018:{sub} ({name}) = 0x{got or 0:08X}, "
+                                         f"expected 0x{want:08X} (can.{'vendor_id' if sub == 1 else 'product_code'})")
+        name = yield from R(nid, 0x1008, 0, None, "device name", missing_ok=True)
+        log.info("node %d: %s vendor 0x%08X product 0x%08X rev 0x%08X serial 0x%08X", nid,
+                 (name or b"?").decode("latin-1", "replace"), *(x or 0 for x in ident))
+        modes = yield from R(nid, 0x6502, 0, "<I", "supported drive modes", missing_ok=True)
+        if modes is not None and not modes & (1 << 8):
+            raise Cia402StartupError(f"node {nid}: supported drive modes 0x6502 = 0x{modes:08X} lacks cyclic "
+                                     "synchronous velocity (bit 8)")
+        # PDO mapping: disable, clear, map, set type, enable
+        off = 0x80000000
+        pdos = [  # (comm index, map index, cob, transmission type, entries, event timer ms)
+            (0x1400, 0x1600, 0x200 + nid, 1, [0x60400010, 0x60FF0020], None),
+            (0x1800, 0x1A00, 0x180 + nid, 1, [0x60640020, 0x606C0020], None),
+            (0x1801, 0x1A01, 0x280 + nid, 255, [0x60410010], TPDO2_EVENT_MS),
+        ]
+        for com in (0x1401, 0x1402, 0x1403, 0x1802, 0x1803):
+            cob = yield from R(nid, com, 1, "<I", "PDO COB-ID", missing_ok=True)
+            if cob is not None and not cob & off:
+                yield from W(nid, com, 1, "<I", cob | off, "PDO COB-ID (disable)")
+        for com, mp, cob, tt, entries, ev in pdos:
+            yield from W(nid, com, 1, "<I", cob | off, "PDO COB-ID (disable)")
+            yield from W(nid, mp, 0, "<B", 0, "PDO mapping count")
+            for j, e in enumerate(entries, 1):
+                yield from W(nid, mp, j, "<I", e, f"PDO mapping entry {j}")
+            yield from W(nid, mp, 0, "<B", len(entries), "PDO mapping count")
+            yield from W(nid, com, 2, "<B", tt, "PDO transmission type")
+            if ev is not None:
+                yield from W(nid, com, 3, "<H", 10, "TPDO inhibit time (100 us)")
+                yield from W(nid, com, 5, "<H", ev, "TPDO event timer (ms)")
+            yield from W(nid, com, 1, "<I", cob, "PDO COB-ID (enable)")
+        yield from W(nid, 0x1017, 0, "<H", c.heartbeat_producer_ms, "producer heartbeat time")
+        yield from W(nid, 0x1016, 1, "<I", (c.master_node_id << 16) | c.heartbeat_consumer_ms, "consumer heartbeat time")
+        if c.sync_producer:
+            yield from W(nid, 0x1006, 0, "<I", int(round(1e6 / self.rate_hz)), "communication cycle period (us)")
+        yield from W(nid, 0x6007, 0, "<h", 3, "abort connection option code (quick stop)")
+        yield from W(nid, 0x605A, 0, "<h", c.quick_stop_option, "quick stop option code")
+        yield from W(nid, 0x6085, 0, "<I", int(round(r.quick_stop_decel * self.counts_per_m)), "quick stop deceleration")
+        yield from W(nid, 0x6060, 0, "<b", 9, "modes of operation (CSV)")
+        t_end = self._now_s() + float(c.startup_timeout_s)
+        while True:
+            mode = yield from R(nid, 0x6061, 0, "<b", "modes of operation display")
+            if mode == 9:
+                break
+            if self._now_s() > t_end:
+                raise Cia402StartupError(f"node {nid}: modes of operation display 0x6061 = {mode}, expected 9 (CSV)")
+            yield ("sleep", 0.001)
+        return (yield from self._enable(nid))
+
+    # ---- lifecycle ----------------------------------------------------------------------------------------
+    def configure(self, pump=None) -> None:
+        """Start-up to OPERATION ENABLED (outside the loop); -> INACTIVE. Raises ``Cia402StartupError``."""
+        if self.lifecycle is not Lifecycle.UNCONFIGURED:
+            raise RuntimeError(f"configure() in lifecycle {self.lifecycle.name}")
+        self._pump = pump
+        t0 = time.monotonic()
+        self._open_bus()
+        try:
+            for _ in range(1000):
+                if self._recv_wait(0.0) is None:
+                    break
+            # NMT reset communication: comm objects back to defaults, application (and any FAULT) kept
+            booted = set()
+            for nid in self.nodes:
+                self._send(0x000, bytes([0x82, nid]))
+            t_end = self._now_s() + float(self.cfg.can.startup_timeout_s)
+            while len(booted) < self.n_axes:
+                m = self._recv_wait(0.002)
+                if m is not None and not m.is_error_frame and (m.arbitration_id & 0x780) == 0x700 \
+                        and len(m.data) >= 1 and m.data[0] == 0x00 and (m.arbitration_id & 0x7F) in self.nodes:
+                    booted.add(m.arbitration_id & 0x7F)
+                if self._now_s() > t_end:
+                    missing = [n for n in self.nodes if n not in booted]
+                    raise Cia402StartupError(f"node(s) {missing}: no boot-up (0x700+id, 0x00) within "
+                                             f"{self.cfg.can.startup_timeout_s:g} s of NMT reset communication")
+            res = self._run_jobs({nid: self._setup_node(nid) for nid in self.nodes}, "start-up")
+            for nid in self.nodes:
+                self._send(0x000, bytes([0x01, nid]))
+            self._wait_operational()
+        except BaseException:
+            self._pump = None
+            self.shutdown()
+            raise
+        self._take_enable_results(res)
+        fb = self.fb
+        self._send_many = getattr(self.bus, "send_many", None)
+        self._qs = False
+        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
+        self.lifecycle = Lifecycle.INACTIVE
+        self._pump = None
+        self.startup_s = time.monotonic() - t0
+        log.info("CiA 402 master: nodes %s OPERATION ENABLED in %.3f s; %s", self.nodes, self.startup_s, self.bus_load)
+
+    def _take_enable_results(self, res: dict) -> None:
+        now = self.clock.now_ns()
+        for i, nid in enumerate(self.nodes):
+            sw, pos = res[nid]
+            self._sw[i] = sw
+            self._st[i] = int(state_of_statusword(sw))
+            self._pos[i] = pos
+            self._vel[i] = 0
+            self._fresh[i] = 0
+            self._last_hb_ns[i] = now
+            self._have_pos[i] = True
+            self._cmd_counts[i] = 0
+        self._publish()
+
+    def _publish(self) -> None:
+        fb = self.fb
+        fb.pos_counts[:] = self._pos
+        fb.vel_counts[:] = self._vel
+        np.multiply(fb.pos_counts, self._inv_cpm, out=fb.pos_m)
+        np.multiply(fb.vel_counts, self._inv_cpm, out=fb.vel_m_s)
+        fb.statusword[:] = self._sw
+        fb.state[:] = self._st
+        fb.nmt[:] = self._nmt
+        fb.fresh[:] = self._fresh
+        fb.emcy[:] = self._emcy
+
+    def _wait_operational(self) -> None:
+        """After NMT start: wait for an 'operational' heartbeat of every node (drains older frames in order)."""
+        nmt = self._nmt
+        for i in range(self.n_axes):
+            nmt[i] = 0
+        t_end = self._now_s() + float(self.cfg.can.startup_timeout_s)
+        while True:
+            m = self._recv_wait(0.002)
+            if m is not None:
+                self._note_startup_frame(m)
+            if all(x == NMT_OPERATIONAL for x in nmt):
+                return
+            if self._now_s() > t_end:
+                bad = {self.nodes[i]: f"0x{nmt[i]:02X}" for i in range(self.n_axes) if nmt[i] != NMT_OPERATIONAL}
+                raise Cia402StartupError(f"node(s) {list(bad)}: heartbeat NMT state {bad} after NMT start, "
+                                         f"expected 0x05 (operational)")
+
+    def activate(self) -> None:
+        """INACTIVE -> ACTIVE (commands allowed). Refused while a fault is latched or an axis is not enabled."""
+        fb = self.fb
+        if self.lifecycle is not Lifecycle.INACTIVE:
+            raise RuntimeError(f"activate() in lifecycle {self.lifecycle.name}")
+        if fb.reason != Reason.NONE or self._qs:
+            raise RuntimeError(f"activate() refused: fault latched ({fb.describe()}); call recover()")
+        bad = [self.nodes[i] for i in range(self.n_axes) if self._st[i] != _OE]
+        if bad:
+            raise RuntimeError(f"activate() refused: node(s) {bad} not OPERATION ENABLED")
+        self.lifecycle = Lifecycle.ACTIVE
+
+    def deactivate(self) -> None:
+        """ACTIVE -> INACTIVE: the next cycles send zero velocity (the drives ramp down)."""
+        if self.lifecycle is Lifecycle.ACTIVE:
+            self.lifecycle = Lifecycle.INACTIVE
+
+    def recover(self, pump=None) -> None:
+        """Outside the loop: clear the latched fault, fault-reset and re-enable every drive; -> INACTIVE."""
+        if self.lifecycle is Lifecycle.UNCONFIGURED:
+            raise RuntimeError("recover() before configure()")
+        self._pump = pump
+        try:
+            res = self._run_jobs({nid: self._enable(nid) for nid in self.nodes}, "recover")
+            for nid in self.nodes:
+                self._send(0x000, bytes([0x01, nid]))
+            self._wait_operational()
+        finally:
+            self._pump = None
+        self._take_enable_results(res)
+        fb = self.fb
+        self._qs = False
+        fb.quick_stop = False
+        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
+        fb.bus_state = 0
+        self.lifecycle = Lifecycle.INACTIVE
+
+    # ---- cycle --------------------------------------------------------------------------------------------
+    def _fault(self, reason: Reason, axis: int, code: int) -> None:
+        fb = self.fb
+        if fb.reason == _R_NONE:
+            fb.reason = reason
+            fb.fault_node = self.nodes[axis] if axis >= 0 else 0
+            fb.fault_code = code
+            if self.cfg.can.quick_stop_on_fault:
+                self._qs = True
+
+    def _on_frame(self, m, now_ns: int) -> None:
+        if m.is_error_frame:
+            fb = self.fb
+            if m.arbitration_id & 0x40:
+                fb.bus_state = 2
+                self._fault(_BUS_OFF, -1, m.arbitration_id)
+            elif not m.arbitration_id & 0x100:  # 0x100 = controller restarted
+                if fb.bus_state < 1:
+                    fb.bus_state = 1
+                self._fault(_CAN_ERROR, -1, m.arbitration_id)
+            return
+        ka = self._cob.get(m.arbitration_id)
+        if ka is None or m.is_extended_id or m.is_remote_frame:
+            return
+        kind, i = ka
+        d = m.data
+        if kind == 1:
+            if len(d) != 8:
+                self.fb.bad_frames += 1
+                self._fault(_BAD_FRAME, i, m.arbitration_id)
+                return
+            pos, vel = _TPDO1.unpack_from(d)
+            if self._have_pos[i]:
+                step = pos - self._pos[i]
+                if step > self._jump_lim[i] or step < -self._jump_lim[i]:
+                    self._fault(_POSITION_JUMP, i, 0)
+            self._have_pos[i] = True
+            self._pos[i] = pos
+            self._vel[i] = vel
+            self._fresh[i] = 0
+            fb = self.fb
+            fb.pos_counts[i] = pos
+            fb.vel_counts[i] = vel
+            fb.pos_m[i] = pos * self._inv_cpm
+            fb.vel_m_s[i] = vel * self._inv_cpm
+        elif kind == 2:
+            if len(d) != 2:
+                self.fb.bad_frames += 1
+                self._fault(_BAD_FRAME, i, m.arbitration_id)
+                return
+            sw = d[0] | d[1] << 8
+            if sw != self._sw[i]:
+                self._sw[i] = sw
+                self._st[i] = st = _state_lut[sw & 0x6F]
+                self.fb.statusword[i] = sw
+                self.fb.state[i] = st
+        elif kind == 3:
+            if len(d) < 2:
+                self.fb.bad_frames += 1
+                self._fault(_BAD_FRAME, i, m.arbitration_id)
+                return
+            code = d[0] | d[1] << 8
+            if code:
+                self._emcy[i] = code
+                self.fb.emcy[i] = code
+                self._fault(_DRIVE_EMCY, i, code)
+        else:
+            if len(d) < 1:
+                self.fb.bad_frames += 1
+                return
+            self._last_hb_ns[i] = now_ns
+            if d[0] != self._nmt[i]:
+                self._nmt[i] = d[0]
+                self.fb.nmt[i] = d[0]
+
+    def cycle(self, axis_vel_m_s, now_ns: int | None = None) -> CanFeedback:
+        """One control period: read feedback, check, send set-points + SYNC. Never raises for faults.
+        ``axis_vel_m_s``: (n_axes,) axis velocities in m/s (ignored unless ACTIVE); ``now_ns``: the loop's clock."""
+        fb = self.fb
+        if not self._configured:
+            fb.ok = False
+            return fb
+        now = self.clock.now_ns() if now_ns is None else now_ns
+        fb.cycle += 1
+        fb.t_ns = now
+        n = self.n_axes
+        fresh = self._fresh
+        jl = self._jump_lim
+        jc = self.jump_counts_per_cycle
+        for i in range(n):
+            f = fresh[i] + 1
+            fresh[i] = f
+            jl[i] = jc * f
+        bus = self.bus
+        rx = 0
+        try:
+            while rx < self._max_drain:
+                m = bus.recv(0.0)
+                if m is None:
+                    break
+                rx += 1
+                self._on_frame(m, now)
+        except Exception:  # noqa: BLE001 - a broken interface must not kill the loop
+            fb.send_errors += 1
+            self._fault(_CAN_ERROR, -1, 0)
+        fb.rx_frames += rx
+        if fb.cycle % self._state_check_every == 0:
+            st = bus.state
+            if st is _BUS_ERROR:
+                fb.bus_state = 2
+                self._fault(_BUS_OFF, -1, 0)
+            elif st is _BUS_PASSIVE:
+                if fb.bus_state < 1:
+                    fb.bus_state = 1
+                self._fault(_CAN_ERROR, -1, 0)
+        ok = True
+        hb_lim = self.hb_consumer_ns
+        tpdo_lim = self.tpdo_timeout
+        travel = self.travel_counts
+        qs = self._qs
+        sts, nmts, hbs, poss = self._st, self._nmt, self._last_hb_ns, self._pos
+        for i in range(n):
+            if fresh[i] > tpdo_lim:
+                ok = False
+                self._fault(_TPDO_TIMEOUT, i, fresh[i])
+            if now - hbs[i] > hb_lim:
+                ok = False
+                self._fault(_HEARTBEAT_LOST, i, 0)
+            elif nmts[i] != NMT_OPERATIONAL:
+                ok = False
+                self._fault(_DRIVE_FAULT, i, nmts[i])
+            st_i = sts[i]
+            if st_i != _OE and not (qs and st_i == _QSA):
+                ok = False
+                self._fault(_DRIVE_FAULT, i, self._sw[i])
+            if poss[i] > travel or poss[i] < -travel:
+                self._fault(_POSITION_LIMIT, i, 0)
+        qs = self._qs
+        commanding = self._active and not qs and fb.reason == _R_NONE
+        clamped = False
+        cw = CW_QUICK_STOP if qs else CW_ENABLE_OPERATION
+        vlim = self.v_limit_counts
+        cpm = self.counts_per_m
+        pack = _RPDO.pack_into
+        rpdo = self._rpdo
+        cmd = self._cmd_counts
+        for i in range(n):
+            vi = 0
+            if commanding:
+                v = float(axis_vel_m_s[i]) * cpm
+                if v != v or v == _INF or v == -_INF:
+                    v = 0.0
+                    clamped = True
+                    self._fault(_SPEED_LIMIT, i, 0)
+                elif v > vlim or v < -vlim:
+                    v = vlim if v > 0 else -vlim
+                    clamped = True
+                    self._fault(_SPEED_LIMIT, i, 0)
+                p = poss[i]
+                if (p >= travel and v > 0) or (p <= -travel and v < 0):
+                    v = 0.0
+                    clamped = True
+                    self._fault(_POSITION_LIMIT, i, 0)
+                vi = int(round(v))
+            cmd[i] = vi
+            pack(rpdo[i].data, 0, cw, vi)
+        if self._qs and not qs:  # a fault latched while checking the set-points: stop now, not next cycle
+            for i in range(n):
+                cmd[i] = 0
+                pack(rpdo[i].data, 0, CW_QUICK_STOP, 0)
+        out = self._out_sync if fb.cycle % self.hb_every else self._out_sync_hb
+        try:
+            if self._send_many is not None:
+                self._send_many(out)
+            else:
+                for msg in out:
+                    bus.send(msg)
+        except can.CanError:
+            fb.send_errors += 1
+            if bus.state is _BUS_ERROR:
+                fb.bus_state = 2
+                self._fault(_BUS_OFF, -1, 0)
+            else:
+                self._fault(_CAN_ERROR, -1, 0)
+        ff = fb.fresh
+        for i in range(n):
+            ff[i] = fresh[i]
+        fb.clamped = clamped
+        fb.commanding = commanding
+        fb.quick_stop = self._qs
+        fb.ok = ok and fb.reason == _R_NONE
+        return fb
+
+    def quick_stop(self) -> None:
+        """Quick stop every axis now (controlword 0x02 by RPDO + SYNC); latched until ``recover()``."""
+        self._qs = True
+        self.fb.quick_stop = True
+        if self.lifecycle is Lifecycle.UNCONFIGURED or self.bus is None:
+            return
+        try:
+            for msg in self._rpdo:
+                _RPDO.pack_into(msg.data, 0, CW_QUICK_STOP, 0)
+                self.bus.send(msg)
+            if self.cfg.can.sync_producer:
+                self.bus.send(self._sync)
+        except can.CanError:
+            self.fb.send_errors += 1
+
+    # ---- shutdown -----------------------------------------------------------------------------------------
+    def _disable_job(self, nid: int):
+        W, R = self._sdo_write, self._sdo_read
+        sw = yield from R(nid, 0x6041, 0, "<H", "statusword")
+        st = state_of_statusword(sw)
+        if st is DS402.OPERATION_ENABLED:
+            yield from W(nid, 0x6040, 0, "<H", CW_QUICK_STOP, "controlword (quick stop)")
+        # the master stops cycling now: switch the drive's watchdogs off so that they do not fire
+        yield from W(nid, 0x1016, 1, "<I", 0, "consumer heartbeat time (off)")
+        if self.cfg.can.sync_producer:
+            yield from W(nid, 0x1006, 0, "<I", 0, "communication cycle period (off)")
+        t_end = self._now_s() + min(2.0, float(self.cfg.can.startup_timeout_s))
+        while self._now_s() < t_end:
+            vel = yield from R(nid, 0x606C, 0, "<i", "velocity actual value")
+            if abs(vel) <= 1:
+                break
+            yield ("sleep", 0.002)
+        yield from W(nid, 0x6040, 0, "<H", CW_DISABLE_VOLTAGE, "controlword (disable voltage)")
+        sw = yield from R(nid, 0x6041, 0, "<H", "statusword")
+        st = state_of_statusword(sw)
+        if st not in (DS402.SWITCH_ON_DISABLED, DS402.FAULT, DS402.NOT_READY):
+            raise Cia402StartupError(f"node {nid}: shutdown: statusword 0x6041 = 0x{sw:04X} ({st.name}) after "
+                                     "disable voltage, expected SWITCH ON DISABLED")
+        return st
+
+    def shutdown(self) -> dict[int, str]:
+        """Leave every drive disabled (SWITCH ON DISABLED, NMT pre-operational); never raises. Returns the final
+        state per node (or the error text)."""
+        out: dict[int, str] = {}
+        if self.bus is None:
+            self.lifecycle = Lifecycle.UNCONFIGURED
+            return out
+        self._qs = True
+        pump, self._pump = self._pump, None
+        try:
+            if self.lifecycle is not Lifecycle.UNCONFIGURED:
+                self.quick_stop()
+            # each node separately so that one dead drive does not spoil the others
+            for nid in self.nodes:
+                try:
+                    self._pump = pump
+                    res = self._run_jobs({nid: self._disable_job(nid)}, "shutdown", timeout=0.5)
+                    out[nid] = DS402(res[nid]).name
+                except Exception as e:  # noqa: BLE001 - shutdown must go on
+                    out[nid] = f"error: {e}"
+                    log.error("shutdown: %s", e)
+            for nid in self.nodes:
+                try:
+                    self.bus.send(can.Message(arbitration_id=0, data=bytes([0x80, nid]), is_extended_id=False))
+                except Exception:  # noqa: BLE001
+                    pass
+        finally:
+            self._pump = None
+            self.lifecycle = Lifecycle.UNCONFIGURED
+            self.fb.ok = False
+            if self._own_bus and self.bus is not None:
+                try:
+                    self.bus.shutdown()
+                except Exception:  # noqa: BLE001
+                    pass
+                self.bus = None
+        return out
+
+    def __enter__(self) -> "Cia402Master":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()

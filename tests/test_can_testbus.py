@@ -1,0 +1,222 @@
+"""The cross-process test bus ``retinject_uds``: delivery, order, crashes, latency, error states, CLI tools."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers.can.testbus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, UdsBus, channel_dir
+
+
+@pytest.fixture(autouse=True)
+def can_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+    return tmp_path / "can"
+
+
+def _bus(ch="t", **kw):
+    return can.Bus(interface="retinject_uds", channel=ch, **kw)
+
+
+def _recv_all(bus, n, timeout=3.0):
+    out = []
+    t_end = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < t_end:
+        m = bus.recv(0.05)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+_PEER = textwrap.dedent("""
+    import sys, time, can
+    b = can.Bus(interface="retinject_uds", channel=sys.argv[1])
+    mode = sys.argv[2]
+    print("ready", flush=True)
+    if mode == "echo":          # answer every frame with id+1, same data
+        while True:
+            m = b.recv(1.0)
+            if m is not None:
+                b.send(can.Message(arbitration_id=m.arbitration_id + 1, data=m.data, is_extended_id=False))
+    elif mode == "burst":       # 500 numbered frames, then wait to be killed
+        sys.stdin.readline()
+        for k in range(500):
+            b.send(can.Message(arbitration_id=0x100, data=k.to_bytes(2, "little"), is_extended_id=False))
+        print("sent", flush=True)
+        time.sleep(60)
+    elif mode == "deaf":        # joins and never reads
+        time.sleep(60)
+""")
+
+
+def _spawn(ch, mode):
+    p = subprocess.Popen([sys.executable, "-c", _PEER, ch, mode], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         text=True)
+    assert p.stdout.readline().strip() == "ready"
+    return p
+
+
+def test_interface_is_registered_and_every_other_participant_receives_in_order():
+    a, b, c = _bus(), _bus(), _bus()
+    try:
+        assert isinstance(a, UdsBus) and a.peers == 2
+        for k in range(200):
+            a.send(can.Message(arbitration_id=0x200 + (k % 3), data=[k & 0xFF, k >> 8], is_extended_id=False))
+        for rx in (b, c):
+            got = _recv_all(rx, 200)
+            assert len(got) == 200
+            assert [m.data[0] | m.data[1] << 8 for m in got] == list(range(200))
+            assert all(m.is_rx and not m.is_extended_id for m in got)
+        assert a.recv(0.0) is None  # not its own frames
+        b.send(can.Message(arbitration_id=0x1ABCDEF, data=b"\x01", is_extended_id=True))
+        m = a.recv(1.0)
+        assert m.arbitration_id == 0x1ABCDEF and m.is_extended_id and bytes(m.data) == b"\x01"
+        assert c.recv(1.0).arbitration_id == 0x1ABCDEF
+    finally:
+        for x in (a, b, c):
+            x.shutdown()
+
+
+def test_receive_own_messages_and_send_many_keep_order():
+    a = _bus(receive_own_messages=True)
+    b = _bus()
+    try:
+        msgs = [can.Message(arbitration_id=0x300 + k, data=[k], is_extended_id=False) for k in range(40)]
+        a.send_many(msgs)  # more than one packet's worth (MAX_BATCH) is split, order kept
+        got = _recv_all(b, 40)
+        assert [m.arbitration_id for m in got] == [0x300 + k for k in range(40)]
+        own = _recv_all(a, 40)
+        assert [m.arbitration_id for m in own] == [0x300 + k for k in range(40)] and not own[0].is_rx
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_across_processes_crashed_and_deaf_participants_never_block_others(can_dir):
+    ch = "x"
+    burst = _spawn(ch, "burst")
+    deaf = _spawn(ch, "deaf")
+    rx = _bus(ch)
+    try:
+        time.sleep(0.05)
+        burst.stdin.write("go\n")
+        burst.stdin.flush()
+        assert burst.stdout.readline().strip() == "sent"
+        got = _recv_all(rx, 500)
+        assert [int.from_bytes(m.data, "little") for m in got] == list(range(500))  # per-sender order
+        # the deaf peer never reads: our sends must neither block nor fail once its buffer is full
+        t0 = time.monotonic()
+        m = can.Message(arbitration_id=0x7, data=bytes(8), is_extended_id=False)
+        for _ in range(5000):
+            rx.send(m)
+        assert time.monotonic() - t0 < 5.0
+        assert rx.dropped > 0
+        # crash the sender: its socket file stays behind; the next participant removes it and nobody blocks
+        burst.send_signal(signal.SIGKILL)
+        burst.wait(5)
+        deaf.send_signal(signal.SIGKILL)
+        deaf.wait(5)
+        stale = list(channel_dir(ch).glob("p-*.sock"))
+        assert len(stale) == 3  # two dead ones + ours
+        late = _bus(ch)
+        try:
+            assert late.peers == 1 and len(list(channel_dir(ch).glob("p-*.sock"))) == 2
+            rx.send(can.Message(arbitration_id=0x55, data=b"ok", is_extended_id=False))
+            assert bytes(late.recv(2.0).data) == b"ok"
+        finally:
+            late.shutdown()
+    finally:
+        for p in (burst, deaf):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        rx.shutdown()
+
+
+def test_cross_process_latency_is_measured_and_small():
+    echo = _spawn("lat", "echo")
+    bus = _bus("lat")
+    try:
+        time.sleep(0.05)
+        rtt = []
+        for k in range(300):
+            t0 = time.perf_counter_ns()
+            bus.send(can.Message(arbitration_id=0x10, data=k.to_bytes(4, "little"), is_extended_id=False))
+            m = bus.recv(1.0)
+            t1 = time.perf_counter_ns()
+            assert m is not None and m.arbitration_id == 0x11 and int.from_bytes(m.data, "little") == k
+            rtt.append((t1 - t0) / 2e3)  # one-way ~ half the round trip, us
+            time.sleep(0.001)
+        med, p99 = np.median(rtt), np.percentile(rtt, 99)
+        print(f"retinject_uds one-way latency (half round trip, Python echo peer): median {med:.0f} us, p99 {p99:.0f} us")
+        assert med < 2000  # generous: a loaded 2-core VM; typical values are 30-100 us
+    finally:
+        echo.kill()
+        echo.wait()
+        bus.shutdown()
+
+
+def test_injected_bus_states_are_visible_as_state_and_error_frames():
+    a, b = _bus(), _bus()
+    try:
+        UdsBus.inject_state("t", can.BusState.PASSIVE)
+        for bus in (a, b):
+            m = bus.recv(1.0)
+            assert m.is_error_frame and m.arbitration_id & CAN_ERR_CRTL and m.data[1] & 0x30
+            assert bus.state is can.BusState.PASSIVE
+        b.state = can.BusState.ERROR  # bus-off on one participant
+        m = b.recv(1.0)
+        assert m.is_error_frame and m.arbitration_id & CAN_ERR_BUSOFF
+        with pytest.raises(can.CanOperationError, match="bus-off"):
+            b.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+        a.send(can.Message(arbitration_id=2, data=b"", is_extended_id=False))
+        assert b.recv(0.1) is None  # a bus-off controller hears nothing
+        b.state = can.BusState.ACTIVE
+        assert b.recv(0.5).is_error_frame  # "restarted"
+        a.send(can.Message(arbitration_id=3, data=b"", is_extended_id=False))
+        assert b.recv(1.0).arbitration_id == 3
+        with pytest.raises(ValueError, match="BusState"):
+            a.state = "bus-off"
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "..", "x\0y"])
+def test_bad_channel_names_are_refused_clearly(bad):
+    with pytest.raises(ValueError, match="plain name"):
+        _bus(bad)
+
+
+def test_python_can_logger_and_player_work_on_it(tmp_path):
+    env = dict(os.environ)
+    log_file = tmp_path / "in.asc"
+    log_file.write_text(
+        "date Sat Dec 12 10:00:00.000 am 2026\nbase hex  timestamps absolute\nno internal events logged\n"
+        "   0.000000 1  181             Rx   d 8 01 02 03 04 05 06 07 08\n"
+        "   0.010000 1  281             Rx   d 2 37 02\n"
+        "   0.020000 1  701             Rx   d 1 05\n")
+    out = tmp_path / "out.log"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "retinject_uds", "-c", "cli", "-f", str(out)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t_end = time.monotonic() + 20
+        while len(list(channel_dir("cli").glob("p-*.sock"))) < 1 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        r = subprocess.run([sys.executable, "-m", "can.player", "-i", "retinject_uds", "-c", "cli", str(log_file)],
+                           env=env, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stderr
+        time.sleep(0.3)
+    finally:
+        logger.send_signal(signal.SIGINT)
+        logger.wait(10)
+    text = out.read_text()
+    assert "181#0102030405060708" in text.replace(" ", "") and "281#3702" in text and "701#05" in text
