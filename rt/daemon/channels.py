@@ -1,0 +1,194 @@
+"""The shared-memory channels of one daemon run, created by the parent and attached by the children.
+
+Every channel is a single-writer ``SeqlockSlot`` (latest value) or a single-producer ``Ring`` (telemetry);
+names carry the run's prefix so that two daemons on one host never share memory.
+
+| channel    | kind  | writer     | readers            | content |
+|------------|-------|------------|--------------------|---------|
+| frame      | slot  | source/world | perception, parent | the newest B5-scan + its timestamps (a newer frame replaces an unread one) |
+| truth      | slot  | world      | parent             | simulator ground truth, updated every world step |
+| truth_ring | ring  | world      | parent             | ground truth per frame (telemetry) |
+| estimate   | slot  | perception | control, parent    | ``ESTIMATE_DTYPE`` |
+| labels     | slot  | perception | parent             | the newest segmentation (for decimated telemetry) |
+| perc_ring  | ring  | perception | parent             | every processed frame (``FRAME_DTYPE``) |
+| status     | slot  | control    | parent             | the newest ``COMMAND_DTYPE`` record |
+| cycle_ring | ring  | control    | parent             | every control cycle (``CYCLE_RECORD``) |
+| opcmd      | slot  | parent     | control            | operator command with a sequence number |
+| pump       | slot  | parent     | control            | pump state and infused volume |
+| health     | slot x3 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from rt.control.records import COMMAND_DTYPE
+from rt.daemon.shm import Ring, SeqlockSlot
+from rt.daemon.telemetry import CYCLE_DTYPE, FRAME_DTYPE
+from rt.estimate import ESTIMATE_DTYPE
+
+
+def frame_dtype(shape: tuple[int, int, int]) -> np.dtype:
+    return np.dtype(
+        [("frame_seq", np.int64), ("t_acq_ns", np.int64), ("t_done_ns", np.int64), ("image", np.uint8, shape)],
+        align=True,
+    )
+
+
+def labels_dtype(shape: tuple[int, int, int]) -> np.dtype:
+    return np.dtype([("frame_seq", np.int64), ("shape", np.int32, 3), ("labels", np.uint8, shape)], align=True)
+
+
+TRUTH_DTYPE = np.dtype(
+    [
+        ("t_ns", np.int64),
+        ("frame_seq", np.int64),
+        ("tip_x_m", np.float64),
+        ("tip_y_m", np.float64),
+        ("tip_z_m", np.float64),
+        ("ilm_z_m", np.float64),
+        ("rpe_z_m", np.float64),
+        ("rel_depth", np.float64),
+        ("punctured", np.uint8),
+        ("phase", np.int32),  # 0 outside, 1 border, 2 inside
+        ("min_rpe_margin_m", np.float64),  # smallest rpe_z - tip_z seen so far (< 0: RPE breached)
+        ("max_rel_depth", np.float64),
+        ("axis_pos_m", np.float64, 3),
+    ],
+    align=True,
+)
+PHASES = ("outside", "border", "inside")
+
+#: One control cycle in telemetry: the default telemetry layout plus what the controller adds.
+CYCLE_RECORD = np.dtype(
+    [(n, CYCLE_DTYPE.fields[n][0]) for n in CYCLE_DTYPE.names]
+    + [
+        ("flags", np.uint32),
+        ("pump_cmd", np.int32),
+        ("pump_state", np.int32),
+        ("target_v_m_s", np.float64),
+        ("travel_m", np.float64),
+        ("pred_rel_depth", np.float64),
+        ("refused_cmd", np.int32),
+        ("drive_reason", np.int32),
+        ("axis_pos_m", np.float64, 3),
+        ("axis_vel_cmd_m_s", np.float64, 3),
+    ],
+    align=True,
+)
+
+OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64)], align=True)
+PUMP_DTYPE = np.dtype([("state", np.int32), ("volume_ul", np.float64), ("t_ns", np.int64)], align=True)
+HEALTH_DTYPE = np.dtype(
+    [
+        ("pid", np.int64),
+        ("stage", np.int32),  # 0 starting, 1 ready, 2 running, 3 stopping, 4 exited, 5 failed
+        ("t_ns", np.int64),  # last heartbeat
+        ("count", np.int64),  # loops / frames / cycles done
+        ("exit_request", np.uint8),  # parent -> child (written via its own slot by the parent: see Channels.request_exit)
+        ("error", "S200"),
+        ("info", "S400"),  # JSON: what the process got (affinity, policy, mlock), figures at exit
+    ],
+    align=True,
+)
+STAGE_STARTING, STAGE_READY, STAGE_RUNNING, STAGE_STOPPING, STAGE_EXITED, STAGE_FAILED = range(6)
+EXIT_DTYPE = np.dtype([("exit", np.uint8), ("reason", np.int32)], align=True)  # exit: 1 control only, 2 everyone
+EXIT_CONTROL, EXIT_ALL = 1, 2
+
+PROCS = ("world", "perception", "control")
+
+
+@dataclass
+class ChannelSpec:
+    """What a child needs to attach: the name prefix, the scan shape and the label shape."""
+
+    prefix: str
+    shape: tuple[int, int, int]
+    label_shape: tuple[int, int, int]
+    cycle_capacity: int
+    frame_capacity: int
+
+
+class Channels:
+    """Create (parent) or attach (child) every channel of a run."""
+
+    def __init__(self, spec: ChannelSpec, create: bool) -> None:
+        self.spec = spec
+        p = spec.prefix
+        mk = lambda dt, n: SeqlockSlot(dt, name=f"{p}_{n}", create=create)  # noqa: E731
+        ring = lambda dt, n, cap: Ring(dt, cap, name=f"{p}_{n}", create=create)  # noqa: E731
+        self._all = []
+        self.frame = mk(frame_dtype(spec.shape), "frame")
+        self.truth = mk(TRUTH_DTYPE, "truth")
+        self.estimate = mk(ESTIMATE_DTYPE, "est")
+        self.labels = mk(labels_dtype(spec.label_shape), "labels")
+        self.status = mk(COMMAND_DTYPE, "status")
+        self.opcmd = mk(OPCMD_DTYPE, "opcmd")
+        self.pump = mk(PUMP_DTYPE, "pump")
+        self.exit = mk(EXIT_DTYPE, "exit")
+        self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
+        self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
+        self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
+        self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
+        self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.pump,
+                     self.exit, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
+
+    @staticmethod
+    def new_spec(geom, label_shape, control_rate_hz: float, frame_rate_hz: float) -> ChannelSpec:
+        prefix = f"rj{os.getpid()}_{os.urandom(3).hex()}"
+        return ChannelSpec(prefix, tuple(geom.shape), tuple(label_shape),
+                           Ring.capacity_for(control_rate_hz, 20.0), Ring.capacity_for(max(frame_rate_hz, 10.0), 60.0))
+
+    def exit_requested(self, rec, level: int = 2) -> bool:
+        """Child side: has the parent asked processes of this ``level`` to exit (1 control, 2 the others)?
+        ``rec`` is a preallocated EXIT_DTYPE 0-d record."""
+        if self.exit.version() == 0:
+            return False
+        self.exit.read(rec)
+        return int(rec["exit"]) >= level
+
+    def close(self) -> None:
+        for c in self._all:
+            try:
+                c.close()
+            except Exception:
+                pass
+
+    def unlink(self) -> None:
+        for c in self._all:
+            try:
+                c.unlink()
+            except Exception:
+                pass
+
+
+class Health:
+    """A child's own health slot writer."""
+
+    def __init__(self, slot: SeqlockSlot, clock) -> None:
+        self.slot = slot
+        self.clock = clock
+        self.rec = np.zeros((), HEALTH_DTYPE)
+        self.rec["pid"] = os.getpid()
+
+    def set(self, stage: int | None = None, count: int | None = None, error: str | None = None,
+            info: str | None = None) -> None:
+        r = self.rec
+        if stage is not None:
+            r["stage"] = stage
+        if count is not None:
+            r["count"] = count
+        if error is not None:
+            r["error"] = error.encode("utf-8", "replace")[:199]
+        if info is not None:
+            r["info"] = info.encode("utf-8", "replace")[:399]
+        r["t_ns"] = self.clock.now_ns()
+        self.slot.write(r)
+
+    def beat(self, count: int) -> None:
+        r = self.rec
+        r["count"] = count
+        r["t_ns"] = self.clock.now_ns()
+        self.slot.write(r)

@@ -1,0 +1,211 @@
+"""The control process: the fixed-rate loop ``read -> update -> write`` on an absolute deadline.
+
+Pinned to ``daemon.control_cpu``, SCHED_FIFO ``daemon.fifo_priority`` and ``mlockall`` where the OS allows
+(warns otherwise, ``daemon.rt = false`` skips), garbage collector collected, frozen and disabled before the
+loop. Per cycle (``control.rate_hz``, default 500 Hz), with no allocation that survives the cycle, no
+logging, no locks, no blocking call:
+
+1. wait for the deadline (``FixedRateScheduler``: sleep, then spin the last ``daemon.spin_us``);
+2. feedback: the CAN master's last drained TPDOs -> insertion travel and Z (``rt.kinematics``); pump state
+   and the newest operator command from their slots; the newest estimate when its version changed;
+3. ``Controller.step`` (supervisor + law + envelope + Ruckig);
+4. ``Cia402Master.cycle`` with the axis velocities (RPDOs + SYNC; quick stop on ESTOP);
+5. status slot + one telemetry record into the cycle ring (every cycle, so a log has no gaps).
+
+A missed period is skipped, never caught up (drives hold the last set-point; Ruckig continues from its own
+state, the controller from the measured feedback). The loop ends when the parent asks and the needle is
+at rest, or at once on a fatal error (after a quick stop); ``shutdown()`` always leaves the drives disabled.
+"""
+from __future__ import annotations
+
+import json
+import signal
+
+import numpy as np
+
+
+def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
+    from retinject.config import Config
+    from rt.clock import MonotonicClock
+    from rt.control.controller import Controller
+    from rt.control.records import FEEDBACK_DTYPE, empty_command
+    from rt.daemon import channels as ch
+    from rt.daemon import faults as flt
+    from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc
+    from rt.daemon.scheduler import FixedRateScheduler
+    from rt.estimate import empty_estimate
+    from rt.kinematics import Kinematics
+    from rt.states import Command, Reason, State
+
+    cfg = Config(cfg_raw, "<daemon>")
+    clock = MonotonicClock()
+    chans = ch.Channels(spec, create=False)
+    health = ch.Health(chans.health["control"], clock)
+    health.set(stage=ch.STAGE_STARTING)
+    stop_signal = [0]
+
+    def on_signal(signum, frame):  # the parent handles SIGTERM/SIGINT; a direct signal means stop now
+        stop_signal[0] = signum
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group: the parent decides
+    master = None
+    try:
+        from drivers.can.cia402_master import Cia402Master
+
+        kin = Kinematics.from_config(cfg)
+        ctl = Controller(cfg)
+        period_ns = int(round(1e9 / cfg.control.rate_hz))
+        sched = FixedRateScheduler(period_ns, clock, spin_ns=min(int(cfg.daemon.spin_us * 1e3), period_ns // 2))
+        trig = flt.Trigger(fault_plan or [], flt.CONTROL_KINDS, chans.status)
+
+        est = empty_estimate()
+        fb = np.zeros((), FEEDBACK_DTYPE)
+        out = empty_command()
+        op = np.zeros((), ch.OPCMD_DTYPE)
+        pump = np.zeros((), ch.PUMP_DTYPE)
+        exit_rec = np.zeros((), ch.EXIT_DTYPE)
+        axis_vel = np.zeros(kin.n_axes)
+        zero_vel = np.zeros(kin.n_axes)
+        ring = chans.cycle_ring
+        est_slot, op_slot, pump_slot, status = chans.estimate, chans.opcmd, chans.pump, chans.status
+        est_ver = op_ver = pump_ver = 0
+        op_seq = 0
+        miss_hist = np.zeros(1024, np.int64)  # missed-period counter per cycle, for the overruns-in-1s window
+        win = max(1, int(cfg.control.rate_hz))
+        storm_until = 0
+        storm_ns = 0
+        # everything that allocates or may take long happens before the drives are enabled: from
+        # OPERATION ENABLED on, the master must produce SYNC and heartbeat without a gap
+        rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
+        master = Cia402Master(cfg)
+        master.configure()
+        master.activate()
+        last_fb = master.cycle(zero_vel)  # first exchange: feedback flowing, nothing commanded
+        ctl.reset(clock.now_ns())
+        health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info, "bus_load": str(getattr(master, "bus_load", ""))},
+                                                         default=str)[:399])
+        freeze_gc()
+        sched.start()
+        cycle = 0
+        exiting = False
+        while True:
+            cycle = sched.wait()
+            now = clock.now_ns()
+            # -- read -------------------------------------------------------------------------------
+            s, z = kin.insertion_of_axes(last_fb.pos_m)
+            vs, vz = kin.insertion_of_axes(last_fb.vel_m_s)
+            fb["t_ns"] = last_fb.t_ns
+            fb["s_m"] = s
+            fb["v_s_m_s"] = vs
+            fb["z_m"] = z
+            fb["v_z_m_s"] = vz
+            fb["drives_ok"] = 1 if last_fb.ok else 0
+            fb["drive_reason"] = int(last_fb.reason)
+            v = pump_slot.version()
+            if v != pump_ver and pump_slot.read(pump) >= 0:
+                pump_ver = v
+                fb["pump_state"] = pump["state"]
+                fb["pump_volume_ul"] = pump["volume_ul"]
+            m = sched.missed
+            miss_hist[cycle & 1023] = m
+            fb["overruns_1s"] = m - miss_hist[(cycle - win) & 1023] if cycle >= win else m
+            v = est_slot.version()
+            if v != est_ver and est_slot.read(est) >= 0:
+                est_ver = v
+            cmd = 0
+            v = op_slot.version()
+            if v != op_ver and op_slot.read(op) >= 0:
+                op_ver = v
+                if int(op["seq"]) != op_seq:
+                    op_seq = int(op["seq"])
+                    cmd = int(op["cmd"])
+            if stop_signal[0] and not exiting:
+                cmd = int(Command.STOP)
+                exiting = True
+            # -- update -----------------------------------------------------------------------------
+            ctl.step(now, est, fb, cmd, out)
+            kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
+            # -- write ------------------------------------------------------------------------------
+            if out["quick_stop"]:
+                master.quick_stop()
+            last_fb = master.cycle(axis_vel, now)
+            status.write(out)
+            r = ring.claim()
+            if r is not None:
+                r["cycle"] = cycle
+                r["t_ns"] = sched.deadline_ns
+                r["lateness_ns"] = sched.last_lateness_ns
+                r["cost_ns"] = sched.last_cost_ns
+                r["missed"] = sched.missed
+                r["state"] = out["state"]
+                r["reason"] = out["reason"]
+                r["v_cmd_m_s"] = out["v_insert_m_s"]
+                r["vz_cmd_m_s"] = out["v_z_m_s"]
+                r["v_meas_m_s"] = vs
+                r["s_meas_m"] = s
+                r["z_meas_m"] = z
+                r["tip_z_pred_m"] = out["pred_tip_z_m"]
+                r["target_z_m"] = ctl.target_z if hasattr(ctl, "target_z") else np.nan
+                r["ilm_z_m"] = est["ilm_z_m"]
+                r["rpe_z_m"] = est["rpe_z_m"]
+                r["dist_m"] = out["pred_dist_m"]
+                r["est_age_ns"] = out["est_age_ns"]
+                r["est_frame_seq"] = out["est_frame_seq"]
+                r["drives_ok"] = fb["drives_ok"]
+                r["quick_stop"] = out["quick_stop"]
+                r["flags"] = out["flags"]
+                r["pump_cmd"] = out["pump_cmd"]
+                r["pump_state"] = fb["pump_state"]
+                r["target_v_m_s"] = out["target_v_m_s"]
+                r["travel_m"] = out["travel_m"]
+                r["pred_rel_depth"] = out["pred_rel_depth"]
+                r["refused_cmd"] = out["refused_cmd"]
+                r["drive_reason"] = fb["drive_reason"]
+                r["axis_pos_m"] = last_fb.pos_m
+                r["axis_vel_cmd_m_s"] = axis_vel
+                ring.publish()
+            if storm_until:
+                if now < storm_until:
+                    t_end = clock.now_ns() + storm_ns
+                    while clock.now_ns() < t_end:
+                        pass
+                else:
+                    storm_until = 0
+            if trig.items and (cycle & 63) == 0:
+                for f in trig.due(now):
+                    storm_ns = int(float(f.get("extra_ms", 5.0)) * 1e6)
+                    storm_until = now + int(float(f.get("duration_s", 1.0)) * 1e9)
+            if (cycle & 255) == 0:
+                health.beat(cycle)
+                if chans.exit_requested(exit_rec, ch.EXIT_CONTROL):
+                    st = int(out["state"])
+                    at_rest = abs(float(out["v_insert_m_s"])) < 1e-9 and abs(float(out["v_z_m_s"])) < 1e-9
+                    if at_rest or st in (int(State.FAULT), int(State.ESTOP), int(State.DONE)):
+                        break
+                    if not exiting:  # parent wants out while moving: stop first (jerk-limited), then exit
+                        exiting = True
+                        op_seq = -1
+                        stop_signal[0] = stop_signal[0] or 1
+            sched.end_cycle()
+        unfreeze_gc()
+        health.set(stage=ch.STAGE_STOPPING, error=("drives: " + last_fb.describe()) if int(last_fb.reason) else "",
+                   info=json.dumps({"scheduler": sched.stats(), "rt": rt_info}, default=str)[:399])
+        master.shutdown()
+        master = None
+        health.set(stage=ch.STAGE_EXITED)
+        return 0
+    except Exception as e:
+        import traceback
+
+        if master is not None:
+            try:
+                master.quick_stop()
+            except Exception:
+                pass
+        health.set(stage=ch.STAGE_FAILED, error=f"{type(e).__name__}: {e}", info=traceback.format_exc()[-390:])
+        return 1
+    finally:
+        if master is not None:
+            master.shutdown()
+        chans.close()

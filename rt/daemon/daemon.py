@@ -1,0 +1,525 @@
+"""The daemon (supervising parent): start-up and shutdown order, operator commands, health, telemetry.
+
+Process layout (DESIGN.md sec. 4)::
+
+    parent (this; unpinned, normal priority)
+      |- world       simulated drives on the CAN bus + eye + OCT scanner (simulation only)
+      |- perception  core daemon.perception_cpu: frame -> segmentation -> geometry -> estimate
+      '- control     core daemon.control_cpu, SCHED_FIFO: feedback -> Controller -> CAN set-points
+
+Start-up order: shared memory -> world (drives answer on the bus, frames flow) -> perception (model
+loaded and warmed up) -> control (drives configured to OPERATION ENABLED, loop running) -> operator socket
+-> READY (sd_notify). Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
+drives disabled, then perception and world exit; telemetry is drained to the end and the MCAP file closed;
+shared memory is unlinked. SIGTERM / SIGINT: the same controlled stop, exit status 0.
+
+The parent loop (~50 Hz) drains the telemetry rings to MCAP, answers the operator socket, runs the pump
+driver on the controller's pump command, watches the children (a dead or silent child stops the run with a
+recorded reason), prints progress on a terminal, and ends the run when the insertion is done, failed, or
+exceeded ``daemon.max_duration_s``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rt.states import Command, Reason, State
+
+log = logging.getLogger("retinject.daemon")
+
+_CMD = {"start": Command.START, "pause": Command.PAUSE, "resume": Command.RESUME, "stop": Command.STOP,
+        "retract": Command.RETRACT, "estop": Command.ESTOP, "inject": Command.INJECT}
+_TERMINAL = {int(State.DONE), int(State.FAULT), int(State.ESTOP)}
+_HOLDING = {int(State.HOLD), int(State.INJECT), int(State.INJECTED)}
+PERCEPTION_SILENCE_S = 2.0  # a child that has not beaten its heart for this long is declared dead
+
+
+def _percentiles(x, qs=(50, 99)) -> dict:
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {f"p{q}".replace(".", ""): None for q in qs}
+    return {f"p{q}".replace(".", ""): float(np.percentile(x, q)) for q in qs}
+
+
+class Daemon:
+    """One run of the real-time system. ``run()`` returns the summary dict."""
+
+    def __init__(self, cfg, *, run_dir: str | None = None, fault_plan: list | None = None, progress: bool | None = None,
+                 socket_path: str | None = None, quiet: bool = False, floor_seconds: float = 0.0,
+                 bench_seconds: float = 0.0) -> None:
+        from rt.daemon.faults import validate_plan
+
+        self.cfg = cfg
+        self.geom = cfg.scan_geometry()
+        self.fault_plan = validate_plan(fault_plan or [])
+        self.run_dir = Path(run_dir or cfg.daemon.run_dir)
+        self.socket_path = socket_path or cfg.daemon.socket
+        self.progress = sys.stderr.isatty() if progress is None else progress
+        self.quiet = quiet
+        self.events: list[dict] = []
+        self.stop_reason = ""
+        self._signal = 0
+        self.summary: dict = {}
+        self.floor_seconds = float(floor_seconds)
+        self.bench_seconds = float(bench_seconds)
+        self.floor: dict | None = None
+        self.ch = None
+        self.tw = None
+
+    # ------------------------------------------------------------------ helpers
+    def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
+        t = time.monotonic_ns() if t_ns is None else t_ns
+        ev = {"t_ns": t, "kind": kind, "text": text, **kw}
+        self.events.append(ev)
+        if self.tw is not None:
+            self.tw.write_event(t, kind, text, state=kw.get("state"), reason=kw.get("reason"))
+        if not self.quiet and kind in ("fault", "process", "signal", "operator", "error"):
+            print(f"retinject: {kind}: {text}", file=sys.stderr, flush=True)
+
+    def _send(self, cmd: Command) -> None:
+        self._op_seq += 1
+        self._op["seq"] = self._op_seq
+        self._op["cmd"] = int(cmd)
+        self._op["t_ns"] = time.monotonic_ns()
+        self.ch.opcmd.write(self._op)
+
+    def _read_health(self) -> dict:
+        from rt.daemon.channels import HEALTH_DTYPE
+
+        out = {}
+        rec = np.zeros((), HEALTH_DTYPE)
+        for n, slot in self.ch.health.items():
+            slot.read(rec)
+            out[n] = {"stage": int(rec["stage"]), "t_ns": int(rec["t_ns"]), "count": int(rec["count"]),
+                      "error": rec["error"][()].decode("utf-8", "replace"), "info": rec["info"][()].decode("utf-8", "replace")}
+        return out
+
+    def _operator(self, req: dict) -> dict:
+        cmd = req.get("cmd")
+        if cmd == "status":
+            return self._status()
+        c = _CMD[cmd]
+        state = int(self._status_rec["state"])
+        self._send(c)
+        self._event("operator", f"operator command {cmd}", state=State(state).name)
+        return {"accepted": True, "state": State(state).name,
+                "note": "the controller refuses commands that make no sense in its state (see status.refused)"}
+
+    def _status(self) -> dict:
+        r = self._status_rec
+        st = int(r["state"])
+        return {
+            "state": State(st).name,
+            "reason": Reason(int(r["reason"])).name if int(r["reason"]) in Reason._value2member_map_ else int(r["reason"]),
+            "v_insert_mm_s": float(r["v_insert_m_s"]) * 1e3,
+            "pred_rel_depth": None if not math.isfinite(float(r["pred_rel_depth"])) else float(r["pred_rel_depth"]),
+            "pred_dist_um": None if not math.isfinite(float(r["pred_dist_m"])) else float(r["pred_dist_m"]) * 1e6,
+            "travel_um": float(r["travel_m"]) * 1e6,
+            "estimate_age_ms": float(r["est_age_ns"]) / 1e6 if int(r["est_age_ns"]) >= 0 else None,
+            "refused": Command(int(r["refused_cmd"])).name if int(r["refused_cmd"]) else None,
+            "frames": int(self._frames),
+            "pump": {"state": int(self._pump_rec["state"]), "volume_ul": float(self._pump_rec["volume_ul"])},
+        }
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict:
+        from drivers.pump import PumpService
+        from rt.control.records import PumpState, empty_command
+        from rt.daemon import channels as chn
+        from rt.daemon.operator import OperatorServer
+        from rt.daemon.sdnotify import SdNotifier
+        from rt.daemon.telemetry import TelemetryWriter
+
+        cfg = self.cfg
+        self.tw = None
+        self.sd = SdNotifier()
+        t_begin = time.monotonic_ns()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.mcap_path = self.run_dir / f"run-{stamp}-{os.getpid()}.mcap"
+        # the operator socket first: a second daemon on the same socket must fail before touching the bus
+        self._status_rec = empty_command()
+        from rt.control.records import PumpState as _PS
+
+        self._pump_rec = np.zeros((), chn.PUMP_DTYPE)
+        self._pump_rec["state"] = int(_PS.UNKNOWN)
+        self._frames = 0
+        label_shape = self._label_shape()
+        srv = OperatorServer(self.socket_path, self._operator)
+        spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
+        self.ch = chn.Channels(spec, create=True)
+        self._op = np.zeros((), chn.OPCMD_DTYPE)
+        self._op_seq = 0
+        procs: dict[str, mp.Process] = {}
+        old_handlers = {}
+        try:
+            self.tw = TelemetryWriter(self.mcap_path, flush_interval_s=0.5,
+                                      metadata={"config": json.dumps(cfg.as_dict()), "fault_plan": json.dumps(self.fault_plan)})
+            from rt.daemon.telemetry import RingDrain
+
+            drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns"),
+                                        "/perception/frame": (self.ch.perc_ring, "t_acq_ns"),
+                                        "/sim/truth": (self.ch.truth_ring, "t_ns")})
+            for s in (signal.SIGTERM, signal.SIGINT):
+                old_handlers[s] = signal.signal(s, self._on_signal)
+            pump = PumpService.from_config(cfg)
+            pump.configure()
+            if pump.state == PumpState.FAULT:
+                self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
+            ctx = mp.get_context("spawn")
+            from rt.daemon.control_proc import run_control
+            from rt.daemon.perception_proc import run_perception
+            from rt.daemon.world_proc import run_world
+
+            raw = cfg.as_dict()
+            targets = {"world": run_world, "perception": run_perception, "control": run_control}
+            t_ready = {}
+            for name in ("world", "perception", "control"):
+                p = ctx.Process(target=targets[name], args=(raw, spec, self.fault_plan), name=f"retinject-{name}", daemon=False)
+                p.start()
+                procs[name] = p
+                self._event("process", f"{name} started (pid {p.pid})")
+                if not self._wait_ready(name, procs, timeout_s=60.0):
+                    raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
+                t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
+            health = self._read_health()
+            for name, h in health.items():
+                self._event("process", f"{name} ready: {h['info']}")
+            self.startup_s = (time.monotonic_ns() - t_begin) / 1e9
+            self.sd.ready(f"ready in {self.startup_s:.2f} s")
+            self._event("info", f"ready in {self.startup_s:.2f} s")
+            if cfg.control.auto_start:
+                self._send(Command.START)
+                self._event("operator", "auto start (control.auto_start)")
+            self._loop(procs, drain, pump, srv, t_begin)
+        except Exception as e:
+            self.stop_reason = self.stop_reason or f"{type(e).__name__}: {e}"
+            self._event("error", self.stop_reason)
+            if os.environ.get("RETINJECT_DEBUG"):
+                raise
+        finally:
+            self._shutdown(procs, srv)
+            for s, h in old_handlers.items():
+                signal.signal(s, h)
+        return self.summary
+
+    def _label_shape(self):
+        """Loads the model once here too: a missing/corrupt/wrong-size model fails before anything starts."""
+        from rt.segmenter import Segmenter
+
+        seg = Segmenter.from_config(self.cfg)
+        shp = tuple(int(x) for x in seg.label_shape)
+        del seg
+        return shp
+
+    def _on_signal(self, signum, frame) -> None:
+        self._signal = signum
+
+    def _wait_ready(self, name: str, procs, timeout_s: float) -> bool:
+        from rt.daemon.channels import STAGE_FAILED, STAGE_READY
+
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            h = self._read_health()[name]
+            if h["stage"] >= STAGE_READY and h["stage"] != STAGE_FAILED:
+                return True
+            if h["stage"] == STAGE_FAILED or not procs[name].is_alive():
+                self.stop_reason = f"{name} process failed at start-up: {h['error'] or 'exit code %s' % procs[name].exitcode}"
+                return False
+            if self._signal:
+                self.stop_reason = f"signal {signal.Signals(self._signal).name} during start-up"
+                return False
+            time.sleep(0.02)
+        self.stop_reason = f"{name} process not ready after {timeout_s:.0f} s"
+        return False
+
+    def _loop(self, procs, drain, pump, srv, t_begin) -> None:
+        from rt.control.records import PumpCmd
+        from rt.daemon.channels import PHASES, STAGE_FAILED, TRUTH_DTYPE, labels_dtype
+        from rt.daemon.sdnotify import SdNotifier
+
+        cfg = self.cfg
+        t_limit = time.monotonic_ns() + int(cfg.daemon.max_duration_s * 1e9)
+        truth = np.zeros((), TRUTH_DTYPE)
+        last_state = -1
+        last_reason = -1
+        stop_sent_ns = 0
+        done_ns = 0
+        last_wd = 0
+        last_progress = 0
+        self.final_truth = None
+        self.hold_truths: list[tuple] = []
+        self.truth_last = None
+        labels_buf = np.zeros((), labels_dtype(self.ch.spec.label_shape))
+        frame_buf = None
+        last_label_ver = 0
+        cycles_buf = self.ch.cycle_ring  # noqa: F841 (drained by RingDrain)
+        while True:
+            now = time.monotonic_ns()
+            srv.poll(0.0)
+            self.ch.status.read(self._status_rec)
+            st = int(self._status_rec["state"])
+            rs = int(self._status_rec["reason"])
+            if st != last_state or rs != last_reason:
+                rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
+                kind = "fault" if rs >= 32 else "state"
+                self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
+                last_state, last_reason = st, rs
+            # pump: follow the controller's level
+            pst, vol = pump.service(int(self._status_rec["pump_cmd"]))
+            if int(pst) != int(self._pump_rec["state"]) or abs(vol - float(self._pump_rec["volume_ul"])) > 1e-6:
+                self._pump_rec["state"] = int(pst)
+                self._pump_rec["volume_ul"] = vol
+                self._pump_rec["t_ns"] = now
+                self.ch.pump.write(self._pump_rec)
+                if pump.error and int(pst) == 4:
+                    self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
+            # telemetry
+            drain.drain_once()
+            if self.ch.truth.read(truth) > 0:
+                self.truth_last = truth.copy()
+                if st in _HOLDING:
+                    self.hold_truths.append((st, float(truth["tip_z_m"]), float(truth["ilm_z_m"]), float(truth["rpe_z_m"]),
+                                             float(truth["rel_depth"]), int(truth["frame_seq"])))
+            self._frames = int(self._read_frames())
+            rec_every = cfg.daemon.record_frames_every
+            if rec_every:
+                v = self.ch.labels.version()
+                if v != last_label_ver and self.ch.labels.read(labels_buf) > 0:
+                    last_label_ver = v
+                    if frame_buf is None:
+                        frame_buf = np.zeros((), self.ch.frame.dtype)
+                    if self.ch.frame.read(frame_buf) > 0:
+                        fs = int(frame_buf["frame_seq"])
+                        img = frame_buf["image"]
+                        mid = img.shape[0] // 2
+                        self.tw.write_image("/oct/bscan", int(frame_buf["t_acq_ns"]), fs, img[mid, ::2, ::2], mid, 2, 2)
+                        lab = labels_buf["labels"][mid]
+                        self.tw.write_image("/oct/labels", int(frame_buf["t_acq_ns"]), int(labels_buf["frame_seq"]), lab, mid,
+                                            img.shape[1] // lab.shape[0], img.shape[2] // lab.shape[1])
+            if self.tw.fault and not getattr(self, "_tw_fault_seen", False):
+                self._tw_fault_seen = True
+                self._event("fault", f"telemetry: {self.tw.fault}", reason="TELEMETRY_FAULT")
+                if not stop_sent_ns:
+                    self._send(Command.STOP)
+                    stop_sent_ns = now
+            # children
+            health = self._read_health()
+            for name, p in procs.items():
+                h = health[name]
+                dead = (not p.is_alive()) or h["stage"] == STAGE_FAILED
+                silent = h["t_ns"] and (now - h["t_ns"]) > PERCEPTION_SILENCE_S * 1e9 and name != "perception"
+                if name == "perception" and p.is_alive() and h["t_ns"] and (now - h["t_ns"]) > PERCEPTION_SILENCE_S * 1e9 \
+                        and self._frames_published_recently():
+                    silent = True
+                if (dead or silent) and not getattr(p, "_reported", False):
+                    p._reported = True
+                    why = h["error"] or (f"exit code {p.exitcode}" if not p.is_alive() else "no heartbeat")
+                    self._event("fault", f"{name} process {'died' if dead else 'silent'}: {why}",
+                                reason="PERCEPTION_DEAD" if name == "perception" else "WATCHDOG")
+                    if name == "control":
+                        self.stop_reason = self.stop_reason or f"control process {'died' if dead else 'hung'}: {why}"
+                        return
+                    if not stop_sent_ns:
+                        self._send(Command.STOP)
+                        stop_sent_ns = now
+            if self._signal and not stop_sent_ns:
+                name = signal.Signals(self._signal).name
+                self._event("signal", f"{name}: controlled stop", reason="SIGNAL")
+                self.stop_reason = f"signal {name}"
+                self._send(Command.STOP)
+                stop_sent_ns = now
+            if self.bench_seconds and not stop_sent_ns and now - t_begin > (self.startup_s + self.bench_seconds) * 1e9:
+                self.stop_reason = "bench done"
+                self._send(Command.STOP)
+                stop_sent_ns = now
+            elif now > t_limit and not stop_sent_ns:
+                self._event("fault", f"run exceeded daemon.max_duration_s={cfg.daemon.max_duration_s}", reason="WATCHDOG")
+                self.stop_reason = "max duration exceeded"
+                self._send(Command.STOP)
+                stop_sent_ns = now
+            # end of the run
+            at_rest = abs(float(self._status_rec["v_insert_m_s"])) < 1e-9 and abs(float(self._status_rec["v_z_m_s"])) < 1e-9
+            if st in _TERMINAL or (stop_sent_ns and at_rest and st not in (int(State.STOPPING),)):
+                if not done_ns:
+                    done_ns = now
+                if now - done_ns > 0.3e9:  # let the last telemetry arrive
+                    if not self.stop_reason:
+                        self.stop_reason = State(st).name.lower()
+                    return
+            if stop_sent_ns and now - stop_sent_ns > 10e9:
+                self.stop_reason = self.stop_reason or "stop did not complete in 10 s"
+                self._event("fault", "stop did not complete in 10 s: quick stop", reason="WATCHDOG")
+                self._send(Command.ESTOP)
+                return
+            if now - last_wd > 1e9:
+                last_wd = now
+                self.sd.watchdog()
+                self.sd.status(State(st).name)
+            if self.progress and now - last_progress > 0.2e9:
+                last_progress = now
+                s = self._status()
+                rd = s["pred_rel_depth"]
+                sys.stderr.write(f"\r{s['state']:<9} rel.depth {rd if rd is None else round(rd, 3)!s:<6} "
+                                 f"speed {s['v_insert_mm_s']:.3f} mm/s  travel {s['travel_um']:.0f} um  "
+                                 f"frames {s['frames']}   ")
+                sys.stderr.flush()
+            time.sleep(0.02)
+
+    def _read_frames(self) -> int:
+        return self.ch.estimate.version()
+
+    def _frames_published_recently(self) -> bool:
+        return self.ch.frame.version() > 0
+
+    def _shutdown(self, procs, srv) -> None:
+        from rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
+
+        if self.progress:
+            sys.stderr.write("\n")
+        ex = np.zeros((), EXIT_DTYPE)
+        # control first (it stops the needle and disables the drives), then the others
+        for name in ("control", "perception", "world"):
+            ex["exit"] = EXIT_CONTROL if name == "control" else EXIT_ALL
+            self.ch.exit.write(ex)
+            p = procs.get(name)
+            if p is None:
+                continue
+            p.join(timeout=12.0 if name == "control" else 5.0)
+            if name == "control" and self.floor_seconds and self.ch is not None:
+                self._measure_floor()
+            if p.is_alive():
+                self._event("process", f"{name} did not exit: terminating")
+                p.terminate()
+                p.join(timeout=2.0)
+                if p.is_alive():
+                    p.kill()
+                    p.join(timeout=2.0)
+        health = self._read_health() if self.ch is not None else {}
+        try:
+            from rt.daemon.telemetry import RingDrain  # noqa: F401
+
+            if self.tw is not None:
+                # final drain: everything the children pushed before exiting
+                self._final_drain()
+        except Exception as e:  # never lose the summary because of a telemetry error
+            self._event("error", f"final telemetry drain: {e}")
+        self.summary = self._summarise(health)
+        if self.tw is not None:
+            self.tw.write_event(time.monotonic_ns(), "summary", json.dumps(self.summary, default=str))
+            self.tw.close()
+        srv.close()
+        self.ch.close()
+        self.ch.unlink()
+
+    def _measure_floor(self) -> None:
+        """The machine's own timer floor (C clock_nanosleep loop, SCHED_FIFO on the control CPU) measured
+        right after the control loop, with the world and perception still running: the same load."""
+        from rt.daemon.baseline import measure_floor
+
+        cfg = self.cfg
+        period_us = int(round(1e6 / cfg.control.rate_hz))
+        rt = cfg.daemon.rt
+        self.floor = measure_floor(self.floor_seconds, period_us, cfg.daemon.control_cpu if rt else None,
+                                   cfg.daemon.fifo_priority if rt else None)
+
+    def _final_drain(self) -> None:
+        from rt.daemon.telemetry import CYCLE_DTYPE  # noqa: F401
+
+        for topic, ring, tf in (("/control/cycle", self.ch.cycle_ring, "t_ns"), ("/perception/frame", self.ch.perc_ring, "t_acq_ns"),
+                                ("/sim/truth", self.ch.truth_ring, "t_ns")):
+            buf = np.zeros(ring.capacity, ring.dtype)
+            n = ring.drain(buf)
+            if n:
+                self.tw.write_records(topic, buf[:n])
+        self.cycle_drops = self.ch.cycle_ring.drops
+
+    def _summarise(self, health: dict) -> dict:
+        """The run summary (what ``retinject sim --json`` prints)."""
+        from rt.daemon.telemetry import read_run
+
+        cfg = self.cfg
+        p = float(cfg.control.target_p)
+        out: dict = {"stop_reason": self.stop_reason, "telemetry": str(self.mcap_path)}
+        try:
+            self.tw.flush()
+            run = read_run(self.mcap_path)
+        except Exception as e:
+            out["telemetry_error"] = str(e)
+            run = {}
+        cyc = run.get("/control/cycle")
+        frm = run.get("/perception/frame")
+        tru = run.get("/sim/truth")
+        # final error: ground truth during the injection (INJECT) or else the last hold sample
+        ht = self.hold_truths
+        inj = [h for h in ht if h[0] == int(State.INJECT)] or [h for h in ht if h[0] in _HOLDING]
+        final_err = final_rel = None
+        band_ok = False
+        if inj:
+            errs = [abs(h[1] - (h[2] + p * (h[3] - h[2]))) for h in inj]
+            last = inj[-1]
+            final_err = errs[-1] * 1e6
+            final_rel = last[4]
+            band_ok = max(errs) <= 30e-6 and all(0.0 < h[4] < 1.0 for h in inj)
+        tl = self.truth_last
+        rpe_breached = bool(tl is not None and float(tl["min_rpe_margin_m"]) < 0.0)
+        out.update({
+            "final_error_um": final_err,
+            "target_relative_depth": p,
+            "final_relative_depth": final_rel,
+            "success": bool(final_err is not None and band_ok and not rpe_breached
+                            and any(e["text"].startswith("INJECT") for e in self.events)),
+            "rpe_breached": rpe_breached,
+            "min_rpe_margin_um": None if tl is None else float(tl["min_rpe_margin_m"]) * 1e6,
+            "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
+            "duration_s": None,
+            "startup_s": getattr(self, "startup_s", None),
+            "states": [e["text"] for e in self.events if e["kind"] in ("state", "fault")],
+            "method": cfg.control.method,
+            "v_max_mm_s": cfg.control.v_max_mm_s,
+        })
+        if cyc is not None and len(cyc):
+            out["duration_s"] = float(cyc["t_ns"][-1] - cyc["t_ns"][0]) / 1e9
+            lat = cyc["lateness_ns"] / 1e3
+            out["control_lateness_us"] = _percentiles(lat, (50, 99, 99.9)) | {"max": float(np.max(lat))}
+            out["control_cycles"] = int(len(cyc))
+            gaps = np.diff(cyc["cycle"])
+            out["telemetry_cycle_gaps"] = int(np.sum(gaps != 1)) if len(gaps) else 0
+            out["overruns"] = int(cyc["missed"][-1])
+        else:
+            out["control_lateness_us"] = {"p50": None, "p99": None, "p999": None, "max": None}
+            out["overruns"] = None
+        if frm is not None and len(frm):
+            pub = (frm["t_pub_ns"] - frm["t_frame_done_ns"]) / 1e6
+            out["perception_ms"] = _percentiles(pub)
+            out["frames"] = int(len(frm))
+            out["frames_bad"] = int(np.sum((frm["flags"].astype(np.int64) & 16) != 0))
+        else:
+            out["perception_ms"] = {"p50": None, "p99": None}
+            out["frames"] = 0
+        if cyc is not None and frm is not None and len(cyc) and len(frm):
+            # frame complete -> first cycle that used it (its set-point goes out in that cycle)
+            first = {}
+            seqs = cyc["est_frame_seq"]
+            change = np.nonzero(np.diff(seqs) != 0)[0] + 1
+            for i in change:
+                first.setdefault(int(seqs[i]), int(cyc["t_ns"][i]))
+            d = [(first[int(s)] - int(td)) / 1e6 for s, td in zip(frm["frame_seq"], frm["t_frame_done_ns"]) if int(s) in first]
+            out["frame_to_setpoint_ms"] = _percentiles(d)
+        out["processes"] = {n: {"stage": h["stage"], "error": h["error"]} for n, h in health.items()}
+        if tru is not None and len(tru):
+            out["truth_frames"] = int(len(tru))
+        out["events"] = len(self.events)
+        if self.floor is not None:
+            out["floor"] = self.floor
+        return out

@@ -1,0 +1,175 @@
+"""Fault injection for the whole simulated system (the fault suite, ``retinject experiment faults``).
+
+A fault plan is a list of dicts, given to the daemon (``Daemon(cfg, fault_plan=...)``)::
+
+    {"kind": "drive_fault", "state": "INSERT", "delay_s": 0.3, "node": 2, "code": 0x5530}
+
+A fault fires once, ``delay_s`` after the controller first enters ``state`` (default APPROACH, i.e. the
+insertion started), and is applied by the process it belongs to:
+
+world process (the simulated devices)
+    oct_stop             frames stop arriving
+    oct_pause            no frames for ``duration_s``, then they resume (late frames, then a burst)
+    oct_zeros / oct_saturated / oct_missing_slice / oct_noise    the next ``frames`` frames are corrupted
+    oct_no_needle        the needle is invisible (rows above the ILM blanked) for ``frames`` frames
+    eye_jump             the whole retina jumps by ``amplitude_um`` (eye motion beyond plausible)
+    drive_fault          drive ``node`` goes to FAULT and sends EMCY ``code``
+    drive_drop_tpdo      drive ``node`` stops sending TPDOs
+    drive_hb_stop        drive ``node`` stops its heartbeat
+    drive_pos_jump       drive ``node``'s position jumps by ``counts``
+    drive_bus_off        drive ``node`` leaves the bus for ``duration_s``
+    drive_delay          drive ``node`` delays its frames by ``delay_s``
+    bus_error            the bus reports ``bus_state`` ("passive" | "off") to every participant
+perception process
+    perc_crash / perc_hang / perc_slow (``extra_ms`` per frame)
+control process
+    overrun_storm        ``extra_ms`` of extra work per cycle for ``duration_s``
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from rt.states import State
+
+WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
+               "oct_no_needle", "eye_jump", "drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump",
+               "drive_bus_off", "drive_delay", "bus_error"}
+PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
+CONTROL_KINDS = {"overrun_storm"}
+ALL_KINDS = WORLD_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
+
+
+def validate_plan(plan: list) -> list[dict]:
+    """Check a fault plan; raise ValueError naming the bad entry."""
+    out = []
+    for i, f in enumerate(plan or []):
+        if not isinstance(f, dict) or f.get("kind") not in ALL_KINDS:
+            raise ValueError(f"fault plan entry {i}: kind must be one of {sorted(ALL_KINDS)}, got {f!r}")
+        st = f.get("state", "APPROACH")
+        if st not in State.__members__:
+            raise ValueError(f"fault plan entry {i}: state {st!r} is not a supervisor state")
+        d = dict(f)
+        d["state"] = st
+        d["delay_s"] = float(f.get("delay_s", 0.0))
+        out.append(d)
+    return out
+
+
+class Trigger:
+    """Fires each planned fault once, ``delay_s`` after the controller first entered its ``state``.
+
+    Reads the controller's ``status`` slot (cheap: only when its version changed)."""
+
+    def __init__(self, plan: list[dict], kinds: set[str], status_slot) -> None:
+        from rt.control.records import empty_command
+
+        self.items = [f for f in validate_plan(plan) if f["kind"] in kinds]
+        self.status = status_slot
+        self._rec = empty_command()
+        self._seen: dict[int, int] = {}  # state -> first time seen (ns)
+        self._fired = [False] * len(self.items)
+        self._ver = 0
+
+    def due(self, now_ns: int) -> list[dict]:
+        if not self.items or all(self._fired):
+            return []
+        v = self.status.version()
+        if v != self._ver and self.status.read(self._rec) >= 0:
+            self._ver = v
+            s = int(self._rec["state"])
+            self._seen.setdefault(s, now_ns)
+        out = []
+        for i, f in enumerate(self.items):
+            if self._fired[i]:
+                continue
+            t0 = self._seen.get(int(State[f["state"]]))
+            if t0 is not None and now_ns - t0 >= f["delay_s"] * 1e9:
+                self._fired[i] = True
+                f["fired_ns"] = now_ns
+                out.append(f)
+        return out
+
+
+class WorldFaults:
+    """Applies world-side faults to the simulated drives, bus, eye and scanner."""
+
+    def __init__(self, plan: list, drives, bus, status_slot=None, tissue=None, channel: str = "") -> None:
+        self.trigger = Trigger(plan, WORLD_KINDS, status_slot) if (plan and status_slot is not None) else None
+        self.drives = {d.node_id: d for d in drives}
+        self.bus = bus
+        self.tissue = tissue
+        self.channel = channel
+        self.frames_stopped = False
+        self._pause_until = 0
+        self._corrupt: list[tuple[str, int]] = []  # (kind, frames left)
+        self.fired: list[dict] = []
+
+    def poll(self, now_ns: int) -> None:
+        if self.trigger is None:
+            return
+        for f in self.trigger.due(now_ns):
+            self.fired.append(f)
+            self._apply(f, now_ns)
+        if self._pause_until and now_ns >= self._pause_until:
+            self._pause_until = 0
+            self.frames_stopped = False
+
+    def _apply(self, f: dict, now_ns: int) -> None:
+        k = f["kind"]
+        now_s = time.monotonic()
+        d = self.drives.get(int(f.get("node", next(iter(self.drives)))))
+        if k == "oct_stop":
+            self.frames_stopped = True
+        elif k == "oct_pause":
+            self.frames_stopped = True
+            self._pause_until = now_ns + int(float(f.get("duration_s", 0.5)) * 1e9)
+        elif k in ("oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise", "oct_no_needle"):
+            self._corrupt.append((k, int(f.get("frames", 1000000))))
+        elif k == "eye_jump" and self.tissue is not None:
+            self.tissue.jump_m = getattr(self.tissue, "jump_m", 0.0) + float(f.get("amplitude_um", 300.0)) * 1e-6
+        elif k == "drive_fault":
+            d.raise_fault(int(f.get("code", 0x5530)), now_s)
+        elif k == "drive_drop_tpdo":
+            d.drop_tpdo = True
+        elif k == "drive_hb_stop":
+            d.heartbeat_stopped = True
+        elif k == "drive_pos_jump":
+            d.jump_position(float(f.get("counts", 5000)))
+        elif k == "drive_bus_off":
+            d.go_bus_off(float(f.get("duration_s", 1.0)), now_s)
+        elif k == "drive_delay":
+            d.delay_s = float(f.get("delay_s_frames", 0.05))
+        elif k == "bus_error":
+            from can import BusState
+
+            from drivers.can.testbus import UdsBus
+
+            st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
+            UdsBus.inject_state(self.channel, st)
+
+    def corrupt_frame(self, img: np.ndarray, now_ns: int) -> np.ndarray | None:
+        """The frame to publish (possibly corrupted in place), or None to drop it."""
+        if not self._corrupt:
+            return img
+        k, left = self._corrupt[0]
+        if k == "oct_zeros":
+            img[...] = 0
+        elif k == "oct_saturated":
+            img[...] = 255
+        elif k == "oct_missing_slice":
+            img[img.shape[0] // 2] = 0
+        elif k == "oct_noise":
+            img[...] = np.random.default_rng(now_ns & 0xFFFFFFFF).integers(0, 40, img.shape, dtype=np.uint8)
+        elif k == "oct_no_needle":
+            img[:, : img.shape[1] // 8] = img[:, : img.shape[1] // 8].min()
+        left -= 1
+        if left <= 0:
+            self._corrupt.pop(0)
+        else:
+            self._corrupt[0] = (k, left)
+        return img
+
+    def delay_frame(self, now_ns: int) -> bool:
+        return False

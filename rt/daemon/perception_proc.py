@@ -1,0 +1,100 @@
+"""The perception process: newest B5-scan -> segmentation -> geometry -> estimate, one frame at a time.
+
+Pinned to its own core (``daemon.perception_cpu``), ONNX Runtime with one intra-op thread. It waits for a
+new version of the ``frame`` slot (polling every 0.5 ms: a newer frame replaces an unprocessed one, frames
+never queue), copies it, runs ``rt.perception.Perception`` and publishes the estimate into the ``estimate``
+slot with every timestamp (acquisition, frame complete, segmentation, geometry, publication), then pushes
+the same record to the telemetry ring. A bad frame gives an estimate flagged ``F_BAD_INPUT``; it never
+stops the process. An exception inside the loop is reported in the health slot and ends the process: the
+controller then sees the estimate go stale and stops the needle.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+
+def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
+    from retinject.config import Config
+    from rt.clock import MonotonicClock
+    from rt.daemon import channels as ch
+    from rt.daemon import faults as flt
+    from rt.daemon.rtutil import apply_rt, freeze_gc
+    from rt.daemon.telemetry import FRAME_DTYPE
+
+    cfg = Config(cfg_raw, "<daemon>")
+    clock = MonotonicClock()
+    chans = ch.Channels(spec, create=False)
+    health = ch.Health(chans.health["perception"], clock)
+    health.set(stage=ch.STAGE_STARTING)
+    try:
+        rt_info = apply_rt(cfg.daemon.perception_cpu, None, lock_memory=False, want_rt=cfg.daemon.rt)
+        from rt.perception import Perception
+
+        perc = Perception(cfg)
+        perc.warmup()
+        trig = flt.Trigger(fault_plan or [], flt.PERCEPTION_KINDS, chans.status)
+        frame = np.zeros((), ch.frame_dtype(spec.shape))
+        est = np.zeros((), np.dtype(chans.estimate.dtype))
+        rec = np.zeros((), FRAME_DTYPE)
+        for n in FRAME_DTYPE.names:
+            if FRAME_DTYPE[n].kind == "f":
+                rec[n] = np.nan
+        lab = np.zeros((), ch.labels_dtype(spec.label_shape))
+        exit_rec = np.zeros((), ch.EXIT_DTYPE)
+        freeze_gc()
+        health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info}, default=str))
+        last = chans.frame.version()
+        slow_ns = 0
+        frames = 0
+        names = est.dtype.names
+        while not chans.exit_requested(exit_rec):
+            for f in trig.due(clock.now_ns()):
+                if f["kind"] == "perc_crash":
+                    import os
+
+                    os._exit(3)
+                elif f["kind"] == "perc_hang":
+                    while True:
+                        time.sleep(1.0)
+                elif f["kind"] == "perc_slow":
+                    slow_ns = int(float(f.get("extra_ms", 200.0)) * 1e6)
+            v = chans.frame.version()
+            if v == last:
+                time.sleep(0.0005)
+                continue
+            if chans.frame.read(frame) < 0:
+                continue
+            last = v
+            perc.process(frame["image"], int(frame["t_acq_ns"]), int(frame["frame_seq"]), est, clock)
+            if slow_ns:
+                t_end = clock.now_ns() + slow_ns
+                while clock.now_ns() < t_end:
+                    time.sleep(0.001)
+            est["t_frame_done_ns"] = frame["t_done_ns"]
+            est["t_pub_ns"] = clock.now_ns()
+            chans.estimate.write(est)
+            for n in names:
+                rec[n] = est[n]
+            chans.perc_ring.push(rec)
+            if cfg.daemon.record_frames_every and frames % cfg.daemon.record_frames_every == 0:
+                labels = perc.last_labels
+                if labels is not None and labels.shape == tuple(spec.label_shape):
+                    r = chans.labels.begin()
+                    r["frame_seq"] = frame["frame_seq"]
+                    r["shape"] = labels.shape
+                    r["labels"] = labels
+                    chans.labels.commit()
+            frames += 1
+            health.beat(frames)
+        health.set(stage=ch.STAGE_EXITED)
+        return 0
+    except Exception as e:
+        import traceback
+
+        health.set(stage=ch.STAGE_FAILED, error=f"{type(e).__name__}: {e}", info=traceback.format_exc()[-390:])
+        return 1
+    finally:
+        chans.close()

@@ -1,0 +1,169 @@
+"""The simulated world process: simulated CiA 402 drives on the CAN bus + the eye + the OCT scanner.
+
+Runs outside the control process (as real drives and a real scanner do), unpinned or on the perception
+core, at normal priority so that it never starves the control loop. It
+
+* serves one ``SimDrive`` per configured node on the bus (``DriveSimRunner`` thread, 1 ms step); the
+  drive thread records the stage positions in a preallocated history (t, x, y, z),
+* acquires a B5-scan every ``sim.frame_period_ms``: when a window [t, t + T) has passed, the frame is
+  rendered with the needle where the history says it was at each slice's sampling time and published
+  into the ``frame`` slot (a newer frame replaces an unread one),
+* keeps the simulator's ground truth (``truth`` slot + ``truth_ring`` per frame) and the closest the tip
+  came to the RPE (for the run summary and the fault suite).
+
+Needle tip = ``SimWorld.tip0_xyz_m`` + stage position (x, y, z) in m (a Cartesian 3-axis stage).
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+
+class TipHistory:
+    """Preallocated ring of (t_ns, tip xyz) written by the drive thread, read by the acquisition."""
+
+    def __init__(self, tip0, n: int = 8192) -> None:
+        self.tip0 = np.asarray(tip0, np.float64)
+        self.t = np.zeros(n, np.int64)
+        self.xyz = np.zeros((n, 3), np.float64)
+        self.n = n
+        self.head = 0
+
+    def record(self, t_ns: int, pos3) -> None:
+        i = self.head % self.n
+        self.xyz[i, 0] = self.tip0[0] + pos3[0]
+        self.xyz[i, 1] = self.tip0[1] + pos3[1]
+        self.xyz[i, 2] = self.tip0[2] + pos3[2]
+        self.t[i] = t_ns
+        self.head += 1
+
+    def at(self, t_ns: int) -> np.ndarray:
+        """Tip at ``t_ns`` (linear interpolation; clamped to the oldest/newest sample)."""
+        h = self.head
+        if h == 0:
+            return self.tip0.copy()
+        n = min(h, self.n)
+        lo, hi = h - n, h - 1
+        t = self.t
+        if t_ns >= t[hi % self.n]:
+            return self.xyz[hi % self.n].copy()
+        if t_ns <= t[lo % self.n]:
+            return self.xyz[lo % self.n].copy()
+        while hi - lo > 1:  # binary search over the ring in logical order
+            mid = (lo + hi) // 2
+            if t[mid % self.n] <= t_ns:
+                lo = mid
+            else:
+                hi = mid
+        a, b = lo % self.n, hi % self.n
+        ta, tb = t[a], t[b]
+        w = 0.0 if tb == ta else (t_ns - ta) / (tb - ta)
+        return self.xyz[a] * (1.0 - w) + self.xyz[b] * w
+
+
+def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
+    """Process entry point (spawned by the daemon)."""
+    from retinject.config import Config
+    from rt.clock import MonotonicClock
+    from rt.daemon import channels as ch
+    from rt.daemon import faults as flt
+
+    cfg = Config(cfg_raw, "<daemon>")
+    clock = MonotonicClock()
+    chans = ch.Channels(spec, create=False)
+    health = ch.Health(chans.health["world"], clock)
+    health.set(stage=ch.STAGE_STARTING)
+    runner = bus = None
+    try:
+        import can
+
+        from drivers.can.drive_sim import DriveSimRunner, SimDrive
+        from drivers.sim.world import SimWorld
+
+        world = SimWorld(cfg)
+        nodes = list(cfg.can.nodes)
+        if len(nodes) != 3:
+            raise ValueError("the simulated world needs 3 axes (x, y, z stage); can.nodes has %d" % len(nodes))
+        hist = TipHistory(world.tip0_xyz_m)
+        pos = np.zeros(len(nodes), np.float64)
+
+        def on_step(now_s, r):
+            hist.record(time.monotonic_ns(), pos)
+
+        bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, bitrate=cfg.can.bitrate)
+        drives = [SimDrive(n, counts_per_mm=cfg.robot.counts_per_mm, start_s=time.monotonic()) for n in nodes]
+        runner = DriveSimRunner(bus, drives, positions_out=pos, on_step=on_step).start()
+        faults = flt.WorldFaults(fault_plan or [], drives, bus, chans.status, world.tissue, cfg.can.channel)
+
+        frame_buf = np.zeros((), ch.frame_dtype(spec.shape))
+        truth = np.zeros((), ch.TRUTH_DTYPE)
+        truth["min_rpe_margin_m"] = np.inf
+        truth["max_rel_depth"] = -np.inf
+        exit_rec = np.zeros((), ch.EXIT_DTYPE)
+        period = world.frame_period_ns
+        health.set(stage=ch.STAGE_READY, info=json.dumps({"eye_seed": world.seed, "frame_period_ms": period / 1e6}))
+        t_start = clock.now_ns()
+        frames = 0
+        next_truth = 0
+        while not chans.exit_requested(exit_rec):
+            now = clock.now_ns()
+            faults.poll(now)
+            if now >= t_start + period and not faults.frames_stopped:
+                f = world.acquire(t_start, hist.at, labels=False)
+                t_start += period
+                if now - t_start > 2 * period:  # fell behind (host pause): resynchronise, never burst
+                    t_start = now - now % period
+                img = faults.corrupt_frame(f.image, now)
+                if img is not None:
+                    g = f.truth
+                    truth["t_ns"] = f.t_acq_ns
+                    truth["frame_seq"] = f.frame_seq
+                    truth["tip_x_m"], truth["tip_y_m"], truth["tip_z_m"] = g.tip_xyz_m
+                    truth["ilm_z_m"] = g.ilm_z_m
+                    truth["rpe_z_m"] = g.rpe_z_m
+                    truth["rel_depth"] = g.rel_depth
+                    truth["punctured"] = g.punctured
+                    truth["phase"] = ch.PHASES.index(g.phase)
+                    if faults.delay_frame(now):
+                        pass
+                    else:
+                        r = chans.frame.begin()
+                        r["frame_seq"] = f.frame_seq
+                        r["t_acq_ns"] = f.t_acq_ns
+                        r["image"] = img
+                        r["t_done_ns"] = clock.now_ns()
+                        chans.frame.commit()
+                    chans.truth_ring.push(truth)
+                    frames += 1
+                    health.beat(frames)
+            elif now >= t_start + period:
+                t_start += period
+            if now >= next_truth:  # ground-truth margin to the RPE at the current tip, 200 Hz
+                next_truth = now + 5_000_000
+                tip = hist.at(now)
+                ilm_z, rpe_z = world.tissue.layer_z(tip[0], tip[1])
+                ilm_z, rpe_z = float(np.asarray(ilm_z)), float(np.asarray(rpe_z))
+                margin = rpe_z - tip[2]
+                if margin < truth["min_rpe_margin_m"]:
+                    truth["min_rpe_margin_m"] = margin
+                rel = (tip[2] - ilm_z) / max(rpe_z - ilm_z, 1e-9)
+                if rel > truth["max_rel_depth"]:
+                    truth["max_rel_depth"] = rel
+                truth["axis_pos_m"] = pos
+                chans.truth.write(truth)
+            time.sleep(0.001)
+        health.set(stage=ch.STAGE_EXITED)
+        return 0
+    except Exception as e:  # report and exit non-zero: the parent stops the run with the reason
+        import traceback
+
+        health.set(stage=ch.STAGE_FAILED, error=f"{type(e).__name__}: {e}", info=traceback.format_exc()[-390:])
+        return 1
+    finally:
+        if runner is not None:
+            runner.stop()
+        if bus is not None:
+            bus.shutdown()
+        chans.close()

@@ -1,0 +1,102 @@
+"""One B5-scan -> one estimate: input checks, ONNX segmentation, Numba geometry, timestamps.
+
+Used by the perception process (real time) and by lockstep trials (simulated clock); it allocates nothing
+per frame after ``warmup()``. Bad frames never raise: they produce an estimate flagged ``F_BAD_INPUT``
+(wrong shape/dtype, NaN/inf, blank, saturated, a missing slice) with the reason in ``last_error``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_SEG_EMPTY, empty_estimate
+from rt.scan import ScanError, ScanGeometry, validate_volume
+
+# Frame-level sanity thresholds on the mean intensity of a subsample (uint8 scale).
+BLANK_MEAN = 1.0  # all (or nearly all) zeros
+SATURATED_MEAN = 250.0  # nearly all 255
+SLICE_BLANK_STD = 0.5  # a slice with no structure at all (dropped slice)
+
+
+class Perception:
+    """Segmenter + geometry for one configured scan geometry. ``process`` fills ``out`` in place."""
+
+    def __init__(self, cfg, geom: ScanGeometry | None = None, segmenter=None, geometry=None) -> None:
+        from rt.geometry.pipeline import Geometry
+
+        self.cfg = cfg
+        self.geom = geom or cfg.scan_geometry()
+        if segmenter is None:
+            from rt.segmenter import Segmenter
+
+            segmenter = Segmenter.from_config(cfg)
+        self.segmenter = segmenter
+        self.geometry = geometry or Geometry(self.geom, cfg)
+        self.target_p = float(cfg.control.target_p)
+        self.last_error = ""
+        self.last_labels = None
+        self._blank = empty_estimate()
+
+    def warmup(self) -> None:
+        """Compile/run every kernel once on a synthetic frame (numba cache loads take ~0.2 s each)."""
+        self.segmenter.warmup()
+        self.geometry.warmup()
+        rec = np.zeros((), ESTIMATE_DTYPE)
+        vol = np.zeros(self.geom.shape, np.uint8)
+        vol[:, self.geom.n_rows // 3 :, :] = 60
+        self.process(vol, 0, 0, rec, None)
+
+    def check_frame(self, vol) -> str:
+        """'' if the frame is usable, else why not."""
+        try:
+            validate_volume(vol, self.geom, what="B5-scan")
+        except ScanError as e:
+            return str(e)
+        if vol.dtype != np.uint8:
+            return ""  # float frames in [0,1] are validated above; sanity below is for uint8 streams
+        sub = vol[:, ::16, ::16]
+        m = float(sub.mean())
+        if m < BLANK_MEAN:
+            return f"B5-scan is blank (mean intensity {m:.2f})"
+        if m > SATURATED_MEAN:
+            return f"B5-scan is saturated (mean intensity {m:.1f})"
+        for s in range(sub.shape[0]):
+            if float(sub[s].std()) < SLICE_BLANK_STD:
+                return f"B5-scan slice {s} carries no signal (missing slice)"
+        return ""
+
+    def process(self, vol, t_acq_ns: int, frame_seq: int, out, clock) -> bool:
+        """Fill ``out`` (ESTIMATE_DTYPE, 0-d or a shared-memory view). Returns True if the estimate is usable."""
+        now = clock.now_ns if clock is not None else (lambda: 0)
+        t0 = now()
+        err = self.check_frame(vol)
+        if err:
+            self.last_error = err
+            out[...] = self._blank
+            out["flags"] = F_BAD_INPUT
+            out["frame_seq"] = frame_seq
+            out["t_acq_ns"] = t_acq_ns
+            out["t_frame_done_ns"] = t0
+            out["t_seg_done_ns"] = t0
+            out["t_geom_done_ns"] = t0
+            return False
+        labels = self.segmenter.segment(vol)
+        self.last_labels = labels
+        t1 = now()
+        self.geometry.run(
+            labels,
+            out,
+            intensities=vol,
+            row_scale=self.segmenter.row_scale,
+            col_scale=self.segmenter.col_scale,
+            target_p=self.target_p,
+        )
+        t2 = now()
+        out["frame_seq"] = frame_seq
+        out["t_acq_ns"] = t_acq_ns
+        out["t_frame_done_ns"] = t0
+        out["t_seg_done_ns"] = t1
+        out["t_geom_done_ns"] = t2
+        if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
+            out["flags"] = int(out["flags"]) | F_SEG_EMPTY
+        self.last_error = ""
+        return True

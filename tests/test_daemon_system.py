@@ -1,0 +1,143 @@
+"""The whole daemon in simulation: processes, shared memory, CAN test bus, telemetry, operator socket.
+
+These run real processes on the 2-core machine: bounds are generous (they catch regressions, not
+figures; ``retinject bench`` prints the figures)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from retinject.config import load_config
+from rt.daemon.telemetry import read_run
+from rt.states import State
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
+pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+
+
+def _cfg(tmp_path, **ov):
+    base = {"control.auto_start": True, "control.auto_retract": True, "daemon.max_duration_s": 90.0,
+            "can.channel": f"t{os.getpid()}_{tmp_path.name[-8:]}", "daemon.socket": str(tmp_path / "op.sock")}
+    base.update(ov)
+    return load_config().with_overrides(base)
+
+
+def test_whole_insertion_end_to_end(tmp_path):
+    from rt.daemon.daemon import Daemon
+
+    cfg = _cfg(tmp_path)
+    s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()
+    states = " ".join(s["states"])
+    assert s["stop_reason"] == "done", s
+    for st in ("APPROACH", "INSERT", "HOLD", "INJECT", "RETRACT", "DONE"):
+        assert st in states, states
+    assert not s["rpe_breached"]
+    assert s["final_error_um"] is not None and s["final_error_um"] < 40.0, s
+    assert 0.0 < s["final_relative_depth"] < 1.0
+    assert s["frames"] >= 20
+    # telemetry: every control cycle present, readable, closed properly
+    run = read_run(s["telemetry"])
+    assert not run["_meta"]["truncated"]
+    cyc = run["/control/cycle"]
+    assert len(cyc) > 1000
+    assert np.all(np.diff(cyc["cycle"]) == 1), "cycles missing from telemetry"
+    assert len(run["/perception/frame"]) == s["frames"]
+    assert any(e["kind"] == "summary" for e in run["/events"])
+    # generous real-time bounds (a regression catcher, not the benchmark)
+    assert s["perception_ms"]["p50"] < 200.0
+    assert s["control_lateness_us"]["p50"] < 2000.0
+
+
+def _wait_state(sock, want, timeout=60.0):
+    from rt.daemon.operator import send_command
+
+    t_end = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < t_end:
+        try:
+            last = send_command(sock, "status", timeout=1.0)
+            if last.get("state") in want:
+                return last
+        except Exception as e:  # not up yet
+            last = str(e)
+        time.sleep(0.1)
+    raise AssertionError(f"state {want} not reached: {last}")
+
+
+def _spawn(tmp_path, *extra):
+    sock = str(tmp_path / "op.sock")
+    cmd = [sys.executable, "-m", "retinject.cli", "run", "--json", "--run-dir", str(tmp_path), "--socket", sock,
+           "--set", f"can.channel=t{os.getpid()}{tmp_path.name[-6:]}", *extra]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    return p, sock
+
+
+def test_sigterm_mid_insertion_is_a_controlled_stop(tmp_path):
+    p, sock = _spawn(tmp_path)
+    try:
+        _wait_state(sock, {"INSERT", "HOLD"})
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=40)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert "Traceback" not in err
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["stop_reason"].startswith("signal SIGTERM")
+    assert not s["rpe_breached"]
+    run = read_run(s["telemetry"])
+    assert not run["_meta"]["truncated"]
+    cyc = run["/control/cycle"]
+    assert np.all(np.diff(cyc["cycle"]) == 1)
+    assert abs(cyc["v_cmd_m_s"][-1]) < 1e-9  # at rest at the end
+    assert any(e["kind"] == "signal" for e in run["/events"])
+    assert s["processes"]["control"]["stage"] == 4  # exited cleanly (drives disabled by shutdown)
+
+
+def test_operator_commands_and_second_daemon(tmp_path):
+    from rt.daemon.operator import send_command
+
+    p, sock = _spawn(tmp_path, "--set", "control.auto_start=false")
+    try:
+        st = _wait_state(sock, {"IDLE"})
+        assert st["state"] == "IDLE"
+        # a second daemon on the same socket refuses to start, with a clear message
+        p2 = subprocess.run([sys.executable, "-m", "retinject.cli", "run", "--socket", sock, "--run-dir", str(tmp_path)],
+                            capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert p2.returncode != 0 and "already listening" in p2.stderr and "Traceback" not in p2.stderr
+        # garbage on the socket does not hurt
+        import socket as _s
+
+        c = _s.socket(_s.AF_UNIX, _s.SOCK_STREAM)
+        c.connect(sock)
+        c.sendall(b"\xff\xfe not json\n" + b"x" * 10000 + b"\n")
+        c.close()
+        assert send_command(sock, "retract")["ok"]  # wrong state: refused by the controller, recorded
+        _wait_state(sock, {"IDLE"}, 5)
+        send_command(sock, "start")
+        _wait_state(sock, {"APPROACH", "INSERT"}, 10)
+        send_command(sock, "pause")
+        _wait_state(sock, {"PAUSED"}, 5)
+        send_command(sock, "stop")
+        _wait_state(sock, {"STOPPING", "IDLE", "FAULT", "DONE"}, 10)
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=40)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    s = json.loads(out.strip().splitlines()[-1])
+    assert "Traceback" not in err
+    run = read_run(s["telemetry"])
+    ev = [e["text"] for e in run["/events"] if e["kind"] == "operator"]
+    assert any("start" in t for t in ev) and any("pause" in t for t in ev)
