@@ -8,9 +8,10 @@ rt.daemon.scheduler.FixedRateScheduler at --rate Hz doing the control process's 
 cycle (one seqlock read of an estimate, one telemetry record into a ring, drained every 50 cycles).
 The floor is benchmarks/cyclic_baseline.c (clock_nanosleep TIMER_ABSTIME, same CPU/priority/mlockall,
 same lateness definition and skip policy), compiled with cc at run time, or cyclictest if cc is
-missing. --load runs a busy process pinned to --load-cpu during both measurements. Both run one after
-the other under the same load, so compare ratios, not absolute numbers (a KVM guest: the host pauses
-vCPUs for milliseconds). Output: a table, then one JSON object on the last line.
+missing. --load runs a busy process pinned to --load-cpu during both measurements. The two are
+interleaved in --slices slices each (floor, py, py, floor, ...), so both see the same load over time;
+compare ratios, not absolute numbers (a KVM guest: the host pauses vCPUs for milliseconds).
+Output: a table, then one JSON object on the last line.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from rt.clock import MonotonicClock  # noqa: E402
-from rt.daemon.baseline import measure_floor  # noqa: E402
+from rt.daemon.baseline import FloorTool, measure_floor, summarize_lateness  # noqa: E402
 from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc  # noqa: E402
 from rt.daemon.scheduler import FixedRateScheduler  # noqa: E402
 from rt.daemon.shm import Ring, SeqlockSlot  # noqa: E402
@@ -65,6 +66,7 @@ def _python_loop(conn, seconds, rate_hz, cpu, prio, spin_us, rt):
         unfreeze_gc()
         st = s.stats()
         st["ring_drops"] = ring.drops
+        st["_lateness_ns"] = s.recorded()[0].tobytes()
         slot.close(), slot.unlink(), ring.close(), ring.unlink()
         conn.send({"rt": rep, "stats": st})
     except BaseException as e:  # report to the parent, never hang it
@@ -97,6 +99,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-rt", action="store_true", help="no FIFO / pinning / mlockall (unprivileged)")
     p.add_argument("--no-baseline", action="store_true", help="skip the C floor")
     p.add_argument("--baseline", choices=("c", "cyclictest"), default="c", help="preferred floor tool")
+    p.add_argument("--slices", type=int, default=4,
+                   help="interleave floor and Python in this many slices each (ABBA order), so both see the same "
+                        "load over time (default 4; 1 = one run each)")
     p.add_argument("--json", action="store_true", help="only the JSON line")
     a = p.parse_args(argv)
     if not (0.5 <= a.seconds <= 3600) or not (10 <= a.rate <= 5000):
@@ -108,26 +113,69 @@ def main(argv=None) -> int:
         load = ctx.Process(target=_load, args=(a.load_cpu,), daemon=True)
         load.start()
         time.sleep(0.2)
+    period_us = int(round(1e6 / a.rate))
+    period_ns = period_us * 1000
+    k = max(1, int(a.slices))
+    dt = a.seconds / k
+    py_lat, fl_lat, py_stats, rtrep = [], [], [], None
+    floor_tool = None
+    floor = {"available": False, "error": "skipped (--no-baseline)"}
     try:
-        period_us = int(round(1e6 / a.rate))
-        floor = {"available": False, "error": "skipped (--no-baseline)"}
         if not a.no_baseline:
-            floor = measure_floor(a.seconds, period_us, None if a.no_rt else a.cpu, None if a.no_rt else a.prio,
-                                  prefer=a.baseline)
-        rx, tx = ctx.Pipe(duplex=False)
-        child = ctx.Process(target=_python_loop, args=(tx, a.seconds, a.rate, a.cpu, a.prio, a.spin_us, not a.no_rt))
-        child.start()
-        res = rx.recv() if rx.poll(a.seconds * 3 + 60) else {"error": "the loop process did not report"}
-        child.join(10)
+            if a.baseline == "cyclictest" or not (floor_tool := FloorTool(period_us, None if a.no_rt else a.cpu,
+                                                                             None if a.no_rt else a.prio)).available:
+                if floor_tool is not None:
+                    floor_tool.close()
+                floor_tool = None
+                floor = measure_floor(a.seconds, period_us, None if a.no_rt else a.cpu, None if a.no_rt else a.prio,
+                                      prefer=a.baseline)
+        order = []
+        for i in range(k):
+            order += (["floor", "py"] if i % 2 == 0 else ["py", "floor"])
+        for what in order:
+            if what == "floor":
+                if floor_tool is not None:
+                    lat = floor_tool.run(dt)
+                    if lat is None:
+                        floor = {"available": False, "error": floor_tool.error}
+                        floor_tool.close()
+                        floor_tool = None
+                    else:
+                        fl_lat.append(lat)
+                continue
+            rx, tx = ctx.Pipe(duplex=False)
+            child = ctx.Process(target=_python_loop, args=(tx, dt, a.rate, a.cpu, a.prio, a.spin_us, not a.no_rt))
+            child.start()
+            res = rx.recv() if rx.poll(dt * 3 + 60) else {"error": "the loop process did not report"}
+            child.join(10)
+            if "error" in res:
+                print(f"bench_scheduler: {res['error']}", file=sys.stderr)
+                return 1
+            rtrep = res["rt"]
+            py_lat.append(np.frombuffer(res["stats"].pop("_lateness_ns"), np.int64))
+            py_stats.append(res["stats"])
     finally:
         if load is not None:
             load.terminate()
             load.join(5)
-    if "error" in res:
-        print(f"bench_scheduler: {res['error']}", file=sys.stderr)
-        return 1
+        if floor_tool is not None:
+            granted = floor_tool.granted
+            floor_tool.close()
+            if fl_lat:
+                floor = {"available": True, "tool": "cyclic_baseline", "period_us": period_us, **granted,
+                         **summarize_lateness(np.concatenate(fl_lat), period_ns)}
+    lat = np.concatenate(py_lat)
+    st = {"period_us": float(period_us), **summarize_lateness(lat, period_ns),
+          "cost_us": {q: max(x["cost_us"][q] for x in py_stats) if q == "max" else
+                      round(float(np.mean([x["cost_us"][q] for x in py_stats])), 3) for q in ("p50", "p99", "p999", "max")},
+          "overruns": sum(x["overruns"] for x in py_stats), "ring_drops": sum(x["ring_drops"] for x in py_stats),
+          # the scheduler's own counters (they include periods skipped after a long cycle, not only late wake-ups)
+          "late_wakeups": sum(x["late_wakeups"] for x in py_stats),
+          "missed_periods": sum(x["missed_periods"] for x in py_stats),
+          "slices": k}
+    res = {"rt": rtrep, "stats": st}
     st = res["stats"]
-    out = {"rate_hz": a.rate, "seconds": a.seconds, "load": a.load, "rt": res["rt"], "python": st, "floor": floor}
+    out = {"rate_hz": a.rate, "seconds": a.seconds, "slices": k, "load": a.load, "rt": res["rt"], "python": st, "floor": floor}
     if floor.get("available") and "p99" in floor.get("lateness_us", {}):
         fl = floor["lateness_us"]
         out["ratio_to_floor"] = {k: round(st["lateness_us"][k] / fl[k], 3) if fl[k] > 0 else None
@@ -148,7 +196,8 @@ def main(argv=None) -> int:
         else:
             print(f"floor: not measured ({floor.get('error')})")
         C = st["cost_us"]
-        print(f"cycle cost [us]: p50 {C['p50']:.2f} p99 {C['p99']:.2f} max {C['max']:.1f}; overruns {st['overruns']}; "
+        print(f"cycle cost [us] (mean of slices' p50/p99, max of max): p50 {C['p50']:.2f} p99 {C['p99']:.2f} "
+              f"max {C['max']:.1f}; overruns {st['overruns']}; "
               f"ring drops {st['ring_drops']}")
     print(json.dumps(out))
     return 0

@@ -5,7 +5,8 @@
  * Overrun policy identical to rt/daemon/scheduler.py: a wake-up later than a whole period skips the
  * passed deadlines (counted), never catches up.
  *
- * usage: cyclic_baseline PERIOD_US SECONDS CPU PRIO     (CPU < 0: no pinning, PRIO <= 0: no FIFO)
+ * usage: cyclic_baseline PERIOD_US SECONDS CPU PRIO [RAW_FILE]
+ *        (CPU < 0: no pinning, PRIO <= 0: no FIFO; RAW_FILE: every cycle's lateness, int64 ns, in order)
  * prints one JSON object: lateness p50/p99/p999/max in us, late_wakeups, missed, cycles, and what
  * the OS granted (fifo, pinned, mlockall).
  * build: cc -O2 -o cyclic_baseline cyclic_baseline.c   (benchmarks/bench_scheduler.py does this)
@@ -42,8 +43,8 @@ static double pct(const int64_t *s, size_t n, double p) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 5) {
-        fprintf(stderr, "usage: %s PERIOD_US SECONDS CPU PRIO\n", argv[0]);
+    if (argc != 5 && argc != 6) {
+        fprintf(stderr, "usage: %s PERIOD_US SECONDS CPU PRIO [RAW_FILE]\n", argv[0]);
         return 2;
     }
     long period_us = atol(argv[1]);
@@ -89,6 +90,14 @@ int main(int argc, char **argv) {
             next += (l / period) * period;
         }
         next += period;
+    }
+    if (argc == 6) {
+        FILE *f = fopen(argv[5], "wb");
+        if (!f || fwrite(lat, sizeof *lat, n, f) != n) {
+            fprintf(stderr, "cannot write %s\n", argv[5]);
+            return 1;
+        }
+        fclose(f);
     }
     qsort(lat, n, sizeof *lat, cmp64);
     printf("{\"tool\": \"cyclic_baseline\", \"cycles\": %zu, \"period_us\": %ld, "

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from rt.daemon.baseline import SOURCE, measure_floor
+import numpy as np
+
+from rt.daemon.baseline import SOURCE, FloorTool, measure_floor, summarize_lateness
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,6 +25,10 @@ def test_floor_measures():
     f = measure_floor(0.5, 2000, cpu=None, prio=None)
     assert f["available"] and f["tool"] == "cyclic_baseline", f
     assert 240 <= f["cycles"] <= 260 and 0 <= f["lateness_us"]["p50"] < 2000
+    with FloorTool(1000, None, None) as ft:  # reusable: raw samples, twice
+        a, b = ft.run(0.1), ft.run(0.1)
+        assert a.dtype == np.int64 and 95 <= len(a) <= 105 and len(b) == len(a) and (a >= 0).all()
+    assert summarize_lateness([0, 10, 2500, 5000], 2000)["missed_periods"] == 3
 
 
 def test_bench_runs_and_prints_json():
@@ -31,7 +37,7 @@ def test_bench_runs_and_prints_json():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     py = out["python"]
-    assert py["cycles"] == 500 and py["ring_drops"] == 0
+    assert py["cycles"] == 500 and py["ring_drops"] == 0 and out["slices"] == 4
     assert py["lateness_us"]["p50"] < 1000  # generous: loaded 2-core VM, no RT
     assert out["rt"]["policy"] == "SCHED_OTHER" and out["rt"]["warnings"] == []
     assert "floor" in out
