@@ -1,0 +1,204 @@
+"""Each geometry kernel against its slow NumPy reference (rt.geometry.reference)."""
+import numpy as np
+import pytest
+
+from retinject.config import load_config
+from rt.estimate import ESTIMATE_DTYPE
+from rt.geometry import inpaint, ransac, reference as R, surfaces, tip
+from rt.geometry.pipeline import Geometry
+from rt.geometry.synth import synth_case
+from rt.scan import ScanGeometry
+
+CFG = load_config()
+SMALL = ScanGeometry(5, 200, 160)
+
+
+def _random_bands(rng, shape):
+    lab = np.zeros(shape, np.uint8)
+    ns, nr, nc = shape
+    for s in range(ns):
+        for k in (1, 2, 3):
+            cols = rng.random(nc) < rng.uniform(0.2, 1.0)
+            r0 = rng.integers(0, nr - 3, nc)
+            for c in np.flatnonzero(cols):
+                lab[s, r0[c] : r0[c] + rng.integers(1, 4), c] = k
+    lab[rng.random(shape) < 0.002] = rng.integers(1, 4)  # speckle of stray labels
+    return lab
+
+
+@pytest.mark.parametrize("shape", [(5, 1024, 1000), (5, 256, 250), (3, 37, 61), (1, 16, 8), (5, 64, 129)])
+def test_first_occurrence_matches_reference(shape):
+    rng = np.random.default_rng(sum(shape))
+    lab = _random_bands(rng, shape)
+    first = np.zeros((4, shape[0], shape[2]), np.int32)
+    blk = np.zeros(512, np.int64)
+    surfaces.first_occurrence(lab, first, blk)
+    np.testing.assert_array_equal(first[1:], R.first_occurrence_ref(lab))
+
+
+def test_first_occurrence_ignores_values_above_3_and_empty():
+    lab = np.zeros((2, 40, 24), np.uint8)
+    lab[0, 5, 3] = 7
+    lab[0, 9, 3] = 2
+    first = np.zeros((4, 2, 24), np.int32)
+    surfaces.first_occurrence(lab, first, np.zeros(512, np.int64))
+    assert first[2, 0, 3] == 9 and (first[1] == -1).all() and (first[3] == -1).all()
+    assert (first[1:, 1] == -1).all()
+
+
+def test_refine_rows_matches_reference():
+    c = synth_case(SMALL, seed=4, radius_um=60)
+    lab = np.ascontiguousarray(c.labels[:, ::4, ::4])
+    first = np.zeros((4, 5, 40), np.int32)
+    surfaces.first_occurrence(lab, first, np.zeros(512, np.int64))
+    for k in (1, 2, 3):
+        coarse = np.zeros((5, 40))
+        surfaces.coarse_rows(first[k], 4.0, coarse)
+        np.testing.assert_allclose(coarse, R.coarse_rows_ref(first[k], 4.0))
+        out = np.zeros((5, 40))
+        surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, out)
+        ref = R.refine_rows_ref(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4)
+        np.testing.assert_allclose(out, ref, atol=1e-9)
+
+
+def test_refinement_recovers_full_res_surface_from_coarse_labels():
+    c = synth_case(SMALL, seed=5, needle=False, noise=0.1)
+    lab = np.ascontiguousarray(c.labels[:, ::4, ::4])
+    first = np.zeros((4, 5, 40), np.int32)
+    surfaces.first_occurrence(lab, first, np.zeros(512, np.int64))
+    coarse = np.zeros((5, 40))
+    surfaces.coarse_rows(first[2], 4.0, coarse)
+    out = np.zeros((5, 40))
+    surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, out)
+    truth = np.round(c.ilm[:, 1::4][:, :40])  # label column c covers A-scans 4c..4c+3
+    assert np.nanmedian(np.abs(coarse - truth)) > 0.9  # quantised
+    assert np.nanmedian(np.abs(out - truth)) < 0.6
+
+
+def _needle_points(rng, n=400, n_out=80):
+    t = rng.uniform(0, 1e-3, n)
+    d = np.array([np.cos(0.8), 0.0, np.sin(0.8)])
+    p = np.array([1e-3, 0.0, 5e-4]) + t[:, None] * d + rng.normal(0, 2e-6, (n, 3)) * [1, 0, 1]
+    out = np.stack([rng.uniform(0, 4e-3, n_out), np.zeros(n_out), rng.uniform(0, 3e-3, n_out)], 1)
+    pts = np.vstack([p, out])
+    return pts[rng.permutation(len(pts))], d
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ransac_matches_reference_and_finds_the_line(seed):
+    rng = np.random.default_rng(seed)
+    pts, d = _needle_points(rng)
+    n = len(pts)
+    mask = np.zeros(n, np.uint8)
+    line = np.zeros(6)
+    st = np.zeros(1, np.uint64)
+    thr = 10e-6
+    k = ransac.ransac_line(pts, n, 64, thr, 40e-6, 7 + seed, 256, st, mask, line)
+    kr, mr, cr, dr = R.ransac_line_ref(pts, 64, thr, 40e-6, 7 + seed, 256)
+    assert k == kr and k >= 390
+    np.testing.assert_array_equal(mask.astype(bool), mr)
+    np.testing.assert_allclose(line[3:], dr, atol=1e-9)
+    np.testing.assert_allclose(line[:3], cr, atol=1e-12)
+    assert abs(abs(line[3:] @ d) - 1) < 1e-4 and line[5] > 0  # oriented deeper
+
+
+def test_ransac_deterministic_per_seed_and_degenerate_inputs():
+    rng = np.random.default_rng(3)
+    pts, _ = _needle_points(rng, 200, 200)
+    n = len(pts)
+    res = []
+    for seed in (5, 5, 6):
+        mask = np.zeros(n, np.uint8)
+        line = np.zeros(6)
+        k = ransac.ransac_line(pts, n, 16, 5e-6, 10e-6, seed, 64, np.zeros(1, np.uint64), mask, line)
+        res.append((k, mask.copy(), line.copy()))
+    assert res[0][0] == res[1][0] and (res[0][1] == res[1][1]).all() and (res[0][2] == res[1][2]).all()
+    for pts2 in (np.zeros((0, 3)), np.zeros((1, 3)), np.zeros((50, 3))):  # empty, one point, all identical
+        m = np.zeros(max(len(pts2), 1), np.uint8)
+        line = np.zeros(6)
+        assert ransac.ransac_line(pts2, len(pts2), 32, 1e-6, 1e-6, 1, 64, np.zeros(1, np.uint64), m, line) == 0
+        assert np.isnan(line).all()
+
+
+def test_tip_candidates_and_selection_match_reference():
+    geo = Geometry(ScanGeometry(), CFG)
+    for seed, off in ((0, 0.0), (1, 0.7), (2, -1.3)):
+        c = synth_case(seed=seed, centre_slice_offset=off)
+        rec = np.zeros((), ESTIMATE_DTYPE)
+        geo.run(c.labels, rec)
+        n = int(rec["n_needle_points"])
+        pts, pt_s, pt_c = geo.pts[:n], geo.pt_s[:n], geo.pt_c[:n]
+        m = geo.mask[:n].astype(bool)
+        s_ref, tip_ref = R.tip_ref(pts, pt_s, pt_c, m, geo.line[:3], geo.line[3:], 5, 12, 5)
+        assert s_ref == int(rec["tip_slice"]) == c.tip_slice
+        np.testing.assert_allclose([rec["tip_ascan"], rec["tip_row"]],
+                                   [tip_ref[0] / SMALL.spacing.lateral_m, tip_ref[2] / SMALL.spacing.axial_m], atol=1e-6)
+
+
+def test_refine_tip_end_finds_the_step():
+    img = np.zeros((1, 60, 80), np.uint8)
+    # bright 3-row band along a 45-degree-ish line ending at A-scan 50
+    for a in range(0, 51):
+        r = 5 + int(round(a * 0.8))
+        img[0, r : r + 4, a] = 250
+    img[0, :, 51:] = np.maximum(img[0, :, 51:], 60)
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(64)
+    a0, r0 = 44.0, 5 + 44 * 0.8  # coarse tip 6 A-scans short
+    sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 12, 3, 3, 2, 20.0, prof)
+    assert abs(a0 + sh * ua - 50.0) < 1.0
+    flat = np.full((1, 60, 80), 100, np.uint8)  # no step: refused
+    assert np.isnan(tip.refine_tip_end(flat, 0, a0, r0, ua, ur, 12, 3, 3, 2, 20.0, prof))
+
+
+def test_fit_surface_fill_and_despike_match_reference():
+    rng = np.random.default_rng(0)
+    for nc, nk in ((1000, 16), (250, 16), (40, 8)):
+        x = np.arange(nc)
+        rows = 200 + 0.05 * x + 20 * np.sin(x / nc * 5)[None, :] + np.arange(5)[:, None] * 0.7 + rng.normal(0, 0.5, (5, nc))
+        rows[rng.random((5, nc)) < 0.2] = np.nan
+        rows[1:4, nc // 3 : nc // 2] = np.nan  # shadow
+        rows[2, nc // 5] += 40  # spike
+        r1 = rows.copy()
+        inpaint.despike(r1, 5, nc, 15.0)
+        r2 = R.despike_ref(rows, 15.0)
+        np.testing.assert_array_equal(np.isnan(r1), np.isnan(r2))
+        nb = nk + 3
+        A, rhs, coef, bb = np.zeros((2 * nb, 2 * nb)), np.zeros(2 * nb), np.zeros(2 * nb), np.zeros(4)
+        fit = np.zeros((5, nc))
+        assert inpaint.fit_surface(r1, 5, nc, nk, 0.05, 4.0, 3, A, rhs, coef, bb, fit) > 0
+        np.testing.assert_allclose(fit, R.fit_surface_ref(r1, nk, 0.05, 4.0, 3), atol=1e-7)
+        out = np.zeros((5, nc))
+        inpaint.fill_gaps(r1, fit, 5, nc, 20.0, 3, out)
+        np.testing.assert_allclose(out, R.fill_gaps_ref(r1, fit, 20.0), atol=1e-9)
+        assert np.isfinite(out).all()
+
+
+def test_quickselect_and_nearest_observed():
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 10, 1001, 4000):
+        v = rng.normal(size=n)
+        v[: n // 3] = 1.0  # duplicates
+        assert inpaint.quickselect_median(v.copy(), n) == pytest.approx(np.median(v))
+    assert np.isnan(inpaint.quickselect_median(np.zeros(3), 0))
+    rows = np.full((5, 100), np.nan)
+    rows[4, 90] = 1.0
+    rows[0, 10] = 1.0
+    d = inpaint.nearest_observed_m(rows, 5, 100, 2, 50.0, 1.0, 4e-6, 25e-6)
+    assert d == pytest.approx(min(np.hypot(40 * 4e-6, 2 * 25e-6), np.hypot(40 * 4e-6, 2 * 25e-6)))
+    assert inpaint.nearest_observed_m(np.full((5, 10), np.nan), 5, 10, 0, 0.0, 1.0, 4e-6, 25e-6) == np.inf
+
+
+@pytest.mark.parametrize("seed,flip,scale", [(0, False, 1), (1, True, 1), (2, False, 4), (3, True, 4)])
+def test_whole_chain_matches_reference(seed, flip, scale):
+    geo = Geometry(ScanGeometry(), CFG)
+    c = synth_case(seed=seed, flip=flip)
+    lab = np.ascontiguousarray(c.labels[:, ::scale, ::scale]) if scale > 1 else c.labels
+    rec = np.zeros((), ESTIMATE_DTYPE)
+    geo.run(lab, rec, row_scale=scale, col_scale=scale)
+    ref = R.chain_ref(lab, geo.geom, CFG.geometry, row_scale=scale, col_scale=scale)
+    assert ref["needle_found"] and int(rec["tip_slice"]) == ref["tip_slice"]
+    for k in ("tip_ascan", "tip_row", "ilm_row", "rpe_row", "rel_depth"):
+        assert float(rec[k]) == pytest.approx(ref[k], abs=1e-6), k
+    assert int(rec["n_inliers"]) == ref["n_inliers"]
+    assert float(rec["ilm_median_z_m"]) == pytest.approx(ref["ilm_median_row"] * geo.geom.spacing.axial_m)

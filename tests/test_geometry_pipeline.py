@@ -1,0 +1,193 @@
+"""Geometry.run: the record's fields and flags, bad input, resolution handling, synthetic ground truth."""
+import numpy as np
+import pytest
+
+from retinject.config import load_config
+from rt.estimate import (
+    ESTIMATE_DTYPE,
+    F_BAD_INPUT,
+    F_ILM_INPAINTED,
+    F_LAYERS_FOUND,
+    F_NEEDLE_FOUND,
+    F_RPE_INPAINTED,
+    F_TIP_ABOVE_ILM,
+    empty_estimate,
+)
+from rt.geometry.pipeline import Geometry
+from rt.geometry.synth import synth_case
+from rt.scan import ScanGeometry
+
+CFG = load_config()
+GEOM = ScanGeometry()
+AX, LAT = GEOM.spacing.axial_m, GEOM.spacing.lateral_m
+
+
+@pytest.fixture(scope="module")
+def geo():
+    return Geometry(GEOM, CFG)
+
+
+def _run(geo, lab, **kw):
+    rec = empty_estimate()
+    rec["frame_seq"] = 42
+    rec["t_acq_ns"] = 7
+    geo.run(lab, rec, **kw)
+    assert rec["frame_seq"] == 42 and rec["t_acq_ns"] == 7  # times/sequence belong to the caller
+    return rec
+
+
+def test_record_fields_consistent(geo):
+    c = synth_case(seed=11, depth_rows=50)
+    rec = _run(geo, c.labels, target_p=0.4)
+    f = int(rec["flags"])
+    assert f & F_NEEDLE_FOUND and f & F_LAYERS_FOUND and not f & F_TIP_ABOVE_ILM
+    assert rec["tip_slice"] == c.tip_slice
+    assert abs(rec["tip_ascan"] - c.tip_ascan) < 1.5 and abs(rec["tip_row"] - c.tip_row) < 1.5
+    i = int(round(c.tip_ascan))
+    assert abs(rec["ilm_row"] - c.ilm[c.tip_slice, i]) < 1.5 and abs(rec["rpe_row"] - c.rpe[c.tip_slice, i]) < 3
+    zt, zi, zr = rec["tip_z_m"], rec["ilm_z_m"], rec["rpe_z_m"]
+    assert zt == pytest.approx(rec["tip_row"] * AX) and zi == pytest.approx(rec["ilm_row"] * AX)
+    assert rec["thickness_m"] == pytest.approx(zr - zi)
+    assert rec["rel_depth"] == pytest.approx((zt - zi) / (zr - zi))
+    assert rec["target_p"] == 0.4 and rec["target_z_m"] == pytest.approx(zi + 0.4 * (zr - zi))
+    assert rec["dist_m"] == pytest.approx(rec["target_z_m"] - zt)
+    assert rec["ilm_median_z_m"] == pytest.approx(np.median(np.round(c.ilm)) * AX, rel=0.05)
+    assert 0 < rec["confidence"] <= 1 and rec["n_inliers"] <= rec["n_needle_points"]
+    # RPE under the tip is in the shadow -> filled, with its nearest observation some distance away
+    assert f & F_RPE_INPAINTED and rec["rpe_conf_m"] > 0
+    assert rec["ilm_conf_m"] >= 0
+
+
+def test_tip_above_ilm_flag(geo):
+    c = synth_case(seed=12, depth_rows=-40)
+    rec = _run(geo, c.labels)
+    assert int(rec["flags"]) & F_TIP_ABOVE_ILM and rec["rel_depth"] < 0 and rec["dist_m"] > 0
+    assert int(rec["flags"]) & F_ILM_INPAINTED  # the needle shadows the ILM below the tip
+
+
+@pytest.mark.parametrize("what", ["empty", "no_needle", "no_layers", "few_needle"])
+def test_missing_classes_give_clear_flags_and_nan(geo, what):
+    c = synth_case(seed=13, needle=what != "no_needle")
+    lab = c.labels.copy()
+    if what == "empty":
+        lab[:] = 0
+    elif what == "no_layers":
+        lab[lab >= 2] = 0
+    elif what == "few_needle":
+        idx = np.argwhere(lab == 1)
+        lab[lab == 1] = 0
+        for s, r, a in idx[:: len(idx) // 10][:10]:
+            lab[s, r, a] = 1
+    rec = _run(geo, lab)
+    f = int(rec["flags"])
+    if what == "no_layers":
+        assert f == F_NEEDLE_FOUND and np.isfinite(rec["tip_row"])
+        assert np.isnan(rec["ilm_median_z_m"])
+    else:
+        assert not f & F_NEEDLE_FOUND and rec["tip_slice"] == -1
+        assert np.isnan(rec["tip_row"]) and np.isnan(rec["tip_z_m"])
+    assert not f & F_LAYERS_FOUND
+    for k in ("ilm_row", "rpe_row", "rel_depth", "target_z_m", "dist_m", "thickness_m"):
+        assert np.isnan(rec[k]), k
+    if what == "no_needle":
+        assert np.isfinite(rec["ilm_median_z_m"])  # motion compensation still gets the ILM
+
+
+@pytest.mark.parametrize(
+    "lab, kw",
+    [
+        (np.zeros((5, 1024, 1000), np.int16), {}),
+        (np.zeros((4, 1024, 1000), np.uint8), {}),
+        (np.zeros((5, 1024), np.uint8), {}),
+        ("labels", {}),
+        (np.zeros((5, 256, 250), np.uint8), {"row_scale": 8, "col_scale": 8}),
+        (np.zeros((5, 256, 250), np.uint8), {"row_scale": 0.5}),
+        (np.zeros((5, 1024, 1000), np.uint8)[:, :, ::-1], {}),
+        (np.zeros((5, 256, 250), np.uint8), {"row_scale": 4, "col_scale": 4, "intensities": np.zeros((5, 256, 250), np.uint8)}),
+        (np.zeros((5, 256, 250), np.uint8), {"row_scale": 4, "col_scale": 4, "intensities": np.zeros((5, 1024, 1000), np.int32)}),
+    ],
+)
+def test_bad_input_is_flagged_never_raises(geo, lab, kw):
+    rec = _run(geo, lab, **kw)
+    assert int(rec["flags"]) == F_BAD_INPUT and np.isnan(rec["tip_row"]) and geo.last_error
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_coarse_labels_with_full_res_intensities(geo, scale, dtype):
+    errs = []
+    for seed in range(3):
+        c = synth_case(seed=20 + seed, noise=0.15)
+        lab = np.ascontiguousarray(c.labels[:, ::scale, ::scale])
+        img = c.image if dtype == np.uint8 else (c.image / np.float32(255)).astype(np.float32)
+        rec = _run(geo, lab, intensities=img, row_scale=scale, col_scale=scale)
+        assert int(rec["flags"]) & F_NEEDLE_FOUND and int(rec["flags"]) & F_LAYERS_FOUND
+        assert geo.diagnostics()["tip_refined"]
+        i = int(round(c.tip_ascan))
+        errs.append([rec["tip_ascan"] - c.tip_ascan, rec["tip_row"] - c.tip_row,
+                     rec["ilm_row"] - np.round(c.ilm[c.tip_slice, i])])
+    e = np.abs(np.array(errs))
+    assert e[:, 0].max() < 2.0 and e[:, 1].max() < 2.5, e  # full-res pixels, not label pixels
+    assert e[:, 2].max() < 2.0, e
+
+
+def test_needle_seen_in_some_slices_only(geo):
+    # axis offset to the outer slice: only slices 3 and 4 see the needle; the tip is taken in slice 4
+    c = synth_case(seed=30, centre_slice_offset=2.0, radius_um=40)
+    rec = _run(geo, c.labels)
+    seen = [s for s in range(5) if (c.labels[s] == 1).any()]
+    assert seen == [3, 4] and rec["tip_slice"] == 4 == c.tip_slice
+    assert abs(rec["tip_ascan"] - c.tip_ascan) < 1.5
+
+
+def test_flipped_scene_and_outliers(geo):
+    c = synth_case(seed=31, flip=True)
+    lab = c.labels.copy()
+    rng = np.random.default_rng(0)
+    for _ in range(150):  # stray needle labels far from the line, above the layers
+        s, a = rng.integers(0, 5), rng.integers(0, 1000)
+        r = rng.integers(0, 100)
+        lab[s, r, a] = 1
+    rec = _run(geo, lab)
+    assert rec["tip_slice"] == c.tip_slice
+    assert abs(rec["tip_ascan"] - c.tip_ascan) < 1.5 and abs(rec["tip_row"] - c.tip_row) < 1.5
+    assert rec["n_inliers"] < rec["n_needle_points"]
+
+
+def test_inpainting_beats_navier_stokes_under_the_shadow(geo):
+    pytest.importorskip("cv2")
+    from rt.geometry.reference import ns_inpaint_ref
+
+    mine, ns = [], []
+    for seed in range(4):
+        c = synth_case(seed=40 + seed, dent_rows=0.0, depth_rows=30)
+        _run(geo, c.labels)
+        for k, truth in ((0, c.ilm), (1, c.rpe)):
+            obs = geo.rows[1 + k, :, :1000]
+            gap = ~np.isfinite(obs)
+            mine.append(np.abs(geo.filled[k, :, :1000] - truth)[gap].mean())
+            ns.append(np.abs(ns_inpaint_ref(obs) - truth)[gap].mean())
+    assert np.mean(mine) < np.mean(ns), (mine, ns)
+
+
+def test_deterministic(geo):
+    c = synth_case(seed=50)
+    a = _run(geo, c.labels)
+    b = _run(geo, c.labels)
+    assert a.tobytes() == b.tobytes()
+
+
+def test_other_scan_size():
+    g = ScanGeometry(3, 300, 240)
+    geo = Geometry(g, CFG)
+    c = synth_case(g, seed=2, radius_um=40)
+    rec = _run(geo, c.labels)
+    assert int(rec["flags"]) & F_NEEDLE_FOUND and rec["tip_slice"] == c.tip_slice
+    assert abs(rec["tip_ascan"] - c.tip_ascan) < 1.5
+
+
+def test_shared_memory_view_record(geo):
+    buf = np.zeros(3, ESTIMATE_DTYPE)
+    c = synth_case(seed=51)
+    geo.run(c.labels, buf[1:2].reshape(()))
+    assert int(buf[1]["flags"]) & F_NEEDLE_FOUND and buf[0]["flags"] == 0 and buf[2]["flags"] == 0
