@@ -187,6 +187,7 @@ def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl
     """Needle top row per column, brightness variation (units) and shadow level (0.._NLEV-1)."""
     ns, na = ntop.shape
     ta = sa / ca
+    half = 0.5 * (xs[1] - xs[0]) if na > 1 else 0.0  # the tip's nearest A-scan still shows it
     for s in range(ns):
         px = tips[s, 0]
         py = tips[s, 1]
@@ -203,7 +204,7 @@ def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl
         ez = pz + e * ca
         for a in range(na):
             x = xs[a]
-            if x <= ex:
+            if x <= ex + half:
                 z = ez + (x - ex) * ta
                 r = int(math.floor(z / axial + 0.5))
                 if r > n_rows:
