@@ -101,6 +101,24 @@ def test_no_allocation_in_the_loop():
     assert peak - base < 2048, f"transient allocations peaked at {peak - base} B"
 
 
+def test_no_allocation_real_clock():
+    s = FixedRateScheduler(1_000_000, MonotonicClock(), spin_ns=100_000, history=4096)
+    s.start()
+    for _ in range(50):
+        s.wait()
+        s.end_cycle()
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for _ in range(300):
+            s.wait()
+            s.end_cycle()
+        cur, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert cur - base < 512, f"memory grew by {cur - base} B"
+
+
 def test_history_ring_wraps():
     s = FixedRateScheduler(P, SimClock(0), spin_ns=0, history=8)
     s.run(lambda c, d: None, n_cycles=20)

@@ -125,6 +125,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.join(5)
     d = read_run(p)
+    assert d["_meta"]["truncated"]  # no summary/footer: the writer never closed the file
     c = d[TOPIC_CYCLE]["cycle"]
     assert len(c) > 0
     assert np.array_equal(c, np.arange(len(c))), "gap in the recorded cycles"
