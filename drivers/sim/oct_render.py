@@ -78,7 +78,7 @@ class Appearance:
     band_contrast: float = 1.0  # 1, scale of the layer-band modulation
     retina_atten_db: float = 6.0  # dB, attenuation from ILM to RPE
     choroid_db: float = -6.0  # dB, choroid level relative to the NFL
-    choroid_decay_db: float = 24.0  # dB per retina thickness below the RPE
+    choroid_decay_db: float = 40.0  # dB per retina thickness below the RPE
     texture: int = 0  # pre-computed speckle texture: 0 medium grain, 1 coarse/heavier tail, 2 fine/heaviest tail
     axial_blur_rows: float = 1.0  # rows, sigma of the axial blur of the layer profile
     needle_db: float = 12.0  # dB, needle top surface above the NFL (specular)
@@ -95,7 +95,7 @@ class Appearance:
         "band_contrast": (0.5, 1.5),
         "retina_atten_db": (1.0, 14.0),
         "choroid_db": (-14.0, 0.0),
-        "choroid_decay_db": (10.0, 40.0),
+        "choroid_decay_db": (20.0, 60.0),
         "texture": (0, 2),
         "axial_blur_rows": (0.3, 3.0),
         "needle_db": (3.0, 20.0),
@@ -235,6 +235,7 @@ def _render(img, ilm, kscale, ntop, ngain, lvl, lut, ext_rel, full_lvl, npeak, n
     for s in range(ns):
         oy = offs[s, 0]
         ox = offs[s, 1]
+        uox = np.uint64(ox)
         il_s = ilm[s]
         ks_s = kscale[s]
         nt_s = ntop[s]
@@ -263,19 +264,33 @@ def _render(img, ilm, kscale, ntop, ngain, lvl, lut, ext_rel, full_lvl, npeak, n
             srow = spk[(row + oy) & MR]
             trow = tnoise[(row + oy) & MR]
             out = img[s, row]
-            for a in range(na):  # plain noise everywhere first (vectorised copy) ...
+            # one contiguous column range covering the blocks with structure in this row (long loops vectorise
+            # and pipeline better than many short ones)
+            c0 = na
+            c1 = 0
+            for b in range(nb):
+                if blo[b] <= row < bhi[b]:
+                    if b * _BLOCK < c0:
+                        c0 = b * _BLOCK
+                    c1 = min(na, (b + 1) * _BLOCK)
+            if c0 >= c1:
+                for a in range(na):
+                    out[a] = trow[a + ox]
+                continue
+            for a in range(c0):
                 out[a] = trow[a + ox]
-            for b in range(nb):  # ... then the blocks with structure in this row
-                if row < blo[b] or row >= bhi[b]:
-                    continue
-                for a in range(b * _BLOCK, min(na, (b + 1) * _BLOCK)):
-                    rel = (np.float32(row) - il_s[a]) * ks_s[a]
-                    ri = np.int32(rel + np.float32(1.0))
-                    ri = max(np.int32(0), min(ri, np.int32(_NL)))
-                    lv = lv_s[a] if row >= nt_s[a] else np.int32(0)
-                    hv = lut[lv * nl1 + ri] + np.int32(srow[a + ox])
-                    hv = max(np.int32(0), min(hv, np.int32(1023)))
-                    out[a] = tone[hv]
+            for a in range(c1, na):
+                out[a] = trow[a + ox]
+            frow = np.float32(row)
+            for a0 in range(c0, c1):
+                a = np.uint64(a0)  # unsigned indices: no negative-index wraparound code in the loop
+                rel = (frow - il_s[a]) * ks_s[a]
+                ri = np.int32(rel + np.float32(1.0))
+                ri = max(np.int32(0), min(ri, np.int32(_NL)))
+                lv = lv_s[a] if row >= nt_s[a] else np.int32(0)
+                hv = lut[np.uint64(lv * nl1 + ri)] + np.int32(srow[a + uox])
+                hv = max(np.int32(0), min(hv, np.int32(1023)))
+                out[a] = tone[np.uint64(hv)]
         # the needle's specular top surface and its echo
         for a in range(na):
             nt = nt_s[a]
