@@ -26,6 +26,7 @@ while the pump should infuse, STOP while it must be stopped, NONE when it does n
 from __future__ import annotations
 
 import math
+import struct
 
 from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND
 from rt.states import Command, Reason, State
@@ -34,6 +35,7 @@ from . import law
 from .envelope import Envelope
 from .latency import FeedbackRing
 from .records import (
+    COMMAND_DTYPE,
     CF_BACKOFF,
     CF_ESTIMATE_INVALID,
     CF_HOLD_SETTLED,
@@ -46,12 +48,19 @@ from .records import (
     FEEDBACK_DTYPE,
     PumpCmd,
     PumpState,
+    record_buffer,
+    record_struct,
 )
 from .smoothing import VelocitySmoother
 from .supervisor import Supervisor, command_allowed
 
 _NAN = float("nan")
 _EI = {n: i for i, n in enumerate(ESTIMATE_DTYPE.names)}
+_EST_STRUCT = record_struct(ESTIMATE_DTYPE)
+_FB_STRUCT = record_struct(FEEDBACK_DTYPE)
+_OUT_STRUCT = record_struct(COMMAND_DTYPE)
+_SEQ_OFF = ESTIMATE_DTYPE.fields["frame_seq"][1]
+_INT64 = struct.Struct("<q")
 _FB_NAMES = ("t_ns", "s_m", "v_s_m_s", "z_m", "v_z_m_s", "drives_ok", "drive_reason", "pump_state", "pump_volume_ul", "overruns_1s")
 assert FEEDBACK_DTYPE.names == _FB_NAMES, "step() unpacks the feedback record in this order"
 
@@ -112,6 +121,8 @@ class Controller:
         self.ring = FeedbackRing(n)
         self.smoother = VelocitySmoother(self.dt, float(sf.v_limit), self.a_max, self.j_max)
         self.sup = Supervisor()
+        self._est_obj = self._fb_obj = self._out_obj = None
+        self._est_mv = self._fb_mv = self._out_mv = None
         self.reset(0)
 
     # ------------------------------------------------------------------ state
@@ -272,20 +283,35 @@ class Controller:
         sup = self.sup
         env = self.env
         flags = 0
-        t_fb, s, vs, z, vz, drives_ok, drive_reason, pump_state, pump_vol, overruns = fb_rec.item()
-        fb_finite = s == s and z == z and s - s == 0.0 and z - z == 0.0
+        if fb_rec is not self._fb_obj:
+            self._fb_mv = record_buffer(fb_rec, FEEDBACK_DTYPE, False)
+            self._fb_obj = fb_rec
+        if est_rec is not self._est_obj:
+            self._est_mv = record_buffer(est_rec, ESTIMATE_DTYPE, False)
+            self._est_obj = est_rec
+        if out_rec is not self._out_obj:
+            self._out_mv = record_buffer(out_rec, COMMAND_DTYPE, True)
+            self._out_obj = out_rec
+        mv = self._fb_mv
+        t_fb, s, vs, z, vz, drives_ok, drive_reason, pump_state, pump_vol, overruns = (
+            _FB_STRUCT.unpack_from(mv) if mv is not None else fb_rec.item())
+        ring = self.ring
+        fb_finite = s - s == 0.0 and z - z == 0.0  # False for NaN and inf
         if fb_finite:
-            self.ring.push(t_fb, s, z)
+            ring.push(t_fb, s, z)
+        elif ring.count:
+            s = ring._s[ring._head]
+            z = ring._z[ring._head]
         else:
-            s = self.ring._s[self.ring._head] if self.ring.count else 0.0
-            z = self.ring._z[self.ring._head] if self.ring.count else 0.0
+            s = z = 0.0
 
         # newest estimate (full read only when its frame_seq changed)
-        seq = int(est_rec["frame_seq"])
+        mv = self._est_mv
+        seq = _INT64.unpack_from(mv, _SEQ_OFF)[0] if mv is not None else int(est_rec["frame_seq"])
         if seq != self.last_seq:
             self.last_seq = seq
             flags |= CF_NEW_ESTIMATE
-            if not self._take_estimate(est_rec.item(), now_ns):
+            if not self._take_estimate(_EST_STRUCT.unpack_from(mv) if mv is not None else est_rec.item(), now_ns):
                 flags |= CF_ESTIMATE_INVALID
         elif self.invalid_count:
             flags |= CF_ESTIMATE_INVALID
@@ -458,5 +484,10 @@ class Controller:
             v0 = env.clamp(v0)
             v1 = env.clamp(v1)
         st = sup.state
-        out_rec[()] = (now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
-                       pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv)
+        mv = self._out_mv
+        if mv is not None:
+            _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
+                                  pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv)
+        else:
+            out_rec[...] = (now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
+                            pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv)

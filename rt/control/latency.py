@@ -3,9 +3,12 @@
 A small preallocated ring of (t_ns, s_m, z_m) samples of drive feedback; at an estimate's acquisition
 time ``t_acq_ns`` the ring interpolates the insertion travel s and the axial coordinate z the robot had
 then; the predicted tip depth now is ``tip_z + (s_now - s_acq) * sin(angle) + (z_now - z_acq)``.
-Plain Python lists (index assignment into preallocated lists: no allocation in the cycle).
+Stored in ``array.array`` buffers (raw int64/doubles: a store keeps no Python object alive, so the
+ring neither allocates nor holds memory that changes with what it stores).
 """
 from __future__ import annotations
+
+from array import array
 
 
 class FeedbackRing:
@@ -15,9 +18,9 @@ class FeedbackRing:
         if n < 2:
             raise ValueError(f"FeedbackRing needs at least 2 slots, got {n}")
         self.n = int(n)
-        self._t = [0] * self.n
-        self._s = [0.0] * self.n
-        self._z = [0.0] * self.n
+        self._t = array("q", bytes(8 * self.n))
+        self._s = array("d", bytes(8 * self.n))
+        self._z = array("d", bytes(8 * self.n))
         self.count = 0
         self._head = -1  # index of the newest sample
 

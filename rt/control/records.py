@@ -32,6 +32,7 @@ Command (written by ``Controller.step`` every cycle):
 """
 from __future__ import annotations
 
+import struct
 from enum import IntEnum
 
 import numpy as np
@@ -117,3 +118,41 @@ def empty_command() -> np.ndarray:
     for k in ("pred_dist_m", "pred_rel_depth", "pred_tip_z_m"):
         rec[k] = np.nan
     return rec
+
+
+_CODES = {("i", 8): "q", ("i", 4): "i", ("i", 2): "h", ("i", 1): "b", ("u", 8): "Q", ("u", 4): "I", ("u", 2): "H",
+          ("u", 1): "B", ("f", 8): "d", ("f", 4): "f", ("b", 1): "?"}
+
+
+def record_struct(dtype: np.dtype) -> struct.Struct:
+    """A ``struct.Struct`` with exactly the byte layout of a flat structured ``dtype`` (padding included),
+    so a record can be read/written in one ``unpack_from``/``pack_into`` on its buffer (faster than numpy
+    field access, and it allocates nothing that outlives the call)."""
+    fmt = "<"
+    pos = 0
+    for name in dtype.names:
+        f, off = dtype.fields[name][:2]
+        if (f.kind, f.itemsize) not in _CODES or f.shape:
+            raise TypeError(f"field {name!r} of dtype {f} has no struct code")
+        if off > pos:
+            fmt += f"{off - pos}x"
+        fmt += _CODES[(f.kind, f.itemsize)]
+        pos = off + f.itemsize
+    if dtype.itemsize > pos:
+        fmt += f"{dtype.itemsize - pos}x"
+    s = struct.Struct(fmt)
+    if s.size != dtype.itemsize:
+        raise TypeError(f"struct layout {fmt} ({s.size} B) does not match the dtype ({dtype.itemsize} B)")
+    return s
+
+
+def record_buffer(rec, dtype: np.dtype, writable: bool):
+    """The memoryview of a single record ``rec`` of ``dtype`` (0-d or one-element, C-contiguous), or None
+    when the record cannot be accessed as raw bytes (then numpy field access is used). TypeError when
+    ``rec`` is not a record of ``dtype`` at all."""
+    if not isinstance(rec, np.ndarray) or rec.dtype != dtype:
+        got = rec.dtype if isinstance(rec, np.ndarray) else type(rec).__name__
+        raise TypeError(f"expected a record of the control dtype {dtype.names[:3]}..., got {got}")
+    if rec.size != 1 or not rec.flags.c_contiguous or (writable and not rec.flags.writeable):
+        return None
+    return rec.data

@@ -68,6 +68,10 @@ class VelocitySmoother:
         out = self._out
         res = Result.ErrorInvalidInput
         if tv0 - tv0 == 0.0 and tv1 - tv1 == 0.0:  # finite targets only (NaN/inf: error path)
+            if tv0 == self._last_tv0 and tv1 == self._last_tv1 and self.last_result == Result.Finished:
+                # target reached and unchanged: constant velocity, zero acceleration (what Ruckig would
+                # return); skip the call. The position in ``inp`` is unused in the velocity interface.
+                return True
             if tv0 != self._last_tv0 or tv1 != self._last_tv1:
                 tv = self._tv
                 tv[0] = tv0
