@@ -169,3 +169,34 @@ def test_every_cycle_through_ring_to_disk(tmp_path):
     ring.unlink()
     c = read_run(p)[TOPIC_CYCLE]
     assert np.array_equal(c["cycle"], np.arange(n)) and np.array_equal(c["state"], np.arange(n) % 13)
+
+
+def test_flat_records_fast_path_exact(tmp_path):
+    """Flat numeric dtypes use a %-template encoder: values round-trip exactly, non-finite -> null -> NaN."""
+    from mcap.reader import make_reader
+
+    rng = np.random.default_rng(1)
+    r = np.zeros(300, CYCLE_DTYPE)
+    for k in CYCLE_DTYPE.names:
+        r[k] = rng.normal(0, 1e-3, 300) if CYCLE_DTYPE[k].kind == "f" else rng.integers(0, 100, 300)
+    r["t_ns"] = np.arange(300) * 2_000_000
+    r["cycle"] = np.arange(300)
+    r["est_frame_seq"] = -1
+    r["dist_m"][::7] = np.nan
+    r["ilm_z_m"][::11] = np.inf
+    r["rpe_z_m"][::13] = -np.inf
+    r["v_cmd_m_s"][5] = 1e-300
+    p = tmp_path / "flat.mcap"
+    with TelemetryWriter(p) as w:
+        w.add_channel(TOPIC_CYCLE, CYCLE_DTYPE)
+        w.write_records(TOPIC_CYCLE, r)
+    d = read_run(p)[TOPIC_CYCLE]
+    for k in CYCLE_DTYPE.names:
+        if CYCLE_DTYPE[k].kind == "f":
+            fin = np.isfinite(r[k])
+            assert np.array_equal(d[k][fin], r[k][fin]) and np.isnan(d[k][~fin]).all(), k
+        else:
+            assert np.array_equal(d[k], r[k]), k
+    with open(p, "rb") as f:
+        msgs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    assert len(msgs) == 300 and msgs[7]["dist_m"] is None and msgs[11]["ilm_z_m"] is None

@@ -79,6 +79,7 @@ TOPIC_BSCAN = "/oct/bscan"
 TOPIC_LABELS = "/oct/labels"
 
 _NONFINITE = re.compile(r"(?<=[:\[,\s])(?:-?Infinity|NaN)(?=[,\]\}\s])")
+_NONFINITE_PY = re.compile(r"(?<=:)(?:nan|-?inf)(?=[,}])")  # str() of a float in the fast template path
 
 
 class TelemetryError(UserError):
@@ -241,13 +242,17 @@ class TelemetryWriter:
             raise TelemetryError(f"{topic}: time field {time_field!r} must be an integer field of the dtype")
         names = list(dtype.names)
         convert = any(dtype.fields[n][0].kind in "SU" or dtype.fields[n][0].subdtype is not None for n in names)
+        # flat numeric records: one %-template per dtype (~3x faster than json.dumps of a dict)
+        flat = all(dtype.fields[n][0].kind in "iuf" and dtype.fields[n][0].subdtype is None for n in names)
+        tmpl = ("{" + ",".join(f"{json.dumps(n)}:%s" for n in names) + "}") if flat else None
+        floats = [n for n in names if dtype.fields[n][0].kind == "f"]
         cid = self._register(topic, schema, schema["title"])
-        self._channels[topic] = (cid, dtype, time_field, names, convert)
+        self._channels[topic] = (cid, dtype, time_field, names, convert, tmpl, floats)
 
     def write_records(self, topic: str, recs: np.ndarray) -> int:
         """Write a batch of records (1-d array of the channel's dtype, e.g. drained from a Ring)."""
         try:
-            cid, dtype, tf, names, convert = self._channels[topic]
+            cid, dtype, tf, names, convert, tmpl, floats = self._channels[topic]
         except KeyError:
             raise TelemetryError(f"telemetry channel {topic} was not declared (add_channel)") from None
         recs = np.atleast_1d(recs)
@@ -255,15 +260,25 @@ class TelemetryWriter:
             raise TelemetryError(f"{topic}: records of dtype {recs.dtype} do not match the channel's {dtype}")
         times = recs[tf].tolist()
         seqs = recs[names[0]].tolist() if recs.dtype.fields[names[0]][0].kind in "iu" else [0] * len(recs)
-        dumps = json.dumps
-        for row, t, sq in zip(recs.tolist(), times, seqs):
-            if convert:
-                row = [v.decode("utf-8", "replace") if isinstance(v, bytes) else
-                       (v.tolist() if isinstance(v, np.ndarray) else v) for v in row]
-            s = dumps(dict(zip(names, row)), separators=(",", ":"))
-            if "N" in s or "I" in s:
-                s = _NONFINITE.sub("null", s)
-            self._add(cid, topic, t, s.encode(), sq)
+        if tmpl is not None:
+            bad = np.zeros(len(recs), bool)
+            for n in floats:
+                bad |= ~np.isfinite(recs[n])
+            for row, t, sq, b in zip(recs.tolist(), times, seqs, bad.tolist()):
+                s = tmpl % row
+                if b:
+                    s = _NONFINITE_PY.sub("null", s)
+                self._add(cid, topic, t, s.encode(), sq)
+        else:
+            dumps = json.dumps
+            for row, t, sq in zip(recs.tolist(), times, seqs):
+                if convert:
+                    row = [v.decode("utf-8", "replace") if isinstance(v, bytes) else
+                           (v.tolist() if isinstance(v, np.ndarray) else v) for v in row]
+                s = dumps(dict(zip(names, row)), separators=(",", ":"))
+                if "N" in s or "I" in s:
+                    s = _NONFINITE.sub("null", s)
+                self._add(cid, topic, t, s.encode(), sq)
         self.tick()
         return len(recs)
 
