@@ -4,10 +4,12 @@ Encoding: **JSON messages with a JSON Schema per channel** (MCAP ``message_encod
 encoding ``jsonschema``), the combination Foxglove and every ``mcap`` reader open without plugins. The
 schema is generated from the record's numpy structured dtype (so any dtype can be logged: the control
 process's command/feedback records, ``ESTIMATE_DTYPE`` ...) and carries the exact dtype
-(``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Cost, measured on this 2-core
-VM: ~10-20 us per 25-field record to encode (500 Hz = ~1 % of one core in the parent) and ~70-100 B per
-record on disk after zstd (5 min at 500 Hz ~ 15 MB). A binary flat record would be ~10x cheaper to
-encode but needs a custom decoder in Foxglove; at 500 Hz JSON is comfortably fast enough.
+(``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Flat numeric records are
+encoded with one %-template per dtype (about half the cost of ``json.dumps``). Cost, measured on this
+2-core VM while it was heavily loaded by other work: 40-100 us per 25-field cycle record, about half of
+it the ``mcap`` library's own framing, i.e. 2-5 % of one core in the parent at 500 Hz; ~180 B per
+record on disk after zstd (5 min at 500 Hz ~ 27 MB). A binary flat record would be cheaper to encode
+but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
 
 Non-finite floats (NaN = "not measured") are written as JSON ``null`` and read back as NaN.
 
