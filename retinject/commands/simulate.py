@@ -167,8 +167,9 @@ def _prune_default(keep, truths):
     return {k: v for k, v in keep.items() if k in cand}
 
 
-def save_png(path, img, lab, truth, geom, title: str = "") -> None:
-    """Five B-scans side by side with the label overlay (needle red, ILM green, RPE cyan) and the true tip."""
+def save_png(path, img, lab, truth, geom, title: str = "", dpi: int = 80) -> None:
+    """The five B-scans (top row) and the same with the label overlay (bottom row: needle red, ILM green,
+    RPE cyan, true tip yellow +)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -176,26 +177,28 @@ def save_png(path, img, lab, truth, geom, title: str = "") -> None:
     import numpy as np
 
     ns = img.shape[0]
-    fig, axes = plt.subplots(1, ns, figsize=(3.2 * ns, 3.6), squeeze=False)
+    rows = 2 if lab is not None else 1
+    fig, axes = plt.subplots(rows, ns, figsize=(3.0 * ns, 3.1 * rows + 0.4), squeeze=False)
     colors = np.array([[0, 0, 0, 0], [1, 0.15, 0.1, 1], [0.1, 1, 0.2, 1], [0.1, 0.8, 1, 1]])
     for s in range(ns):
-        ax = axes[0, s]
-        ax.imshow(img[s], cmap="gray", vmin=0, vmax=255, aspect="auto", interpolation="antialiased")
-        if lab is not None:
-            # thicken the bands for visibility at figure scale
-            m = lab[s]
-            th = m.copy()
-            for d in range(1, 4):
-                th[d:] = np.maximum(th[d:], m[:-d])
-            ax.imshow(colors[th], aspect="auto", interpolation="nearest")
-        if truth is not None and truth.tip_slice == s:
-            ax.plot([truth.tip_ascan], [truth.tip_row], marker="+", color="yellow", ms=10, mew=1.5)
-        ax.set_title(f"slice {s}", fontsize=9)
-        ax.set_xticks([])
-        ax.set_yticks([])
+        for r in range(rows):
+            ax = axes[r, s]
+            ax.imshow(img[s], cmap="gray", vmin=0, vmax=255, aspect="auto", interpolation="antialiased")
+            if r == 1:
+                m = lab[s]
+                th = m.copy()
+                for d in range(1, 4):  # thicken the bands for visibility at figure scale
+                    th[d:] = np.maximum(th[d:], m[:-d])
+                ax.imshow(colors[th], aspect="auto", interpolation="nearest")
+                if truth is not None and truth.tip_slice == s:
+                    ax.plot([truth.tip_ascan], [truth.tip_row], marker="+", color="yellow", ms=10, mew=1.5)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        axes[0, s].set_title(f"slice {s}", fontsize=9)
     if truth is not None:
-        title = f"{title}  phase {truth.phase}, rel. depth {truth.rel_depth:.2f}, dent {truth.indentation_m * 1e6:.0f} um"
+        title = (f"{title}  phase {truth.phase}, tip rel. depth {truth.rel_depth:.2f}, "
+                 f"ILM dent {truth.indentation_m * 1e6:.0f} um")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
