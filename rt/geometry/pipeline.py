@@ -287,6 +287,9 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
 class Geometry:
     """Labels (+ intensities) -> estimate record, allocation-free after ``warmup``. Units: see module doc."""
 
+    #: array arguments of ``_chain``; Numba's dispatcher wraps each in an NRT MemInfo per call (no data copy)
+    N_ARRAY_ARGS = 26
+
     def __init__(self, geom: ScanGeometry | None = None, cfg=None) -> None:
         if cfg is None:
             from retinject.config import load_config
