@@ -105,12 +105,14 @@ def _cli(*a):
     return subprocess.run([sys.executable, "-m", "retinject.cli", "report", *a], capture_output=True, text=True, timeout=120)
 
 
-def test_report_cli_and_errors(tmp_path):
+def test_report_cli_and_errors(tmp_path, capsys):
+    from retinject.cli import main
+
     p = tmp_path / "run.mcap"
     synthetic_run(p, seconds=2.0)
-    r = _cli(str(p), "--out", str(tmp_path / "o"), "--json")
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout.strip().splitlines()[-1])["summary"]["cycles"] == 1000
+    assert main(["report", str(p), "--out", str(tmp_path / "o"), "--json", "--bscans", "1"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["summary"]["cycles"] == 1000
+    assert main(["report", str(p), "--bscans", "99"]) == 2 and "--bscans" in capsys.readouterr().err
     r = _cli(str(tmp_path / "missing.mcap"))
     assert r.returncode == 2 and "no such file" in r.stderr
     (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)

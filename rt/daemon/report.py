@@ -128,7 +128,9 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
         images.append(p)
 
     # 1. depths
-    fig, ax = plt.subplots(figsize=(10, 5), constrained_layout=True)
+    # fixed margins: constrained/tight layout would double the rendering time
+    fig, ax = plt.subplots(figsize=(10, 5))
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.93, bottom=0.1)
     drew = False
     if frm is not None and len(frm):
         tf = (_col(frm, "t_acq_ns") - t0) / 1e9
@@ -161,8 +163,8 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
     # 2. speeds and state
     if cyc is not None and len(cyc):
         tc = (_col(cyc, "t_ns") - t0) / 1e9
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True,
-                                     gridspec_kw={"height_ratios": [3, 1]})
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+        fig.subplots_adjust(left=0.11, right=0.98, top=0.94, bottom=0.08, hspace=0.08)
         for names, label, st in ((("v_cmd_m_s", "v_insert_m_s"), "commanded", "C1"),
                                  (("v_meas_m_s", "v_s_m_s"), "measured", "C0"),
                                  (("vz_cmd_m_s", "v_z_m_s"), "axial (Z) commanded", "C2")):
@@ -197,7 +199,8 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
         if acq is not None and pub is not None:
             hists.append(((pub - acq) / 1e6, "mid-acquisition -> published (estimate age) [ms]"))
     if hists:
-        fig, axs = plt.subplots(1, len(hists), figsize=(4 * len(hists), 3.4), constrained_layout=True, squeeze=False)
+        fig, axs = plt.subplots(1, len(hists), figsize=(4 * len(hists), 3.4), squeeze=False)
+        fig.subplots_adjust(left=0.05, right=0.99, top=0.9, bottom=0.16, wspace=0.25)
         for ax, (v, label) in zip(axs[0], hists):
             v = v[np.isfinite(v)]
             if len(v):
@@ -213,7 +216,8 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
     labs = {(d["frame_seq"], d["slice"]): d for d in (run.get(TOPIC_LABELS) or [])}
     if scans:
         pick = np.unique(np.linspace(0, len(scans) - 1, min(max_bscans, len(scans))).round().astype(int))
-        fig, axs = plt.subplots(1, len(pick), figsize=(4.2 * len(pick), 4.4), constrained_layout=True, squeeze=False)
+        fig, axs = plt.subplots(1, len(pick), figsize=(4.2 * len(pick), 4.4), squeeze=False)
+        fig.subplots_adjust(left=0.01, right=0.99, top=0.93, bottom=0.01, wspace=0.04)
         fseq = _col(frm, "frame_seq")
         for ax, i in zip(axs[0], pick):
             b = scans[i]
