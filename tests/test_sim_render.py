@@ -183,3 +183,17 @@ def test_render_cost_generous_bound(renderer):
         renderer.render(t, tip, img, lab)
         ts.append(time.perf_counter() - t0)
     assert np.median(ts) < 0.2  # the real figure comes from benchmarks/bench_render.py (<= 15 ms goal)
+
+
+def test_weak_shadow_shows_and_labels_the_layers_under_the_needle():
+    t, tip = state(500e-6)
+    r = OctRenderer(G, seed=2, shadow_db=20.0, snr_db=38.0)
+    img, lab = r.render(t, tip)
+    ntop = r.needle_rows(tip)
+    s = t.ground_truth().tip_slice
+    cols = np.nonzero((ntop[s] != NO_NEEDLE) & (ntop[s] >= 0))[0]
+    fr = first_rows(lab, LABEL_RPE)[s, cols]
+    assert (fr >= 0).mean() > 0.9  # visible through a weak shadow -> labelled
+    strong = OctRenderer(G, seed=2)  # default: 40 dB shadow hides everything
+    _, lab2 = strong.render(t, tip)
+    assert (first_rows(lab2, LABEL_RPE)[s, cols] >= 0).mean() == 0.0

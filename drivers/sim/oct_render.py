@@ -31,8 +31,9 @@ A display curve (gain, range, gamma) maps to uint8.
 Labels (uint8, 0 background, 1 needle top surface, 2 ILM, 3 RPE): each surface is a band of
 ``label_band_rows`` (default 4) rows starting exactly at the surface row (``round`` of the float row), so the
 first occurrence of a class along an A-scan is the surface's row (as the public dataset's rasterised
-polylines). No layer label at or below the needle top where the needle shadows (>= 12 dB); the needle band
-only where the needle's top surface is inside the image.
+polylines). No layer label at or below the needle top where the shadow hides the tissue (the shadowed nerve-fibre
+layer less than 3 dB above the noise floor; with the default appearance everywhere under the needle); the
+needle band only where the needle's top surface is inside the image.
 
 Needle: a cylinder of radius ``needle_radius_m`` along u = (cos a, 0, sin a) whose top generatrix in its own
 plane y = tip_y ends at the tip (the bevel's sharp point). A slice at lateral offset dy sees it only when
@@ -63,7 +64,7 @@ _TEX_ROWS = 1024  # texture rows (power of two; rows wrap)
 _TEX_COLS = 2048  # texture columns (>= n_ascans + offset range; no wrap along a row)
 _BLOCK = 64  # A-scans per block (rows of a block outside any structure are pure noise copies)
 _SHADOW_FADE_ROWS = 250.0  # a needle this far above the image top no longer shadows (defocused beam)
-_LABEL_SHADOW_DB = 12.0  # layers are labelled where the needle attenuates them by less than this
+_LABEL_VISIBLE_DB = 3.0  # a layer under the needle is labelled if its shadowed signal stays this far above noise
 
 
 @dataclass(frozen=True)
@@ -420,7 +421,10 @@ class OctRenderer:
         # lowest shadow level that pushes all tissue under -6 dB: below the needle only noise
         full = [lv for lv in range(_NLEV) if (sig_db.max() - ap.shadow_db * lv / (_NLEV - 1)) < -6.0]
         self._full_lvl = full[0] if full else _NLEV
-        self._label_lvl = int(math.ceil(_LABEL_SHADOW_DB / ap.shadow_db * (_NLEV - 1)))
+        # layers are labelled under the needle only where they stay visible: the shadowed NFL more than
+        # _LABEL_VISIBLE_DB above the noise floor (a weak shadow in randomised frames shows the layers)
+        lv_hide = (ap.snr_db + ap.gain_db - _LABEL_VISIBLE_DB) / ap.shadow_db * (_NLEV - 1)
+        self._label_lvl = int(min(max(math.ceil(lv_hide), 1), _NLEV))
         self._n_echo = int(ap.needle_echo_rows)
         self._npeak = int(round(_NF + _U * (ap.snr_db + ap.gain_db + ap.needle_db)))
         self._nslope = int(round(_U * 14.0 / max(self._n_echo, 1)))
