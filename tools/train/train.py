@@ -54,7 +54,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--eval-every", type=int, default=500, help="validate and checkpoint every N steps")
     p.add_argument("--crop-cols", type=int, default=32,
                    help="train on random crops this many core-grid columns wide (k*pool A-scans each; 0 = full width)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: on a shared 2-core box one thread trains ~3x faster than two)")
     p.add_argument("--supervisely", metavar="DIR", help="also train on a Supervisely dataset (real B-scans)")
     p.add_argument("--supervisely-weight", type=float, default=0.5,
                    help="fraction of each batch drawn from the Supervisely set (default 0.5)")
