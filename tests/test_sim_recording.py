@@ -131,3 +131,12 @@ def test_simulate_command_deterministic_with_all_phases(tmp_path, capsys):
 def test_simulate_bad_arguments(tmp_path, capsys, extra, msg):
     rc = main(["simulate", "--out", str(tmp_path / "o"), "--frames", "3"] + extra)
     assert rc == 2 and msg in capsys.readouterr().err
+
+
+def test_replay_loop_and_bad_output_buffer(recorded):
+    path, frames, geom = recorded
+    src = ReplaySource(path, loop=True)
+    ts = [src.next_frame().t_acq_ns for _ in range(len(frames) + 2)]
+    assert np.all(np.diff(ts) == 115_000_000)  # looping continues the time line
+    with pytest.raises(Exception, match="img_out"):
+        src.next_frame(img_out=np.zeros((5, 4, 4), np.uint8))
