@@ -65,6 +65,8 @@ SCHEMA: dict[str, list[Key]] = {
     "segmenter": [
         Key("model", str, "models/onnx/segmenter.onnx", "ONNX model path (relative to the repository/package root or absolute)"),
         Key("threads", int, 1, "ONNX Runtime intra-op threads", 1, 16),
+        Key("min_mean_intensity", float, 0.01, "frame mean below this (fraction of full scale): all-black, not segmented", 0.0, 0.5),
+        Key("max_saturated_fraction", float, 0.5, "more pooled pixels than this fraction at >= 250/255: saturated, not segmented", 0.01, 1.0),
     ],
     "geometry": [
         Key("ransac_trials", int, 64, "RANSAC trials for the needle line (bounds the cost)", 1, 4096),
