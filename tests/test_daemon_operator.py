@@ -150,3 +150,28 @@ def test_ctl_cli(daemon, tmp_path):
     assert r.returncode == 1 and "drives unreachable" in r.stderr
     r = _ctl("status", "--socket", str(tmp_path / "nothing.sock"))
     assert r.returncode == 2 and "no retinject daemon is listening" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_too_many_connections_are_refused_not_fatal(daemon):
+    from rt.daemon.operator import MAX_CLIENTS
+
+    p = daemon.srv.path
+    held = []
+    for _ in range(MAX_CLIENTS):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(p)
+        held.append(s)
+    deadline = time.monotonic() + 5
+    while len(daemon.srv._conns) < MAX_CLIENTS and time.monotonic() < deadline:
+        time.sleep(0.02)
+    extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    extra.settimeout(3)
+    extra.connect(p)
+    assert b"too many operator connections" in extra.recv(4096)
+    extra.close()
+    for s in held:
+        s.close()
+    deadline = time.monotonic() + 5
+    while daemon.srv._conns and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert send_command(p, "status")["ok"] is True

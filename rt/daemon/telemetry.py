@@ -379,6 +379,26 @@ class RingDrain:
 
 
 # -- reading -------------------------------------------------------------------------------------------
+def _fill_flat(arr: np.ndarray, decoded: list) -> bool:
+    """Fast column fill for flat numeric records whose keys are in dtype order (what the writer
+    writes); False (nothing assumed) otherwise, and the caller falls back to per-field lookup."""
+    dt = arr.dtype
+    names = list(dt.names)
+    if not decoded or any(dt.fields[n][0].kind not in "biuf" or dt.fields[n][0].subdtype is not None for n in names):
+        return False
+    try:
+        if any(list(m) != names for m in (decoded[0], decoded[-1])):
+            return False
+        obj = np.array([tuple(m.values()) for m in decoded], dtype=object)
+        if obj.shape != (len(decoded), len(names)):
+            return False
+        for i, n in enumerate(names):
+            arr[n] = obj[:, i].astype(np.float64 if dt.fields[n][0].kind == "f" else dt.fields[n][0])
+        return True
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
 def read_run(path, topics: set[str] | None = None) -> dict:
     """Read a telemetry file (complete or truncated by a crash) into numpy.
 
@@ -423,10 +443,16 @@ def read_run(path, topics: set[str] | None = None) -> dict:
         ch = by_topic[topic]
         sch = schemas.get(ch.schema_id)
         js = json.loads(sch.data) if sch is not None and sch.data else {}
-        decoded = [json.loads(d) for d in datas]
+        try:  # one parse of the whole channel is much cheaper than one per message
+            decoded = json.loads(b"[" + b",".join(datas) + b"]")
+        except ValueError:
+            decoded = [json.loads(d) for d in datas]
         if "x-numpy-dtype" in js:
             dt = dtype_from_schema(js)
             arr = np.zeros(len(decoded), dt)
+            if _fill_flat(arr, decoded):
+                out[topic] = arr
+                continue
             for n in dt.names:
                 col = [m.get(n) for m in decoded]
                 if dt.fields[n][0].kind in "SU":
