@@ -104,3 +104,14 @@ def test_sdnotify_sends_datagrams(tmp_path, abstract):
         os.unlink(path)
     assert n.watchdog() is False  # systemd gone: no exception
     n.close()
+
+
+def test_sample_systemd_unit():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "systemd" / "retinject.service").read_text()
+    keys = dict(line.split("=", 1) for line in text.splitlines() if "=" in line and not line.startswith("#"))
+    assert keys["Type"] == "notify" and keys["KillSignal"] == "SIGTERM"
+    for k in ("WatchdogSec", "CPUAffinity", "LimitRTPRIO", "LimitMEMLOCK", "ExecStart"):
+        assert keys.get(k), k
+    assert "retinject run" in keys["ExecStart"]
