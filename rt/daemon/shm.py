@@ -294,7 +294,9 @@ class Ring(_Block):
     """Lock-free single-producer single-consumer ring of ``capacity`` records of ``dtype``.
 
     Header (uint64): [magic, itemsize, dtype hash, capacity, head, tail, drops]. ``head`` and ``drops``
-    are written only by the producer, ``tail`` only by the consumer.
+    are written only by the producer, ``tail`` only by the consumer. When attaching (``create=False``)
+    ``capacity`` is ignored and read from the header. Size it with ``capacity_for(rate, seconds)`` so
+    that the consumer may stall ``seconds`` without a drop.
     """
 
     def __init__(self, dtype, capacity: int = 8192, name: str | None = None, create: bool = True):
