@@ -81,7 +81,8 @@ def _open(name: str | None, create: bool, size: int, what: str) -> shared_memory
     _check_name(name)
     if create:
         try:
-            return shared_memory.SharedMemory(name=name, create=True, size=size)
+            with _attach_lock:  # never inside another thread's attach window (see below)
+                return shared_memory.SharedMemory(name=name, create=True, size=size)
         except FileExistsError:
             raise ShmError(f"{what} {name!r} already exists (another daemon running, or a stale block: "
                            f"remove /dev/shm/{name.lstrip('/')})") from None
@@ -89,6 +90,9 @@ def _open(name: str | None, create: bool, size: int, what: str) -> shared_memory
         raise ShmError(f"{what}: a name is needed to attach (create=False)")
     # Python 3.11 registers attached blocks with the resource tracker, which would unlink them when the
     # attaching process exits; only the creator owns the block, so suppress that for the attach.
+    # (Unregistering afterwards is not an option: forked children share the creator's tracker, and that
+    # would drop the creator's registration too.) Creation through this module takes the same lock;
+    # SharedMemory blocks created by other code in another thread at this very moment would go untracked.
     with _attach_lock:
         orig = resource_tracker.register
         resource_tracker.register = lambda n, rtype: None if rtype == "shared_memory" else orig(n, rtype)
