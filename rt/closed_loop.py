@@ -430,7 +430,7 @@ def compare(periods=(0.115, 0.25), ps=(0.4, 0.6), vmaxs=(0.3, 0.4), seeds=(0, 1,
                     for vm in vmaxs:
                         for seed in seeds:
                             o = {"control.latency_compensation": lc, "control.target_p": p, "control.v_max_mm_s": vm,
-                                 "sim.randomize_eye": seed > 0}
+                                 "sim.randomize_eye": seed > 0, "pump.volume_ul": 20.0}  # 1.2 s injection: faster
                             if not hold:
                                 o["control.hold_gain"] = 0.0
                             cfg = sim_config(o)

@@ -1,0 +1,9 @@
+"""Control: velocity law, safety envelope, supervisor, Ruckig smoothing, latency compensation.
+
+``Controller`` (``rt.control.controller``) is the one object the control process uses; the records it
+reads and writes are in ``rt.control.records``.
+"""
+from .controller import Controller
+from .records import COMMAND_DTYPE, FEEDBACK_DTYPE, PumpCmd, PumpState, empty_command, empty_feedback
+
+__all__ = ["Controller", "COMMAND_DTYPE", "FEEDBACK_DTYPE", "PumpCmd", "PumpState", "empty_command", "empty_feedback"]
