@@ -108,3 +108,34 @@ def test_config_reaches_the_world():
     assert w.renderer.needle_radius_m == pytest.approx(100e-6)
     fr = w.acquire(0, lambda t: w.tip0_xyz_m)
     assert fr.image.shape == (5, 1024, 500)
+
+
+def test_random_scene_for_training_is_deterministic_and_varied():
+    from drivers.sim.oct_render import OctRenderer
+    from drivers.sim.world import random_scene
+    from rt.scan import ScanGeometry, validate_volume
+
+    g = ScanGeometry()
+    out = []
+    for _ in range(2):
+        r = OctRenderer(g, seed=0, randomize=True)
+        rng = np.random.default_rng(5)
+        out.append([random_scene(g, rng, r) for _ in range(12)])
+    phases = set()
+    for (i1, l1, g1), (i2, l2, g2) in zip(*out):
+        assert np.array_equal(i1, i2) and np.array_equal(l1, l2) and g1 == g2
+        validate_volume(l1, g, labels=True)
+        phases.add(g1.phase)
+        cols = np.nonzero((l1[g1.tip_slice] == LABEL_NEEDLE).any(axis=0))[0]
+        assert abs(cols.max() - g1.tip_ascan) <= 1.0
+    assert phases == {"outside", "border", "inside"}
+
+
+def test_travel_to_rel_depth():
+    w = SimWorld()
+    t = w.tissue
+    for rel in (0.0, 0.5, 0.9):
+        s = t.travel_to_rel_depth(rel)
+        p = t.tip0_xyz_m + U45 * s
+        i, r = t.rest_z(p[0], p[1])
+        assert (p[2] - i) / (r - i) == pytest.approx(rel, abs=1e-3)

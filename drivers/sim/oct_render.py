@@ -410,12 +410,11 @@ class OctRenderer:
             padded = np.concatenate([np.full(len(k), -60.0), prof, np.full(len(k), prof[-1])])
             prof = np.convolve(padded, ker, mode="same")[len(k):-len(k)]
         sig_db = ap.snr_db + ap.gain_db + prof  # dB above the noise floor
-        nl1 = _NL + 1
-        for lv in range(_NLEV):
-            s = sig_db - ap.shadow_db * lv / (_NLEV - 1)
-            tot = 10 * np.log10(1.0 + 10 ** (s / 10))  # signal + noise, linear sum, dB above the floor
-            self._lut[lv * nl1] = _NF  # vitreous: noise only
-            self._lut[lv * nl1 + 1:(lv + 1) * nl1] = np.round(_NF + _U * tot).astype(np.int32)
+        shadow = ap.shadow_db * np.arange(_NLEV)[:, None] / (_NLEV - 1)
+        tot = 10 * np.log10(1.0 + 10 ** ((sig_db[None, :] - shadow) / 10))  # signal + noise (linear sum), dB
+        lut = self._lut.reshape(_NLEV, _NL + 1)
+        lut[:, 0] = _NF  # vitreous: noise only
+        lut[:, 1:] = np.round(_NF + _U * tot)
         vis = np.nonzero(sig_db > -6.0)[0]  # beyond this relative depth: noise only (tissue < -6 dB)
         self._ext_rel = float(vis[-1] + 2) if len(vis) else 1.0
         # lowest shadow level that pushes all tissue under -6 dB: below the needle only noise

@@ -5,6 +5,7 @@ API (stable; used by the OCT renderer, the simulated world and control tests)::
     p = EyeParams.default()            # a typical eye; EyeParams.sample(rng) draws a random one
     t = Tissue(p, geom, tip0_xyz_m=None)
     t.tip0_xyz_m                       # (3,) m, a sensible needle start above the ILM
+    t.travel_to_rel_depth(0.6)         # m of travel along the needle axis from tip0 to that rest depth
     t.advance(t_s, tip_xyz_m)          # step the deformation state to time t_s (s, non-decreasing)
     t.layer_rows(ilm_out, rpe_out)     # fill (n_slices, n_ascans) float rows of the deformed ILM / RPE
     t.layer_z(x_m, y_m)                # deformed (ilm_z, rpe_z) in m at arbitrary points
@@ -283,6 +284,22 @@ class Tissue:
             + p.thickness_undulation * np.sin(2 * np.pi * x / (0.7 * w) + 1.3 * p.undulation_phase_rad + 0.5)
         )
         return ilm, ilm + th
+
+    def travel_to_rel_depth(self, rel_depth: float) -> float:
+        """Travel (m) along the needle axis from ``tip0_xyz_m`` at which the tip reaches ``rel_depth`` of the
+        rest retina (0 ILM, 1 RPE); 5 mm if it never does."""
+        u = np.array([math.cos(self.angle_rad), 0.0, math.sin(self.angle_rad)])
+        s = np.linspace(0.0, 5e-3, 8193)
+        p = self.tip0_xyz_m[:, None] + u[:, None] * s[None, :]
+        i, r = self.rest_z(p[0], p[1])
+        rel = (p[2] - i) / (r - i)
+        k = int(np.argmax(rel >= rel_depth))
+        if rel[k] < rel_depth:
+            return 5e-3
+        if k == 0:
+            return 0.0
+        f = (rel_depth - rel[k - 1]) / (rel[k] - rel[k - 1])
+        return float(s[k - 1] + f * (s[k] - s[k - 1]))
 
     def eye_motion(self, t_s: float) -> float:
         """Whole-eye axial offset m(t) in m (breathing + heartbeat)."""

@@ -5,6 +5,7 @@ API (stable)::
     w = SimWorld(cfg=None, seed=None)      # cfg: retinject.config.Config (None: embedded defaults)
     w.geom, w.tissue, w.renderer, w.params, w.frame_period_ns, w.tip0_xyz_m
     f = w.acquire(t_start_ns, tip_of_t, img_out=None, lab_out=None, labels=True)   # -> SimFrame
+    img, lab, gt = random_scene(geom, rng, renderer)   # one random training frame (random eye, pose, look)
     w.reset()                              # tissue back to rest, frame counter to 0
 
 ``tip_of_t(t_ns) -> (3,) xyz m`` gives the needle tip during the acquisition. A B5-scan takes one frame
@@ -129,3 +130,31 @@ class SimWorld:
         seq = self.frame_seq
         self.frame_seq += 1
         return SimFrame(img, lab, t_mid, t_start_ns, seq, truth, self._tips.copy())
+
+
+def random_scene(geom, rng: np.random.Generator, renderer: OctRenderer, img_out=None, lab_out=None, *,
+                 angle_deg: float = 45.0, speed_m_s: float = 0.3e-3, max_rel_depth: float = 0.9):
+    """One random training frame: a random eye (``EyeParams.sample``), the needle advanced at ``speed_m_s``
+    from its start to a random point between 60 um before the rest ILM and ``max_rel_depth`` (so that
+    outside, denting, just punctured / bouncing back and inside states all occur), rendered with
+    ``renderer`` (build it with ``randomize=True`` for domain randomisation). Returns
+    (img, lab, GroundTruth). Deterministic in ``rng``. ~1 ms plus the render."""
+    tissue = Tissue(EyeParams.sample(rng), geom, angle_deg=angle_deg)
+    a = tissue.angle_rad
+    u = np.array([np.cos(a), 0.0, np.sin(a)])
+    s_ilm = tissue.travel_to_rel_depth(0.0)
+    s_end = tissue.travel_to_rel_depth(max_rel_depth)
+    s = float(rng.uniform(max(s_ilm - 60e-6 / np.sin(a), 0.0), s_end))
+    dt = 0.02
+    t_end = s / speed_m_s
+    n = int(t_end / dt) + 1
+    tip0 = tissue.tip0_xyz_m
+    # start just above the ILM (the far-away part of the approach changes nothing), step to the end
+    t_first = max(0.0, (s_ilm - 20e-6) / speed_m_s)
+    for k in range(n + 1):
+        ts = min(t_first + k * dt, t_end)
+        tissue.advance(ts, tip0 + u * speed_m_s * ts)
+        if ts >= t_end:
+            break
+    img, lab = renderer.render(tissue, tip0 + u * s, img_out, lab_out, frame_seed=int(rng.integers(2**63)))
+    return img, lab, tissue.ground_truth()

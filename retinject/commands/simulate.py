@@ -32,28 +32,6 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a key")
 
 
-def insertion_travel(tissue, final_rel_depth: float) -> float:
-    """Travel along the needle axis (m) from tip0 at which the tip sits at ``final_rel_depth`` of the rest retina."""
-    import numpy as np
-
-    a = tissue.angle_rad
-    u = np.array([math.cos(a), 0.0, math.sin(a)])
-    tip0 = tissue.tip0_xyz_m
-
-    def rel(s):
-        p = tip0 + u * s
-        i, r = tissue.rest_z(p[0], p[1])
-        return (p[2] - float(i)) / (float(r) - float(i))
-
-    lo, hi = 0.0, 5e-3
-    if rel(hi) < final_rel_depth:
-        return hi
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if rel(mid) < final_rel_depth else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
 def run(args) -> int:
     from pathlib import Path
 
@@ -96,7 +74,7 @@ def run(args) -> int:
     world = SimWorld(cfg)
     tissue = world.tissue
     period = world.frame_period_ns
-    travel = insertion_travel(tissue, args.final_depth)
+    travel = tissue.travel_to_rel_depth(args.final_depth)
     dur_s = args.frames * period * 1e-9
     speed = args.speed_mm_s * 1e-3 if args.speed_mm_s is not None else travel / dur_s
     a = tissue.angle_rad
