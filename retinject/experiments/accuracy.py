@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from retinject.experiments.lockstep import frame_errors, model_available, paper_fill, world_layers
+from retinject.experiments.lockstep import frame_errors, model_available, paper_fill, resolve_labels, world_layers
 
 PHASES = ("outside", "border", "inside")
 
@@ -127,8 +127,7 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
         raise ValueError(f"labels {labels!r}: use auto, model or truth")
     base = cfg or load_config()
     base = base.with_overrides({"sim.randomize_eye": True, "sim.randomize_appearance": True})
-    if labels == "auto":
-        labels = "model" if model_available(base) else "truth"
+    labels = resolve_labels(base, labels)
     if labels == "model" and not model_available(base):
         raise ValueError(f"the segmenter model {base.segmenter.model} is not there: use --labels truth")
     perc = _perception(base, labels)

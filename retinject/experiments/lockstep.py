@@ -50,6 +50,7 @@ from rt.kinematics import Kinematics
 from rt.states import Reason, State
 
 BAND_UM = 30.0  # the anatomical target band around L_target (paper: 25-30 um)
+_IDLE = int(State.IDLE)
 _TERMINAL = (int(State.INJECTED), int(State.DONE), int(State.FAULT), int(State.ESTOP))
 _CH = itertools.count()
 
@@ -455,7 +456,8 @@ class TrialSpec:
     processing_ms: float | None = 50.0  # None: measured wall time (not deterministic)
     inpaint: str = "ours"  # ours | paper
     band_um: float = BAND_UM
-    max_s: float = 40.0
+    max_s: float = 40.0  # simulated seconds before a trial is given up
+    max_idle_s: float = 5.0  # a trial that has not started moving after this long ends (never started)
     trace: bool = False
     ablation: str = "baseline"  # name of the ablation variant (for the tables; the changes are in the fields)
     overrides: dict = field(default_factory=dict)
@@ -467,14 +469,49 @@ class TrialSpec:
 METHODS = ("virtual_layer", "fixed_point")
 
 
-def model_available(cfg) -> bool:
-    """Whether the configured ONNX segmenter (and its metadata) exists."""
+MIN_MODEL_DICE = 0.5  # 'auto' uses the ONNX model only when its recorded validation Dice reaches this per class
+
+
+def model_path(cfg):
     from pathlib import Path
 
     p = Path(cfg.segmenter.model)
     if not p.is_absolute():
         p = Path(__file__).resolve().parents[2] / p
+    return p
+
+
+def model_available(cfg) -> bool:
+    """Whether the configured ONNX segmenter (and its metadata) exists."""
+    p = model_path(cfg)
     return p.exists() and p.with_suffix(".json").exists()
+
+
+def model_usable(cfg) -> tuple[bool, str]:
+    """(usable, why): the model exists and its metadata's validation Dice for needle, ILM and RPE are each
+    >= ``MIN_MODEL_DICE`` (a placeholder export from a short training run is not used by 'auto')."""
+    import json
+
+    if not model_available(cfg):
+        return False, f"no model at {model_path(cfg)}"
+    try:
+        meta = json.loads(model_path(cfg).with_suffix(".json").read_text())
+        dice = (meta.get("validation") or {}).get("dice") or {}
+        low = {c: round(float(dice.get(c, 0.0)), 3) for c in ("needle", "ilm", "rpe") if float(dice.get(c, 0.0)) < MIN_MODEL_DICE}
+    except (ValueError, OSError, TypeError, AttributeError) as e:
+        return False, f"unreadable model metadata: {e}"
+    if low:
+        return False, f"model validation Dice below {MIN_MODEL_DICE}: {low}"
+    return True, "ok"
+
+
+def resolve_labels(cfg, labels: str) -> str:
+    """'auto' -> 'model' when ``model_usable`` else 'truth'; 'model'/'truth' unchanged."""
+    if labels == "auto":
+        return "model" if model_usable(cfg)[0] else "truth"
+    if labels not in ("model", "truth"):
+        raise TrialError(f"labels={labels!r}: use auto, model or truth")
+    return labels
 
 
 def trial_config(spec: TrialSpec):
@@ -524,9 +561,7 @@ def run_trial(spec: TrialSpec) -> dict:
     tissue = Tissue(world.params, geom, angle_deg=cfg.robot.insertion_angle_deg)
     T = world.frame_period_ns * 1e-9
     p = float(cfg.control.target_p)
-    labels = spec.labels
-    if labels == "auto":
-        labels = "model" if model_available(cfg) else "truth"
+    labels = resolve_labels(cfg, spec.labels)
     if spec.estimates == "perception":
         perc = _perception(cfg, labels)
         proc = None if spec.processing_ms is None else spec.processing_ms * 1e-3
@@ -644,6 +679,8 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
         clock.advance(dt_ns)
         if st in _TERMINAL:
             break
+        if st <= _IDLE and t_ns * 1e-9 > spec.max_idle_s:
+            break  # never started (e.g. no valid estimate to start from)
     ie = np.abs(np.asarray(inj_err))
     injected = not math.isnan(t_inj1)
     inside = bool(len(inj_rel)) and all(0.0 < r < 1.0 for r in inj_rel)

@@ -1,0 +1,249 @@
+"""``retinject experiment accuracy|targeting|faults``: the paper's protocols in simulation and the fault suite.
+
+* ``accuracy``: Table I (tip / ILM / RPE depth error per phase) on simulated B5-scans through the real perception.
+* ``targeting``: Table II (virtual layer vs fixed point, p x v_max x N eyes), closed loop, lockstep or real time,
+  with ablations; writes trials.jsonl (replayable), cells.csv, summary.json and report.html + PNGs.
+* ``faults``: the fault suite (``retinject.experiments.faults``), when that module is installed.
+
+``--json``: one JSON object on the last line of standard output.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+HELP = "the paper's protocols and the fault suite: accuracy|targeting|faults"
+
+
+def _csv(kind):
+    def parse(s: str):
+        try:
+            return [kind(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of {kind.__name__}") from None
+    return parse
+
+
+def _processing(s: str):
+    if s == "measured":
+        return None
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: a processing time in ms or 'measured'") from None
+    return v
+
+
+def add_arguments(p) -> None:
+    sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    a = sub.add_parser("accuracy", help="Table I: tip, ILM and RPE depth error per phase (outside / border / inside)")
+    a.add_argument("--frames", type=int, default=150, help="simulated B5-scans (cycled over the three phases; default 150)")
+    a.add_argument("--seed", type=int, default=0, help="first seed (sample i uses seed + i)")
+    a.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",
+                   help="segmentation: the ONNX model, the renderer's exact labels, or auto (model if its validation Dice >= 0.5)")
+    a.add_argument("--out", default=None, help="output directory (default runs/experiment-accuracy)")
+    a.add_argument("--json", action="store_true", help="one JSON object on the last line")
+
+    t = sub.add_parser("targeting", help="Table II: virtual layer vs fixed point, closed loop, with ablations")
+    t.add_argument("--trials", type=int, default=5, help="eyes per cell (default 5, as in the paper)")
+    t.add_argument("--seed", type=int, default=0, help="first eye seed (eye i uses seed + i)")
+    t.add_argument("--replay", type=int, nargs="+", metavar="SEED", help="run exactly these eye seeds")
+    t.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep (simulated clock, deterministic, parallel) or realtime (the whole daemon, one at a time)")
+    t.add_argument("--workers", type=int, default=None, help="parallel lockstep trials (default: CPU cores)")
+    t.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto",
+                   help="where lockstep trials run: Ray or Dask when installed (auto), else local processes")
+    t.add_argument("--methods", type=_csv(str), default=["virtual_layer", "fixed_point"], help="comma list")
+    t.add_argument("--p", type=_csv(float), default=[0.4, 0.6], help="target relative depths, comma list")
+    t.add_argument("--vmax", type=_csv(float), default=[0.3, 0.4], help="v_max in mm/s, comma list")
+    t.add_argument("--ablation", type=_csv(str), default=["baseline"],
+                   help="comma list of: baseline, no_latcomp, paper_inpaint, rate_4hz, rate_30hz, no_bounce, "
+                        "breathing, breathing_mc, or 'all'")
+    t.add_argument("--estimates", choices=("perception", "truth"), default="perception",
+                   help="estimates from rendered frames through the real perception, or ground truth + latency")
+    t.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",
+                   help="segmentation in lockstep perception (auto: the ONNX model if its recorded validation Dice >= 0.5, else exact labels)")
+    t.add_argument("--robot", choices=("can", "lag"), default="can",
+                   help="CiA 402 master + simulated drives on a virtual CAN bus, or a first-order lag stage")
+    t.add_argument("--processing-ms", type=_processing, default=50.0,
+                   help="lockstep: fixed perception time after a frame is complete (ms), or 'measured' (not deterministic)")
+    t.add_argument("--band-um", type=float, default=30.0, help="target band around L_target for success (um)")
+    t.add_argument("--traces", type=int, default=2, help="trials per method with depth traces in the report")
+    t.add_argument("--compare-realtime", type=int, default=0, metavar="K",
+                   help="run K sampled trials in both modes and print whether they agree")
+    t.add_argument("--tolerance-um", type=float, default=10.0, help="agreement tolerance of --compare-realtime")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="configuration override for every trial")
+    t.add_argument("--out", default=None, help="output directory (default runs/experiment-targeting)")
+    t.add_argument("--no-report", action="store_true", help="skip the HTML/PNG report")
+    t.add_argument("--json", action="store_true", help="one JSON object on the last line")
+
+    f = sub.add_parser("faults", help="the fault suite (retinject.experiments.faults)")
+    try:
+        fm = importlib.import_module("retinject.experiments.faults")
+    except ModuleNotFoundError as e:
+        if e.name != "retinject.experiments.faults":
+            raise
+        fm = None
+    if fm is not None and hasattr(fm, "add_arguments"):
+        fm.add_arguments(f)
+    else:
+        f.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    f.set_defaults(_faults_module=fm is not None)
+
+
+def _progress(done, total, r):
+    ph = r.get("phase")
+    e = r.get("tip_err_um")
+    print(f"  [{done}/{total}] seed {r['seed']} {ph}: " + (f"tip {e:+.1f} ilm {r['ilm_err_um']:+.1f} rpe {r['rpe_err_um']:+.1f} um"
+                                                           if e is not None else "not found"), file=sys.stderr, flush=True)
+
+
+def _accuracy(args) -> int:
+    from retinject.errors import UserError
+    from retinject.experiments import accuracy
+
+    if args.frames < 3 or args.frames > 100000:
+        raise UserError(f"--frames {args.frames}: use 3..100000")
+    if not 0 <= args.seed < 2**31:
+        raise UserError(f"--seed {args.seed}: use 0..2^31-1")
+    out = Path(args.out or "runs/experiment-accuracy")
+    try:
+        res = accuracy.run(frames=args.frames, seed=args.seed, labels=args.labels, out_dir=out,
+                           progress=None if args.json else _progress)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    accuracy.table(res)
+    res["command"] = "retinject experiment accuracy " + " ".join(sys.argv[3:])
+    if args.json:
+        print(json.dumps({k: v for k, v in res.items()}))
+    return 0
+
+
+def _targeting(args) -> int:
+    from retinject.config import ConfigError, load_config, parse_override
+    from retinject.errors import UserError
+    from retinject.experiments import targeting
+    from retinject.experiments.campaign import run_many, stderr_progress
+    from retinject.experiments.lockstep import TrialError, model_available, model_usable
+
+    abl = list(targeting.ABLATIONS) if args.ablation == ["all"] else args.ablation
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise UserError(f"--workers {args.workers}: use 1..256")
+    if args.trials < 1 or args.trials > 100000:
+        raise UserError(f"--trials {args.trials}: use 1..100000")
+    if not 1.0 <= args.band_um <= 500.0:
+        raise UserError(f"--band-um {args.band_um}: use 1..500")
+    if args.processing_ms is not None and not 0.0 <= args.processing_ms <= 2000.0:
+        raise UserError(f"--processing-ms {args.processing_ms}: use 0..2000 or 'measured'")
+    overrides = dict(parse_override(s) for s in args.set)
+    cfg = load_config().with_overrides(overrides)  # validates the overrides once, with a clear message
+    labels = args.labels
+    if labels == "auto":
+        ok, why = model_usable(cfg)
+        labels = "model" if ok else "truth"
+        if not ok:
+            print(f"labels: the renderer's exact labels ({why}); --labels model forces the ONNX model", file=sys.stderr)
+    if labels == "model" and not model_available(cfg):
+        raise UserError(f"the segmenter model {cfg.segmenter.model} is not there: use --labels truth")
+    try:
+        specs = targeting.plan(trials=args.trials, seed0=args.seed, methods=args.methods, ps=args.p, vmaxs=args.vmax,
+                               ablations=abl, replay=args.replay, estimates=args.estimates, labels=labels,
+                               robot=args.robot, processing_ms=args.processing_ms, band_um=args.band_um,
+                               overrides=overrides)
+        for a in abl:  # validate each variant's configuration before spending minutes
+            from retinject.experiments.lockstep import trial_config
+
+            trial_config(next(s for s in specs if s.ablation == a))
+    except (ValueError, TrialError, ConfigError) as e:
+        raise UserError(str(e)) from None
+    # traces: the first K seeds of each method at the first (p, v_max) cell of the baseline
+    seen: dict = {}
+    for s in specs:
+        if s.ablation == "baseline" and s.p == specs[0].p and s.v_max_mm_s == specs[0].v_max_mm_s:
+            if seen.get(s.method, 0) < args.traces:
+                s.trace = True
+                seen[s.method] = seen.get(s.method, 0) + 1
+    out = Path(args.out or "runs/experiment-targeting")
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = "retinject experiment " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "retinject experiment targeting"
+    t0 = time.perf_counter()
+    comparison = None
+    if args.compare_realtime:
+        if labels != "model":
+            raise UserError("--compare-realtime needs the ONNX segmenter (the daemon runs it): models/onnx/segmenter.onnx")
+        import random
+
+        pick = random.Random(args.seed).sample(specs, min(args.compare_realtime, len(specs)))
+        comparison = targeting.compare_modes(pick, out, args.tolerance_um)
+        results = []
+    elif args.mode == "realtime":
+        if labels != "model":
+            raise UserError("realtime mode runs the whole daemon, which needs the ONNX segmenter "
+                            "(models/onnx/segmenter.onnx); use --mode lockstep --labels truth meanwhile")
+        print(f"running {len(specs)} real-time trials one at a time (each needs the machine's cores for its own "
+              "control and perception processes)", file=sys.stderr)
+        results = []
+        for i, s in enumerate(specs):
+            r = targeting.run_realtime(s, out / "rt" / f"{s.ablation}-{s.method}-p{s.p}-v{s.v_max_mm_s}-s{s.seed}")
+            results.append(r)
+            stderr_progress(i + 1, len(specs), r)
+        info = {"engine": "sequential (real time)", "workers": 1}
+    else:
+        print(f"running {len(specs)} lockstep trials", file=sys.stderr)
+        results, info = run_many(specs, workers=args.workers, engine=args.engine,
+                                 progress=None if args.json else stderr_progress)
+    wall = time.perf_counter() - t0
+    summary = {"command": cmd, "wall_s": wall}
+    if comparison is not None:
+        summary["comparison"] = comparison
+        (out / "compare_modes.json").write_text(json.dumps(comparison, indent=1))
+        if args.json:
+            print(json.dumps(summary))
+        return 0
+    rows = targeting.summarise(results)
+    targeting.table(rows)
+    errs = [r for r in results if r.get("error")]
+    for r in errs[:5]:
+        print(f"trial error (seed {r['seed']} {r['method']}): {r['error']}", file=sys.stderr)
+    walls = [r["wall_s"] for r in results if r.get("wall_s")]
+    meta = {"command": cmd, "mode": args.mode, "labels": labels, "estimates": args.estimates, "robot": args.robot,
+            "processing_ms": args.processing_ms, "band_um": args.band_um, "trials": len(results),
+            "engine": info["engine"], "workers": info["workers"], "wall_s": wall,
+            "trial_wall_s_mean": sum(walls) / len(walls) if walls else None, "cpus": os.cpu_count(),
+            "ablations": {a: targeting.ABLATIONS[a][0] for a in abl}, "overrides": overrides}
+    files = targeting.write_outputs(out, results, rows, meta)
+    if not args.no_report:
+        from retinject.experiments.report import write_html
+
+        files["report"] = str(write_html(out, results, rows, meta))
+    targets = targeting.check_targets(rows)
+    print(f"{len(results)} trials in {wall:.0f} s ({info['engine']}, {info['workers']} workers; "
+          f"{meta['trial_wall_s_mean'] or 0:.1f} s per trial); outputs in {out}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({**meta, "cells": rows, "targets": targets, "files": files, "trial_errors": len(errs)}))
+    return 1 if errs and len(errs) == len(results) else 0
+
+
+def _faults(args) -> int:
+    from retinject.errors import UserError
+
+    if not getattr(args, "_faults_module", False):
+        raise UserError("the fault suite is not available in this build (retinject.experiments.faults is missing)")
+    return int(importlib.import_module("retinject.experiments.faults").run(args) or 0)
+
+
+def run(args) -> int:
+    from retinject.errors import UserError
+
+    if args.experiment == "accuracy":
+        return _accuracy(args)
+    if args.experiment == "targeting":
+        return _targeting(args)
+    if args.experiment == "faults":
+        return _faults(args)
+    raise UserError("choose an experiment: accuracy, targeting or faults (retinject experiment --help)")

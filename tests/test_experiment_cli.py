@@ -1,0 +1,81 @@
+"""``retinject experiment``: reduced experiments end to end, and bad arguments giving clear errors."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from retinject.cli import main
+
+
+def _last_json(out: str) -> dict:
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_targeting_reduced_end_to_end(tmp_path, capsys):
+    rc = main(["experiment", "targeting", "--trials", "1", "--p", "0.6", "--vmax", "0.4", "--workers", "1",
+               "--estimates", "truth", "--robot", "lag", "--set", "pump.volume_ul=5", "--set", "control.hold_s=0.5",
+               "--out", str(tmp_path), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    s = _last_json(out)
+    cells = {(c["method"], c["p"]): c for c in s["cells"]}
+    vl = cells[("virtual_layer", 0.6)]
+    fp = cells[("fixed_point", 0.6)]
+    assert vl["n"] == 1 and fp["n"] == 1 and vl["errors"] == 0
+    assert vl["success"] == 1 and vl["final_error_um_mean"] < 30.0
+    for k in ("trials", "cells", "summary", "report"):
+        assert (tmp_path / s["files"][k].split("/")[-1]).exists()
+    assert (tmp_path / "final_error_baseline.png").exists() and (tmp_path / "traces.png").exists()
+    trials = [json.loads(x) for x in (tmp_path / "trials.jsonl").read_text().splitlines()]
+    assert {t["seed"] for t in trials} == {0} and all("spec" in t for t in trials)
+    assert "paper" in out and "virtual_layer" in out
+
+
+def test_accuracy_reduced_end_to_end(tmp_path, capsys):
+    rc = main(["experiment", "accuracy", "--frames", "3", "--labels", "truth", "--out", str(tmp_path), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    s = _last_json(out)
+    assert set(s["phases"]) >= {"outside", "border", "inside", "all"}
+    allp = s["phases"]["all"]
+    assert allp["n"] == 3 and allp["found"] >= 2
+    assert allp["tip"]["abs_mean"] < 20.0 and allp["ilm"]["abs_mean"] < 30.0
+    assert (tmp_path / "accuracy_table.csv").exists() and (tmp_path / "accuracy.json").exists()
+    assert "paper" in out
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["targeting", "--trials", "0"], "--trials"),
+    (["targeting", "--methods", "nearest"], "method"),
+    (["targeting", "--p", "1.5"], "p=1.5"),
+    (["targeting", "--vmax", "3"], "v_max"),
+    (["targeting", "--ablation", "nope"], "ablation"),
+    (["targeting", "--set", "control.bogus=1"], "bogus"),
+    (["targeting", "--workers", "0"], "--workers"),
+    (["targeting", "--labels", "truth", "--mode", "realtime"], "realtime"),
+    (["accuracy", "--frames", "1"], "--frames"),
+    ([], "choose an experiment"),
+])
+def test_bad_arguments_are_one_line_errors(argv, msg, capsys, tmp_path):
+    rc = main(["experiment", *argv, "--out", str(tmp_path)] if argv else ["experiment"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert msg in err and "Traceback" not in err
+
+
+def test_unparseable_list_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "targeting", "--p", "abc"])
+    assert e.value.code == 2
+    assert "comma-separated" in capsys.readouterr().err
+
+
+def test_faults_dispatch_or_clear_message(capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("retinject.experiments.faults") is not None:
+        pytest.skip("the fault suite is installed; its own tests cover it")
+    rc = main(["experiment", "faults"])
+    assert rc == 2
+    assert "not available" in capsys.readouterr().err
