@@ -72,11 +72,12 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ransac_trials", int, 64, "RANSAC trials for the needle line (bounds the cost)", 1, 4096),
         Key("ransac_threshold_rows", float, 5.0, "RANSAC inlier residual (x-z plane, perpendicular to the line)", 0.1, 100.0, "rows"),
         Key("ransac_seed", int, 12345, "RANSAC seed (deterministic per frame)", 0, 2**31 - 1),
-        Key("refine", bool, True, "sub-pixel refinement of surfaces on full-resolution intensities"),
+        Key("refine", bool, True, "refine the needle (and tip end) on full-resolution intensities when the labels are coarser"),
+        Key("refine_layers", bool, False, "also refine ILM/RPE on the intensities (else: label pixel centre + slope correction)"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
         Key("ransac_min_sep_ascans", float, 10.0, "RANSAC: the two sampled points are at least this far apart", 0.0, 1000.0, "A-scans"),
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),
-        Key("refine_window_rows", float, 3.0, "surface refinement: search +/- this many full-res rows (plus half a label row)", 0.5, 50.0, "rows"),
+        Key("refine_window_rows", float, 1.5, "surface refinement: search the label pixel's rows +/- this many full-res rows", 0.5, 50.0, "rows"),
         Key("refine_min_contrast", float, 12.0, "surface refinement: minimum edge step (uint8 grey levels) to accept", 0.0, 255.0, "grey"),
         Key("tip_search_px", int, 4, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
@@ -165,6 +166,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("control_cpu", int, 0, "CPU of the control process", 0, 255),
         Key("perception_cpu", int, 1, "CPU of the perception process", 0, 255),
         Key("fifo_priority", int, 80, "SCHED_FIFO priority of the control process", 1, 99),
+        Key("perception_priority", int, 50, "SCHED_FIFO priority of the perception process (0 = normal scheduling)", 0, 98),
+        Key("drives_priority", int, 70, "simulation: SCHED_FIFO priority of the simulated drives (they stand in for hardware; 0 = normal)", 0, 98),
         Key("socket", str, "/tmp/retinject.sock", "operator Unix socket path"),
         Key("run_dir", str, "runs", "where telemetry (MCAP) is written"),
         Key("max_duration_s", float, 120.0, "give up and stop after this long", 1.0, 86400.0, "s"),
@@ -250,7 +253,10 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 def _check_number(where: str, key: Key, v: Any, typ: type) -> Any:
     if typ is float and isinstance(v, int) and not isinstance(v, bool):
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # TOML integers have no size limit in tomllib
+            raise ConfigError(f"{where}: integer {str(v)[:12]}... is out of range{_range(key)}") from None
     if typ is int and isinstance(v, float) and v.is_integer():
         v = int(v)
     if not isinstance(v, typ) or isinstance(v, bool):

@@ -74,6 +74,10 @@ EMCY_VELOCITY = 0x8400
 EMCY_FOLLOWING = 0x8611
 EMCY_POSITION_LIMIT = 0x8612
 MODE_CSV = 9
+#: Shortest SYNC-loss window: 10 communication periods but never under 100 ms, so that a host pause of a
+#: virtual CPU (milliseconds to ~20 ms on these KVM guests) is not taken for a dead master; the heartbeat
+#: consumer (0x1016) is the second line.
+SYNC_WATCHDOG_MIN_S = 0.100
 
 ABORT_TOGGLE = 0x05030000
 ABORT_TIMEOUT = 0x05040000
@@ -240,6 +244,7 @@ class SimDrive:
         self._cw_prev = 0
         self._limit_active = False
         self._target_reached = False
+        self._sync_actuals()
 
     def _reset_comm_state(self, now: float) -> None:
         self.nmt = NMT_BOOT
@@ -353,7 +358,7 @@ class SimDrive:
         # SYNC watchdog
         period_us = self.values.get((0x1006, 0), 0)
         if period_us and self._last_sync is not None and self.nmt == NMT_OPERATIONAL:
-            if now_s - self._last_sync > max(10 * period_us * 1e-6, 0.020):
+            if now_s - self._last_sync > max(10 * period_us * 1e-6, SYNC_WATCHDOG_MIN_S):
                 self._last_sync = None
                 self._comm_lost(EMCY_SYNC_LOST, now_s)
         if self.nmt == NMT_OPERATIONAL:
@@ -473,6 +478,7 @@ class SimDrive:
             p.cob = c & 0x7FF
 
     def _pack_tpdo(self, p: _Pdo) -> bytes:
+        self._sync_actuals()
         vals = self.values
         return b"".join(v.st.pack(vals[(v.index, v.sub)]) for v in p.mapping)
 

@@ -15,7 +15,8 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | cycle_ring | ring  | control    | parent             | every control cycle (``CYCLE_RECORD``) |
 | opcmd      | slot  | parent     | control            | operator command with a sequence number |
 | pump       | slot  | parent     | control            | pump state and infused volume |
-| health     | slot x3 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
+| axes       | slot  | drives     | world              | simulated stage positions (m), every drive step (1 ms) |
+| health     | slot x4 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
 """
 from __future__ import annotations
 
@@ -97,7 +98,9 @@ STAGE_STARTING, STAGE_READY, STAGE_RUNNING, STAGE_STOPPING, STAGE_EXITED, STAGE_
 EXIT_DTYPE = np.dtype([("exit", np.uint8), ("reason", np.int32)], align=True)  # exit: 1 control only, 2 everyone
 EXIT_CONTROL, EXIT_ALL = 1, 2
 
-PROCS = ("world", "perception", "control")
+AXES_DTYPE = np.dtype([("t_ns", np.int64), ("pos_m", np.float64, 8)], align=True)
+
+PROCS = ("drives", "world", "perception", "control")
 
 
 @dataclass
@@ -128,12 +131,13 @@ class Channels:
         self.opcmd = mk(OPCMD_DTYPE, "opcmd")
         self.pump = mk(PUMP_DTYPE, "pump")
         self.exit = mk(EXIT_DTYPE, "exit")
+        self.axes = mk(AXES_DTYPE, "axes")
         self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
         self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
         self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.pump,
-                     self.exit, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
+                     self.exit, self.axes, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
 
     @staticmethod
     def new_spec(geom, label_shape, control_rate_hz: float, frame_rate_hz: float) -> ChannelSpec:

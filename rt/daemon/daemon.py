@@ -3,11 +3,12 @@
 Process layout (DESIGN.md sec. 4)::
 
     parent (this; unpinned, normal priority)
-      |- world       simulated drives on the CAN bus + eye + OCT scanner (simulation only)
+      |- drives      simulated CiA 402 drives on the CAN bus (simulation only)
+      |- world       simulated eye + OCT scanner, needle placed by the drives (simulation only)
       |- perception  core daemon.perception_cpu: frame -> segmentation -> geometry -> estimate
       '- control     core daemon.control_cpu, SCHED_FIFO: feedback -> Controller -> CAN set-points
 
-Start-up order: shared memory -> world (drives answer on the bus, frames flow) -> perception (model
+Start-up order: shared memory -> drives (answering on the bus) -> world (frames flow) -> perception (model
 loaded and warmed up) -> control (drives configured to OPERATION ENABLED, loop running) -> operator socket
 -> READY (sd_notify). Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
 drives disabled, then perception and world exit; telemetry is drained to the end and the MCAP file closed;
@@ -70,6 +71,8 @@ class Daemon:
         self.stop_reason = ""
         self._signal = 0
         self.summary: dict = {}
+        self.truth_last = None
+        self.hold_truths = []
         self.floor_seconds = float(floor_seconds)
         self.bench_seconds = float(bench_seconds)
         self.floor: dict | None = None
@@ -178,13 +181,14 @@ class Daemon:
                 self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
             ctx = mp.get_context("spawn")
             from rt.daemon.control_proc import run_control
+            from rt.daemon.drives_proc import run_drives
             from rt.daemon.perception_proc import run_perception
             from rt.daemon.world_proc import run_world
 
             raw = cfg.as_dict()
-            targets = {"world": run_world, "perception": run_perception, "control": run_control}
+            targets = {"drives": run_drives, "world": run_world, "perception": run_perception, "control": run_control}
             t_ready = {}
-            for name in ("world", "perception", "control"):
+            for name in ("drives", "world", "perception", "control"):
                 p = ctx.Process(target=targets[name], args=(raw, spec, self.fault_plan), name=f"retinject-{name}", daemon=False)
                 p.start()
                 procs[name] = p
@@ -198,9 +202,6 @@ class Daemon:
             self.startup_s = (time.monotonic_ns() - t_begin) / 1e9
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")
-            if cfg.control.auto_start:
-                self._send(Command.START)
-                self._event("operator", "auto start (control.auto_start)")
             self._loop(procs, drain, pump, srv, t_begin)
         except Exception as e:
             self.stop_reason = self.stop_reason or f"{type(e).__name__}: {e}"
@@ -253,6 +254,7 @@ class Daemon:
         truth = np.zeros((), TRUTH_DTYPE)
         last_state = -1
         last_reason = -1
+        auto_started = False
         stop_sent_ns = 0
         done_ns = 0
         last_wd = 0
@@ -318,10 +320,7 @@ class Daemon:
             for name, p in procs.items():
                 h = health[name]
                 dead = (not p.is_alive()) or h["stage"] == STAGE_FAILED
-                silent = h["t_ns"] and (now - h["t_ns"]) > PERCEPTION_SILENCE_S * 1e9 and name != "perception"
-                if name == "perception" and p.is_alive() and h["t_ns"] and (now - h["t_ns"]) > PERCEPTION_SILENCE_S * 1e9 \
-                        and self._frames_published_recently():
-                    silent = True
+                silent = bool(h["t_ns"]) and (now - h["t_ns"]) > PERCEPTION_SILENCE_S * 1e9
                 if (dead or silent) and not getattr(p, "_reported", False):
                     p._reported = True
                     why = h["error"] or (f"exit code {p.exitcode}" if not p.is_alive() else "no heartbeat")
@@ -379,23 +378,26 @@ class Daemon:
     def _read_frames(self) -> int:
         return self.ch.estimate.version()
 
-    def _frames_published_recently(self) -> bool:
-        return self.ch.frame.version() > 0
-
     def _shutdown(self, procs, srv) -> None:
         from rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
 
         if self.progress:
             sys.stderr.write("\n")
+        if self.ch is None:
+            if srv is not None:
+                srv.close()
+            return
         ex = np.zeros((), EXIT_DTYPE)
         # control first (it stops the needle and disables the drives), then the others
-        for name in ("control", "perception", "world"):
+        for name in ("control", "perception", "world", "drives"):
             ex["exit"] = EXIT_CONTROL if name == "control" else EXIT_ALL
             self.ch.exit.write(ex)
             p = procs.get(name)
             if p is None:
                 continue
             p.join(timeout=12.0 if name == "control" else 5.0)
+            if name == "control" and p.exitcode not in (0, None):
+                time.sleep(1.5)  # control died: let the simulated drives' own watchdogs act, recorded in the truth
             if name == "control" and self.floor_seconds and self.ch is not None:
                 self._measure_floor()
             if p.is_alive():
@@ -405,7 +407,12 @@ class Daemon:
                 if p.is_alive():
                     p.kill()
                     p.join(timeout=2.0)
-        health = self._read_health() if self.ch is not None else {}
+        health = self._read_health()
+        from rt.daemon.channels import TRUTH_DTYPE
+
+        tr = np.zeros((), TRUTH_DTYPE)
+        if self.ch.truth.read(tr) > 0:
+            self.truth_last = tr
         try:
             from rt.daemon.telemetry import RingDrain  # noqa: F401
 

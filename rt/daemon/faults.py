@@ -7,12 +7,13 @@ A fault plan is a list of dicts, given to the daemon (``Daemon(cfg, fault_plan=.
 A fault fires once, ``delay_s`` after the controller first enters ``state`` (default APPROACH, i.e. the
 insertion started), and is applied by the process it belongs to:
 
-world process (the simulated devices)
+world process (the simulated eye and scanner)
     oct_stop             frames stop arriving
     oct_pause            no frames for ``duration_s``, then they resume (late frames, then a burst)
     oct_zeros / oct_saturated / oct_missing_slice / oct_noise    the next ``frames`` frames are corrupted
     oct_no_needle        the needle is invisible (rows above the ILM blanked) for ``frames`` frames
     eye_jump             the whole retina jumps by ``amplitude_um`` (eye motion beyond plausible)
+drives process (the simulated CiA 402 drives and the bus)
     drive_fault          drive ``node`` goes to FAULT and sends EMCY ``code``
     drive_drop_tpdo      drive ``node`` stops sending TPDOs
     drive_hb_stop        drive ``node`` stops its heartbeat
@@ -34,11 +35,12 @@ import numpy as np
 from rt.states import State
 
 WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
-               "oct_no_needle", "eye_jump", "drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump",
-               "drive_bus_off", "drive_delay", "bus_error"}
+               "oct_no_needle", "eye_jump"}
+DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump", "drive_bus_off", "drive_delay",
+               "bus_error"}
 PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
 CONTROL_KINDS = {"overrun_storm"}
-ALL_KINDS = WORLD_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
+ALL_KINDS = WORLD_KINDS | DRIVE_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
 
 
 def validate_plan(plan: list) -> list[dict]:
@@ -92,15 +94,55 @@ class Trigger:
         return out
 
 
-class WorldFaults:
-    """Applies world-side faults to the simulated drives, bus, eye and scanner."""
+class DriveFaults:
+    """Applies drive and bus faults to the simulated drives (in the drives process)."""
 
-    def __init__(self, plan: list, drives, bus, status_slot=None, tissue=None, channel: str = "") -> None:
-        self.trigger = Trigger(plan, WORLD_KINDS, status_slot) if (plan and status_slot is not None) else None
+    def __init__(self, plan: list, drives, status_slot=None, channel: str = "") -> None:
+        self.trigger = Trigger(plan, DRIVE_KINDS, status_slot) if (plan and status_slot is not None) else None
         self.drives = {d.node_id: d for d in drives}
-        self.bus = bus
-        self.tissue = tissue
         self.channel = channel
+        self.fired: list[dict] = []
+
+    def poll(self, now_ns: int) -> None:
+        if self.trigger is None:
+            return
+        for f in self.trigger.due(now_ns):
+            self.fired.append(f)
+            self._apply(f)
+
+    def _apply(self, f: dict) -> None:
+        k = f["kind"]
+        now_s = time.monotonic()
+        d = self.drives.get(int(f.get("node", next(iter(self.drives)))))
+        if d is None and k != "bus_error":
+            raise ValueError(f"fault {k}: no drive with node id {f.get('node')}")
+        if k == "drive_fault":
+            d.raise_fault(int(f.get("code", 0x5530)), now_s)
+        elif k == "drive_drop_tpdo":
+            d.drop_tpdo = True
+        elif k == "drive_hb_stop":
+            d.heartbeat_stopped = True
+        elif k == "drive_pos_jump":
+            d.jump_position(float(f.get("counts", 5000)))
+        elif k == "drive_bus_off":
+            d.go_bus_off(float(f.get("duration_s", 1.0)), now_s)
+        elif k == "drive_delay":
+            d.delay_s = float(f.get("frame_delay_s", 0.05))
+        elif k == "bus_error":
+            from can import BusState
+
+            from drivers.can.testbus import UdsBus
+
+            st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
+            UdsBus.inject_state(self.channel, st)
+
+
+class WorldFaults:
+    """Applies world-side faults to the simulated eye and scanner."""
+
+    def __init__(self, plan: list, status_slot=None, tissue=None) -> None:
+        self.trigger = Trigger(plan, WORLD_KINDS, status_slot) if (plan and status_slot is not None) else None
+        self.tissue = tissue
         self.frames_stopped = False
         self._pause_until = 0
         self._corrupt: list[tuple[str, int]] = []  # (kind, frames left)
@@ -118,8 +160,6 @@ class WorldFaults:
 
     def _apply(self, f: dict, now_ns: int) -> None:
         k = f["kind"]
-        now_s = time.monotonic()
-        d = self.drives.get(int(f.get("node", next(iter(self.drives)))))
         if k == "oct_stop":
             self.frames_stopped = True
         elif k == "oct_pause":
@@ -129,25 +169,6 @@ class WorldFaults:
             self._corrupt.append((k, int(f.get("frames", 1000000))))
         elif k == "eye_jump" and self.tissue is not None:
             self.tissue.jump_m = getattr(self.tissue, "jump_m", 0.0) + float(f.get("amplitude_um", 300.0)) * 1e-6
-        elif k == "drive_fault":
-            d.raise_fault(int(f.get("code", 0x5530)), now_s)
-        elif k == "drive_drop_tpdo":
-            d.drop_tpdo = True
-        elif k == "drive_hb_stop":
-            d.heartbeat_stopped = True
-        elif k == "drive_pos_jump":
-            d.jump_position(float(f.get("counts", 5000)))
-        elif k == "drive_bus_off":
-            d.go_bus_off(float(f.get("duration_s", 1.0)), now_s)
-        elif k == "drive_delay":
-            d.delay_s = float(f.get("delay_s_frames", 0.05))
-        elif k == "bus_error":
-            from can import BusState
-
-            from drivers.can.testbus import UdsBus
-
-            st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
-            UdsBus.inject_state(self.channel, st)
 
     def corrupt_frame(self, img: np.ndarray, now_ns: int) -> np.ndarray | None:
         """The frame to publish (possibly corrupted in place), or None to drop it."""

@@ -30,7 +30,8 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     health = ch.Health(chans.health["perception"], clock)
     health.set(stage=ch.STAGE_STARTING)
     try:
-        rt_info = apply_rt(cfg.daemon.perception_cpu, None, lock_memory=False, want_rt=cfg.daemon.rt)
+        rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.perception_priority or None, lock_memory=True,
+                           want_rt=cfg.daemon.rt)
         from rt.perception import Perception
 
         perc = Perception(cfg)
@@ -63,6 +64,9 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                     slow_ns = int(float(f.get("extra_ms", 200.0)) * 1e6)
             v = chans.frame.version()
             if v == last:
+                now = clock.now_ns()
+                if now - health.rec["t_ns"] > 100_000_000:  # alive while waiting for frames
+                    health.beat(frames)
                 time.sleep(0.0005)
                 continue
             if chans.frame.read(frame) < 0:

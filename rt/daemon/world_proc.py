@@ -1,10 +1,10 @@
-"""The simulated world process: simulated CiA 402 drives on the CAN bus + the eye + the OCT scanner.
+"""The simulated world process: the eye + the OCT scanner, with the needle where the drives put it.
 
-Runs outside the control process (as real drives and a real scanner do), unpinned or on the perception
-core, at normal priority so that it never starves the control loop. It
+Runs outside the control process (as a real scanner does), unpinned, at normal priority so that it never
+starves the control loop. It
 
-* serves one ``SimDrive`` per configured node on the bus (``DriveSimRunner`` thread, 1 ms step); the
-  drive thread records the stage positions in a preallocated history (t, x, y, z),
+* reads the simulated stage positions (``axes`` slot, written by the drives process every millisecond)
+  every millisecond between renders into a preallocated history (t, x, y, z),
 * acquires a B5-scan every ``sim.frame_period_ms``: when a window [t, t + T) has passed, the frame is
   rendered with the needle where the history says it was at each slice's sampling time and published
   into the ``frame`` slot (a newer frame replaces an unread one),
@@ -75,27 +75,17 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     chans = ch.Channels(spec, create=False)
     health = ch.Health(chans.health["world"], clock)
     health.set(stage=ch.STAGE_STARTING)
-    runner = bus = None
     try:
-        import can
-
-        from drivers.can.drive_sim import DriveSimRunner, SimDrive
         from drivers.sim.world import SimWorld
 
         world = SimWorld(cfg)
-        nodes = list(cfg.can.nodes)
-        if len(nodes) != 3:
-            raise ValueError("the simulated world needs 3 axes (x, y, z stage); can.nodes has %d" % len(nodes))
+        if len(cfg.can.nodes) != 3:
+            raise ValueError("the simulated world needs 3 axes (x, y, z stage); can.nodes has %d" % len(cfg.can.nodes))
         hist = TipHistory(world.tip0_xyz_m)
-        pos = np.zeros(len(nodes), np.float64)
-
-        def on_step(now_s, r):
-            hist.record(time.monotonic_ns(), pos)
-
-        bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, bitrate=cfg.can.bitrate)
-        drives = [SimDrive(n, counts_per_mm=cfg.robot.counts_per_mm, start_s=time.monotonic()) for n in nodes]
-        runner = DriveSimRunner(bus, drives, positions_out=pos, on_step=on_step).start()
-        faults = flt.WorldFaults(fault_plan or [], drives, bus, chans.status, world.tissue, cfg.can.channel)
+        axes = np.zeros((), ch.AXES_DTYPE)
+        pos = np.zeros(3, np.float64)
+        axes_ver = 0
+        faults = flt.WorldFaults(fault_plan or [], chans.status, world.tissue)
 
         frame_buf = np.zeros((), ch.frame_dtype(spec.shape))
         truth = np.zeros((), ch.TRUTH_DTYPE)
@@ -108,6 +98,11 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         frames = 0
         next_truth = 0
         while not chans.exit_requested(exit_rec):
+            v = chans.axes.version()
+            if v != axes_ver and chans.axes.read(axes) > 0:
+                axes_ver = v
+                pos[:] = axes["pos_m"][:3]
+                hist.record(int(axes["t_ns"]), pos)
             now = clock.now_ns()
             faults.poll(now)
             if now >= t_start + period and not faults.frames_stopped:
@@ -162,8 +157,4 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         health.set(stage=ch.STAGE_FAILED, error=f"{type(e).__name__}: {e}", info=traceback.format_exc()[-390:])
         return 1
     finally:
-        if runner is not None:
-            runner.stop()
-        if bus is not None:
-            bus.shutdown()
         chans.close()
