@@ -59,7 +59,8 @@ _NF = 200  # noise-floor level in internal units
 _LUT_PER_UNIT = 512  # table entries per unit of relative depth (ILM 0 .. RPE 1)
 _LUT_UNITS = 3.0  # the table covers relative depth [0, 3): retina, choroid, sclera
 _NL = int(_LUT_PER_UNIT * _LUT_UNITS)
-_NLEV = 17  # quantised shadow levels (0 none .. 16 full)
+_LEV_DB = 1.0  # attenuation step of the table levels (dB)
+_NLEV = 61  # attenuation levels 0 .. 60 dB (needle shadow, lateral gain variation)
 _TEX_ROWS = 1024  # texture rows (power of two; rows wrap)
 _TEX_COLS = 2048  # texture columns (>= n_ascans + offset range; no wrap along a row)
 _BLOCK = 64  # A-scans per block (rows of a block outside any structure are pure noise copies)
@@ -86,6 +87,7 @@ class Appearance:
     needle_echo_rows: int = 5  # rows, bright echo of the metal surface
     needle_gain_var_db: float = 3.0  # dB, variation of the needle brightness along the shaft
     shadow_db: float = 40.0  # dB, attenuation of the tissue signal below the metal
+    lateral_gain_var_db: float = 2.0  # dB, smooth signal attenuation variation across the B-scan
 
     RANGES = {
         "snr_db": (18.0, 40.0),
@@ -103,6 +105,7 @@ class Appearance:
         "needle_echo_rows": (2, 12),
         "needle_gain_var_db": (0.0, 8.0),
         "shadow_db": (20.0, 60.0),
+        "lateral_gain_var_db": (0.0, 6.0),
     }
 
     def __post_init__(self) -> None:
@@ -184,8 +187,8 @@ def textures() -> list[np.ndarray]:
 
 
 @njit(cache=True, nogil=True)
-def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl, gain_var, phase):
-    """Needle top row per column, brightness variation (units) and shadow level (0.._NLEV-1)."""
+def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl, gain_var, phase, shadow_db):
+    """Needle top row per column, brightness variation (units) and shadow attenuation level (0.._NLEV-1)."""
     ns, na = ntop.shape
     ta = sa / ca
     half = 0.5 * (xs[1] - xs[0]) if na > 1 else 0.0  # the tip's nearest A-scan still shows it
@@ -219,7 +222,7 @@ def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl
                     f = 1.0 + r / _SHADOW_FADE_ROWS
                     if f < 0.0:
                         f = 0.0
-                lvl[s, a] = int(f * (_NLEV - 1) + 0.5)
+                lvl[s, a] = min(int(f * shadow_db / _LEV_DB + 0.5), _NLEV - 1)
             else:
                 ntop[s, a] = NO_NEEDLE
                 ngain_u[s, a] = 0
@@ -227,7 +230,7 @@ def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _render(img, ilm, kscale, ntop, ngain, lvl, lut, ext_rel, full_lvl, npeak, nslope, n_echo, spk, tnoise,
+def _render(img, ilm, kscale, ntop, ngain, lvl, lvc, lut, ext_rel, full_lvl, npeak, nslope, n_echo, spk, tnoise,
             offs, tone, blo, bhi):
     ns, nr, na = img.shape
     MR = spk.shape[0] - 1
@@ -241,6 +244,7 @@ def _render(img, ilm, kscale, ntop, ngain, lvl, lut, ext_rel, full_lvl, npeak, n
         ks_s = kscale[s]
         nt_s = ntop[s]
         lv_s = lvl[s]
+        lc_s = lvc[s]
         # per block: the rows where anything but plain noise can show
         for b in range(nb):
             lo = nr
@@ -288,7 +292,7 @@ def _render(img, ilm, kscale, ntop, ngain, lvl, lut, ext_rel, full_lvl, npeak, n
                 rel = (frow - il_s[a]) * ks_s[a]
                 ri = np.int32(rel + np.float32(1.0))
                 ri = max(np.int32(0), min(ri, np.int32(_NL)))
-                lv = lv_s[a] if row >= nt_s[a] else np.int32(0)
+                lv = lv_s[a] if row >= nt_s[a] else lc_s[a]
                 hv = lut[np.uint64(lv * nl1 + ri)] + np.int32(srow[a + uox])
                 hv = max(np.int32(0), min(hv, np.int32(1023)))
                 out[a] = tone[np.uint64(hv)]
@@ -380,6 +384,8 @@ class OctRenderer:
         self._ntop = np.empty((ns, na), np.int32)
         self._ngain = np.empty((ns, na), np.int32)
         self._lvl = np.empty((ns, na), np.int32)
+        self._lvc = np.empty((ns, na), np.int32)
+        self._lvl_sh = np.empty((ns, na), np.int32)
         self._tips = np.empty((ns, 3), np.float64)
         self._offs = np.empty((ns, 2), np.int64)
         self._lut = np.empty(_NLEV * (_NL + 1), np.int32)
@@ -410,7 +416,7 @@ class OctRenderer:
             padded = np.concatenate([np.full(len(k), -60.0), prof, np.full(len(k), prof[-1])])
             prof = np.convolve(padded, ker, mode="same")[len(k):-len(k)]
         sig_db = ap.snr_db + ap.gain_db + prof  # dB above the noise floor
-        shadow = ap.shadow_db * np.arange(_NLEV)[:, None] / (_NLEV - 1)
+        shadow = _LEV_DB * np.arange(_NLEV)[:, None]
         tot = 10 * np.log10(1.0 + 10 ** ((sig_db[None, :] - shadow) / 10))  # signal + noise (linear sum), dB
         lut = self._lut.reshape(_NLEV, _NL + 1)
         lut[:, 0] = _NF  # vitreous: noise only
@@ -418,11 +424,10 @@ class OctRenderer:
         vis = np.nonzero(sig_db > -6.0)[0]  # beyond this relative depth: noise only (tissue < -6 dB)
         self._ext_rel = float(vis[-1] + 2) if len(vis) else 1.0
         # lowest shadow level that pushes all tissue under -6 dB: below the needle only noise
-        full = [lv for lv in range(_NLEV) if (sig_db.max() - ap.shadow_db * lv / (_NLEV - 1)) < -6.0]
-        self._full_lvl = full[0] if full else _NLEV
+        self._full_lvl = int(math.ceil(max(sig_db.max() + 6.0, 0.0) / _LEV_DB))  # > _NLEV - 1: never
         # layers are labelled under the needle only where they stay visible: the shadowed NFL more than
         # _LABEL_VISIBLE_DB above the noise floor (a weak shadow in randomised frames shows the layers)
-        lv_hide = (ap.snr_db + ap.gain_db - _LABEL_VISIBLE_DB) / ap.shadow_db * (_NLEV - 1)
+        lv_hide = (ap.snr_db + ap.gain_db - _LABEL_VISIBLE_DB) / _LEV_DB
         self._label_lvl = int(min(max(math.ceil(lv_hide), 1), _NLEV))
         self._n_echo = int(ap.needle_echo_rows)
         self._npeak = int(round(_NF + _U * (ap.snr_db + ap.gain_db + ap.needle_db)))
@@ -454,7 +459,8 @@ class OctRenderer:
         out = np.empty_like(self._ntop)
         g = self.geom
         _needle_rows(tips, self._ys, self._xs, self.needle_radius_m, math.cos(self.angle_rad), math.sin(self.angle_rad),
-                     g.spacing.axial_m, g.n_rows, out, np.empty_like(self._ngain), np.empty_like(self._lvl), 0.0, 0.0)
+                     g.spacing.axial_m, g.n_rows, out, np.empty_like(self._ngain), np.empty_like(self._lvl), 0.0, 0.0,
+                     self.appearance.shadow_db)
         return out
 
     def render(self, tissue, tip_xyz_m, img_out=None, lab_out=None, frame_seed=None, *, labels: bool = True):
@@ -490,10 +496,18 @@ class OctRenderer:
         tips = self._tips_array(tips_xyz_m)
         _needle_rows(tips, self._ys, self._xs, self.needle_radius_m, math.cos(self.angle_rad), math.sin(self.angle_rad),
                      g.spacing.axial_m, g.n_rows, self._ntop, self._ngain, self._lvl, ap.needle_gain_var_db,
-                     float(rng.uniform(0, 2 * math.pi)))
+                     float(rng.uniform(0, 2 * math.pi)), ap.shadow_db)
+        # smooth lateral gain variation (vignetting, tilt-dependent reflectivity): attenuation >= 0 dB per
+        # A-scan; under the needle it adds to the shadow
+        ph = rng.uniform(0, 2 * math.pi, 3)
+        w = self._xs / max(self._xs[-1], 1e-9)
+        att = ap.lateral_gain_var_db * (0.5 + 0.3 * np.sin(2 * math.pi * 0.8 * w + ph[0])
+                                        + 0.2 * np.sin(2 * math.pi * 2.1 * w + ph[1]))
+        self._lvc[:] = np.round(att / _LEV_DB).astype(np.int32)[None, :]
+        np.minimum(self._lvl + self._lvc, _NLEV - 1, out=self._lvl_sh)
         self._offs[:, 0] = rng.integers(0, _TEX_ROWS, size=g.n_slices)
         self._offs[:, 1] = rng.integers(0, _TEX_COLS - g.n_ascans + 1, size=g.n_slices)
-        _render(img_out, self._ilm32, self._kscale, self._ntop, self._ngain, self._lvl, self._lut, self._ext_rel,
+        _render(img_out, self._ilm32, self._kscale, self._ntop, self._ngain, self._lvl_sh, self._lvc, self._lut, self._ext_rel,
                 self._full_lvl, self._npeak, self._nslope, self._n_echo, self._tex[int(ap.texture)], self._tnoise,
                 self._offs, self._tone, self._blo, self._bhi)
         if lab_out is not None:
