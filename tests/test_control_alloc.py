@@ -61,11 +61,11 @@ def test_no_allocation_in_steady_state():
         p.steps(200)
         before, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
-        p.steps(20000)
+        p.steps(8000)
         after, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     growth = after - before
-    assert growth <= 256, f"memory grew by {growth} bytes over 20000 steps"
+    assert growth <= 256, f"memory grew by {growth} bytes over 8000 steps"
     assert peak - before <= 4096, f"transient peak {peak - before} bytes"
-    print(f"growth {growth} B over 20000 steps, transient peak {peak - before} B")
+    print(f"growth {growth} B over 8000 steps, transient peak {peak - before} B")

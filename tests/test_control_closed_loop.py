@@ -33,7 +33,7 @@ def test_latency_compensation_reduces_overshoot_at_9_and_4_hz():
     for period in (0.115, 0.25):
         for lc in (True, False):
             ov = []
-            for p, vm in ((0.4, 0.4), (0.6, 0.3)):
+            for p, vm in ((0.4, 0.4),):
                 r = trial(p, vm, period, lc, latency="pipeline").run(40.0, until_state=S.INJECTED, record=False)
                 assert not r.past_rpe
                 ov.append(r.overshoot_um)

@@ -39,6 +39,8 @@ def loop_in(state):
     if state == S.APPROACH:
         return lp
     if state == S.STOPPING:
+        for _ in range(150):  # up to speed first, so the stop lasts ~100 cycles
+            lp.cycle()
         assert lp.cycle(C.STOP) == S.STOPPING
         return lp
     if state == S.FAULT:
@@ -72,7 +74,6 @@ ACCEPTED = {
     (S.IDLE, C.START): S.APPROACH,
     (S.APPROACH, C.PAUSE): S.PAUSED, (S.INSERT, C.PAUSE): S.PAUSED, (S.HOLD, C.PAUSE): S.PAUSED,
     (S.PAUSED, C.RESUME): S.INSERT,  # paused from INSERT
-    # a stop from rest completes in the same cycle (STOPPING -> FAULT at once)
     (S.APPROACH, C.STOP): S.STOPPING, (S.INSERT, C.STOP): S.STOPPING, (S.PAUSED, C.STOP): S.STOPPING,
     (S.HOLD, C.STOP): S.STOPPING, (S.INJECT, C.STOP): S.STOPPING, (S.INJECTED, C.STOP): S.STOPPING,
     (S.RETRACT, C.STOP): S.STOPPING,
@@ -84,29 +85,31 @@ for st in S:
     if st != S.ESTOP:
         ACCEPTED[(st, C.ESTOP)] = S.ESTOP
 
-CASES = [(st, cmd) for st in S for cmd in C if cmd != C.NONE]
-
-
-@pytest.mark.parametrize("state,cmd", CASES, ids=[f"{s.name}-{c.name}" for s, c in CASES])
-def test_command_in_state(state, cmd):
+@pytest.mark.parametrize("state", list(S), ids=[s.name for s in S])
+def test_commands_in_state(state):
+    """Every refused command leaves the state as it is (recorded); every accepted one goes where it should."""
     lp = loop_in(state)
     assert lp.controller.state == state
-    at_rest = lp.controller.smoother.at_rest()
-    got = lp.cycle(cmd)
-    out = lp.out
-    if (state, cmd) in ACCEPTED:
+    refused = [c for c in C if c != C.NONE and (state, c) not in ACCEPTED]
+    for n, cmd in enumerate(refused, 1):
+        assert lp.cycle(cmd) == state, f"{cmd.name} in {state.name} should be refused"
+        assert lp.out["flags"] & CF_REFUSED and lp.out["refused_cmd"] == cmd
+        assert lp.controller.refused_count == n
+    lp.cycle()
+    assert not lp.out["flags"] & CF_REFUSED and lp.out["refused_cmd"] == 0
+    for cmd in [c for c in C if (state, c) in ACCEPTED]:
+        lp = loop_in(state)
+        at_rest = lp.controller.smoother.at_rest()
+        got = lp.cycle(cmd)
+        out = lp.out
         want = ACCEPTED[(state, cmd)]
-        if want == S.STOPPING and at_rest:
+        if want == S.STOPPING and at_rest:  # a stop from rest completes in the same cycle
             want = S.FAULT
         assert got == want, f"{cmd.name} in {state.name}"
         assert not out["flags"] & CF_REFUSED and out["refused_cmd"] == 0
         assert out["reason"] != R.NONE
         if cmd == C.ESTOP:
             assert out["quick_stop"] == 1 and out["reason"] == R.OPERATOR_ESTOP
-    else:
-        assert out["flags"] & CF_REFUSED, f"{cmd.name} in {state.name} should be refused"
-        assert out["refused_cmd"] == cmd
-        assert lp.controller.refused_count == 1
 
 
 def test_start_refused_without_fresh_estimate():
