@@ -48,8 +48,8 @@ FP_LAM, FP_HUBER, FP_DECAY_ASCANS, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GA
 N_FP = 14
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
-IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS = 7, 8, 9, 10, 11, 12
-N_IP = 13
+IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_LAYERS = 7, 8, 9, 10, 11, 12, 13
+N_IP = 14
 
 # diagnostics dg[...] (filled by the chain for tests / analyze)
 DG_LOOKED, DG_N_ILM_OBS, DG_N_RPE_OBS, DG_TIP_REFINED, DG_NEEDLE_REFINED, DG_ILM_REFINED, DG_RPE_REFINED = 0, 1, 2, 3, 4, 5, 6
@@ -72,6 +72,17 @@ def _interp_row(filled, s, cf, nc):
 
 
 @njit(cache=True, nogil=True)
+def _slope_rows(filled, s, cf, nc):
+    """|d row / d label column| of filled[s] around fractional column cf (central difference)."""
+    c = int(np.floor(cf + 0.5))
+    c0 = c - 1 if c > 0 else 0
+    c1 = c + 1 if c < nc - 1 else nc - 1
+    if c1 == c0:
+        return 0.0
+    return abs(filled[s, c1] - filled[s, c0]) / (c1 - c0)
+
+
+@njit(cache=True, nogil=True)
 def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
            first, blk, rows, raw, filled, fitbuf, pts, pt_s, pt_c, mask, line, state, cand, tip_xyz,
            A, rhs, coef, bb, prof, medbuf, dg, out):
@@ -84,13 +95,15 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     dg[DG_LOOKED] = first_occurrence(labels, first, blk)
 
     # 1. full-res rows of the three surfaces (refined where intensities are given)
-    refine = has_int and ip[IP_REFINE] != 0
+    # refinement only helps where the labels are coarser than the intensities (full-res labels are exact)
+    refine = has_int and ip[IP_REFINE] != 0 and (row_scale > 1.0 or col_scale > 1.0)
     for k in range(3):
         coarse_rows(first[k + 1, :ns, :nc], row_scale, raw[k])
-        if refine:
+        if refine and (k == K_NEEDLE or ip[IP_REFINE_LAYERS] != 0):
+            # the needle's top is steep (45 deg): use only the central A-scans of the label column
             dg[DG_NEEDLE_REFINED + k] = refine_rows(
                 intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW], ip[IP_SMOOTH],
-                fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS], rows[k])
+                fp[FP_REF_CONTRAST], 2 if k == K_NEEDLE else ip[IP_MAX_ASCANS], rows[k])
         else:
             for s in range(ns):
                 for c in range(nc):
@@ -138,7 +151,10 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         gap = int(fp[FP_GAP_ASCANS] / col_scale + 0.5)
         if gap < 1:
             gap = 1
-        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, cand)
+        min_run = ip[IP_MIN_SLICE_PTS] // 2
+        if min_run < 2:
+            min_run = 2
+        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, min_run, cand)
         for s in range(ns):
             if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
                 dg[DG_N_CAND] += 1
@@ -146,6 +162,10 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     if tip_s >= 0:
         a_tip = tip_xyz[0] / lat
         r_tip = tip_xyz[2] / ax
+        if not refine and col_scale > 1.0 and line[3] != 0.0:
+            # a coarse label pixel holds the surface if ANY of its A-scans does: its first row is the top of
+            # the highest A-scan, (cs - 1) / 2 A-scans from the centre -> deeper by |slope| (cs - 1) / 2 rows
+            r_tip += abs((line[5] / ax) / (line[3] / lat)) * 0.5 * (col_scale - 1.0)
         if refine:
             ua = line[3] / lat
             ur = line[5] / ax
@@ -240,6 +260,9 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         cf = (a_tip + 0.5) / col_scale - 0.5
         ilm_r = _interp_row(filled[0], tip_s, cf, nc)
         rpe_r = _interp_row(filled[1], tip_s, cf, nc)
+        if col_scale > 1.0 and not (refine and ip[IP_REFINE_LAYERS] != 0):
+            ilm_r += _slope_rows(filled[0], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
+            rpe_r += _slope_rows(filled[1], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
         if np.isfinite(ilm_r) and np.isfinite(rpe_r) and rpe_r > ilm_r:
             flags |= np.uint32(F_LAYERS_FOUND)
             ci = int(np.floor(cf + 0.5))
@@ -328,6 +351,7 @@ class Geometry:
         self.ip[IP_IRLS] = 3
         self.ip[IP_TIP_SEARCH] = g.tip_search_px
         self.ip[IP_MAX_ASCANS] = 4
+        self.ip[IP_REFINE_LAYERS] = 1 if g.refine_layers else 0
         # intensity-scale dependent contrast thresholds (uint8 scale in the config)
         self._fp_float = self.fp.copy()
         self._fp_float[FP_REF_CONTRAST] /= 255.0

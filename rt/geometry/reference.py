@@ -58,7 +58,7 @@ def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, m
         a0 = int(math.floor(a_mid - 0.5 * w + 0.5))
         a1 = a0 + max(1, int(w + 0.5))
         a0, a1 = max(a0, 0), min(a1, na)
-        r = edge_refine_ref(intens, s, a0, a1, coarse[s, c], half_window + 0.5 * row_scale, smooth, min_contrast)
+        r = edge_refine_ref(intens, s, a0, a1, coarse[s, c], half_window + 0.5 * (row_scale - 1.0), smooth, min_contrast)
         if np.isfinite(r):
             out[s, c] = r
     return out
@@ -143,29 +143,28 @@ def ransac_line_ref(pts, trials, thr, min_sep, seed, max_score_points):
 
 
 # ----------------------------------------------------------------------------------------------- tip
-def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts):
-    """-> (slice, tip_xyz) with the kernel's rule (longest run per slice, highest run relative to the line)."""
+def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=None):
+    """-> (slice, tip_xyz) with the kernel's rule (deepest end of runs >= min_run, highest slice vs the line)."""
+    min_run = max(2, min_pts // 2) if min_run is None else min_run
     best_s, best_rz, best_tip = -1, np.inf, None
     for s in range(n_slices):
         idx = np.flatnonzero((pt_s == s) & mask)
-        if len(idx) == 0:
+        if len(idx) < min_pts:
             continue
         cols = pt_c[idx]
         breaks = np.flatnonzero(np.diff(cols) > max_gap)
         starts = np.r_[0, breaks + 1]
         ends = np.r_[breaks, len(idx) - 1]
-        lens = ends - starts + 1
-        r = int(np.argmax(lens))
-        run = idx[starts[r]:ends[r] + 1]
-        if len(run) < min_pts:
-            continue
-        u = pts[run] - c
+        u = pts[idx] - c
         t = u @ d
         res = (u - t[:, None] * d[None, :]).mean(axis=0)
+        ok = (ends - starts + 1) >= min_run
+        if not ok.any():
+            continue
+        t_end = max(max(t[a], t[b]) for a, b, k in zip(starts, ends, ok) if k)
         if res[2] < best_rz:
-            best_rz = res[2]
-            best_s = s
-            best_tip = c + max(t[0], t[-1]) * d + res
+            best_rz, best_s = res[2], s
+            best_tip = c + t_end * d + res
     return best_s, best_tip
 
 

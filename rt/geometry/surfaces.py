@@ -209,6 +209,8 @@ def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_c
     """Refine every finite coarse row (S, C) on full-res intensities; keep the coarse value where no edge is found.
 
     Label column c covers full-res A-scans [c*cs, (c+1)*cs); at most ``max_ascans`` central ones are averaged.
+    The search spans the label pixel's own rows plus ``half_window`` rows either side: the labels say which
+    pixel holds the surface, the intensities where in it.
     Returns the number of refined points.
     """
     ns, nc = coarse.shape[0], coarse.shape[1]
@@ -228,7 +230,7 @@ def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_c
                 a0 = 0
             if a1 > na:
                 a1 = na
-            hw = half_window + 0.5 * row_scale
+            hw = half_window + 0.5 * (row_scale - 1.0)  # the label pixel's rows plus the slack
             r = edge_refine_ascan(intens, s, a0, a1, v, hw, smooth, min_contrast)
             if np.isfinite(r):
                 out[s, c] = r

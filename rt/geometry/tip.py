@@ -2,8 +2,8 @@
 and the full-resolution refinement of the tip end along the line.
 
 Per slice, the inlier needle points (in column order) are split into runs separated by more than
-``max_gap`` label columns; the longest run is that slice's needle, its end with the larger line parameter
-``t`` (deeper along the needle) the slice's tip candidate. The needle's cross-section is a circle, so the
+``max_gap`` label columns; the deepest end (largest line parameter ``t``) of any run with at least
+``min_run`` points is the slice's tip candidate (short isolated runs beyond the tip are spurs). The needle's cross-section is a circle, so the
 slice nearest its centre sees the top surface highest: among slices with at least ``min_pts`` run points,
 the one whose run lies highest relative to the fitted line (most negative mean z residual) is chosen, and
 the tip is that slice's end on the line shifted by the slice's mean residual. Slices where the needle is
@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 # columns of the candidate table cand[s, :]
-C_COUNT = 0  # points in the slice's longest run (0: no candidate)
+C_COUNT = 0  # inlier points in the slice (0: no candidate)
 C_TEND = 1  # line parameter of the tip end (m)
 C_RX = 2  # mean residual vector of the run (m)
 C_RY = 3
@@ -25,8 +25,14 @@ N_CAND = 6
 
 
 @njit(cache=True, nogil=True)
-def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, cand):
-    """Fill cand (n_slices, N_CAND). Points must be ordered by slice, then column."""
+def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, cand):
+    """Fill cand (n_slices, N_CAND). Points must be ordered by slice, then column.
+
+    Per slice: inliers are split into runs at column gaps > max_gap; the tip end is the deepest end (largest
+    line parameter t) of any run with >= min_run points, so a needle broken by a few misfits keeps its tip
+    piece while isolated spurs beyond the tip (short runs) are ignored. The residual (slice offset from the
+    line) is the mean over all the slice's inliers. C_COUNT = the slice's inliers.
+    """
     for s in range(n_slices):
         for j in range(N_CAND):
             cand[s, j] = 0.0
@@ -38,50 +44,49 @@ def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, cand):
         while j < n and pt_s[j] == s:
             j += 1
         # points of slice s are [i, j)
-        best_len = 0
-        best_a = -1
-        best_b = -1
         run_len = 0
         run_a = -1
         last = -1
         nsl = 0
-        for k in range(i, j):
-            if not mask[k]:
-                continue
-            nsl += 1
-            if run_len > 0 and pt_c[k] - pt_c[last] <= max_gap:
-                run_len += 1
-            else:
-                run_len = 1
-                run_a = k
-            last = k
-            if run_len > best_len:
-                best_len = run_len
-                best_a = run_a
-                best_b = k
-        if best_len > 0 and 0 <= s < n_slices:
-            ta = (pts[best_a, 0] - cx) * dx + (pts[best_a, 1] - cy) * dy + (pts[best_a, 2] - cz) * dz
-            tb = (pts[best_b, 0] - cx) * dx + (pts[best_b, 1] - cy) * dy + (pts[best_b, 2] - cz) * dz
-            rx = 0.0
-            ry = 0.0
-            rz = 0.0
-            m = 0
-            for k in range(best_a, best_b + 1):
+        t_end = -1e300
+        rx = 0.0
+        ry = 0.0
+        rz = 0.0
+        for k in range(i, j + 1):
+            close_run = k == j
+            if not close_run:
                 if not mask[k]:
                     continue
-                ux = pts[k, 0] - cx
-                uy = pts[k, 1] - cy
-                uz = pts[k, 2] - cz
-                t = ux * dx + uy * dy + uz * dz
-                rx += ux - t * dx
-                ry += uy - t * dy
-                rz += uz - t * dz
-                m += 1
-            cand[s, C_COUNT] = best_len
-            cand[s, C_TEND] = ta if ta > tb else tb
-            cand[s, C_RX] = rx / m
-            cand[s, C_RY] = ry / m
-            cand[s, C_RZ] = rz / m
+                if run_len > 0 and pt_c[k] - pt_c[last] > max_gap:
+                    close_run = True
+            if close_run and run_len >= min_run:
+                ta = (pts[run_a, 0] - cx) * dx + (pts[run_a, 1] - cy) * dy + (pts[run_a, 2] - cz) * dz
+                tb = (pts[last, 0] - cx) * dx + (pts[last, 1] - cy) * dy + (pts[last, 2] - cz) * dz
+                te = ta if ta > tb else tb
+                if te > t_end:
+                    t_end = te
+            if k == j:
+                break
+            if close_run or run_len == 0:
+                run_len = 1
+                run_a = k
+            else:
+                run_len += 1
+            last = k
+            nsl += 1
+            ux = pts[k, 0] - cx
+            uy = pts[k, 1] - cy
+            uz = pts[k, 2] - cz
+            t = ux * dx + uy * dy + uz * dz
+            rx += ux - t * dx
+            ry += uy - t * dy
+            rz += uz - t * dz
+        if nsl > 0 and t_end > -1e300 and 0 <= s < n_slices:
+            cand[s, C_COUNT] = nsl
+            cand[s, C_TEND] = t_end
+            cand[s, C_RX] = rx / nsl
+            cand[s, C_RY] = ry / nsl
+            cand[s, C_RZ] = rz / nsl
             cand[s, C_NSL] = nsl
         i = j
 
@@ -90,7 +95,7 @@ def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, cand):
 def select_tip(cand, line, n_slices, min_pts, tip_xyz):
     """The paper's rule: the highest candidate (relative to the line) is nearest the needle's centre.
 
-    Returns the chosen slice (-1: no slice has >= min_pts run points) and fills tip_xyz (m).
+    Returns the chosen slice (-1: no slice has >= min_pts inliers) and fills tip_xyz (m).
     """
     best = -1
     best_rz = 1e300
