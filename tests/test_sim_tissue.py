@@ -63,7 +63,7 @@ def test_params_validated_with_the_field_named():
 
 
 def test_dent_puncture_and_bounce_back():
-    p = EyeParams.default()
+    p = EyeParams.default().replace(friction_drag=0.0)
     t = Tissue(p, G)
     gts = insertion(t)
     phases = [g.phase for g in gts]
@@ -140,3 +140,15 @@ def test_bad_calls_rejected():
         t.advance(2.0, [np.nan, 0, 0])
     with pytest.raises(TypeError):
         Tissue({"a": 1}, G)
+
+
+def test_friction_drags_the_ilm_rim_deeper_with_the_needle():
+    base = EyeParams.default().replace(bounce_tau_s=0.1, relax_tau_s=0.8)
+    g0 = insertion(Tissue(base.replace(friction_drag=0.0), G), dur=4.0)
+    g1 = insertion(Tissue(base.replace(friction_drag=0.1), G), dur=4.0)
+    k_p = next(i for i, g in enumerate(g0) if g.punctured)
+    hole_z = g0[k_p].tip_xyz_m[2]
+    for a, b in zip(g0[k_p + 5::20], g1[k_p + 5::20]):
+        extra = min(0.1 * (a.tip_xyz_m[2] - hole_z), base.puncture_depth_m - base.residual_fraction * base.puncture_depth_m)
+        assert b.indentation_m - a.indentation_m == pytest.approx(extra, rel=1e-6, abs=1e-12)
+        assert b.ilm_z_m >= a.ilm_z_m  # the rim (and the hook at the needle) is deeper

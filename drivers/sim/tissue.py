@@ -29,7 +29,8 @@ Model (documented so that tests and control can reason about it):
 * Puncture when D exceeds ``puncture_depth_m``. From then on the dent stays centred at the hole and its
   amplitude recoils: a fraction ``bounce_fraction`` of it springs back with time constant ``bounce_tau_s``
   (bounce-back), the rest relaxes with ``relax_tau_s`` down to ``residual_fraction`` of the puncture dent
-  (tissue held by friction around the shaft). The tip moves freely inside the tissue.
+  (tissue held by friction around the shaft), plus ``friction_drag`` times how far the tip has gone deeper
+  than the hole (the rim dragged along the shaft; capped at the puncture dent). The tip moves freely inside.
 """
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ class EyeParams:
     bounce_tau_s: float = 0.25  # s, bounce-back (recoil) time constant after puncture
     relax_tau_s: float = 2.5  # s, slow relaxation time constant of the rest of the dent
     residual_fraction: float = 0.1  # 1, dent left around the shaft after relaxation (friction)
+    friction_drag: float = 0.08  # 1, extra dent per metre the tip goes deeper than the hole (shaft friction)
     min_thickness_frac: float = 0.25  # 1, the retina is never compressed below this fraction of its thickness
     # --- whole-eye axial motion (off by default) ---
     breathing_amp_m: float = 0.0  # m, axial breathing amplitude
@@ -103,6 +105,7 @@ class EyeParams:
         "bounce_tau_s": (0.08, 0.6),
         "relax_tau_s": (0.8, 6.0),
         "residual_fraction": (0.0, 0.25),
+        "friction_drag": (0.0, 0.3),
         "min_thickness_frac": (0.1, 0.5),
         "breathing_amp_m": (0.0, 500e-6),
         "breathing_hz": (0.05, 2.0),
@@ -162,6 +165,7 @@ class EyeParams:
             bounce_tau_s=u(0.1, 0.5),
             relax_tau_s=u(1.0, 5.0),
             residual_fraction=u(0.0, 0.2),
+            friction_drag=u(0.0, 0.2),
             min_thickness_frac=0.25,
             breathing_phase_rad=u(0, 2 * math.pi),
             heartbeat_phase_rad=u(0, 2 * math.pi),
@@ -326,6 +330,7 @@ class Tissue:
         self._fast = 0.0  # fast (bounce-back) part of A after puncture
         self._slow = 0.0  # slow (relaxing) part
         self._res = 0.0  # residual
+        self._hole_z = 0.0  # depth of the ILM hole in the tissue frame (m)
         self._cx = float(self.tip[0])
         self._cy = float(self.tip[1])
         self._m = self.eye_motion(0.0)
@@ -356,6 +361,7 @@ class Tissue:
                 self._fast = p.bounce_fraction * a0
                 self._res = p.residual_fraction * a0
                 self._slow = max(a0 - self._fast - self._res, 0.0)
+                self._hole_z = float(tip[2]) - m
                 self._amp = a0
             else:
                 self._amp = max(d, 0.0)
@@ -363,7 +369,9 @@ class Tissue:
             if dt > 0.0:
                 self._fast *= math.exp(-dt / p.bounce_tau_s)
                 self._slow *= math.exp(-dt / p.relax_tau_s)
-            self._amp = self._fast + self._slow + self._res
+            # friction drags the ILM rim along the shaft as the needle goes deeper (the hook at the needle)
+            drag = p.friction_drag * max(0.0, float(tip[2]) - m - self._hole_z)
+            self._amp = self._fast + self._slow + min(self._res + drag, p.puncture_depth_m)
 
     # ----- surfaces -----
     def layer_rows(self, ilm_out: np.ndarray, rpe_out: np.ndarray, slice_index: int | None = None) -> None:
