@@ -207,3 +207,19 @@ def test_controller_never_raises_on_garbage():
         fb["drives_ok"] = rng.integers(0, 2)
         c.step(t, est, fb, int(rng.integers(0, 9)), out)
         assert np.isfinite(out["v_insert_m_s"]) and abs(out["v_insert_m_s"]) <= c.env.v_limit
+
+
+def test_wrong_record_types_are_named_once_at_first_step():
+    c = Controller(sim_config({}))
+    est, fb, out = empty_estimate(), empty_feedback(), empty_command()
+    with pytest.raises(TypeError, match="expected a record of the control dtype"):
+        c.step(1, est, np.zeros((), dtype=[("x", "f8")]), 0, out)
+    with pytest.raises(TypeError, match="got list"):
+        c.step(1, est, fb, 0, [])
+    # read-only or one-element records still work (slow path)
+    ro = empty_feedback()
+    ro["drives_ok"] = 1
+    ro.flags.writeable = False
+    out1 = np.zeros(1, dtype=out.dtype)
+    c.step(2_000_000, est, ro, 0, out1)
+    assert out1[0]["state"] == S.IDLE and out1[0]["cycle"] == 1  # the refused calls changed nothing

@@ -278,11 +278,10 @@ class Controller:
 
     # ------------------------------------------------------------------ the cycle
     def step(self, now_ns: int, est_rec, fb_rec, op_cmd: int, out_rec) -> None:
-        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE)."""
-        self.cycle += 1
-        sup = self.sup
-        env = self.env
-        flags = 0
+        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE).
+
+        The records are bound (raw-buffer views cached) on the first call with a new record object; a
+        record of the wrong dtype is a wiring error and raises TypeError there, before any state changes."""
         if fb_rec is not self._fb_obj:
             self._fb_mv = record_buffer(fb_rec, FEEDBACK_DTYPE, False)
             self._fb_obj = fb_rec
@@ -292,6 +291,10 @@ class Controller:
         if out_rec is not self._out_obj:
             self._out_mv = record_buffer(out_rec, COMMAND_DTYPE, True)
             self._out_obj = out_rec
+        self.cycle += 1
+        sup = self.sup
+        env = self.env
+        flags = 0
         mv = self._fb_mv
         t_fb, s, vs, z, vz, drives_ok, drive_reason, pump_state, pump_vol, overruns = (
             _FB_STRUCT.unpack_from(mv) if mv is not None else fb_rec.item())
