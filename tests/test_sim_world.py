@@ -139,3 +139,11 @@ def test_travel_to_rel_depth():
         p = t.tip0_xyz_m + U45 * s
         i, r = t.rest_z(p[0], p[1])
         assert (p[2] - i) / (r - i) == pytest.approx(rel, abs=1e-3)
+
+
+def test_bad_tip_function_rejected_clearly():
+    w = SimWorld()
+    with pytest.raises(ValueError, match="3 finite coordinates"):
+        w.acquire(0, lambda t: [0.0, 0.0])
+    with pytest.raises(ValueError, match="3 finite coordinates"):
+        w.acquire(0, lambda t: [0.0, np.inf, 0.0])

@@ -115,6 +115,8 @@ class SimWorld:
                 self.tissue.advance(t_mid * 1e-9, tip_of_t(t_mid))
                 truth = self.tissue.ground_truth()
             tip = np.asarray(tip_of_t(ts), dtype=np.float64)
+            if tip.shape != (3,) or not np.isfinite(tip).all():
+                raise ValueError(f"SimWorld.acquire: tip_of_t({ts}) must give 3 finite coordinates (m), got {tip!r}")
             self._tips[s] = tip
             self.tissue.advance(ts * 1e-9, tip)
             self.tissue.layer_rows(self._ilm, self._rpe, slice_index=s)
