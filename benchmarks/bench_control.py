@@ -1,8 +1,10 @@
 """Control step cost: supervisor + law + envelope + latency compensation + Ruckig, per cycle.
 
 Runs whole simulated insertions (default eye, 500 Hz, 9 Hz estimates) and times every
-``Controller.step`` with ``time.perf_counter_ns`` (gc disabled as in the control process); prints the
-median / p99 / max in us, the allocation check, and with ``--compare`` the latency-compensation table
+``Controller.step`` with ``time.perf_counter_ns`` (gc disabled as in the control process): inside the
+lockstep harness (simulation in the same process: the pessimistic case for caches), and replayed alone
+from the recorded inputs (the control process's situation), hot and with a 0.5 ms sleep between steps.
+Prints the median / p99 / max in us, the allocation check, and with ``--compare`` the latency-compensation table
 of ``rt.closed_loop``. ``--json``: one JSON object on the last line.
 
     .venv/bin/python benchmarks/bench_control.py [--trials 3] [--compare] [--json]
@@ -56,6 +58,64 @@ def time_steps(trials: int = 3, mc: bool = False):
     return us
 
 
+def replay_steps(trials: int = 2, sleep_s: float = 0.0):
+    """Step cost with the controller alone: record a closed-loop trial's inputs (estimate, feedback,
+    commands), then replay them through a fresh Controller, timing only ``step`` (the control process's
+    situation: no simulation in the same process). ``sleep_s`` between steps lets caches cool as in a
+    real fixed-rate loop."""
+    from rt.control.controller import Controller
+    from rt.control.records import FEEDBACK_DTYPE, empty_command, empty_feedback
+    from rt.estimate import ESTIMATE_DTYPE, empty_estimate
+
+    all_us = []
+    for seed in range(trials):
+        cfg = sim_config({"sim.randomize_eye": seed > 0, "pump.volume_ul": 20.0})
+        lp = make_trial(cfg, 0.115, seed=seed)
+        ctl = lp.controller
+        raw = ctl.step
+        n_max = 40 * 500 + 10
+        fbs = np.zeros(n_max, FEEDBACK_DTYPE)
+        ests = np.zeros(n_max, ESTIMATE_DTYPE)
+        nows = np.zeros(n_max, np.int64)
+        n = [0]
+
+        def rec(now_ns, est, fb, cmd, out):
+            k = n[0]
+            fbs[k] = fb
+            ests[k] = est
+            nows[k] = now_ns
+            n[0] = k + 1
+            raw(now_ns, est, fb, cmd, out)
+
+        ctl.step = rec
+        lp.run(40.0, until_state=State.DONE, record=False)
+        c2 = Controller(cfg, frame_period_s=0.115)
+        est, fb, out = empty_estimate(), empty_feedback(), empty_command()
+        us = np.zeros(n[0], np.int64)
+        pc = time.perf_counter_ns
+        gc.collect()
+        gc.disable()
+        try:
+            last_seq = None
+            for k in range(n[0]):
+                if ests[k]["frame_seq"] != last_seq:
+                    est[()] = ests[k]
+                    last_seq = ests[k]["frame_seq"]
+                fb[()] = fbs[k]
+                now = int(nows[k])
+                t0 = pc()
+                c2.step(now, est, fb, 0, out)
+                us[k] = pc() - t0
+                if sleep_s:
+                    time.sleep(sleep_s)
+        finally:
+            gc.enable()
+        if c2.sup.state != State.DONE:
+            print(f"warning: replay {seed} ended in {State(c2.sup.state).name}", file=sys.stderr)
+        all_us.append(us)
+    return np.concatenate(all_us) / 1e3
+
+
 def alloc_check(steps: int = 20000) -> tuple[int, int]:
     """(net growth, transient peak) in bytes over ``steps`` steady-state steps of a full closed loop's controller."""
     cfg = sim_config({"pump.volume_ul": 1000.0})  # long injection: steady state
@@ -101,6 +161,12 @@ def main(argv=None) -> int:
         s = res[key]
         print(f"control step{' (motion compensation on)' if mc else ''}: n={s['n']} median {s['median']:.1f} us, "
               f"p99 {s['p99']:.1f} us, p99.9 {s['p999']:.1f} us, max {s['max']:.1f} us (targets: median <= 20, p99 <= 50)")
+    for sleep_s, name in ((0.0, "step_us_replay"), (0.0005, "step_us_replay_sleep")):
+        us = replay_steps(a.trials, sleep_s)
+        s = res[name] = dict(n=int(us.size), median=float(np.median(us)), p99=float(np.percentile(us, 99)),
+                             p999=float(np.percentile(us, 99.9)), max=float(us.max()))
+        print(f"control step alone (replayed inputs{', 0.5 ms sleep between steps' if sleep_s else ''}): n={s['n']} "
+              f"median {s['median']:.1f} us, p99 {s['p99']:.1f} us, p99.9 {s['p999']:.1f} us, max {s['max']:.1f} us")
     g, pk = alloc_check()
     res["alloc"] = dict(growth_bytes=int(g), transient_peak_bytes=int(pk), steps=20000)
     print(f"allocation over 20000 steady-state steps: net growth {g} B, transient peak {pk} B")
