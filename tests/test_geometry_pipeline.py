@@ -14,7 +14,7 @@ from rt.estimate import (
     empty_estimate,
 )
 from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import synth_case
+from rt.geometry.synth import pool_labels, synth_case
 from rt.scan import ScanGeometry
 
 CFG = load_config()
@@ -118,7 +118,7 @@ def test_coarse_labels_with_full_res_intensities(geo, scale, dtype):
     errs = []
     for seed in range(3):
         c = synth_case(seed=20 + seed, noise=0.15)
-        lab = np.ascontiguousarray(c.labels[:, ::scale, ::scale])
+        lab = pool_labels(c.labels, scale, scale)  # the segmenter's convention
         img = c.image if dtype == np.uint8 else (c.image / np.float32(255)).astype(np.float32)
         rec = _run(geo, lab, intensities=img, row_scale=scale, col_scale=scale)
         assert int(rec["flags"]) & F_NEEDLE_FOUND and int(rec["flags"]) & F_LAYERS_FOUND

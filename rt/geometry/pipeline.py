@@ -441,7 +441,7 @@ class Geometry:
     def warmup(self) -> None:
         """Compile (or load from the numba cache) every specialisation the daemon uses, on synthetic frames:
         full-resolution labels alone, and 4x-coarser labels with uint8 and float32 intensities."""
-        from rt.geometry.synth import synth_case
+        from rt.geometry.synth import pool_labels, synth_case
 
         rec = np.zeros((), ESTIMATE_DTYPE)
         case = synth_case(self.geom, seed=1)
@@ -450,7 +450,7 @@ class Geometry:
         ns, nr, na = self.geom.shape
         rs, cs = 4, 4
         if nr % rs == 0 and na % cs == 0:
-            coarse = np.ascontiguousarray(case.labels[:, ::rs, ::cs])
+            coarse = pool_labels(case.labels, rs, cs)
         else:
             coarse = np.ascontiguousarray(case.labels)
             rs = cs = 1

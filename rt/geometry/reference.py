@@ -291,11 +291,12 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     ns, nr, nc = labels.shape
     first = first_occurrence_ref(labels)
     rows = np.stack([coarse_rows_ref(first[k], row_scale) for k in range(3)])
-    refine = intensities is not None and gcfg.refine
+    refine = intensities is not None and gcfg.refine and (row_scale > 1 or col_scale > 1)
     if refine:
         contrast = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)
         rows = np.stack([refine_rows_ref(intensities, rows[k], row_scale, col_scale, gcfg.refine_window_rows, 2,
-                                         contrast, 4) for k in range(3)])
+                                         contrast, 2 if k == 0 else 4) if (k == 0 or gcfg.refine_layers) else rows[k]
+                         for k in range(3)])
     ilm, rpe = rows[1], rows[2]
     with np.errstate(invalid="ignore"):
         rpe = np.where(rpe <= ilm, np.nan, rpe)
@@ -330,12 +331,24 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     res["ilm_median_row"] = float(np.median(obs_ilm)) if len(obs_ilm) >= gcfg.min_layer_points else float("nan")
     if tip_s >= 0:
         a_tip, r_tip = tip[0] / lat, tip[2] / ax
+        if not refine and col_scale > 1 and d[0] != 0:  # coarse-pixel slope correction (see pipeline)
+            r_tip += abs((d[2] / ax) / (d[0] / lat)) * 0.5 * (col_scale - 1.0)
         res.update(needle_found=True, tip_slice=tip_s, tip_ascan=a_tip, tip_row=r_tip)
         if filled[0] is not None and filled[1] is not None:
             cf = (a_tip + 0.5) / col_scale - 0.5
             xs = np.arange(nc)
             il = float(np.interp(cf, xs, filled[0][tip_s]))
             rp = float(np.interp(cf, xs, filled[1][tip_s]))
+            if col_scale > 1 and not (refine and gcfg.refine_layers):
+                c = int(math.floor(cf + 0.5))
+                c0, c1 = max(c - 1, 0), min(c + 1, nc - 1)
+                for name, f in (("il", filled[0][tip_s]), ("rp", filled[1][tip_s])):
+                    sl = abs(f[c1] - f[c0]) / (c1 - c0) if c1 > c0 else 0.0
+                    corr = sl / col_scale * 0.5 * (col_scale - 1.0)
+                    if name == "il":
+                        il += corr
+                    else:
+                        rp += corr
             if rp > il:
                 res.update(ilm_row=il, rpe_row=rp, rel_depth=(r_tip - il) / (rp - il))
     return res

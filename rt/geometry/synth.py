@@ -134,3 +134,14 @@ def synth_case(
     img *= rng.gamma(1.0 / noise**2, noise**2, size=img.shape) if noise > 0 else 1.0
     image = np.clip(img, 0, 255).astype(np.uint8)
     return SynthCase(labels, image, ilm, rpe, shadow, top, t_slice, t_a, t_r)
+
+
+def pool_labels(labels: np.ndarray, pr: int, pc: int) -> np.ndarray:
+    """Coarse labels the way the segmenter is trained (tools/train/data.coarse_labels): a (pr x pc) block
+    takes the highest-priority class present in it, needle > ILM > RPE > background."""
+    ns, nr, na = labels.shape
+    hv, wv = nr // pr, na // pc
+    b = labels[:, : hv * pr, : wv * pc].reshape(ns, hv, pr, wv, pc)
+    rank = np.array([0, 3, 2, 1], np.uint8)[np.minimum(b, 3)]
+    best = rank.max(axis=(2, 4))
+    return np.array([0, 3, 2, 1], np.uint8)[best]
