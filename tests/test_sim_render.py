@@ -197,3 +197,13 @@ def test_weak_shadow_shows_and_labels_the_layers_under_the_needle():
     strong = OctRenderer(G, seed=2)  # default: 40 dB shadow hides everything
     _, lab2 = strong.render(t, tip)
     assert (first_rows(lab2, LABEL_RPE)[s, cols] >= 0).mean() == 0.0
+
+
+def test_speckle_textures_are_heavy_tailed():
+    from drivers.sim.oct_render import texture
+
+    for i in range(3):
+        inten = 10 ** (texture(i).astype(float) / 40.0)  # 0.25 dB units -> linear intensity
+        inten /= inten.mean()
+        # exponential (fully developed speckle) would give exp(-5) = 0.0067; K-distributed is heavier
+        assert (inten > 5).mean() > 0.008

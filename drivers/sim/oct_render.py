@@ -173,17 +173,16 @@ def _texture(rng: np.random.Generator, sig_ax: float, sig_lat: float, k_shape: f
     return np.clip(np.round(db * _U), -127, 127).astype(np.int8)
 
 
-_TEXTURES: list | None = None
+_TEXTURE_PARAMS = ((1.0, 1.3, 4.0), (1.6, 2.2, 2.0), (0.7, 1.0, 1.3))  # (sigma axial, lateral, gamma shape)
+_TEXTURES: dict[int, np.ndarray] = {}
 
 
-def textures() -> list[np.ndarray]:
-    """The three pre-computed speckle textures (medium; coarse, heavier tail; fine, heaviest tail), built once
-    per process from a fixed seed (~1 s); the renderer's seed chooses the offsets."""
-    global _TEXTURES
-    if _TEXTURES is None:
-        trng = np.random.default_rng(0x0C7)
-        _TEXTURES = [_texture(trng, 1.0, 1.3, 4.0), _texture(trng, 1.6, 2.2, 2.0), _texture(trng, 0.7, 1.0, 1.3)]
-    return _TEXTURES
+def texture(i: int) -> np.ndarray:
+    """Pre-computed speckle texture ``i`` (0 medium grain, 1 coarse / heavier tail, 2 fine / heaviest tail),
+    built on first use once per process from a fixed seed (~0.3 s); the renderer's seed chooses the offsets."""
+    if i not in _TEXTURES:
+        _TEXTURES[i] = _texture(np.random.default_rng([0x0C7, i]), *_TEXTURE_PARAMS[i])
+    return _TEXTURES[i]
 
 
 @njit(cache=True, nogil=True)
@@ -369,8 +368,7 @@ class OctRenderer:
         self.appearance = base.replace(**appearance_kw) if appearance_kw else base
         self.last_appearance = self.appearance
         self._rng = np.random.default_rng(seed)
-        self._tex = textures()
-        self._tnoise = np.empty(self._tex[0].shape, np.uint8)
+        self._tnoise = np.empty((_TEX_ROWS, _TEX_COLS), np.uint8)
         self._tnoise_key = None
         ns, nr, na = geom.shape
         sp = geom.spacing
@@ -438,7 +436,7 @@ class OctRenderer:
         self._tone[:] = np.round(255 * x).astype(np.uint8)
         tkey = (self._tone.tobytes(), int(ap.texture))
         if tkey != self._tnoise_key:
-            _tone_map(self._tex[int(ap.texture)], _NF, self._tone, self._tnoise)
+            _tone_map(texture(int(ap.texture)), _NF, self._tone, self._tnoise)
             self._tnoise_key = tkey
         self._table_key = key
 
@@ -508,7 +506,7 @@ class OctRenderer:
         self._offs[:, 0] = rng.integers(0, _TEX_ROWS, size=g.n_slices)
         self._offs[:, 1] = rng.integers(0, _TEX_COLS - g.n_ascans + 1, size=g.n_slices)
         _render(img_out, self._ilm32, self._kscale, self._ntop, self._ngain, self._lvl_sh, self._lvc, self._lut, self._ext_rel,
-                self._full_lvl, self._npeak, self._nslope, self._n_echo, self._tex[int(ap.texture)], self._tnoise,
+                self._full_lvl, self._npeak, self._nslope, self._n_echo, texture(int(ap.texture)), self._tnoise,
                 self._offs, self._tone, self._blo, self._bhi)
         if lab_out is not None:
             _labels(lab_out, ilm_rows, rpe_rows, self._ntop, self._lvl, self._label_lvl, self.label_band_rows)
