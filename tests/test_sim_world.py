@@ -147,3 +147,14 @@ def test_bad_tip_function_rejected_clearly():
         w.acquire(0, lambda t: [0.0, 0.0])
     with pytest.raises(ValueError, match="3 finite coordinates"):
         w.acquire(0, lambda t: [0.0, np.inf, 0.0])
+
+
+def test_last_layer_rows_are_what_was_rendered():
+    w = SimWorld()
+    fr = w.acquire(0, mover(w, 1e-3))
+    ilm, rpe = w.last_layer_rows
+    lab = fr.labels
+    for s in range(5):
+        m = lab[s] == 3
+        cols = np.nonzero(m.any(axis=0))[0]
+        assert np.abs(m[:, cols].argmax(axis=0) - rpe[s, cols]).max() <= 0.5 + 1e-9

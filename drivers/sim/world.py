@@ -6,6 +6,7 @@ API (stable)::
     w.geom, w.tissue, w.renderer, w.params, w.frame_period_ns, w.tip0_xyz_m
     f = w.acquire(t_start_ns, tip_of_t, img_out=None, lab_out=None, labels=True)   # -> SimFrame
     img, lab, gt = random_scene(geom, rng, renderer)   # one random training frame (random eye, pose, look)
+    w.last_layer_rows                      # (ilm_rows, rpe_rows) rendered in the last acquire (views)
     w.reset()                              # tissue back to rest, frame counter to 0
 
 ``tip_of_t(t_ns) -> (3,) xyz m`` gives the needle tip during the acquisition. A B5-scan takes one frame
@@ -85,6 +86,12 @@ class SimWorld:
     def tip0_xyz_m(self) -> np.ndarray:
         """Initial needle tip (m), above the ILM, shaft entering from the top edge."""
         return self.tissue.tip0_xyz_m.copy()
+
+    @property
+    def last_layer_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ilm_rows, rpe_rows) (n_slices, n_ascans) float rows as sampled slice by slice during the last
+        ``acquire`` (what was rendered; views, overwritten by the next call)."""
+        return self._ilm, self._rpe
 
     def reset(self) -> None:
         self.tissue.reset()
