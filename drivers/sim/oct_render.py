@@ -357,8 +357,8 @@ class OctRenderer:
             raise ValueError(f"angle_deg={angle_deg} must be in [10, 80]")
         if not (1 <= int(label_band_rows) <= 16):
             raise ValueError(f"label_band_rows={label_band_rows} must be in [1, 16]")
-        if geom.n_ascans > _TEX_COLS // 2:
-            raise ValueError(f"n_ascans={geom.n_ascans} exceeds what the renderer supports ({_TEX_COLS // 2})")
+        if geom.n_ascans > _TEX_COLS - 512:
+            raise ScanError(f"scan.n_ascans={geom.n_ascans} exceeds what the simulated OCT supports ({_TEX_COLS - 512})")
         self.geom = geom
         self.needle_radius_m = float(needle_radius_m)
         self.angle_rad = math.radians(angle_deg)
