@@ -197,6 +197,7 @@ class Cia402Master:
         self.fb = CanFeedback(n)
         self.lifecycle = Lifecycle.UNCONFIGURED
         self._pump = None
+        self._lockstep_pump = None
         # preallocated frames
         self._sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         self._hb = can.Message(arbitration_id=0x700 + c.master_node_id, data=bytearray([NMT_OPERATIONAL]),
@@ -253,7 +254,11 @@ class Cia402Master:
                 raise Cia402StartupError(f"cannot open CAN interface {c.interface!r} channel {c.channel!r}: {e}") from None
 
     def _now_s(self) -> float:
-        return self.clock.now_ns() * 1e-9
+        """Time for start-up timeouts: the injected clock in lockstep (a pump advances it), else real time
+        (so that a simulated clock that nobody advances can never make a wait endless)."""
+        if self._pump is not None:
+            return self.clock.now_ns() * 1e-9
+        return time.monotonic()
 
     def _send(self, cob: int, data: bytes) -> None:
         try:
@@ -289,8 +294,10 @@ class Cia402Master:
             self._st[i] = int(state_of_statusword(sw))
 
     # ---- SDO client: one generator per node, all nodes advanced together ----------------------------------
-    def _run_jobs(self, jobs: dict[int, object], what: str, timeout: float | None = None) -> dict[int, object]:
-        """Run per-node generators that yield SDO requests (8 bytes) and receive the answer frame."""
+    def _run_jobs(self, jobs: dict[int, object], what: str, timeout: float | None = None,
+                  isolate: bool = False) -> dict[int, object]:
+        """Run per-node generators that yield SDO requests (8 bytes) and receive the answer frame.
+        ``isolate``: a failing node gets its error (an Exception) as result instead of stopping the others."""
         timeout = float(self.cfg.can.startup_timeout_s) if timeout is None else timeout
         results: dict[int, object] = {}
         cur: dict[int, tuple] = {}  # node -> (generator, request, deadline, description)
@@ -300,6 +307,12 @@ class Cia402Master:
                 req = gen.send(answer)
             except StopIteration as st:
                 results[nid] = st.value
+                cur.pop(nid, None)
+                return
+            except Cia402StartupError as e:
+                if not isolate:
+                    raise
+                results[nid] = e
                 cur.pop(nid, None)
                 return
             if req[0] == "sdo":
@@ -326,7 +339,11 @@ class Cia402Master:
                         advance(nid, gen, None)
                     else:
                         gen.close()
-                        raise Cia402StartupError(f"node {nid}: no SDO answer to {desc} within {timeout:g} s ({what})")
+                        err = Cia402StartupError(f"node {nid}: no SDO answer to {desc} within {timeout:g} s ({what})")
+                        if not isolate:
+                            raise err
+                        results[nid] = err
+                        cur.pop(nid, None)
         return results
 
     @staticmethod
@@ -503,7 +520,7 @@ class Cia402Master:
         """Start-up to OPERATION ENABLED (outside the loop); -> INACTIVE. Raises ``Cia402StartupError``."""
         if self.lifecycle is not Lifecycle.UNCONFIGURED:
             raise RuntimeError(f"configure() in lifecycle {self.lifecycle.name}")
-        self._pump = pump
+        self._pump = self._lockstep_pump = pump
         t0 = time.monotonic()
         self._open_bus()
         try:
@@ -603,10 +620,11 @@ class Cia402Master:
             self.lifecycle = Lifecycle.INACTIVE
 
     def recover(self, pump=None) -> None:
-        """Outside the loop: clear the latched fault, fault-reset and re-enable every drive; -> INACTIVE."""
+        """Outside the loop: clear the latched fault, fault-reset and re-enable every drive; -> INACTIVE.
+        ``pump``: as for ``configure`` (default: the one given to ``configure``)."""
         if self.lifecycle is Lifecycle.UNCONFIGURED:
             raise RuntimeError("recover() before configure()")
-        self._pump = pump
+        self._pump = pump or self._lockstep_pump
         try:
             res = self._run_jobs({nid: self._enable(nid) for nid in self.nodes}, "recover")
             for nid in self.nodes:
@@ -855,27 +873,33 @@ class Cia402Master:
                                      "disable voltage, expected SWITCH ON DISABLED")
         return st
 
-    def shutdown(self) -> dict[int, str]:
+    def shutdown(self, pump=None) -> dict[int, str]:
         """Leave every drive disabled (SWITCH ON DISABLED, NMT pre-operational); never raises. Returns the final
-        state per node (or the error text)."""
+        state per node (or the error text). ``pump``: as for ``configure`` (default: the one given to it)."""
         out: dict[int, str] = {}
         if self.bus is None:
             self.lifecycle = Lifecycle.UNCONFIGURED
             return out
         self._qs = True
-        pump, self._pump = self._pump, None
+        pump = pump or self._pump or self._lockstep_pump
+        self._pump = None
         try:
             if self.lifecycle is not Lifecycle.UNCONFIGURED:
                 self.quick_stop()
-            # each node separately so that one dead drive does not spoil the others
+            # all nodes together, isolated: one dead drive does not spoil the others
+            self._pump = pump
+            try:
+                res = self._run_jobs({nid: self._disable_job(nid) for nid in self.nodes}, "shutdown",
+                                     timeout=0.5, isolate=True)
+            except Exception as e:  # noqa: BLE001 - shutdown must go on (e.g. the bus itself failed)
+                res = {nid: e for nid in self.nodes}
             for nid in self.nodes:
-                try:
-                    self._pump = pump
-                    res = self._run_jobs({nid: self._disable_job(nid)}, "shutdown", timeout=0.5)
-                    out[nid] = DS402(res[nid]).name
-                except Exception as e:  # noqa: BLE001 - shutdown must go on
-                    out[nid] = f"error: {e}"
-                    log.error("shutdown: %s", e)
+                r = res.get(nid)
+                if isinstance(r, DS402):
+                    out[nid] = r.name
+                else:
+                    out[nid] = f"error: {r}"
+                    log.error("shutdown: %s", r)
             for nid in self.nodes:
                 try:
                     self.bus.send(can.Message(arbitration_id=0, data=bytes([0x80, nid]), is_extended_id=False))

@@ -7,7 +7,7 @@ the frames the drive transmits. ``now_s`` is any monotonic time in seconds (real
 What it models (object dictionary from ``retinject_drive.eds``, shipped next to this file):
 - NMT slave (boot-up, pre-operational / operational / stopped, reset node / communication), heartbeat producer
   0x1017, heartbeat consumer 0x1016 (armed by the first heartbeat of the consumed node), SYNC watchdog when
-  0x1006 (communication cycle period, us) is set: no SYNC for 10 periods (at least 20 ms).
+  0x1006 (communication cycle period, us) is set: no SYNC for 10 periods (at least ``SYNC_WATCHDOG_MIN_S``).
   Loss of the master's heartbeat or SYNC: EMCY 0x8130 / 0x8700 and the reaction of 0x6007 (abort connection
   option code: 1 fault, 2 disable voltage, 3 quick stop; default 3), so a drive stops itself when the control
   process dies.
