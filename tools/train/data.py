@@ -8,7 +8,10 @@ eye (``EyeParams.sample``) with the needle in one of four poses:
 * ``above``    — tip 5 .. 600 um above the rest ILM (no contact),
 * ``pressing`` — tip below the rest ILM by 0 .. 98 % of the puncture depth (the ILM dented, not punctured),
 * ``inside``   — punctured, tip at relative depth 0.02 .. 0.95 between ILM and RPE, 0.01 .. 5 s after the
-  puncture (so the dent is anywhere between just-recoiling and relaxed).
+  puncture (so the dent is anywhere between just-recoiling and relaxed),
+* ``trajectory`` — ``drivers.sim.world.random_scene``: the needle driven along its axis at 0.3 mm/s from its
+  start to a random point between 60 um above the ILM and relative depth 0.9 (physically consistent dent,
+  puncture, bounce-back and shaft friction).
 
 The tip's lateral position is uniform over 15 .. 85 % of the B-scan width and its slice offset within
 +/- 60 um (the needle radius is 55 um), so the needle is missing in some slices.
@@ -33,8 +36,8 @@ import numpy as np
 from rt.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
 from rt.segmenter import pool_s2d
 
-KINDS = ("none", "above", "pressing", "inside")
-KIND_P = (0.15, 0.30, 0.25, 0.30)
+KINDS = ("none", "above", "pressing", "inside", "trajectory")
+KIND_P = (0.12, 0.18, 0.15, 0.15, 0.40)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -126,6 +129,13 @@ class SimFrames:
 
         rng = self.rng
         kind = self.kinds[rng.choice(len(self.kinds), p=self.kind_p)] if kind is None else kind
+        if kind == "trajectory":
+            from drivers.sim.world import random_scene
+
+            _, _, gt = random_scene(self.geom, rng, self.renderer, self.img, self.lab)
+            vis = bool((self.lab == LABEL_NEEDLE).any())
+            return self.img, self.lab, FrameTruth(kind, gt.phase, int(gt.tip_slice), float(gt.tip_ascan),
+                                                  float(gt.tip_row), float(gt.ilm_row), float(gt.rpe_row), vis)
         params = EyeParams.sample(rng)
         tissue = Tissue(params, self.geom)
         tip = _place_needle(rng, tissue, kind, self.geom)
