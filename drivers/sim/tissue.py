@@ -3,11 +3,12 @@
 API (stable; used by the OCT renderer, the simulated world and control tests)::
 
     p = EyeParams.default()            # a typical eye; EyeParams.sample(rng) draws a random one
-    t = Tissue(p, geom, tip0_xyz_m=None)
+    t = Tissue(p, geom, tip0_xyz_m=None, angle_deg=45.0)   # deterministic: no seed, randomness is in p
+    t.rest_z(x_m, y_m), t.eye_motion(t_s), t.reset(), t.punctured, t.indentation_m
     t.tip0_xyz_m                       # (3,) m, a sensible needle start above the ILM
     t.travel_to_rel_depth(0.6)         # m of travel along the needle axis from tip0 to that rest depth
     t.advance(t_s, tip_xyz_m)          # step the deformation state to time t_s (s, non-decreasing)
-    t.layer_rows(ilm_out, rpe_out)     # fill (n_slices, n_ascans) float rows of the deformed ILM / RPE
+    t.layer_rows(ilm_out, rpe_out, slice_index=None)   # fill (n_slices, n_ascans) float64 rows (deformed)
     t.layer_z(x_m, y_m)                # deformed (ilm_z, rpe_z) in m at arbitrary points
     gt = t.ground_truth()              # GroundTruth at the last advance(); gt.as_dict() for JSON
 
