@@ -89,6 +89,8 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         sched.start()
         cycle = 0
         exiting = False
+        stop_sent_cycle = 0
+        stop_grace_cycles = int(5.0 * cfg.control.rate_hz)  # a controlled stop takes well under 5 s
         while True:
             cycle = sched.wait()
             now = clock.now_ns()
@@ -123,6 +125,10 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             if stop_signal[0] and not exiting:
                 cmd = int(Command.STOP)
                 exiting = True
+                stop_sent_cycle = cycle
+            elif exiting and cycle - stop_sent_cycle > stop_grace_cycles and not out["quick_stop"]:
+                cmd = int(Command.ESTOP)  # the controlled stop did not bring the needle to rest in time
+                stop_sent_cycle = cycle
             # -- update -----------------------------------------------------------------------------
             ctl.step(now, est, fb, cmd, out)
             kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
@@ -184,8 +190,6 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                     if at_rest or st in (int(State.FAULT), int(State.ESTOP), int(State.DONE)):
                         break
                     if not exiting:  # parent wants out while moving: stop first (jerk-limited), then exit
-                        exiting = True
-                        op_seq = -1
                         stop_signal[0] = stop_signal[0] or 1
             sched.end_cycle()
         unfreeze_gc()

@@ -188,11 +188,22 @@ class Daemon:
             raw = cfg.as_dict()
             targets = {"drives": run_drives, "world": run_world, "perception": run_perception, "control": run_control}
             t_ready = {}
-            for name in ("drives", "world", "perception", "control"):
-                p = ctx.Process(target=targets[name], args=(raw, spec, self.fault_plan), name=f"retinject-{name}", daemon=False)
+
+            def start(name):
+                p = ctx.Process(target=targets[name], args=(raw, spec, self.fault_plan), name=f"retinject-{name}",
+                                daemon=False)
                 p.start()
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
+
+            # drives, world and perception start together (imports and model warm-up in parallel); the
+            # control process needs the drives answering on the bus before it configures them
+            for name in ("drives", "world", "perception"):
+                start(name)
+            if not self._wait_ready("drives", procs, timeout_s=60.0):
+                raise RuntimeError(self.stop_reason or "drives process did not become ready")
+            start("control")
+            for name in ("world", "perception", "control"):
                 if not self._wait_ready(name, procs, timeout_s=60.0):
                     raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
@@ -378,6 +389,17 @@ class Daemon:
     def _read_frames(self) -> int:
         return self.ch.estimate.version()
 
+    @staticmethod
+    def _rss_mb(pid: int) -> float | None:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1]) / 1024.0
+        except OSError:
+            return None
+        return None
+
     def _shutdown(self, procs, srv) -> None:
         from rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
 
@@ -387,6 +409,7 @@ class Daemon:
             if srv is not None:
                 srv.close()
             return
+        self.rss_mb = {n: self._rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
         ex = np.zeros((), EXIT_DTYPE)
         # control first (it stops the needle and disables the drives), then the others
         for name in ("control", "perception", "world", "drives"):
@@ -527,6 +550,7 @@ class Daemon:
         if tru is not None and len(tru):
             out["truth_frames"] = int(len(tru))
         out["events"] = len(self.events)
+        out["rss_mb"] = getattr(self, "rss_mb", {})
         if self.floor is not None:
             out["floor"] = self.floor
         return out

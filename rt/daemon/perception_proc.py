@@ -30,12 +30,15 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     health = ch.Health(chans.health["perception"], clock)
     health.set(stage=ch.STAGE_STARTING)
     try:
-        rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.perception_priority or None, lock_memory=True,
-                           want_rt=cfg.daemon.rt)
+        # pin now, but SCHED_FIFO only after the warm-up: a CPU-bound FIFO task (Numba compiling a cold cache)
+        # would eat the CPU's RT budget and get the simulated drives on the same CPU throttled
+        apply_rt(cfg.daemon.perception_cpu, None, lock_memory=False, want_rt=cfg.daemon.rt)
         from rt.perception import Perception
 
         perc = Perception(cfg)
         perc.warmup()
+        rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.perception_priority or None, lock_memory=True,
+                           want_rt=cfg.daemon.rt)
         trig = flt.Trigger(fault_plan or [], flt.PERCEPTION_KINDS, chans.status)
         frame = np.zeros((), ch.frame_dtype(spec.shape))
         est = np.zeros((), np.dtype(chans.estimate.dtype))

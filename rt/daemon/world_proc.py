@@ -87,6 +87,11 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         axes_ver = 0
         faults = flt.WorldFaults(fault_plan or [], chans.status, world.tissue)
 
+        # warm-up: the first render compiles/loads the Numba kernels (0.2 s from cache, seconds when the cache
+        # is cold); do it before READY, then put the eye back to rest
+        tip0 = world.tip0_xyz_m
+        world.acquire(0, lambda t: tip0, labels=False)
+        world.reset()
         frame_buf = np.zeros((), ch.frame_dtype(spec.shape))
         truth = np.zeros((), ch.TRUTH_DTYPE)
         truth["min_rpe_margin_m"] = np.inf
@@ -135,6 +140,8 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                     health.beat(frames)
             elif now >= t_start + period:
                 t_start += period
+            if now - health.rec["t_ns"] > 100_000_000:
+                health.beat(frames)
             if now >= next_truth:  # ground-truth margin to the RPE at the current tip, 200 Hz
                 next_truth = now + 5_000_000
                 tip = hist.at(now)
