@@ -348,7 +348,7 @@ class Geometry:
         self.ip[IP_MIN_SLICE_PTS] = g.tip_min_slice_points
         self.ip[IP_SMOOTH] = 2
         self.ip[IP_TIP_BAND] = 3
-        self.ip[IP_IRLS] = 3
+        self.ip[IP_IRLS] = 2
         self.ip[IP_TIP_SEARCH] = g.tip_search_px
         self.ip[IP_MAX_ASCANS] = 4
         self.ip[IP_REFINE_LAYERS] = 1 if g.refine_layers else 0

@@ -323,7 +323,7 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         if inpaint == "ns":
             filled.append(ns_inpaint_ref(layer))
         else:
-            fit = fit_surface_ref(layer, nk, gcfg.inpaint_smoothing, gcfg.inpaint_huber_rows, 3)
+            fit = fit_surface_ref(layer, nk, gcfg.inpaint_smoothing, gcfg.inpaint_huber_rows, 2)
             filled.append(None if fit is None else
                           fill_gaps_ref(layer, fit, gcfg.inpaint_decay_um * 1e-6 / lat / col_scale))
     res["ilm_filled"], res["rpe_filled"] = filled

@@ -12,52 +12,35 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
-from numba.cpython.unsafe.numbers import trailing_zeros
 
 N_CLASSES = 3  # needle, ILM, RPE (label values 1, 2, 3)
 
 
 @njit(cache=True, nogil=True)
 def _word_bytes(x, s, r, c0, first):
-    """Non-zero bytes of the 64-bit word x (little-endian: byte k is column c0 + k of row r, slice s)."""
-    while x != np.uint64(0):
-        sh = trailing_zeros(x) & np.uint64(56)  # bit offset of the lowest non-zero byte
-        v = (x >> sh) & np.uint64(0xFF)
-        x &= ~(np.uint64(0xFF) << sh)
-        if v < 4:
-            c = c0 + (sh >> np.uint64(3))
+    """The 8 bytes of the 64-bit word x (little-endian: byte k is column c0 + k of row r, slice s), branch-free:
+    first[v, s, c] = min(first[v, s, c], r); background and values > 3 go to the scratch slot 0."""
+    for k in range(8):
+        v = (x >> np.uint64(8 * k)) & np.uint64(0xFF)
+        if v > np.uint64(3):
+            v = np.uint64(0)
+        f = first[v, s, c0 + k]
+        first[v, s, c0 + k] = r if r < f else f
+
+
+@njit(cache=True, nogil=True)
+def _scan_word(flat, i0, plane, nc, first):
+    """Record the label bytes flat[i0:i0+8] of a word that may straddle image rows (first = min(first, r))."""
+    for k in range(8):
+        i = i0 + k
+        s = i // plane
+        rem = i - s * plane
+        r = rem // nc
+        c = rem - r * nc
+        v = flat[i]
+        if v != 0 and v < 4:
             if first[v, s, c] > r:
                 first[v, s, c] = r
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _scan_word(flat, word, i0, plane, nc, first):
-    """Record the label bytes flat[i0:i0+8] into first[v, s, c] = min(first, r) for v in 1..3."""
-    s = i0 // plane
-    rem = i0 - s * plane
-    r = rem // nc
-    c0 = rem - r * nc
-    if c0 + 8 <= nc:  # the common case: the word lies within one image row; visit its non-zero bytes only
-        x = word
-        while x != np.uint64(0):
-            sh = trailing_zeros(x) & np.uint64(56)  # bit offset of the lowest non-zero byte
-            v = (x >> sh) & np.uint64(0xFF)
-            x &= ~(np.uint64(0xFF) << sh)
-            if v < 4:
-                c = c0 + (sh >> np.uint64(3))
-                if first[v, s, c] > r:
-                    first[v, s, c] = r
-    else:
-        for k in range(8):
-            i = i0 + k
-            s = i // plane
-            rem = i - s * plane
-            r = rem // nc
-            c = rem - r * nc
-            v = flat[i]
-            if v != 0 and v < 4:
-                if first[v, s, c] > r:
-                    first[v, s, c] = r
 
 
 @njit(cache=True, nogil=True)
@@ -108,7 +91,7 @@ def first_occurrence(labels, first, blk):
                     if c0 + 8 <= nc:  # the word lies within one image row
                         _word_bytes(x, s, r, c0, first)
                     else:
-                        _scan_word(flat, x, i0, plane, nc, first)
+                        _scan_word(flat, i0, plane, nc, first)
     for i in range(nblk * 64, total):  # tail bytes (sizes not a multiple of 64)
         s = i // plane
         rem = i - s * plane
