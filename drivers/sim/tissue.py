@@ -147,7 +147,7 @@ class EyeParams:
             return float(min(max(v, lo), hi))
 
         return cls(
-            ilm_center_z_m=clip("ilm_center_z_m", rng.normal(172, 28) * _ROW),
+            ilm_center_z_m=clip("ilm_center_z_m", rng.normal(180, 28) * _ROW),  # edges higher: median ~172
             thickness_m=clip("thickness_m", 148 * _ROW * math.exp(rng.normal(0.0, 0.065))),
             thickness_slope=clip("thickness_slope", rng.normal(0, 0.05)),
             thickness_undulation=u(0.0, 0.05),
