@@ -202,3 +202,16 @@ def test_whole_chain_matches_reference(seed, flip, scale):
         assert float(rec[k]) == pytest.approx(ref[k], abs=1e-6), k
     assert int(rec["n_inliers"]) == ref["n_inliers"]
     assert float(rec["ilm_median_z_m"]) == pytest.approx(ref["ilm_median_row"] * geo.geom.spacing.axial_m)
+
+
+def test_first_occurrence_thick_bands_and_slice_boundary():
+    """Identical words in consecutive rows are skipped; a word equal to the previous slice's last row is not."""
+    lab = np.zeros((3, 32, 64), np.uint8)
+    lab[0, 10:16, :] = 2  # thick band
+    lab[0, 31, 8:16] = 3  # last row of slice 0 ...
+    lab[1, 0, 8:16] = 3  # ... equals row 0 of slice 1
+    lab[2, 5:9, 3:40] = 1
+    first = np.zeros((4, 3, 64), np.int32)
+    surfaces.first_occurrence(lab, first, np.zeros(512, np.int64))
+    np.testing.assert_array_equal(first[1:], R.first_occurrence_ref(lab))
+    assert (first[3, 1, 8:16] == 0).all() and (first[2, 0] == 10).all()

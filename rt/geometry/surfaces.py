@@ -66,6 +66,8 @@ def first_occurrence(labels, first, blk):
     words = flat[: nw * 8].view(np.uint64)
     nblk = nw // 8
     nb = 0
+    aligned = nc % 8 == 0  # rows are whole words: the word one row up is words[w - wpr]
+    wpr = nc // 8
     chunk = 512  # blocks per chunk (32 KiB): pass 2 runs while the chunk is still in L1/L2
     for b0 in range(0, nblk, chunk):
         b1 = min(b0 + chunk, nblk)
@@ -83,6 +85,9 @@ def first_occurrence(labels, first, blk):
             for w in range(w0, w0 + 8):
                 x = words[w]
                 if x != np.uint64(0):
+                    # the same bytes one image row up (same slice) were recorded already: thick bands cost once
+                    if aligned and w >= wpr and words[w - wpr] == x and (w * 8) % plane >= nc:
+                        continue
                     i0 = w * 8
                     s = i0 // plane
                     rem = i0 - s * plane
