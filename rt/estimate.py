@@ -17,6 +17,7 @@ F_RPE_INPAINTED = 1 << 3  # RPE at the tip A-scan is filled, not observed
 F_BAD_INPUT = 1 << 4  # frame rejected (shape/dtype/NaN/blank/saturated)
 F_SEG_EMPTY = 1 << 5  # segmentation produced no usable classes
 F_TIP_ABOVE_ILM = 1 << 6  # tip is above the ILM (relative depth < 0)
+F_IMPLAUSIBLE = 1 << 7  # layers found but implausible against the previous frames (F_LAYERS_FOUND cleared)
 
 ESTIMATE_DTYPE = np.dtype(
     [

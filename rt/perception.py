@@ -3,12 +3,20 @@
 Used by the perception process (real time) and by lockstep trials (simulated clock); it allocates nothing
 per frame after ``warmup()``. Bad frames never raise: they produce an estimate flagged ``F_BAD_INPUT``
 (wrong shape/dtype, NaN/inf, blank, saturated, a missing slice) with the reason in ``last_error``.
+
+Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
+whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
+the frame's median ILM depth (which cancels eye motion), may change by at most
+``geometry.max_rpe_jump_um`` between consecutive frames; a frame that breaks this (a segmentation
+outlier, e.g. a bright band taken for the RPE) has ``F_LAYERS_FOUND`` cleared and ``F_IMPLAUSIBLE`` set, so
+that the controller skips it (and stops after ``safety.max_invalid_frames`` of them). After three
+implausible frames in a row the new value becomes the reference (the controller has stopped by then).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_SEG_EMPTY, empty_estimate
+from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_SEG_EMPTY, empty_estimate
 from rt.scan import ScanError, ScanGeometry, validate_volume
 
 # Frame-level sanity thresholds on the mean intensity of a subsample (uint8 scale).
@@ -35,6 +43,10 @@ class Perception:
         self.last_error = ""
         self.last_labels = None
         self._blank = empty_estimate()
+        self.max_rpe_jump = float(cfg.geometry.max_rpe_jump_um) * 1e-6
+        self._ref_rpe = np.nan  # last plausible (rpe_z - median ilm_z), m
+        self._n_implausible = 0
+        self.implausible = 0  # frames rejected so far
 
     def warmup(self) -> None:
         """Compile/run every kernel once on a synthetic frame (numba cache loads take ~0.2 s each)."""
@@ -63,6 +75,27 @@ class Perception:
             if float(sub[s].std()) < SLICE_BLANK_STD:
                 return f"B5-scan slice {s} carries no signal (missing slice)"
         return ""
+
+    def reset(self) -> None:
+        """Forget the temporal reference (a new insertion or a new eye)."""
+        self._ref_rpe = np.nan
+        self._n_implausible = 0
+
+    def _plausibility(self, out) -> None:
+        f = int(out["flags"])
+        if not f & F_LAYERS_FOUND:
+            return
+        rel = float(out["rpe_z_m"]) - float(out["ilm_median_z_m"])
+        if not np.isfinite(rel):
+            return
+        ref = self._ref_rpe
+        if np.isfinite(ref) and abs(rel - ref) > self.max_rpe_jump and self._n_implausible < 3:
+            self._n_implausible += 1
+            self.implausible += 1
+            out["flags"] = (f & ~F_LAYERS_FOUND) | F_IMPLAUSIBLE
+            return
+        self._n_implausible = 0
+        self._ref_rpe = rel
 
     def process(self, vol, t_acq_ns: int, frame_seq: int, out, clock) -> bool:
         """Fill ``out`` (ESTIMATE_DTYPE, 0-d or a shared-memory view). Returns True if the estimate is usable."""
@@ -98,5 +131,6 @@ class Perception:
         out["t_geom_done_ns"] = t2
         if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
             out["flags"] = int(out["flags"]) | F_SEG_EMPTY
+        self._plausibility(out)
         self.last_error = ""
         return True

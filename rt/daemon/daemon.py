@@ -179,6 +179,10 @@ class Daemon:
             pump.configure()
             if pump.state == PumpState.FAULT:
                 self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
+            # one thread per process: no BLAS/OpenMP pools competing with the pinned loops, and no thread
+            # stacks for mlockall to pin
+            for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+                os.environ.setdefault(var, "1")
             ctx = mp.get_context("spawn")
             from rt.daemon.control_proc import run_control
             from rt.daemon.drives_proc import run_drives

@@ -1,0 +1,83 @@
+"""rt.perception: one frame -> one estimate, never raising on bad input; temporal plausibility of the RPE."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from retinject.config import load_config
+from rt.clock import MonotonicClock
+from rt.estimate import F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate, estimate_valid
+
+MODEL = Path(__file__).resolve().parents[1] / "models" / "onnx" / "segmenter.onnx"
+pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+
+
+@pytest.fixture(scope="module")
+def perc():
+    from rt.perception import Perception
+
+    p = Perception(load_config())
+    p.warmup()
+    return p
+
+
+@pytest.fixture(scope="module")
+def frame():
+    from drivers.sim.world import SimWorld
+
+    w = SimWorld(load_config())
+    tip0 = w.tip0_xyz_m
+    return w.acquire(0, lambda t: tip0, labels=False)
+
+
+def test_simulated_frame_gives_a_valid_estimate_near_truth(perc, frame):
+    rec = empty_estimate()
+    perc.reset()
+    assert perc.process(frame.image, frame.t_acq_ns, 7, rec, MonotonicClock())
+    assert estimate_valid(rec)
+    g = frame.truth
+    assert int(rec["frame_seq"]) == 7 and int(rec["t_acq_ns"]) == frame.t_acq_ns
+    assert abs(float(rec["tip_row"]) - g.tip_row) < 6.0  # rows (3.3 um): generous; accuracy is the geometry's test
+    assert abs(float(rec["ilm_row"]) - g.ilm_row) < 6.0
+    assert abs(float(rec["rpe_row"]) - g.rpe_row) < 6.0
+    assert rec["t_seg_done_ns"] >= rec["t_frame_done_ns"] and rec["t_geom_done_ns"] >= rec["t_seg_done_ns"]
+
+
+@pytest.mark.parametrize(
+    "make, why",
+    [
+        (lambda f: f[:, :512], "shape"),
+        (lambda f: f.astype(np.int16), "dtype"),
+        (lambda f: np.full(f.shape, np.nan, np.float32), "NaN"),
+        (lambda f: np.zeros_like(f), "blank"),
+        (lambda f: np.full_like(f, 255), "saturated"),
+        (lambda f: np.concatenate([f[:2], np.zeros_like(f[:1]), f[3:]]), "slice 2"),
+        (lambda f: [[1, 2, 3]], "numpy array"),
+    ],
+)
+def test_bad_frames_are_flagged_never_raised(perc, frame, make, why):
+    rec = empty_estimate()
+    ok = perc.process(make(frame.image), 1, 3, rec, MonotonicClock())
+    assert not ok
+    assert int(rec["flags"]) == F_BAD_INPUT
+    assert why in perc.last_error
+    assert int(rec["frame_seq"]) == 3 and np.isnan(float(rec["tip_row"]))
+
+
+def test_rpe_jump_between_frames_is_implausible(perc):
+    perc.reset()
+    rec = empty_estimate()
+    rec["ilm_median_z_m"] = 180 * 3.3e-6
+    seen = []
+    for rpe_row in (321, 320, 220, 321, 220, 220, 220, 220):
+        rec["flags"] = F_LAYERS_FOUND | F_NEEDLE_FOUND
+        rec["rpe_z_m"] = rpe_row * 3.3e-6
+        perc._plausibility(rec)
+        seen.append(bool(int(rec["flags"]) & F_IMPLAUSIBLE))
+        if seen[-1]:
+            assert not int(rec["flags"]) & F_LAYERS_FOUND
+    # one outlier rejected, the good value accepted again; a persistent change re-seeds after three frames
+    assert seen == [False, False, True, False, True, True, True, False]
+    perc.reset()
