@@ -178,8 +178,12 @@ class Cia402Master:
         self.travel_counts = float(r.axis_travel) * self.counts_per_m
         self.hb_consumer_ns = int(c.heartbeat_consumer_ms) * 1_000_000
         self.tpdo_timeout = int(c.tpdo_timeout_cycles)
-        # a position step between two TPDOs larger than this (per cycle elapsed) is a jump
-        self.jump_counts_per_cycle = max(20.0, 3.0 * self.v_limit_counts / self.rate_hz)
+        # a position step between two TPDOs larger than twice what the velocity limit allows in the time
+        # between them, plus 20 counts and 50 ms of travel at the limit, is a jump (time, not cycles: a
+        # stalled loop sends no SYNC; the allowance covers a drive that samples late, e.g. a simulated drive
+        # whose process was paused: 0.05 mm with the default 1 mm/s limit)
+        self.jump_counts_min = 20.0 + 0.05 * self.v_limit_counts
+        self.jump_counts_per_ns = 2.0 * self.v_limit_counts * 1e-9
         self.hb_every = max(1, int(round(c.heartbeat_producer_ms * 1e-3 * self.rate_hz)))
         periodic = [(2, 1000.0 / TPDO2_EVENT_MS)] * n + [(1, 1000.0 / c.heartbeat_producer_ms)] * (n + 1)
         frames = ([0] if c.sync_producer else []) + [6] * n + [8] * n
@@ -224,6 +228,7 @@ class Cia402Master:
         self._inv_cpm = 1.0 / self.counts_per_m
         self._send_many = None
         self._jump_lim = [0.0] * n
+        self._tpdo_ns = [0] * n
         base = list(self._rpdo) + ([self._sync] if c.sync_producer else [])
         self._out_sync = base
         self._out_sync_hb = base + [self._hb]
@@ -569,6 +574,7 @@ class Cia402Master:
             self._vel[i] = 0
             self._fresh[i] = 0
             self._last_hb_ns[i] = now
+            self._tpdo_ns[i] = now
             self._have_pos[i] = True
             self._cmd_counts[i] = 0
         self._publish()
@@ -649,6 +655,8 @@ class Cia402Master:
             fb.fault_code = code
             if self.cfg.can.quick_stop_on_fault:
                 self._qs = True
+            if self._active:  # a latched fault takes the commands away: ACTIVE -> INACTIVE
+                self.lifecycle = Lifecycle.INACTIVE
 
     def _on_frame(self, m, now_ns: int) -> None:
         if m.is_error_frame:
@@ -675,11 +683,12 @@ class Cia402Master:
             if self._have_pos[i]:
                 step = pos - self._pos[i]
                 if step > self._jump_lim[i] or step < -self._jump_lim[i]:
-                    self._fault(_POSITION_JUMP, i, 0)
+                    self._fault(_POSITION_JUMP, i, int(step))
             self._have_pos[i] = True
             self._pos[i] = pos
             self._vel[i] = vel
             self._fresh[i] = 0
+            self._tpdo_ns[i] = now_ns
             fb = self.fb
             fb.pos_counts[i] = pos
             fb.vel_counts[i] = vel
@@ -728,11 +737,11 @@ class Cia402Master:
         n = self.n_axes
         fresh = self._fresh
         jl = self._jump_lim
-        jc = self.jump_counts_per_cycle
+        tp = self._tpdo_ns
+        j0, jr = self.jump_counts_min, self.jump_counts_per_ns
         for i in range(n):
-            f = fresh[i] + 1
-            fresh[i] = f
-            jl[i] = jc * f
+            fresh[i] += 1
+            jl[i] = j0 + jr * (now - tp[i])
         bus = self.bus
         rx = 0
         try:

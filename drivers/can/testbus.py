@@ -96,7 +96,8 @@ class UdsBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._local: collections.deque[Message] = collections.deque()
         self._state = BusState.ACTIVE
-        self._peers: dict[int, socket.socket] = {}
+        self._peers: dict[int, socket.socket] = {}  # every connection (read side)
+        self._tx: dict[int, socket.socket] = {}  # those still open for sending
         self._ready: list[int] = []
         self.dropped = 0
         self._next_accept_ns = 0
@@ -125,6 +126,7 @@ class UdsBus(can.BusABC):
         except OSError:
             pass
         self._peers[s.fileno()] = s
+        self._tx[s.fileno()] = s
         self._ep.register(s.fileno(), select.EPOLLIN)
 
     def _connect(self, path: Path) -> None:
@@ -156,6 +158,7 @@ class UdsBus(can.BusABC):
 
     def _drop_peer(self, fd: int) -> None:
         s = self._peers.pop(fd, None)
+        self._tx.pop(fd, None)
         if s is not None:
             try:
                 self._ep.unregister(fd)
@@ -220,17 +223,18 @@ class UdsBus(can.BusABC):
         if now >= self._next_accept_ns:
             self._next_accept_ns = now + _ACCEPT_CHECK_NS
             self._accept()
-        dead = None
-        for fd, s in self._peers.items():
+        gone = None
+        for fd, s in self._tx.items():
             try:
                 s.send(pkt, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 self.dropped += 1
             except OSError:
-                dead = [fd] if dead is None else dead + [fd]
-        if dead:
-            for fd in dead:
-                self._drop_peer(fd)
+                gone = [fd] if gone is None else gone + [fd]
+        if gone:
+            # the peer closed: stop sending to it, but keep reading what it sent before (until EOF)
+            for fd in gone:
+                self._tx.pop(fd, None)
 
     def _encode(self, msg: Message) -> bytes:
         flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)

@@ -1,0 +1,401 @@
+"""Cia402Master against simulated drives in another process (``retinject drive-sim``) over ``retinject_uds``;
+and canopen's BaseNode402 as an independent master of the same simulated drives."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import time
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
+from drivers.can.drive_sim import DEFAULT_EDS, DS402, state_of_statusword
+from drivers.can.testbus import UdsBus
+from retinject.config import ConfigError, load_config
+from rt.states import Reason
+
+CH = "mtest"
+NODES = (1, 2, 3)
+PERIOD = 0.002
+TPDO_N = 25
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    d = tmp_path_factory.mktemp("can")
+    old = os.environ.get("RETINJECT_CAN_DIR")
+    os.environ["RETINJECT_CAN_DIR"] = str(d)
+    p = subprocess.Popen([sys.executable, "-m", "retinject.cli", "drive-sim", "--channel", CH, "--nodes", "1,2,3",
+                          "--poll-us", "0"], stdout=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("drive-sim ready"), line
+        yield p
+    finally:
+        p.send_signal(signal.SIGTERM)  # Ctrl-C/SIGTERM must end it cleanly
+        out, _ = p.communicate(timeout=10)
+        assert p.returncode == 0 and '"nodes": [1, 2, 3]' in out
+        if old is None:
+            os.environ.pop("RETINJECT_CAN_DIR", None)
+        else:
+            os.environ["RETINJECT_CAN_DIR"] = old
+
+
+class Injector:
+    """A second participant on the bus: SDO to the drives (fault injection via 0x2F00), NMT, listening."""
+
+    def __init__(self):
+        self.bus = UdsBus(CH)
+        self.emcy: list[tuple[int, int]] = []
+        self.answers: dict[int, bytes] = {}
+
+    def drain(self):
+        while (m := self.bus.recv(0.0)) is not None:
+            self._note(m)
+
+    def _note(self, m):
+        c = m.arbitration_id
+        if 0x81 <= c <= 0xFF and len(m.data) >= 2:
+            self.emcy.append((c - 0x80, struct.unpack_from("<H", m.data)[0]))
+        elif 0x581 <= c <= 0x5FF and len(m.data) == 8:
+            w = getattr(self, "_want", None)
+            if w is not None and w == (c - 0x580, m.data[1], m.data[2], m.data[3]):
+                self.answers[c - 0x580] = bytes(m.data)
+
+    def request(self, node, data):
+        self.drain()  # the master's SDO answers are heard here too: forget them first
+        self.answers.pop(node, None)
+        self._want = (node, data[1], data[2], data[3])
+        self.bus.send(can.Message(arbitration_id=0x600 + node, data=data, is_extended_id=False))
+
+    def write_req(self, node, idx, sub, fmt, val):
+        raw = struct.pack(fmt, val)
+        self.request(node, bytes([0x23 | ((4 - len(raw)) << 2), idx & 0xFF, idx >> 8, sub]) + raw + bytes(4 - len(raw)))
+
+    def read_req(self, node, idx, sub):
+        self.request(node, bytes([0x40, idx & 0xFF, idx >> 8, sub, 0, 0, 0, 0]))
+
+    def wait(self, node, timeout=1.0):
+        t_end = time.monotonic() + timeout
+        while node not in self.answers and time.monotonic() < t_end:
+            m = self.bus.recv(0.01)
+            if m is not None:
+                self._note(m)
+        return self.answers.get(node)
+
+    def write(self, node, idx, sub, fmt, val):
+        self.write_req(node, idx, sub, fmt, val)
+        r = self.wait(node)
+        assert r is not None and r[0] == 0x60, (node, hex(idx), r)
+
+    def read(self, node, idx, sub, fmt):
+        self.read_req(node, idx, sub)
+        r = self.wait(node)
+        assert r is not None and r[0] & 0xE3 == 0x43, (node, hex(idx), r)
+        return struct.unpack_from(fmt, r, 4)[0]
+
+    def reset_all(self):
+        """NMT reset node (clears injected faults, drives back to SWITCH ON DISABLED), wait for the boot-ups."""
+        self.drain()
+        self.bus.send(can.Message(arbitration_id=0, data=[0x81, 0], is_extended_id=False))
+        seen, t_end = set(), time.monotonic() + 3
+        while len(seen) < 3 and time.monotonic() < t_end:
+            m = self.bus.recv(0.05)
+            if m is not None and 0x701 <= m.arbitration_id <= 0x703 and bytes(m.data) == b"\x00":
+                seen.add(m.arbitration_id - 0x700)
+        assert seen == set(NODES)
+        self.emcy.clear()
+
+    def close(self):
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def inj(drives):
+    i = Injector()
+    i.reset_all()
+    yield i
+    UdsBus.inject_state(CH, can.BusState.ACTIVE)
+    i.close()
+
+
+def cfg_for(**over):
+    base = {"can.channel": CH, "can.tpdo_timeout_cycles": 100, "can.heartbeat_consumer_ms": 1000}
+    base.update({k.replace("__", "."): v for k, v in over.items()})
+    return load_config(overrides={k: v for k, v in base.items()})
+
+
+def run(m, v, seconds, each=None):
+    """Cycle at 500 Hz for ``seconds`` (absolute deadlines); ``each(k, t, fb)`` after every cycle."""
+    nxt = time.monotonic()
+    fb = None
+    for k in range(int(seconds / PERIOD)):
+        fb = m.cycle(v)
+        if each is not None and each(k, time.monotonic(), fb):
+            break
+        nxt += PERIOD
+        dt = nxt - time.monotonic()
+        if dt > 0:
+            time.sleep(dt)
+    return fb
+
+
+def drive_states(inj):
+    out = {}
+    for n in NODES:
+        sw = inj.read(n, 0x6041, 0, "<H")
+        out[n] = (state_of_statusword(sw), inj.read(n, 0x606C, 0, "<i"))
+    return out
+
+
+def test_startup_csv_following_position_feedback_and_shutdown_disabled(inj):
+    m = Cia402Master(cfg_for())
+    try:
+        m.configure()
+        print(f"start-up to OPERATION ENABLED for 3 drives: {m.startup_s * 1e3:.0f} ms; {m.bus_load}")
+        assert m.startup_s < 1.0
+        assert m.lifecycle is Lifecycle.INACTIVE
+        v = np.array([0.5e-3, 0.0, -0.2e-3])
+        fb = run(m, v, 0.2)  # inactive: the set-points must not be sent
+        assert fb.ok and not fb.commanding and np.all(np.abs(fb.pos_counts) <= 1)
+        m.activate()
+        p0 = fb.pos_m.copy()
+        t0 = time.monotonic()
+        fb = run(m, v, 1.0)
+        dt = time.monotonic() - t0
+        assert fb.ok, fb.describe()
+        assert fb.commanding and fb.vel_m_s == pytest.approx(v, abs=1e-7)
+        assert fb.pos_m - p0 == pytest.approx(v * dt, abs=3e-5)  # lag + acceleration + one period of age
+        assert list(fb.state) == [DS402.OPERATION_ENABLED] * 3 and fb.fresh.max() <= 3
+        with pytest.raises(RuntimeError, match="activate"):
+            m.activate()
+        m.deactivate()
+        fb = run(m, v, 0.3)
+        assert fb.vel_m_s == pytest.approx(0, abs=1e-9)  # inactive again: zero set-points, ramped down
+    finally:
+        final = m.shutdown()
+    assert final == {1: "SWITCH_ON_DISABLED", 2: "SWITCH_ON_DISABLED", 3: "SWITCH_ON_DISABLED"}
+    assert {n: s for n, (s, v) in drive_states(inj).items()} == {n: DS402.SWITCH_ON_DISABLED for n in NODES}
+    assert m.cycle(np.zeros(3)).ok is False  # unconfigured: nothing sent, not ok
+
+
+# (name, how to inject, expected reason, allowed detection time in s beyond the configured window)
+FAULTS = [
+    ("emcy_fault", lambda inj, m: inj.write_req(2, 0x2F00, 3, "<H", 0x8611), {Reason.DRIVE_EMCY, Reason.DRIVE_FAULT}, 0.08),
+    ("heartbeat_stops", lambda inj, m: inj.write_req(1, 0x2F00, 2, "<B", 1), {Reason.HEARTBEAT_LOST}, 0.25 + 0.05 + 0.06),
+    ("tpdo_dropped", lambda inj, m: inj.write_req(3, 0x2F00, 1, "<B", 1), {Reason.TPDO_TIMEOUT}, (TPDO_N + 1) * PERIOD + 0.04),
+    ("drive_bus_off", lambda inj, m: inj.write_req(2, 0x2F00, 6, "<I", 300), {Reason.TPDO_TIMEOUT}, (TPDO_N + 1) * PERIOD + 0.04),
+    ("position_jump", lambda inj, m: inj.write_req(1, 0x2F00, 5, "<i", 5000), {Reason.POSITION_JUMP}, 0.06),
+    ("error_passive", lambda inj, m: UdsBus.inject_state(CH, can.BusState.PASSIVE), {Reason.CAN_ERROR}, 0.06),
+    ("master_bus_off", lambda inj, m: setattr(m.bus, "state", can.BusState.ERROR), {Reason.BUS_OFF}, 0.06),
+]
+
+
+@pytest.mark.parametrize("name,inject,reasons,window", FAULTS, ids=[f[0] for f in FAULTS])
+def test_injected_fault_is_detected_in_time_and_ends_in_quick_stop(inj, name, inject, reasons, window):
+    # TPDO timeout 25 cycles (50 ms): shorter windows flake on a loaded 2-core VM (host pauses of ~20 ms)
+    m = Cia402Master(cfg_for(can__tpdo_timeout_cycles=TPDO_N, can__heartbeat_consumer_ms=250))
+    try:
+        m.configure()
+        m.activate()
+        v = np.array([0.3e-3, 0.2e-3, -0.2e-3])
+        fb = run(m, v, 0.3)
+        assert fb.ok, fb.describe()
+        t_inj = [None]
+        t_det = [None]
+
+        def each(k, t, fb):
+            if k == 0:
+                inject(inj, m)
+                t_inj[0] = time.monotonic()
+            if t_det[0] is None and fb.reason != Reason.NONE:
+                t_det[0] = t
+            inj.drain()
+            return t_det[0] is not None and t - t_det[0] > 0.4
+
+        fb = run(m, v, 2.0, each)
+        assert t_det[0] is not None, f"{name}: not detected"
+        assert Reason(fb.reason) in reasons, fb.describe()
+        detect = t_det[0] - t_inj[0]
+        print(f"{name}: {Reason(fb.reason).name} node {fb.fault_node} detected after {detect * 1e3:.1f} ms "
+              f"(allowed {window * 1e3:.0f} ms)")
+        assert detect <= window
+        assert fb.quick_stop and not fb.commanding and not fb.ok
+        if name == "master_bus_off":
+            m.bus.state = can.BusState.ACTIVE  # the master could not send its quick stop: the drives stop
+            time.sleep(0.35)                   # themselves when its heartbeat stays away (0x1016 -> 0x6007)
+        if name == "drive_bus_off":
+            time.sleep(0.1)
+        states = drive_states(inj)
+        for n, (s, vel) in states.items():
+            assert s in (DS402.QUICK_STOP_ACTIVE, DS402.FAULT), (name, n, s)
+            assert vel == 0, (name, n, vel)
+    finally:
+        m.shutdown()
+
+
+def test_drive_fault_then_fault_reset_and_recover(inj):
+    m = Cia402Master(cfg_for())
+    try:
+        m.configure()
+        m.activate()
+        v = np.array([0.2e-3, 0.0, 0.0])
+        run(m, v, 0.2)
+        inj.write_req(2, 0x2F00, 3, "<H", 0x8611)
+        fb = run(m, v, 0.5)
+        assert fb.reason == Reason.DRIVE_EMCY and fb.fault_node == 2 and fb.fault_code == 0x8611
+        assert m.lifecycle is Lifecycle.INACTIVE  # the latched fault took the commands away
+        assert fb.state[1] == DS402.FAULT and fb.state[0] == DS402.QUICK_STOP_ACTIVE and fb.emcy[1] == 0x8611
+        with pytest.raises(RuntimeError, match="fault latched"):
+            m.activate()
+        m.recover()
+        assert m.lifecycle is Lifecycle.INACTIVE and m.fb.reason == Reason.NONE
+        m.activate()
+        fb = run(m, v, 0.4)
+        assert fb.ok and fb.vel_m_s[0] == pytest.approx(0.2e-3, abs=1e-8)
+    finally:
+        m.shutdown()
+
+
+def test_startup_resets_a_drive_found_in_fault_and_logs_its_code(inj, caplog):
+    inj.write(3, 0x2F00, 3, "<H", 0x5530)  # drive 3 in FAULT before start-up
+    assert state_of_statusword(inj.read(3, 0x6041, 0, "<H")) is DS402.FAULT
+    m = Cia402Master(cfg_for())
+    try:
+        with caplog.at_level(logging.WARNING, logger="drivers.can.cia402_master"):
+            m.configure()
+        assert "node 3: in FAULT at start-up, error code 0x603F = 0x5530; fault reset" in caplog.text
+        assert list(m.fb.state) == [DS402.OPERATION_ENABLED] * 3
+    finally:
+        m.shutdown()
+
+
+def test_startup_failures_name_the_node_the_object_and_the_answer(inj):
+    m = Cia402Master(cfg_for(can__vendor_id=0x1234))
+    with pytest.raises(Cia402StartupError, match=r"node 1: identity 0x1018:1 \(vendor-ID\) = 0x00000E7A, "
+                                                  r"expected 0x00001234"):
+        m.configure()
+    assert m.lifecycle is Lifecycle.UNCONFIGURED
+    m = Cia402Master(cfg_for(can__nodes=[1, 2, 9], can__startup_timeout_s=0.3))
+    with pytest.raises(Cia402StartupError, match=r"node\(s\) \[9\]: no boot-up"):
+        m.configure()
+    m = Cia402Master(cfg_for(can__interface="no_such_interface"))
+    with pytest.raises(Cia402StartupError, match="cannot open CAN interface 'no_such_interface'"):
+        m.configure()
+
+
+def test_bus_load_is_computed_and_refused_above_half():
+    m = Cia402Master(cfg_for(), bus=None)
+    assert 0.38 < m.bus_load.load < 0.45 and "41.0 %" in str(m.bus_load)
+    with pytest.raises(ConfigError, match="refusing the CAN configuration: CAN bus load 164.0 %"):
+        Cia402Master(load_config(overrides=["can.bitrate=250000"]))
+    with pytest.raises(ConfigError, match="master_node_id"):
+        Cia402Master(load_config(overrides=["can.master_node_id=2"]))
+
+
+_KILLED = textwrap.dedent("""
+    import time, numpy as np
+    from retinject.config import load_config
+    from drivers.can.cia402_master import Cia402Master
+    m = Cia402Master(load_config(overrides={"can.channel": "%s"}))
+    m.configure(); m.activate()
+    v = np.array([0.5e-3, 0.3e-3, 0.2e-3]); nxt = time.monotonic(); k = 0
+    while True:
+        m.cycle(v); k += 1
+        if k == 100: print("moving", flush=True)
+        nxt += 0.002; time.sleep(max(0.0, nxt - time.monotonic()))
+""")
+
+
+def test_control_process_sigkilled_drives_stop_themselves(inj):
+    p = subprocess.Popen([sys.executable, "-c", _KILLED % CH], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "moving"
+        time.sleep(0.1)
+        inj.drain()
+        inj.emcy.clear()
+        p.send_signal(signal.SIGKILL)
+        p.wait(5)
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            states = drive_states(inj)
+            if all(s is DS402.QUICK_STOP_ACTIVE and v == 0 for s, v in states.values()):
+                break
+            time.sleep(0.05)
+        assert all(s is DS402.QUICK_STOP_ACTIVE and v == 0 for s, v in states.values()), states
+        codes = {c for _, c in inj.emcy}
+        assert codes & {0x8130, 0x8700}, inj.emcy  # heartbeat lost / SYNC lost
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture(scope="module")
+def fake_active_master():
+    """A master 'configured' on a private virtual channel (no drives): garbage frames go straight into cycle()."""
+    cfg = load_config(overrides=["can.interface=virtual", "can.channel=garbage"])
+    bus = can.Bus(interface="virtual", channel="garbage-m")
+    tx = can.Bus(interface="virtual", channel="garbage-m")
+    m = Cia402Master(cfg, bus=bus)
+    m.lifecycle = Lifecycle.ACTIVE
+    yield m, tx
+    bus.shutdown()
+    tx.shutdown()
+
+
+frames = st.builds(
+    lambda cob, data, ext, rtr, err: can.Message(arbitration_id=cob, data=data, is_extended_id=ext,
+                                                 is_remote_frame=rtr and not err, is_error_frame=err, dlc=len(data)),
+    st.sampled_from([0x181, 0x182, 0x183, 0x281, 0x283, 0x81, 0x83, 0x701, 0x703, 0x40, 0x4]) | st.integers(0, 0x7FF),
+    st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans())
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(frames, max_size=30), st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3))
+def test_garbage_frames_and_velocities_never_crash_the_master(fake_active_master, msgs, vel):
+    m, tx = fake_active_master
+    for msg in msgs:
+        tx.send(msg)
+    fb = m.cycle(np.array(vel))
+    assert isinstance(fb.reason, int) and fb.pos_m.shape == (3,)
+    assert all(abs(x) <= m.v_limit_counts for x in m._cmd_counts)  # never beyond the limit, whatever came in
+
+
+def test_canopen_basenode402_drives_the_simulated_drive(inj):
+    import canopen
+
+    net = canopen.Network()
+    net.connect(interface="retinject_uds", channel=CH)
+    try:
+        node = canopen.BaseNode402(1, str(DEFAULT_EDS))
+        net.add_node(node)
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.setup_402_state_machine()
+        node.sdo[0x6060].raw = 9
+        node.nmt.state = "OPERATIONAL"
+        net.sync.start(0.01)
+        node.rpdo[1].start(0.01)
+        node.state = "OPERATION ENABLED"
+        assert node.state == "OPERATION ENABLED" and node.op_mode == "CYCLIC SYNCHRONOUS VELOCITY"
+        node.rpdo[1]["Target velocity"].raw = 4000
+        time.sleep(0.4)
+        assert node.sdo[0x606C].raw == 4000 and node.tpdo[1]["Velocity actual value"].raw == 4000
+        p1 = node.tpdo[1]["Position actual value"].raw
+        time.sleep(0.2)
+        assert node.tpdo[1]["Position actual value"].raw > p1 + 500
+        node.rpdo[1]["Target velocity"].raw = 0
+        node.state = "SWITCH ON DISABLED"
+        assert state_of_statusword(node.sdo[0x6041].raw) is DS402.SWITCH_ON_DISABLED
+    finally:
+        net.sync.stop()
+        net.disconnect()
