@@ -117,7 +117,9 @@ SCHEMA: dict[str, list[Key]] = {
         Key("compression_prediction", bool, False, "latency compensation also predicts how far the layer follows the tip (tissue compression)"),
     ],
     "safety": [
-        Key("max_estimate_age_frames", float, 3.0, "stop when the newest estimate is older than this many frame periods", 1.0, 20.0, "frames"),
+        Key("max_estimate_age_frames", float, 4.0, "stop when the newest usable estimate is older than this many frame periods, counted from "
+            "the middle of its acquisition (a fresh estimate arrives ~0.6 frame old, so 4 = three frames in a row without a usable estimate)",
+            1.0, 20.0, "frames"),
         Key("max_invalid_frames", int, 3, "stop after this many consecutive invalid estimates", 1, 100),
         Key("max_rel_depth", float, 0.9, "stop and back off when the predicted tip is deeper than this", 0.1, 1.0),
         Key("min_rpe_distance_um", float, 30.0, "stop and back off within this distance of the RPE", 0.0, 500.0, "um", "min_rpe_distance", _UM),

@@ -39,7 +39,7 @@ def stop_reason(lp, until=S.FAULT, max_s=30.0):
 
 
 def test_stale_estimate_stops():
-    lp = loop()
+    lp = loop(**{"safety.max_estimate_age_frames": 3.0})
     lp.begin(30.0)
     assert lp.run_until(S.INSERT, 10.0) == S.INSERT
     lp.estimates.enabled = False  # perception stalls
@@ -169,7 +169,7 @@ def test_speed_clamp_recorded():
 
 
 def test_envelope_unit_rules():
-    env = Envelope(load_config(), 0.1)
+    env = Envelope(load_config(overrides=["safety.max_estimate_age_frames=3.0"]), 0.1)
     ok = dict(state=int(S.INSERT), drives_ok=1, drive_reason=0, fb_finite=True, overruns=0, has_est=True, age_ns=10**8,
               invalid_count=0, invalid_reason=int(R.NO_LAYERS), eye_jump=False, rel_depth=0.5, rpe_gap_m=100e-6,
               contacted=True, travel_m=100e-6)
