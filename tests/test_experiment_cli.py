@@ -79,3 +79,22 @@ def test_faults_dispatch_or_clear_message(capsys):
     rc = main(["experiment", "faults"])
     assert rc == 2
     assert "not available" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_lockstep_and_realtime_agree_on_sampled_seeds(tmp_path, capsys):
+    """Two sampled trials in both modes (the whole daemon in real time, then lockstep with the daemon's measured
+    perception latency): same success / RPE outcome and final errors within 10 um. Needs the trained model."""
+    from retinject.config import load_config
+    from retinject.experiments.lockstep import model_usable
+
+    ok, why = model_usable(load_config())
+    if not ok:
+        pytest.skip(f"needs a trained segmenter: {why}")
+    rc = main(["experiment", "targeting", "--compare-realtime", "2", "--methods", "virtual_layer", "--p", "0.6",
+               "--vmax", "0.4", "--labels", "model", "--set", "pump.volume_ul=5", "--set", "control.hold_s=0.5",
+               "--out", str(tmp_path), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    c = _last_json(out)["comparison"]
+    assert c["n"] == 2 and c["agree"] == 2, out

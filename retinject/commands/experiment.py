@@ -114,7 +114,7 @@ def _accuracy(args) -> int:
     out = Path(args.out or "runs/experiment-accuracy")
     try:
         res = accuracy.run(frames=args.frames, seed=args.seed, labels=args.labels, out_dir=out,
-                           progress=None if args.json else _progress)
+                           progress=_progress)
     except ValueError as e:
         raise UserError(str(e)) from None
     accuracy.table(res)
@@ -196,7 +196,7 @@ def _targeting(args) -> int:
     else:
         print(f"running {len(specs)} lockstep trials", file=sys.stderr)
         results, info = run_many(specs, workers=args.workers, engine=args.engine,
-                                 progress=None if args.json else stderr_progress)
+                                 progress=stderr_progress)
     wall = time.perf_counter() - t0
     summary = {"command": cmd, "wall_s": wall}
     if comparison is not None:

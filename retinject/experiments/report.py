@@ -50,6 +50,7 @@ def error_distributions(results: list[dict], path: Path, ablation: str = "baseli
     ax.set_ylabel("final axial error |tip - L_target| (um)")
     ax.set_title(f"Final error per cell ({ablation}); black = not a success")
     ax.set_yscale("symlog", linthresh=10)
+    ax.set_ylim(bottom=0)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
