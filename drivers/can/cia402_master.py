@@ -28,7 +28,7 @@ FAULT, the 402 walk to OPERATION ENABLED, NMT start. All nodes advance in parall
 received frames without blocking (TPDOs, EMCY, heartbeats, error frames), updates the feedback, checks limits,
 then sends one RPDO per axis (preallocated messages, data rewritten in place) and the SYNC (so the set-points act
 at this SYNC; the TPDOs answering it are read by the next cycle: feedback is one period old), plus the master
-heartbeat. It never raises: faults are facts in the feedback (``reason`` a ``rt.states.Reason``, ``fault_node``,
+heartbeat (one ``send_many`` call when the bus offers it, as ``retinject_uds`` does). It never raises: faults are facts in the feedback (``reason`` a ``rt.states.Reason``, ``fault_node``,
 ``fault_code``), latched until ``recover()``. Facts: drive left OPERATION ENABLED (DRIVE_FAULT, code = statusword,
 or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code), heartbeat lost
 (HEARTBEAT_LOST), TPDO1 missing more than ``can.tpdo_timeout_cycles`` (TPDO_TIMEOUT), error frames / error
