@@ -39,6 +39,7 @@ _RX = textwrap.dedent("""
         if m.arbitration_id == 0x7E5:
             lat.append(time.monotonic_ns() - struct.unpack("<q", m.data)[0])
     lat.sort()
+    b.shutdown()
     print(lat[len(lat) // 2] / 1e3 if lat else -1, lat[int(len(lat) * 0.99)] / 1e3 if lat else -1, len(lat), flush=True)
 """)
 
