@@ -88,7 +88,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("inpaint_knots", int, 16, "layer fit: cubic B-spline intervals across the B-scan", 1, 256),
         Key("inpaint_smoothing", float, 0.05, "layer fit: second-difference penalty relative to the data weight", 0.0, 1e6),
         Key("inpaint_huber_rows", float, 4.0, "layer fit: Huber threshold of the robust reweighting", 0.1, 1000.0, "rows"),
-        Key("inpaint_decay_um", float, 200.0, "gap at the scan border: the edge residual decays over this length", 1.0, 1e5, "um"),
+        Key("inpaint_decay_um", float, 200.0, "filling: far from observations (further than this) the fill relaxes to the smooth fit", 1.0, 1e5, "um"),
         Key("despike_rows", float, 15.0, "an isolated one-A-scan jump larger than this is dropped as a segmentation spike", 1.0, 1000.0, "rows"),
         Key("confidence_scale_um", float, 250.0, "confidence decays as exp(-distance to the nearest observed layer point / this)", 1.0, 1e5, "um"),
     ],

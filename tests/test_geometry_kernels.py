@@ -169,8 +169,8 @@ def test_fit_surface_fill_and_despike_match_reference():
         assert inpaint.fit_surface(r1, 5, nc, nk, 0.05, 4.0, 3, A, rhs, coef, bb, fit) > 0
         np.testing.assert_allclose(fit, R.fit_surface_ref(r1, nk, 0.05, 4.0, 3), atol=1e-7)
         out = np.zeros((5, nc))
-        inpaint.fill_gaps(r1, fit, 5, nc, 20.0, 3, out)
-        np.testing.assert_allclose(out, R.fill_gaps_ref(r1, fit, 20.0), atol=1e-9)
+        inpaint.fill_gaps(r1, fit, 5, nc, 4e-6, 25e-6, 200e-6, 3, out)
+        np.testing.assert_allclose(out, R.fill_gaps_ref(r1, fit, 4e-6, 25e-6, 200e-6), atol=1e-9)
         assert np.isfinite(out).all()
 
 

@@ -4,9 +4,10 @@ The paper inpaints with OpenCV Navier-Stokes, a diffusion from the shadow's rim 
 shadows. Here the layer is first fitted as one smooth surface over all five slices - a penalised cubic
 B-spline along the A-scans (``n_knots`` intervals, second-difference penalty) times {1, slice offset}
 across slices, robust (Huber IRLS) - so a shadow is bridged by the visible layer on both sides and by the
-slices where the needle does not shadow it. The fit is then tied to the observed data at the shadow's rim:
-the residual (observed - fit) at both edges of each gap is interpolated linearly across the gap (decaying
-with ``decay_cols`` at the scan border), so the fill joins the observed layer without a step. Observed
+slices where the needle does not shadow it. The fit is then tied to the observed data: the residual (observed - fit) at both edges of each gap
+and at the same A-scan in the nearest observed slices is interpolated by inverse squared distance (relaxing to
+the fit far from any data), so the fill joins the observed layer without a step and follows local detail
+(a dent) that the slices beside the shadow still see. Observed
 values are kept as they are, except isolated one-column spikes, which are treated as missing.
 
 All functions ``@njit(cache=True, nogil=True)``; work buffers come from the caller (no allocation).
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+RIDGE_Y = 0.5  # ridge on the across-slice coefficients, relative to the data weight per coefficient
 
 
 @njit(cache=True, nogil=True)
@@ -93,6 +96,7 @@ def fit_surface(rows, ns, nc, n_knots, lam, huber, iters, A, rhs, coef, bb, fit)
     """
     nb = n_knots + 3
     m = 2 * nb
+    ridge_y = RIDGE_Y
     h = (nc - 1.0) / n_knots if nc > 1 else 1.0
     sc = 0.5 * (ns - 1.0)
     ss = sc if sc > 0.0 else 1.0
@@ -171,9 +175,10 @@ def fit_surface(rows, ns, nc, n_knots, lam, huber, iters, A, rhs, coef, bb, fit)
                 A[i0 + 2, i0] += pen
                 A[i0 + 2, i0 + 1] += -2.0 * pen
                 A[i0 + 2, i0 + 2] += pen
-        # small ridge: across-slice change -> 0 where no data constrains it; tiny on the mean for stability
+        # ridge on the across-slice change (the five slices span ~0.1 mm: the layer barely changes across
+        # them, so where only some slices see it the others take its shape); tiny on the mean for stability
         for k in range(nb):
-            A[nb + k, nb + k] += 1e-3 * wsum / nb
+            A[nb + k, nb + k] += ridge_y * wsum / nb
             A[k, k] += 1e-9 * wsum / nb
         for i in range(m):
             coef[i] = rhs[i]
@@ -207,8 +212,14 @@ def _edge_residual(rows, fit, s, c_edge, step, nc, m_avg):
 
 
 @njit(cache=True, nogil=True)
-def fill_gaps(rows, fit, ns, nc, decay_cols, m_avg, out):
-    """out = observed rows where present; in gaps fit + residual interpolated between the gap's edges."""
+def fill_gaps(rows, fit, ns, nc, dx_m, dy_m, decay_m, m_avg, out):
+    """out = observed rows where present; in gaps fit + the observed-minus-fit residual interpolated from the
+    nearest observations: the gap's two edges in the same slice (mean residual of up to m_avg points) and the
+    same A-scan in the nearest observed slice above and below, weighted by inverse squared distance (m; label
+    columns are dx_m apart, slices dy_m), plus a zero residual at distance decay_m (far from any data the fill
+    relaxes to the smooth fit). Returns the number of filled points."""
+    nf = 0
+    w0 = 1.0 / (decay_m * decay_m)
     for s in range(ns):
         c = 0
         while c < nc:
@@ -225,15 +236,30 @@ def fill_gaps(rows, fit, ns, nc, decay_cols, m_avg, out):
             rl = _edge_residual(rows, fit, s, a - 1, -1, nc, m_avg) if has_l else 0.0
             rr = _edge_residual(rows, fit, s, b + 1, 1, nc, m_avg) if has_r else 0.0
             for k in range(a, b + 1):
-                if has_l and has_r:
-                    w = (k - (a - 1)) / (b + 2.0 - a)
-                    out[s, k] = fit[s, k] + rl + w * (rr - rl)
-                elif has_l:
-                    out[s, k] = fit[s, k] + rl * np.exp(-(k - (a - 1)) / decay_cols)
-                elif has_r:
-                    out[s, k] = fit[s, k] + rr * np.exp(-((b + 1) - k) / decay_cols)
-                else:
-                    out[s, k] = fit[s, k]
+                num = 0.0
+                den = w0
+                if has_l:
+                    d = (k - (a - 1)) * dx_m
+                    w = 1.0 / (d * d)
+                    num += w * rl
+                    den += w
+                if has_r:
+                    d = ((b + 1) - k) * dx_m
+                    w = 1.0 / (d * d)
+                    num += w * rr
+                    den += w
+                for step in (-1, 1):  # nearest observed slice on each side, same A-scan
+                    s2 = s + step
+                    while 0 <= s2 < ns and not np.isfinite(rows[s2, k]):
+                        s2 += step
+                    if 0 <= s2 < ns:
+                        d = abs(s2 - s) * dy_m
+                        w = 1.0 / (d * d)
+                        num += w * (rows[s2, k] - fit[s2, k])
+                        den += w
+                out[s, k] = fit[s, k] + num / den
+                nf += 1
+    return nf
 
 
 @njit(cache=True, nogil=True)

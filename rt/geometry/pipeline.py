@@ -23,7 +23,9 @@ array the kernels touch is owned by this object; the Python side only reads attr
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -42,9 +44,33 @@ from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
 from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
 from rt.scan import ScanGeometry
 
+_KERNEL_FILES = ("surfaces.py", "ransac.py", "tip.py", "inpaint.py")
+
+
+def _drop_stale_chain_cache() -> None:
+    """Numba's on-disk cache of ``_chain`` is keyed on THIS file only; it would keep serving code compiled
+    against older versions of the kernels it calls (other modules). Delete it when a kernel file is newer."""
+    here = Path(__file__).resolve().parent
+    try:
+        newest = max((here / f).stat().st_mtime for f in _KERNEL_FILES)
+        dirs = [here / "__pycache__"]
+        if numba.config.CACHE_DIR:
+            dirs.append(Path(numba.config.CACHE_DIR))
+        for d in dirs:
+            if not d.is_dir():
+                continue
+            for p in d.rglob("pipeline.*.nb[ic]"):
+                if p.stat().st_mtime < newest:
+                    p.unlink(missing_ok=True)
+    except OSError:  # read-only install, races with another process: compile-on-load still works
+        pass
+
+
+_drop_stale_chain_cache()
+
 # float parameters fp[...]
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
-FP_LAM, FP_HUBER, FP_DECAY_ASCANS, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
+FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 N_FP = 14
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
@@ -192,7 +218,6 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         nk = nc // 4
     if nk < 1:
         nk = 1
-    decay = fp[FP_DECAY_ASCANS] / col_scale
     layers_ok = True
     n_obs_ilm = 0
     n_obs_rpe = 0
@@ -214,7 +239,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         if used == 0:
             layers_ok = False
             continue
-        fill_gaps(src, fitbuf[k - 1], ns, nc, decay, 3, filled[k - 1])
+        fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
 
@@ -332,7 +357,7 @@ class Geometry:
         self.fp[FP_REF_CONTRAST] = g.refine_min_contrast
         self.fp[FP_LAM] = g.inpaint_smoothing
         self.fp[FP_HUBER] = g.inpaint_huber_rows
-        self.fp[FP_DECAY_ASCANS] = g.inpaint_decay_um * 1e-6 / sp.lateral_m
+        self.fp[FP_DECAY_M] = g.inpaint_decay_um * 1e-6
         self.fp[FP_SPIKE] = g.despike_rows
         self.fp[FP_TIP_DROP] = g.tip_min_drop
         self.fp[FP_CONF_SCALE_M] = g.confidence_scale_um * 1e-6

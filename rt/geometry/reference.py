@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from rt.geometry.inpaint import RIDGE_Y  # the one model constant shared with the kernel
+
 M64 = (1 << 64) - 1
 
 
@@ -213,46 +215,53 @@ def fit_surface_ref(rows, n_knots, lam, huber, iters):
         P = np.zeros((2 * nb, 2 * nb))
         P[:nb, :nb] = pen * D.T @ D
         P[nb:, nb:] = pen * D.T @ D
-        P[nb:, nb:] += np.eye(nb) * 1e-3 * wsum / nb
+        P[nb:, nb:] += np.eye(nb) * RIDGE_Y * wsum / nb
         P[:nb, :nb] += np.eye(nb) * 1e-9 * wsum / nb
         coef = np.linalg.solve(A + P, X.T @ (w * z))
         fit = (B @ coef[:nb])[None, :] + g1[:, None] * (B @ coef[nb:])[None, :] + mean
     return fit
 
 
-def fill_gaps_ref(rows, fit, decay_cols, m_avg=3):
+def fill_gaps_ref(rows, fit, dx_m, dy_m, decay_m, m_avg=3):
+    """Same as ``inpaint.fill_gaps``: inverse-squared-distance interpolation of the residual."""
     out = rows.copy()
     ns, nc = rows.shape
+    obs = np.isfinite(rows)
+    res = rows - fit
     for s in range(ns):
-        obs = np.isfinite(rows[s])
         c = 0
         while c < nc:
-            if obs[c]:
+            if obs[s, c]:
                 c += 1
                 continue
             a = c
-            while c < nc and not obs[c]:
+            while c < nc and not obs[s, c]:
                 c += 1
             b = c - 1
 
             def edge(c0, step):
                 vals = []
                 cc = c0
-                while 0 <= cc < nc and len(vals) < m_avg and obs[cc]:
-                    vals.append(rows[s, cc] - fit[s, cc])
+                while 0 <= cc < nc and len(vals) < m_avg and obs[s, cc]:
+                    vals.append(res[s, cc])
                     cc += step
                 return float(np.mean(vals)) if vals else 0.0
 
-            k = np.arange(a, b + 1)
-            if a > 0 and b < nc - 1:
-                rl, rr = edge(a - 1, -1), edge(b + 1, 1)
-                out[s, k] = fit[s, k] + rl + (k - (a - 1)) / (b + 2.0 - a) * (rr - rl)
-            elif a > 0:
-                out[s, k] = fit[s, k] + edge(a - 1, -1) * np.exp(-(k - (a - 1)) / decay_cols)
-            elif b < nc - 1:
-                out[s, k] = fit[s, k] + edge(b + 1, 1) * np.exp(-((b + 1) - k) / decay_cols)
-            else:
-                out[s, k] = fit[s, k]
+            rl = edge(a - 1, -1) if a > 0 else None
+            rr = edge(b + 1, 1) if b < nc - 1 else None
+            for k in range(a, b + 1):
+                src = [(decay_m, 0.0)]
+                if rl is not None:
+                    src.append(((k - a + 1) * dx_m, rl))
+                if rr is not None:
+                    src.append(((b + 1 - k) * dx_m, rr))
+                for step in (-1, 1):
+                    cand = [s2 for s2 in (range(s - 1, -1, -1) if step < 0 else range(s + 1, ns)) if obs[s2, k]]
+                    if cand:
+                        src.append((abs(cand[0] - s) * dy_m, res[cand[0], k]))
+                w = np.array([1.0 / d**2 for d, _ in src])
+                v = np.array([r for _, r in src])
+                out[s, k] = fit[s, k] + (w * v).sum() / w.sum()
     return out
 
 
@@ -325,7 +334,7 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         else:
             fit = fit_surface_ref(layer, nk, gcfg.inpaint_smoothing, gcfg.inpaint_huber_rows, 2)
             filled.append(None if fit is None else
-                          fill_gaps_ref(layer, fit, gcfg.inpaint_decay_um * 1e-6 / lat / col_scale))
+                          fill_gaps_ref(layer, fit, col_scale * lat, sp.slice_m, gcfg.inpaint_decay_um * 1e-6))
     res["ilm_filled"], res["rpe_filled"] = filled
     obs_ilm = ilm[np.isfinite(ilm)]
     res["ilm_median_row"] = float(np.median(obs_ilm)) if len(obs_ilm) >= gcfg.min_layer_points else float("nan")
