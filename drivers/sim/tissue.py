@@ -306,12 +306,15 @@ class Tissue:
         f = (rel_depth - rel[k - 1]) / (rel[k] - rel[k - 1])
         return float(s[k - 1] + f * (s[k] - s[k - 1]))
 
+    #: additive whole-eye axial offset in m (fault injection: a sudden eye jump, ``rt/daemon/faults.py``)
+    jump_m = 0.0
+
     def eye_motion(self, t_s: float) -> float:
-        """Whole-eye axial offset m(t) in m (breathing + heartbeat)."""
+        """Whole-eye axial offset m(t) in m (breathing + heartbeat + injected ``jump_m``)."""
         p = self.params
         return p.breathing_amp_m * math.sin(2 * math.pi * p.breathing_hz * t_s + p.breathing_phase_rad) + (
             p.heartbeat_amp_m * math.sin(2 * math.pi * p.heartbeat_hz * t_s + p.heartbeat_phase_rad)
-        )
+        ) + self.jump_m
 
     def _default_tip0(self) -> np.ndarray:
         p, g = self.params, self.geom

@@ -11,7 +11,11 @@ world process (the simulated eye and scanner)
     oct_stop             frames stop arriving
     oct_pause            no frames for ``duration_s``, then they resume (late frames, then a burst)
     oct_zeros / oct_saturated / oct_missing_slice / oct_noise    the next ``frames`` frames are corrupted
-    oct_no_needle        the needle is invisible (rows above the ILM blanked) for ``frames`` frames
+    oct_no_needle        the needle is invisible for ``frames`` frames (the frame is re-rendered with the needle
+                         far above the image, so the tissue still deforms under the real needle)
+    oct_no_layers        ILM and RPE out of view for ``frames`` frames (re-rendered with the layers below the
+                         image's depth range: the scanner lost the retina; the needle is still seen)
+    oct_late             every frame is published ``delay_ms`` after its acquisition, for ``frames`` frames
     eye_jump             the whole retina jumps by ``amplitude_um`` (eye motion beyond plausible)
 drives process (the simulated CiA 402 drives and the bus)
     drive_fault          drive ``node`` goes to FAULT and sends EMCY ``code``
@@ -35,7 +39,7 @@ import numpy as np
 from rt.states import State
 
 WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
-               "oct_no_needle", "eye_jump"}
+               "oct_no_needle", "oct_no_layers", "oct_late", "eye_jump"}
 DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump", "drive_bus_off", "drive_delay",
                "bus_error"}
 PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
@@ -140,9 +144,12 @@ class DriveFaults:
 class WorldFaults:
     """Applies world-side faults to the simulated eye and scanner."""
 
-    def __init__(self, plan: list, status_slot=None, tissue=None) -> None:
+    def __init__(self, plan: list, status_slot=None, tissue=None, world=None) -> None:
         self.trigger = Trigger(plan, WORLD_KINDS, status_slot) if (plan and status_slot is not None) else None
-        self.tissue = tissue
+        self.world = world  # drivers.sim.world.SimWorld: re-renders frames without needle / layers
+        self.tissue = tissue if tissue is not None or world is None else world.tissue
+        self.late_ns = 0
+        self._late_left = 0
         self.frames_stopped = False
         self._pause_until = 0
         self._corrupt: list[tuple[str, int]] = []  # (kind, frames left)
@@ -165,7 +172,10 @@ class WorldFaults:
         elif k == "oct_pause":
             self.frames_stopped = True
             self._pause_until = now_ns + int(float(f.get("duration_s", 0.5)) * 1e9)
-        elif k in ("oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise", "oct_no_needle"):
+        elif k == "oct_late":
+            self.late_ns = int(float(f.get("delay_ms", 500.0)) * 1e6)
+            self._late_left = int(f.get("frames", 1000000))
+        elif k in ("oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise", "oct_no_needle", "oct_no_layers"):
             self._corrupt.append((k, int(f.get("frames", 1000000))))
         elif k == "eye_jump" and self.tissue is not None:
             self.tissue.jump_m = getattr(self.tissue, "jump_m", 0.0) + float(f.get("amplitude_um", 300.0)) * 1e-6
@@ -184,7 +194,17 @@ class WorldFaults:
         elif k == "oct_noise":
             img[...] = np.random.default_rng(now_ns & 0xFFFFFFFF).integers(0, 40, img.shape, dtype=np.uint8)
         elif k == "oct_no_needle":
-            img[:, : img.shape[1] // 8] = img[:, : img.shape[1] // 8].min()
+            if self.world is not None:  # the same layers, the needle 20 mm above the image
+                w = self.world
+                tips = w._tips.copy()
+                tips[:, 2] -= 20e-3
+                w.renderer.render_layers(w._ilm, w._rpe, tips, img)
+            else:  # no world to re-render with: blank the rows above the ILM (crude)
+                img[:, : img.shape[1] // 8] = img[:, : img.shape[1] // 8].min()
+        elif k == "oct_no_layers" and self.world is not None:  # retina below the depth range, needle seen
+            w = self.world
+            below = float(img.shape[1] + 200) - w._ilm.min()
+            w.renderer.render_layers(w._ilm + below, w._rpe + below, w._tips, img)
         left -= 1
         if left <= 0:
             self._corrupt.pop(0)
@@ -193,4 +213,12 @@ class WorldFaults:
         return img
 
     def delay_frame(self, now_ns: int) -> bool:
+        """True to drop this frame (kept for the world process's hook; late frames use ``hold_ns``)."""
         return False
+
+    def hold_ns(self) -> int:
+        """How long to hold the frame just acquired before publishing it (``oct_late``), in ns."""
+        if not self._late_left:
+            return 0
+        self._late_left -= 1
+        return self.late_ns

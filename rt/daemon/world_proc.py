@@ -15,6 +15,7 @@ Needle tip = ``SimWorld.tip0_xyz_m`` + stage position (x, y, z) in m (a Cartesia
 """
 from __future__ import annotations
 
+import collections
 import json
 import time
 
@@ -85,7 +86,16 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         axes = np.zeros((), ch.AXES_DTYPE)
         pos = np.zeros(3, np.float64)
         axes_ver = 0
-        faults = flt.WorldFaults(fault_plan or [], chans.status, world.tissue)
+        faults = flt.WorldFaults(fault_plan or [], chans.status, world.tissue, world=world)
+        late: collections.deque = collections.deque()  # (t_release_ns, frame_seq, t_acq_ns, image) of late frames
+
+        def publish(seq, t_acq, image):
+            r = chans.frame.begin()
+            r["frame_seq"] = seq
+            r["t_acq_ns"] = t_acq
+            r["image"] = image
+            r["t_done_ns"] = clock.now_ns()
+            chans.frame.commit()
 
         # warm-up: the first render compiles/loads the Numba kernels (0.2 s from cache, seconds when the cache
         # is cold); do it before READY, then put the eye back to rest
@@ -110,6 +120,8 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 hist.record(int(axes["t_ns"]), pos)
             now = clock.now_ns()
             faults.poll(now)
+            while late and now >= late[0][0]:  # fault oct_late: frames published after their hold time
+                publish(*late.popleft()[1:])
             if now >= t_start + period and not faults.frames_stopped:
                 f = world.acquire(t_start, hist.at, labels=False)
                 t_start += period
@@ -126,15 +138,13 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                     truth["rel_depth"] = g.rel_depth
                     truth["punctured"] = g.punctured
                     truth["phase"] = ch.PHASES.index(g.phase)
+                    hold = faults.hold_ns()
                     if faults.delay_frame(now):
                         pass
+                    elif hold:
+                        late.append((now + hold, f.frame_seq, f.t_acq_ns, img.copy()))
                     else:
-                        r = chans.frame.begin()
-                        r["frame_seq"] = f.frame_seq
-                        r["t_acq_ns"] = f.t_acq_ns
-                        r["image"] = img
-                        r["t_done_ns"] = clock.now_ns()
-                        chans.frame.commit()
+                        publish(f.frame_seq, f.t_acq_ns, img)
                     chans.truth_ring.push(truth)
                     frames += 1
                     health.beat(frames)

@@ -1,0 +1,512 @@
+"""The fault suite: every fault of ``docs/FAULTS.md`` injected into the whole simulated system mid-insertion.
+
+``SCENARIOS`` is the table of docs/FAULTS.md in code: per fault, how it is injected (a fault-plan entry of
+``rt/daemon/faults.py``, or an action from outside: a signal, SIGKILL of the control process, the telemetry
+file descriptor swapped for ``/dev/full`` (ENOSPC), a second daemon, garbage on the operator socket), the
+detection bound, the expected reaction (``jerk``: jerk-limited stop by the controller; ``quick``: quick stop
+on the drives; ``none``: the insertion goes on), and what must hold after it.
+
+``run_scenario(sc, work_dir)`` runs one whole insertion (``Daemon``, real processes, ``control.auto_start``)
+with the fault and measures, from the telemetry (``read_run``):
+
+* ``detected_ms``: fault injected -> first control cycle in STOPPING/FAULT/ESTOP (for ``none``: None);
+* ``max_depth_rel_rpe_um``: deepest tip relative to the RPE from the simulator's truth (200 Hz margin;
+  negative = above the RPE) and ``max_travel_um`` past the ILM contact (control telemetry);
+* ``lost_cycles``: control cycles missing from ``/control/cycle`` (gaps, plus, after a SIGKILL of the
+  control process, the cycles between the last recorded one and the kill);
+* ``drives_stopped``: the stage stood still in the truth frames after the fault's stop (SIGKILL: the drives'
+  own watchdogs), ``drives_disabled``: the control process exited through ``master.shutdown`` (drives
+  disabled) or, after its SIGKILL, the drives stopped themselves;
+* ``reason`` / ``message``: the fault's reason as recorded in ``/control/cycle`` and the operator message in
+  ``/events`` (or the summary, when the disk is full);
+
+and ``check(sc, result) -> list[str]`` lists every violated expectation (empty = pass). ``run(args)`` is
+``retinject experiment faults --json [--only KIND,...]``: it runs them all (or the named ones), prints the
+table (fault, detected after ms, max tip depth relative to the RPE um, data lost cycles, verdict) and the
+JSON object on the last line. Whole-system runs take ~20-60 s each on the loaded 2-core machine.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One row of docs/FAULTS.md. ``bound_ms``: detection bound from the fault's injection;
+    ``reasons``: acceptable ``rt.states.Reason`` names of the stop; ``stop``: jerk | quick | none."""
+
+    name: str
+    plan: tuple = ()  # fault-plan entries (dicts), fired at ``state`` + ``delay_s``
+    action: str = ""  # sigterm | sigint | sigkill_control | enospc | second_socket | second_bus | operator_abuse
+    state: str = "INSERT"
+    delay_s: float = 0.4
+    bound_ms: float = 1000.0
+    stop: str = "jerk"
+    reasons: tuple = ()
+    drives_disabled: bool = True
+    ci: bool = False  # part of the representative subset run in CI (``-m "not slow"``)
+    doc: str = ""
+    overrides: dict = field(default_factory=dict)
+
+
+def _p(kind, **kw):
+    return ({"kind": kind, "state": "INSERT", "delay_s": 0.4, **kw},)
+
+
+FRAME_MS = 115.0
+#: estimate age limit (safety.max_estimate_age_frames = 4 frame periods from mid-acquisition) + one frame
+#: + the parent's/controller's reaction; 4.6 frames ~ 530 ms, bound with margin for the loaded machine
+STALE_MS = 4 * FRAME_MS + 250.0
+#: three consecutive invalid estimates (safety.max_invalid_frames) + segmentation latency
+INVALID_MS = 4 * FRAME_MS + 400.0
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
+    # OCT
+    Scenario("oct_stop", _p("oct_stop"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",), ci=True,
+             doc="frames stop arriving"),
+    Scenario("oct_pause", _p("oct_pause", duration_s=1.0), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",),
+             doc="no frames for 1 s, then they resume"),
+    Scenario("oct_late", _p("oct_late", delay_ms=600.0), bound_ms=STALE_MS + 600.0, reasons=("ESTIMATE_STALE",),
+             doc="every frame published 600 ms after acquisition (beyond the age limit)"),
+    Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+             doc="all-zero frames"),
+    Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+             doc="saturated frames"),
+    Scenario("oct_noise", _p("oct_noise"), bound_ms=INVALID_MS,
+             reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"), doc="pure noise frames"),
+    Scenario("oct_missing_slice", _p("oct_missing_slice"), bound_ms=INVALID_MS, stop="any",
+             reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"),
+             doc="the middle slice of every B5-scan black: usable (4 slices) or refused, never unsafe"),
+    Scenario("oct_no_needle", _p("oct_no_needle"), bound_ms=INVALID_MS, reasons=("NO_NEEDLE", "ESTIMATE_INVALID"),
+             ci=True, doc="the needle not visible"),
+    Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, reasons=("NO_LAYERS", "ESTIMATE_INVALID"),
+             doc="ILM and RPE not visible (retina out of the depth range)"),
+    Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0,
+             reasons=("EYE_JUMP", "ESTIMATE_INVALID", "NO_LAYERS"), doc="the retina jumps 300 um deeper at once"),
+    # perception
+    Scenario("perc_crash", _p("perc_crash"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE", "PERCEPTION_DEAD",
+                                                                         "OPERATOR_STOP"), ci=True,
+             doc="the perception process exits (os._exit)"),
+    Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
+    Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, reasons=("ESTIMATE_STALE",),
+             doc="perception takes 600 ms more per frame (beyond its budget)"),
+    # CAN (the driver quick-stops every axis on its own, the controller then stops too)
+    Scenario("drive_fault", _p("drive_fault", node=2, code=0x5530), bound_ms=50.0, stop="quick",
+             reasons=("DRIVE_EMCY", "DRIVE_FAULT"), ci=True, doc="drive 2 goes to FAULT with EMCY 0x5530"),
+    Scenario("drive_drop_tpdo", _p("drive_drop_tpdo", node=1), bound_ms=100.0, stop="quick",
+             reasons=("TPDO_TIMEOUT",), doc="drive 1 stops sending TPDOs"),
+    Scenario("drive_hb_stop", _p("drive_hb_stop", node=3), bound_ms=400.0, stop="quick",
+             reasons=("HEARTBEAT_LOST",), doc="drive 3's heartbeat stops (consumer 250 ms)"),
+    Scenario("drive_pos_jump", _p("drive_pos_jump", node=1, counts=5000), bound_ms=50.0, stop="quick",
+             reasons=("POSITION_JUMP",), doc="drive 1's position jumps 0.5 mm"),
+    Scenario("drive_bus_off", _p("drive_bus_off", node=2, duration_s=1.0), bound_ms=100.0, stop="quick",
+             reasons=("TPDO_TIMEOUT", "HEARTBEAT_LOST", "DRIVE_EMCY"), doc="drive 2 off the bus for 1 s"),
+    Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="quick",
+             reasons=("TPDO_TIMEOUT", "POSITION_JUMP"), doc="drive 1's frames 50 ms late"),
+    Scenario("bus_error", _p("bus_error", bus_state="off"), bound_ms=50.0, stop="quick",
+             reasons=("BUS_OFF", "CAN_ERROR"), doc="the bus reports bus-off to every participant"),
+    # control
+    Scenario("overrun_storm", _p("overrun_storm", extra_ms=5.0, duration_s=2.0), bound_ms=1300.0,
+             reasons=("OVERRUN",), doc="5 ms of extra work per 2 ms cycle for 2 s"),
+    Scenario("sigkill_control", action="sigkill_control", bound_ms=400.0, stop="drives",
+             reasons=(), ci=True, doc="the control process is SIGKILLed: the drives' SYNC/heartbeat watchdogs stop them"),
+    # daemon
+    Scenario("sigterm", action="sigterm", bound_ms=200.0, reasons=("OPERATOR_STOP", "SIGNAL"), ci=True,
+             doc="SIGTERM to the daemon mid-insertion: controlled stop, exit 0"),
+    Scenario("sigint", action="sigint", bound_ms=200.0, reasons=("OPERATOR_STOP", "SIGNAL"),
+             doc="Ctrl-C (SIGINT to the whole process group) mid-insertion"),
+    Scenario("telemetry_enospc", action="enospc", bound_ms=1500.0, reasons=("OPERATOR_STOP", "TELEMETRY_FAULT"),
+             doc="the telemetry disk is full (its file descriptor now /dev/full: ENOSPC)"),
+    Scenario("second_daemon_socket", action="second_socket", stop="none", reasons=(),
+             doc="a second daemon on the same operator socket: refused at once, the first goes on"),
+    Scenario("second_daemon_bus", action="second_bus", stop="any", bound_ms=1000.0,
+             reasons=("DRIVE_FAULT", "DRIVE_EMCY", "HEARTBEAT_LOST", "POSITION_JUMP", "TPDO_TIMEOUT", "BAD_FRAME",
+                      "CAN_ERROR"),
+             doc="a second daemon on the same CAN bus (other socket): refused, or the first stops safely"),
+    Scenario("operator_abuse", action="operator_abuse", stop="none", reasons=(), ci=True,
+             doc="garbage, huge lines and commands in the wrong state on the operator socket mid-insertion"),
+]}
+
+
+# ------------------------------------------------------------------------------------------------ running
+def _config(work: Path, sc: Scenario, seed: int):
+    from retinject.config import load_config
+
+    tag = f"fx{os.getpid()}{abs(hash((str(work), sc.name))) % 100000}"
+    ov = {"control.auto_start": True, "control.auto_retract": True, "daemon.max_duration_s": 120.0,
+          "can.channel": tag, "daemon.socket": str(work / "op.sock"), "daemon.run_dir": str(work), "sim.seed": seed}
+    ov.update(sc.overrides)
+    return load_config().with_overrides(ov)
+
+
+def _status(sock: str):
+    from rt.daemon.operator import OperatorError, send_command
+
+    try:
+        return send_command(sock, "status", timeout=1.0)
+    except OperatorError:
+        return None
+
+
+def _wait_state(sock: str, state: str, timeout_s: float, proc=None) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc is not None and proc.poll() is not None:
+            return False
+        s = _status(sock)
+        if s and s.get("state") == state:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+class _Actor(threading.Thread):
+    """Does an action's part from outside while the daemon runs in the main thread."""
+
+    def __init__(self, sc: Scenario, cfg, daemon, work: Path):
+        super().__init__(daemon=True)
+        self.sc, self.cfg, self.d, self.work = sc, cfg, daemon, work
+        self.t_fault_ns = None
+        self.notes: dict = {}
+
+    def run(self):
+        sock = self.cfg.daemon.socket
+        if not _wait_state(sock, self.sc.state, 150.0):
+            self.notes["error"] = f"state {self.sc.state} never reached"
+            return
+        time.sleep(self.sc.delay_s)
+        a = self.sc.action
+        self.t_fault_ns = time.monotonic_ns()
+        try:
+            getattr(self, "_" + a)(sock)
+        except Exception as e:  # reported in the result, the check fails on it
+            self.notes["error"] = f"{type(e).__name__}: {e}"
+
+    def _sigkill_control(self, sock):
+        pid = None
+        for e in list(self.d.events):
+            t = e.get("text", "")
+            if t.startswith("control started (pid "):
+                pid = int(t.split("pid ")[1].rstrip(")"))
+        if pid is None:
+            raise RuntimeError("control pid not found in the daemon's events")
+        os.kill(pid, signal.SIGKILL)
+        self.notes["killed_pid"] = pid
+
+    def _enospc(self, sock):
+        tw = self.d.tw
+        fd = os.open("/dev/full", os.O_WRONLY)
+        os.dup2(fd, tw._f.fileno())  # every later write to the telemetry file fails with ENOSPC
+        os.close(fd)
+
+    def _second_socket(self, sock):
+        self.notes["second"] = _second_daemon(self.work, sock, self.cfg.can.channel)
+
+    def _second_bus(self, sock):
+        other = str(self.work / "op2.sock")
+        self.notes["second"] = _second_daemon(self.work, other, self.cfg.can.channel)
+
+    def _operator_abuse(self, sock):
+        from rt.daemon.operator import send_command
+
+        replies = []
+        for payload in (b"\xff\xfe\x00garbage\n", b"[1, 2, 3]\n", b'{"cmd": "warp"}\n', b"x" * 100_000 + b"\n",
+                        b'{"cmd": "start"' + b" " * 5000 + b"}\n"):
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.settimeout(2.0)
+            c.connect(sock)
+            try:
+                c.sendall(payload)
+                replies.append(c.recv(4096).decode("utf-8", "replace").strip())
+            except OSError as e:
+                replies.append(f"closed: {e}")
+            finally:
+                c.close()
+        for cmd in ("start", "resume", "inject"):  # wrong state mid-insertion: refused by the controller
+            replies.append(json.dumps(send_command(sock, cmd)))
+            time.sleep(0.05)
+        self.notes["replies"] = replies
+
+
+def _second_daemon(work: Path, sock: str, channel: str) -> dict:
+    cmd = [sys.executable, "-m", "retinject.cli", "run", "--json", "--run-dir", str(work / "second"), "--socket", sock,
+           "--set", f"can.channel={channel}", "--set", "control.auto_start=false", "--set", "daemon.max_duration_s=15"]
+    (work / "second").mkdir(exist_ok=True)
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    return {"rc": p.returncode, "stderr": p.stderr.strip()[-400:], "s": round(time.monotonic() - t0, 2)}
+
+
+def _run_cli_signal(sc: Scenario, work: Path, seed: int) -> tuple[dict, dict, int]:
+    """SIGTERM / SIGINT scenarios: the daemon as ``retinject run`` in its own process group."""
+    cfg = _config(work, sc, seed)
+    sock = cfg.daemon.socket
+    cmd = [sys.executable, "-m", "retinject.cli", "run", "--json", "--run-dir", str(work), "--socket", sock,
+           "--set", f"can.channel={cfg.can.channel}", "--set", f"sim.seed={seed}"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         start_new_session=True)
+    notes: dict = {}
+    t_fault = None
+    try:
+        if _wait_state(sock, sc.state, 150.0, p):
+            time.sleep(sc.delay_s)
+            t_fault = time.monotonic_ns()
+            if sc.action == "sigint":  # Ctrl-C: the whole foreground process group
+                os.killpg(p.pid, signal.SIGINT)
+            else:
+                p.send_signal(signal.SIGTERM)
+        else:
+            notes["error"] = f"state {sc.state} never reached"
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            out, err = p.communicate()
+    notes["rc"] = p.returncode
+    notes["stderr"] = err.strip()[-600:]
+    try:
+        summary = json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        summary = {"stop_reason": "no summary", "telemetry": None}
+    return summary, notes, t_fault
+
+
+def run_scenario(sc: Scenario, work_dir, seed: int = 0) -> dict:
+    """Run one scenario in ``work_dir`` (created); returns the measured result (see the module docstring)."""
+    from rt.daemon.daemon import Daemon
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    t_wall = time.monotonic()
+    notes: dict = {}
+    t_fault_ns = None
+    if sc.action in ("sigterm", "sigint"):
+        summary, notes, t_fault_ns = _run_cli_signal(sc, work, seed)
+    else:
+        cfg = _config(work, sc, seed)
+        d = Daemon(cfg, run_dir=str(work), fault_plan=list(sc.plan), progress=False, quiet=True)
+        actor = None
+        if sc.action:
+            actor = _Actor(sc, cfg, d, work)
+            actor.start()
+        summary = d.run()
+        if actor is not None:
+            actor.join(timeout=150.0)
+            notes.update(actor.notes)
+            t_fault_ns = actor.t_fault_ns
+        notes["events"] = [e for e in d.events if e["kind"] in ("fault", "signal", "process", "error", "operator")]
+    res = analyse(sc, summary, t_fault_ns)
+    res["notes"] = notes
+    res["wall_s"] = round(time.monotonic() - t_wall, 1)
+    return res
+
+
+def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
+    """Measure one run from its telemetry (see the module docstring)."""
+    import numpy as np
+
+    from rt.daemon.telemetry import read_run
+    from rt.states import Reason, State
+
+    res: dict = {"name": sc.name, "stop_reason": summary.get("stop_reason"), "summary_states": summary.get("states"),
+                 "detected_ms": None, "reaction": None, "reason": None, "max_depth_rel_rpe_um": None,
+                 "max_travel_um": None, "lost_cycles": None, "drives_stopped": None, "drives_disabled": None,
+                 "message": None, "telemetry_readable": False, "truncated": None}
+    mr = summary.get("min_rpe_margin_um")
+    res["max_depth_rel_rpe_um"] = None if mr is None else -float(mr)
+    path = summary.get("telemetry")
+    try:
+        run = read_run(path)
+        res["telemetry_readable"] = True
+        res["truncated"] = bool(run["_meta"].get("truncated"))
+    except Exception as e:  # a run whose telemetry cannot be read fails its check
+        res["telemetry_error"] = f"{type(e).__name__}: {e}"
+        return res
+    cyc = run.get("/control/cycle")
+    tru = run.get("/sim/truth")
+    events = run.get("/events") or []
+    if cyc is None or not len(cyc):
+        return res
+    t = cyc["t_ns"].astype(np.int64)
+    state = cyc["state"].astype(np.int64)
+    ins = np.nonzero(state == int(State[sc.state]))[0]
+    if t_fault_ns is None and sc.plan and len(ins):
+        t_fault_ns = int(t[ins[0]]) + int(sc.plan[0]["delay_s"] * 1e9)
+    res["t_fault_ns"] = t_fault_ns
+    res["reached_state"] = bool(len(ins))
+    gaps = np.diff(cyc["cycle"].astype(np.int64))
+    lost = int(np.sum(np.clip(gaps - 1, 0, None)))
+    period_ns = int(np.median(np.diff(t))) if len(t) > 1 else 2_000_000
+    if sc.action == "sigkill_control" and t_fault_ns is not None:
+        lost += max(0, int((t_fault_ns - int(t[-1])) // max(period_ns, 1)))
+    res["lost_cycles"] = lost
+    contact = cyc["travel_m"]
+    res["max_travel_um"] = float(np.nanmax(contact)) * 1e6 if len(contact) else None
+    stopping = {int(State.STOPPING), int(State.FAULT), int(State.ESTOP)}
+    if t_fault_ns is not None:
+        after = np.nonzero((t >= t_fault_ns) & np.isin(state, list(stopping)))[0]
+        if len(after):
+            i = int(after[0])
+            res["detected_ms"] = (int(t[i]) - t_fault_ns) / 1e6
+            r = int(cyc["reason"][i])
+            res["reason"] = Reason(r).name if r in Reason._value2member_map_ else str(r)
+            post = slice(i, None)
+            qs = bool(np.any(cyc["quick_stop"][post])) or bool(np.any(cyc["drive_reason"][post] != 0))
+            res["reaction"] = "quick" if qs else "jerk"
+            dr = cyc["drive_reason"][post]
+            nz = dr[dr != 0]
+            if len(nz):
+                res["drive_reason"] = Reason(int(nz[0])).name if int(nz[0]) in Reason._value2member_map_ else int(nz[0])
+        elif sc.action == "sigkill_control":
+            res["reaction"] = "drives"
+    # the stage stood still after the stop: truth frames from 0.6 s after the fault on
+    if tru is not None and len(tru) and t_fault_ns is not None:
+        late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(0.6e9 if sc.stop != "none" else 0)
+        if sc.action == "sigkill_control":
+            late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(sc.bound_ms * 1e6)
+        zz = tru["tip_z_m"][late]
+        if len(zz) >= 2:
+            res["stage_motion_after_um"] = float(np.ptp(zz)) * 1e6
+            res["drives_stopped"] = bool(np.ptp(zz) < 5e-6)
+    procs = summary.get("processes") or {}
+    ctl_stage = (procs.get("control") or {}).get("stage")
+    res["control_exit_stage"] = ctl_stage
+    if sc.action == "sigkill_control":
+        res["drives_disabled"] = res["drives_stopped"]
+    else:
+        res["drives_disabled"] = ctl_stage == 4  # EXITED through master.shutdown(): drives disabled
+    t0 = (t_fault_ns or 0) - 50_000_000
+    msgs = [e for e in events if e.get("kind") in ("fault", "signal", "process", "error") and int(e.get("t_ns", 0)) >= t0
+            and " started (pid " not in str(e.get("text")) and " ready: " not in str(e.get("text"))]
+    if sc.action == "enospc":
+        res["message"] = next((s for s in summary.get("states", []) if "TELEMETRY" in s), None) or summary.get("stop_reason")
+    elif msgs:
+        res["message"] = msgs[0].get("text")
+    res["final_state"] = State(int(state[-1])).name
+    return res
+
+
+def check(sc: Scenario, r: dict) -> list[str]:
+    """Every expectation of the table that the result violates (empty list: the scenario passes)."""
+    bad = []
+    notes = r.get("notes") or {}
+    if notes.get("error"):
+        bad.append(f"scenario error: {notes['error']}")
+    if not r.get("telemetry_readable"):
+        bad.append(f"telemetry not readable: {r.get('telemetry_error')}")
+        return bad
+    if not r.get("reached_state"):
+        bad.append(f"the insertion never reached {sc.state} (run ended: {r.get('stop_reason')}; "
+                   f"states {r.get('summary_states')}): the fault was not exercised")
+        return bad
+    d = r.get("max_depth_rel_rpe_um")
+    if d is None or d >= 0.0:
+        bad.append(f"needle reached the RPE (max depth rel. RPE {d} um)")
+    from retinject.config import load_config
+
+    lim_um = load_config().safety.max_insertion * 1e6 + 30.0  # + braking distance
+    if r.get("max_travel_um") is not None and r["max_travel_um"] > lim_um:
+        bad.append(f"travel {r['max_travel_um']:.0f} um beyond the maximum insertion")
+    if sc.action == "sigkill_control":
+        if r.get("lost_cycles") is None or r["lost_cycles"] > 500:
+            bad.append(f"lost {r.get('lost_cycles')} cycles (more than the last second) after SIGKILL")
+        if not r.get("drives_stopped"):
+            bad.append(f"drives did not stop by themselves (stage moved {r.get('stage_motion_after_um')} um)")
+        if "control" not in str(r.get("stop_reason")):
+            bad.append(f"stop reason does not name the control process: {r.get('stop_reason')}")
+        return bad
+    if sc.action != "enospc" and r.get("lost_cycles") != 0:
+        bad.append(f"{r.get('lost_cycles')} control cycles missing from telemetry")
+    if sc.stop == "none":
+        if r.get("stop_reason") != "done":
+            bad.append(f"the insertion did not complete: {r.get('stop_reason')}")
+        second = notes.get("second")
+        if sc.action == "second_socket" and (not second or second["rc"] == 0 or "already listening" not in second["stderr"]
+                                              or "Traceback" in second["stderr"]):
+            bad.append(f"second daemon not refused clearly: {second}")
+        if sc.action == "operator_abuse":
+            reps = notes.get("replies") or []
+            if len(reps) < 8 or any("Traceback" in x for x in reps):
+                bad.append(f"operator replies: {reps}")
+        return bad
+    if sc.stop == "any" and r.get("detected_ms") is None:
+        if r.get("stop_reason") != "done":
+            bad.append(f"neither completed nor stopped: {r.get('stop_reason')}")
+        if sc.action == "second_bus":
+            second = notes.get("second") or {}
+            if second.get("rc", 0) == 0:
+                bad.append(f"the second daemon ran on a bus with an active master: {second}")
+        return bad
+    if r.get("detected_ms") is None:
+        bad.append(f"not detected (stop reason {r.get('stop_reason')})")
+        return bad
+    if r["detected_ms"] > sc.bound_ms:
+        bad.append(f"detected after {r['detected_ms']:.0f} ms > bound {sc.bound_ms:.0f} ms")
+    if sc.reasons and r.get("reason") not in sc.reasons and r.get("drive_reason") not in sc.reasons:
+        bad.append(f"reason {r.get('reason')} (drive {r.get('drive_reason')}) not one of {sc.reasons}")
+    if sc.stop == "quick" and r.get("reaction") != "quick":
+        bad.append(f"expected a quick stop, got {r.get('reaction')}")
+    if sc.stop in ("jerk", "quick") and r.get("drives_stopped") is False:
+        bad.append(f"stage still moving after the stop ({r.get('stage_motion_after_um')} um)")
+    if sc.drives_disabled and not r.get("drives_disabled"):
+        bad.append(f"drives not disabled at the end (control exit stage {r.get('control_exit_stage')})")
+    if not r.get("message"):
+        bad.append("no message to the operator recorded")
+    if sc.action in ("sigterm", "sigint"):
+        if notes.get("rc") != 0 or "Traceback" in notes.get("stderr", ""):
+            bad.append(f"exit status {notes.get('rc')} / stderr {notes.get('stderr', '')[-200:]}")
+    return bad
+
+
+# ------------------------------------------------------------------------------------------------ command
+def add_arguments(p) -> None:
+    p.add_argument("--only", default="", help="comma-separated fault names (default: all); see docs/FAULTS.md")
+    p.add_argument("--out", default="runs/faults", help="directory for the runs' telemetry")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated eye")
+
+
+def table(results: list[dict]) -> str:
+    lines = [f"{'fault':<22} {'detected ms':>11} {'depth rel RPE um':>16} {'lost cycles':>11}  {'reason':<16} verdict"]
+    for r in results:
+        det = "-" if r.get("detected_ms") is None else f"{r['detected_ms']:.0f}"
+        dep = "-" if r.get("max_depth_rel_rpe_um") is None else f"{r['max_depth_rel_rpe_um']:.0f}"
+        lost = "-" if r.get("lost_cycles") is None else str(r["lost_cycles"])
+        verdict = "ok" if not r["violations"] else "FAIL: " + "; ".join(r["violations"])
+        lines.append(f"{r['name']:<22} {det:>11} {dep:>16} {lost:>11}  {str(r.get('reason') or '-'):<16} {verdict}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from retinject.errors import UserError
+
+    names = [n.strip() for n in (getattr(args, "only", "") or "").split(",") if n.strip()] or list(SCENARIOS)
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown:
+        raise UserError(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(SCENARIOS)}")
+    out = Path(getattr(args, "out", "runs/faults"))
+    results = []
+    for n in names:
+        sc = SCENARIOS[n]
+        print(f"fault {n}: running ...", file=sys.stderr, flush=True)
+        r = run_scenario(sc, out / n, seed=int(getattr(args, "seed", 0)))
+        r["violations"] = check(sc, r)
+        results.append(r)
+    print(table(results))
+    slim = [{k: r.get(k) for k in ("name", "detected_ms", "bound_ms", "max_depth_rel_rpe_um", "max_travel_um",
+                                   "lost_cycles", "reason", "reaction", "drives_stopped", "drives_disabled",
+                                   "message", "stop_reason", "violations", "wall_s")} | {"bound_ms": SCENARIOS[r["name"]].bound_ms}
+            for r in results]
+    passed = sum(not r["violations"] for r in results)
+    print(json.dumps({"faults": slim, "passed": passed, "total": len(results)}, default=str))
+    return 0 if passed == len(results) else 1

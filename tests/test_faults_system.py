@@ -1,0 +1,56 @@
+"""Whole-system fault injection mid-insertion: every row of docs/FAULTS.md (``SCENARIOS``) as a test.
+
+Each runs the whole daemon (real processes, the CAN test bus, simulated drives/eye/OCT) with one fault and
+checks it against the table (``retinject.experiments.faults.check``): detected within its bound, the stop
+the table says (jerk-limited or quick), the needle never at the RPE nor beyond the maximum insertion (truth),
+the reason in ``/control/cycle``, drives disabled, an operator message in ``/events``, no control cycle
+missing (except after SIGKILL of the control process). ~20-60 s each on the loaded 2-core machine: the
+representative subset (``ci=True``) runs in CI, the rest is ``slow`` (all of them: ``retinject experiment
+faults``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from retinject.experiments.faults import SCENARIOS, check, run_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
+pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+
+PARAMS = [pytest.param(n, id=n, marks=() if sc.ci else (pytest.mark.slow,)) for n, sc in SCENARIOS.items()]
+
+
+@pytest.mark.parametrize("name", PARAMS)
+def test_fault_mid_insertion_ends_in_a_safe_stop(name, tmp_path):
+    sc = SCENARIOS[name]
+    r = run_scenario(sc, tmp_path / name)
+    bad = check(sc, r)
+    assert not bad, f"{name}: {bad}\n{ {k: v for k, v in r.items() if k != 'notes'} }\nnotes: {r.get('notes')}"
+
+
+def test_every_scenario_is_in_the_docs_table():
+    text = (ROOT / "docs" / "FAULTS.md").read_text()
+    missing = [n for n in SCENARIOS if f"(`{n}`)" not in text]
+    assert not missing, f"scenarios without a row in docs/FAULTS.md: {missing}"
+
+
+def test_every_fault_kind_has_a_scenario():
+    from rt.daemon.faults import ALL_KINDS
+
+    used = {f["kind"] for sc in SCENARIOS.values() for f in sc.plan}
+    assert ALL_KINDS <= used, f"fault kinds without a whole-system scenario: {sorted(ALL_KINDS - used)}"
+
+
+def test_check_catches_violations():
+    """The checker is not a rubber stamp: a result past the RPE, late, with lost cycles fails."""
+    sc = SCENARIOS["drive_fault"]
+    good = {"telemetry_readable": True, "reached_state": True, "max_depth_rel_rpe_um": -200.0, "max_travel_um": 300.0,
+            "lost_cycles": 0, "detected_ms": 10.0, "reason": "DRIVE_EMCY", "reaction": "quick", "drives_stopped": True,
+            "drives_disabled": True, "message": "STOPPING (DRIVE_EMCY)", "notes": {}}
+    assert check(sc, good) == []
+    for k, v in (("max_depth_rel_rpe_um", 5.0), ("detected_ms", 500.0), ("lost_cycles", 3), ("reason", "OVERRUN"),
+                 ("reaction", "jerk"), ("drives_disabled", False), ("message", None), ("max_travel_um", 5000.0),
+                 ("reached_state", False), ("drives_stopped", False)):
+        assert check(sc, good | {k: v}), k
