@@ -147,7 +147,12 @@ class Daemon:
         self.tw = None
         self.sd = SdNotifier()
         t_begin = time.monotonic_ns()
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # before anything starts: one line for the operator, exit 2
+            from retinject.errors import UserError
+
+            raise UserError(f"telemetry directory {self.run_dir} cannot be created: {e.strerror or e}") from None
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.mcap_path = self.run_dir / f"run-{stamp}-{os.getpid()}.mcap"
         # the operator socket first: a second daemon on the same socket must fail before touching the bus
