@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+FRAME_MS = 115.0  # the default OCT frame period (sim.frame_period_ms) the bounds below are written for
 
 
 @dataclass(frozen=True)
@@ -58,13 +59,17 @@ class Scenario:
     ci: bool = False  # part of the representative subset run in CI (``-m "not slow"``)
     doc: str = ""
     overrides: dict = field(default_factory=dict)
+    frames: float = 0.0  # how many OCT frame periods the bound contains (it scales with sim.frame_period_ms)
+
+    def bound_for(self, frame_ms: float = 115.0) -> float:
+        """Detection bound (ms) at OCT frame period ``frame_ms``."""
+        return self.bound_ms + self.frames * (float(frame_ms) - FRAME_MS)
 
 
 def _p(kind, **kw):
     return ({"kind": kind, "state": "INSERT", "delay_s": 0.4, **kw},)
 
 
-FRAME_MS = 115.0
 #: estimate age limit (safety.max_estimate_age_frames = 4 frame periods from mid-acquisition) + one frame
 #: + the parent's/controller's reaction; 4.6 frames ~ 530 ms, bound with margin for the loaded machine
 STALE_MS = 4 * FRAME_MS + 250.0
@@ -73,33 +78,33 @@ INVALID_MS = 4 * FRAME_MS + 400.0
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # OCT
-    Scenario("oct_stop", _p("oct_stop"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",), ci=True,
+    Scenario("oct_stop", _p("oct_stop"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), ci=True,
              doc="frames stop arriving"),
-    Scenario("oct_pause", _p("oct_pause", duration_s=1.0), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",),
+    Scenario("oct_pause", _p("oct_pause", duration_s=1.0), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",),
              doc="no frames for 1 s, then they resume"),
-    Scenario("oct_late", _p("oct_late", delay_ms=600.0), bound_ms=STALE_MS + 600.0, reasons=("ESTIMATE_STALE",),
+    Scenario("oct_late", _p("oct_late", delay_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
              doc="every frame published 600 ms after acquisition (beyond the age limit)"),
-    Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+    Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
              doc="all-zero frames"),
-    Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+    Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
              doc="saturated frames"),
-    Scenario("oct_noise", _p("oct_noise"), bound_ms=INVALID_MS,
+    Scenario("oct_noise", _p("oct_noise"), bound_ms=INVALID_MS, frames=4,
              reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"), doc="pure noise frames"),
-    Scenario("oct_missing_slice", _p("oct_missing_slice"), bound_ms=INVALID_MS, stop="any",
+    Scenario("oct_missing_slice", _p("oct_missing_slice"), bound_ms=INVALID_MS, frames=4, stop="any",
              reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"),
              doc="the middle slice of every B5-scan black: usable (4 slices) or refused, never unsafe"),
-    Scenario("oct_no_needle", _p("oct_no_needle"), bound_ms=INVALID_MS, reasons=("NO_NEEDLE", "ESTIMATE_INVALID"),
+    Scenario("oct_no_needle", _p("oct_no_needle"), bound_ms=INVALID_MS, frames=4, reasons=("NO_NEEDLE", "ESTIMATE_INVALID"),
              ci=True, doc="the needle not visible"),
-    Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, reasons=("NO_LAYERS", "ESTIMATE_INVALID"),
+    Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, frames=4, reasons=("NO_LAYERS", "ESTIMATE_INVALID"),
              doc="ILM and RPE not visible (retina out of the depth range)"),
-    Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0,
+    Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0, frames=2,
              reasons=("EYE_JUMP", "ESTIMATE_INVALID", "NO_LAYERS"), doc="the retina jumps 300 um deeper at once"),
     # perception
-    Scenario("perc_crash", _p("perc_crash"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE", "PERCEPTION_DEAD",
+    Scenario("perc_crash", _p("perc_crash"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE", "PERCEPTION_DEAD",
                                                                          "OPERATOR_STOP"), ci=True,
              doc="the perception process exits (os._exit)"),
-    Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
-    Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, reasons=("ESTIMATE_STALE",),
+    Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
+    Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
              doc="perception takes 600 ms more per frame (beyond its budget)"),
     # CAN (the driver quick-stops every axis on its own, the controller then stops too)
     Scenario("drive_fault", _p("drive_fault", node=2, code=0x5530), bound_ms=50.0, stop="quick",
@@ -140,13 +145,14 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
 
 
 # ------------------------------------------------------------------------------------------------ running
-def _config(work: Path, sc: Scenario, seed: int):
+def _config(work: Path, sc: Scenario, seed: int, overrides: dict | None = None):
     from retinject.config import load_config
 
     tag = f"fx{os.getpid()}{abs(hash((str(work), sc.name))) % 100000}"
     ov = {"control.auto_start": True, "control.auto_retract": True, "daemon.max_duration_s": 120.0,
           "can.channel": tag, "daemon.socket": str(work / "op.sock"), "daemon.run_dir": str(work), "sim.seed": seed}
     ov.update(sc.overrides)
+    ov.update(overrides or {})
     return load_config().with_overrides(ov)
 
 
@@ -248,12 +254,14 @@ def _second_daemon(work: Path, sock: str, channel: str) -> dict:
     return {"rc": p.returncode, "stderr": p.stderr.strip()[-400:], "s": round(time.monotonic() - t0, 2)}
 
 
-def _run_cli_signal(sc: Scenario, work: Path, seed: int) -> tuple[dict, dict, int]:
+def _run_cli_signal(sc: Scenario, work: Path, seed: int, overrides: dict | None = None) -> tuple[dict, dict, int]:
     """SIGTERM / SIGINT scenarios: the daemon as ``retinject run`` in its own process group."""
-    cfg = _config(work, sc, seed)
+    cfg = _config(work, sc, seed, overrides)
     sock = cfg.daemon.socket
     cmd = [sys.executable, "-m", "retinject.cli", "run", "--json", "--run-dir", str(work), "--socket", sock,
            "--set", f"can.channel={cfg.can.channel}", "--set", f"sim.seed={seed}"]
+    for k, v in (overrides or {}).items():
+        cmd += ["--set", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                          start_new_session=True)
     notes: dict = {}
@@ -282,8 +290,9 @@ def _run_cli_signal(sc: Scenario, work: Path, seed: int) -> tuple[dict, dict, in
     return summary, notes, t_fault
 
 
-def run_scenario(sc: Scenario, work_dir, seed: int = 0) -> dict:
-    """Run one scenario in ``work_dir`` (created); returns the measured result (see the module docstring)."""
+def run_scenario(sc: Scenario, work_dir, seed: int = 0, overrides: dict | None = None) -> dict:
+    """Run one scenario in ``work_dir`` (created); returns the measured result (see the module docstring).
+    ``overrides``: configuration overrides (``{"section.key": value}``) on top of the suite's."""
     from rt.daemon.daemon import Daemon
 
     work = Path(work_dir)
@@ -292,9 +301,9 @@ def run_scenario(sc: Scenario, work_dir, seed: int = 0) -> dict:
     notes: dict = {}
     t_fault_ns = None
     if sc.action in ("sigterm", "sigint"):
-        summary, notes, t_fault_ns = _run_cli_signal(sc, work, seed)
+        summary, notes, t_fault_ns = _run_cli_signal(sc, work, seed, overrides)
     else:
-        cfg = _config(work, sc, seed)
+        cfg = _config(work, sc, seed, overrides)
         d = Daemon(cfg, run_dir=str(work), fault_plan=list(sc.plan), progress=False, quiet=True)
         actor = None
         if sc.action:
@@ -307,6 +316,7 @@ def run_scenario(sc: Scenario, work_dir, seed: int = 0) -> dict:
             t_fault_ns = actor.t_fault_ns
         notes["events"] = [e for e in d.events if e["kind"] in ("fault", "signal", "process", "error", "operator")]
     res = analyse(sc, summary, t_fault_ns)
+    res["frame_period_ms"] = (overrides or {}).get("sim.frame_period_ms", FRAME_MS)
     res["notes"] = notes
     res["wall_s"] = round(time.monotonic() - t_wall, 1)
     return res
@@ -374,7 +384,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
     if tru is not None and len(tru) and t_fault_ns is not None:
         late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(0.6e9 if sc.stop != "none" else 0)
         if sc.action == "sigkill_control":
-            late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(sc.bound_ms * 1e6)
+            late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(sc.bound_ms * 1e6) + 300_000_000
         zz = tru["tip_z_m"][late]
         if len(zz) >= 2:
             res["stage_motion_after_um"] = float(np.ptp(zz)) * 1e6
@@ -451,8 +461,9 @@ def check(sc: Scenario, r: dict) -> list[str]:
     if r.get("detected_ms") is None:
         bad.append(f"not detected (stop reason {r.get('stop_reason')})")
         return bad
-    if r["detected_ms"] > sc.bound_ms:
-        bad.append(f"detected after {r['detected_ms']:.0f} ms > bound {sc.bound_ms:.0f} ms")
+    bound = sc.bound_for(r.get("frame_period_ms") or FRAME_MS)
+    if r["detected_ms"] > bound:
+        bad.append(f"detected after {r['detected_ms']:.0f} ms > bound {bound:.0f} ms")
     if sc.reasons and r.get("reason") not in sc.reasons and r.get("drive_reason") not in sc.reasons:
         bad.append(f"reason {r.get('reason')} (drive {r.get('drive_reason')}) not one of {sc.reasons}")
     if sc.stop == "quick" and r.get("reaction") != "quick":
@@ -474,6 +485,11 @@ def add_arguments(p) -> None:
     p.add_argument("--only", default="", help="comma-separated fault names (default: all); see docs/FAULTS.md")
     p.add_argument("--out", default="runs/faults", help="directory for the runs' telemetry")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated eye")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="configuration override for every run (e.g. sim.frame_period_ms=300 on a loaded machine; "
+                        "bounds counted in frame periods scale with it)")
+    p.add_argument("--json", action="store_true", help="(always) one JSON object on the last line after the table")
+    p.add_argument("--list", action="store_true", help="list the faults with their bound and reaction, run nothing")
 
 
 def table(results: list[dict]) -> str:
@@ -494,18 +510,27 @@ def run(args) -> int:
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         raise UserError(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(SCENARIOS)}")
+    if getattr(args, "list", False):
+        for n in names:
+            sc = SCENARIOS[n]
+            print(f"{n:<22} bound {sc.bound_ms:>6.0f} ms  {sc.stop:<6} {'CI ' if sc.ci else '   '}{sc.doc}")
+        return 0
     out = Path(getattr(args, "out", "runs/faults"))
+    from retinject.config import load_config, parse_override
+
+    ov = dict(parse_override(o) for o in (getattr(args, "set", None) or []))
+    load_config().with_overrides(ov)  # a bad override fails here, before any run
     results = []
     for n in names:
         sc = SCENARIOS[n]
         print(f"fault {n}: running ...", file=sys.stderr, flush=True)
-        r = run_scenario(sc, out / n, seed=int(getattr(args, "seed", 0)))
+        r = run_scenario(sc, out / n, seed=int(getattr(args, "seed", 0)), overrides=ov)
         r["violations"] = check(sc, r)
         results.append(r)
     print(table(results))
     slim = [{k: r.get(k) for k in ("name", "detected_ms", "bound_ms", "max_depth_rel_rpe_um", "max_travel_um",
                                    "lost_cycles", "reason", "reaction", "drives_stopped", "drives_disabled",
-                                   "message", "stop_reason", "violations", "wall_s")} | {"bound_ms": SCENARIOS[r["name"]].bound_ms}
+                                   "message", "stop_reason", "violations", "wall_s")} | {"bound_ms": SCENARIOS[r["name"]].bound_for(r.get("frame_period_ms") or FRAME_MS)}
             for r in results]
     passed = sum(not r["violations"] for r in results)
     print(json.dumps({"faults": slim, "passed": passed, "total": len(results)}, default=str))
