@@ -75,6 +75,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("refine", bool, True, "refine the needle (and tip end) on full-resolution intensities when the labels are coarser"),
         Key("refine_layers", bool, False, "also refine ILM/RPE on the intensities (else: label pixel centre + slope correction)"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
+        Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
         Key("max_rpe_jump_um", float, 60.0, "perception: the RPE at the tip (relative to the median ILM) may move at most this much between frames", 5.0, 1000.0, "um"),
         Key("ransac_min_sep_ascans", float, 10.0, "RANSAC: the two sampled points are at least this far apart", 0.0, 1000.0, "A-scans"),
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),

@@ -191,3 +191,22 @@ def test_shared_memory_view_record(geo):
     c = synth_case(seed=51)
     geo.run(c.labels, buf[1:2].reshape(()))
     assert int(buf[1]["flags"]) & F_NEEDLE_FOUND and buf[0]["flags"] == 0 and buf[2]["flags"] == 0
+
+
+def test_rpe_outlier_run_near_the_tip_is_rejected(geo):
+    """A run of RPE labels 100 rows too shallow beside the tip (a bright band taken for the RPE) must not
+    become the RPE at the tip: the robust fit flags it and the layer is filled from the true RPE around it."""
+    c = synth_case(seed=11, depth_rows=50)
+    lab = c.labels.copy()
+    s, i = c.tip_slice, int(round(c.tip_ascan))
+    # 12 A-scans of false RPE just right of the shadow, in every slice
+    for ss in range(lab.shape[0]):
+        for a in range(i + 2, i + 14):
+            r = int(c.rpe[ss, a]) - 100
+            lab[ss, r:r + 3, a] = 3
+    rec = _run(geo, lab)
+    assert int(rec["flags"]) & F_LAYERS_FOUND
+    assert abs(rec["rpe_row"] - c.rpe[s, i]) < 3, (rec["rpe_row"], c.rpe[s, i])
+    off = Geometry(GEOM, CFG.with_overrides({"geometry.rpe_outlier_rows": 0.0}))
+    rec_off = _run(off, lab)
+    assert abs(rec_off["rpe_row"] - c.rpe[s, i]) > 10  # without the rejection the outlier wins

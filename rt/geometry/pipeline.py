@@ -71,7 +71,8 @@ _drop_stale_chain_cache()
 # float parameters fp[...]
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
-N_FP = 14
+FP_RPE_OUTLIER = 14
+N_FP = 15
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_LAYERS = 7, 8, 9, 10, 11, 12, 13
@@ -239,6 +240,16 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         if used == 0:
             layers_ok = False
             continue
+        if k == 2 and fp[FP_RPE_OUTLIER] > 0.0:
+            # the RPE is smooth and barely deformed by the needle: an observed RPE run far from the robust
+            # fit is a segmentation outlier (a bright band taken for the RPE), not anatomy -> treat as missing
+            f2 = fitbuf[1]
+            thr = fp[FP_RPE_OUTLIER]
+            for s in range(ns):
+                for c in range(nc):
+                    v = src[s, c]
+                    if np.isfinite(v) and abs(v - f2[s, c]) > thr:
+                        src[s, c] = np.nan
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
@@ -362,6 +373,7 @@ class Geometry:
         self.fp[FP_TIP_DROP] = g.tip_min_drop
         self.fp[FP_CONF_SCALE_M] = g.confidence_scale_um * 1e-6
         self.fp[FP_GAP_ASCANS] = g.tip_max_gap_ascans
+        self.fp[FP_RPE_OUTLIER] = g.rpe_outlier_rows
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
