@@ -9,6 +9,7 @@ representative subset (``ci=True``) runs in CI, the rest is ``slow`` (all of the
 faults``)."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -19,13 +20,18 @@ ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
 pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
 
+#: the shared 2-core CI box is loaded (perception then lags beyond 4 frames of 115 ms and no insertion starts);
+#: the suite's subject is the reaction to faults, so the tests run at a 300 ms OCT frame period (bounds that
+#: contain frame periods scale with it). ``retinject experiment faults`` runs the real 115 ms by default.
+OVERRIDES = {"sim.frame_period_ms": float(os.environ.get("RETINJECT_FAULTS_FRAME_MS", "300"))}
+
 PARAMS = [pytest.param(n, id=n, marks=() if sc.ci else (pytest.mark.slow,)) for n, sc in SCENARIOS.items()]
 
 
 @pytest.mark.parametrize("name", PARAMS)
 def test_fault_mid_insertion_ends_in_a_safe_stop(name, tmp_path):
     sc = SCENARIOS[name]
-    r = run_scenario(sc, tmp_path / name)
+    r = run_scenario(sc, tmp_path / name, overrides=OVERRIDES)
     bad = check(sc, r)
     assert not bad, f"{name}: {bad}\n{ {k: v for k, v in r.items() if k != 'notes'} }\nnotes: {r.get('notes')}"
 

@@ -315,15 +315,16 @@ def run_scenario(sc: Scenario, work_dir, seed: int = 0, overrides: dict | None =
             notes.update(actor.notes)
             t_fault_ns = actor.t_fault_ns
         notes["events"] = [e for e in d.events if e["kind"] in ("fault", "signal", "process", "error", "operator")]
-    res = analyse(sc, summary, t_fault_ns)
+    res = analyse(sc, summary, t_fault_ns, notes.get("events"))
     res["frame_period_ms"] = (overrides or {}).get("sim.frame_period_ms", FRAME_MS)
     res["notes"] = notes
     res["wall_s"] = round(time.monotonic() - t_wall, 1)
     return res
 
 
-def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
-    """Measure one run from its telemetry (see the module docstring)."""
+def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: list | None = None) -> dict:
+    """Measure one run from its telemetry (see the module docstring). ``daemon_events``: the daemon's own
+    event list (used when the telemetry itself is the casualty: disk full)."""
     import numpy as np
 
     from rt.daemon.telemetry import read_run
@@ -358,7 +359,8 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
     gaps = np.diff(cyc["cycle"].astype(np.int64))
     lost = int(np.sum(np.clip(gaps - 1, 0, None)))
     period_ns = int(np.median(np.diff(t))) if len(t) > 1 else 2_000_000
-    if sc.action == "sigkill_control" and t_fault_ns is not None:
+    if sc.action in ("sigkill_control", "enospc") and t_fault_ns is not None:
+        # records before the fault that never reached the file (after it, nothing can be written)
         lost += max(0, int((t_fault_ns - int(t[-1])) // max(period_ns, 1)))
     res["lost_cycles"] = lost
     contact = cyc["travel_m"]
@@ -389,6 +391,15 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
         if len(zz) >= 2:
             res["stage_motion_after_um"] = float(np.ptp(zz)) * 1e6
             res["drives_stopped"] = bool(np.ptp(zz) < 5e-6)
+    if res["drives_stopped"] is None and res["detected_ms"] is not None and sc.action != "sigkill_control":
+        # too few truth frames after the stop (the run ends 0.3 s after FAULT): the drives' measured speed
+        res["drives_stopped"] = bool(abs(float(cyc["v_meas_m_s"][-1])) < 1e-6)
+    if sc.stop == "none":
+        res["drives_stopped"] = None  # the insertion goes on: the stage moves
+    from rt.states import Command
+
+    ref = {int(x) for x in np.unique(cyc["refused_cmd"]) if int(x)}
+    res["refused"] = sorted(Command(x).name if x in Command._value2member_map_ else str(x) for x in ref)
     procs = summary.get("processes") or {}
     ctl_stage = (procs.get("control") or {}).get("stage")
     res["control_exit_stage"] = ctl_stage
@@ -399,11 +410,19 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None) -> dict:
     t0 = (t_fault_ns or 0) - 50_000_000
     msgs = [e for e in events if e.get("kind") in ("fault", "signal", "process", "error") and int(e.get("t_ns", 0)) >= t0
             and " started (pid " not in str(e.get("text")) and " ready: " not in str(e.get("text"))]
-    if sc.action == "enospc":
-        res["message"] = next((s for s in summary.get("states", []) if "TELEMETRY" in s), None) or summary.get("stop_reason")
+    if sc.action == "enospc":  # the file ends at the fault: detection and stop from the daemon's own record
+        evs = daemon_events or []
+        tf = [e for e in evs if e.get("kind") == "fault" and str(e.get("text", "")).startswith("telemetry:")]
+        if tf and t_fault_ns is not None:
+            res["detected_ms"] = (int(tf[0]["t_ns"]) - t_fault_ns) / 1e6
+            res["message"] = tf[0]["text"]
+            res["reason"] = "TELEMETRY_FAULT"
+            states = summary.get("states") or []
+            res["reaction"] = "jerk" if any(x.startswith("STOPPING") for x in states) else None
+            res["final_state"] = next((x.split()[0] for x in reversed(states) if x.split()[0] in State.__members__), None)
     elif msgs:
         res["message"] = msgs[0].get("text")
-    res["final_state"] = State(int(state[-1])).name
+    res.setdefault("final_state", State(int(state[-1])).name)
     return res
 
 
@@ -436,6 +455,10 @@ def check(sc: Scenario, r: dict) -> list[str]:
         if "control" not in str(r.get("stop_reason")):
             bad.append(f"stop reason does not name the control process: {r.get('stop_reason')}")
         return bad
+    if sc.action == "enospc" and (r.get("lost_cycles") is None or r["lost_cycles"] > 500):
+        bad.append(f"{r.get('lost_cycles')} cycles before the disk filled are missing (more than 1 s)")
+    if sc.action == "enospc" and r.get("final_state") != "FAULT":
+        bad.append(f"no controlled stop after the disk filled (last state {r.get('final_state')})")
     if sc.action != "enospc" and r.get("lost_cycles") != 0:
         bad.append(f"{r.get('lost_cycles')} control cycles missing from telemetry")
     if sc.stop == "none":
@@ -447,8 +470,10 @@ def check(sc: Scenario, r: dict) -> list[str]:
             bad.append(f"second daemon not refused clearly: {second}")
         if sc.action == "operator_abuse":
             reps = notes.get("replies") or []
-            if len(reps) < 8 or any("Traceback" in x for x in reps):
+            if len(reps) < 8 or any("Traceback" in x for x in reps) or sum('"ok": false' in x for x in reps[:5]) < 4:
                 bad.append(f"operator replies: {reps}")
+            if not {"START", "RESUME", "INJECT"} <= set(r.get("refused") or []):
+                bad.append(f"wrong-state commands not recorded as refused in /control/cycle: {r.get('refused')}")
         return bad
     if sc.stop == "any" and r.get("detected_ms") is None:
         if r.get("stop_reason") != "done":

@@ -209,6 +209,7 @@ class Daemon:
             # control process needs the drives answering on the bus before it configures them
             for name in ("drives", "world", "perception"):
                 start(name)
+            self._startup_drain = drain
             if not self._wait_ready("drives", procs, timeout_s=60.0):
                 raise RuntimeError(self.stop_reason or "drives process did not become ready")
             start("control")
@@ -260,6 +261,8 @@ class Daemon:
             if self._signal:
                 self.stop_reason = f"signal {signal.Signals(self._signal).name} during start-up"
                 return False
+            if getattr(self, "_startup_drain", None) is not None:
+                self._startup_drain.drain_once()  # control may already be cycling: its ring must not overflow
             time.sleep(0.02)
         self.stop_reason = f"{name} process not ready after {timeout_s:.0f} s"
         return False
