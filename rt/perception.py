@@ -115,6 +115,16 @@ class Perception:
         labels = self.segmenter.segment(vol)
         self.last_labels = labels
         t1 = now()
+        if not getattr(self.segmenter, "usable", True):  # the segmenter's own no-signal verdict
+            self.last_error = f"segmenter: {self.segmenter.reason}"
+            out[...] = self._blank
+            out["flags"] = F_BAD_INPUT | F_SEG_EMPTY
+            out["frame_seq"] = frame_seq
+            out["t_acq_ns"] = t_acq_ns
+            out["t_frame_done_ns"] = t0
+            out["t_seg_done_ns"] = t1
+            out["t_geom_done_ns"] = t1
+            return False
         self.geometry.run(
             labels,
             out,
