@@ -201,7 +201,13 @@ class Daemon:
             def start(name):
                 p = ctx.Process(target=targets[name], args=(raw, spec, self.fault_plan), name=f"retinject-{name}",
                                 daemon=False)
-                p.start()
+                # children start with SIGINT ignored (an ignored signal survives exec, and Python then installs
+                # no KeyboardInterrupt handler): Ctrl-C goes to the whole process group, the parent decides
+                h = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:
+                    p.start()
+                finally:
+                    signal.signal(signal.SIGINT, h)
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
