@@ -61,6 +61,7 @@ from rt.states import Reason
 log = logging.getLogger(__name__)
 
 NMT_OPERATIONAL = 0x05
+OTHER_MASTER_LISTEN_S = 0.1  # start-up listens this long for another master (its SYNC / heartbeat) first
 TPDO2_EVENT_MS = 100  # statusword TPDO event timer (it is also sent on every change)
 _U16 = struct.Struct("<H")
 _RPDO = struct.Struct("<Hi")  # controlword, target velocity
@@ -528,6 +529,15 @@ class Cia402Master:
         self._pump = self._lockstep_pump = pump
         t0 = time.monotonic()
         self._open_bus()
+        if pump is None:  # real time: refuse to take over drives that another master commands (nothing sent yet;
+            try:          # no shutdown either: its disable commands would reach the other master's drives)
+                self._refuse_if_other_master(OTHER_MASTER_LISTEN_S)
+            except Cia402StartupError:
+                self._pump = None
+                if self._own_bus and self.bus is not None:
+                    self.bus.shutdown()
+                    self.bus = None
+                raise
         try:
             for _ in range(1000):
                 if self._recv_wait(0.0) is None:
@@ -563,6 +573,25 @@ class Cia402Master:
         self._pump = None
         self.startup_s = time.monotonic() - t0
         log.info("CiA 402 master: nodes %s OPERATION ENABLED in %.3f s; %s", self.nodes, self.startup_s, self.bus_load)
+
+    def _refuse_if_other_master(self, window_s: float) -> None:
+        """Listen ``window_s`` before start-up: a SYNC (0x080) or a heartbeat with our own master node id means
+        another master is active on this bus (e.g. a second daemon); raise ``Cia402StartupError``."""
+        own_hb = 0x700 + int(self.cfg.can.master_node_id)
+        t_end = time.monotonic() + window_s
+        while True:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return
+            m = self.bus.recv(left)
+            if m is None or m.is_error_frame or m.is_extended_id or m.is_remote_frame:
+                continue
+            what = "SYNC 0x080" if m.arbitration_id == 0x080 else (
+                f"master heartbeat 0x{own_hb:03X}" if m.arbitration_id == own_hb else None)
+            if what:
+                c = self.cfg.can
+                raise Cia402StartupError(f"another CANopen master is active on {c.interface} {c.channel} ({what} seen): "
+                                         "refusing to take over the drives (is another retinject daemon running?)")
 
     def _take_enable_results(self, res: dict) -> None:
         now = self.clock.now_ns()

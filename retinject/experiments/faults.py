@@ -82,8 +82,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="frames stop arriving"),
     Scenario("oct_pause", _p("oct_pause", duration_s=1.0), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",),
              doc="no frames for 1 s, then they resume"),
-    Scenario("oct_late", _p("oct_late", delay_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
-             doc="every frame published 600 ms after acquisition (beyond the age limit)"),
+    Scenario("oct_late", _p("oct_late", delay_ms=1500.0), bound_ms=STALE_MS + 1500.0, frames=4,
+             reasons=("ESTIMATE_STALE",), doc="every frame published 1.5 s after acquisition (beyond the age limit)"),
     Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
              doc="all-zero frames"),
     Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
@@ -391,7 +391,8 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
         if len(zz) >= 2:
             res["stage_motion_after_um"] = float(np.ptp(zz)) * 1e6
             res["drives_stopped"] = bool(np.ptp(zz) < 5e-6)
-    if res["drives_stopped"] is None and res["detected_ms"] is not None and sc.action != "sigkill_control":
+    if (res["drives_stopped"] is None and res["detected_ms"] is not None and sc.action != "sigkill_control"
+            and not res.get("drive_reason")):  # (drive feedback is only trusted when no drive/bus fault)
         # too few truth frames after the stop (the run ends 0.3 s after FAULT): the drives' measured speed
         res["drives_stopped"] = bool(abs(float(cyc["v_meas_m_s"][-1])) < 1e-6)
     if sc.stop == "none":
@@ -480,8 +481,8 @@ def check(sc: Scenario, r: dict) -> list[str]:
             bad.append(f"neither completed nor stopped: {r.get('stop_reason')}")
         if sc.action == "second_bus":
             second = notes.get("second") or {}
-            if second.get("rc", 0) == 0:
-                bad.append(f"the second daemon ran on a bus with an active master: {second}")
+            if second.get("rc", 0) != 2 or "another CANopen master is active" not in second.get("stderr", ""):
+                bad.append(f"the second daemon was not refused on a bus with an active master: {second}")
         return bad
     if r.get("detected_ms") is None:
         bad.append(f"not detected (stop reason {r.get('stop_reason')})")
