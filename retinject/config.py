@@ -147,7 +147,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("nodes", list, [1, 2, 3], "CANopen node ids of the axes (x, y, z)", 1, 127, item=int, length=(1, 8)),
         Key("heartbeat_producer_ms", int, 50, "drives' heartbeat producer time", 10, 5000, "ms"),
         Key("heartbeat_consumer_ms", int, 250, "master declares a drive lost after this", 20, 20000, "ms"),
-        Key("tpdo_timeout_cycles", int, 10, "TPDOs missing this many cycles -> fault", 1, 1000, "cycles"),
+        Key("tpdo_timeout_cycles", int, 25, "TPDOs missing this many cycles -> fault (25 at 500 Hz = 50 ms: above the "
+            "host's vCPU pauses, 15 um of needle travel at 0.3 mm/s)", 1, 1000, "cycles"),
         Key("startup_timeout_s", float, 3.0, "each start-up step's timeout", 0.1, 60.0, "s"),
         Key("sync_producer", bool, True, "the master produces SYNC"),
         Key("master_node_id", int, 127, "node id of the master's own heartbeat (0x700+id), consumed by the drives", 1, 127),
@@ -167,6 +168,10 @@ SCHEMA: dict[str, list[Key]] = {
     ],
     "daemon": [
         Key("rt", bool, True, "SCHED_FIFO, CPU pinning and mlockall where the OS allows (warn otherwise)"),
+        Key("oct_source", str, "sim", "where B5-scans come from: the simulated eye and scanner, or a recording (replay_file)",
+            choices=("sim", "replay")),
+        Key("replay_file", str, "", "recording (MCAP, as written by retinject simulate) for oct_source = replay"),
+        Key("sim_drives", bool, True, "start simulated CiA 402 drives on the configured bus (false: real drives on can.interface)"),
         Key("control_cpu", int, 0, "CPU of the control process", 0, 255),
         Key("perception_cpu", int, 1, "CPU of the perception process", 0, 255),
         Key("fifo_priority", int, 80, "SCHED_FIFO priority of the control process", 1, 99),
@@ -341,6 +346,12 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
         raise ConfigError(f"robot.kinematics must have one row per axis in can.nodes ({len(can['nodes'])}) and 2 columns")
     if len(set(can["nodes"])) != len(can["nodes"]):
         raise ConfigError(f"can.nodes has duplicate node ids: {can['nodes']}")
+    dmn = c["daemon"]
+    if dmn["oct_source"] == "replay" and not dmn["replay_file"]:
+        raise ConfigError("daemon.oct_source = replay needs daemon.replay_file (a recording from retinject simulate)")
+    if dmn["oct_source"] == "sim" and not dmn["sim_drives"]:
+        raise ConfigError("daemon.oct_source = sim needs daemon.sim_drives = true (the simulated eye is moved by the "
+                          "simulated drives); use oct_source = replay with real drives")
     if can["heartbeat_consumer_ms"] <= can["heartbeat_producer_ms"]:
         raise ConfigError("can.heartbeat_consumer_ms must exceed can.heartbeat_producer_ms")
 

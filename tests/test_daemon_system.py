@@ -141,3 +141,23 @@ def test_operator_commands_and_second_daemon(tmp_path):
     run = read_run(s["telemetry"])
     ev = [e["text"] for e in run["/events"] if e["kind"] == "operator"]
     assert any("start" in t for t in ev) and any("pause" in t for t in ev)
+
+
+def test_replay_source_runs_the_chain_on_a_recording_and_stops_when_it_ends(tmp_path):
+    """daemon.oct_source = replay: perception and control on recorded B5-scans; the end of the recording
+    is a scanner that stops sending: the estimate goes stale and the controller stops the needle."""
+    from drivers.oct.recording import RecordingReader
+    from rt.daemon.daemon import Daemon
+
+    rec = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "retinject.cli", "simulate", "--out", str(rec), "--frames", "12", "--seed", "2"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    path = rec / "recording.mcap"
+    n = sum(1 for _ in RecordingReader(path).frames())
+    cfg = _cfg(tmp_path, **{"daemon.oct_source": "replay", "daemon.replay_file": str(path)})
+    s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()
+    assert s["frames"] == n, s  # every recorded frame went through perception
+    assert "ESTIMATE_STALE" in " ".join(s["states"])
+    run = read_run(s["telemetry"])
+    assert abs(run["/control/cycle"]["v_cmd_m_s"][-1]) < 1e-9

@@ -195,7 +195,10 @@ class Daemon:
             from rt.daemon.world_proc import run_world
 
             raw = cfg.as_dict()
-            targets = {"drives": run_drives, "world": run_world, "perception": run_perception, "control": run_control}
+            from rt.daemon.replay_proc import run_replay
+
+            targets = {"drives": run_drives, "world": run_world if cfg.daemon.oct_source == "sim" else run_replay,
+                       "perception": run_perception, "control": run_control}
             t_ready = {}
 
             def start(name):
@@ -214,9 +217,10 @@ class Daemon:
             # drives, world and perception start together (imports and model warm-up in parallel); the
             # control process needs the drives answering on the bus before it configures them
             for name in ("drives", "world", "perception"):
-                start(name)
+                if name != "drives" or cfg.daemon.sim_drives:
+                    start(name)
             self._startup_drain = drain
-            if not self._wait_ready("drives", procs, timeout_s=60.0):
+            if cfg.daemon.sim_drives and not self._wait_ready("drives", procs, timeout_s=60.0):
                 raise RuntimeError(self.stop_reason or "drives process did not become ready")
             start("control")
             for name in ("world", "perception", "control"):
@@ -225,7 +229,8 @@ class Daemon:
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
             health = self._read_health()
             for name, h in health.items():
-                self._event("process", f"{name} ready: {h['info']}")
+                if name in procs:
+                    self._event("process", f"{name} ready: {h['info']}")
             self.startup_s = (time.monotonic_ns() - t_begin) / 1e9
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")

@@ -37,7 +37,9 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
 
         perc = Perception(cfg)
         perc.warmup()
-        rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.perception_priority or None, lock_memory=True,
+        # no mlockall here: faulting in ~400 MB of model and kernel arenas is a long non-preemptible stretch in the
+        # kernel (no PREEMPT_RT) that would stall the simulated drives on this CPU; nothing here is swapped anyway
+        rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.perception_priority or None, lock_memory=False,
                            want_rt=cfg.daemon.rt)
         trig = flt.Trigger(fault_plan or [], flt.PERCEPTION_KINDS, chans.status)
         frame = np.zeros((), ch.frame_dtype(spec.shape))
