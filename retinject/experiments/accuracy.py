@@ -147,6 +147,8 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
         if labels == "truth":
             perc.segmenter.labels = fr.labels
         rec = np.zeros((), perc._blank.dtype)
+        if hasattr(perc, "reset"):
+            perc.reset()  # every sample is a new eye: no temporal reference from the previous one
         tp = time.perf_counter()
         perc.process(fr.image, fr.t_acq_ns, fr.frame_seq, rec, None)
         proc_ms.append((time.perf_counter() - tp) * 1e3)
@@ -209,8 +211,9 @@ def _c(s: dict) -> str:
     return f"{s['abs_mean']:6.1f} +/- {s['abs_std']:5.1f} ({s['p95']:5.1f})"
 
 
-def table(res: dict, out=sys.stdout) -> None:
+def table(res: dict, out=None) -> None:
     """Print Table I's layout: per phase, |error| mean +/- std (p95) in um, and the paper's overall row."""
+    out = out or sys.stdout
     print(f"Table I analog ({res['labels']} labels, {res['frames']} B5-scans): |estimate - truth| um, mean +/- std (p95)", file=out)
     print(f"{'phase':<8} {'n':>4} {'found':>5} {'needle tip':>22} {'ILM':>22} {'RPE':>22} {'thickness err':>22} "
           f"{'true thickness':>15}", file=out)

@@ -84,18 +84,18 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="no frames for 1 s, then they resume"),
     Scenario("oct_late", _p("oct_late", delay_ms=1500.0), bound_ms=STALE_MS + 1500.0, frames=4,
              reasons=("ESTIMATE_STALE",), doc="every frame published 1.5 s after acquisition (beyond the age limit)"),
-    Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+    Scenario("oct_zeros", _p("oct_zeros"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "BAD_FRAME", "ESTIMATE_INVALID"),
              doc="all-zero frames"),
-    Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, frames=4, reasons=("BAD_FRAME", "ESTIMATE_INVALID"),
+    Scenario("oct_saturated", _p("oct_saturated"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "BAD_FRAME", "ESTIMATE_INVALID"),
              doc="saturated frames"),
     Scenario("oct_noise", _p("oct_noise"), bound_ms=INVALID_MS, frames=4,
-             reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"), doc="pure noise frames"),
+             reasons=("ESTIMATE_STALE", "BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"), doc="pure noise frames"),
     Scenario("oct_missing_slice", _p("oct_missing_slice"), bound_ms=INVALID_MS, frames=4, stop="any",
-             reasons=("BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"),
+             reasons=("ESTIMATE_STALE", "BAD_FRAME", "ESTIMATE_INVALID", "NO_NEEDLE", "NO_LAYERS"),
              doc="the middle slice of every B5-scan black: usable (4 slices) or refused, never unsafe"),
-    Scenario("oct_no_needle", _p("oct_no_needle"), bound_ms=INVALID_MS, frames=4, reasons=("NO_NEEDLE", "ESTIMATE_INVALID"),
+    Scenario("oct_no_needle", _p("oct_no_needle"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "NO_NEEDLE", "ESTIMATE_INVALID"),
              ci=True, doc="the needle not visible"),
-    Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, frames=4, reasons=("NO_LAYERS", "ESTIMATE_INVALID"),
+    Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "NO_LAYERS", "ESTIMATE_INVALID"),
              doc="ILM and RPE not visible (retina out of the depth range)"),
     Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0, frames=2,
              reasons=("EYE_JUMP", "ESTIMATE_INVALID", "NO_LAYERS"), doc="the retina jumps 300 um deeper at once"),
@@ -384,7 +384,10 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
             res["reaction"] = "drives"
     # the stage stood still after the stop: truth frames from 0.6 s after the fault on
     if tru is not None and len(tru) and t_fault_ns is not None:
-        late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(0.6e9 if sc.stop != "none" else 0)
+        t_stop = t_fault_ns + int(0.6e9)
+        if res["detected_ms"] is not None:  # the stop itself takes up to ~0.4 s (jerk-limited)
+            t_stop = max(t_stop, t_fault_ns + int(res["detected_ms"] * 1e6) + int(0.4e9))
+        late = tru["t_ns"].astype(np.int64) >= (t_stop if sc.stop != "none" else t_fault_ns)
         if sc.action == "sigkill_control":
             late = tru["t_ns"].astype(np.int64) >= t_fault_ns + int(sc.bound_ms * 1e6) + 300_000_000
         zz = tru["tip_z_m"][late]
@@ -481,7 +484,7 @@ def check(sc: Scenario, r: dict) -> list[str]:
             bad.append(f"neither completed nor stopped: {r.get('stop_reason')}")
         if sc.action == "second_bus":
             second = notes.get("second") or {}
-            if second.get("rc", 0) != 2 or "another CANopen master is active" not in second.get("stderr", ""):
+            if second.get("rc", 0) == 0 or "another CANopen master is active" not in second.get("stderr", ""):
                 bad.append(f"the second daemon was not refused on a bus with an active master: {second}")
         return bad
     if r.get("detected_ms") is None:

@@ -377,6 +377,8 @@ class PerceptionEstimates:
 
     def reset(self) -> None:
         self.world.reset()
+        if hasattr(self.perception, "reset"):
+            self.perception.reset()  # a new eye: forget perception's temporal reference
         self.hist = self._hist_cls(self.world.tip0_xyz_m, n=4096)
         self.next_start_ns = 0
         self.busy_until_ns = 0

@@ -152,8 +152,9 @@ def _f(v, w=6, d=1):
     return f"{v:{w}.{d}f}" if v is not None else f"{'-':>{w}}"
 
 
-def table(rows: list[dict], out=sys.stdout) -> None:
+def table(rows: list[dict], out=None) -> None:
     """Print the Table II layout (+ the paper's numbers per method)."""
+    out = out or sys.stdout
     print(f"{'ablation':<13} {'method':<13} {'p':>4} {'v_max':>5} {'n':>4} {'final error um':>21} {'p95':>6} "
           f"{'% thickness':>15} {'thick um':>8} {'success':>8} {'RPE':>4} {'insertion s':>13}", file=out)
     for r in rows:
@@ -217,7 +218,7 @@ def run_realtime(spec: TrialSpec, run_dir: Path, band_um: float = BAND_UM) -> di
     }
 
 
-def compare_modes(specs: list[TrialSpec], out_dir: Path, tolerance_um: float = 10.0, out=sys.stdout) -> dict:
+def compare_modes(specs: list[TrialSpec], out_dir: Path, tolerance_um: float = 10.0, out=None) -> dict:
     """Each spec in real time, then in lockstep with the processing latency the daemon measured (p50), and
     the outcomes side by side. Agreement: same success and RPE-breach outcome, |final error difference| <=
     ``tolerance_um`` (the hold keeps the tip within ``control.hold_tolerance_um`` = 8 um of the layer; the
@@ -226,6 +227,7 @@ def compare_modes(specs: list[TrialSpec], out_dir: Path, tolerance_um: float = 1
 
     from retinject.experiments.lockstep import run_trial
 
+    out = out or sys.stdout
     rows = []
     print(f"{'seed':>5} {'method':<13} {'p':>4} {'v':>4} {'lockstep um':>11} {'realtime um':>11} {'diff':>6} "
           f"{'success ls/rt':>13} {'RPE ls/rt':>9} {'agree':>5}", file=out)
