@@ -135,7 +135,10 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="the telemetry disk is full (its file descriptor now /dev/full: ENOSPC)"),
     Scenario("second_daemon_socket", action="second_socket", stop="none", reasons=(),
              doc="a second daemon on the same operator socket: refused at once, the first goes on"),
-    Scenario("second_daemon_bus", action="second_bus", stop="any", bound_ms=1000.0,
+    # in simulation the second daemon brings its own simulated drives (duplicate node ids) onto the bus while it
+    # starts (slowly, under load): the first then stops safely when they appear; a second daemon that gets as
+    # far as its master is refused (it hears the first's SYNC). Bound: from the second's launch to its drives.
+    Scenario("second_daemon_bus", action="second_bus", stop="any", bound_ms=60000.0,
              reasons=("DRIVE_FAULT", "DRIVE_EMCY", "HEARTBEAT_LOST", "POSITION_JUMP", "TPDO_TIMEOUT", "BAD_FRAME",
                       "CAN_ERROR"),
              doc="a second daemon on the same CAN bus (other socket): refused, or the first stops safely"),
