@@ -60,6 +60,7 @@ class Scenario:
     doc: str = ""
     overrides: dict = field(default_factory=dict)
     frames: float = 0.0  # how many OCT frame periods the bound contains (it scales with sim.frame_period_ms)
+    feedback_corrupt: bool = False  # the fault falsifies the measured positions: travel is judged before it
 
     def bound_for(self, frame_ms: float = 115.0) -> float:
         """Detection bound (ms) at OCT frame period ``frame_ms``."""
@@ -114,11 +115,13 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("drive_hb_stop", _p("drive_hb_stop", node=3), bound_ms=400.0, stop="quick",
              reasons=("HEARTBEAT_LOST",), doc="drive 3's heartbeat stops (consumer 250 ms)"),
     Scenario("drive_pos_jump", _p("drive_pos_jump", node=1, counts=5000), bound_ms=50.0, stop="quick",
-             reasons=("POSITION_JUMP",), doc="drive 1's position jumps 0.5 mm"),
+             reasons=("POSITION_JUMP",), doc="drive 1's position jumps 0.5 mm", feedback_corrupt=True),
     Scenario("drive_bus_off", _p("drive_bus_off", node=2, duration_s=1.0), bound_ms=100.0, stop="quick",
              reasons=("TPDO_TIMEOUT", "HEARTBEAT_LOST", "DRIVE_EMCY"), doc="drive 2 off the bus for 1 s"),
-    Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="quick",
-             reasons=("TPDO_TIMEOUT", "POSITION_JUMP"), doc="drive 1's frames 50 ms late"),
+    Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="any",
+             reasons=("TPDO_TIMEOUT", "POSITION_JUMP"),
+             doc="drive 1's frames 50 ms late: the onset gap is a TPDO timeout (quick stop) or, when the master "
+                 "sees no gap, the late feedback (~15 um at 0.3 mm/s) is tolerated and the insertion completes"),
     Scenario("bus_error", _p("bus_error", bus_state="off"), bound_ms=50.0, stop="quick",
              reasons=("BUS_OFF", "CAN_ERROR"), doc="the bus reports bus-off to every participant"),
     # control
@@ -367,6 +370,8 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
         lost += max(0, int((t_fault_ns - int(t[-1])) // max(period_ns, 1)))
     res["lost_cycles"] = lost
     contact = cyc["travel_m"]
+    if sc.feedback_corrupt and t_fault_ns is not None:  # the measured travel is false after the fault
+        contact = contact[t < t_fault_ns]
     res["max_travel_um"] = float(np.nanmax(contact)) * 1e6 if len(contact) else None
     stopping = {int(State.STOPPING), int(State.FAULT), int(State.ESTOP)}
     if t_fault_ns is not None:
