@@ -21,7 +21,8 @@ from rt.states import State
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
-pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+pytestmark = [pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing"),
+              pytest.mark.usefixtures("warm_numba_cache")]
 
 
 def _cfg(tmp_path, **ov):
@@ -57,7 +58,7 @@ def test_whole_insertion_end_to_end(tmp_path):
     assert s["control_lateness_us"]["p50"] < 2000.0
 
 
-def _wait_state(sock, want, timeout=60.0):
+def _wait_state(sock, want, timeout=180.0):
     from rt.daemon.operator import send_command
 
     t_end = time.monotonic() + timeout

@@ -220,11 +220,11 @@ class Daemon:
                 if name != "drives" or cfg.daemon.sim_drives:
                     start(name)
             self._startup_drain = drain
-            if cfg.daemon.sim_drives and not self._wait_ready("drives", procs, timeout_s=60.0):
+            if cfg.daemon.sim_drives and not self._wait_ready("drives", procs, timeout_s=cfg.daemon.startup_timeout_s):
                 raise RuntimeError(self.stop_reason or "drives process did not become ready")
             start("control")
             for name in ("world", "perception", "control"):
-                if not self._wait_ready(name, procs, timeout_s=60.0):
+                if not self._wait_ready(name, procs, timeout_s=cfg.daemon.startup_timeout_s):
                     raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
             health = self._read_health()
