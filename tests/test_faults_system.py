@@ -18,7 +18,8 @@ from retinject.experiments.faults import SCENARIOS, check, run_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
-pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+pytestmark = [pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing"),
+              pytest.mark.usefixtures("warm_numba_cache")]
 
 #: the shared 2-core CI box is loaded (perception then lags beyond 4 frames of 115 ms and no insertion starts);
 #: the suite's subject is the reaction to faults, so the tests run at a 300 ms OCT frame period (bounds that

@@ -214,6 +214,8 @@ class Daemon:
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
+            if cfg.daemon.sim_drives:
+                self._refuse_busy_bus()
             # drives, world and perception start together (imports and model warm-up in parallel); the
             # control process needs the drives answering on the bus before it configures them
             for name in ("drives", "world", "perception"):
@@ -254,6 +256,28 @@ class Daemon:
         shp = tuple(int(x) for x in seg.label_shape)
         del seg
         return shp
+
+    def _refuse_busy_bus(self, listen_s: float = 0.25) -> None:
+        """Before starting simulated drives: the bus must be silent (no other daemon's drives or master on it),
+        else a second set of drives with the same node ids would disturb the running system."""
+        import can
+
+        from retinject.errors import UserError
+
+        c = self.cfg.can
+        try:
+            bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+        except Exception as e:  # python-can raises many kinds for a missing adapter
+            raise UserError(f"CAN bus {c.interface}:{c.channel} cannot be opened: {e}") from None
+        try:
+            t_end = time.monotonic() + listen_s
+            while time.monotonic() < t_end:
+                m = bus.recv(0.05)
+                if m is not None and not m.is_error_frame:
+                    raise UserError(f"CAN bus {c.interface}:{c.channel} is in use (frame 0x{m.arbitration_id:03X} heard): "
+                                    "another daemon or drives are on it; refusing to start simulated drives")
+        finally:
+            bus.shutdown()
 
     def _on_signal(self, signum, frame) -> None:
         self._signal = signum
