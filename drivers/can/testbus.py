@@ -58,7 +58,6 @@ CAN_ERR_RESTARTED = 0x00000100
 CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 _SNDBUF = 1 << 20
-_ACCEPT_CHECK_NS = 10_000_000  # a pure sender looks for newly joined peers this often
 MAX_BATCH = 32
 _RECV_SIZE = _PKT.size * MAX_BATCH
 _new_message = object.__new__
@@ -100,7 +99,6 @@ class UdsBus(can.BusABC):
         self._tx: dict[int, socket.socket] = {}  # those still open for sending
         self._ready: list[int] = []
         self.dropped = 0
-        self._next_accept_ns = 0
         self._ep = select.epoll()
         self._lsock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -112,6 +110,8 @@ class UdsBus(can.BusABC):
             raise can.CanInitializationError(f"retinject_uds: cannot listen on {self._path}: {e}") from None
         self._lsock.setblocking(False)
         self._lfd = self._lsock.fileno()
+        self._lpoll = select.poll()
+        self._lpoll.register(self._lfd, select.POLLIN)
         self._ep.register(self._lfd, select.EPOLLIN)
         for p in sorted(self._dir.glob("p-*.sock")):
             if p != self._path:
@@ -219,9 +219,7 @@ class UdsBus(can.BusABC):
             raise CanOperationError("retinject_uds: bus is shut down")
         if self._state is BusState.ERROR:
             raise CanOperationError("retinject_uds: bus-off, frame not sent", errno.ENETDOWN)
-        now = time.monotonic_ns()
-        if now >= self._next_accept_ns:
-            self._next_accept_ns = now + _ACCEPT_CHECK_NS
+        if self._lpoll.poll(0):  # a participant joined: it must get this frame, as on a real bus (~1 us check)
             self._accept()
         gone = None
         for fd, s in self._tx.items():

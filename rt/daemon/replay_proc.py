@@ -43,8 +43,13 @@ def run_replay(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         period = int(cfg.sim.frame_period * 1e9)
         health.set(stage=ch.STAGE_READY, info=json.dumps({"replay": cfg.daemon.replay_file,
                                                            "truncated": src.truncated}))
-        while chans.status.version() == 0 and not chans.exit_requested(exit_rec):  # wait for the control loop:
-            time.sleep(0.005)  # a recording is finite, none of it should go unseen
+        # a recording is finite: none of it may go unseen, so wait for the control loop and for perception
+        hrec = np.zeros((), ch.HEALTH_DTYPE)
+        while not chans.exit_requested(exit_rec):
+            chans.health["perception"].read(hrec)
+            if chans.status.version() > 0 and int(hrec["stage"]) in (ch.STAGE_READY, ch.STAGE_RUNNING):
+                break
+            time.sleep(0.005)
         frames = 0
         prev_t = first.t_acq_ns
         fr = first
