@@ -30,7 +30,7 @@ from rt.control.controller import Controller
 from rt.control.records import empty_command, empty_feedback
 from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
 from rt.kinematics import Kinematics
-from rt.states import Command, Reason, State
+from rt.states import Reason, State
 
 
 class LagAxes:

@@ -17,7 +17,6 @@ import pytest
 
 from retinject.config import load_config
 from rt.daemon.telemetry import read_run
-from rt.states import State
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rt.daemon.shm import Ring
-from rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_FRAME, RingDrain,
+from rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, RingDrain,
                                  TelemetryError, TelemetryWriter, read_run, schema_for)
 
 CTX = mp.get_context("fork")

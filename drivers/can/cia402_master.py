@@ -44,7 +44,6 @@ Bus load: computed from the mapping at ``control.rate_hz`` and ``can.bitrate`` (
 from __future__ import annotations
 
 import logging
-import math
 import struct
 import time
 from enum import IntEnum

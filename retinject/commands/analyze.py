@@ -131,7 +131,7 @@ def run(args) -> int:
 
     from retinject.config import load_config
     from retinject.errors import UserError
-    from rt.estimate import ESTIMATE_DTYPE, empty_estimate
+    from rt.estimate import empty_estimate
     from rt.geometry.pipeline import Geometry
     from rt.scan import ScanGeometry, validate_volume
 

@@ -119,7 +119,7 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
     """Run the protocol; returns the result dict (per phase and overall statistics, per-sample rows)."""
     from drivers.sim.world import SimWorld
     from retinject.config import load_config
-    from retinject.experiments.lockstep import TruthLabels, _perception
+    from retinject.experiments.lockstep import _perception
 
     if frames < 3:
         raise ValueError(f"--frames {frames}: need at least 3 (one per phase)")

@@ -549,12 +549,9 @@ def _perception(cfg, labels: str):
 
 def run_trial(spec: TrialSpec) -> dict:
     """Run one lockstep trial; returns the outcome dict (see the module docstring) with the spec and timings."""
-    from drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
     from drivers.sim.tissue import Tissue
     from drivers.sim.world import SimWorld
     from rt.closed_loop import TruthEstimates
-    from rt.control.controller import Controller
-    from rt.control.records import empty_command, empty_feedback
 
     wall0 = time.perf_counter()
     cfg = trial_config(spec)

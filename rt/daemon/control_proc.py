@@ -35,7 +35,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from rt.daemon.scheduler import FixedRateScheduler
     from rt.estimate import empty_estimate
     from rt.kinematics import Kinematics
-    from rt.states import Command, Reason, State
+    from rt.states import Command, State
 
     cfg = Config(cfg_raw, "<daemon>")
     clock = MonotonicClock()
@@ -71,8 +71,10 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         est_slot, op_slot, pump_slot, status = chans.estimate, chans.opcmd, chans.pump, chans.status
         est_ver = op_ver = pump_ver = 0
         op_seq = 0
-        miss_hist = np.zeros(1024, np.int64)  # missed-period counter per cycle, for the overruns-in-1s window
-        win = max(1, int(cfg.control.rate_hz))
+        win = max(1, int(cfg.control.rate_hz))  # one second of cycles: the overruns-in-1s window
+        hist_n = 1 << (2 * win - 1).bit_length()  # power of two >= 2 s of cycles
+        hist_mask = hist_n - 1
+        miss_hist = np.zeros(hist_n, np.int64)  # missed-period counter per cycle
         storm_until = 0
         storm_ns = 0
         # everything that allocates or may take long happens before the drives are enabled: from
@@ -110,8 +112,8 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 fb["pump_state"] = pump["state"]
                 fb["pump_volume_ul"] = pump["volume_ul"]
             m = sched.missed
-            miss_hist[cycle & 1023] = m
-            fb["overruns_1s"] = m - miss_hist[(cycle - win) & 1023] if cycle >= win else m
+            miss_hist[cycle & hist_mask] = m
+            fb["overruns_1s"] = m - miss_hist[(cycle - win) & hist_mask] if cycle >= win else m
             v = est_slot.version()
             if v != est_ver and est_slot.read(est) >= 0:
                 est_ver = v

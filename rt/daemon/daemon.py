@@ -303,27 +303,22 @@ class Daemon:
         return False
 
     def _loop(self, procs, drain, pump, srv, t_begin) -> None:
-        from rt.control.records import PumpCmd
-        from rt.daemon.channels import PHASES, STAGE_FAILED, TRUTH_DTYPE, labels_dtype
-        from rt.daemon.sdnotify import SdNotifier
+        from rt.daemon.channels import STAGE_FAILED, TRUTH_DTYPE, labels_dtype
 
         cfg = self.cfg
         t_limit = time.monotonic_ns() + int(cfg.daemon.max_duration_s * 1e9)
         truth = np.zeros((), TRUTH_DTYPE)
         last_state = -1
         last_reason = -1
-        auto_started = False
         stop_sent_ns = 0
         done_ns = 0
         last_wd = 0
         last_progress = 0
-        self.final_truth = None
         self.hold_truths: list[tuple] = []
         self.truth_last = None
         labels_buf = np.zeros((), labels_dtype(self.ch.spec.label_shape))
         frame_buf = None
         last_label_ver = 0
-        cycles_buf = self.ch.cycle_ring  # noqa: F841 (drained by RingDrain)
         while True:
             now = time.monotonic_ns()
             srv.poll(0.0)

@@ -48,7 +48,6 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         for n in FRAME_DTYPE.names:
             if FRAME_DTYPE[n].kind == "f":
                 rec[n] = np.nan
-        lab = np.zeros((), ch.labels_dtype(spec.label_shape))
         exit_rec = np.zeros((), ch.EXIT_DTYPE)
         freeze_gc()
         health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info}, default=str))

@@ -102,7 +102,6 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         tip0 = world.tip0_xyz_m
         world.acquire(0, lambda t: tip0, labels=False)
         world.reset()
-        frame_buf = np.zeros((), ch.frame_dtype(spec.shape))
         truth = np.zeros((), ch.TRUTH_DTYPE)
         truth["min_rpe_margin_m"] = np.inf
         truth["max_rel_depth"] = -np.inf
