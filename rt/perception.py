@@ -97,34 +97,31 @@ class Perception:
         self._n_implausible = 0
         self._ref_rpe = rel
 
+    def _reject(self, out, why: str, flags: int, frame_seq: int, t_acq_ns: int, t0: int, t1: int) -> bool:
+        """A frame that gives no estimate: NaN record with ``flags`` and the times, reason in ``last_error``."""
+        self.last_error = why
+        out[...] = self._blank
+        out["flags"] = flags
+        out["frame_seq"] = frame_seq
+        out["t_acq_ns"] = t_acq_ns
+        out["t_frame_done_ns"] = t0
+        out["t_seg_done_ns"] = t1
+        out["t_geom_done_ns"] = t1
+        return False
+
     def process(self, vol, t_acq_ns: int, frame_seq: int, out, clock) -> bool:
         """Fill ``out`` (ESTIMATE_DTYPE, 0-d or a shared-memory view). Returns True if the estimate is usable."""
         now = clock.now_ns if clock is not None else (lambda: 0)
         t0 = now()
         err = self.check_frame(vol)
         if err:
-            self.last_error = err
-            out[...] = self._blank
-            out["flags"] = F_BAD_INPUT
-            out["frame_seq"] = frame_seq
-            out["t_acq_ns"] = t_acq_ns
-            out["t_frame_done_ns"] = t0
-            out["t_seg_done_ns"] = t0
-            out["t_geom_done_ns"] = t0
-            return False
+            return self._reject(out, err, F_BAD_INPUT, frame_seq, t_acq_ns, t0, t0)
         labels = self.segmenter.segment(vol)
         self.last_labels = labels
         t1 = now()
         if not getattr(self.segmenter, "usable", True):  # the segmenter's own no-signal verdict
-            self.last_error = f"segmenter: {self.segmenter.reason}"
-            out[...] = self._blank
-            out["flags"] = F_BAD_INPUT | F_SEG_EMPTY
-            out["frame_seq"] = frame_seq
-            out["t_acq_ns"] = t_acq_ns
-            out["t_frame_done_ns"] = t0
-            out["t_seg_done_ns"] = t1
-            out["t_geom_done_ns"] = t1
-            return False
+            return self._reject(out, f"segmenter: {self.segmenter.reason}", F_BAD_INPUT | F_SEG_EMPTY, frame_seq,
+                                t_acq_ns, t0, t1)
         self.geometry.run(
             labels,
             out,
