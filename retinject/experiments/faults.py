@@ -492,7 +492,11 @@ def check(sc: Scenario, r: dict) -> list[str]:
             bad.append(f"neither completed nor stopped: {r.get('stop_reason')}")
         if sc.action == "second_bus":
             second = notes.get("second") or {}
-            if second.get("rc", 0) == 0 or "another CANopen master is active" not in second.get("stderr", ""):
+            err = second.get("stderr", "")
+            # refused either by the daemon (the bus is in use: it starts no simulated drives on it) or, with real
+            # drives, by the CAN master (another master's SYNC/heartbeat heard)
+            refused = "another CANopen master is active" in err or "is in use" in err
+            if second.get("rc", 0) == 0 or not refused or "Traceback" in err:
                 bad.append(f"the second daemon was not refused on a bus with an active master: {second}")
         return bad
     if r.get("detected_ms") is None:
