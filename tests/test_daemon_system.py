@@ -161,3 +161,45 @@ def test_replay_source_runs_the_chain_on_a_recording_and_stops_when_it_ends(tmp_
     assert "ESTIMATE_STALE" in " ".join(s["states"])
     run = read_run(s["telemetry"])
     assert abs(run["/control/cycle"]["v_cmd_m_s"][-1]) < 1e-9
+
+
+def _children(pid):
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                if int(fields[1]) == pid:
+                    out.append(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _gone(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except OSError:
+        return True
+
+
+def test_children_stop_and_exit_when_the_daemon_is_killed(tmp_path):
+    """SIGKILL of the parent: nobody supervises the children any more; the control process brings the
+    needle to rest, disables the drives and exits, and every other child exits too (no orphaned loops)."""
+    p, sock = _spawn(tmp_path)
+    try:
+        _wait_state(sock, {"INSERT", "HOLD"})
+        kids = _children(p.pid)
+        kids = [k for k in kids if "resource_tracker" not in open(f"/proc/{k}/cmdline").read()]
+        assert len(kids) >= 4, kids
+        p.kill()
+        p.wait(10)
+        t_end = time.monotonic() + 30.0
+        while time.monotonic() < t_end and not all(_gone(k) for k in kids):
+            time.sleep(0.1)
+        assert all(_gone(k) for k in kids), [k for k in kids if not _gone(k)]
+    finally:
+        if p.poll() is None:
+            p.kill()

@@ -119,6 +119,7 @@ class Channels:
 
     def __init__(self, spec: ChannelSpec, create: bool) -> None:
         self.spec = spec
+        self._ppid = os.getppid()  # child side: the daemon that spawned us
         p = spec.prefix
         mk = lambda dt, n: SeqlockSlot(dt, name=f"{p}_{n}", create=create)  # noqa: E731
         ring = lambda dt, n, cap: Ring(dt, cap, name=f"{p}_{n}", create=create)  # noqa: E731
@@ -146,8 +147,11 @@ class Channels:
                            Ring.capacity_for(control_rate_hz, 20.0), Ring.capacity_for(max(frame_rate_hz, 10.0), 60.0))
 
     def exit_requested(self, rec, level: int = 2) -> bool:
-        """Child side: has the parent asked processes of this ``level`` to exit (1 control, 2 the others)?
-        ``rec`` is a preallocated EXIT_DTYPE 0-d record."""
+        """Child side: has the parent asked processes of this ``level`` to exit (1 control, 2 the others), or is
+        the parent gone (this process was orphaned: nobody supervises it any more)? ``rec`` is a preallocated
+        EXIT_DTYPE 0-d record."""
+        if os.getppid() != self._ppid:
+            return True
         if self.exit.version() == 0:
             return False
         self.exit.read(rec)

@@ -186,7 +186,9 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                     storm_until = now + int(float(f.get("duration_s", 1.0)) * 1e9)
             if (cycle & 255) == 0:
                 health.beat(cycle)
-                if chans.exit_requested(exit_rec, ch.EXIT_CONTROL):
+                # exit when the parent asks or is gone (an orphaned loop must not keep commanding the drives), or
+                # when a signal came to this process directly: always bring the needle to rest first
+                if chans.exit_requested(exit_rec, ch.EXIT_CONTROL) or stop_signal[0]:
                     st = int(out["state"])
                     at_rest = abs(float(out["v_insert_m_s"])) < 1e-9 and abs(float(out["v_z_m_s"])) < 1e-9
                     if at_rest or st in (int(State.FAULT), int(State.ESTOP), int(State.DONE)):
