@@ -59,6 +59,7 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 _SNDBUF = 1 << 20
 MAX_BATCH = 32
+_NO_FDS: list = []
 _RECV_SIZE = _PKT.size * MAX_BATCH
 _new_message = object.__new__
 
@@ -110,8 +111,7 @@ class UdsBus(can.BusABC):
             raise can.CanInitializationError(f"retinject_uds: cannot listen on {self._path}: {e}") from None
         self._lsock.setblocking(False)
         self._lfd = self._lsock.fileno()
-        self._lpoll = select.poll()
-        self._lpoll.register(self._lfd, select.POLLIN)
+        self._lfds = [self._lfd]
         self._ep.register(self._lfd, select.EPOLLIN)
         for p in sorted(self._dir.glob("p-*.sock")):
             if p != self._path:
@@ -219,7 +219,9 @@ class UdsBus(can.BusABC):
             raise CanOperationError("retinject_uds: bus is shut down")
         if self._state is BusState.ERROR:
             raise CanOperationError("retinject_uds: bus-off, frame not sent", errno.ENETDOWN)
-        if self._lpoll.poll(0):  # a participant joined: it must get this frame, as on a real bus (~1 us check)
+        # a participant joined: it must get this frame, as on a real bus (~1 us check; select(), not a shared poll
+        # object, because python-can users such as canopen send from several threads)
+        if select.select(self._lfds, _NO_FDS, _NO_FDS, 0.0)[0]:
             self._accept()
         gone = None
         for fd, s in self._tx.items():
