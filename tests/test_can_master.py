@@ -399,3 +399,70 @@ def test_canopen_basenode402_drives_the_simulated_drive(inj):
     finally:
         net.sync.stop()
         net.disconnect()
+
+
+@pytest.fixture(scope="module")
+def twin_masters(drives):
+    """The same master twice, without drives: one on python-can's ``virtual`` bus (Message path), one on the
+    test bus (the cycle kernel's raw port, on a channel of its own in the drives' directory); each with a sender
+    of garbage."""
+    cfg = load_config(overrides=["can.interface=virtual", "can.channel=twin"])
+    vbus, vtx = can.Bus(interface="virtual", channel="twin-v"), can.Bus(interface="virtual", channel="twin-v")
+    ubus = UdsBus("twin-u")
+    utx = UdsBus("twin-u")
+    mv, mu = Cia402Master(cfg, bus=vbus), Cia402Master(cfg, bus=ubus)
+    assert mv._raw is None and mu._raw is ubus
+    for m in (mv, mu):
+        m.lifecycle = Lifecycle.ACTIVE
+    yield mv, vtx, mu, utx, [0]
+    for b in (vbus, vtx, ubus, utx):
+        b.shutdown()
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.lists(frames, max_size=30), st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3))
+def test_raw_port_and_message_path_give_the_same_feedback(twin_masters, msgs, vel):
+    """The raw port (kernel reads the sockets) and the python-can path (Python feeds the kernel) are one logic."""
+    mv, vtx, mu, utx, clock = twin_masters
+    for msg in msgs:
+        vtx.send(msg)
+        utx.send(msg)
+    clock[0] += 2_000_000
+    fv, fu = mv.cycle(np.array(vel), clock[0]), mu.cycle(np.array(vel), clock[0])
+    for name in ("pos_counts", "vel_counts", "statusword", "state", "nmt", "fresh", "emcy", "pos_m"):
+        assert np.array_equal(getattr(fv, name), getattr(fu, name)), name
+    assert (fv.reason, fv.fault_node, fv.fault_code, fv.bad_frames, fv.rx_frames, fv.ok, fv.clamped) == \
+        (fu.reason, fu.fault_node, fu.fault_code, fu.bad_frames, fu.rx_frames, fu.ok, fu.clamped)
+    assert list(mv._cmd_counts) == list(mu._cmd_counts)
+    # what the raw port sent is what the message path sent: RPDOs with the same set-points, then SYNC
+    got = [utx.recv(0.5) for _ in range(4)]
+    assert [g.arbitration_id for g in got] == [0x201, 0x202, 0x203, 0x80]
+    want = [vtx.recv(0.5) for _ in range(4)]
+    assert [bytes(g.data) for g in got] == [bytes(w.data) for w in want]
+    while utx.recv(0.0) is not None or vtx.recv(0.0) is not None:  # heartbeats
+        pass
+
+
+def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
+    """A logger joining during the cyclic exchange gets the very next cycle's frames; one leaving is forgotten;
+    the exchange with the drives goes on undisturbed."""
+    m = Cia402Master(cfg_for())
+    try:
+        m.configure()
+        assert m._raw is m.bus
+        m.activate()
+        fb = run(m, np.zeros(3), 0.1)
+        base_peers = m.bus.peers
+        late = UdsBus(CH)
+        fb = m.cycle(np.zeros(3))
+        time.sleep(0.002)  # (the drives' SYNC watchdog allows no long pause here)
+        ids = []
+        while (msg := late.recv(0.0)) is not None:
+            ids.append(msg.arbitration_id)
+        assert 0x80 in ids and {0x201, 0x202, 0x203} <= set(ids), [hex(i) for i in ids]
+        late.shutdown()
+        fb = run(m, np.zeros(3), 0.1)
+        assert fb.ok, fb.describe()
+        assert m.bus.peers == base_peers
+    finally:
+        m.shutdown()

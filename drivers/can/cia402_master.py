@@ -28,7 +28,11 @@ FAULT, the 402 walk to OPERATION ENABLED, NMT start. All nodes advance in parall
 received frames without blocking (TPDOs, EMCY, heartbeats, error frames), updates the feedback, checks limits,
 then sends one RPDO per axis (preallocated messages, data rewritten in place) and the SYNC (so the set-points act
 at this SYNC; the TPDOs answering it are read by the next cycle: feedback is one period old), plus the master
-heartbeat (one ``send_many`` call when the bus offers it, as ``retinject_uds`` does). It never raises: faults are facts in the feedback (``reason`` a ``rt.states.Reason``, ``fault_node``,
+heartbeat. The work is one Numba kernel (``drivers.can.cycle_kernel``) over preallocated state; on the test bus
+``retinject_uds`` it also reads and writes the sockets itself (its *raw port*: no python-can ``Message`` objects,
+one ``send`` per peer); on any other python-can bus Python feeds it the received messages and sends the
+preallocated ones (``send_many`` when the bus offers it). It never raises: faults are facts in the feedback
+(``reason`` a ``rt.states.Reason``, ``fault_node``,
 ``fault_code``), latched until ``recover()``. Facts: drive left OPERATION ENABLED (DRIVE_FAULT, code = statusword,
 or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code), heartbeat lost
 (HEARTBEAT_LOST), TPDO1 missing more than ``can.tpdo_timeout_cycles`` (TPDO_TIMEOUT), error frames / error
@@ -51,6 +55,7 @@ from enum import IntEnum
 import can
 import numpy as np
 
+from drivers.can import cycle_kernel as K
 from drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
 from drivers.can.drive_sim import DS402, state_of_statusword
 from retinject.config import ConfigError
@@ -66,6 +71,7 @@ _U16 = struct.Struct("<H")
 _RPDO = struct.Struct("<Hi")  # controlword, target velocity
 _TPDO1 = struct.Struct("<ii")  # position actual, velocity actual
 _EMCY = struct.Struct("<H")
+_REC = struct.Struct("<BBBBId64s")  # the kernel's wire record (drivers.can.testbus format)
 CW_DISABLE_VOLTAGE = 0x00
 CW_QUICK_STOP = 0x02
 CW_SHUTDOWN = 0x06
@@ -77,8 +83,7 @@ _OE = int(DS402.OPERATION_ENABLED)
 _QSA = int(DS402.QUICK_STOP_ACTIVE)
 _R_NONE = int(Reason.NONE)
 _INF = float("inf")
-# statusword & 0x6F -> DS402 state (as int)
-_state_lut = [int(state_of_statusword(k)) for k in range(0x70)]
+_run_cycle = K.run_cycle
 _BUS_ERROR = can.BusState.ERROR
 _BUS_PASSIVE = can.BusState.PASSIVE
 _BUS_OFF, _CAN_ERROR, _BAD_FRAME, _POSITION_JUMP = Reason.BUS_OFF, Reason.CAN_ERROR, Reason.BAD_FRAME, Reason.POSITION_JUMP
@@ -116,7 +121,8 @@ def _abort_text(code: int) -> str:
 
 
 class CanFeedback:
-    """What one cycle learned, in preallocated arrays (index = axis, in ``can.nodes`` order).
+    """What one cycle learned (index = axis, in ``can.nodes`` order); every array is a view of the cycle kernel's
+    preallocated state (``drivers.can.cycle_kernel``), so nothing is copied per cycle.
 
     Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
     ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),
@@ -127,31 +133,42 @@ class CanFeedback:
     ``send_errors``.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, S: np.ndarray, F: np.ndarray) -> None:
         self.n_axes = n
-        self.pos_m = np.zeros(n)
-        self.vel_m_s = np.zeros(n)
-        self.pos_counts = np.zeros(n, np.int64)
-        self.vel_counts = np.zeros(n, np.int64)
-        self.statusword = np.zeros(n, np.uint16)
-        self.state = np.zeros(n, np.uint8)
-        self.nmt = np.zeros(n, np.uint8)
-        self.fresh = np.zeros(n, np.int64)
-        self.emcy = np.zeros(n, np.uint16)
+        self._S = S
+        ax = S[K.AX0:K.AX0 + K.NA * n].reshape(K.NA, n)
+        fx = F[K.FX0:K.FX0 + 2 * n].reshape(2, n)
+        self.pos_m = fx[K.X_POS_M]
+        self.vel_m_s = fx[K.X_VEL_M_S]
+        self.pos_counts = ax[K.A_POS]
+        self.vel_counts = ax[K.A_VEL]
+        self.statusword = ax[K.A_SW]
+        self.state = ax[K.A_ST]
+        self.nmt = ax[K.A_NMT]
+        self.fresh = ax[K.A_FRESH]
+        self.emcy = ax[K.A_EMCY]
         self.cycle = 0
         self.t_ns = 0
         self.lifecycle = Lifecycle.UNCONFIGURED
-        self.ok = False
-        self.commanding = False
-        self.quick_stop = False
         self.reason = Reason.NONE
         self.fault_node = 0
         self.fault_code = 0
-        self.clamped = False
-        self.bus_state = 0
-        self.rx_frames = 0
-        self.bad_frames = 0
-        self.send_errors = 0
+
+    def _flag(i):  # property factory over one slot of S
+        return property(lambda self: bool(self._S[i]), lambda self, v: self._S.__setitem__(i, 1 if v else 0))
+
+    def _count(i):
+        return property(lambda self: int(self._S[i]), lambda self, v: self._S.__setitem__(i, int(v)))
+
+    ok = _flag(K.G_OK)
+    commanding = _flag(K.G_COMMANDING)
+    clamped = _flag(K.G_CLAMPED)
+    quick_stop = _flag(K.G_QS)
+    bus_state = _count(K.G_BUS_STATE)
+    rx_frames = _count(K.G_RX)
+    bad_frames = _count(K.G_BAD)
+    send_errors = _count(K.G_SEND_ERRORS)
+    del _flag, _count
 
     def describe(self) -> str:
         """One line for logs (not for the cycle)."""
@@ -198,43 +215,72 @@ class Cia402Master:
         self.clock = clock
         self._own_bus = bus is None
         self.bus = bus
-        self.fb = CanFeedback(n)
+        # all per-cycle state lives in three preallocated arrays shared with the cycle kernel (layout: K.layout)
+        self._max_drain = 16 + 8 * n
+        lay = K.layout(n, self._max_drain)
+        self._buf = np.zeros(lay["buf"], np.uint8)
+        self._txmv = memoryview(self._buf)
+        self._tx0 = lay["tx0"]
+        S = self._S = np.zeros(lay["S"], np.int64)
+        F = self._F = np.zeros(lay["F"])
+        S[K.G_N] = n
+        S[K.G_FAULT_AXIS] = -1
+        S[K.G_QS_ON_FAULT] = 1 if c.quick_stop_on_fault else 0
+        S[K.G_SYNC] = 1 if c.sync_producer else 0
+        S[K.G_MAX_DRAIN] = self._max_drain
+        S[K.G_RX0] = lay["fd0"]
+        S[K.G_TX0] = lay["tx0"]
+        S[K.G_POLL0] = lay["poll0"]
+        S[K.G_LFD] = -1
+        F[K.P_JUMP_MIN] = self.jump_counts_min
+        F[K.P_JUMP_PER_NS] = self.jump_counts_per_ns
+        F[K.P_HB_LIM_NS] = self.hb_consumer_ns
+        F[K.P_TPDO_LIM] = self.tpdo_timeout
+        F[K.P_TRAVEL] = self.travel_counts
+        F[K.P_VLIM] = self.v_limit_counts
+        F[K.P_CPM] = self.counts_per_m
+        F[K.P_INV_CPM] = 1.0 / self.counts_per_m
+        self.fb = CanFeedback(n, S, F)
         self.lifecycle = Lifecycle.UNCONFIGURED
         self._pump = None
         self._lockstep_pump = None
-        # preallocated frames
+        # COB-ID -> (kind, axis); kinds 1 TPDO1, 2 TPDO2, 3 EMCY, 4 heartbeat (also as kind << 8 | axis for the kernel)
+        self._cob: dict[int, tuple[int, int]] = {}
+        S[K.LUT0:K.LUT0 + K.LUT_N] = -1
+        for i, nid in enumerate(self.nodes):
+            for kind, base in ((1, 0x180), (2, 0x280), (3, 0x80), (4, 0x700)):
+                self._cob[base + nid] = (kind, i)
+                S[K.LUT0 + base + nid] = kind << 8 | i
+        # the truth per axis: rows of S (views), written by start-up code and the kernel
+        ax = S[K.AX0:K.AX0 + K.NA * n].reshape(K.NA, n)
+        self._last_hb_ns = ax[K.A_LAST_HB]
+        self._have_pos = ax[K.A_HAVE_POS]
+        self._pos = ax[K.A_POS]
+        self._vel = ax[K.A_VEL]
+        self._sw = ax[K.A_SW]
+        self._st = ax[K.A_ST]
+        self._nmt = ax[K.A_NMT]
+        self._fresh = ax[K.A_FRESH]
+        self._emcy = ax[K.A_EMCY]
+        self._tpdo_ns = ax[K.A_TPDO_NS]
+        self._cmd_counts = ax[K.A_CMD]
+        self._vin = np.zeros(n)
+        # preallocated frames: wire records for the kernel, python-can messages for other buses and quick_stop()
         self._sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         self._hb = can.Message(arbitration_id=0x700 + c.master_node_id, data=bytearray([NMT_OPERATIONAL]),
                                is_extended_id=False)
         self._rpdo = [can.Message(arbitration_id=0x200 + nid, data=bytearray(6), is_extended_id=False)
                       for nid in self.nodes]
-        # COB-ID -> (kind, axis); kinds 1 TPDO1, 2 TPDO2, 3 EMCY, 4 heartbeat
-        self._cob: dict[int, tuple[int, int]] = {}
-        for i, nid in enumerate(self.nodes):
-            self._cob[0x180 + nid] = (1, i)
-            self._cob[0x280 + nid] = (2, i)
-            self._cob[0x80 + nid] = (3, i)
-            self._cob[0x700 + nid] = (4, i)
-        # the truth per axis, as Python lists (cheap in the cycle); published into ``fb``'s arrays each cycle
-        self._last_hb_ns = [0] * n
-        self._have_pos = [False] * n
-        self._pos = [0] * n
-        self._vel = [0] * n
-        self._sw = [0] * n
-        self._st = [0] * n
-        self._nmt = [0] * n
-        self._fresh = [0] * n
-        self._emcy = [0] * n
-        self._inv_cpm = 1.0 / self.counts_per_m
-        self._send_many = None
-        self._jump_lim = [0.0] * n
-        self._tpdo_ns = [0] * n
+        recs = [(0x200 + nid, 6, b"") for nid in self.nodes] + ([(0x80, 0, b"")] if c.sync_producer else []) \
+            + [(0x700 + c.master_node_id, 1, bytes([NMT_OPERATIONAL]))]
+        for k, (cob, dlc, data) in enumerate(recs):
+            _REC.pack_into(self._buf, self._tx0 + k * K.REC, K.KIND_FRAME, 0, dlc, 0, cob, 0.0, data)
         base = list(self._rpdo) + ([self._sync] if c.sync_producer else [])
         self._out_sync = base
         self._out_sync_hb = base + [self._hb]
-        self._cmd_counts = [0] * n
-        self._qs = False
-        self._max_drain = 16 + 8 * n
+        self._send_many = None
+        self._raw = bus if hasattr(bus, "raw_port_fds") else None  # the bus's raw port (the test bus), if any
+        self._raw_gen = -1
         self._state_check_every = max(1, int(self.rate_hz // 50))
         self.startup_s = float("nan")
 
@@ -247,7 +293,17 @@ class Cia402Master:
         self._lifecycle = v
         self._configured = v is not Lifecycle.UNCONFIGURED
         self._active = v is Lifecycle.ACTIVE
+        self._S[K.G_ACTIVE] = 1 if self._active else 0
         self.fb.lifecycle = v
+
+    @property
+    def _qs(self) -> bool:
+        """Quick stop latched (all axes get controlword 0x02 and velocity 0 until ``recover()``)."""
+        return bool(self._S[K.G_QS])
+
+    @_qs.setter
+    def _qs(self, v: bool) -> None:
+        self._S[K.G_QS] = 1 if v else 0
 
     # ---- helpers ------------------------------------------------------------------------------------------
     def _open_bus(self) -> None:
@@ -527,6 +583,7 @@ class Cia402Master:
             raise RuntimeError(f"configure() in lifecycle {self.lifecycle.name}")
         self._pump = self._lockstep_pump = pump
         t0 = time.monotonic()
+        K.warm()
         self._open_bus()
         if pump is None:  # real time: refuse to take over drives that another master commands (nothing sent yet;
             try:          # no shutdown either: its disable commands would reach the other master's drives)
@@ -564,10 +621,11 @@ class Cia402Master:
             self.shutdown()
             raise
         self._take_enable_results(res)
-        fb = self.fb
         self._send_many = getattr(self.bus, "send_many", None)
+        self._raw = self.bus if hasattr(self.bus, "raw_port_fds") else None
+        self._raw_gen = -1
         self._qs = False
-        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
+        self._clear_fault()
         self.lifecycle = Lifecycle.INACTIVE
         self._pump = None
         self.startup_s = time.monotonic() - t0
@@ -608,16 +666,11 @@ class Cia402Master:
         self._publish()
 
     def _publish(self) -> None:
+        """The SI feedback rows from the counts (the integer rows are the state itself)."""
         fb = self.fb
-        fb.pos_counts[:] = self._pos
-        fb.vel_counts[:] = self._vel
-        np.multiply(fb.pos_counts, self._inv_cpm, out=fb.pos_m)
-        np.multiply(fb.vel_counts, self._inv_cpm, out=fb.vel_m_s)
-        fb.statusword[:] = self._sw
-        fb.state[:] = self._st
-        fb.nmt[:] = self._nmt
-        fb.fresh[:] = self._fresh
-        fb.emcy[:] = self._emcy
+        inv = 1.0 / self.counts_per_m
+        np.multiply(fb.pos_counts, inv, out=fb.pos_m)
+        np.multiply(fb.vel_counts, inv, out=fb.vel_m_s)
 
     def _wait_operational(self) -> None:
         """After NMT start: wait for an 'operational' heartbeat of every node (drains older frames in order)."""
@@ -667,94 +720,44 @@ class Cia402Master:
         finally:
             self._pump = None
         self._take_enable_results(res)
-        fb = self.fb
         self._qs = False
-        fb.quick_stop = False
-        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
-        fb.bus_state = 0
+        self._clear_fault()
+        self.fb.bus_state = 0
         self.lifecycle = Lifecycle.INACTIVE
 
     # ---- cycle --------------------------------------------------------------------------------------------
     def _fault(self, reason: Reason, axis: int, code: int) -> None:
-        fb = self.fb
-        if fb.reason == _R_NONE:
-            fb.reason = reason
-            fb.fault_node = self.nodes[axis] if axis >= 0 else 0
-            fb.fault_code = code
-            if self.cfg.can.quick_stop_on_fault:
-                self._qs = True
-            if self._active:  # a latched fault takes the commands away: ACTIVE -> INACTIVE
-                self.lifecycle = Lifecycle.INACTIVE
+        """Latch a fault found on the Python side (the kernel latches its own in the same slots)."""
+        S = self._S
+        if S[K.G_REASON] == _R_NONE:
+            S[K.G_REASON] = int(reason)
+            S[K.G_FAULT_AXIS] = axis
+            S[K.G_FAULT_CODE] = code
+            if S[K.G_QS_ON_FAULT]:
+                S[K.G_QS] = 1
+        self._sync_fault()
 
-    def _on_frame(self, m, now_ns: int) -> None:
-        if m.is_error_frame:
-            fb = self.fb
-            if m.arbitration_id & 0x40:
-                fb.bus_state = 2
-                self._fault(_BUS_OFF, -1, m.arbitration_id)
-            elif not m.arbitration_id & 0x100:  # 0x100 = controller restarted
-                if fb.bus_state < 1:
-                    fb.bus_state = 1
-                self._fault(_CAN_ERROR, -1, m.arbitration_id)
+    def _sync_fault(self) -> None:
+        """Mirror the latched fault into the feedback; a latched fault takes the commands away (ACTIVE -> INACTIVE)."""
+        S, fb = self._S, self.fb
+        if S[K.G_REASON] == _R_NONE:
             return
-        ka = self._cob.get(m.arbitration_id)
-        if ka is None or m.is_extended_id or m.is_remote_frame:
-            return
-        kind, i = ka
-        d = m.data
-        if kind == 1:
-            if len(d) != 8:
-                self.fb.bad_frames += 1
-                self._fault(_BAD_FRAME, i, m.arbitration_id)
-                return
-            pos, vel = _TPDO1.unpack_from(d)
-            if self._have_pos[i]:
-                step = pos - self._pos[i]
-                if step > self._jump_lim[i] or step < -self._jump_lim[i]:
-                    self._fault(_POSITION_JUMP, i, int(step))
-            self._have_pos[i] = True
-            self._pos[i] = pos
-            self._vel[i] = vel
-            self._fresh[i] = 0
-            self._tpdo_ns[i] = now_ns
-            fb = self.fb
-            fb.pos_counts[i] = pos
-            fb.vel_counts[i] = vel
-            fb.pos_m[i] = pos * self._inv_cpm
-            fb.vel_m_s[i] = vel * self._inv_cpm
-        elif kind == 2:
-            if len(d) != 2:
-                self.fb.bad_frames += 1
-                self._fault(_BAD_FRAME, i, m.arbitration_id)
-                return
-            sw = d[0] | d[1] << 8
-            if sw != self._sw[i]:
-                self._sw[i] = sw
-                self._st[i] = st = _state_lut[sw & 0x6F]
-                self.fb.statusword[i] = sw
-                self.fb.state[i] = st
-        elif kind == 3:
-            if len(d) < 2:
-                self.fb.bad_frames += 1
-                self._fault(_BAD_FRAME, i, m.arbitration_id)
-                return
-            code = d[0] | d[1] << 8
-            if code:
-                self._emcy[i] = code
-                self.fb.emcy[i] = code
-                self._fault(_DRIVE_EMCY, i, code)
-        else:
-            if len(d) < 1:
-                self.fb.bad_frames += 1
-                return
-            self._last_hb_ns[i] = now_ns
-            if d[0] != self._nmt[i]:
-                self._nmt[i] = d[0]
-                self.fb.nmt[i] = d[0]
+        fb.reason = Reason(int(S[K.G_REASON]))
+        axis = int(S[K.G_FAULT_AXIS])
+        fb.fault_node = self.nodes[axis] if axis >= 0 else 0
+        fb.fault_code = int(S[K.G_FAULT_CODE])
+        if self._active:
+            self.lifecycle = Lifecycle.INACTIVE
+
+    def _clear_fault(self) -> None:
+        S, fb = self._S, self.fb
+        S[K.G_REASON], S[K.G_FAULT_AXIS], S[K.G_FAULT_CODE] = _R_NONE, -1, 0
+        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
 
     def cycle(self, axis_vel_m_s, now_ns: int | None = None) -> CanFeedback:
         """One control period: read feedback, check, send set-points + SYNC. Never raises for faults.
-        ``axis_vel_m_s``: (n_axes,) axis velocities in m/s (ignored unless ACTIVE); ``now_ns``: the loop's clock."""
+        ``axis_vel_m_s``: (n_axes,) axis velocities in m/s (ignored unless ACTIVE); ``now_ns``: the loop's clock.
+        The work is ``drivers.can.cycle_kernel.run_cycle``; on a raw port (the test bus) it also does the I/O."""
         fb = self.fb
         if not self._configured:
             fb.ok = False
@@ -762,92 +765,67 @@ class Cia402Master:
         now = self.clock.now_ns() if now_ns is None else now_ns
         fb.cycle += 1
         fb.t_ns = now
-        n = self.n_axes
-        fresh = self._fresh
-        jl = self._jump_lim
-        tp = self._tpdo_ns
-        j0, jr = self.jump_counts_min, self.jump_counts_per_ns
-        for i in range(n):
-            fresh[i] += 1
-            jl[i] = j0 + jr * (now - tp[i])
-        bus = self.bus
-        rx = 0
+        S = self._S
+        S[K.G_HB] = 0 if fb.cycle % self.hb_every else 1
+        if fb.cycle % self._state_check_every == 0:
+            self._check_bus_state()
         try:
-            while rx < self._max_drain:
+            self._vin[:] = axis_vel_m_s
+        except (TypeError, ValueError):  # not n numbers: nothing is commanded, and it is a fault
+            self._vin[:] = np.nan
+        raw = self._raw
+        if raw is not None and raw.raw_port_usable:
+            if raw.raw_port_generation != self._raw_gen:
+                self._load_raw_fds()
+            S[K.G_RAW] = 1
+            _run_cycle(self._buf, S, self._F, self._vin, 0, now)
+        else:
+            S[K.G_RAW] = 0
+            _run_cycle(self._buf, S, self._F, self._vin, self._feed(), now)
+            self._send_messages()
+        if S[K.G_EV]:
+            self._events()
+        return fb
+
+    def _check_bus_state(self) -> None:
+        st = self.bus.state
+        if st is _BUS_ERROR:
+            self.fb.bus_state = 2
+            self._fault(_BUS_OFF, -1, 0)
+        elif st is _BUS_PASSIVE:
+            if self.fb.bus_state < 1:
+                self.fb.bus_state = 1
+            self._fault(_CAN_ERROR, -1, 0)
+
+    def _feed(self) -> int:
+        """Any python-can bus: drain received messages (non-blocking) into the kernel's records; returns bytes."""
+        bus, buf, nrx, cap = self.bus, self._buf, 0, self._max_drain * K.REC
+        pack = _REC.pack_into
+        try:
+            while nrx < cap:
                 m = bus.recv(0.0)
                 if m is None:
                     break
-                rx += 1
-                self._on_frame(m, now)
+                d = m.data
+                nd = len(d) if d is not None else 0
+                flags = ((K.F_EXT if m.is_extended_id else 0) | (K.F_RTR if m.is_remote_frame else 0)
+                         | (K.F_ERR if m.is_error_frame else 0))
+                pack(buf, nrx, K.KIND_FRAME, flags, nd if nd < 255 else 255, 0, m.arbitration_id & 0xFFFFFFFF, 0.0,
+                     bytes(d[:64]) if nd else b"")
+                nrx += K.REC
         except Exception:  # noqa: BLE001 - a broken interface must not kill the loop
-            fb.send_errors += 1
+            self.fb.send_errors += 1
             self._fault(_CAN_ERROR, -1, 0)
-        fb.rx_frames += rx
-        if fb.cycle % self._state_check_every == 0:
-            st = bus.state
-            if st is _BUS_ERROR:
-                fb.bus_state = 2
-                self._fault(_BUS_OFF, -1, 0)
-            elif st is _BUS_PASSIVE:
-                if fb.bus_state < 1:
-                    fb.bus_state = 1
-                self._fault(_CAN_ERROR, -1, 0)
-        ok = True
-        hb_lim = self.hb_consumer_ns
-        tpdo_lim = self.tpdo_timeout
-        travel = self.travel_counts
-        qs = self._qs
-        sts, nmts, hbs, poss = self._st, self._nmt, self._last_hb_ns, self._pos
-        for i in range(n):
-            if fresh[i] > tpdo_lim:
-                ok = False
-                self._fault(_TPDO_TIMEOUT, i, fresh[i])
-            if now - hbs[i] > hb_lim:
-                ok = False
-                self._fault(_HEARTBEAT_LOST, i, 0)
-            elif nmts[i] != NMT_OPERATIONAL:
-                ok = False
-                self._fault(_DRIVE_FAULT, i, nmts[i])
-            st_i = sts[i]
-            if st_i != _OE and not (qs and st_i == _QSA):
-                ok = False
-                self._fault(_DRIVE_FAULT, i, self._sw[i])
-            if poss[i] > travel or poss[i] < -travel:
-                self._fault(_POSITION_LIMIT, i, 0)
-        qs = self._qs
-        commanding = self._active and not qs and fb.reason == _R_NONE
-        clamped = False
-        cw = CW_QUICK_STOP if qs else CW_ENABLE_OPERATION
-        vlim = self.v_limit_counts
-        cpm = self.counts_per_m
-        pack = _RPDO.pack_into
-        rpdo = self._rpdo
-        cmd = self._cmd_counts
-        for i in range(n):
-            vi = 0
-            if commanding:
-                v = float(axis_vel_m_s[i]) * cpm
-                if v != v or v == _INF or v == -_INF:
-                    v = 0.0
-                    clamped = True
-                    self._fault(_SPEED_LIMIT, i, 0)
-                elif v > vlim or v < -vlim:
-                    v = vlim if v > 0 else -vlim
-                    clamped = True
-                    self._fault(_SPEED_LIMIT, i, 0)
-                p = poss[i]
-                if (p >= travel and v > 0) or (p <= -travel and v < 0):
-                    v = 0.0
-                    clamped = True
-                    self._fault(_POSITION_LIMIT, i, 0)
-                vi = int(round(v))
-            cmd[i] = vi
-            pack(rpdo[i].data, 0, cw, vi)
-        if self._qs and not qs:  # a fault latched while checking the set-points: stop now, not next cycle
-            for i in range(n):
-                cmd[i] = 0
-                pack(rpdo[i].data, 0, CW_QUICK_STOP, 0)
-        out = self._out_sync if fb.cycle % self.hb_every else self._out_sync_hb
+        return nrx
+
+    def _send_messages(self) -> None:
+        """Any python-can bus: the kernel's set-points into the preallocated messages, then send them."""
+        mv, t0, S = self._txmv, self._tx0 + K.DATA, self._S
+        for i, msg in enumerate(self._rpdo):
+            o = t0 + i * K.REC
+            msg.data[0:6] = mv[o:o + 6]
+        out = self._out_sync_hb if S[K.G_HB] else self._out_sync
+        bus = self.bus
         try:
             if self._send_many is not None:
                 self._send_many(out)
@@ -855,20 +833,58 @@ class Cia402Master:
                 for msg in out:
                     bus.send(msg)
         except can.CanError:
-            fb.send_errors += 1
-            if bus.state is _BUS_ERROR:
-                fb.bus_state = 2
-                self._fault(_BUS_OFF, -1, 0)
-            else:
-                self._fault(_CAN_ERROR, -1, 0)
-        ff = fb.fresh
-        for i in range(n):
-            ff[i] = fresh[i]
-        fb.clamped = clamped
-        fb.commanding = commanding
-        fb.quick_stop = self._qs
-        fb.ok = ok and fb.reason == _R_NONE
-        return fb
+            self._send_failed()
+
+    def _send_failed(self) -> None:
+        self.fb.send_errors += 1
+        if self.bus.state is _BUS_ERROR:
+            self.fb.bus_state = 2
+            self._fault(_BUS_OFF, -1, 0)
+        else:
+            self._fault(_CAN_ERROR, -1, 0)
+
+    def _load_raw_fds(self) -> None:
+        raw, S = self._raw, self._S
+        gen = raw.raw_port_generation
+        rx, tx, lfd = raw.raw_port_fds()
+        rx, tx = rx[:K.MAX_FDS], tx[:K.MAX_FDS]
+        f0 = int(S[K.G_RX0])
+        S[f0:f0 + len(rx)] = rx
+        S[f0 + K.MAX_FDS:f0 + K.MAX_FDS + len(tx)] = tx
+        S[K.G_NRXFD], S[K.G_NTXFD], S[K.G_LFD] = len(rx), len(tx), lfd
+        self._raw_gen = gen
+
+    def _events(self) -> None:
+        """What the kernel left for Python (rare): a new fault, and the raw port's membership / state changes."""
+        S = self._S
+        ev = int(S[K.G_EV])
+        S[K.G_EV] = 0
+        if ev & K.EV_FAULT:
+            self._sync_fault()
+        raw = self._raw
+        if raw is None or not ev & ~K.EV_FAULT:
+            return
+        f0 = int(S[K.G_RX0])
+        if ev & K.EV_DROPPED:
+            raw.dropped += int(S[K.G_DROPPED])
+            S[K.G_DROPPED] = 0
+        if ev & K.EV_EOF:
+            mask, S[K.G_EOF_MASK] = int(S[K.G_EOF_MASK]), 0
+            for f in range(int(S[K.G_NRXFD])):
+                if mask >> f & 1:
+                    raw.raw_port_lost(int(S[f0 + f]))
+        if ev & K.EV_TXGONE:
+            mask, S[K.G_TXGONE_MASK] = int(S[K.G_TXGONE_MASK]), 0
+            for f in range(int(S[K.G_NTXFD])):
+                if mask >> f & 1:
+                    raw.raw_port_tx_lost(int(S[f0 + K.MAX_FDS + f]))
+        if ev & K.EV_STATE:
+            raw.raw_port_state(int(S[K.G_STATE_CODE]))
+        if ev & K.EV_NEWCOMER:  # the kernel held this cycle's frames back: send them to everyone, newcomer included
+            try:
+                raw.raw_send(bytes(self._txmv[self._tx0:self._tx0 + int(S[K.G_NTX])]))
+            except can.CanError:
+                self._send_failed()
 
     def quick_stop(self) -> None:
         """Quick stop every axis now (controlword 0x02 by RPDO + SYNC); latched until ``recover()``."""

@@ -100,6 +100,7 @@ class UdsBus(can.BusABC):
         self._tx: dict[int, socket.socket] = {}  # those still open for sending
         self._ready: list[int] = []
         self.dropped = 0
+        self.raw_port_generation = 0  # bumped on every membership change (see ``raw_port_fds``)
         self._ep = select.epoll()
         self._lsock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -128,6 +129,7 @@ class UdsBus(can.BusABC):
         self._peers[s.fileno()] = s
         self._tx[s.fileno()] = s
         self._ep.register(s.fileno(), select.EPOLLIN)
+        self.raw_port_generation += 1
 
     def _connect(self, path: Path) -> None:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -159,6 +161,7 @@ class UdsBus(can.BusABC):
     def _drop_peer(self, fd: int) -> None:
         s = self._peers.pop(fd, None)
         self._tx.pop(fd, None)
+        self.raw_port_generation += 1
         if s is not None:
             try:
                 self._ep.unregister(fd)
@@ -235,6 +238,7 @@ class UdsBus(can.BusABC):
             # the peer closed: stop sending to it, but keep reading what it sent before (until EOF)
             for fd in gone:
                 self._tx.pop(fd, None)
+            self.raw_port_generation += 1
 
     def _encode(self, msg: Message) -> bytes:
         flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
@@ -343,6 +347,43 @@ class UdsBus(can.BusABC):
 
     def fileno(self) -> int:
         return self._ep.fileno()
+
+    # ---- raw port: the CAN master's cycle kernel does its own I/O on these sockets ---------------------------
+    # (drivers.can.cycle_kernel: one recv per packet and one send per peer, no Message objects). The kernel reads
+    # and writes the wire records above; what needs Python (membership, state) comes back through these methods.
+    def raw_port_fds(self) -> tuple[list[int], list[int], int]:
+        """(fds to read, fds to send to, listening fd) now; valid until ``raw_port_generation`` changes."""
+        self._accept()
+        return list(self._peers), list(self._tx), self._lfd
+
+    @property
+    def raw_port_usable(self) -> bool:
+        """The raw port may be used this cycle: no software filters, no own-message loopback, no queued local
+        (error) frames, not bus-off, not shut down; otherwise use ``recv``/``send``."""
+        return (not self._local and self._state is not BusState.ERROR and self._filters is None and not self._own
+                and not self._is_shutdown)
+
+    def raw_port_lost(self, fd: int) -> None:
+        """A raw read found end-of-file (or an error) on ``fd``: the peer left."""
+        self._drop_peer(fd)
+
+    def raw_port_tx_lost(self, fd: int) -> None:
+        """A raw send to ``fd`` failed (the peer closed): stop sending to it, keep reading what it sent."""
+        if self._tx.pop(fd, None) is not None:
+            self.raw_port_generation += 1
+
+    def raw_port_state(self, code: int) -> None:
+        """A raw read found a state injection record (code as in the wire format)."""
+        state = _CODE_STATE.get(code)
+        if state is not None:
+            self._set_state(state)
+
+    def raw_send(self, pkt: bytes) -> None:
+        """Send whole wire records (a multiple of 80 bytes, at most ``MAX_BATCH``) to every peer, newcomers
+        included; as ``send``."""
+        if not pkt or len(pkt) % _PKT.size or len(pkt) > _RECV_SIZE:
+            raise ValueError(f"retinject_uds: raw packet of {len(pkt)} bytes is not 1..{MAX_BATCH} records")
+        self._fanout(pkt)
 
     def shutdown(self) -> None:
         if self._is_shutdown:
