@@ -111,6 +111,7 @@ def main() -> int:
         v = np.array([0.3e-3, 0.1e-3, -0.2e-3])
         n = int(args.seconds * 500)
         wall, cpu, late, stale = np.zeros(n), np.zeros(n), np.zeros(n), 0
+        resp = np.zeros(n)
         period = 2_000_000
         nxt = time.monotonic_ns() + period
         for k in range(n):
@@ -125,6 +126,7 @@ def main() -> int:
             cpu[k] = time.thread_time_ns() - c0
             late[k] = t_wake - nxt
             stale += fb.fresh.max() > 0
+            resp[k] = fb.response_ns.max()
             nxt += period
         gc.enable()
         if args.rt:
@@ -141,6 +143,7 @@ def main() -> int:
         "cycle_wall_us": stats(wall[skip:] / 1e3), "cycle_cpu_us": stats(cpu[skip:] / 1e3),
         "wake_late_us": stats(late[skip:] / 1e3), "tpdo_late_fraction": round(stale / n, 4),
         "syscall_after_sleep_cpu_us": stats(floor / 1e3), "drive_poll_us": args.drive_poll_us,
+        "response_probe_ms": stats(resp[skip:][resp[skip:] > 0] / 1e6) if (resp[skip:] > 0).any() else None,
     }
     res["testbus_one_way_latency"] = latency(ch + "lat")
     print(f"master cycle ({rt}): wall median {res['cycle_wall_us']['median']} us, p99 {res['cycle_wall_us']['p99']} us; "
@@ -150,6 +153,10 @@ def main() -> int:
           f"(median); TPDO later than one period in {100 * res['tpdo_late_fraction']:.1f} % of cycles")
     print(f"loop wake-up lateness (machine floor): median {res['wake_late_us']['median']} us, "
           f"p99 {res['wake_late_us']['p99']} us, max {res['wake_late_us']['max']} us")
+    if res["response_probe_ms"]:
+        rp = res["response_probe_ms"]
+        print(f"drive response probes (SDO round trip, read at the next cycle): median {rp['median']} ms, "
+              f"p99 {rp['p99']} ms, max {rp['max']} ms (late above {load_config().can.max_response_ms} ms)")
     lat = res["testbus_one_way_latency"]
     print(f"test-bus one-way frame latency (process to process): median {lat['median_us']:.0f} us, "
           f"p99 {lat['p99_us']:.0f} us over {lat['frames']} frames")

@@ -149,6 +149,12 @@ SCHEMA: dict[str, list[Key]] = {
         Key("heartbeat_consumer_ms", int, 250, "master declares a drive lost after this", 20, 20000, "ms"),
         Key("tpdo_timeout_cycles", int, 25, "TPDOs missing this many cycles -> fault (25 at 500 Hz = 50 ms: above the "
             "host's vCPU pauses, 15 um of needle travel at 0.3 mm/s)", 1, 1000, "cycles"),
+        Key("probe_ms", int, 20, "response probe period: an SDO upload to every drive this often, its answer's "
+            "latency checked (0 = off)", 0, 10000, "ms"),
+        Key("max_response_ms", int, 20, "a probe answered later than this is late (the drive answers in < 1 ms; "
+            "10 cycles at 500 Hz)", 4, 10000, "ms"),
+        Key("late_responses", int, 3, "this many late answers in a row from one drive -> fault CAN_LATENCY (one "
+            "late answer is a host pause; 3 at 20 ms = 60 ms of steady delay)", 1, 100),
         Key("startup_timeout_s", float, 3.0, "each start-up step's timeout", 0.1, 60.0, "s"),
         Key("sync_producer", bool, True, "the master produces SYNC"),
         Key("master_node_id", int, 127, "node id of the master's own heartbeat (0x700+id), consumed by the drives", 1, 127),

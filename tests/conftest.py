@@ -10,11 +10,13 @@ def warm_numba_cache():
 
     The kernels are ``cache=True``: compiling here writes the on-disk cache, so that the daemon's spawned
     processes load them in ~0.2 s each instead of compiling for tens of seconds on a fresh clone."""
+    from drivers.can import cycle_kernel
     from drivers.sim.world import SimWorld
     from retinject.config import load_config
     from rt.perception import Perception
 
     cfg = load_config()
+    cycle_kernel.warm()
     Perception(cfg).warmup()
     w = SimWorld(cfg)
     tip0 = w.tip0_xyz_m

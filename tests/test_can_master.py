@@ -31,6 +31,9 @@ TPDO_N = 25
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory):
+    from drivers.can import cycle_kernel
+
+    cycle_kernel.warm()  # compile (fresh clone) or load the kernel before start-up is timed
     d = tmp_path_factory.mktemp("can")
     old = os.environ.get("RETINJECT_CAN_DIR")
     os.environ["RETINJECT_CAN_DIR"] = str(d)
@@ -197,6 +200,11 @@ FAULTS = [
     ("position_jump", lambda inj, m: inj.write_req(1, 0x2F00, 5, "<i", 5000), {Reason.POSITION_JUMP}, 0.06),
     ("error_passive", lambda inj, m: UdsBus.inject_state(CH, can.BusState.PASSIVE), {Reason.CAN_ERROR}, 0.06),
     ("master_bus_off", lambda inj, m: setattr(m.bus, "state", can.BusState.ERROR), {Reason.BUS_OFF}, 0.06),
+    # a steady delay of every frame of drive 2 (30 ms: its onset gap is below the TPDO timeout, so only the
+    # response probes can see it: 3 late answers at 20 ms spacing, each late after 20 ms)
+    ("drive_delay_30ms", lambda inj, m: inj.write_req(2, 0x2F00, 4, "<I", 30000), {Reason.CAN_LATENCY}, 0.12),
+    ("drive_delay_50ms", lambda inj, m: inj.write_req(1, 0x2F00, 4, "<I", 50000),
+     {Reason.CAN_LATENCY, Reason.TPDO_TIMEOUT}, 0.12),
 ]
 
 
@@ -295,8 +303,9 @@ def test_startup_failures_name_the_node_the_object_and_the_answer(inj):
 
 def test_bus_load_is_computed_and_refused_above_half():
     m = Cia402Master(cfg_for(), bus=None)
-    assert 0.38 < m.bus_load.load < 0.45 and "41.0 %" in str(m.bus_load)
-    with pytest.raises(ConfigError, match="refusing the CAN configuration: CAN bus load 164.0 %"):
+    assert 0.40 < m.bus_load.load < 0.48 and "45.0 %" in str(m.bus_load)  # 41.0 % cyclic + 4.0 % response probes
+    assert "41.0 %" in str(Cia402Master(cfg_for(can__probe_ms=0)).bus_load)
+    with pytest.raises(ConfigError, match="refusing the CAN configuration: CAN bus load 180.2 %"):
         Cia402Master(load_config(overrides=["can.bitrate=250000"]))
     with pytest.raises(ConfigError, match="master_node_id"):
         Cia402Master(load_config(overrides=["can.master_node_id=2"]))

@@ -39,7 +39,10 @@ or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code)
 passive / failed send (CAN_ERROR), bus-off (BUS_OFF), a position step larger than the velocity limit allows
 (POSITION_JUMP), position beyond ``robot.axis_travel`` (POSITION_LIMIT), a commanded axis velocity beyond
 ``robot.axis_v_limit`` or not finite (SPEED_LIMIT; the set-point is clamped), a malformed frame with one of our
-COB-IDs (BAD_FRAME). With ``can.quick_stop_on_fault`` the driver itself quick-stops all axes on the first fault.
+COB-IDs (BAD_FRAME), a drive whose answers to the response probes (an SDO upload of 0x1018:1..4 every
+``can.probe_ms``) come later than ``can.max_response_ms`` ``can.late_responses`` times in a row (CAN_LATENCY:
+a steady delay of its frames, which leaves no TPDO gap). With ``can.quick_stop_on_fault`` the driver itself
+quick-stops all axes on the first fault.
 Limits are checked in drive units (counts, counts/s).
 
 Bus load: computed from the mapping at ``control.rate_hz`` and ``can.bitrate`` (``bus_load``, logged by
@@ -126,7 +129,7 @@ class CanFeedback:
 
     Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
     ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),
-    ``emcy`` (last EMCY code). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
+    ``emcy`` (last EMCY code), ``response_ns`` (last response-probe round trip, ns). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
     fault latched), ``commanding`` (this cycle's set-points were the caller's), ``quick_stop``, ``reason``
     (first latched fault, ``Reason``), ``fault_node``, ``fault_code``, ``clamped`` (a set-point was limited this
     cycle), ``bus_state`` (0 active, 1 error passive, 2 bus-off), counters ``rx_frames``, ``bad_frames``,
@@ -147,6 +150,7 @@ class CanFeedback:
         self.nmt = ax[K.A_NMT]
         self.fresh = ax[K.A_FRESH]
         self.emcy = ax[K.A_EMCY]
+        self.response_ns = ax[K.A_LAT_NS]
         self.cycle = 0
         self.t_ns = 0
         self.lifecycle = Lifecycle.UNCONFIGURED
@@ -203,6 +207,8 @@ class Cia402Master:
         self.jump_counts_per_ns = 2.0 * self.v_limit_counts * 1e-9
         self.hb_every = max(1, int(round(c.heartbeat_producer_ms * 1e-3 * self.rate_hz)))
         periodic = [(2, 1000.0 / TPDO2_EVENT_MS)] * n + [(1, 1000.0 / c.heartbeat_producer_ms)] * (n + 1)
+        if c.probe_ms > 0:  # response probes: request and answer, 8 bytes each, per drive
+            periodic += [(8, 1000.0 / c.probe_ms)] * (2 * n)
         frames = ([0] if c.sync_producer else []) + [6] * n + [8] * n
         self.bus_load: BusLoad = cyclic_load(self.rate_hz, int(c.bitrate), frames, periodic)
         if self.bus_load.load > MAX_LOAD:
@@ -231,7 +237,10 @@ class Cia402Master:
         S[K.G_RX0] = lay["fd0"]
         S[K.G_TX0] = lay["tx0"]
         S[K.G_POLL0] = lay["poll0"]
+        S[K.G_TMPL0] = lay["tmpl0"]
         S[K.G_LFD] = -1
+        S[K.G_PROBE_EVERY] = max(1, round(c.probe_ms * 1e-3 * self.rate_hz)) if c.probe_ms > 0 else 0
+        S[K.G_LATE_N] = int(c.late_responses)
         F[K.P_JUMP_MIN] = self.jump_counts_min
         F[K.P_JUMP_PER_NS] = self.jump_counts_per_ns
         F[K.P_HB_LIM_NS] = self.hb_consumer_ns
@@ -240,6 +249,7 @@ class Cia402Master:
         F[K.P_VLIM] = self.v_limit_counts
         F[K.P_CPM] = self.counts_per_m
         F[K.P_INV_CPM] = 1.0 / self.counts_per_m
+        F[K.P_RESP_LIM_NS] = int(c.max_response_ms) * 1_000_000
         self.fb = CanFeedback(n, S, F)
         self.lifecycle = Lifecycle.UNCONFIGURED
         self._pump = None
@@ -248,7 +258,7 @@ class Cia402Master:
         self._cob: dict[int, tuple[int, int]] = {}
         S[K.LUT0:K.LUT0 + K.LUT_N] = -1
         for i, nid in enumerate(self.nodes):
-            for kind, base in ((1, 0x180), (2, 0x280), (3, 0x80), (4, 0x700)):
+            for kind, base in ((1, 0x180), (2, 0x280), (3, 0x80), (4, 0x700), (5, 0x580)):
                 self._cob[base + nid] = (kind, i)
                 S[K.LUT0 + base + nid] = kind << 8 | i
         # the truth per axis: rows of S (views), written by start-up code and the kernel
@@ -271,10 +281,15 @@ class Cia402Master:
                                is_extended_id=False)
         self._rpdo = [can.Message(arbitration_id=0x200 + nid, data=bytearray(6), is_extended_id=False)
                       for nid in self.nodes]
-        recs = [(0x200 + nid, 6, b"") for nid in self.nodes] + ([(0x80, 0, b"")] if c.sync_producer else []) \
-            + [(0x700 + c.master_node_id, 1, bytes([NMT_OPERATIONAL]))]
+        probe = bytes([0x40, K.PROBE_INDEX & 0xFF, K.PROBE_INDEX >> 8, 1, 0, 0, 0, 0])
+        self._probe = [can.Message(arbitration_id=0x600 + nid, data=bytearray(probe), is_extended_id=False)
+                       for nid in self.nodes]
+        recs = [(0x200 + nid, 6, b"") for nid in self.nodes] + ([(0x80, 0, b"")] if c.sync_producer else [])
         for k, (cob, dlc, data) in enumerate(recs):
             _REC.pack_into(self._buf, self._tx0 + k * K.REC, K.KIND_FRAME, 0, dlc, 0, cob, 0.0, data)
+        tmpl = [(0x700 + c.master_node_id, 1, bytes([NMT_OPERATIONAL]))] + [(0x600 + nid, 8, probe) for nid in self.nodes]
+        for k, (cob, dlc, data) in enumerate(tmpl):
+            _REC.pack_into(self._buf, lay["tmpl0"] + k * K.REC, K.KIND_FRAME, 0, dlc, 0, cob, 0.0, data)
         base = list(self._rpdo) + ([self._sync] if c.sync_producer else [])
         self._out_sync = base
         self._out_sync_hb = base + [self._hb]
@@ -391,7 +406,11 @@ class Cia402Master:
                 cob = m.arbitration_id
                 nid = cob - 0x580
                 if 0x581 <= cob <= 0x5FF and nid in cur and cur[nid][1][0] == "sdo" and not m.is_error_frame:
-                    advance(nid, cur[nid][0], m)
+                    req, d = cur[nid][1][1], m.data
+                    # an answer names the object it answers: one to another request (a response probe of the
+                    # cycle, still in flight) is not this request's answer
+                    if len(d) < 4 or bytes(d[1:4]) == req[1:4] or (d[0] & 0xC0) == 0:  # (segments name none)
+                        advance(nid, cur[nid][0], m)
                 else:
                     self._note_startup_frame(m)
             for nid, (gen, req, deadline, desc) in list(cur.items()):
@@ -825,6 +844,13 @@ class Cia402Master:
             o = t0 + i * K.REC
             msg.data[0:6] = mv[o:o + 6]
         out = self._out_sync_hb if S[K.G_HB] else self._out_sync
+        if S[K.G_PROBE_MASK]:
+            mask, sub = int(S[K.G_PROBE_MASK]), int(S[K.G_PROBE_SUB])
+            out = list(out)
+            for i, msg in enumerate(self._probe):
+                if mask >> i & 1:
+                    msg.data[3] = sub
+                    out.append(msg)
         bus = self.bus
         try:
             if self._send_many is not None:

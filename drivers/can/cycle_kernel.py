@@ -4,7 +4,11 @@ One call does what ``Cia402Master.cycle`` promises: count freshness, read the re
 velocity, TPDO2 statusword, EMCY, heartbeats, error frames), latch the first fault, check heartbeats, TPDO
 timeouts, drive states and the travel limits, limit the set-points (velocity and travel, in drive units), write
 the RPDOs and the SYNC / master heartbeat into preallocated wire records, and, on a *raw port*, receive and send
-them with plain ``recv``/``send``/``poll`` system calls. Why a kernel: the same logic in Python, with python-can
+them with plain ``recv``/``send``/``poll`` system calls. It also measures each drive's response latency: every
+``can.probe_ms`` an expedited SDO upload of 0x1018:1..4 (the sub-index tags the probe) goes to every drive, and
+``can.late_responses`` answers in a row later than ``can.max_response_ms`` (counted when the answer arrives late or
+while it is still out) latch CAN_LATENCY. A steady delay of a drive's frames leaves no gap in its TPDOs and fools
+every other check; a single late answer (a host pause) does not trip it. Why a kernel: the same logic in Python, with python-can
 ``Message`` objects and an exception for every empty socket, cost ~105 us per cycle on these machines (most of it
 cold-cache interpreter work after the 2 ms sleep); the kernel costs ~10-20 us including the system calls.
 
@@ -44,17 +48,25 @@ G_N, G_REASON, G_FAULT_AXIS, G_FAULT_CODE, G_QS, G_QS_ON_FAULT, G_ACTIVE, G_BUS_
 G_RX, G_BAD, G_EV, G_CLAMPED, G_COMMANDING, G_OK, G_DROPPED, G_EOF_MASK = range(8, 16)
 G_TXGONE_MASK, G_STATE_CODE, G_HB, G_SYNC, G_NTX, G_NRXFD, G_NTXFD, G_LFD = range(16, 24)
 G_MAX_DRAIN, G_SEND_ERRORS, G_RAW, G_RX0, G_TX0, G_POLL0 = range(24, 30)
-LUT0 = 32
+G_PROBE_EVERY, G_PROBE_DUE, G_PROBE_SEQ, G_PROBE_MASK, G_PROBE_SUB, G_LATE_N, G_TMPL0 = range(32, 39)
+LUT0 = 48
 LUT_N = 2048  # 11-bit COB-IDs
 AX0 = LUT0 + LUT_N
 A_POS, A_VEL, A_SW, A_ST, A_NMT, A_FRESH, A_EMCY, A_HAVE_POS, A_LAST_HB, A_TPDO_NS, A_CMD = range(11)
-NA = 11
+# response probes (SDO upload of 0x1018:tag+1, tags 0..3): send times (0 = none out), the consecutive late
+# answers, which outstanding tags were already counted late (bit mask), the last measured latency (ns)
+A_PROBE_T0 = 11
+A_LATE, A_COUNTED, A_LAT_NS = 15, 16, 17
+NA = 18
+N_TAGS = 4
+PROBE_INDEX = 0x1018  # identity object: subs 1..4 tag the probes (read at start-up only, never in the cycle)
 MAX_FDS = 32  # raw-port fds of each direction (peers beyond are served by the python-can path)
 # events (G_EV bits) for Python to handle after the kernel
 EV_FAULT, EV_EOF, EV_TXGONE, EV_STATE, EV_NEWCOMER, EV_DROPPED = 1, 2, 4, 8, 16, 32
 # parameters in F
 P_JUMP_MIN, P_JUMP_PER_NS, P_HB_LIM_NS, P_TPDO_LIM, P_TRAVEL, P_VLIM, P_CPM, P_INV_CPM = range(8)
-FX0 = 8
+P_RESP_LIM_NS = 8
+FX0 = 10
 X_POS_M, X_VEL_M_S = 0, 1
 
 CW_QUICK_STOP = 0x02
@@ -67,6 +79,7 @@ R_BUS_OFF, R_CAN_ERROR, R_BAD_FRAME = int(Reason.BUS_OFF), int(Reason.CAN_ERROR)
 R_POSITION_JUMP, R_DRIVE_EMCY, R_TPDO_TIMEOUT = int(Reason.POSITION_JUMP), int(Reason.DRIVE_EMCY), int(Reason.TPDO_TIMEOUT)
 R_HEARTBEAT_LOST, R_DRIVE_FAULT = int(Reason.HEARTBEAT_LOST), int(Reason.DRIVE_FAULT)
 R_POSITION_LIMIT, R_SPEED_LIMIT = int(Reason.POSITION_LIMIT), int(Reason.SPEED_LIMIT)
+R_CAN_LATENCY = int(Reason.CAN_LATENCY)
 
 MSG_DONTWAIT, MSG_NOSIGNAL = 0x40, 0x4000
 POLLIN = 0x1
@@ -79,13 +92,17 @@ _errno = types.ExternalFunction("__errno_location", types.CPointer(types.int32)(
 
 
 def layout(n_axes: int, max_drain: int) -> dict:
-    """Sizes and offsets of ``buf``, ``S`` and ``F`` for ``n_axes`` axes and ``max_drain`` frames per cycle."""
+    """Sizes and offsets of ``buf``, ``S`` and ``F`` for ``n_axes`` axes and ``max_drain`` frames per cycle.
+
+    Transmit region at ``tx0``: one RPDO per axis, the SYNC, then a tail written each cycle (the master heartbeat
+    when due, one response probe per axis when due); templates of the heartbeat and the probes at ``tmpl0``."""
     rx_cap = max_drain * REC
     tx0 = rx_cap + RX_CHUNK
-    poll0 = tx0 + (n_axes + 2) * REC
+    tmpl0 = tx0 + (2 * n_axes + 2) * REC
+    poll0 = tmpl0 + (n_axes + 1) * REC
     fd0 = AX0 + NA * n_axes
-    return {"buf": poll0 + 8, "S": fd0 + 2 * MAX_FDS, "F": FX0 + 2 * n_axes, "tx0": tx0, "poll0": poll0,
-            "fd0": fd0, "rx_cap": rx_cap}
+    return {"buf": poll0 + 8, "S": fd0 + 2 * MAX_FDS, "F": FX0 + 2 * n_axes, "tx0": tx0, "tmpl0": tmpl0,
+            "poll0": poll0, "fd0": fd0, "rx_cap": rx_cap}
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -222,12 +239,34 @@ def _parse(buf, S, F, nrx, now):
             if code:
                 S[AX0 + A_EMCY * n + i] = code
                 _latch(S, R_DRIVE_EMCY, i, code)
-        else:  # heartbeat
+        elif kind == 4:  # heartbeat
             if dlc < 1:
                 S[G_BAD] += 1
                 continue
             S[AX0 + A_LAST_HB * n + i] = now
             S[AX0 + A_NMT * n + i] = buf[d]
+        else:  # SDO answer: one of our response probes (upload or abort of 0x1018:1..4), others are not ours
+            if dlc != 8 or ((buf[d] & 0xE0) != 0x40 and buf[d] != 0x80):
+                continue
+            if (np.int64(buf[d + 1]) | (np.int64(buf[d + 2]) << 8)) != PROBE_INDEX:
+                continue
+            tag = np.int64(buf[d + 3]) - 1
+            if tag < 0 or tag >= N_TAGS:
+                continue
+            t_sent = S[AX0 + (A_PROBE_T0 + tag) * n + i]
+            if t_sent == 0:
+                continue
+            lat = now - t_sent
+            S[AX0 + (A_PROBE_T0 + tag) * n + i] = 0
+            S[AX0 + A_LAT_NS * n + i] = lat
+            bit = np.int64(1) << tag
+            cm = S[AX0 + A_COUNTED * n + i]
+            if cm & bit:  # already counted late while outstanding
+                S[AX0 + A_COUNTED * n + i] = cm & ~bit
+            elif lat > F[P_RESP_LIM_NS]:
+                S[AX0 + A_LATE * n + i] += 1
+            else:
+                S[AX0 + A_LATE * n + i] = 0
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -298,6 +337,21 @@ def run_cycle(buf, S, F, vin, nrx, now):
         pos = S[AX0 + A_POS * n + i]
         if pos > travel or pos < -travel:
             _latch(S, R_POSITION_LIMIT, i, 0)
+        if S[G_PROBE_EVERY] > 0:  # a steady link latency: every answer late, several in a row
+            for tag in range(N_TAGS):
+                t_sent = S[AX0 + (A_PROBE_T0 + tag) * n + i]
+                bit = np.int64(1) << tag
+                if t_sent != 0 and not S[AX0 + A_COUNTED * n + i] & bit and now - t_sent > F[P_RESP_LIM_NS]:
+                    S[AX0 + A_COUNTED * n + i] |= bit
+                    S[AX0 + A_LATE * n + i] += 1
+            if S[AX0 + A_LATE * n + i] >= S[G_LATE_N]:
+                ok = False
+                lat = S[AX0 + A_LAT_NS * n + i]
+                for tag in range(N_TAGS):
+                    t_sent = S[AX0 + (A_PROBE_T0 + tag) * n + i]
+                    if t_sent != 0 and now - t_sent > lat:
+                        lat = now - t_sent
+                _latch(S, R_CAN_LATENCY, i, lat // 1000000)
     qs = S[G_QS] != 0
     commanding = S[G_ACTIVE] != 0 and not qs and S[G_REASON] == 0
     clamped = False
@@ -329,7 +383,32 @@ def run_cycle(buf, S, F, vin, nrx, now):
         for i in range(n):
             S[AX0 + A_CMD * n + i] = 0
             _put_cw_vel(buf, t0 + i * REC + DATA, CW_QUICK_STOP, 0)
-    ntx = (n + S[G_SYNC] + S[G_HB]) * REC
+    # the tail: master heartbeat when due, then one response probe per axis when due
+    o = t0 + (n + S[G_SYNC]) * REC
+    tm = S[G_TMPL0]
+    if S[G_HB]:
+        for b in range(REC):
+            buf[o + b] = buf[tm + b]
+        o += REC
+    S[G_PROBE_MASK] = 0
+    if S[G_PROBE_EVERY] > 0:
+        S[G_PROBE_DUE] -= 1
+        if S[G_PROBE_DUE] <= 0:
+            S[G_PROBE_DUE] = S[G_PROBE_EVERY]
+            tag = S[G_PROBE_SEQ] % N_TAGS
+            S[G_PROBE_SEQ] += 1
+            S[G_PROBE_SUB] = tag + 1
+            for i in range(n):
+                if S[AX0 + (A_PROBE_T0 + tag) * n + i] != 0:  # that tag is still out (counted late): skip
+                    continue
+                src = tm + (1 + i) * REC
+                for b in range(REC):
+                    buf[o + b] = buf[src + b]
+                buf[o + DATA + 3] = tag + 1
+                o += REC
+                S[AX0 + (A_PROBE_T0 + tag) * n + i] = now if now != 0 else 1
+                S[G_PROBE_MASK] |= np.int64(1) << i
+    ntx = o - t0
     S[G_NTX] = ntx
     if S[G_RAW]:
         _send_all(buf, S, ntx)
@@ -344,5 +423,6 @@ def warm() -> None:
     lay = layout(1, 8)
     buf, S, F = np.zeros(lay["buf"], np.uint8), np.zeros(lay["S"], np.int64), np.zeros(lay["F"])
     S[G_N], S[G_MAX_DRAIN], S[G_RX0], S[G_TX0], S[G_POLL0], S[G_LFD] = 1, 8, lay["fd0"], lay["tx0"], lay["poll0"], -1
+    S[G_TMPL0], S[G_PROBE_EVERY], S[G_LATE_N] = lay["tmpl0"], 1, 3
     S[LUT0:LUT0 + LUT_N] = -1
     run_cycle(buf, S, F, np.zeros(1), 0, 0)

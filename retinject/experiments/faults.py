@@ -118,10 +118,13 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              reasons=("POSITION_JUMP",), doc="drive 1's position jumps 0.5 mm", feedback_corrupt=True),
     Scenario("drive_bus_off", _p("drive_bus_off", node=2, duration_s=1.0), bound_ms=100.0, stop="quick",
              reasons=("TPDO_TIMEOUT", "HEARTBEAT_LOST", "DRIVE_EMCY"), doc="drive 2 off the bus for 1 s"),
-    Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="any",
-             reasons=("TPDO_TIMEOUT", "POSITION_JUMP"),
-             doc="drive 1's frames 50 ms late: the onset gap is a TPDO timeout (quick stop) or, when the master "
-                 "sees no gap, the late feedback (~15 um at 0.3 mm/s) is tolerated and the insertion completes"),
+    Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="quick",
+             reasons=("CAN_LATENCY", "TPDO_TIMEOUT"),
+             doc="drive 1's frames 50 ms late: the onset gap is a TPDO timeout at its limit, the steady delay "
+                 "is seen by the response probes (3 answers in a row later than 20 ms)"),
+    Scenario("drive_delay_steady", _p("drive_delay", node=2, frame_delay_s=0.03), bound_ms=150.0, stop="quick",
+             reasons=("CAN_LATENCY",),
+             doc="drive 2's frames 30 ms late: no TPDO gap to see, only the response probes see it"),
     Scenario("bus_error", _p("bus_error", bus_state="off"), bound_ms=50.0, stop="quick",
              reasons=("BUS_OFF", "CAN_ERROR"), doc="the bus reports bus-off to every participant"),
     # control
