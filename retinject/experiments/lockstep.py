@@ -7,8 +7,8 @@ estimate source polled -> drive feedback -> ``Controller.step`` -> set-points to
 
 Pluggable parts (same interfaces as ``rt.closed_loop``):
 
-* robot ``CanRobot``: the real ``drivers.can.cia402_master.Cia402Master`` over python-can's ``virtual``
-  interface (a channel of its own per trial) to ``drivers.can.drive_sim.SimDrive`` axes served by
+* robot ``CanRobot``: the real ``drivers.can.cia402_master.Cia402Master`` over an in-process python-can bus
+  (``drivers.can.localbus.LocalBus``, a channel of its own per trial) to ``drivers.can.drive_sim.SimDrive`` axes served by
   ``DriveSimRunner.poll_once`` on the same simulated clock (start-up included). ``LagAxes`` (first-order lag
   stage, ``rt.closed_loop``) is the cheap alternative (``robot="lag"``).
 * estimates ``PerceptionEstimates``: the scanner acquires back-to-back B5-scans (``SimWorld.acquire`` with the
@@ -61,7 +61,8 @@ class TrialError(Exception):
 
 # ---------------------------------------------------------------------------------------------- robots
 class CanRobot:
-    """The CiA 402 master and simulated drives on a private python-can ``virtual`` channel, in lockstep.
+    """The CiA 402 master and simulated drives on a private in-process channel (``drivers.can.localbus``, python-can
+    ``BusABC`` like ``virtual`` without its deep copies), in lockstep.
 
     ``reset(tip0)`` records the needle start (the stage is at 0 after start-up); ``command`` sets the axis
     velocity set-points through ``rt.kinematics``; ``step(dt)`` = one ``master.cycle`` (reads the TPDOs of the
@@ -69,9 +70,8 @@ class CanRobot:
     advances. ``tip_xyz`` is the true tip (drive positions), feedback is what the master read from the bus."""
 
     def __init__(self, cfg) -> None:
-        import can
-
         from drivers.can.cia402_master import Cia402Master
+        from drivers.can.localbus import LocalBus
         from drivers.can.drive_sim import DriveSimRunner, SimDrive
 
         self.kin = Kinematics.from_config(cfg)
@@ -81,8 +81,8 @@ class CanRobot:
                              f"rows and can.nodes {n} entries (need 3 and 3)")
         self.clock = SimClock(0)
         ch = f"retinject-lockstep-{os.getpid()}-{next(_CH)}"
-        self._bus_m = can.Bus(interface="virtual", channel=ch)
-        self._bus_d = can.Bus(interface="virtual", channel=ch)
+        self._bus_m = LocalBus(ch)
+        self._bus_d = LocalBus(ch)
         cpm = float(cfg.robot.counts_per_mm)
         self.drives = [SimDrive(int(nid), counts_per_mm=cpm, start_s=0.0) for nid in cfg.can.nodes]
         self.runner = DriveSimRunner(self._bus_d, self.drives, clock=lambda: self.clock.now_ns() * 1e-9)

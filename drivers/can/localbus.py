@@ -1,0 +1,93 @@
+"""An in-process CAN bus for lockstep simulation: python-can ``BusABC`` without copies through ``deepcopy``.
+
+``LocalBus(channel)``: every ``LocalBus`` of the same channel name in this process receives every frame the
+others send (not its own unless ``receive_own_messages=True``), in send order. Like python-can's ``virtual``
+interface, but for one thread: frames wait in a plain ``deque`` per participant, and each frame is copied once
+by filling a ``can.Message``'s slots (the sender may reuse its message object: the CiA 402 master rewrites its
+preallocated RPDOs every cycle). ``virtual`` deep-copies every frame (``copy.deepcopy``, ~30 us) and passes it
+through a locked ``queue.Queue``; in a lockstep trial that was ~3 s of every ~10 s. Use ``virtual`` or the
+cross-process test bus ``retinject_uds`` when several threads or processes share a bus.
+
+``recv(timeout)`` returns at once when a frame waits; with nothing waiting and ``timeout > 0`` it polls every
+0.2 ms until the timeout (only another thread could deliver in the meantime).
+"""
+from __future__ import annotations
+
+import collections
+import time
+
+import can
+from can import Message
+
+_CHANNELS: dict[str, list["LocalBus"]] = {}
+_new_message = object.__new__
+
+
+def _copy(msg: Message, channel: str) -> Message:
+    m = _new_message(Message)
+    m.timestamp = time.time()
+    m.arbitration_id = msg.arbitration_id
+    m.is_extended_id = msg.is_extended_id
+    m.is_remote_frame = msg.is_remote_frame
+    m.is_error_frame = msg.is_error_frame
+    m.is_fd = msg.is_fd
+    m.bitrate_switch = msg.bitrate_switch
+    m.error_state_indicator = msg.error_state_indicator
+    m.dlc = msg.dlc
+    m.data = bytearray(msg.data) if msg.data is not None else bytearray()
+    m.channel = channel
+    m.is_rx = True
+    return m
+
+
+class LocalBus(can.BusABC):
+    """In-process bus (see the module docstring). ``channel``: name shared by the participants."""
+
+    def __init__(self, channel: str = "local0", can_filters=None, receive_own_messages: bool = False, **kwargs) -> None:
+        self.channel = str(channel)
+        self.channel_info = f"retinject local bus {self.channel}"
+        self._own = bool(receive_own_messages)
+        self._q: collections.deque[Message] = collections.deque()
+        _CHANNELS.setdefault(self.channel, []).append(self)
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError("local bus: shut down")
+        if msg.data is not None and len(msg.data) > 64:
+            raise ValueError(f"local bus: frame data too long ({len(msg.data)} bytes)")
+        for peer in _CHANNELS.get(self.channel, ()):
+            if peer is not self or self._own:
+                peer._q.append(_copy(msg, self.channel))
+
+    def _recv_internal(self, timeout: float | None):
+        q = self._q
+        if q:
+            return q.popleft(), False
+        if not timeout:
+            return None, False
+        t_end = time.monotonic() + timeout
+        while not q:
+            if time.monotonic() >= t_end:
+                return None, False
+            time.sleep(0.0002)
+        return q.popleft(), False
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """As ``BusABC.recv``, with a short path for ``timeout=0`` without filters."""
+        if timeout == 0 and self._filters is None:
+            q = self._q
+            return q.popleft() if q else None
+        return super().recv(timeout)
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        peers = _CHANNELS.get(self.channel)
+        if peers is not None:
+            if self in peers:
+                peers.remove(self)
+            if not peers:
+                del _CHANNELS[self.channel]
+        self._q.clear()
