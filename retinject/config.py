@@ -81,7 +81,10 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),
         Key("refine_window_rows", float, 1.5, "surface refinement: search the label pixel's rows +/- this many full-res rows", 0.5, 50.0, "rows"),
         Key("refine_min_contrast", float, 12.0, "surface refinement: minimum edge step (uint8 grey levels) to accept", 0.0, 255.0, "grey"),
-        Key("tip_search_px", int, 4, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
+        Key("tip_search_px", int, 24, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
+        Key("tip_shadow_rows", int, 30, "tip refinement: rows of the needle's shadow averaged below the needle line "
+            "(the shadow ends at the tip; 0 = the top band alone)", 0, 400, "rows"),
+        Key("tip_shadow_weight", float, 1.0, "tip refinement: weight of the shadow's rise against the band's drop", 0.0, 10.0),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
         Key("tip_min_slice_points", int, 5, "a slice is a tip candidate with at least this many needle points", 1, 10000),
         Key("tip_max_gap_ascans", float, 12.0, "needle points further apart than this along a slice start a new run", 1.0, 1000.0, "A-scans"),

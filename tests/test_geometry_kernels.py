@@ -151,6 +151,24 @@ def test_refine_tip_end_finds_the_step():
     assert np.isnan(tip.refine_tip_end(flat, 0, a0, r0, ua, ur, 12, 3, 3, 2, 20.0, prof))
 
 
+def test_refine_tip_end_follows_the_shadow_where_the_band_has_no_contrast():
+    """In tissue the retina beyond the tip is as bright as the needle's top echo; the needle's shadow (dark
+    below the needle, tissue beyond its tip) still ends at the tip."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(90, 170, size=(1, 120, 120)).astype(np.uint8)  # speckled tissue everywhere
+    for a in range(0, 81):
+        r = 10 + int(round(a * 0.8))
+        img[0, r:r + 3, a] = rng.integers(90, 170, size=3)  # the needle's top echo: no brighter than the tissue
+        img[0, r + 3:, a] = rng.integers(0, 40, size=117 - r)  # its shadow
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(256)
+    a0, r0 = 70.0, 10 + 70 * 0.8  # coarse tip 10 A-scans short
+    sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 24, 3, 3, 2, 20.0, prof, 30, 1.0)
+    assert abs(a0 + sh * ua - 80.0) < 1.5
+    band_only = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 24, 3, 3, 2, 20.0, prof)
+    assert np.isnan(band_only) or abs(a0 + band_only * ua - 80.0) > 1.5  # the band alone does not find it
+
+
 def test_fit_surface_fill_and_despike_match_reference():
     rng = np.random.default_rng(0)
     for nc, nk in ((1000, 16), (250, 16), (40, 8)):

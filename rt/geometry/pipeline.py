@@ -71,12 +71,13 @@ _drop_stale_chain_cache()
 # float parameters fp[...]
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
-FP_RPE_OUTLIER = 14
-N_FP = 15
+FP_RPE_OUTLIER, FP_TIP_SHADOW_W = 14, 15
+N_FP = 16
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_LAYERS = 7, 8, 9, 10, 11, 12, 13
-N_IP = 14
+IP_TIP_SHADOW = 14
+N_IP = 15
 
 # diagnostics dg[...] (filled by the chain for tests / analyze)
 DG_LOOKED, DG_N_ILM_OBS, DG_N_RPE_OBS, DG_TIP_REFINED, DG_NEEDLE_REFINED, DG_ILM_REFINED, DG_RPE_REFINED = 0, 1, 2, 3, 4, 5, 6
@@ -202,11 +203,11 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                 ur /= nn
                 # search +/- (one and a half label pixels + tip_search_px) along the line
                 srch = int(1.5 * max(row_scale, col_scale) + 0.5) + ip[IP_TIP_SEARCH]
-                if 2 * srch + 1 > prof.shape[0]:
-                    srch = (prof.shape[0] - 1) // 2
+                if 2 * (2 * srch + 1) > prof.shape[0]:
+                    srch = (prof.shape[0] // 2 - 1) // 2
                 slack = int(0.5 * row_scale + 0.5) + 3
                 sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, srch, ip[IP_TIP_BAND], slack,
-                                    ip[IP_SMOOTH], fp[FP_TIP_DROP], prof)
+                                    ip[IP_SMOOTH], fp[FP_TIP_DROP], prof, ip[IP_TIP_SHADOW], fp[FP_TIP_SHADOW_W])
                 if np.isfinite(sh):
                     a_tip += sh * ua
                     r_tip += sh * ur
@@ -374,6 +375,7 @@ class Geometry:
         self.fp[FP_CONF_SCALE_M] = g.confidence_scale_um * 1e-6
         self.fp[FP_GAP_ASCANS] = g.tip_max_gap_ascans
         self.fp[FP_RPE_OUTLIER] = g.rpe_outlier_rows
+        self.fp[FP_TIP_SHADOW_W] = g.tip_shadow_weight
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
@@ -389,6 +391,7 @@ class Geometry:
         self.ip[IP_TIP_SEARCH] = g.tip_search_px
         self.ip[IP_MAX_ASCANS] = 4
         self.ip[IP_REFINE_LAYERS] = 1 if g.refine_layers else 0
+        self.ip[IP_TIP_SHADOW] = g.tip_shadow_rows
         # intensity-scale dependent contrast thresholds (uint8 scale in the config)
         self._fp_float = self.fp.copy()
         self._fp_float[FP_REF_CONTRAST] /= 255.0
@@ -413,7 +416,7 @@ class Geometry:
         self.rhs = np.zeros(2 * nb)
         self.coef = np.zeros(2 * nb)
         self.bb = np.zeros(4)
-        self.prof = np.zeros(2 * (g.tip_search_px + 64) + 1)
+        self.prof = np.zeros(2 * (2 * (g.tip_search_px + 64) + 1))
         self.medbuf = np.zeros(ns * na)
         self.diag = np.zeros(N_DG)
         self._no_int = np.zeros((1, 1, 1), np.uint8)

@@ -144,70 +144,97 @@ def _sample_band(intens, s, a, r, band, slack):
 
 
 @njit(cache=True, nogil=True)
-def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof):
+def _sample_shadow(intens, s, a, r, off, rows):
+    """Mean of ``rows`` rows starting ``off`` rows below row r at the nearest A-scan to a: inside the needle's
+    shadow while the needle is above, tissue (or vitreous) beyond its tip. NaN outside the volume."""
+    nr = intens.shape[1]
+    na = intens.shape[2]
+    ai = int(np.floor(a + 0.5))
+    r0 = int(np.floor(r + 0.5)) + off
+    if ai < 0 or ai >= na or r0 < 0 or r0 >= nr:
+        return np.nan
+    r1 = r0 + rows
+    if r1 > nr:
+        r1 = nr
+    acc = 0.0
+    for q in range(r0, r1):
+        acc += intens[s, q, ai]
+    return acc / (r1 - r0)
+
+
+@njit(cache=True, nogil=True)
+def _step_score(prof, m, k, smooth, w):
+    """Bright-to-dark step of the band (prof[:m]) at k plus ``w`` times the dark-to-bright step of the shadow
+    (prof[m:2m]) at k: means of ``smooth`` samples up to k and after k. NaN where the band leaves the volume;
+    the shadow term counts only where its samples are all finite."""
+    sb = 0.0
+    sa = 0.0
+    hb = 0.0
+    ha = 0.0
+    sh_ok = w > 0.0
+    for q in range(smooth):
+        vb = prof[k - q]
+        va = prof[k + 1 + q]
+        if not (np.isfinite(vb) and np.isfinite(va)):
+            return np.nan
+        sb += vb
+        sa += va
+        if sh_ok:
+            xb = prof[m + k - q]
+            xa = prof[m + k + 1 + q]
+            if np.isfinite(xb) and np.isfinite(xa):
+                hb += xb
+                ha += xa
+            else:
+                sh_ok = False
+    d = (sb - sa) / smooth
+    if sh_ok:
+        d += w * (ha - hb) / smooth
+    return d
+
+
+@njit(cache=True, nogil=True)
+def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof,
+                   shadow_rows=0, shadow_w=0.0):
     """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
 
-    Samples the needle's bright top band (brightest ``band``-row mean within +/- ``slack`` rows) along the line from ``-search_px`` to ``+search_px`` around the
-    coarse tip and returns the position of the largest bright-to-dark step (mean of ``smooth`` samples
-    before and including k minus mean of ``smooth`` after), sub-pixel by a parabola; NaN when the step is
-    below ``min_drop`` or the samples leave the volume. ``prof``: work buffer of >= 2*search_px+1 floats.
+    Samples, along the line from ``-search_px`` to ``+search_px`` around the coarse tip, the needle's bright top
+    band (brightest ``band``-row mean within +/- ``slack`` rows) and, with ``shadow_rows`` > 0, the mean of
+    ``shadow_rows`` rows starting ``band + slack`` rows below the line (the needle's shadow, which ends at the
+    tip: in tissue the strongest cue, where the band's contrast to the bright retina beyond the tip is weak).
+    Returns the position of the largest step score (band drop + ``shadow_w`` x shadow rise, each the mean of
+    ``smooth`` samples up to k minus the mean after), sub-pixel by a parabola; NaN when the score is below
+    ``min_drop`` or the samples leave the volume. ``prof``: work buffer of >= 2 * (2*search_px+1) floats.
     """
     m = 2 * search_px + 1
-    if prof.shape[0] < m:
+    if prof.shape[0] < 2 * m:
         return np.nan
+    w = shadow_w if shadow_rows > 0 else 0.0
     for k in range(m):
         t = k - search_px
-        v = _sample_band(intens, s, a_tip + t * ua, r_tip + t * ur, band, slack)
-        prof[k] = v
+        a = a_tip + t * ua
+        r = r_tip + t * ur
+        prof[k] = _sample_band(intens, s, a, r, band, slack)
+        prof[m + k] = _sample_shadow(intens, s, a, r, band + slack, shadow_rows) if w > 0.0 else np.nan
     best = -1e30
     bk = -1
     for k in range(smooth - 1, m - smooth):
-        ok = True
-        sb = 0.0
-        sa = 0.0
-        for q in range(smooth):
-            vb = prof[k - q]
-            va = prof[k + 1 + q]
-            if not (np.isfinite(vb) and np.isfinite(va)):
-                ok = False
-                break
-            sb += vb
-            sa += va
-        if not ok:
-            continue
-        d = (sb - sa) / smooth
-        if d > best:
+        d = _step_score(prof, m, k, smooth, w)
+        if np.isfinite(d) and d > best:
             best = d
             bk = k
     if bk < 0 or best < min_drop:
         return np.nan
     # parabola through the neighbouring scores
-    def_score = best
     sl = np.nan
     sr = np.nan
-    for side in range(2):
-        k = bk - 1 if side == 0 else bk + 1
-        if k < smooth - 1 or k >= m - smooth:
-            continue
-        sb = 0.0
-        sa = 0.0
-        ok = True
-        for q in range(smooth):
-            vb = prof[k - q]
-            va = prof[k + 1 + q]
-            if not (np.isfinite(vb) and np.isfinite(va)):
-                ok = False
-                break
-            sb += vb
-            sa += va
-        if ok:
-            if side == 0:
-                sl = (sb - sa) / smooth
-            else:
-                sr = (sb - sa) / smooth
+    if bk - 1 >= smooth - 1:
+        sl = _step_score(prof, m, bk - 1, smooth, w)
+    if bk + 1 < m - smooth:
+        sr = _step_score(prof, m, bk + 1, smooth, w)
     delta = 0.0
     if np.isfinite(sl) and np.isfinite(sr):
-        den = sl - 2.0 * def_score + sr
+        den = sl - 2.0 * best + sr
         if den < 0.0:
             delta = 0.5 * (sl - sr) / den
             if delta > 0.5:
