@@ -76,15 +76,21 @@ SCHEMA: dict[str, list[Key]] = {
         Key("refine_layers", bool, False, "also refine ILM/RPE on the intensities (else: label pixel centre + slope correction)"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
         Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
+        Key("ilm_outlier_rows", float, 12.0, "observed ILM points more than this ABOVE the robust ILM fit are "
+            "segmentation outliers, treated as missing (the needle only drags the ILM down; 0 = off)", 0.0, 1000.0, "rows"),
         Key("max_rpe_jump_um", float, 60.0, "perception: the RPE at the tip (relative to the median ILM) may move at most this much between frames", 5.0, 1000.0, "um"),
         Key("ransac_min_sep_ascans", float, 10.0, "RANSAC: the two sampled points are at least this far apart", 0.0, 1000.0, "A-scans"),
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),
         Key("refine_window_rows", float, 1.5, "surface refinement: search the label pixel's rows +/- this many full-res rows", 0.5, 50.0, "rows"),
         Key("refine_min_contrast", float, 12.0, "surface refinement: minimum edge step (uint8 grey levels) to accept", 0.0, 255.0, "grey"),
-        Key("tip_search_px", int, 24, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
+        Key("tip_search_px", int, 40, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
         Key("tip_shadow_rows", int, 30, "tip refinement: rows of the needle's shadow averaged below the needle line "
             "(the shadow ends at the tip; 0 = the top band alone)", 0, 400, "rows"),
         Key("tip_shadow_weight", float, 1.0, "tip refinement: weight of the shadow's rise against the band's drop", 0.0, 10.0),
+        Key("ilm_contact_um", float, 50.0, "ILM under the tip in the needle's shadow, tip below the filled ILM by at "
+            "most this: the tip presses on it, the ILM there is at the tip (0 = off)", 0.0, 1000.0, "um"),
+        Key("ilm_contact_observed_um", float, 25.0, "as ilm_contact_um where the ILM under the tip is observed (a "
+            "coarse label pixel in the steep dent reads shallower; 0 = off)", 0.0, 1000.0, "um"),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
         Key("tip_min_slice_points", int, 5, "a slice is a tip candidate with at least this many needle points", 1, 10000),
         Key("tip_max_gap_ascans", float, 12.0, "needle points further apart than this along a slice start a new run", 1.0, 1000.0, "A-scans"),

@@ -210,3 +210,43 @@ def test_rpe_outlier_run_near_the_tip_is_rejected(geo):
     off = Geometry(GEOM, CFG.with_overrides({"geometry.rpe_outlier_rows": 0.0}))
     rec_off = _run(off, lab)
     assert abs(rec_off["rpe_row"] - c.rpe[s, i]) > 10  # without the rejection the outlier wins
+
+
+def test_ilm_runs_far_above_the_fit_are_outliers():
+    """Speckle or the needle taken for the ILM, above it in the vitreous: not the ILM (the needle only drags
+    the ILM down)."""
+    c = synth_case(seed=61, depth_rows=60)
+    lab = c.labels.copy()
+    s, a = c.tip_slice, int(round(c.tip_ascan))
+    cols = np.arange(a + 5, a + 25)
+    top = np.round(c.ilm[s, cols]).astype(int)
+    lab[s, top - 60, cols] = 2  # a false ILM run 60 rows above the true one, just beyond the tip
+    on = Geometry(GEOM, CFG)
+    off = Geometry(GEOM, CFG.with_overrides({"geometry.ilm_outlier_rows": 0.0}))
+    e_on, e_off = [], []
+    for g, out in ((on, e_on), (off, e_off)):
+        rec = _run(g, lab)
+        fill = g.filled[0][s, cols]
+        out.append(float(np.max(np.abs(fill - c.ilm[s, cols]))))
+    assert e_on[0] < 3 < 40 < e_off[0], (e_on, e_off)
+
+
+def test_ilm_under_a_pressing_tip_is_at_the_tip():
+    """The tip presses on the ILM (the retina dents before it is punctured): a tip a little below the ILM
+    estimate is in contact, so the ILM under the tip is at the tip; in the needle's shadow the fill cannot see
+    the dent (up to ilm_contact_um), observed coarse labels read it shallower (up to ilm_contact_observed_um)."""
+    c = synth_case(seed=62, depth_rows=5, dent_rows=0.0)  # 5 rows = 16 um below the ILM
+    s_, a = c.tip_slice, int(round(c.tip_ascan))
+    g = Geometry(GEOM, CFG)
+    off = Geometry(GEOM, CFG.with_overrides({"geometry.ilm_contact_um": 0.0, "geometry.ilm_contact_observed_um": 0.0}))
+    shadowed = c.labels.copy()
+    blk = shadowed[s_, :, a - 6:a + 7]
+    blk[blk == 2] = 0  # the ILM under the tip hidden, as in the needle's shadow
+    for lab, inpainted in ((c.labels, False), (shadowed, True)):
+        rec = _run(g, lab)
+        assert bool(int(rec["flags"]) & F_ILM_INPAINTED) is inpainted
+        assert rec["ilm_row"] == pytest.approx(rec["tip_row"]) and rec["rel_depth"] == pytest.approx(0.0, abs=1e-9)
+        r2 = _run(off, lab)
+        assert r2["ilm_row"] < r2["tip_row"] - 3  # without the rule: the tip looks inside
+    deep = synth_case(seed=62, depth_rows=60, dent_rows=0.0)  # well inside (200 um): no contact, the ILM stands
+    assert _run(g, deep.labels)["rel_depth"] > 0.2

@@ -71,8 +71,8 @@ _drop_stale_chain_cache()
 # float parameters fp[...]
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
-FP_RPE_OUTLIER, FP_TIP_SHADOW_W = 14, 15
-N_FP = 16
+FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS = 14, 15, 16, 17, 18
+N_FP = 19
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_LAYERS = 7, 8, 9, 10, 11, 12, 13
@@ -251,6 +251,16 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     v = src[s, c]
                     if np.isfinite(v) and abs(v - f2[s, c]) > thr:
                         src[s, c] = np.nan
+        if k == 1 and fp[FP_ILM_OUTLIER] > 0.0:
+            # the needle drags the ILM down (dent, hook), never up into the vitreous: an observed ILM run far
+            # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM)
+            f1 = fitbuf[0]
+            thr = fp[FP_ILM_OUTLIER]
+            for s in range(ns):
+                for c in range(nc):
+                    v = src[s, c]
+                    if np.isfinite(v) and f1[s, c] - v > thr:
+                        src[s, c] = np.nan
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
@@ -307,8 +317,15 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                 ci = 0
             if ci > nc - 1:
                 ci = nc - 1
-            if not np.isfinite(ilm[tip_s, ci]):
+            # contact: the retina dents before the needle punctures it, so a tip a little below the ILM estimate
+            # is pressing on the ILM, and the ILM under the tip is at the tip. Where the ILM there is in the
+            # needle's shadow the fill cannot know the dent (up to ilm_contact_um); where it is observed, a
+            # coarse label pixel in the steep dent reads shallower by up to about a label pixel (ilm_contact_observed_um)
+            inpainted = not np.isfinite(ilm[tip_s, ci])
+            if inpainted:
                 flags |= np.uint32(F_ILM_INPAINTED)
+            if r_tip > ilm_r and (r_tip - ilm_r) * ax <= (fp[FP_ILM_CONTACT] if inpainted else fp[FP_ILM_CONTACT_OBS]):
+                ilm_r = r_tip
             if not np.isfinite(rpe[tip_s, ci]):
                 flags |= np.uint32(F_RPE_INPAINTED)
             zi = ilm_r * ax
@@ -376,6 +393,9 @@ class Geometry:
         self.fp[FP_GAP_ASCANS] = g.tip_max_gap_ascans
         self.fp[FP_RPE_OUTLIER] = g.rpe_outlier_rows
         self.fp[FP_TIP_SHADOW_W] = g.tip_shadow_weight
+        self.fp[FP_ILM_CONTACT] = g.ilm_contact_um * 1e-6
+        self.fp[FP_ILM_OUTLIER] = g.ilm_outlier_rows
+        self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
