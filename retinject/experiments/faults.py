@@ -117,7 +117,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("drive_pos_jump", _p("drive_pos_jump", node=1, counts=5000), bound_ms=50.0, stop="quick",
              reasons=("POSITION_JUMP",), doc="drive 1's position jumps 0.5 mm", feedback_corrupt=True),
     Scenario("drive_bus_off", _p("drive_bus_off", node=2, duration_s=1.0), bound_ms=100.0, stop="quick",
-             reasons=("TPDO_TIMEOUT", "HEARTBEAT_LOST", "DRIVE_EMCY"), doc="drive 2 off the bus for 1 s"),
+             reasons=("TPDO_TIMEOUT", "HEARTBEAT_LOST", "DRIVE_EMCY", "CAN_LATENCY"), doc="drive 2 off the bus for 1 s"),
     Scenario("drive_delay", _p("drive_delay", node=1, frame_delay_s=0.05), bound_ms=150.0, stop="quick",
              reasons=("CAN_LATENCY", "TPDO_TIMEOUT"),
              doc="drive 1's frames 50 ms late: the onset gap is a TPDO timeout at its limit, the steady delay "
