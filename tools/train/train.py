@@ -58,6 +58,9 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--supervisely-weight", type=float, default=0.5,
                    help="fraction of each batch drawn from the Supervisely set (default 0.5)")
     p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's weights (fine-tuning)")
+    p.add_argument("--needle-weight", type=float, default=0.0,
+                   help="extra cross-entropy weight on pixels within 3 label pixels of the needle (its end is "
+                        "the tip, the surface error that matters most; 0 = off)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     p.add_argument("--cache", metavar="DIR", help="keep generated data sets here (reused for the same seeds/sizes)")
     return p
@@ -220,9 +223,12 @@ def train(args) -> dict:
         xb = (xb - norm[0]) / norm[1]
         logits = F.pixel_shuffle(core(xb), k)
         ce = F.cross_entropy(logits, yb, weight=wts, reduction="none")
+        oh = F.one_hot(yb, 4).permute(0, 3, 1, 2).float()
+        if args.needle_weight > 0:  # the needle's neighbourhood (3 label pixels around it) counts more
+            near = F.max_pool2d(oh[:, 1:2], 7, stride=1, padding=3)[:, 0]
+            ce = ce * (1.0 + args.needle_weight * near)
         ce = (ce * vt).sum() / (vt.sum() * b)
         prob = logits.softmax(1)
-        oh = F.one_hot(yb, 4).permute(0, 3, 1, 2).float()
         m = vt[:, None].float()
         inter = (prob * oh * m).sum((0, 2, 3))
         den = (prob * m).sum((0, 2, 3)) + (oh * m).sum((0, 2, 3))
@@ -235,7 +241,7 @@ def train(args) -> dict:
         lv = float(loss.detach())
         run_loss = lv if run_loss is None else 0.98 * run_loss + 0.02 * lv
         if step % 20 == 0:
-            bar.set_postfix(loss=f"{run_loss:.3f}", ce=f"{float(ce):.3f}", dice=f"{float(dice):.3f}")
+            bar.set_postfix(loss=f"{run_loss:.3f}", ce=f"{float(ce.detach()):.3f}", dice=f"{float(dice.detach()):.3f}")
         if step % args.eval_every == 0 or step == args.steps:
             metrics = evaluate(core, va["x"], va["y"], va["truth"], norm, k, geom, pool)
             metrics.update(step=step, loss=run_loss, wall_s=time.monotonic() - t_start)
