@@ -46,6 +46,8 @@ from rt.scan import ScanGeometry
 _ROW = 3.379e-3 / 1024  # reference axial spacing, used only to express calibration figures in rows
 
 
+MIN_START_ROW = 30  # rows: the needle tip starts at least this far below the top of the scan (~100 um)
+
 @dataclass(frozen=True)
 class EyeParams:
     """One simulated eye. Units in the field names/comments; all SI."""
@@ -317,10 +319,13 @@ class Tissue:
         ) + self.jump_m
 
     def _default_tip0(self) -> np.ndarray:
+        """Start: ``start_height_m`` above the rest ILM, but at least ``MIN_START_ROW`` rows below the top of the
+        scan, so that the needle is in view when the insertion starts (as a surgeon positions it); a tip at the
+        top edge shows too little needle to be found (an eye with a high ILM and a large start height)."""
         p, g = self.params, self.geom
         x0 = p.start_x_frac * g.n_ascans * g.spacing.lateral_m
         ilm0 = float(self.rest_z(x0, p.needle_y_m)[0])
-        z0 = max(ilm0 - p.start_height_m, 12 * g.spacing.axial_m)
+        z0 = max(ilm0 - p.start_height_m, MIN_START_ROW * g.spacing.axial_m)
         return np.array([x0, p.needle_y_m, z0])
 
     # ----- state -----
