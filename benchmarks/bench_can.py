@@ -7,7 +7,9 @@ sender's CLOCK_MONOTONIC in the frame). Last line: one JSON object.
 
     .venv/bin/python benchmarks/bench_can.py [--seconds 6] [--rt]
 
-``--rt``: run the loop SCHED_FIFO 80 (as the control process does) when permitted. Targets (issue 5): master
+``--rt``: run the loop SCHED_FIFO 80 (as the control process does) when permitted. ``--message-path``: the
+master's python-can path (``Message`` objects, as on SocketCAN/PEAK/Kvaser) instead of the test bus's raw port
+(the cycle kernel reads and writes the sockets). Also printed: the drives' response-probe round trip. Targets (issue 5): master
 median <= 50 us, p99 <= 150 us per cycle; start-up < 1 s. Numbers on a shared 2-core VM are noisy.
 """
 from __future__ import annotations
@@ -73,6 +75,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 for the loop where permitted")
     ap.add_argument("--drive-poll-us", type=float, default=0.0, help="drive-sim --poll-us (0: wake on every frame)")
+    ap.add_argument("--message-path", action="store_true",
+                    help="python-can Message objects instead of the test bus's raw port (can.raw_port = false)")
     args = ap.parse_args()
     os.environ.setdefault("RETINJECT_CAN_DIR", tempfile.mkdtemp(prefix="retinject-can-bench-"))
     ch = f"bench{os.getpid()}"
@@ -84,7 +88,7 @@ def main() -> int:
                                "--poll-us", str(args.drive_poll_us)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         assert drives.stdout.readline().startswith("drive-sim ready")
-        cfg = load_config(overrides={"can.channel": ch})
+        cfg = load_config(overrides={"can.channel": ch, "can.raw_port": not args.message_path})
         m = Cia402Master(cfg)
         print(m.bus_load)
         m.configure()
@@ -143,10 +147,11 @@ def main() -> int:
         "cycle_wall_us": stats(wall[skip:] / 1e3), "cycle_cpu_us": stats(cpu[skip:] / 1e3),
         "wake_late_us": stats(late[skip:] / 1e3), "tpdo_late_fraction": round(stale / n, 4),
         "syscall_after_sleep_cpu_us": stats(floor / 1e3), "drive_poll_us": args.drive_poll_us,
+        "path": "python-can messages" if args.message_path else "raw port",
         "response_probe_ms": stats(resp[skip:][resp[skip:] > 0] / 1e6) if (resp[skip:] > 0).any() else None,
     }
     res["testbus_one_way_latency"] = latency(ch + "lat")
-    print(f"master cycle ({rt}): wall median {res['cycle_wall_us']['median']} us, p99 {res['cycle_wall_us']['p99']} us; "
+    print(f"master cycle ({rt}, {res['path']}): wall median {res['cycle_wall_us']['median']} us, p99 {res['cycle_wall_us']['p99']} us; "
           f"thread CPU median {res['cycle_cpu_us']['median']} us, p99 {res['cycle_cpu_us']['p99']} us "
           f"(target median <= 50, p99 <= 150)")
     print(f"scale: one trivial system call after a 2 ms sleep costs {res['syscall_after_sleep_cpu_us']['median']} us "

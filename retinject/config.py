@@ -90,7 +90,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ilm_contact_um", float, 50.0, "ILM under the tip in the needle's shadow, tip below the filled ILM by at "
             "most this: the tip presses on it, the ILM there is at the tip (0 = off)", 0.0, 1000.0, "um"),
         Key("ilm_contact_observed_um", float, 25.0, "as ilm_contact_um where the ILM under the tip is observed (a "
-            "coarse label pixel in the steep dent reads shallower; 0 = off)", 0.0, 1000.0, "um"),
+            "coarse label pixel in the steep dent reads shallower; at most two label pixels, none for full-resolution labels; 0 = off)", 0.0, 1000.0, "um"),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
         Key("tip_min_slice_points", int, 5, "a slice is a tip candidate with at least this many needle points", 1, 10000),
         Key("tip_max_gap_ascans", float, 12.0, "needle points further apart than this along a slice start a new run", 1.0, 1000.0, "A-scans"),
@@ -158,6 +158,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("heartbeat_consumer_ms", int, 250, "master declares a drive lost after this", 20, 20000, "ms"),
         Key("tpdo_timeout_cycles", int, 25, "TPDOs missing this many cycles -> fault (25 at 500 Hz = 50 ms: above the "
             "host's vCPU pauses, 15 um of needle travel at 0.3 mm/s)", 1, 1000, "cycles"),
+        Key("raw_port", bool, True, "let the cycle kernel read and write the bus's sockets itself where the bus "
+            "offers a raw port (the test bus retinject_uds); false: python-can Message objects on every bus"),
         Key("probe_ms", int, 20, "response probe period: an SDO upload to every drive this often, its answer's "
             "latency checked (0 = off)", 0, 10000, "ms"),
         Key("max_response_ms", int, 20, "a probe answered later than this is late (the drive answers in < 1 ms; "

@@ -242,11 +242,15 @@ def test_ilm_under_a_pressing_tip_is_at_the_tip():
     shadowed = c.labels.copy()
     blk = shadowed[s_, :, a - 6:a + 7]
     blk[blk == 2] = 0  # the ILM under the tip hidden, as in the needle's shadow
-    for lab, inpainted in ((c.labels, False), (shadowed, True)):
-        rec = _run(g, lab)
+    coarse = pool_labels(c.labels, 4, 4)
+    kw4 = {"row_scale": 4.0, "col_scale": 4.0, "intensities": c.image}
+    for lab, kw, inpainted in ((coarse, kw4, False), (shadowed, {}, True)):
+        rec = _run(g, lab, **kw)
         assert bool(int(rec["flags"]) & F_ILM_INPAINTED) is inpainted
         assert rec["ilm_row"] == pytest.approx(rec["tip_row"]) and rec["rel_depth"] == pytest.approx(0.0, abs=1e-9)
-        r2 = _run(off, lab)
+        r2 = _run(off, lab, **kw)
         assert r2["ilm_row"] < r2["tip_row"] - 3  # without the rule: the tip looks inside
+    r_full = _run(g, c.labels)  # observed at full resolution: no quantization to compensate, the labels stand
+    assert not int(r_full["flags"]) & F_ILM_INPAINTED and r_full["ilm_row"] < r_full["tip_row"] - 3
     deep = synth_case(seed=62, depth_rows=60, dent_rows=0.0)  # well inside (200 um): no contact, the ILM stands
     assert _run(g, deep.labels)["rel_depth"] > 0.2

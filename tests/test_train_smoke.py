@@ -40,7 +40,7 @@ def test_training_with_a_supervisely_set(tmp_path):
     from tools.train.train import train
 
     root = write_dataset(tmp_path / "sup", n=1)
-    train(_args(tmp_path, supervisely=str(root), supervisely_weight=1.0, steps=2))
+    train(_args(tmp_path, supervisely=str(root), supervisely_weight=1.0, steps=2, needle_weight=4.0))
     log = (tmp_path / "run" / "train.log").read_text()
     assert "supervisely: 2 B-scans" in log
 

@@ -294,7 +294,7 @@ class Cia402Master:
         self._out_sync = base
         self._out_sync_hb = base + [self._hb]
         self._send_many = None
-        self._raw = bus if hasattr(bus, "raw_port_fds") else None  # the bus's raw port (the test bus), if any
+        self._raw = bus if c.raw_port and hasattr(bus, "raw_port_fds") else None  # the bus's raw port (test bus)
         self._raw_gen = -1
         self._state_check_every = max(1, int(self.rate_hz // 50))
         self.startup_s = float("nan")
@@ -641,7 +641,7 @@ class Cia402Master:
             raise
         self._take_enable_results(res)
         self._send_many = getattr(self.bus, "send_many", None)
-        self._raw = self.bus if hasattr(self.bus, "raw_port_fds") else None
+        self._raw = self.bus if self.cfg.can.raw_port and hasattr(self.bus, "raw_port_fds") else None
         self._raw_gen = -1
         self._qs = False
         self._clear_fault()
