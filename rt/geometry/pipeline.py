@@ -327,7 +327,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             lim = fp[FP_ILM_CONTACT]
             if not inpainted:  # what it compensates is coarse-label quantization: at most two label pixels, and
                 lim = min(fp[FP_ILM_CONTACT_OBS], 2.0 * row_scale * ax) if row_scale > 1.0 else 0.0  # none at full res
-            if r_tip > ilm_r and (r_tip - ilm_r) * ax <= lim:
+            if r_tip > ilm_r and r_tip < rpe_r and (r_tip - ilm_r) * ax <= lim:  # (never past the RPE)
                 ilm_r = r_tip
             if not np.isfinite(rpe[tip_s, ci]):
                 flags |= np.uint32(F_RPE_INPAINTED)
