@@ -178,6 +178,24 @@ class RecordingWriter:
         self.close()
 
 
+class _FileBound:
+    """A file whose ``read(n)`` never asks for more than the file still holds: a damaged length field inside a
+    record (a chunk claiming 24 GiB) would otherwise make the reader allocate that much before finding the end."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+        f.seek(0, 2)
+        self._size = f.tell()
+        f.seek(0)
+
+    def read(self, n: int = -1) -> bytes:
+        left = self._size - self._f.tell()
+        return self._f.read(left if n is None or n < 0 or n > left else n)
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class RecordingReader:
     """Reads a recording written by ``RecordingWriter`` (see the module docstring)."""
 
@@ -234,7 +252,7 @@ class RecordingReader:
         from mcap.exceptions import EndOfFile, McapError
         from mcap.stream_reader import StreamReader
 
-        f = open(self.path, "rb")
+        f = _FileBound(open(self.path, "rb"))
         try:
             reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 31)
             try:
