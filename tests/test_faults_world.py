@@ -71,21 +71,14 @@ def test_clean_frame_has_needle_and_layers(setup):
 
 
 @needs_model
-def test_no_needle_rerender_hides_the_needle_only(setup):
+@pytest.mark.parametrize("kind,hidden", [("oct_no_needle", F_NEEDLE_FOUND), ("oct_no_layers", F_LAYERS_FOUND)],
+                         ids=["no_needle_hides_the_needle", "no_layers_hides_ilm_and_rpe"])
+def test_rerender_hides_what_it_should(setup, kind, hidden):
     cfg, w, tip, period = setup
     f = w.acquire(next(_T) * period, lambda t: tip, labels=False)
-    img = _faults(w, "oct_no_needle", frames=1).corrupt_frame(f.image, 0)
+    img = _faults(w, kind, frames=1).corrupt_frame(f.image, 0)
     flags, _ = _perceive(cfg, img)
-    assert not flags & F_NEEDLE_FOUND, hex(flags)
-
-
-@needs_model
-def test_no_layers_rerender_hides_ilm_and_rpe(setup):
-    cfg, w, tip, period = setup
-    f = w.acquire(next(_T) * period, lambda t: tip, labels=False)
-    img = _faults(w, "oct_no_layers", frames=1).corrupt_frame(f.image, 0)
-    flags, _ = _perceive(cfg, img)
-    assert not flags & F_LAYERS_FOUND, hex(flags)
+    assert not flags & hidden, hex(flags)
 
 
 @needs_model

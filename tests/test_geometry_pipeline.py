@@ -225,7 +225,7 @@ def test_ilm_runs_far_above_the_fit_are_outliers():
     off = Geometry(GEOM, CFG.with_overrides({"geometry.ilm_outlier_rows": 0.0}))
     e_on, e_off = [], []
     for g, out in ((on, e_on), (off, e_off)):
-        rec = _run(g, lab)
+        _run(g, lab)
         fill = g.filled[0][s, cols]
         out.append(float(np.max(np.abs(fill - c.ilm[s, cols]))))
     assert e_on[0] < 3 < 40 < e_off[0], (e_on, e_off)

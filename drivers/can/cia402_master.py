@@ -67,31 +67,26 @@ from rt.states import Reason
 
 log = logging.getLogger(__name__)
 
-NMT_OPERATIONAL = 0x05
+NMT_OPERATIONAL = K.NMT_OPERATIONAL
 OTHER_MASTER_LISTEN_S = 0.1  # start-up listens this long for another master (its SYNC / heartbeat) first
 TPDO2_EVENT_MS = 100  # statusword TPDO event timer (it is also sent on every change)
 _U16 = struct.Struct("<H")
 _RPDO = struct.Struct("<Hi")  # controlword, target velocity
-_TPDO1 = struct.Struct("<ii")  # position actual, velocity actual
 _EMCY = struct.Struct("<H")
 _REC = struct.Struct("<BBBBId64s")  # the kernel's wire record (drivers.can.testbus format)
 CW_DISABLE_VOLTAGE = 0x00
-CW_QUICK_STOP = 0x02
+CW_QUICK_STOP = K.CW_QUICK_STOP
 CW_SHUTDOWN = 0x06
 CW_SWITCH_ON = 0x07
-CW_ENABLE_OPERATION = 0x0F
+CW_ENABLE_OPERATION = K.CW_ENABLE_OPERATION
 CW_FAULT_RESET = 0x80
-# plain ints for the cycle (attribute access on an Enum class is slow in Python 3.11)
+# plain ints / module globals for the Python side of the cycle
 _OE = int(DS402.OPERATION_ENABLED)
-_QSA = int(DS402.QUICK_STOP_ACTIVE)
 _R_NONE = int(Reason.NONE)
-_INF = float("inf")
 _run_cycle = K.run_cycle
 _BUS_ERROR = can.BusState.ERROR
 _BUS_PASSIVE = can.BusState.PASSIVE
-_BUS_OFF, _CAN_ERROR, _BAD_FRAME, _POSITION_JUMP = Reason.BUS_OFF, Reason.CAN_ERROR, Reason.BAD_FRAME, Reason.POSITION_JUMP
-_DRIVE_EMCY, _TPDO_TIMEOUT, _HEARTBEAT_LOST = Reason.DRIVE_EMCY, Reason.TPDO_TIMEOUT, Reason.HEARTBEAT_LOST
-_DRIVE_FAULT, _POSITION_LIMIT, _SPEED_LIMIT = Reason.DRIVE_FAULT, Reason.POSITION_LIMIT, Reason.SPEED_LIMIT
+_BUS_OFF, _CAN_ERROR = Reason.BUS_OFF, Reason.CAN_ERROR
 
 _ABORTS = {
     0x05030000: "toggle bit not alternated", 0x05040000: "SDO protocol timed out",
@@ -294,8 +289,7 @@ class Cia402Master:
         self._out_sync = base
         self._out_sync_hb = base + [self._hb]
         self._send_many = None
-        self._raw = bus if c.raw_port and hasattr(bus, "raw_port_fds") else None  # the bus's raw port (test bus)
-        self._raw_gen = -1
+        self._attach_raw()
         self._state_check_every = max(1, int(self.rate_hz // 50))
         self.startup_s = float("nan")
 
@@ -641,8 +635,7 @@ class Cia402Master:
             raise
         self._take_enable_results(res)
         self._send_many = getattr(self.bus, "send_many", None)
-        self._raw = self.bus if self.cfg.can.raw_port and hasattr(self.bus, "raw_port_fds") else None
-        self._raw_gen = -1
+        self._attach_raw()
         self._qs = False
         self._clear_fault()
         self.lifecycle = Lifecycle.INACTIVE
@@ -868,6 +861,12 @@ class Cia402Master:
             self._fault(_BUS_OFF, -1, 0)
         else:
             self._fault(_CAN_ERROR, -1, 0)
+
+    def _attach_raw(self) -> None:
+        """Use the bus's raw port (the test bus) when it has one and ``can.raw_port`` allows it."""
+        bus = self.bus
+        self._raw = bus if self.cfg.can.raw_port and hasattr(bus, "raw_port_fds") else None
+        self._raw_gen = -1
 
     def _load_raw_fds(self) -> None:
         raw, S = self._raw, self._S

@@ -19,25 +19,15 @@ import time
 import can
 from can import Message
 
+from drivers.can.testbus import rx_message
+
 _CHANNELS: dict[str, list["LocalBus"]] = {}
-_new_message = object.__new__
 
 
 def _copy(msg: Message, channel: str) -> Message:
-    m = _new_message(Message)
-    m.timestamp = time.time()
-    m.arbitration_id = msg.arbitration_id
-    m.is_extended_id = msg.is_extended_id
-    m.is_remote_frame = msg.is_remote_frame
-    m.is_error_frame = msg.is_error_frame
-    m.is_fd = msg.is_fd
-    m.bitrate_switch = msg.bitrate_switch
-    m.error_state_indicator = msg.error_state_indicator
-    m.dlc = msg.dlc
-    m.data = bytearray(msg.data) if msg.data is not None else bytearray()
-    m.channel = channel
-    m.is_rx = True
-    return m
+    return rx_message(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd,
+                      msg.bitrate_switch, msg.error_state_indicator, msg.dlc,
+                      msg.data if msg.data is not None else b"", channel)
 
 
 class LocalBus(can.BusABC):

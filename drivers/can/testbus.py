@@ -64,6 +64,27 @@ _RECV_SIZE = _PKT.size * MAX_BATCH
 _new_message = object.__new__
 
 
+def rx_message(arb: int, ext: bool, rtr: bool, err: bool, fd: bool, brs: bool, esi: bool, dlc: int, data,
+               channel: str) -> Message:
+    """A received ``can.Message`` (timestamp now, ``is_rx``), its slots filled directly: ``Message.__init__``
+    validates and converts every field (~6 us on a cold cache); these fields were validated by the sender's
+    ``Message`` already (same object, same types)."""
+    m = _new_message(Message)
+    m.timestamp = time.time()
+    m.arbitration_id = arb
+    m.is_extended_id = ext
+    m.is_remote_frame = rtr
+    m.is_error_frame = err
+    m.is_fd = fd
+    m.bitrate_switch = brs
+    m.error_state_indicator = esi
+    m.dlc = dlc
+    m.data = bytearray(data)
+    m.channel = channel
+    m.is_rx = True
+    return m
+
+
 def channel_dir(channel: str) -> Path:
     """Directory of a channel: ``$RETINJECT_CAN_DIR/<channel>`` or ``/tmp/retinject-can/<channel>``."""
     name = str(channel)
@@ -322,22 +343,9 @@ class UdsBus(can.BusABC):
             return None
         if kind != _KIND_FRAME or self._state is BusState.ERROR or dlc > 64:
             return None
-        # Message.__init__ validates and converts every field (~6 us on a cold cache); the fields here were
-        # validated by the sender's encoder, so fill the slots directly (same object, same types).
-        m = _new_message(Message)
-        m.timestamp = time.time()
-        m.arbitration_id = arb
-        m.is_extended_id = bool(flags & _F_EXT)
-        m.is_remote_frame = rtr = bool(flags & _F_RTR)
-        m.is_error_frame = bool(flags & _F_ERR)
-        m.is_fd = bool(flags & _F_FD)
-        m.bitrate_switch = bool(flags & _F_BRS)
-        m.error_state_indicator = bool(flags & _F_ESI)
-        m.dlc = dlc
-        m.data = bytearray() if rtr else bytearray(data[:dlc])
-        m.channel = self.channel
-        m.is_rx = True
-        return m
+        rtr = bool(flags & _F_RTR)
+        return rx_message(arb, bool(flags & _F_EXT), rtr, bool(flags & _F_ERR), bool(flags & _F_FD),
+                          bool(flags & _F_BRS), bool(flags & _F_ESI), dlc, b"" if rtr else data[:dlc], self.channel)
 
     def recv(self, timeout: float | None = None) -> Message | None:
         """As ``BusABC.recv`` (software filters honoured), with a short path for ``timeout=0`` and no filters."""

@@ -200,3 +200,17 @@ class Health:
         r["count"] = count
         r["t_ns"] = self.clock.now_ns()
         self.slot.write(r)
+
+
+def attach_child(cfg_raw: dict, spec: ChannelSpec, role: str):
+    """A child process's start: its configuration, clock, the parent's channels and its own health slot
+    (``role``: its key in ``Channels.health``), announced as STARTING. Returns (cfg, clock, chans, health)."""
+    from retinject.config import Config
+    from rt.clock import MonotonicClock
+
+    cfg = Config(cfg_raw, "<daemon>")
+    clock = MonotonicClock()
+    chans = Channels(spec, create=False)
+    health = Health(chans.health[role], clock)
+    health.set(stage=STAGE_STARTING)
+    return cfg, clock, chans, health

@@ -25,8 +25,6 @@ import numpy as np
 
 
 def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
-    from retinject.config import Config
-    from rt.clock import MonotonicClock
     from rt.control.controller import Controller
     from rt.control.records import FEEDBACK_DTYPE, empty_command
     from rt.daemon import channels as ch
@@ -37,11 +35,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from rt.kinematics import Kinematics
     from rt.states import Command, State
 
-    cfg = Config(cfg_raw, "<daemon>")
-    clock = MonotonicClock()
-    chans = ch.Channels(spec, create=False)
-    health = ch.Health(chans.health["control"], clock)
-    health.set(stage=ch.STAGE_STARTING)
+    cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "control")
     stop_signal = [0]
 
     def on_signal(signum, frame):  # the parent handles SIGTERM/SIGINT; a direct signal means stop now

@@ -19,17 +19,11 @@ def run_drives(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     import can
 
     from drivers.can.drive_sim import DriveSimRunner, SimDrive
-    from retinject.config import Config
-    from rt.clock import MonotonicClock
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
     from rt.daemon.rtutil import apply_rt
 
-    cfg = Config(cfg_raw, "<daemon>")
-    clock = MonotonicClock()
-    chans = ch.Channels(spec, create=False)
-    health = ch.Health(chans.health["drives"], clock)
-    health.set(stage=ch.STAGE_STARTING)
+    cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "drives")
     bus = None
     try:
         nodes = list(cfg.can.nodes)

@@ -17,18 +17,12 @@ import numpy as np
 
 
 def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
-    from retinject.config import Config
-    from rt.clock import MonotonicClock
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
     from rt.daemon.rtutil import apply_rt, freeze_gc
     from rt.daemon.telemetry import FRAME_DTYPE
 
-    cfg = Config(cfg_raw, "<daemon>")
-    clock = MonotonicClock()
-    chans = ch.Channels(spec, create=False)
-    health = ch.Health(chans.health["perception"], clock)
-    health.set(stage=ch.STAGE_STARTING)
+    cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "perception")
     try:
         # pin now, but SCHED_FIFO only after the warm-up: a CPU-bound FIFO task (Numba compiling a cold cache)
         # would eat the CPU's RT budget and get the simulated drives on the same CPU throttled

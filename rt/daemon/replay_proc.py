@@ -19,16 +19,10 @@ import numpy as np
 
 def run_replay(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from drivers.oct.sources import ReplaySource
-    from retinject.config import Config
-    from rt.clock import MonotonicClock
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
 
-    cfg = Config(cfg_raw, "<daemon>")
-    clock = MonotonicClock()
-    chans = ch.Channels(spec, create=False)
-    health = ch.Health(chans.health["world"], clock)
-    health.set(stage=ch.STAGE_STARTING)
+    cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "world")
     try:
         src = ReplaySource(cfg.daemon.replay_file, loop=False)
         if src.geom.shape != tuple(spec.shape):

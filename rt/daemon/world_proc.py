@@ -66,16 +66,10 @@ class TipHistory:
 
 def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     """Process entry point (spawned by the daemon)."""
-    from retinject.config import Config
-    from rt.clock import MonotonicClock
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
 
-    cfg = Config(cfg_raw, "<daemon>")
-    clock = MonotonicClock()
-    chans = ch.Channels(spec, create=False)
-    health = ch.Health(chans.health["world"], clock)
-    health.set(stage=ch.STAGE_STARTING)
+    cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "world")
     try:
         from drivers.sim.world import SimWorld
 

@@ -88,6 +88,16 @@ K_NEEDLE, K_ILM, K_RPE = 0, 1, 2
 
 
 @njit(cache=True, nogil=True)
+def _drop_outliers(rows, fit, ns, nc, above, below):
+    """Observed rows more than ``above`` rows above (shallower than) the fit or ``below`` rows below it -> NaN."""
+    for s in range(ns):
+        for c in range(nc):
+            v = rows[s, c]
+            if np.isfinite(v) and (fit[s, c] - v > above or v - fit[s, c] > below):
+                rows[s, c] = np.nan
+
+
+@njit(cache=True, nogil=True)
 def _interp_row(filled, s, cf, nc):
     """Linear interpolation of filled[s, :nc] at fractional label column cf (clamped)."""
     if cf <= 0.0:
@@ -244,23 +254,11 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         if k == 2 and fp[FP_RPE_OUTLIER] > 0.0:
             # the RPE is smooth and barely deformed by the needle: an observed RPE run far from the robust
             # fit is a segmentation outlier (a bright band taken for the RPE), not anatomy -> treat as missing
-            f2 = fitbuf[1]
-            thr = fp[FP_RPE_OUTLIER]
-            for s in range(ns):
-                for c in range(nc):
-                    v = src[s, c]
-                    if np.isfinite(v) and abs(v - f2[s, c]) > thr:
-                        src[s, c] = np.nan
+            _drop_outliers(src, fitbuf[1], ns, nc, fp[FP_RPE_OUTLIER], fp[FP_RPE_OUTLIER])
         if k == 1 and fp[FP_ILM_OUTLIER] > 0.0:
             # the needle drags the ILM down (dent, hook), never up into the vitreous: an observed ILM run far
             # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM)
-            f1 = fitbuf[0]
-            thr = fp[FP_ILM_OUTLIER]
-            for s in range(ns):
-                for c in range(nc):
-                    v = src[s, c]
-                    if np.isfinite(v) and f1[s, c] - v > thr:
-                        src[s, c] = np.nan
+            _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
