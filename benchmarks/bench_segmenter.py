@@ -208,7 +208,7 @@ def bench_candidates():
     return rows
 
 
-def accuracy(seg, frames, geom):
+def accuracy(seg, frames, geom, overrides=()):
     from tools.train.data import coarse_labels
     from tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
 
@@ -217,12 +217,14 @@ def accuracy(seg, frames, geom):
     counts = np.zeros((4, 3), np.int64)
     se = SurfaceErrors(ax_um, lat_um)
     coarse = np.zeros((S, seg._x.shape[2] * seg.k, seg._x.shape[3] * seg.k), np.uint8)
+    from retinject.config import load_config
+
+    cfg = load_config(overrides=list(overrides))  # a bad override is the caller's error, not "geometry unavailable"
     try:
-        from retinject.config import load_config
         from rt.estimate import ESTIMATE_DTYPE, F_NEEDLE_FOUND
         from rt.geometry.pipeline import Geometry
 
-        geo = Geometry(geom, load_config())
+        geo = Geometry(geom, cfg)
         geo.warmup()
         rec = np.zeros((), ESTIMATE_DTYPE)
     except Exception as e:  # geometry not available in this build
@@ -284,6 +286,8 @@ def main(argv=None) -> int:
     p.add_argument("--int8", action="store_true", help="also time <model>_int8.onnx if present")
     p.add_argument("--cache", default="/tmp/retinject-bench", help="where the reference ONNX is kept")
     p.add_argument("--json", action="store_true", help="one JSON object as the last line")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="configuration override for the accuracy's geometry (e.g. geometry.shadow_layers=0); repeatable")
     args = p.parse_args(argv)
 
     cpu = pin(args.cpu)
@@ -340,7 +344,7 @@ def main(argv=None) -> int:
         from tools.train.metrics import format_surface_table
         from tools.train.train import VAL_SEED
 
-        acc = accuracy(seg, sim_frames(geom, args.accuracy, VAL_SEED), geom)
+        acc = accuracy(seg, sim_frames(geom, args.accuracy, VAL_SEED), geom, args.set)
         res["accuracy"] = acc
         d = acc["dice"]
         print(f"accuracy on {acc['frames']} held-out simulated B5-scans: Dice needle {d['needle']:.3f} ILM {d['ilm']:.3f} "

@@ -73,7 +73,11 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ransac_threshold_rows", float, 5.0, "RANSAC inlier residual (x-z plane, perpendicular to the line)", 0.1, 100.0, "rows"),
         Key("ransac_seed", int, 12345, "RANSAC seed (deterministic per frame)", 0, 2**31 - 1),
         Key("refine", bool, True, "refine the needle (and tip end) on full-resolution intensities when the labels are coarser"),
-        Key("refine_layers", bool, False, "also refine ILM/RPE on the intensities (else: label pixel centre + slope correction)"),
+        Key("refine_ilm", bool, True, "also refine the ILM on the intensities (else: label pixel centre + slope correction; the RPE never)"),
+        Key("ilm_edge_offset_rows", float, 1.45, "ILM refinement: the strongest dark-to-bright edge lies this far below the surface "
+            "(the median lag measured by python -m tools.calibrate.ilm_edge)", -10.0, 10.0, "rows"),
+        Key("drop_shadowed_layers", bool, True, "ILM/RPE labels below the needle top in the same A-scan (in its shadow) are "
+            "dropped and filled from unshadowed data"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
         Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
         Key("ilm_outlier_rows", float, 12.0, "observed ILM points more than this ABOVE the robust ILM fit are "
@@ -86,6 +90,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("tip_search_px", int, 40, "tip refinement: search +/- (1.5 label pixels + this many) full-res pixels along the needle line", 1, 200, "px"),
         Key("tip_shadow_rows", int, 30, "tip refinement: rows of the needle's shadow averaged below the needle line "
             "(the shadow ends at the tip; 0 = the top band alone)", 0, 400, "rows"),
+        Key("tip_smooth_px", int, 8, "tip refinement: samples averaged on each side of a candidate step along the line", 1, 32, "px"),
         Key("tip_shadow_weight", float, 1.0, "tip refinement: weight of the shadow's rise against the band's drop", 0.0, 10.0),
         Key("ilm_contact_um", float, 50.0, "ILM under the tip in the needle's shadow, tip below the filled ILM by at "
             "most this: the tip presses on it, the ILM there is at the tip (0 = off)", 0.0, 1000.0, "um"),

@@ -56,7 +56,7 @@ def test_refine_rows_matches_reference():
         surfaces.coarse_rows(first[k], 4.0, coarse)
         np.testing.assert_allclose(coarse, R.coarse_rows_ref(first[k], 4.0))
         out = np.zeros((5, 40))
-        surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, out)
+        surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out)
         ref = R.refine_rows_ref(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4)
         np.testing.assert_allclose(out, ref, atol=1e-9)
 
@@ -69,7 +69,7 @@ def test_refinement_recovers_full_res_surface_from_coarse_labels():
     coarse = np.zeros((5, 40))
     surfaces.coarse_rows(first[2], 4.0, coarse)
     out = np.zeros((5, 40))
-    surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, out)
+    surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out)
     truth = np.round(c.ilm[:, 1::4][:, :40])  # label column c covers A-scans 4c..4c+3
     assert np.nanmedian(np.abs(coarse - truth)) > 0.9  # quantised
     assert np.nanmedian(np.abs(out - truth)) < 0.6
@@ -233,3 +233,27 @@ def test_first_occurrence_thick_bands_and_slice_boundary():
     surfaces.first_occurrence(lab, first, np.zeros(512, np.int64))
     np.testing.assert_array_equal(first[1:], R.first_occurrence_ref(lab))
     assert (first[3, 1, 8:16] == 0).all() and (first[2, 0] == 10).all()
+
+
+def test_refine_tip_end_longer_smoothing_resists_speckle():
+    """Speckled tissue (exponential intensities) around a needle whose echo is barely brighter than the retina
+    and whose shadow is partial: a step judged on 2 samples either side is taken by speckle along the line
+    beyond the tip; judged on 8 (``geometry.tip_smooth_px``) it finds the end."""
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(512)
+    a0, r0 = 92.0, 10 + 92 * 0.8  # coarse tip 8 A-scans short of the true end at A-scan 100
+    err = {2: [], 8: []}
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        img = rng.gamma(1.0, 60.0, size=(1, 160, 160))
+        for a in range(0, 101):
+            r = 10 + int(round(a * 0.8))
+            img[0, r:r + 3, a] = rng.gamma(4.0, 25.0, size=3)  # the top echo, mean 100
+            img[0, r + 3:, a] *= 0.3  # the shadow
+        img = img.clip(0, 255).astype(np.uint8)
+        for sm in err:
+            sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 40, 3, 3, sm, 20.0, prof, 30, 1.0)
+            err[sm].append(abs(a0 + sh * ua - 100.0) if np.isfinite(sh) else np.inf)
+    e2, e8 = np.array(err[2]), np.array(err[8])
+    assert np.median(e8) < 1.5 and (e8 > 5).sum() <= 4, e8
+    assert (e2 > 5).sum() >= 15, e2  # the short step is fooled on many of the same frames

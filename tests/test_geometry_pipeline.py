@@ -254,3 +254,42 @@ def test_ilm_under_a_pressing_tip_is_at_the_tip():
     assert not int(r_full["flags"]) & F_ILM_INPAINTED and r_full["ilm_row"] < r_full["tip_row"] - 3
     deep = synth_case(seed=62, depth_rows=60, dent_rows=0.0)  # well inside (200 um): no contact, the ILM stands
     assert _run(g, deep.labels)["rel_depth"] > 0.2
+
+
+def test_layer_labels_in_the_needle_shadow_are_dropped():
+    """Under the needle the tissue signal is attenuated and a segmenter's ILM labels there are the least
+    reliable (here: 12 rows too deep under the whole shaft). Labels below the needle top in the same A-scan are
+    dropped and the ILM under the tip is filled from the unshadowed data."""
+    c = synth_case(seed=63, depth_rows=-30, dent_rows=0.0)  # tip 30 rows above the ILM
+    lab = c.labels.copy()
+    s, a = c.tip_slice, int(round(c.tip_ascan))
+    n = 0
+    for ss in range(lab.shape[0]):
+        for col in np.flatnonzero(c.shadow[ss]):
+            il = int(round(c.ilm[ss, col]))
+            if c.needle_top[ss, col] < il:
+                lab[ss, il + 12:il + 15, col] = 2  # a false ILM in the shadow
+                n += 1
+    assert n > 500
+    on = _run(Geometry(GEOM, CFG), lab)
+    off = _run(Geometry(GEOM, CFG.with_overrides({"geometry.drop_shadowed_layers": False})), lab)
+    assert abs(on["ilm_row"] - c.ilm[s, a]) < 1.0, on["ilm_row"] - c.ilm[s, a]
+    assert abs(off["ilm_row"] - c.ilm[s, a]) > 8.0  # kept, the false labels become the ILM at the tip
+
+
+def test_ilm_refined_on_intensities_minus_the_edge_offset():
+    """With coarse labels the ILM is refined on the full-resolution A-scans: the strongest dark-to-bright edge
+    minus ``ilm_edge_offset_rows`` (the synthetic scene's ILM is a sharp bright band: its edge lag is 0)."""
+    c = synth_case(seed=63, depth_rows=-30, dent_rows=0.0)
+    s, a = c.tip_slice, int(round(c.tip_ascan))
+    coarse = pool_labels(c.labels, 4, 4)
+    kw = {"row_scale": 4.0, "col_scale": 4.0, "intensities": c.image}
+    err = {}
+    for off, ref in ((0.0, True), (1.45, True), (0.0, False)):
+        g = Geometry(GEOM, CFG.with_overrides({"geometry.ilm_edge_offset_rows": off, "geometry.refine_ilm": ref,
+                                               "geometry.ilm_contact_observed_um": 0.0}))
+        err[off, ref] = float(_run(g, coarse, **kw)["ilm_row"] - c.ilm[s, a])
+        assert (g.diagnostics()["refined_points"][1] > 500) is ref
+    assert abs(err[0.0, True]) < 0.5
+    assert err[1.45, True] == pytest.approx(err[0.0, True] - 1.45, abs=1e-6)
+    assert abs(err[0.0, False]) > 2 * abs(err[0.0, True])  # the label pixel centre alone is coarser

@@ -71,13 +71,13 @@ _drop_stale_chain_cache()
 # float parameters fp[...]
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
-FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS = 14, 15, 16, 17, 18
-N_FP = 19
+FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
+N_FP = 20
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
-IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_LAYERS = 7, 8, 9, 10, 11, 12, 13
-IP_TIP_SHADOW = 14
-N_IP = 15
+IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
+IP_TIP_SHADOW, IP_DROP_SHADOWED, IP_TIP_SMOOTH = 14, 15, 16
+N_IP = 17
 
 # diagnostics dg[...] (filled by the chain for tests / analyze)
 DG_LOOKED, DG_N_ILM_OBS, DG_N_RPE_OBS, DG_TIP_REFINED, DG_NEEDLE_REFINED, DG_ILM_REFINED, DG_RPE_REFINED = 0, 1, 2, 3, 4, 5, 6
@@ -137,11 +137,14 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     refine = has_int and ip[IP_REFINE] != 0 and (row_scale > 1.0 or col_scale > 1.0)
     for k in range(3):
         coarse_rows(first[k + 1, :ns, :nc], row_scale, raw[k])
-        if refine and (k == K_NEEDLE or ip[IP_REFINE_LAYERS] != 0):
-            # the needle's top is steep (45 deg): use only the central A-scans of the label column
+        if refine and (k == K_NEEDLE or (k == K_ILM and ip[IP_REFINE_ILM] != 0)):
+            # the needle's top is steep (45 deg): use only the central A-scans of the label column. The ILM's
+            # strongest edge lies a calibrated ilm_edge_offset_rows below the surface (the NFL's first rows
+            # are blurred and speckle-dark); the RPE's edge is no better than its labels and is not refined
             dg[DG_NEEDLE_REFINED + k] = refine_rows(
                 intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW], ip[IP_SMOOTH],
-                fp[FP_REF_CONTRAST], 2 if k == K_NEEDLE else ip[IP_MAX_ASCANS], rows[k])
+                fp[FP_REF_CONTRAST], 2 if k == K_NEEDLE else ip[IP_MAX_ASCANS],
+                0.0 if k == K_NEEDLE else fp[FP_ILM_EDGE], rows[k])
         else:
             for s in range(ns):
                 for c in range(nc):
@@ -153,6 +156,17 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         for c in range(nc):
             if np.isfinite(rpe[s, c]) and np.isfinite(ilm[s, c]) and rpe[s, c] <= ilm[s, c]:
                 rpe[s, c] = np.nan
+    # layer labels below the needle's top in the same A-scan lie in its shadow, where the tissue signal is
+    # attenuated and the labels are least reliable: dropped, the fit fills them from the unshadowed data
+    if ip[IP_DROP_SHADOWED] != 0:
+        for s in range(ns):
+            for c in range(nc):
+                nv = rows[K_NEEDLE, s, c]
+                if np.isfinite(nv):
+                    if ilm[s, c] > nv:  # (False for NaN)
+                        ilm[s, c] = np.nan
+                    if rpe[s, c] > nv:
+                        rpe[s, c] = np.nan
     despike(ilm, ns, nc, fp[FP_SPIKE])
     despike(rpe, ns, nc, fp[FP_SPIKE])
 
@@ -217,7 +231,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     srch = (prof.shape[0] // 2 - 1) // 2
                 slack = int(0.5 * row_scale + 0.5) + 3
                 sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, srch, ip[IP_TIP_BAND], slack,
-                                    ip[IP_SMOOTH], fp[FP_TIP_DROP], prof, ip[IP_TIP_SHADOW], fp[FP_TIP_SHADOW_W])
+                                    ip[IP_TIP_SMOOTH], fp[FP_TIP_DROP], prof, ip[IP_TIP_SHADOW], fp[FP_TIP_SHADOW_W])
                 if np.isfinite(sh):
                     a_tip += sh * ua
                     r_tip += sh * ur
@@ -305,8 +319,9 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         cf = (a_tip + 0.5) / col_scale - 0.5
         ilm_r = _interp_row(filled[0], tip_s, cf, nc)
         rpe_r = _interp_row(filled[1], tip_s, cf, nc)
-        if col_scale > 1.0 and not (refine and ip[IP_REFINE_LAYERS] != 0):
-            ilm_r += _slope_rows(filled[0], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
+        if col_scale > 1.0:
+            if not (refine and ip[IP_REFINE_ILM] != 0):  # (refined rows are at the label column's centre)
+                ilm_r += _slope_rows(filled[0], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
             rpe_r += _slope_rows(filled[1], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
         if np.isfinite(ilm_r) and np.isfinite(rpe_r) and rpe_r > ilm_r:
             flags |= np.uint32(F_LAYERS_FOUND)
@@ -397,6 +412,7 @@ class Geometry:
         self.fp[FP_ILM_CONTACT] = g.ilm_contact_um * 1e-6
         self.fp[FP_ILM_OUTLIER] = g.ilm_outlier_rows
         self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
+        self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
@@ -411,8 +427,10 @@ class Geometry:
         self.ip[IP_IRLS] = 2
         self.ip[IP_TIP_SEARCH] = g.tip_search_px
         self.ip[IP_MAX_ASCANS] = 4
-        self.ip[IP_REFINE_LAYERS] = 1 if g.refine_layers else 0
+        self.ip[IP_REFINE_ILM] = 1 if g.refine_ilm else 0
         self.ip[IP_TIP_SHADOW] = g.tip_shadow_rows
+        self.ip[IP_DROP_SHADOWED] = 1 if g.drop_shadowed_layers else 0
+        self.ip[IP_TIP_SMOOTH] = g.tip_smooth_px
         # intensity-scale dependent contrast thresholds (uint8 scale in the config)
         self._fp_float = self.fp.copy()
         self._fp_float[FP_REF_CONTRAST] /= 255.0

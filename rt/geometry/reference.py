@@ -51,7 +51,7 @@ def edge_refine_ref(intens, s, a0, a1, centre, half_window, smooth, min_contrast
     return rr[k] + delta
 
 
-def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans):
+def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset=0.0):
     out = coarse.copy()
     na = intens.shape[2]
     for s, c in zip(*np.nonzero(np.isfinite(coarse))):
@@ -62,7 +62,7 @@ def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, m
         a0, a1 = max(a0, 0), min(a1, na)
         r = edge_refine_ref(intens, s, a0, a1, coarse[s, c], half_window + 0.5 * (row_scale - 1.0), smooth, min_contrast)
         if np.isfinite(r):
-            out[s, c] = r
+            out[s, c] = r - offset
     return out
 
 
@@ -303,12 +303,16 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     refine = intensities is not None and gcfg.refine and (row_scale > 1 or col_scale > 1)
     if refine:
         contrast = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)
-        rows = np.stack([refine_rows_ref(intensities, rows[k], row_scale, col_scale, gcfg.refine_window_rows, 2,
-                                         contrast, 2 if k == 0 else 4) if (k == 0 or gcfg.refine_layers) else rows[k]
-                         for k in range(3)])
+        rows[0] = refine_rows_ref(intensities, rows[0], row_scale, col_scale, gcfg.refine_window_rows, 2, contrast, 2)
+        if gcfg.refine_ilm:
+            rows[1] = refine_rows_ref(intensities, rows[1], row_scale, col_scale, gcfg.refine_window_rows, 2, contrast,
+                                      4, gcfg.ilm_edge_offset_rows)
     ilm, rpe = rows[1], rows[2]
     with np.errstate(invalid="ignore"):
         rpe = np.where(rpe <= ilm, np.nan, rpe)
+        if gcfg.drop_shadowed_layers:  # below the needle top in the same A-scan: in its shadow
+            ilm = np.where(ilm > rows[0], np.nan, ilm)
+            rpe = np.where(rpe > rows[0], np.nan, rpe)
     ilm = despike_ref(ilm, gcfg.despike_rows)
     rpe = despike_ref(rpe, gcfg.despike_rows)
     S, C = np.nonzero(np.isfinite(rows[0]))
@@ -348,14 +352,15 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
             xs = np.arange(nc)
             il = float(np.interp(cf, xs, filled[0][tip_s]))
             rp = float(np.interp(cf, xs, filled[1][tip_s]))
-            if col_scale > 1 and not (refine and gcfg.refine_layers):
+            if col_scale > 1:
                 c = int(math.floor(cf + 0.5))
                 c0, c1 = max(c - 1, 0), min(c + 1, nc - 1)
                 for name, f in (("il", filled[0][tip_s]), ("rp", filled[1][tip_s])):
                     sl = abs(f[c1] - f[c0]) / (c1 - c0) if c1 > c0 else 0.0
                     corr = sl / col_scale * 0.5 * (col_scale - 1.0)
                     if name == "il":
-                        il += corr
+                        if not (refine and gcfg.refine_ilm):  # refined rows are at the column centre
+                            il += corr
                     else:
                         rp += corr
             if rp > il:

@@ -193,13 +193,13 @@ def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contra
 
 
 @njit(cache=True, nogil=True)
-def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, out):
+def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset, out):
     """Refine every finite coarse row (S, C) on full-res intensities; keep the coarse value where no edge is found.
 
     Label column c covers full-res A-scans [c*cs, (c+1)*cs); at most ``max_ascans`` central ones are averaged.
     The search spans the label pixel's own rows plus ``half_window`` rows either side: the labels say which
-    pixel holds the surface, the intensities where in it.
-    Returns the number of refined points.
+    pixel holds the surface, the intensities where in it. A refined row is the edge's row minus ``offset``
+    (rows; the edge detector's calibrated lag behind the surface). Returns the number of refined points.
     """
     ns, nc = coarse.shape[0], coarse.shape[1]
     na = intens.shape[2]
@@ -221,7 +221,7 @@ def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_c
             hw = half_window + 0.5 * (row_scale - 1.0)  # the label pixel's rows plus the slack
             r = edge_refine_ascan(intens, s, a0, a1, v, hw, smooth, min_contrast)
             if np.isfinite(r):
-                out[s, c] = r
+                out[s, c] = r - offset
                 n += 1
             else:
                 out[s, c] = v
