@@ -56,7 +56,7 @@ def test_refine_rows_matches_reference():
         surfaces.coarse_rows(first[k], 4.0, coarse)
         np.testing.assert_allclose(coarse, R.coarse_rows_ref(first[k], 4.0))
         out = np.zeros((5, 40))
-        surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out)
+        surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out, np.zeros(c.image.shape[1]))
         ref = R.refine_rows_ref(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4)
         np.testing.assert_allclose(out, ref, atol=1e-9)
 
@@ -69,7 +69,7 @@ def test_refinement_recovers_full_res_surface_from_coarse_labels():
     coarse = np.zeros((5, 40))
     surfaces.coarse_rows(first[2], 4.0, coarse)
     out = np.zeros((5, 40))
-    surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out)
+    surfaces.refine_rows(c.image, coarse, 4.0, 4.0, 3.0, 2, 12.0, 4, 0.0, out, np.zeros(c.image.shape[1]))
     truth = np.round(c.ilm[:, 1::4][:, :40])  # label column c covers A-scans 4c..4c+3
     assert np.nanmedian(np.abs(coarse - truth)) > 0.9  # quantised
     assert np.nanmedian(np.abs(out - truth)) < 0.6

@@ -144,7 +144,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             dg[DG_NEEDLE_REFINED + k] = refine_rows(
                 intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW], ip[IP_SMOOTH],
                 fp[FP_REF_CONTRAST], 2 if k == K_NEEDLE else ip[IP_MAX_ASCANS],
-                0.0 if k == K_NEEDLE else fp[FP_ILM_EDGE], rows[k])
+                0.0 if k == K_NEEDLE else fp[FP_ILM_EDGE], rows[k], medbuf)  # (medbuf: scratch until step 4)
         else:
             for s in range(ns):
                 for c in range(nc):
@@ -456,7 +456,7 @@ class Geometry:
         self.coef = np.zeros(2 * nb)
         self.bb = np.zeros(4)
         self.prof = np.zeros(2 * (2 * (g.tip_search_px + 64) + 1))
-        self.medbuf = np.zeros(ns * na)
+        self.medbuf = np.zeros(max(ns * na, nr))  # also the refinement's per-row scratch
         self.diag = np.zeros(N_DG)
         self._no_int = np.zeros((1, 1, 1), np.uint8)
         self.last_error = ""

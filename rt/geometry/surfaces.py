@@ -131,12 +131,13 @@ def coarse_rows(first_k, row_scale, out):
 
 
 @njit(cache=True, nogil=True)
-def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contrast):
+def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contrast, work):
     """Sub-pixel row of the strongest positive depth edge near ``centre`` on full-res A-scans [a0, a1) of slice s.
 
     Edge score at row r: mean(I[r : r+smooth]) - mean(I[r-smooth : r]) averaged over the A-scans; the
     first bright row of the band is the surface (same convention as the labels). Returns NaN if the best
-    score is below ``min_contrast`` (intensity units) or the window leaves the volume.
+    score is below ``min_contrast`` (intensity units) or the window leaves the volume. ``work``: float64
+    scratch of >= n_rows entries (each row's sum over the A-scans is formed once).
     """
     nr = intens.shape[1]
     lo = int(np.floor(centre - half_window))
@@ -147,25 +148,29 @@ def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contra
         hi = nr - smooth
     if hi - lo < 1 or a1 <= a0:
         return np.nan
+    for q in range(lo - smooth, hi + smooth):
+        acc = 0.0
+        for a in range(a0, a1):
+            acc += intens[s, q, a]
+        work[q] = acc
+    sp = 0.0
+    sm = 0.0
+    for k in range(smooth):
+        sp += work[lo + k]
+        sm += work[lo - 1 - k]
     best = -1e30
     best_r = -1
     prev = 0.0
-    prev2 = 0.0
     nxt_needed = False
-    sm = 0.0
-    sp = 0.0
     # scores at best_r-1 and best_r+1 for the parabola
     s_left = 0.0
     s_best = 0.0
     s_right = 0.0
     inv = 1.0 / (smooth * (a1 - a0))
     for r in range(lo, hi + 1):
-        sp = 0.0
-        sm = 0.0
-        for a in range(a0, a1):
-            for k in range(smooth):
-                sp += intens[s, r + k, a]
-                sm += intens[s, r - 1 - k, a]
+        if r > lo:  # slide both windows down one row
+            sp += work[r + smooth - 1] - work[r - 1]
+            sm += work[r - 1] - work[r - 1 - smooth]
         score = (sp - sm) * inv
         if nxt_needed:
             s_right = score
@@ -177,7 +182,6 @@ def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contra
             s_best = score
             s_right = score
             nxt_needed = True
-        prev2 = prev
         prev = score
     if best < min_contrast or best_r < 0:
         return np.nan
@@ -193,13 +197,14 @@ def edge_refine_ascan(intens, s, a0, a1, centre, half_window, smooth, min_contra
 
 
 @njit(cache=True, nogil=True)
-def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset, out):
+def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset, out, work):
     """Refine every finite coarse row (S, C) on full-res intensities; keep the coarse value where no edge is found.
 
     Label column c covers full-res A-scans [c*cs, (c+1)*cs); at most ``max_ascans`` central ones are averaged.
     The search spans the label pixel's own rows plus ``half_window`` rows either side: the labels say which
     pixel holds the surface, the intensities where in it. A refined row is the edge's row minus ``offset``
-    (rows; the edge detector's calibrated lag behind the surface). Returns the number of refined points.
+    (rows; the edge detector's calibrated lag behind the surface). ``work``: float64 scratch of >= n_rows entries.
+    Returns the number of refined points.
     """
     ns, nc = coarse.shape[0], coarse.shape[1]
     na = intens.shape[2]
@@ -219,7 +224,7 @@ def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_c
             if a1 > na:
                 a1 = na
             hw = half_window + 0.5 * (row_scale - 1.0)  # the label pixel's rows plus the slack
-            r = edge_refine_ascan(intens, s, a0, a1, v, hw, smooth, min_contrast)
+            r = edge_refine_ascan(intens, s, a0, a1, v, hw, smooth, min_contrast, work)
             if np.isfinite(r):
                 out[s, c] = r - offset
                 n += 1

@@ -48,6 +48,7 @@ def measure(frames: int = 400, seed: int = CAL_SEED, cfg=None, pool: int = 4) ->
     blk = np.zeros(512, np.int64)
     raw = np.zeros((ns, wv))
     ref = np.zeros((ns, wv))
+    work = np.zeros(nr)
     lags = []
     for _ in range(frames):
         tissue = Tissue(EyeParams.sample(rng), geom)
@@ -58,7 +59,7 @@ def measure(frames: int = 400, seed: int = CAL_SEED, cfg=None, pool: int = 4) ->
         coarse_labels(lab, pool, pool, coarse)
         first_occurrence(coarse, first, blk)
         coarse_rows(first[2], float(pool), raw)
-        refine_rows(img, raw, float(pool), float(pool), g.refine_window_rows, 2, g.refine_min_contrast, 4, 0.0, ref)
+        refine_rows(img, raw, float(pool), float(pool), g.refine_window_rows, 2, g.refine_min_contrast, 4, 0.0, ref, work)
         true_c = ilm[:, : wv * pool].reshape(ns, wv, pool).mean(axis=2)
         ok = np.isfinite(raw) & (ref != raw)  # refined points only (an unrefined one keeps its label value)
         lags.append((ref - true_c)[ok])
