@@ -5,7 +5,8 @@
     geo.run(labels, rec, intensities=vol, row_scale=4, col_scale=4, target_p=0.6)
 
 Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
--> full-res rows (optionally refined on the full-res intensities) -> needle points in metres -> RANSAC line
+-> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> layer
+labels in the needle's shadow dropped -> needle points in metres -> RANSAC line
 -> per-slice tip candidates and the paper's selection rule -> tip end refined along the line on the full-res
 intensities -> ILM/RPE robust spline fit across slices and gap filling -> values at the tip A-scan,
 relative depth, virtual target layer, median ILM depth, confidences, flags.
