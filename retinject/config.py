@@ -76,6 +76,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("refine_ilm", bool, True, "also refine the ILM on the intensities (else: label pixel centre + slope correction; the RPE never)"),
         Key("ilm_edge_offset_rows", float, 1.45, "ILM refinement: the strongest dark-to-bright edge lies this far below the surface "
             "(the median lag measured by python -m tools.calibrate.ilm_edge)", -10.0, 10.0, "rows"),
+        Key("ilm_refine_halfwidth_um", float, 600.0, "ILM refinement: label columns within this lateral distance of the tip "
+            "(the spline fit's support there), in every slice", 0.0, 1e5, "um"),
         Key("drop_shadowed_layers", bool, True, "ILM/RPE labels below the needle top in the same A-scan (in its shadow) are "
             "dropped and filled from unshadowed data"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),

@@ -289,7 +289,9 @@ def test_ilm_refined_on_intensities_minus_the_edge_offset():
         g = Geometry(GEOM, CFG.with_overrides({"geometry.ilm_edge_offset_rows": off, "geometry.refine_ilm": ref,
                                                "geometry.ilm_contact_observed_um": 0.0}))
         err[off, ref] = float(_run(g, coarse, **kw)["ilm_row"] - c.ilm[s, a])
-        assert (g.diagnostics()["refined_points"][1] > 500) is ref
+        n_ref = g.diagnostics()["refined_points"][1]
+        hw_c = int(np.ceil(CFG.geometry.ilm_refine_halfwidth_um / (4 * LAT * 1e6)))
+        assert (100 < n_ref <= 5 * (2 * hw_c + 1)) if ref else n_ref == 0  # only the label columns near the tip
     assert abs(err[0.0, True]) < 0.5
-    assert err[1.45, True] == pytest.approx(err[0.0, True] - 1.45, abs=1e-6)
+    assert err[1.45, True] == pytest.approx(err[0.0, True] - 1.45, abs=0.1)  # (unrefined columns far away)
     assert abs(err[0.0, False]) > 2 * abs(err[0.0, True])  # the label pixel centre alone is coarser

@@ -41,7 +41,7 @@ from rt.estimate import (
 )
 from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
 from rt.geometry.ransac import ransac_line
-from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
+from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows, refine_rows_range
 from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
 from rt.scan import ScanGeometry
 
@@ -73,7 +73,8 @@ _drop_stale_chain_cache()
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
-N_FP = 20
+FP_ILM_REFINE_HW_M = 20
+N_FP = 21
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -138,14 +139,11 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     refine = has_int and ip[IP_REFINE] != 0 and (row_scale > 1.0 or col_scale > 1.0)
     for k in range(3):
         coarse_rows(first[k + 1, :ns, :nc], row_scale, raw[k])
-        if refine and (k == K_NEEDLE or (k == K_ILM and ip[IP_REFINE_ILM] != 0)):
-            # the needle's top is steep (45 deg): use only the central A-scans of the label column. The ILM's
-            # strongest edge lies a calibrated ilm_edge_offset_rows below the surface (the NFL's first rows
-            # are blurred and speckle-dark); the RPE's edge is no better than its labels and is not refined
-            dg[DG_NEEDLE_REFINED + k] = refine_rows(
-                intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW], ip[IP_SMOOTH],
-                fp[FP_REF_CONTRAST], 2 if k == K_NEEDLE else ip[IP_MAX_ASCANS],
-                0.0 if k == K_NEEDLE else fp[FP_ILM_EDGE], rows[k], medbuf)  # (medbuf: scratch until step 4)
+        if refine and k == K_NEEDLE:
+            # the needle's top is steep (45 deg): use only the central A-scans of the label column
+            dg[DG_NEEDLE_REFINED] = refine_rows(intens, raw[k, :ns, :nc], row_scale, col_scale, fp[FP_REF_HW],
+                                                ip[IP_SMOOTH], fp[FP_REF_CONTRAST], 2, 0.0, rows[k],
+                                                medbuf)  # (medbuf: scratch until the median ILM)
         else:
             for s in range(ns):
                 for c in range(nc):
@@ -238,6 +236,17 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     r_tip += sh * ur
                     dg[DG_TIP_REFINED] = 1.0
                     dg[DG_TIP_SHIFT_PX] = sh
+
+    # 3b. the ILM near the tip refined on the intensities (the estimate needs it there; the fit's support at the
+    #     tip is a few knots wide): the strongest dark-to-bright edge lies a calibrated ilm_edge_offset_rows
+    #     below the surface (the NFL's first rows are blurred and speckle-dark). The RPE's edge scatters more
+    #     than its label pixel and is not refined.
+    if refine and ip[IP_REFINE_ILM] != 0 and tip_s >= 0:
+        ct = int(np.floor((a_tip + 0.5) / col_scale))
+        hw_c = int(np.ceil(fp[FP_ILM_REFINE_HW_M] / (col_scale * lat)))
+        dg[DG_ILM_REFINED] = refine_rows_range(intens, ilm[:ns, :nc], row_scale, col_scale, fp[FP_REF_HW],
+                                               ip[IP_SMOOTH], fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS],
+                                               fp[FP_ILM_EDGE], ct - hw_c, ct + hw_c + 1, ilm, medbuf)
 
     # 4. layers: robust spline fit across slices + gap filling
     nk = ip[IP_KNOTS]
@@ -414,6 +423,7 @@ class Geometry:
         self.fp[FP_ILM_OUTLIER] = g.ilm_outlier_rows
         self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
         self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
+        self.fp[FP_ILM_REFINE_HW_M] = g.ilm_refine_halfwidth_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

@@ -51,11 +51,13 @@ def edge_refine_ref(intens, s, a0, a1, centre, half_window, smooth, min_contrast
     return rr[k] + delta
 
 
-def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset=0.0):
+def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset=0.0,
+                    c_first=0):
+    """``coarse``: (S, C) rows of label columns c_first .. c_first + C - 1."""
     out = coarse.copy()
     na = intens.shape[2]
     for s, c in zip(*np.nonzero(np.isfinite(coarse))):
-        a_mid = (c + 0.5) * col_scale
+        a_mid = (c + c_first + 0.5) * col_scale
         w = min(col_scale, float(max_ascans))
         a0 = int(math.floor(a_mid - 0.5 * w + 0.5))
         a1 = a0 + max(1, int(w + 0.5))
@@ -304,9 +306,6 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     if refine:
         contrast = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)
         rows[0] = refine_rows_ref(intensities, rows[0], row_scale, col_scale, gcfg.refine_window_rows, 2, contrast, 2)
-        if gcfg.refine_ilm:
-            rows[1] = refine_rows_ref(intensities, rows[1], row_scale, col_scale, gcfg.refine_window_rows, 2, contrast,
-                                      4, gcfg.ilm_edge_offset_rows)
     ilm, rpe = rows[1], rows[2]
     with np.errstate(invalid="ignore"):
         rpe = np.where(rpe <= ilm, np.nan, rpe)
@@ -327,6 +326,13 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         if k >= gcfg.min_needle_points:
             gap = max(1, int(gcfg.tip_max_gap_ascans / col_scale + 0.5))
             tip_s, tip = tip_ref(pts, S, C, mask, c, d, ns, gap, gcfg.tip_min_slice_points)
+    if refine and gcfg.refine_ilm and tip_s >= 0:  # the ILM near the tip, minus the edge lag (see pipeline)
+        ct = int(math.floor((tip[0] / lat + 0.5) / col_scale))
+        hw_c = int(math.ceil(gcfg.ilm_refine_halfwidth_um * 1e-6 / (col_scale * lat)))
+        c0, c1 = max(ct - hw_c, 0), min(ct + hw_c + 1, nc)
+        ilm = ilm.copy()
+        ilm[:, c0:c1] = refine_rows_ref(intensities, ilm[:, c0:c1], row_scale, col_scale, gcfg.refine_window_rows, 2,
+                                        contrast, 4, gcfg.ilm_edge_offset_rows, c_first=c0)
     nk = max(1, min(gcfg.inpaint_knots, nc // 4))
     filled = []
     for layer in (ilm, rpe):

@@ -206,11 +206,24 @@ def refine_rows(intens, coarse, row_scale, col_scale, half_window, smooth, min_c
     (rows; the edge detector's calibrated lag behind the surface). ``work``: float64 scratch of >= n_rows entries.
     Returns the number of refined points.
     """
+    return refine_rows_range(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans,
+                             offset, 0, coarse.shape[1], out, work)
+
+
+@njit(cache=True, nogil=True)
+def refine_rows_range(intens, coarse, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, offset,
+                      c0, c1, out, work):
+    """``refine_rows`` over label columns [c0, c1) only (other columns of ``out`` untouched); ``out`` may be
+    ``coarse`` itself (each value is read before it is written)."""
     ns, nc = coarse.shape[0], coarse.shape[1]
     na = intens.shape[2]
+    if c0 < 0:
+        c0 = 0
+    if c1 > nc:
+        c1 = nc
     n = 0
     for s in range(ns):
-        for c in range(nc):
+        for c in range(c0, c1):
             v = coarse[s, c]
             if not np.isfinite(v):
                 out[s, c] = np.nan
