@@ -287,7 +287,7 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default="/tmp/retinject-bench", help="where the reference ONNX is kept")
     p.add_argument("--json", action="store_true", help="one JSON object as the last line")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="configuration override for the accuracy's geometry (e.g. geometry.shadow_layers=0); repeatable")
+                   help="configuration override for the accuracy's geometry (e.g. geometry.drop_shadowed_layers=false); repeatable")
     args = p.parse_args(argv)
 
     cpu = pin(args.cpu)

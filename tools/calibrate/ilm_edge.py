@@ -5,8 +5,8 @@ of the full-resolution A-scans of a label column. At the ILM that step lags the 
 nerve-fibre layer are blurred by the axial PSF and often speckle-dark. This tool measures the lag the way the
 pipeline meets it: randomised eyes and OCT appearances (no needle, a seed apart from the segmenter's training
 and validation seeds), the renderer's labels pooled to the network's 4 x 4 label pixels, the refinement
-searching around each label pixel exactly as ``rt.geometry`` does (window, smoothing, contrast, A-scans per
-column from the configuration), and the result compared with the exact ILM row the renderer drew (mean over the
+searching around each label pixel with the parameters of ``rt.geometry.pipeline.Geometry`` (window,
+smoothing, contrast, A-scans per column), and the result compared with the exact ILM row the renderer drew (mean over the
 label column's A-scans). It prints the lag's median (the value to configure), mean and spread, in rows and um.
 
     python -m tools.calibrate.ilm_edge [--frames 400] [--seed 777] [--json]
@@ -27,14 +27,17 @@ def measure(frames: int = 400, seed: int = CAL_SEED, cfg=None, pool: int = 4) ->
     from drivers.sim.oct_render import OctRenderer
     from drivers.sim.tissue import EyeParams, Tissue
     from retinject.config import load_config
+    from rt.geometry.pipeline import FP_REF_CONTRAST, FP_REF_HW, IP_MAX_ASCANS, IP_SMOOTH, Geometry
     from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
     from tools.train.data import coarse_labels
 
     if frames < 1:
         raise ValueError(f"--frames {frames}: need at least one frame")
     cfg = cfg or load_config()
-    g = cfg.geometry
     geom = cfg.scan_geometry()
+    geo = Geometry(geom, cfg)  # the refinement's parameters, as the pipeline uses them (uint8 intensities)
+    hw, contrast = geo.fp[FP_REF_HW], geo.fp[FP_REF_CONTRAST]
+    smooth, n_asc = int(geo.ip[IP_SMOOTH]), int(geo.ip[IP_MAX_ASCANS])
     ns, nr, na = geom.shape
     rng = np.random.default_rng([seed, 0xED6E])
     ren = OctRenderer(geom, seed=seed, randomize=True)
@@ -59,16 +62,18 @@ def measure(frames: int = 400, seed: int = CAL_SEED, cfg=None, pool: int = 4) ->
         coarse_labels(lab, pool, pool, coarse)
         first_occurrence(coarse, first, blk)
         coarse_rows(first[2], float(pool), raw)
-        refine_rows(img, raw, float(pool), float(pool), g.refine_window_rows, 2, g.refine_min_contrast, 4, 0.0, ref, work)
+        refine_rows(img, raw, float(pool), float(pool), hw, smooth, contrast, n_asc, 0.0, ref, work)
         true_c = ilm[:, : wv * pool].reshape(ns, wv, pool).mean(axis=2)
-        ok = np.isfinite(raw) & (ref != raw)  # refined points only (an unrefined one keeps its label value)
+        # refined points only: an unrefined one keeps its label value (so does a refined one that lands exactly on
+        # its label centre, ~0.03 % of them, also left out)
+        ok = np.isfinite(raw) & (ref != raw)
         lags.append((ref - true_c)[ok])
     v = np.concatenate(lags)
     ax_um = geom.spacing.axial_m * 1e6
     return {"frames": frames, "seed": seed, "points": int(v.size), "median_rows": float(np.median(v)),
             "mean_rows": float(v.mean()), "std_rows": float(v.std()), "p05_rows": float(np.percentile(v, 5)),
             "p95_rows": float(np.percentile(v, 95)), "axial_um": ax_um,
-            "configured_rows": float(g.ilm_edge_offset_rows)}
+            "configured_rows": float(cfg.geometry.ilm_edge_offset_rows)}
 
 
 def main(argv=None) -> int:
