@@ -10,6 +10,10 @@ cross-process test bus ``retinject_uds`` when several threads or processes share
 
 ``recv(timeout)`` returns at once when a frame waits; with nothing waiting and ``timeout > 0`` it polls every
 0.2 ms until the timeout (only another thread could deliver in the meantime).
+
+Bus errors are injectable as on the test bus: ``bus.state = can.BusState.PASSIVE | ERROR`` on one participant,
+``LocalBus.inject_state(channel, state)`` on every participant of a channel. In ``BusState.ERROR`` (bus-off)
+``send`` raises ``can.CanOperationError`` and frames sent to it are discarded, as by a controller that left the bus.
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ import collections
 import time
 
 import can
-from can import Message
+from can import BusState, Message
 
 from drivers.can.testbus import rx_message
 
@@ -38,16 +42,19 @@ class LocalBus(can.BusABC):
         self.channel_info = f"retinject local bus {self.channel}"
         self._own = bool(receive_own_messages)
         self._q: collections.deque[Message] = collections.deque()
+        self._state = BusState.ACTIVE
         _CHANNELS.setdefault(self.channel, []).append(self)
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
             raise can.CanOperationError("local bus: shut down")
+        if self._state is BusState.ERROR:
+            raise can.CanOperationError("local bus: bus-off")
         if msg.data is not None and len(msg.data) > 64:
             raise ValueError(f"local bus: frame data too long ({len(msg.data)} bytes)")
         for peer in _CHANNELS.get(self.channel, ()):
-            if peer is not self or self._own:
+            if (peer is not self or self._own) and peer._state is not BusState.ERROR:
                 peer._q.append(_copy(msg, self.channel))
 
     def _recv_internal(self, timeout: float | None):
@@ -69,6 +76,25 @@ class LocalBus(can.BusABC):
             q = self._q
             return q.popleft() if q else None
         return super().recv(timeout)
+
+    @property
+    def state(self) -> BusState:
+        return self._state
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        """Inject a bus state on this participant (ERROR = bus-off: nothing sent or received)."""
+        if not isinstance(new_state, BusState):
+            raise ValueError(f"local bus: state must be a can.BusState, got {new_state!r}")
+        self._state = new_state
+        if new_state is BusState.ERROR:
+            self._q.clear()
+
+    @classmethod
+    def inject_state(cls, channel: str, state: BusState) -> None:
+        """Put every participant of ``channel`` (in this process) into ``state``."""
+        for peer in list(_CHANNELS.get(str(channel), ())):
+            peer.state = state
 
     def shutdown(self) -> None:
         if self._is_shutdown:

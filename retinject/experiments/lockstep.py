@@ -373,6 +373,11 @@ class PerceptionEstimates:
         self.geom = world.geom
         self._hist_cls = TipHistory
         self._rec = empty_estimate()
+        # fault hooks (``retinject.experiments.chaos``): off in ordinary trials
+        self.faulted = False  # use the fault-aware poll (set before the trial starts)
+        self.world_faults = None  # rt.daemon.faults.WorldFaults
+        self.perception_dead = False  # perc_hang / perc_crash: nothing is processed any more
+        self.extra_ns = 0  # perc_slow: extra processing time per frame (ns)
         self.reset()
 
     def reset(self) -> None:
@@ -384,6 +389,7 @@ class PerceptionEstimates:
         self.busy_until_ns = 0
         self.waiting = None  # (t_done_ns, frame info) of a frame waiting for a busy perception
         self.pending: list[tuple[int, np.ndarray]] = []
+        self.ready: list = []  # fault-aware poll: (t_available_ns, t_done_ns, frame) not yet taken
         self.published = 0
         self.frames = 0
         self.invalid = 0
@@ -394,9 +400,13 @@ class PerceptionEstimates:
         self.hist.record(t_ns, axis_pos)
 
     def _process(self, t_done_ns: int) -> None:
-        w = self.world
-        fr = w.acquire(t_done_ns - self.T_ns, self.hist.at, labels=True)
+        fr = self.world.acquire(t_done_ns - self.T_ns, self.hist.at, labels=True)
         self.frames += 1
+        self._perceive(fr, t_done_ns, max(t_done_ns, self.busy_until_ns), world_layers(self.world) if self.keep_errors else None)
+
+    def _perceive(self, fr, t_done_ns: int, t_start: int, layers=None) -> None:
+        """Run the perception on frame ``fr`` (complete at ``t_done_ns``, processing starting at ``t_start``)
+        and queue its estimate for publication after the processing time."""
         if self.labels == "truth":
             self.perception.segmenter.labels = fr.labels
         rec = self._rec
@@ -407,8 +417,7 @@ class PerceptionEstimates:
         wall = time.perf_counter() - t0
         self.proc_wall_s.append(wall)
         proc = wall if self.processing_s is None else self.processing_s
-        t_start = max(t_done_ns, self.busy_until_ns)
-        t_pub = t_start + int(round(proc * 1e9))
+        t_pub = t_start + int(round(proc * 1e9)) + self.extra_ns
         self.busy_until_ns = t_pub
         r = rec.copy()
         r["t_frame_done_ns"] = t_done_ns
@@ -417,13 +426,15 @@ class PerceptionEstimates:
         f = int(r["flags"])
         if not (f & F_NEEDLE_FOUND and f & F_LAYERS_FOUND) or f & F_BAD_INPUT:
             self.invalid += 1
-        if self.keep_errors:
-            e = frame_errors(fr, world_layers(w), r, self.geom)
+        if layers is not None:
+            e = frame_errors(fr, layers, r, self.geom)
             if e is not None:
                 e["phase"] = fr.truth.phase
                 self.errors.append(e)
 
     def poll(self, t_ns: int, tissue, est_rec) -> bool:
+        if self.faulted:
+            return self._poll_faulted(t_ns, est_rec)
         t_done = self.next_start_ns + self.T_ns
         if t_ns >= t_done:
             self.next_start_ns = t_done
@@ -435,12 +446,45 @@ class PerceptionEstimates:
             # the frame that waited is rendered with the history as it was when it completed (it is in the past)
             t_w, self.waiting = self.waiting, None
             self._process(t_w)
+        return self._publish(t_ns, est_rec)
+
+    def _publish(self, t_ns: int, est_rec) -> bool:
         if self.pending and t_ns >= self.pending[0][0]:
             _, r = self.pending.pop(0)
             est_rec[()] = r
             self.published += 1
             return True
         return False
+
+    def _poll_faulted(self, t_ns: int, est_rec) -> bool:
+        """``poll`` with the fault hooks, in the daemon's order: the scanner renders every frame when its window
+        has passed (unless frames are stopped), the world's faults corrupt or hold it back (``world_faults``,
+        ``rt.daemon.faults.WorldFaults``), and the perception takes the newest frame available whenever it is
+        idle (older ones are replaced), unless it is dead (``perception_dead``) or slowed (``extra_ns``)."""
+        wf = self.world_faults
+        t_done = self.next_start_ns + self.T_ns
+        if t_ns >= t_done:
+            self.next_start_ns = t_done
+            if wf is None or not wf.frames_stopped:
+                fr = self.world.acquire(t_done - self.T_ns, self.hist.at, labels=self.labels == "truth")
+                self.frames += 1
+                img = fr.image if wf is None else wf.corrupt_frame(fr.image, t_done)
+                if img is not None:
+                    hold = 0 if wf is None else int(wf.hold_ns())
+                    fr.image = img.copy()  # the world's buffers are overwritten by the next acquisition
+                    if fr.labels is not None:
+                        fr.labels = fr.labels.copy()
+                    self.ready.append((t_done + hold, t_done, fr))
+        if self.ready and not self.perception_dead and t_ns >= self.busy_until_ns:
+            k = -1
+            for i, x in enumerate(self.ready):
+                if x[0] <= t_ns:
+                    k = i
+            if k >= 0:
+                t_av, _, fr = self.ready[k]
+                del self.ready[:k + 1]
+                self._perceive(fr, t_av, max(t_av, self.busy_until_ns))
+        return self._publish(t_ns, est_rec)
 
 
 # ---------------------------------------------------------------------------------------------- trial
@@ -547,8 +591,9 @@ def _perception(cfg, labels: str):
     return p
 
 
-def run_trial(spec: TrialSpec) -> dict:
-    """Run one lockstep trial; returns the outcome dict (see the module docstring) with the spec and timings."""
+def run_trial(spec: TrialSpec, hooks=None) -> dict:
+    """Run one lockstep trial; returns the outcome dict (see the module docstring) with the spec and timings.
+    ``hooks``: a ``LoopHooks`` (fault campaigns) or None."""
     from drivers.sim.tissue import Tissue
     from drivers.sim.world import SimWorld
     from rt.closed_loop import TruthEstimates
@@ -564,7 +609,8 @@ def run_trial(spec: TrialSpec) -> dict:
     if spec.estimates == "perception":
         perc = _perception(cfg, labels)
         proc = None if spec.processing_ms is None else spec.processing_ms * 1e-3
-        est = PerceptionEstimates(world, perc, labels=labels, processing_s=proc, inpaint=spec.inpaint)
+        est = PerceptionEstimates(world, perc, labels=labels, processing_s=proc, inpaint=spec.inpaint,
+                                  keep_errors=hooks is None)
     elif spec.estimates == "truth":
         lat = (0.5 * T + (spec.processing_ms or 50.0) * 1e-3,) * 2
         est = TruthEstimates(geom, p, T, lat, seed=int(spec.seed))
@@ -578,7 +624,7 @@ def run_trial(spec: TrialSpec) -> dict:
     else:
         raise TrialError(f"robot={spec.robot!r}: use 'can' or 'lag'")
     try:
-        out = _loop(cfg, spec, tissue, rob, est, p, T)
+        out = _loop(cfg, spec, tissue, rob, est, p, T, hooks, world)
     finally:
         rob.close()
     out["labels"] = labels
@@ -596,7 +642,57 @@ def run_trial(spec: TrialSpec) -> dict:
     return out
 
 
-def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
+class LoopHooks:
+    """Where a lockstep trial lets faults in: the points of the one loop that correspond to where the daemon's
+    processes apply a fault plan (``rt.daemon.faults``). The default methods do nothing; a fault campaign
+    (``retinject.experiments.chaos``) overrides them.
+
+    * ``begin(trial)``: once, before the first cycle; ``trial`` has the parts (``cfg``, ``tissue``
+      (evaluation eye), ``world``, ``robot``, ``estimates``, ``pump_device``, ``controller``, ``clock``, ``out``);
+    * ``before_cycle(t_ns)``: at the top of each cycle (world, drives, perception and pump faults due now);
+    * ``overruns(t_ns)``: the control periods missed in the last second (the scheduler's count; fault
+      ``overrun_storm``);
+    * ``command(t_ns)``: the operator command of this cycle (0 none);
+    * ``after_cycle(t_ns, gt)``: after ``Controller.step`` (record the cycle; ``gt``: the evaluation eye's truth);
+    * ``periods(t_ns)``: how many control periods this cycle took (1; more while the cycle overran: the
+      scheduler skips the deadlines that passed, the drives hold the last set-point meanwhile);
+    * ``finished(t_ns, state)``: True ends the trial (None: the default rule, a terminal state);
+    * ``end(t_ns)``: after the last cycle, with the drives still on the bus (shut them down, check them).
+    """
+
+    def begin(self, trial) -> None:
+        pass
+
+    def before_cycle(self, t_ns: int) -> None:
+        pass
+
+    def overruns(self, t_ns: int) -> int:
+        return 0
+
+    def command(self, t_ns: int) -> int:
+        return 0
+
+    def after_cycle(self, t_ns: int, gt) -> None:
+        pass
+
+    def periods(self, t_ns: int) -> int:
+        return 1
+
+    def finished(self, t_ns: int, state: int):
+        return None
+
+    def end(self, t_ns: int) -> None:
+        """After the last cycle, before the robot is closed (drives still on the bus)."""
+
+
+class _TrialParts:
+    """What ``LoopHooks.begin`` gets (attributes only)."""
+
+    def __init__(self, **kw) -> None:
+        self.__dict__.update(kw)
+
+
+def _loop(cfg, spec, tissue, rob, est, p, T, hooks=None, world=None) -> dict:
     from drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
     from rt.control.controller import Controller
     from rt.control.records import empty_command, empty_feedback
@@ -616,6 +712,9 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
     ctl.reset(clock.now_ns())
     pump.configure()
     pump_state, pump_vol = pump.state, 0.0
+    if hooks is not None:
+        hooks.begin(_TrialParts(cfg=cfg, tissue=tissue, world=world, robot=rob, estimates=est, pump_device=dev,
+                                pump=pump, controller=ctl, clock=clock, out=out, est_rec=est_rec, fb=fb))
     next_pump, pump_ns = 0, 20_000_000
     record_tip = getattr(est, "record_tip", None)
     n = int(spec.max_s / dt) + 1
@@ -631,8 +730,11 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
     max_rel = -math.inf
     st = int(State.INIT)
     band = spec.band_um * 1e-6
+    op = 0
     for k in range(n):
         t_ns = clock.now_ns()
+        if hooks is not None:
+            hooks.before_cycle(t_ns)
         if t_ns >= next_pump:
             pump_state, pump_vol = pump.service(int(out["pump_cmd"]))
             next_pump += pump_ns
@@ -645,7 +747,10 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
         rob.fill_feedback(fb, t_ns)
         fb["pump_state"] = int(pump_state)
         fb["pump_volume_ul"] = pump_vol
-        ctl.step(t_ns, est_rec, fb, 0, out)
+        if hooks is not None:
+            fb["overruns_1s"] = hooks.overruns(t_ns)
+            op = hooks.command(t_ns)
+        ctl.step(t_ns, est_rec, fb, op, out)
         st = int(out["state"])
         tip_z = gt.tip_xyz_m[2]
         L = gt.ilm_z_m + p * gt.thickness_m
@@ -674,12 +779,23 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
             trace.append((t_ns * 1e-9, st, tip_z, gt.ilm_z_m, gt.rpe_z_m, L, float(est_rec["tip_z_m"]),
                           float(est_rec["target_z_m"]), float(out["v_insert_m_s"])))
         rob.command(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), bool(out["quick_stop"]))
-        rob.step(dt)
-        clock.advance(dt_ns)
-        if st in _TERMINAL:
-            break
+        if hooks is None:
+            rob.step(dt)
+            clock.advance(dt_ns)
+            if st in _TERMINAL:
+                break
+        else:
+            hooks.after_cycle(t_ns, gt)
+            m = hooks.periods(t_ns)
+            rob.step(dt * m)
+            clock.advance(dt_ns * m)
+            end = hooks.finished(t_ns, st)
+            if end or (end is None and st in _TERMINAL):
+                break
         if st <= _IDLE and t_ns * 1e-9 > spec.max_idle_s:
             break  # never started (e.g. no valid estimate to start from)
+    if hooks is not None:
+        hooks.end(clock.now_ns())
     ie = np.abs(np.asarray(inj_err))
     injected = not math.isnan(t_inj1)
     inside = bool(len(inj_rel)) and all(0.0 < r < 1.0 for r in inj_rel)

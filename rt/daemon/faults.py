@@ -29,6 +29,19 @@ perception process
     perc_crash / perc_hang / perc_slow (``extra_ms`` per frame)
 control process
     overrun_storm        ``extra_ms`` of extra work per cycle for ``duration_s``
+
+Lockstep trials (``retinject.experiments.lockstep`` hooks, ``retinject experiment chaos``) apply the same plan
+entries at the same points of their single loop, on the simulated clock, and also host two groups that the
+daemon's plan does not carry (``LOCKSTEP_KINDS``):
+
+pump (the simulated syringe pump behind ``drivers.pump.PumpService``)
+    pump_stall           the motor stalls: the pump stops and answers with alarm ``?S``
+    pump_silent          the pump stops answering (cable pulled): every command times out
+    pump_no_start        the pump acknowledges ``RUN`` but never infuses
+operator (commands as the operator socket delivers them to the controller)
+    op_stop / op_estop / op_retract   the command at that moment
+    op_pause             PAUSE, then RESUME ``pause_s`` later
+    op_wrong             ``cmd`` (START, RESUME or INJECT) sent in a state that does not accept it
 """
 from __future__ import annotations
 
@@ -45,14 +58,17 @@ DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jum
 PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
 CONTROL_KINDS = {"overrun_storm"}
 ALL_KINDS = WORLD_KINDS | DRIVE_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
+PUMP_KINDS = {"pump_stall", "pump_silent", "pump_no_start"}
+OPERATOR_KINDS = {"op_stop", "op_estop", "op_retract", "op_pause", "op_wrong"}
+LOCKSTEP_KINDS = ALL_KINDS | PUMP_KINDS | OPERATOR_KINDS  # what a lockstep trial can host
 
 
-def validate_plan(plan: list) -> list[dict]:
-    """Check a fault plan; raise ValueError naming the bad entry."""
+def validate_plan(plan: list, kinds: set[str] = ALL_KINDS) -> list[dict]:
+    """Check a fault plan (entries of ``kinds``: the daemon's by default); raise ValueError naming the bad entry."""
     out = []
     for i, f in enumerate(plan or []):
-        if not isinstance(f, dict) or f.get("kind") not in ALL_KINDS:
-            raise ValueError(f"fault plan entry {i}: kind must be one of {sorted(ALL_KINDS)}, got {f!r}")
+        if not isinstance(f, dict) or f.get("kind") not in kinds:
+            raise ValueError(f"fault plan entry {i}: kind must be one of {sorted(kinds)}, got {f!r}")
         st = f.get("state", "APPROACH")
         if st not in State.__members__:
             raise ValueError(f"fault plan entry {i}: state {st!r} is not a supervisor state")
@@ -71,7 +87,7 @@ class Trigger:
     def __init__(self, plan: list[dict], kinds: set[str], status_slot) -> None:
         from rt.control.records import empty_command
 
-        self.items = [f for f in validate_plan(plan) if f["kind"] in kinds]
+        self.items = [f for f in validate_plan(plan, LOCKSTEP_KINDS) if f["kind"] in kinds]
         self.status = status_slot
         self._rec = empty_command()
         self._seen: dict[int, int] = {}  # state -> first time seen (ns)
@@ -99,24 +115,29 @@ class Trigger:
 
 
 class DriveFaults:
-    """Applies drive and bus faults to the simulated drives (in the drives process)."""
+    """Applies drive and bus faults to the simulated drives (in the drives process, or a lockstep trial's loop).
 
-    def __init__(self, plan: list, drives, status_slot=None, channel: str = "") -> None:
+    ``bus``: the bus class whose ``inject_state(channel, state)`` reaches every participant (default the
+    cross-process test bus; lockstep trials pass ``drivers.can.localbus.LocalBus``)."""
+
+    def __init__(self, plan: list, drives, status_slot=None, channel: str = "", bus=None) -> None:
         self.trigger = Trigger(plan, DRIVE_KINDS, status_slot) if (plan and status_slot is not None) else None
         self.drives = {d.node_id: d for d in drives}
         self.channel = channel
+        self.bus = bus
         self.fired: list[dict] = []
 
-    def poll(self, now_ns: int) -> None:
+    def poll(self, now_ns: int, now_s: float | None = None) -> None:
+        """Apply the faults due at ``now_ns`` (trigger clock); ``now_s``: the drives' clock (default monotonic)."""
         if self.trigger is None:
             return
         for f in self.trigger.due(now_ns):
             self.fired.append(f)
-            self._apply(f)
+            self._apply(f, now_s)
 
-    def _apply(self, f: dict) -> None:
+    def _apply(self, f: dict, now_s: float | None = None) -> None:
         k = f["kind"]
-        now_s = time.monotonic()
+        now_s = time.monotonic() if now_s is None else now_s
         d = self.drives.get(int(f.get("node", next(iter(self.drives)))))
         if d is None and k != "bus_error":
             raise ValueError(f"fault {k}: no drive with node id {f.get('node')}")
@@ -135,10 +156,12 @@ class DriveFaults:
         elif k == "bus_error":
             from can import BusState
 
-            from drivers.can.testbus import UdsBus
+            bus = self.bus
+            if bus is None:
+                from drivers.can.testbus import UdsBus as bus
 
             st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
-            UdsBus.inject_state(self.channel, st)
+            bus.inject_state(self.channel, st)
 
 
 class WorldFaults:
