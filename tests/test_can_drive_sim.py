@@ -240,6 +240,27 @@ def test_heartbeat_consumer_and_sync_watchdog_stop_the_drive():
     assert h2.emcys() == [EMCY_SYNC_LOST] and h2.d.state is DS402.QUICK_STOP_ACTIVE
 
 
+def test_a_drive_off_the_bus_is_stopped_by_its_own_watchdogs():
+    """Regression (found by ``retinject experiment chaos``, seed 6): a drive that went bus-off kept moving at its
+    last set-point until it came back, because its SYNC watchdog / heartbeat consumer were not run while off the
+    bus; the depth axis then carried the needle ~200 um deeper after the master had quick-stopped the others."""
+    for what in ("sync", "heartbeat"):
+        h = H()
+        if what == "sync":
+            assert h.write(0x1006, 0, "<I", 2000) == 0
+        else:
+            assert h.write(0x1016, 1, "<I", (0x7F << 16) | 100) == 0
+        assert h.write(0x605A, 0, "<h", 6) == 0
+        h.enable()
+        h.rpdo(0x0F, 5000)
+        h.run(0.1, sync_every=0.002, hb_every=0.05)
+        assert h.d.state is DS402.OPERATION_ENABLED and h.d.velocity_counts_s > 0
+        h.d.go_bus_off(2.0, h.t)
+        h.run(0.2, sync_every=0.002, hb_every=0.05)  # the master goes on, the drive hears none of it
+        assert h.d.state is DS402.QUICK_STOP_ACTIVE and h.d.velocity_counts_s == 0, what
+        assert h.d.bus_off_until > h.t  # still off the bus: stopped by itself
+
+
 def test_fault_injection_hooks_by_sdo_object_0x2F00():
     h = H()
     h.enable()

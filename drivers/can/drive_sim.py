@@ -334,6 +334,9 @@ class SimDrive:
             self._emcy(EMCY_BUS_OFF_RECOVERED)
         if now_s < self.bus_off_until:
             self._advance(now_s)
+            # the firmware's timers run on while the CAN controller is off the bus: it hears no SYNC and no
+            # heartbeat, so its SYNC watchdog / heartbeat consumer stop the motor (0x6007) as for a dead master
+            self._watchdogs(now_s)
             self._out.clear()
             return []
         self._advance(now_s)
@@ -348,24 +351,26 @@ class SimDrive:
             if not self.heartbeat_stopped:
                 self._out.append(can.Message(arbitration_id=0x700 + self.node_id, data=bytes([self.nmt]),
                                              is_extended_id=False))
-        # heartbeat consumer
+        self._watchdogs(now_s)
+        if self.nmt == NMT_OPERATIONAL:
+            for p in self._tpdos:
+                if p.cob is not None and p.ttype >= 254:
+                    self._event_tpdo(p, now_s)
+        return self._flush(now_s)
+
+    def _watchdogs(self, now_s: float) -> None:
+        """Heartbeat consumer (0x1016) and SYNC watchdog (0x1006): loss -> EMCY and the 0x6007 reaction."""
         hc = self.values.get((0x1016, 1), 0)
         if hc and self._hb_consumer_last is not None:
             t_ms = hc & 0xFFFF
             if t_ms and now_s - self._hb_consumer_last > t_ms * 1e-3:
                 self._hb_consumer_last = None
                 self._comm_lost(EMCY_HEARTBEAT, now_s)
-        # SYNC watchdog
         period_us = self.values.get((0x1006, 0), 0)
         if period_us and self._last_sync is not None and self.nmt == NMT_OPERATIONAL:
             if now_s - self._last_sync > max(10 * period_us * 1e-6, SYNC_WATCHDOG_MIN_S):
                 self._last_sync = None
                 self._comm_lost(EMCY_SYNC_LOST, now_s)
-        if self.nmt == NMT_OPERATIONAL:
-            for p in self._tpdos:
-                if p.cob is not None and p.ttype >= 254:
-                    self._event_tpdo(p, now_s)
-        return self._flush(now_s)
 
     # ---- fault injection ----------------------------------------------------------------------------------
     def raise_fault(self, code: int, now_s: float | None = None) -> None:
