@@ -20,7 +20,7 @@ import traceback
 ENGINES = ("auto", "local", "ray", "dask")
 
 
-def _safe_run(spec_dict: dict) -> dict:
+def _safe_run_trial(spec_dict: dict) -> dict:
     """Worker entry: one trial; failures come back as a record with ``error`` instead of killing the campaign."""
     from retinject.experiments.lockstep import TrialSpec, run_trial
 
@@ -55,8 +55,10 @@ def _engine(name: str) -> str:
     return "local"
 
 
-def run_many(specs: list, workers: int | None = None, engine: str = "auto", progress=None) -> tuple[list[dict], dict]:
-    """Run the trial specs; returns (results in spec order, info: engine, workers, wall_s)."""
+def run_many(specs: list, workers: int | None = None, engine: str = "auto", progress=None, fn=None) -> tuple[list[dict], dict]:
+    """Run the trial specs; returns (results in spec order, info: engine, workers, wall_s). ``fn``: the worker,
+    a module-level function of ``spec.as_dict()`` (default: ``run_trial`` of a ``TrialSpec``, errors caught)."""
+    _safe_run = fn or _safe_run_trial
     eng = _engine(engine)
     workers = max(1, int(workers or os.cpu_count() or 1))
     dicts = [s.as_dict() for s in specs]
