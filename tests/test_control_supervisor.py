@@ -140,3 +140,32 @@ def test_transition_table():
     sup = Supervisor()
     assert not sup.go(S.HOLD, R.TARGET_REACHED, 1) and sup.illegal == 1 and sup.state == S.INIT
     assert sup.go(S.IDLE, R.DRIVES_READY, 2) and sup.reason == R.DRIVES_READY and sup.since_ns == 2
+
+
+def _stop_time_s(late_periods: int) -> tuple[float, float]:
+    """STOP at full approach speed; every cycle after it takes ``1 + late_periods`` control periods (overruns).
+    Returns (simulated time to rest, travel during the stop in m)."""
+    lp = loop_in(S.APPROACH)
+    for _ in range(150):
+        lp.cycle()
+    ctl = lp.controller
+    s0 = lp.robot.tip_xyz()[2]
+    t0 = lp.clock.now_ns()
+    st = lp.cycle(C.STOP)
+    assert st == S.STOPPING
+    while st == S.STOPPING and lp.clock.now_ns() - t0 < 2e9:
+        lp.robot.step(ctl.dt * late_periods)  # the drives hold the last set-point while the cycle overruns
+        lp.clock.advance(ctl.dt_ns * late_periods)
+        st = lp.cycle()
+    return (lp.clock.now_ns() - t0) * 1e-9, lp.robot.tip_xyz()[2] - s0
+
+
+def test_a_stop_decelerates_in_real_time_when_cycles_overrun():
+    """Regression (found by ``retinject experiment chaos``, seed 129): during an overrun storm each control step
+    covered 3 periods but the smoother advanced one, so the jerk-limited stop took 3x as long and travelled 3x
+    as far (10 um past the braking distance at 0.1 mm/s)."""
+    t1, d1 = _stop_time_s(0)
+    t3, d3 = _stop_time_s(2)
+    assert d1 > 5e-6  # it was moving
+    assert abs(t3 - t1) <= 0.02, (t1, t3)  # the same stop in time (a few late periods of rounding)
+    assert d3 <= d1 * 1.15 + 1e-6, (d1, d3)

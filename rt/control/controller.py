@@ -72,6 +72,7 @@ _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCm
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
 _HOLDING = frozenset({_HOLD, _INJECT, _INJECTED})
+_MAX_CATCH_UP = 64  # at most this many smoother periods in one late cycle (128 ms at 500 Hz)
 
 
 class Controller:
@@ -132,6 +133,7 @@ class Controller:
         self.ring.clear()
         self.smoother.reset()
         self.cycle = 0
+        self.last_now_ns = -1  # time of the previous step (ns), -1 before the first
         self.last_seq = -1
         self.has_est = False
         self.e_seq = -1
@@ -473,7 +475,22 @@ class Controller:
             self.clamp_count += 1
             tvz = c
         sm = self.smoother
-        if not sm.update(tv, tvz):
+        # the set-points follow the time that passed: after a late cycle (missed periods: host pause, overrun
+        # storm) the smoother steps once per elapsed period, so that a stop decelerates at a_max in real time and
+        # not at a_max / (1 + missed) (found by the chaos campaign: an overrun storm lengthened the braking)
+        m = 1
+        if self.last_now_ns >= 0:
+            el = now_ns - self.last_now_ns
+            if el > self.dt_ns + (self.dt_ns >> 1):
+                m = (el + (self.dt_ns >> 1)) // self.dt_ns
+                if m > _MAX_CATCH_UP:
+                    m = _MAX_CATCH_UP
+        self.last_now_ns = now_ns
+        ok = sm.update(tv, tvz)
+        while ok and m > 1:
+            ok = sm.update(tv, tvz)
+            m -= 1
+        if not ok:
             flags |= CF_RUCKIG_FALLBACK
             self.ruckig_errors += 1
             if st != _STOPPING and st != _FAULT and st != _ESTOP:
