@@ -4,6 +4,7 @@
 * ``targeting``: Table II (virtual layer vs fixed point, p x v_max x N eyes), closed loop, lockstep or real time,
   with ablations; writes trials.jsonl (replayable), cells.csv, summary.json and report.html + PNGs.
 * ``faults``: the fault suite (``retinject.experiments.faults``), when that module is installed.
+* ``chaos``: randomized fault campaigns over lockstep trials (``retinject.experiments.chaos``).
 
 ``--json``: one JSON object on the last line of standard output.
 """
@@ -17,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-HELP = "the paper's protocols and the fault suite: accuracy|targeting|faults"
+HELP = "the paper's protocols, the fault suite and randomized fault campaigns: accuracy|targeting|faults|chaos"
 
 
 def _csv(kind):
@@ -94,6 +95,19 @@ def add_arguments(p) -> None:
     else:
         f.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     f.set_defaults(_faults_module=fm is not None)
+
+    c = sub.add_parser("chaos", help="randomized fault campaigns: lockstep trials with faults drawn in kind, "
+                                     "parameters and moment; invariants checked on every trial")
+    c.add_argument("--trials", type=int, default=100, help="number of trials (default 100)")
+    c.add_argument("--seed", type=int, default=0, help="first trial seed (trial i uses seed + i)")
+    c.add_argument("--replay", type=int, nargs="+", metavar="SEED", help="run exactly these trial seeds again")
+    c.add_argument("--workers", type=int, default=None, help="parallel trials (default: CPU cores)")
+    c.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="local",
+                   help="where trials run (default local processes)")
+    c.add_argument("--labels", choices=("model", "truth"), default="model",
+                   help="segmentation: the ONNX segmenter (default, the real perception) or the renderer's exact labels")
+    c.add_argument("--out", default=None, help="output directory (default runs/experiment-chaos)")
+    c.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
 
 def _progress(done, total, r):
@@ -237,6 +251,55 @@ def _faults(args) -> int:
     return int(importlib.import_module("retinject.experiments.faults").run(args) or 0)
 
 
+def _chaos(args) -> int:
+    from retinject.errors import UserError
+    from retinject.experiments import chaos
+    from retinject.experiments.lockstep import model_available
+
+    if not 1 <= args.trials <= 1_000_000:
+        raise UserError(f"--trials {args.trials}: use 1..1000000")
+    if not 0 <= args.seed < 2**31:
+        raise UserError(f"--seed {args.seed}: use 0..2^31-1")
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise UserError(f"--workers {args.workers}: use 1..256")
+    if args.labels == "model":
+        from retinject.config import load_config
+
+        if not model_available(load_config()):
+            raise UserError("the segmenter model is not there (models/onnx/segmenter.onnx): use --labels truth")
+    out = Path(args.out or "runs/experiment-chaos")
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(args.replay) if args.replay else args.trials
+    print(f"running {n} randomized fault trials (lockstep, {args.labels} labels)", file=sys.stderr)
+    try:
+        summary, results = chaos.run_campaign(args.trials, args.seed, args.replay, labels=args.labels,
+                                              workers=args.workers, engine=args.engine, out_dir=str(out),
+                                              progress=chaos.progress_line)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    with (out / "trials.jsonl").open("w") as f:
+        for r in results:
+            f.write(json.dumps(r, default=str) + "\n")
+    summary["command"] = "retinject experiment " + " ".join(sys.argv[2:])
+    summary["labels"] = args.labels
+    summary["cpus"] = os.cpu_count()
+    try:
+        summary["load_avg"] = list(os.getloadavg())
+    except OSError:
+        summary["load_avg"] = None
+    if args.replay:
+        summary["replayed"] = [{"seed": r["seed"], "record_sha": r.get("record_sha"), "kinds": r.get("kinds"),
+                                "final_state": r.get("final_state"), "violations": r.get("violations")} for r in results]
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    chaos.table(summary, sys.stderr)
+    for x in summary["violations"]:
+        print(f"VIOLATION seed {x['seed']} {x['fault']} [{x['invariant']}]: {x['detail']}  "
+              f"(replay: retinject experiment chaos --replay {x['seed']})", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary, default=str))
+    return 1 if summary["violations"] else 0
+
+
 def run(args) -> int:
     from retinject.errors import UserError
 
@@ -246,4 +309,6 @@ def run(args) -> int:
         return _targeting(args)
     if args.experiment == "faults":
         return _faults(args)
-    raise UserError("choose an experiment: accuracy, targeting or faults (retinject experiment --help)")
+    if args.experiment == "chaos":
+        return _chaos(args)
+    raise UserError("choose an experiment: accuracy, targeting, faults or chaos (retinject experiment --help)")

@@ -146,7 +146,7 @@ def draw(seed: int) -> dict:
     d0 = _u(rng, lo, hi)
     plan.append({"kind": k0, "state": st, "delay_s": round(d0, 4), "moment": m0, **KINDS[k0][2](rng)})
     if n == 2:
-        k1 = str(rng.choice([k for k in kinds if k != k0]))
+        k1 = str(rng.choice([k for k in kinds if k != k0 and m0 in KINDS[k][1]]))
         plan.append({"kind": k1, "state": st, "delay_s": round(d0 + _u(rng, 0.0, 0.3), 4), "moment": m0,
                      **KINDS[k1][2](rng)})
     return {"seed": int(seed), "p": float(rng.choice([0.4, 0.6])), "v_max_mm_s": float(rng.choice([0.3, 0.4])),
@@ -184,6 +184,7 @@ class ChaosHooks:
         self.fired: list[dict] = []
         self.exceptions: list[str] = []
         self.drives_end: dict = {}
+        self.ctl_cycles = None  # Controller.step calls in the trial (end)
 
     # -- set-up
     def begin(self, t) -> None:
@@ -359,6 +360,7 @@ class ChaosHooks:
         """Drives at the end: at rest, holding or quick-stopped; then shut down and disabled."""
         from drivers.can.drive_sim import DS402
 
+        self.ctl_cycles = int(self.t.controller.cycle)
         rob = self.t.robot
         cpm_m = float(self.t.cfg.robot.counts_per_mm) * 1e3
         d = self.drives_end
@@ -471,6 +473,8 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
     cyc = r["cycle"]
     if not (cyc[0] == 1 and np.all(np.diff(cyc) == 1)) or np.any(np.diff(r["t_ns"]) <= 0):
         bad(plan_names, "record", f"cycle numbers not 1..{n} without gaps or time not increasing")
+    if hooks.ctl_cycles is not None and hooks.ctl_cycles != n:
+        bad(plan_names, "record", f"{hooks.ctl_cycles} control cycles ran, {n} recorded")
     # rpe
     margin = r["rpe_z"] - r["tip_z"]
     res["min_rpe_margin_um"] = float(margin.min() * 1e6)

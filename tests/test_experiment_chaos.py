@@ -1,0 +1,166 @@
+"""Randomized fault campaigns (``retinject experiment chaos``): the draw, the invariant checks, a small campaign
+with the real perception, replay, and the command line."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from retinject.experiments import chaos
+from rt.daemon.faults import ALL_KINDS, LOCKSTEP_KINDS, OPERATOR_KINDS, PUMP_KINDS
+from rt.states import Reason, State
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_draw_is_deterministic_and_covers_every_kind_and_moment():
+    assert chaos.draw(7) == chaos.draw(7)
+    assert chaos.draw(7) != chaos.draw(8)
+    kinds, moments, two = set(), set(), 0
+    for s in range(3000):
+        d = chaos.draw(s)
+        assert d["p"] in (0.4, 0.6) and d["v_max_mm_s"] in (0.3, 0.4)
+        assert 1 <= len(d["plan"]) <= 2
+        two += len(d["plan"]) == 2
+        for f in d["plan"]:
+            kinds.add(f["kind"])
+            moments.add(f["moment"])
+            assert f["moment"] in chaos.KINDS[f["kind"]][1]
+            assert f["state"] == chaos.MOMENTS[f["moment"]][0]
+        if len(d["plan"]) == 2:  # overlapping: same anchor, the second within 0.3 s of the first
+            a, b = d["plan"]
+            assert a["kind"] != b["kind"] and 0.0 <= b["delay_s"] - a["delay_s"] <= 0.3 + 1e-9
+    # every OCT, perception, CAN/drive and control fault of the suite, and the lockstep-only pump/operator ones
+    assert kinds == set(chaos.KINDS) == LOCKSTEP_KINDS
+    assert ALL_KINDS | PUMP_KINDS | OPERATOR_KINDS <= kinds
+    assert moments == set(chaos.MOMENTS)
+    assert 0.25 < two / 3000 < 0.35
+
+
+class _FakeHooks:
+    """A recorded trial made up by hand, to show that ``check`` finds what it must."""
+
+    def __init__(self, states, tip_z, rpe_z, v_cmd, reasons=None):
+        n = len(states)
+        self.rec = np.zeros(n, np.dtype(list(chaos._REC_FIELDS)))
+        self.rec["t_ns"] = np.arange(n) * 2_000_000
+        self.rec["cycle"] = np.arange(1, n + 1)
+        self.rec["state"] = states
+        self.rec["reason"] = reasons if reasons is not None else 0
+        self.rec["tip_z"] = tip_z
+        self.rec["rpe_z"] = rpe_z
+        self.rec["v_cmd"] = v_cmd
+        self.n = n
+        self.plan, self.fired, self.exceptions = [], [], []
+        self.drives_end = {}
+        self.dt_ns = 2_000_000
+        self.safe_since = int(self.rec["t_ns"][n // 2])
+        self.ctl_cycles = n
+
+
+def _cfg():
+    from retinject.config import load_config
+
+    return load_config()
+
+
+def test_check_finds_a_tip_past_the_rpe_and_motion_deeper_after_a_stop():
+    n = 1200
+    st = np.full(n, int(State.INSERT))
+    st[400:] = int(State.STOPPING)
+    st[500:] = int(State.FAULT)
+    tip = np.linspace(1.0e-3, 1.3e-3, n)  # keeps going deeper after the stop: 200 um
+    rpe = np.full(n, 1.25e-3)
+    h = _FakeHooks(st, tip, rpe, np.full(n, 0.1e-3), np.where(st == int(State.INSERT), 10, int(Reason.ESTIMATE_STALE)))
+    res = {"seed": 5}
+    v = chaos.check(res, h, _cfg())
+    inv = {x["invariant"] for x in v}
+    assert {"rpe", "deeper"} <= inv, v
+    assert all(x["seed"] == 5 for x in v)
+    # the same trial with the tip standing still after the stop passes those two
+    tip2 = tip.copy()
+    tip2[400:] = tip[400]
+    v2 = chaos.check({"seed": 5}, _FakeHooks(st, tip2, rpe, np.full(n, 0.1e-3)), _cfg())
+    assert not {"rpe", "deeper"} & {x["invariant"] for x in v2}, v2
+
+
+def test_check_finds_gaps_in_the_record_and_an_unsafe_end():
+    n = 800
+    st = np.full(n, int(State.INSERT))
+    h = _FakeHooks(st, np.full(n, 1e-3), np.full(n, 2e-3), np.zeros(n))
+    h.rec["cycle"][300:] += 1  # one cycle missing
+    h.safe_since = None
+    v = chaos.check({"seed": 1}, h, _cfg())
+    inv = {x["invariant"] for x in v}
+    assert "record" in inv and "safe_state" in inv, v
+
+
+# the handful of trials CI runs: short moments of every group, and the regression seed 6 (a bus-off depth
+# drive kept moving before the drives' watchdogs ran while off the bus)
+CI_SEEDS = (6, 3, 5, 10, 14, 21, 29, 36, 129)
+
+
+@pytest.fixture(scope="module")
+def small_campaign():
+    from retinject.experiments.lockstep import model_available
+
+    if not model_available(_cfg()):
+        pytest.skip("no segmenter model (models/onnx/segmenter.onnx)")
+    summary, results = chaos.run_campaign(0, replay=list(CI_SEEDS), labels="model", workers=1)
+    return summary, results
+
+
+def test_small_campaign_with_the_real_perception_has_no_violations(small_campaign):
+    summary, results = small_campaign
+    assert summary["trials"] == len(CI_SEEDS)
+    assert summary["violations"] == [], summary["violations"]
+    for r in results:
+        assert r["labels"] == "model"
+        assert r["cycles"] > 100 and r["record_sha"]
+        assert all(f["fired"] for f in r["faults"]), r["faults"]
+        assert r["final_state"] in ("FAULT", "ESTOP", "DONE")
+    by = summary["faults_by_kind"]
+    assert by["drive_bus_off"]["detected"] >= 1
+    assert {"trials", "violations", "faults_by_kind", "wall_s"} <= set(summary)
+
+
+def test_replay_reproduces_the_same_record(small_campaign):
+    _, results = small_campaign
+    r0 = next(r for r in results if r["seed"] == 6)
+    r1 = chaos.run_chaos_trial(6, labels="model")
+    assert r1["record_sha"] == r0["record_sha"]
+    assert r1["faults"] == r0["faults"] and r1["violations"] == []
+
+
+def test_a_trial_that_raises_is_a_violation_not_a_crash(monkeypatch):
+    from retinject.experiments import lockstep
+
+    def boom(spec, hooks=None):
+        raise RuntimeError("controller blew up")
+    monkeypatch.setattr(lockstep, "run_trial", boom)
+    r = chaos.run_chaos_trial(3, labels="truth")
+    assert [x["invariant"] for x in r["violations"]] == ["exception"]
+    assert "controller blew up" in r["violations"][0]["detail"] and r["violations"][0]["seed"] == 3
+
+
+@pytest.mark.parametrize("argv, msg", [(["--trials", "0"], "--trials"), (["--seed", "-1"], "--seed"),
+                                       (["--workers", "0"], "--workers")])
+def test_cli_rejects_bad_arguments_with_one_line(argv, msg, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "retinject.cli", "experiment", "chaos", *argv, "--out", str(tmp_path)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_cli_replay_prints_the_json_summary(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "retinject.cli", "experiment", "chaos", "--replay", "10", "--json",
+                        "--labels", "truth", "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["trials"] == 1 and s["violations"] == [] and s["replayed"][0]["seed"] == 10
+    assert s["replayed"][0]["record_sha"]
+    assert (tmp_path / "trials.jsonl").exists() and (tmp_path / "summary.json").exists()
