@@ -282,9 +282,10 @@ def test_fault_injection_hooks_by_sdo_object_0x2F00():
     h.run(0.001)
     assert len(h.frames(0x180 + NID)) == 1
     h.d.delay_s = 0.0
-    p = h.d.position_counts
-    assert h.write(0x2F00, 5, "<i", 4000) == 0  # position jump
-    assert h.d.position_counts == p + 4000
+    p, pm = h.d.position_counts, h.d.position_m
+    assert h.write(0x2F00, 5, "<i", 4000) == 0  # position jump: an encoder glitch
+    assert h.d.position_counts == p + 4000 and h.read(0x6064, 0, "<i") == round(p + 4000)
+    assert h.d.position_m == pm  # the motor did not move (regression: it used to teleport, chaos seed 1018)
     assert h.write(0x2F00, 6, "<I", 50) == 0  # bus-off for 50 ms
     h.out.clear()
     h.run(0.04, sync_every=0.002)

@@ -44,7 +44,8 @@ python-can's ``virtual`` interface in one process: ``master_bus = can.Bus(interf
 ``Cia402Master.configure``. The simulated world reads axis positions either with ``on_step(now_s, runner)``
 (a callback after every poll) or from ``positions_out``: a caller-owned float64 array of shape (n_drives,)
 (may be a view into shared memory) that the runner overwrites with positions in metres after every poll;
-``drive.position_counts`` / ``drive.position_m`` give them per drive.
+``drive.position_counts`` (the encoder's reading, as 0x6064 reports it) / ``drive.position_m`` (where the motor
+really is) give them per drive; they differ only after an injected encoder glitch (``jump_position``).
 """
 from __future__ import annotations
 
@@ -236,6 +237,7 @@ class SimDrive:
         self.ignore_rpdo = False
         self.delay_s = 0.0
         self.bus_off_until = -1.0
+        self.encoder_offset = 0.0  # counts added to the position actual value (injected encoder glitch)
         self._delayed.clear()
         self._reset_comm_state(now)
         self.state = DS402.SWITCH_ON_DISABLED
@@ -275,7 +277,8 @@ class SimDrive:
     # ---- public model API ---------------------------------------------------------------------------------
     @property
     def position_counts(self) -> float:
-        return self.pos
+        """The encoder's reading (what 0x6064 reports; includes an injected glitch), counts."""
+        return self.pos + self.encoder_offset
 
     @property
     def velocity_counts_s(self) -> float:
@@ -283,6 +286,7 @@ class SimDrive:
 
     @property
     def position_m(self) -> float:
+        """Where the motor really is (m): the simulated world places the needle from this."""
         return self.pos / (self.counts_per_mm * 1e3)
 
     @property
@@ -378,8 +382,9 @@ class SimDrive:
         self._fault(int(code) & 0xFFFF)
 
     def jump_position(self, counts: float) -> None:
-        """Make the position actual value jump by ``counts`` (encoder glitch)."""
-        self.pos += float(counts)
+        """Make the position actual value jump by ``counts`` (encoder glitch: the reading jumps, the motor
+        does not move; a physical 0.5 mm step in one cycle is impossible for the stage)."""
+        self.encoder_offset += float(counts)
         self._sync_actuals()
 
     def go_bus_off(self, duration_s: float, now_s: float) -> None:
@@ -596,7 +601,7 @@ class SimDrive:
 
     def _sync_actuals(self) -> None:
         v = self.values
-        v[(0x6064, 0)] = max(-(2**31), min(2**31 - 1, int(round(self.pos))))
+        v[(0x6064, 0)] = max(-(2**31), min(2**31 - 1, int(round(self.pos + self.encoder_offset))))
         v[(0x606C, 0)] = max(-(2**31), min(2**31 - 1, int(round(self.vel))))
         v[(0x6041, 0)] = self.statusword
 

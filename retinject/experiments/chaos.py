@@ -20,7 +20,9 @@ operator command, drive status, missed periods). Invariants checked on every tri
 ``rpe``            the true tip never reaches the true (deformed) RPE;
 ``deeper``         from the first stop on (STOPPING/FAULT/ESTOP, an accepted RETRACT, a PAUSE until its RESUME)
                    the true tip never goes deeper than the braking distance the stop had (jerk-limited from
-                   the commanded speed and acceleration at that cycle, or the drives' quick stop) + 3 um;
+                   the commanded speed and acceleration at that cycle, or the drives' quick stop) + 3 um; when
+                   a drive is off the bus (``drive_bus_off``, ``bus_error`` off) nothing reaches it and it stops
+                   by its own SYNC watchdog: + the distance of that window (100 ms) at the speed of the moment;
 ``detected``       every fault that must be detected (``expectation``) is: the first stop comes within its
                    documented bound (``docs/FAULTS.md``, from the fault or, for pump faults, from the start of
                    the injection), with one of its documented reasons;
@@ -448,12 +450,18 @@ def expectation(f: dict, cfg, t_inject_ns: int | None) -> dict:
     return {**e, "detect": "none", "reaction": "pause"}
 
 
+def _deaf(f: dict) -> bool:
+    """The fault takes a drive off the bus (it hears neither the stop nor the quick stop)."""
+    return f["kind"] == "drive_bus_off" or (f["kind"] == "bus_error" and f.get("bus_state", "off") == "off")
+
+
 def _name(v, enum):
     return enum(int(v)).name if int(v) in enum._value2member_map_ else str(int(v))
 
 
 def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
     """Every invariant the trial violates (see the module docstring); fills the per-fault outcome in ``res``."""
+    from drivers.can.drive_sim import SYNC_WATCHDOG_MIN_S
     from rt.control import law
 
     seed = res["seed"]
@@ -507,6 +515,9 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
         allow = sin_a * max(law.braking_distance(max(vi, 0.0), a_max, j_max, ai if vi > 0 else 0.0),
                             max(v_true, 0.0) ** 2 / (2 * qs), law.braking_distance(max(v_true, 0.0), a_max, j_max, 0.0))
         allow += DEEPER_MARGIN_M
+        if what == "stop" and any(_deaf(f) and f["fired_ns"] <= t[i0] for f in hooks.fired):
+            # nothing reaches a drive off the bus: it runs on until its own SYNC watchdog stops it
+            allow += max(v_true, 0.0) * sin_a * (SYNC_WATCHDOG_MIN_S + 2 * hooks.dt_ns * 1e-9)
         deeper = float(r["tip_z"][i0:i1].max() - r["tip_z"][i0])
         if what == "stop":
             res["deeper_after_stop_um"] = deeper * 1e6
