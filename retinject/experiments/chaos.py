@@ -215,6 +215,7 @@ class ChaosHooks:
         self.op_now = 0
         self.op_fault = None
         self.safe_since = None
+        self.seen: set[int] = set()  # supervisor states entered so far
 
     def _fire(self, f: dict, t_ns: int) -> dict:
         """Note that the trigger's copy ``f`` fired; returns the plan's own entry (where outcomes go)."""
@@ -333,6 +334,7 @@ class ChaosHooks:
         r["quick_stop"] = int(out["quick_stop"])
         r["missed"] = self.missed
         r["pump_state"] = int(fb["pump_state"])
+        self.seen.add(int(out["state"]))
         if self.op_fault is not None:
             self.op_fault.setdefault("applied", []).append({"cmd": Command(self.op_now).name, "cycle": int(out["cycle"]),
                                                             "refused": int(out["refused_cmd"]) == self.op_now})
@@ -351,7 +353,9 @@ class ChaosHooks:
         if state in _SAFE_END and abs(float(self.t.out["v_insert_m_s"])) < 1e-12:
             if self.safe_since is None:
                 self.safe_since = t_ns
-            pending = [f for f in self.plan if "fired_ns" not in f and f.get("state") not in ("RETRACT",)]
+            # a fault still to fire whose state was entered fires within its delay (a state not entered by now
+            # never will be: the trial is in a terminal state)
+            pending = [f for f in self.plan if "fired_ns" not in f and int(State[f["state"]]) in self.seen]
             if t_ns - self.safe_since >= HOLD_S * 1e9 and (not pending or t_ns - self.safe_since >= 3 * HOLD_S * 1e9):
                 return True
         else:
