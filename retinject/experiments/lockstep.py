@@ -469,7 +469,7 @@ class PerceptionEstimates:
                 fr = self.world.acquire(t_done - self.T_ns, self.hist.at, labels=self.labels == "truth")
                 self.frames += 1
                 img = fr.image if wf is None else wf.corrupt_frame(fr.image, t_done)
-                if img is not None:
+                if img is not None and not self.perception_dead:  # (nobody would ever take it)
                     hold = 0 if wf is None else int(wf.hold_ns())
                     fr.image = img.copy()  # the world's buffers are overwritten by the next acquisition
                     if fr.labels is not None:
