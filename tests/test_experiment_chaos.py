@@ -164,3 +164,22 @@ def test_cli_replay_prints_the_json_summary(tmp_path):
     assert s["trials"] == 1 and s["violations"] == [] and s["replayed"][0]["seed"] == 10
     assert s["replayed"][0]["record_sha"]
     assert (tmp_path / "trials.jsonl").exists() and (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.parametrize("paused, late", [(True, False), (False, True)])
+def test_detection_bound_of_an_image_fault_starts_when_the_insertion_resumes(paused, late):
+    """An OCT fault while PAUSED is seen on RESUME (the needle holds still meanwhile, the image is not watched);
+    the same delay from a moving insertion violates the bound."""
+    n = 2500
+    st = np.full(n, int(State.INSERT))
+    i_f, i_stop = 500, 500 + 800  # fault at 1 s, stop 1.6 s later (bound for oct_stop ~710 ms)
+    if paused:
+        st[400:1250] = int(State.PAUSED)  # resumed at 2.5 s, stopped 0.1 s later
+    st[i_stop:] = int(State.FAULT)
+    reasons = np.where(st == int(State.FAULT), int(Reason.ESTIMATE_STALE), 0)
+    h = _FakeHooks(st, np.full(n, 1e-3), np.full(n, 2e-3), np.zeros(n), reasons)
+    f = {"kind": "oct_stop", "state": "INSERT", "delay_s": 0.5, "moment": "inside", "idx": 0,
+         "fired_ns": int(h.rec["t_ns"][i_f]), "state_at_fire": State(int(st[i_f])).name}
+    h.plan, h.fired = [f], [f]
+    v = chaos.check({"seed": 9}, h, _cfg())
+    assert ("detected" in {x["invariant"] for x in v}) is late, v

@@ -545,6 +545,11 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
             continue
         o["fired"] = True
         ex = expectation(f, cfg, int(t_inject) if t_inject is not None else None)
+        if KINDS[f["kind"]][0] in ("oct", "perception"):
+            # while PAUSED the needle holds still and the image is not watched: the bound starts on RESUME
+            j = np.nonzero((t >= ex["t_from_ns"]) & (state != int(State.PAUSED)))[0]
+            if len(j):
+                ex["t_from_ns"] = int(t[j[0]])
         o.update({"detect": ex["detect"], "bound_ms": ex["bound_ms"], "reaction": ex["reaction"]})
         reasons_ok.update(ex["reasons"])
         if ex["detect"] == "must":
