@@ -573,7 +573,7 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
             bad(f["kind"], "safe_state", f"{f['applied'][0]['cmd']} accepted in {f['state_at_fire']}")
         out_faults.append(o)
     res["faults"] = out_faults
-    res["spontaneous_stop"] = spont
+    res["spontaneous_stop"] = bool(spont)
     if len(stop_i) and not spont:
         rs = _name(r["reason"][stop_i[0]], Reason)
         res["stop_reason"] = rs
