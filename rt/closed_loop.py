@@ -259,8 +259,8 @@ class ClosedLoop:
         self._reached = self._injected = False
         self.gt = None
 
-    def cycle(self, op_cmd: int = 0) -> int:
-        """One control period; returns the supervisor state after it."""
+    def cycle(self, op_cmd: int = 0, op_reason: int = 0) -> int:
+        """One control period; returns the supervisor state after it. ``op_reason``: a STOP's ``Reason``."""
         ctl, rob, tis, fb, out = self.controller, self.robot, self.tissue, self.fb, self.out
         t_ns = self.clock.now_ns()
         if t_ns >= self._next_pump:
@@ -272,7 +272,7 @@ class ClosedLoop:
         rob.fill_feedback(fb, t_ns)
         fb["pump_state"] = int(self._pump[0])
         fb["pump_volume_ul"] = self._pump[1]
-        ctl.step(t_ns, self.est, fb, int(op_cmd), out)
+        ctl.step(t_ns, self.est, fb, int(op_cmd), out, int(op_reason))
         st = int(out["state"])
         L = gt.ilm_z_m + self.p * gt.thickness_m
         err = gt.tip_xyz_m[2] - L
@@ -326,9 +326,9 @@ class ClosedLoop:
             t_target_s=self._t_target, duration_s=self.clock.now_ns() * 1e-9, transitions=self._transitions)
 
     def run(self, max_s: float = 40.0, until_state: int = State.DONE, record: bool = True) -> TrialResult:
-        """A whole trial: until ``until_state`` (or DONE/FAULT/ESTOP) or ``max_s`` of simulated time."""
+        """A whole trial: until ``until_state`` (or DONE/FAULT/ESTOP/STOPPED) or ``max_s`` of simulated time."""
         self.begin(max_s, record)
-        stop = {int(until_state), int(State.DONE), int(State.FAULT), int(State.ESTOP)}
+        stop = {int(until_state), int(State.DONE), int(State.FAULT), int(State.ESTOP), int(State.STOPPED)}
         for _ in range(self._n):
             if self.cycle() in stop:
                 break

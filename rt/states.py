@@ -1,4 +1,4 @@
-"""Supervisor states, operator commands and stop/fault reasons: small integers that go through shared
+"""Supervisor states, operator commands, stop/fault reasons and command refusals: small integers that go through shared
 memory and telemetry. Names are what the operator and the logs see."""
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ class State(IntEnum):
     STOPPING = 10  # controlled jerk-limited stop in progress (after a stop command or a fault)
     FAULT = 11  # stopped after a fault; needs operator acknowledgement/retract
     ESTOP = 12  # quick stop issued on the drives
+    STOPPED = 13  # a controlled stop finished and nothing failed (operator stop, signal, time limit): at rest
 
 
 class Command(IntEnum):
@@ -77,7 +78,23 @@ class Reason(IntEnum):
     OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
     DRIVES_READY = 17  # drives enabled: INIT -> IDLE
     AUTO_RETRACT = 18  # retract started automatically after the injection (control.auto_retract)
+    # controlled stops that are not faults (they end in STOPPED, not FAULT)
+    SIGNAL_STOP = 19  # SIGTERM / SIGINT to the daemon (or SIGTERM to the control process itself)
+    MAX_DURATION = 20  # the run reached daemon.max_duration_s
+    BENCH_DONE = 21  # a benchmark run's measuring time is over
+    SHUTDOWN = 22  # the daemon asked the control process to exit while the needle moved
 
     @property
     def is_fault(self) -> bool:
         return self >= 32
+
+
+class Refusal(IntEnum):
+    """Why the controller refused an operator command (its acknowledgement to the daemon)."""
+
+    NONE = 0
+    WRONG_STATE = 1  # the command is not accepted in the current state (rt.control.supervisor.COMMAND_FROM)
+    DRIVES_NOT_READY = 2  # the drives are not enabled / their feedback is not valid
+    NO_FRESH_ESTIMATE = 3  # start needs a fresh valid estimate (a first B5-scan within the age limit)
+    TRANSITION = 4  # the transition table refused the jump
+    SUPERSEDED = 5  # a stop from the daemon itself (signal, shutdown) took the command's place in that cycle

@@ -3,9 +3,10 @@ import pytest
 
 from rt.closed_loop import rigid_trial, sim_config
 from rt.control.records import CF_REFUSED
-from rt.control.supervisor import Supervisor, transition_allowed
+from rt.control.supervisor import Supervisor, command_allowed, transition_allowed
 from rt.states import Command as C
 from rt.states import Reason as R
+from rt.states import Refusal
 from rt.states import State as S
 
 
@@ -43,9 +44,13 @@ def loop_in(state):
             lp.cycle()
         assert lp.cycle(C.STOP) == S.STOPPING
         return lp
-    if state == S.FAULT:
+    if state == S.FAULT:  # a stop for a fault (the daemon's: a child died) ends in FAULT
+        lp.cycle(C.STOP, R.PERCEPTION_DEAD)
+        assert lp.run_until(S.FAULT, 2.0) == S.FAULT and lp.out["reason"] == R.PERCEPTION_DEAD
+        return lp
+    if state == S.STOPPED:  # an operator stop (nothing failed) ends in STOPPED
         lp.cycle(C.STOP)
-        assert lp.run_until(S.FAULT, 2.0) == S.FAULT
+        assert lp.run_until(S.STOPPED, 2.0) == S.STOPPED and lp.out["reason"] == R.OPERATOR_STOP
         return lp
     assert lp.run_until(S.INSERT, 10.0) == S.INSERT
     if state == S.INSERT:
@@ -79,6 +84,7 @@ ACCEPTED = {
     (S.RETRACT, C.STOP): S.STOPPING,
     (S.APPROACH, C.RETRACT): S.RETRACT, (S.INSERT, C.RETRACT): S.RETRACT, (S.PAUSED, C.RETRACT): S.RETRACT,
     (S.HOLD, C.RETRACT): S.RETRACT, (S.INJECTED, C.RETRACT): S.RETRACT, (S.FAULT, C.RETRACT): S.RETRACT,
+    (S.STOPPED, C.RETRACT): S.RETRACT,
     (S.HOLD, C.INJECT): S.INJECT,
 }
 for st in S:
@@ -95,6 +101,7 @@ def test_commands_in_state(state):
         assert lp.cycle(cmd) == state, f"{cmd.name} in {state.name} should be refused"
         assert lp.out["flags"] & CF_REFUSED and lp.out["refused_cmd"] == cmd
         assert lp.controller.refused_count == n
+        assert lp.controller.refusal == (Refusal.WRONG_STATE if not command_allowed(state, cmd) else Refusal.TRANSITION)
     lp.cycle()
     assert not lp.out["flags"] & CF_REFUSED and lp.out["refused_cmd"] == 0
     for cmd in [c for c in C if (state, c) in ACCEPTED]:
@@ -104,7 +111,7 @@ def test_commands_in_state(state):
         out = lp.out
         want = ACCEPTED[(state, cmd)]
         if want == S.STOPPING and at_rest:  # a stop from rest completes in the same cycle
-            want = S.FAULT
+            want = S.STOPPED
         assert got == want, f"{cmd.name} in {state.name}"
         assert not out["flags"] & CF_REFUSED and out["refused_cmd"] == 0
         assert out["reason"] != R.NONE
@@ -120,6 +127,21 @@ def test_start_refused_without_fresh_estimate():
     for _ in range(50):
         lp.cycle()
     assert lp.cycle(C.START) == S.IDLE and lp.out["refused_cmd"] == C.START
+    assert lp.controller.refusal == Refusal.NO_FRESH_ESTIMATE
+
+
+@pytest.mark.parametrize("reason,final", [(R.OPERATOR_STOP, S.STOPPED), (R.SIGNAL_STOP, S.STOPPED),
+                                          (R.MAX_DURATION, S.STOPPED), (R.PERCEPTION_DEAD, S.FAULT),
+                                          (R.TELEMETRY_FAULT, S.FAULT)])
+def test_controlled_stop_ends_in_stopped_unless_a_fault(reason, final):
+    """A stop records its own reason; it ends in FAULT only when that reason is a fault (issue 20, item 12)."""
+    lp = loop_in(S.APPROACH)
+    for _ in range(150):
+        lp.cycle()
+    assert lp.cycle(C.STOP, reason) == S.STOPPING and lp.out["reason"] == reason
+    assert lp.run_until(final, 3.0) == final and lp.out["reason"] == reason
+    assert abs(lp.out["v_insert_m_s"]) < 1e-12
+    assert lp.cycle(C.RETRACT) == S.RETRACT  # the operator may back out after either
 
 
 def test_resume_returns_to_paused_state_and_pause_holds_still():

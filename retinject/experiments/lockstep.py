@@ -51,7 +51,7 @@ from rt.states import Reason, State
 
 BAND_UM = 30.0  # the anatomical target band around L_target (paper: 25-30 um)
 _IDLE = int(State.IDLE)
-_TERMINAL = (int(State.INJECTED), int(State.DONE), int(State.FAULT), int(State.ESTOP))
+_TERMINAL = (int(State.INJECTED), int(State.DONE), int(State.FAULT), int(State.ESTOP), int(State.STOPPED))
 _CH = itertools.count()
 
 

@@ -29,7 +29,7 @@ import math
 import struct
 
 from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND
-from rt.states import Command, Reason, State
+from rt.states import Command, Reason, Refusal, State
 
 from . import law
 from .envelope import Envelope
@@ -37,6 +37,7 @@ from .latency import FeedbackRing
 from .records import (
     COMMAND_DTYPE,
     CF_BACKOFF,
+    CF_CONTACTED,
     CF_ESTIMATE_INVALID,
     CF_HOLD_SETTLED,
     CF_MOTION_COMP,
@@ -67,7 +68,9 @@ assert FEEDBACK_DTYPE.names == _FB_NAMES, "step() unpacks the feedback record in
 # ints for the cycle (IntEnum comparisons are slower than int ones)
 _INIT, _IDLE, _APPROACH, _INSERT, _PAUSED = int(State.INIT), int(State.IDLE), int(State.APPROACH), int(State.INSERT), int(State.PAUSED)
 _HOLD, _INJECT, _INJECTED, _RETRACT, _DONE = int(State.HOLD), int(State.INJECT), int(State.INJECTED), int(State.RETRACT), int(State.DONE)
-_STOPPING, _FAULT, _ESTOP = int(State.STOPPING), int(State.FAULT), int(State.ESTOP)
+_STOPPING, _FAULT, _ESTOP, _STOPPED = int(State.STOPPING), int(State.FAULT), int(State.ESTOP), int(State.STOPPED)
+_R_WRONG_STATE, _R_DRIVES, _R_ESTIMATE, _R_TRANSITION = (int(Refusal.WRONG_STATE), int(Refusal.DRIVES_NOT_READY),
+                                                         int(Refusal.NO_FRESH_ESTIMATE), int(Refusal.TRANSITION))
 _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCmd.STOP)
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
@@ -162,6 +165,7 @@ class Controller:
         self.clamp_count = 0
         self.ruckig_errors = 0
         self.last_refused = 0
+        self.refusal = 0  # rt.states.Refusal of the last refused command (why), 0 after an accepted one
 
     @property
     def state(self) -> State:
@@ -218,26 +222,37 @@ class Controller:
         return False
 
     # ------------------------------------------------------------------ operator commands
-    def _command(self, cmd: int, now_ns: int, s: float, z: float, drives_ok: int, age_ns: int) -> bool:
+    def _command(self, cmd: int, now_ns: int, s: float, z: float, drives_ok: int, age_ns: int, reason: int = 0) -> bool:
+        """Apply one operator command; False when refused (``self.refusal`` says why). ``reason``: the
+        ``Reason`` a STOP records (0: OPERATOR_STOP; the daemon's own stops name theirs)."""
         sup = self.sup
         st = sup.state
+        self.refusal = _R_WRONG_STATE
         if not command_allowed(st, cmd):
             return False
+        self.refusal = _R_DRIVES
         if cmd == Command.START:
+            if not drives_ok:
+                return False
+            self.refusal = _R_ESTIMATE
             return self._start(now_ns, s, z, drives_ok, age_ns, int(Reason.OPERATOR_START))
+        self.refusal = _R_TRANSITION
         if cmd == Command.PAUSE:
             self.resume_state = st
             return sup.go(_PAUSED, int(Reason.OPERATOR_PAUSE), now_ns)
         if cmd == Command.RESUME:
             if not drives_ok:
+                self.refusal = _R_DRIVES
                 return False
             return sup.go(self.resume_state, int(Reason.OPERATOR_RESUME), now_ns)
         if cmd == Command.STOP:
-            self.stop_reason = int(Reason.OPERATOR_STOP)
+            r = reason if reason else int(Reason.OPERATOR_STOP)
+            self.stop_reason = r
             self.backoff = False
-            return sup.go(_STOPPING, int(Reason.OPERATOR_STOP), now_ns)
+            return sup.go(_STOPPING, r, now_ns)
         if cmd == Command.RETRACT:
             if not drives_ok:
+                self.refusal = _R_DRIVES
                 return False
             return self._retract(now_ns, s, int(Reason.OPERATOR_RETRACT))
         if cmd == Command.ESTOP:
@@ -277,8 +292,9 @@ class Controller:
         self.sup.go(_STOPPING, reason, now_ns)
 
     # ------------------------------------------------------------------ the cycle
-    def step(self, now_ns: int, est_rec, fb_rec, op_cmd: int, out_rec) -> None:
-        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE).
+    def step(self, now_ns: int, est_rec, fb_rec, op_cmd: int, out_rec, op_reason: int = 0) -> None:
+        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE). ``op_reason``:
+        the ``Reason`` of a STOP in ``op_cmd`` (0: an operator stop); ``self.refusal`` says why a command was refused.
 
         The records are bound (raw-buffer views cached) on the first call with a new record object; a
         record of the wrong dtype is a wiring error and raises TypeError there, before any state changes."""
@@ -344,7 +360,9 @@ class Controller:
         # operator command
         refused = 0
         if op_cmd:
-            if not self._command(op_cmd, now_ns, s, z, drives_ok, age_ns):
+            if self._command(op_cmd, now_ns, s, z, drives_ok, age_ns, op_reason):
+                self.refusal = 0
+            else:
                 refused = op_cmd
                 self.last_refused = op_cmd
                 self.refused_count += 1
@@ -414,20 +432,22 @@ class Controller:
                 tv = -self.retract_speed
             elif self.smoother.at_rest(True):
                 sup.go(_DONE, int(Reason.RETRACT_DONE), now_ns)
-        elif st == _STOPPING or st == _FAULT or st == _ESTOP:
+        elif st == _STOPPING or st == _FAULT or st == _ESTOP or st == _STOPPED:
             pump_cmd = _P_STOP
 
         # safety envelope, every cycle, independent of the law
         st = sup.state
         travel = s - self.s_contact if self.contacted else 0.0
+        if self.contacted:
+            flags |= CF_CONTACTED
         reason, back = env.check(st, drives_ok, drive_reason, fb_finite, overruns, self.has_est, age_ns,
                                  self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
                                  self.contacted, travel)
-        if reason and st != _STOPPING and st != _FAULT and st != _ESTOP and st != _DONE and st != _INIT:
+        if reason and st != _STOPPING and st != _FAULT and st != _ESTOP and st != _DONE and st != _INIT and st != _STOPPED:
             self._fault(reason, now_ns, s, back)
             pump_cmd = _P_STOP
         st = sup.state
-        if st == _STOPPING or st == _FAULT:
+        if st == _STOPPING or st == _FAULT or st == _STOPPED:
             pump_cmd = _P_STOP
             if drives_ok and fb_finite and not self.backoff and self.has_est and self.contacted and self.smoother.at_rest(True):
                 r2 = env.depth_violated(rel, rpe_gap)
@@ -445,7 +465,8 @@ class Controller:
                 else:
                     self.backoff = False
             if st == _STOPPING and not self.backoff and self.smoother.at_rest():
-                sup.go(_FAULT, self.stop_reason, now_ns)
+                # at rest: FAULT when the stop's reason is a fault, else STOPPED (nothing failed)
+                sup.go(_FAULT if self.stop_reason >= 32 else _STOPPED, self.stop_reason, now_ns)
         elif st == _ESTOP:
             tv = 0.0
             pump_cmd = _P_STOP
@@ -476,7 +497,7 @@ class Controller:
         if not sm.update(tv, tvz):
             flags |= CF_RUCKIG_FALLBACK
             self.ruckig_errors += 1
-            if st != _STOPPING and st != _FAULT and st != _ESTOP:
+            if st != _STOPPING and st != _FAULT and st != _ESTOP and st != _STOPPED:
                 self._fault(int(Reason.RUCKIG_ERROR), now_ns, s, False)
         v0 = sm.v0
         v1 = sm.v1

@@ -62,6 +62,7 @@ CF_MOTION_COMP = 1 << 5  # axial motion compensation active
 CF_RUCKIG_FALLBACK = 1 << 6  # Ruckig returned an error; a plain deceleration ramp was used
 CF_ESTIMATE_INVALID = 1 << 7  # the newest estimate was invalid (the last valid one is used)
 CF_HOLD_SETTLED = 1 << 8  # hold error within tolerance
+CF_CONTACTED = 1 << 9  # the tip has reached the ILM in this insertion: travel_m is a measured value
 
 FEEDBACK_DTYPE = np.dtype(
     [

@@ -4,7 +4,8 @@ Operator commands are accepted only in the states listed in ``COMMAND_FROM``; an
 (and recorded by the controller). Automatic transitions (ILM contact, target reached, hold settled,
 injection done, retract done, stop finished, faults) go through ``Supervisor.go`` too, which checks
 them against ``ALLOWED`` so an illegal jump is impossible (it is refused and counted, never raised).
-FAULT/STOPPING/ESTOP are reachable from every state.
+FAULT/STOPPING/ESTOP are reachable from every state. A stop ends in FAULT when its reason is a fault
+(``Reason.is_fault``), else in STOPPED (operator stop, signal, time limit: nothing failed).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ COMMAND_FROM: dict[int, frozenset] = {
     Command.PAUSE: frozenset({S.APPROACH, S.INSERT, S.HOLD}),
     Command.RESUME: frozenset({S.PAUSED}),
     Command.STOP: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECT, S.INJECTED, S.RETRACT}),
-    Command.RETRACT: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECTED, S.FAULT}),
+    Command.RETRACT: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECTED, S.FAULT, S.STOPPED}),
     Command.ESTOP: frozenset(s for s in State if s != S.ESTOP),
     Command.INJECT: frozenset({S.HOLD}),
 }
@@ -37,9 +38,10 @@ ALLOWED: dict[int, frozenset] = {
     S.INJECTED: frozenset({S.RETRACT}),
     S.RETRACT: frozenset({S.DONE}),
     S.DONE: frozenset(),
-    S.STOPPING: frozenset(),
+    S.STOPPING: frozenset({S.STOPPED}),  # a controlled stop that was not a fault ends in STOPPED
     S.FAULT: frozenset({S.RETRACT}),
     S.ESTOP: frozenset(),
+    S.STOPPED: frozenset({S.RETRACT}),
 }
 _ALWAYS = frozenset({S.STOPPING, S.FAULT, S.ESTOP})
 
