@@ -152,26 +152,153 @@ def test_ctl_cli(daemon, tmp_path):
     assert r.returncode == 2 and "no retinject daemon is listening" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_too_many_connections_are_refused_not_fatal(daemon):
+def _hold_idle(path, n):
+    held = []
+    for _ in range(n):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(path)
+        held.append(s)
+    return held
+
+
+def test_idle_clients_cannot_lock_out_estop(daemon):
+    """Issue 20 item 2: sixteen (or more) idle connections used to refuse every command, e-stop included, for
+    the 60 s idle timeout. Now a new client is always served and the longest-idle connection makes room."""
+    from rt.daemon.operator import IDLE_TIMEOUT_S, MAX_CLIENTS
+
+    p = daemon.srv.path
+    held = _hold_idle(p, MAX_CLIENTS + 4)
+    try:
+        deadline = time.monotonic() + 5
+        while daemon.srv.evicted < 4 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert len(daemon.srv._conns) <= MAX_CLIENTS
+        t0 = time.monotonic()
+        for cmd in ("estop", "stop", "status", "estop"):
+            r = send_command(p, cmd, timeout=2.0)
+            assert "too many" not in json.dumps(r)
+        assert time.monotonic() - t0 < 2.0
+        assert daemon.seen[-4:] == ["estop", "stop", "status", "estop"]
+        # the evicted ones were told why; the rest go after the (short) idle timeout
+        assert b"too many operator connections" in held[0].recv(4096)
+        deadline = time.monotonic() + IDLE_TIMEOUT_S + 3
+        while daemon.srv._conns and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not daemon.srv._conns
+    finally:
+        for s in held:
+            s.close()
+    assert IDLE_TIMEOUT_S <= 10.0
+
+
+def test_connection_churn_does_not_lock_out_estop(daemon):
+    """A client reconnecting idle connections in a loop (the old lock-out: reconnect every 59 s) cannot keep an
+    e-stop from being answered."""
     from rt.daemon.operator import MAX_CLIENTS
 
     p = daemon.srv.path
-    held = []
-    for _ in range(MAX_CLIENTS):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.connect(p)
-        held.append(s)
+    stop = threading.Event()
+    churned = [0]
+
+    def churn():
+        held = []
+        while not stop.is_set():
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(0.5)
+            try:
+                s.connect(p)
+            except OSError:
+                s.close()
+                continue
+            held.append(s)
+            churned[0] += 1
+            if len(held) > MAX_CLIENTS:
+                held.pop(0).close()
+        for s in held:
+            s.close()
+
+    t = threading.Thread(target=churn, daemon=True)
+    t.start()
+    try:
+        while churned[0] < 3 * MAX_CLIENTS:
+            time.sleep(0.01)
+        for _ in range(10):
+            assert send_command(p, "estop", timeout=2.0)["ok"] is False  # the test handler raises for estop ...
+        assert daemon.seen.count("estop") == 10  # ... but every one reached it
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def test_client_that_never_reads_is_dropped_with_bounded_memory(daemon):
+    """Issue 20 item 3: a client sending status requests without reading the replies grew the daemon's memory
+    without bound. Its output is bounded; it is dropped once it makes no progress; others are served."""
+    from rt.daemon.operator import MAX_LINE, MAX_OUTPUT, WRITE_TIMEOUT_S
+
+    p = daemon.srv.path
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(p)
+    s.setblocking(False)
+    line = b'{"cmd": "status"}\n'
+    sent = 0
+    peak_out = peak_in = 0
+    t_end = time.monotonic() + WRITE_TIMEOUT_S + 3
+    closed = False
+    while time.monotonic() < t_end:
+        try:
+            sent += s.send(line * 200)
+        except BlockingIOError:
+            time.sleep(0.01)
+        except OSError:
+            closed = True
+            break
+        for c in list(daemon.srv._conns.values()):
+            peak_out = max(peak_out, len(c.outbuf))
+            peak_in = max(peak_in, len(c.inbuf))
+    assert sent > 100_000  # it did flood
+    assert peak_out <= MAX_OUTPUT and peak_in <= MAX_LINE + 65536
     deadline = time.monotonic() + 5
-    while len(daemon.srv._conns) < MAX_CLIENTS and time.monotonic() < deadline:
-        time.sleep(0.02)
-    extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    extra.settimeout(3)
-    extra.connect(p)
-    assert b"too many operator connections" in extra.recv(4096)
-    extra.close()
-    for s in held:
-        s.close()
-    deadline = time.monotonic() + 5
-    while daemon.srv._conns and time.monotonic() < deadline:
-        time.sleep(0.02)
+    while not closed and daemon.srv.dropped == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert daemon.srv.dropped >= 1
+    s.close()
     assert send_command(p, "status")["ok"] is True
+
+
+def test_nested_json_is_refused_not_fatal(daemon):
+    """Issue 20 item 1: 1500 nested brackets (3001 bytes, under MAX_LINE) raised RecursionError out of the server."""
+    p = daemon.srv.path
+    for payload in (b"[" * 1500 + b"]" * 1500, b'{"a":' * 700 + b"1" + b"}" * 700, b'{"cmd": "status", "x": ' + b"[" * 2000):
+        out = _raw(p, payload + b"\n")
+        r = json.loads(out.splitlines()[0])
+        assert r["ok"] is False and ("nested deeper" in r["error"] or "longer than" in r["error"]), r
+    # brackets inside strings do not count; moderate nesting is fine
+    r = json.loads(_raw(p, json.dumps({"cmd": "status", "x": "[" * 3000, "y": [[[1]]]}).encode()[:4000] + b"\n").splitlines()[0])
+    assert r["ok"] is True or "longer" in r["error"]
+    r = json.loads(_raw(p, json.dumps({"cmd": "status", "x": "[" * 2000, "y": [[[1]]]}).encode() + b"\n").splitlines()[0])
+    assert r["ok"] is True and r["state"] == "IDLE"
+    assert send_command(p, "status")["ok"] is True
+
+
+def test_handler_errors_of_every_kind_are_answered():
+    """Whatever the handler raises (RecursionError, KeyError ...) is an error reply, never out of poll."""
+    import tempfile
+
+    d = tempfile.mkdtemp(prefix="rjop")
+    path = os.path.join(d, "op.sock")
+
+    def bad(req):
+        raise {"start": RecursionError, "stop": KeyError, "pause": ZeroDivisionError}.get(req["cmd"], ValueError)("x")
+
+    with OperatorServer(path, bad) as srv:
+        stop = threading.Event()
+        t = threading.Thread(target=lambda: [srv.poll(0.02) for _ in iter(stop.is_set, True)], daemon=True)
+        t.start()
+        try:
+            for c in ("start", "stop", "pause", "status"):
+                r = send_command(path, c)
+                assert r["ok"] is False and "command failed" in r["error"]
+        finally:
+            stop.set()
+            t.join(2)
+    os.rmdir(d)
