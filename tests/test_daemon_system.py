@@ -102,6 +102,9 @@ def test_sigterm_mid_insertion_is_a_controlled_stop(tmp_path):
     assert abs(cyc["v_cmd_m_s"][-1]) < 1e-9  # at rest at the end
     assert any(e["kind"] == "signal" for e in run["/events"])
     assert s["processes"]["control"]["stage"] == 4  # exited cleanly (drives disabled by shutdown)
+    # its own reason, and not a FAULT: nothing failed (issue 20, item 12); every state from INIT on
+    assert s["states"][0] == "INIT (NONE)" and s["states"][-1] == "STOPPED (SIGNAL_STOP)", s["states"]
+    assert "STOPPING (SIGNAL_STOP)" in s["states"] and s["faults"] == []
 
 
 def test_operator_commands_and_second_daemon(tmp_path):
@@ -122,14 +125,22 @@ def test_operator_commands_and_second_daemon(tmp_path):
         c.connect(sock)
         c.sendall(b"\xff\xfe not json\n" + b"x" * 10000 + b"\n")
         c.close()
-        assert send_command(sock, "retract")["ok"]  # wrong state: refused by the controller, recorded
-        _wait_state(sock, {"IDLE"}, 5)
-        send_command(sock, "start")
+        r = send_command(sock, "retract")  # wrong state: refused by the controller, answered so, recorded
+        assert r["ok"] is False and r["refusal"] == "WRONG_STATE" and "not accepted in IDLE" in r["error"], r
+        st = _wait_state(sock, {"IDLE"}, 5)
+        assert st["last_refused"]["cmd"] == "RETRACT" and st["travel_um"] is None  # not measured yet: null
+        r = send_command(sock, "start")
+        assert r["ok"] and r["accepted"] and r["from_state"] == "IDLE" and r["state"] == "APPROACH", r
+        r = send_command(sock, "start")  # twice: refused
+        assert r["ok"] is False and "not accepted in APPROACH" in r["error"], r
         _wait_state(sock, {"APPROACH", "INSERT"}, 10)
-        send_command(sock, "pause")
-        _wait_state(sock, {"PAUSED"}, 5)
-        send_command(sock, "stop")
-        _wait_state(sock, {"STOPPING", "IDLE", "FAULT", "DONE"}, 10)
+        r = send_command(sock, "inject")  # not in HOLD: refused
+        assert r["ok"] is False and r["refusal"] == "WRONG_STATE", r
+        assert send_command(sock, "pause")["state"] == "PAUSED"
+        r = send_command(sock, "stop")
+        assert r["ok"] and r["state"] == "STOPPING" and r["reason"] == "OPERATOR_STOP", r
+        st = _wait_state(sock, {"STOPPED"}, 10)
+        assert st["reason"] == "OPERATOR_STOP"  # nothing failed: not FAULT
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=40)
     finally:
@@ -140,7 +151,10 @@ def test_operator_commands_and_second_daemon(tmp_path):
     assert "Traceback" not in err
     run = read_run(s["telemetry"])
     ev = [e["text"] for e in run["/events"] if e["kind"] == "operator"]
-    assert any("start" in t for t in ev) and any("pause" in t for t in ev)
+    assert any("start: accepted" in t for t in ev) and any("pause: accepted" in t for t in ev)
+    assert any("retract: refused: retract refused: not accepted in IDLE" in t for t in ev), ev
+    assert s["states"][0] == "INIT (NONE)" and s["states"][-1] == "STOPPED (OPERATOR_STOP)", s["states"]
+    assert s["faults"] == [], s["faults"]
 
 
 def test_replay_source_runs_the_chain_on_a_recording_and_stops_when_it_ends(tmp_path):

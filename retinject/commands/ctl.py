@@ -36,6 +36,8 @@ def run(args) -> int:
         if args.action == "status":
             for k, v in rest.items():
                 print(f"{k}: {v}")
+        elif rest.get("accepted") is True and "from_state" in rest:
+            print(f"{args.action}: accepted ({rest['from_state']} -> {rest.get('state')}, {rest.get('reason')})")
         else:
             print(f"{args.action}: ok" + (f" ({', '.join(f'{k}={v}' for k, v in rest.items())})" if rest else ""))
     if not reply.get("ok"):

@@ -13,7 +13,8 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | perc_ring  | ring  | perception | parent             | every processed frame (``FRAME_DTYPE``) |
 | status     | slot  | control    | parent             | the newest ``COMMAND_DTYPE`` record |
 | cycle_ring | ring  | control    | parent             | every control cycle (``CYCLE_RECORD``) |
-| opcmd      | slot  | parent     | control            | operator command with a sequence number |
+| opcmd      | slot  | parent     | control            | operator command with a sequence number (and a STOP's reason) |
+| opack      | slot  | control    | parent             | the controller's answer to the last command: accepted or why refused |
 | pump       | slot  | parent     | control            | pump state and infused volume |
 | axes       | slot  | drives     | world              | simulated stage positions (m), every drive step (1 ms) |
 | health     | slot x4 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
@@ -80,7 +81,14 @@ CYCLE_RECORD = np.dtype(
     align=True,
 )
 
-OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64)], align=True)
+OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64), ("reason", np.int32)], align=True)
+#: the control process's acknowledgement of operator command ``seq``: accepted (1) or refused (0, with a
+#: ``rt.states.Refusal``), the state it was in and the state/reason after the cycle that applied it; the
+#: ``prev_*`` fields repeat the one before (a stop may be acknowledged right after the command it overtook)
+_ACK_FIELDS = [("seq", np.int64), ("cmd", np.int32), ("accepted", np.int32), ("refusal", np.int32),
+               ("state_before", np.int32), ("state", np.int32), ("reason", np.int32), ("t_ns", np.int64)]
+OPACK_DTYPE = np.dtype(_ACK_FIELDS + [("prev_" + n, t) for n, t in _ACK_FIELDS], align=True)
+ACK_FIELDS = tuple(n for n, _ in _ACK_FIELDS)
 PUMP_DTYPE = np.dtype([("state", np.int32), ("volume_ul", np.float64), ("t_ns", np.int64)], align=True)
 HEALTH_DTYPE = np.dtype(
     [
@@ -130,6 +138,7 @@ class Channels:
         self.labels = mk(labels_dtype(spec.label_shape), "labels")
         self.status = mk(COMMAND_DTYPE, "status")
         self.opcmd = mk(OPCMD_DTYPE, "opcmd")
+        self.opack = mk(OPACK_DTYPE, "opack")
         self.pump = mk(PUMP_DTYPE, "pump")
         self.exit = mk(EXIT_DTYPE, "exit")
         self.axes = mk(AXES_DTYPE, "axes")
@@ -137,7 +146,7 @@ class Channels:
         self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
-        self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.pump,
+        self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.opack, self.pump,
                      self.exit, self.axes, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
 
     @staticmethod

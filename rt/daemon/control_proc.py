@@ -33,7 +33,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from rt.daemon.scheduler import FixedRateScheduler
     from rt.estimate import empty_estimate
     from rt.kinematics import Kinematics
-    from rt.states import Command, State
+    from rt.states import Command, Reason, Refusal, State
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "control")
     stop_signal = [0]
@@ -57,12 +57,13 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         fb = np.zeros((), FEEDBACK_DTYPE)
         out = empty_command()
         op = np.zeros((), ch.OPCMD_DTYPE)
+        ack = np.zeros((), ch.OPACK_DTYPE)
         pump = np.zeros((), ch.PUMP_DTYPE)
         exit_rec = np.zeros((), ch.EXIT_DTYPE)
         axis_vel = np.zeros(kin.n_axes)
         zero_vel = np.zeros(kin.n_axes)
         ring = chans.cycle_ring
-        est_slot, op_slot, pump_slot, status = chans.estimate, chans.opcmd, chans.pump, chans.status
+        est_slot, op_slot, pump_slot, status, ack_slot = chans.estimate, chans.opcmd, chans.pump, chans.status, chans.opack
         est_ver = op_ver = pump_ver = 0
         op_seq = 0
         win = max(1, int(cfg.control.rate_hz))  # one second of cycles: the overruns-in-1s window
@@ -112,21 +113,45 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             if v != est_ver and est_slot.read(est) >= 0:
                 est_ver = v
             cmd = 0
+            cmd_reason = 0
+            op_new = 0  # seq of an operator command read this cycle (acknowledged after the step)
             v = op_slot.version()
             if v != op_ver and op_slot.read(op) >= 0:
                 op_ver = v
                 if int(op["seq"]) != op_seq:
                     op_seq = int(op["seq"])
+                    op_new = op_seq
                     cmd = int(op["cmd"])
+                    cmd_reason = int(op["reason"])
+            own = 0
             if stop_signal[0] and not exiting:
-                cmd = int(Command.STOP)
+                own = int(Command.STOP)
+                # SIGTERM to this process: a signal stop; the parent asking us to exit while moving: shutdown
+                cmd_reason = int(Reason.SIGNAL_STOP) if stop_signal[0] != 1 else int(Reason.SHUTDOWN)
                 exiting = True
                 stop_sent_cycle = cycle
             elif exiting and cycle - stop_sent_cycle > stop_grace_cycles and not out["quick_stop"]:
-                cmd = int(Command.ESTOP)  # the controlled stop did not bring the needle to rest in time
+                own = int(Command.ESTOP)  # the controlled stop did not bring the needle to rest in time
+                cmd_reason = 0
                 stop_sent_cycle = cycle
+            st_before = int(out["state"])
             # -- update -----------------------------------------------------------------------------
-            ctl.step(now, est, fb, cmd, out)
+            if own:
+                ctl.step(now, est, fb, own, out, cmd_reason)
+            else:
+                ctl.step(now, est, fb, cmd, out, cmd_reason)
+            if op_new:
+                for k in ch.ACK_FIELDS:
+                    ack["prev_" + k] = ack[k]
+                ack["seq"] = op_new
+                ack["cmd"] = cmd
+                ack["accepted"] = 0 if (own or int(out["refused_cmd"])) else 1
+                ack["refusal"] = int(Refusal.SUPERSEDED) if own else (ctl.refusal if int(out["refused_cmd"]) else 0)
+                ack["state_before"] = st_before
+                ack["state"] = out["state"]
+                ack["reason"] = out["reason"]
+                ack["t_ns"] = now
+                ack_slot.write(ack)
             kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
             # -- write ------------------------------------------------------------------------------
             if out["quick_stop"]:

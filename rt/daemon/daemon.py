@@ -39,7 +39,7 @@ log = logging.getLogger("retinject.daemon")
 
 _CMD = {"start": Command.START, "pause": Command.PAUSE, "resume": Command.RESUME, "stop": Command.STOP,
         "retract": Command.RETRACT, "estop": Command.ESTOP, "inject": Command.INJECT}
-_TERMINAL = {int(State.DONE), int(State.FAULT), int(State.ESTOP)}
+_TERMINAL = {int(State.DONE), int(State.FAULT), int(State.ESTOP), int(State.STOPPED)}
 _HOLDING = {int(State.HOLD), int(State.INJECT), int(State.INJECTED)}
 PERCEPTION_SILENCE_S = 2.0  # a child that has not beaten its heart for this long is declared dead
 
@@ -86,15 +86,18 @@ class Daemon:
         self.events.append(ev)
         if self.tw is not None:
             self.tw.write_event(t, kind, text, state=kw.get("state"), reason=kw.get("reason"))
-        if not self.quiet and kind in ("fault", "process", "signal", "operator", "error"):
+        if not self.quiet and kind in ("fault", "process", "signal", "operator", "error", "stop"):
             print(f"retinject: {kind}: {text}", file=sys.stderr, flush=True)
 
-    def _send(self, cmd: Command) -> None:
-        self._op_seq += 1
-        self._op["seq"] = self._op_seq
-        self._op["cmd"] = int(cmd)
-        self._op["t_ns"] = time.monotonic_ns()
-        self.ch.opcmd.write(self._op)
+    def _send(self, cmd: Command, reason: Reason = Reason.NONE) -> None:
+        """The daemon's own command (a stop for a signal, a time limit, a dead child) with its reason."""
+        self._link.submit(int(cmd), int(reason), origin="daemon")
+
+    def _on_command_result(self, it) -> None:
+        r = it.result or {}
+        verdict = "accepted" if r.get("ok") else f"refused: {r.get('error')}"
+        self._event("operator" if it.origin == "operator" else "info",
+                    f"{it.origin} command {Command(it.cmd).name.lower()}: {verdict}", state=r.get("state"))
 
     def _read_health(self) -> dict:
         from rt.daemon.channels import HEALTH_DTYPE
@@ -107,31 +110,52 @@ class Daemon:
                       "error": rec["error"][()].decode("utf-8", "replace"), "info": rec["info"][()].decode("utf-8", "replace")}
         return out
 
-    def _operator(self, req: dict) -> dict:
+    def _operator(self, req: dict):
+        """One operator request: ``status`` at once; a command goes to the controller and is answered with its
+        verdict (``rt.daemon.oplink``): ``{"ok": true, "accepted": true, "from_state", "state", "reason"}`` or
+        ``{"ok": false, "accepted": false, "refusal", "state", "error"}``."""
+        from rt.daemon.operator import Pending
+
         cmd = req.get("cmd")
         if cmd == "status":
             return self._status()
-        c = _CMD[cmd]
-        state = int(self._status_rec["state"])
-        self._send(c)
-        self._event("operator", f"operator command {cmd}", state=State(state).name)
-        return {"accepted": True, "state": State(state).name,
-                "note": "the controller refuses commands that make no sense in its state (see status.refused)"}
+        link = self._link
+        it = link.submit(int(_CMD[cmd]))
+        if it.result is not None:
+            return it.result
+
+        def check():
+            link.service()
+            return it.result
+
+        return Pending(check, timeout_s=link.ack_timeout_s + 0.5,
+                       timeout_error=f"{cmd}: no answer from the control process in time")
 
     def _status(self) -> dict:
+        """The operator's view; a value not (yet) measured is ``None``, never 0.0: before the control loop runs
+        every figure, travel before the tip reached the ILM, the pump's volume while it is not connected."""
+        from rt.control.records import CF_CONTACTED, PumpState
+
         r = self._status_rec
         st = int(r["state"])
+        running = self._status_ver > 0
+        fin = lambda x, k=1.0: float(x) * k if running and math.isfinite(float(x)) else None  # noqa: E731
+        pst = int(self._pump_rec["state"])
+        link = getattr(self, "_link", None)
         return {
             "state": State(st).name,
             "reason": Reason(int(r["reason"])).name if int(r["reason"]) in Reason._value2member_map_ else int(r["reason"]),
-            "v_insert_mm_s": float(r["v_insert_m_s"]) * 1e3,
-            "pred_rel_depth": None if not math.isfinite(float(r["pred_rel_depth"])) else float(r["pred_rel_depth"]),
-            "pred_dist_um": None if not math.isfinite(float(r["pred_dist_m"])) else float(r["pred_dist_m"]) * 1e6,
-            "travel_um": float(r["travel_m"]) * 1e6,
-            "estimate_age_ms": float(r["est_age_ns"]) / 1e6 if int(r["est_age_ns"]) >= 0 else None,
+            "v_insert_mm_s": fin(r["v_insert_m_s"], 1e3),
+            "pred_rel_depth": fin(r["pred_rel_depth"]),
+            "pred_dist_um": fin(r["pred_dist_m"], 1e6),
+            "travel_um": fin(r["travel_m"], 1e6) if int(r["flags"]) & CF_CONTACTED else None,
+            "estimate_age_ms": float(r["est_age_ns"]) / 1e6 if running and int(r["est_age_ns"]) >= 0 else None,
             "refused": Command(int(r["refused_cmd"])).name if int(r["refused_cmd"]) else None,
+            "last_refused": None if link is None else link.last_refused,
             "frames": int(self._frames),
-            "pump": {"state": int(self._pump_rec["state"]), "volume_ul": float(self._pump_rec["volume_ul"])},
+            "pump": {"state": PumpState(pst).name if pst in PumpState._value2member_map_ else pst,
+                     "volume_ul": None if pst == int(PumpState.UNKNOWN) or not math.isfinite(float(self._pump_rec["volume_ul"]))
+                     else float(self._pump_rec["volume_ul"])},
         }
 
     # ------------------------------------------------------------------ run
@@ -162,12 +186,15 @@ class Daemon:
         self._pump_rec = np.zeros((), chn.PUMP_DTYPE)
         self._pump_rec["state"] = int(_PS.UNKNOWN)
         self._frames = 0
+        self._status_ver = 0
         label_shape = self._label_shape()
         srv = OperatorServer(self.socket_path, self._operator)
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
-        self._op = np.zeros((), chn.OPCMD_DTYPE)
-        self._op_seq = 0
+        from rt.daemon.oplink import CommandLink
+
+        self._link = CommandLink(self.ch.opcmd, self.ch.opack, on_result=self._on_command_result)
+        self._status_ver = 0
         procs: dict[str, mp.Process] = {}
         old_handlers = {}
         try:
@@ -321,14 +348,13 @@ class Daemon:
         last_label_ver = 0
         while True:
             now = time.monotonic_ns()
+            self._status_ver = max(self._status_ver, self.ch.status.read(self._status_rec))
+            self._link.service()
             srv.poll(0.0)
-            self.ch.status.read(self._status_rec)
             st = int(self._status_rec["state"])
             rs = int(self._status_rec["reason"])
             if st != last_state or rs != last_reason:
-                rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
-                kind = "fault" if rs >= 32 else "state"
-                self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
+                self._state_event(st, rs)
                 last_state, last_reason = st, rs
             # pump: follow the controller's level
             pst, vol = pump.service(int(self._status_rec["pump_cmd"]))
@@ -366,7 +392,7 @@ class Daemon:
                 self._tw_fault_seen = True
                 self._event("fault", f"telemetry: {self.tw.fault}", reason="TELEMETRY_FAULT")
                 if not stop_sent_ns:
-                    self._send(Command.STOP)
+                    self._send(Command.STOP, Reason.TELEMETRY_FAULT)
                     stop_sent_ns = now
             # children
             health = self._read_health()
@@ -383,22 +409,23 @@ class Daemon:
                         self.stop_reason = self.stop_reason or f"control process {'died' if dead else 'hung'}: {why}"
                         return
                     if not stop_sent_ns:
-                        self._send(Command.STOP)
+                        self._send(Command.STOP, Reason.PERCEPTION_DEAD if name == "perception" else Reason.WATCHDOG)
                         stop_sent_ns = now
             if self._signal and not stop_sent_ns:
                 name = signal.Signals(self._signal).name
-                self._event("signal", f"{name}: controlled stop", reason="SIGNAL")
+                self._event("signal", f"{name}: controlled stop", reason="SIGNAL_STOP")
                 self.stop_reason = f"signal {name}"
-                self._send(Command.STOP)
+                self._send(Command.STOP, Reason.SIGNAL_STOP)
                 stop_sent_ns = now
             if self.bench_seconds and not stop_sent_ns and now - t_begin > (self.startup_s + self.bench_seconds) * 1e9:
                 self.stop_reason = "bench done"
-                self._send(Command.STOP)
+                self._send(Command.STOP, Reason.BENCH_DONE)
                 stop_sent_ns = now
             elif now > t_limit and not stop_sent_ns:
-                self._event("fault", f"run exceeded daemon.max_duration_s={cfg.daemon.max_duration_s}", reason="WATCHDOG")
+                self._event("stop", f"run reached daemon.max_duration_s={cfg.daemon.max_duration_s}: controlled stop",
+                            reason="MAX_DURATION")
                 self.stop_reason = "max duration exceeded"
-                self._send(Command.STOP)
+                self._send(Command.STOP, Reason.MAX_DURATION)
                 stop_sent_ns = now
             # end of the run
             at_rest = abs(float(self._status_rec["v_insert_m_s"])) < 1e-9 and abs(float(self._status_rec["v_z_m_s"])) < 1e-9
@@ -427,6 +454,12 @@ class Daemon:
                                  f"frames {s['frames']}   ")
                 sys.stderr.flush()
             time.sleep(0.02)
+
+    def _state_event(self, st: int, rs: int) -> None:
+        rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
+        kind = "fault" if rs >= 32 else "state"
+        self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
+        self._last_sr = (st, rs)
 
     def _read_frames(self) -> int:
         return self.ch.estimate.version()
@@ -473,6 +506,11 @@ class Daemon:
                     p.kill()
                     p.join(timeout=2.0)
         health = self._read_health()
+        # the controller's last word (a stop may have completed while the processes exited)
+        if self.ch.status.read(self._status_rec) > 0:
+            sr = (int(self._status_rec["state"]), int(self._status_rec["reason"]))
+            if sr != getattr(self, "_last_sr", None):
+                self._state_event(*sr)
         from rt.daemon.channels import TRUTH_DTYPE
 
         tr = np.zeros((), TRUTH_DTYPE)
@@ -516,6 +554,30 @@ class Daemon:
                 self.tw.write_records(topic, buf[:n])
         self.cycle_drops = self.ch.cycle_ring.drops
 
+    def _states(self, cyc) -> list[str]:
+        """Every state of the run as ``"STATE (REASON)"``, in order: INIT (where the supervisor starts), each
+        change recorded in ``/control/cycle``, then those the daemon saw after the last recorded cycle (a
+        telemetry file cut short) up to the controller's final state."""
+        def nm(enum, v):
+            return enum(v).name if v in enum._value2member_map_ else str(v)
+
+        seq = [("INIT", "NONE")]
+        t_last = -1
+        if cyc is not None and len(cyc):
+            st = cyc["state"].astype(np.int64)
+            rs = cyc["reason"].astype(np.int64)
+            idx = [0, *(np.nonzero((np.diff(st) != 0) | (np.diff(rs) != 0))[0] + 1)]
+            seq += [(nm(State, int(st[i])), nm(Reason, int(rs[i]))) for i in idx]
+            t_last = int(cyc["t_ns"][-1])
+        for e in self.events:
+            if e["kind"] in ("state", "fault") and e.get("state") and (t_last < 0 or e["t_ns"] > t_last):
+                seq.append((e["state"], e.get("reason") or "NONE"))
+        out = []
+        for x in seq:
+            if not out or out[-1] != x:
+                out.append(x)
+        return [f"{a} ({b})" for a, b in out]
+
     def _summarise(self, health: dict) -> dict:
         """The run summary (what ``retinject sim --json`` prints)."""
         from rt.daemon.telemetry import read_run
@@ -556,7 +618,8 @@ class Daemon:
             "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
             "duration_s": None,
             "startup_s": getattr(self, "startup_s", None),
-            "states": [e["text"] for e in self.events if e["kind"] in ("state", "fault")],
+            "states": self._states(cyc),
+            "faults": [e["text"] for e in self.events if e["kind"] == "fault" and not e.get("state")],
             "method": cfg.control.method,
             "v_max_mm_s": cfg.control.v_max_mm_s,
         })
