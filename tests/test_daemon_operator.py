@@ -302,3 +302,70 @@ def test_handler_errors_of_every_kind_are_answered():
             stop.set()
             t.join(2)
     os.rmdir(d)
+
+
+MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "onnx", "segmenter.onnx")
+
+
+@pytest.mark.skipif(not os.path.exists(MODEL), reason="shipped segmenter model missing")
+@pytest.mark.usefixtures("warm_numba_cache")
+def test_socket_attacks_against_a_running_insertion(tmp_path):
+    """Issue 20 items 1, 2, 3, 7 against the whole daemon mid-insertion: nested JSON (it used to exit rc 1),
+    48 idle connections (they locked out every command), a client that never reads (RSS grew ~10 MB/s),
+    connection churn, and commands in the wrong state (they answered ok). The insertion completes (DONE)
+    with every control cycle in the telemetry."""
+    import numpy as np
+
+    from retinject.config import load_config
+    from retinject.experiments import faults as fx
+    from rt.daemon.daemon import Daemon
+    from rt.daemon.operator import WRITE_TIMEOUT_S
+    from rt.daemon.telemetry import read_run
+
+    sock = str(tmp_path / "op.sock")
+    cfg = load_config().with_overrides({
+        "control.auto_start": True, "control.auto_retract": False, "daemon.max_duration_s": 150.0,
+        "can.channel": f"op{os.getpid()}_{tmp_path.name[-6:]}", "daemon.socket": sock,
+        "sim.frame_period_ms": float(os.environ.get("RETINJECT_FAULTS_FRAME_MS", "300"))})
+    d = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True)
+    notes: dict = {}
+
+    def attack():
+        try:
+            if not fx._wait_state(sock, "APPROACH", 150.0):
+                notes["error"] = "APPROACH never reached"
+                return
+            notes["nested"] = fx.attack_nested_json(sock)
+            notes["flood"] = fx.attack_idle_flood(sock, final="start")  # a wrong-state command under the flood
+            notes["slow"] = fx.attack_slow_reader(sock, rss_pid=os.getpid())
+            notes["churn"] = fx.attack_churn(sock, seconds=1.5, final="inject")  # wrong state: not in HOLD
+            notes["state_at_end"] = fx._timed(sock, "status").get("state")
+            notes["finish"] = fx._finish_insertion(sock)
+        except Exception as e:  # reported by the assertions below
+            notes["error"] = f"{type(e).__name__}: {e}"
+
+    t = threading.Thread(target=attack, daemon=True)
+    t.start()
+    s = d.run()
+    t.join(30)
+    assert "error" not in notes, notes
+    assert s["stop_reason"] == "done", (s["stop_reason"], s["states"], notes)
+    # the attacks happened while the needle was moving in the eye
+    assert notes["state_at_end"] in ("APPROACH", "INSERT", "HOLD", "INJECT"), notes
+    for r in notes["nested"]["replies"]:
+        assert '"ok": false' in r and ("nested deeper" in r or "longer than" in r), r
+    fl = notes["flood"]
+    assert fl["held"] >= 40 and all(p["ok"] and p["_ms"] < 1000 for p in fl["probes"]), fl
+    assert fl["final"]["ok"] is False and fl["final"]["refusal"] == "WRONG_STATE", fl["final"]
+    sl = notes["slow"]
+    assert sl["sent_bytes"] > 100_000 and sl["dropped_after_s"] is not None, sl
+    assert sl["dropped_after_s"] <= WRITE_TIMEOUT_S + 1.5 and sl["rss_growth_mb"] < 20.0, sl
+    ch = notes["churn"]
+    assert ch["connections"] > 48 and all(p["ok"] for p in ch["probes"]), ch
+    assert ch["final"]["ok"] is False and "not accepted in" in ch["final"]["error"], ch["final"]
+    assert notes["finish"]["ok"] and notes["finish"]["state"] == "RETRACT", notes["finish"]
+    run = read_run(s["telemetry"])
+    assert not run["_meta"]["truncated"]
+    cyc = run["/control/cycle"]
+    assert np.all(np.diff(cyc["cycle"]) == 1), "control cycles missing from the telemetry"
+    assert s["states"][0] == "INIT (NONE)" and s["states"][-1] == "DONE (RETRACT_DONE)", s["states"]

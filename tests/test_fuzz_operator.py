@@ -181,3 +181,148 @@ def test_many_clients_beyond_the_limit_are_refused_not_fatal():
         assert json.loads(bytes(rep).splitlines()[0])["ok"]
     finally:
         h.close()
+
+
+# ------------------------------------------------------------------------------------------------ framing, nesting
+from rt.daemon.operator import MAX_DEPTH, MAX_OUTPUT, Pending, nesting_depth  # noqa: E402
+
+
+def _depth(v) -> int:
+    """Reference nesting depth of a Python JSON value (an array/object is one level)."""
+    if isinstance(v, list):
+        return 1 + max((_depth(x) for x in v), default=0)
+    if isinstance(v, dict):
+        return 1 + max((_depth(x) for x in v.values()), default=0)
+    return 0
+
+
+_bracket_text = st.text(alphabet='[]{}"\\ ab', max_size=12)  # strings full of brackets, quotes and escapes
+
+
+@st.composite
+def nested(draw, max_depth=3 * MAX_DEPTH):
+    """A JSON value nested to a random depth, each level an array or an object, with bracket-laden strings."""
+    d = draw(st.integers(0, max_depth))
+    v = draw(st.one_of(st.integers(), _bracket_text, st.none()))
+    for _ in range(d):
+        if draw(st.booleans()):
+            v = [v] + draw(st.lists(_bracket_text, max_size=2))
+        else:
+            v = {draw(_bracket_text): v}
+    return v
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(v=nested(), extra=st.lists(st.tuples(_bracket_text, _bracket_text), max_size=3))
+def test_nesting_depth_matches_the_parser(v, extra):
+    """The pre-parse check counts exactly the nesting json.loads would recurse into (brackets in strings
+    do not count), so nothing within the bound is refused and nothing beyond it reaches the parser."""
+    obj = {"cmd": "status", "x": v, **dict(extra)}
+    line = json.dumps(obj).encode()
+    want = _depth(obj)
+    got = nesting_depth(line)
+    assert (got > MAX_DEPTH) == (want > MAX_DEPTH), (want, got)
+    if want > MAX_DEPTH:
+        assert got == MAX_DEPTH + 1  # stops scanning as soon as the bound is passed
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(depths=st.lists(st.integers(1, 3 * MAX_DEPTH), min_size=1, max_size=5), brackets_in_strings=st.booleans())
+def test_nested_requests_on_the_wire(depths, brackets_in_strings):
+    """Requests nested to random depths on one connection: within the bound answered, the first beyond it
+    refused (``nested deeper``) and the connection closed; the server never raises and still answers."""
+    h = Harness()
+    try:
+        reqs = []
+        for i, d in enumerate(depths):
+            v = "[{" * 50 if brackets_in_strings else 0
+            for _ in range(d - 1):  # d levels with the outer object
+                v = [v]
+            reqs.append({"cmd": "status", "x": v, "i": i})
+        c = _client(h.path, h)
+        rep = _pump(h, [c], [b"".join(json.dumps(r).encode() + b"\n" for r in reqs)])[0]
+        c.close()
+        lines = [json.loads(x) for x in bytes(rep).splitlines()]
+        ok_prefix = 0
+        for d in depths:
+            if d > MAX_DEPTH:
+                break
+            ok_prefix += 1
+        assert [x["ok"] for x in lines[:ok_prefix]] == [True] * ok_prefix
+        if ok_prefix < len(depths):
+            assert len(lines) == ok_prefix + 1 and "nested deeper" in lines[-1]["error"], lines
+        else:
+            assert len(lines) == len(depths)
+        assert len(h.seen) == ok_prefix
+        h.poll(5)
+        c = _client(h.path, h)
+        rep = _pump(h, [c], [b'{"cmd": "status"}\n'])[0]
+        c.close()
+        assert json.loads(bytes(rep).splitlines()[0])["ok"] is True
+    finally:
+        h.close()
+
+
+class DeferHarness(Harness):
+    """Commands answered after a random number of polls (like the controller's acknowledgement)."""
+
+    def __init__(self, delays):
+        super().__init__()
+        self.delays = list(delays)
+
+    def handle(self, req):
+        self.seen.append(req)
+        if req["cmd"] == "status":
+            return {"state": "IDLE", "echo": req.get("x")}
+        n = [self.delays.pop(0) if self.delays else 0]
+        x = req.get("x")
+
+        def check():
+            n[0] -= 1
+            return {"accepted": True, "echo": x} if n[0] < 0 else None
+
+        return Pending(check, timeout_s=30.0)
+
+
+@SETTINGS
+@given(cmds=st.lists(st.sampled_from(COMMANDS), min_size=1, max_size=12),
+       delays=st.lists(st.integers(0, 4), max_size=12),
+       eol=st.sampled_from([b"\n", b"\r\n"]), blank=st.booleans(),
+       cuts=st.lists(st.integers(1, 40), min_size=1, max_size=8))
+def test_framing_every_request_answered_once_in_order(cmds, delays, eol, blank, cuts):
+    """Several requests per write, split at random byte boundaries, LF or CRLF, blank lines between, some
+    replies deferred for a few polls: every request is answered exactly once, in order, as one JSON line."""
+    h = DeferHarness(delays)
+    try:
+        payload = b"".join(json.dumps({"cmd": c, "x": i}).encode() + eol + (eol if blank else b"")
+                           for i, c in enumerate(cmds))
+        c = _client(h.path, h)
+        pieces, k = [], 0
+        for n in cuts * (len(payload) // max(1, sum(cuts)) + 1):
+            if k >= len(payload):
+                break
+            pieces.append(payload[k:k + n])
+            k += n
+        got = bytearray()
+        for p in pieces:
+            c.sendall(p)
+            h.poll(1)
+            try:
+                got += c.recv(READ_CHUNK)
+            except BlockingIOError:
+                pass
+        t_end = time.monotonic() + 5
+        while got.count(b"\n") < len(cmds) and time.monotonic() < t_end:
+            h.poll(1)
+            try:
+                got += c.recv(READ_CHUNK)
+            except BlockingIOError:
+                time.sleep(0.001)
+        c.close()
+        lines = [json.loads(x) for x in bytes(got).splitlines()]
+        assert [x.get("echo") for x in lines] == list(range(len(cmds))), lines
+        assert all(x["ok"] and x["cmd"] == c for x, c in zip(lines, cmds))
+        for conn in h.srv._conns.values():
+            assert len(conn.outbuf) <= MAX_OUTPUT
+    finally:
+        h.close()

@@ -101,8 +101,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0, frames=2,
              reasons=("EYE_JUMP", "ESTIMATE_INVALID", "NO_LAYERS"), doc="the retina jumps 300 um deeper at once"),
     # perception
-    Scenario("perc_crash", _p("perc_crash"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE", "PERCEPTION_DEAD",
-                                                                         "OPERATOR_STOP"), ci=True,
+    Scenario("perc_crash", _p("perc_crash"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE", "PERCEPTION_DEAD"),
+             ci=True,
              doc="the perception process exits (os._exit)"),
     Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
     Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
@@ -133,11 +133,11 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("sigkill_control", action="sigkill_control", bound_ms=400.0, stop="drives",
              reasons=(), ci=True, doc="the control process is SIGKILLed: the drives' SYNC/heartbeat watchdogs stop them"),
     # daemon
-    Scenario("sigterm", action="sigterm", bound_ms=200.0, reasons=("OPERATOR_STOP", "SIGNAL"), ci=True,
+    Scenario("sigterm", action="sigterm", bound_ms=200.0, reasons=("SIGNAL_STOP",), ci=True,
              doc="SIGTERM to the daemon mid-insertion: controlled stop, exit 0"),
-    Scenario("sigint", action="sigint", bound_ms=200.0, reasons=("OPERATOR_STOP", "SIGNAL"),
+    Scenario("sigint", action="sigint", bound_ms=200.0, reasons=("SIGNAL_STOP",),
              doc="Ctrl-C (SIGINT to the whole process group) mid-insertion"),
-    Scenario("telemetry_enospc", action="enospc", bound_ms=1500.0, reasons=("OPERATOR_STOP", "TELEMETRY_FAULT"),
+    Scenario("telemetry_enospc", action="enospc", bound_ms=1500.0, reasons=("TELEMETRY_FAULT",),
              doc="the telemetry disk is full (its file descriptor now /dev/full: ENOSPC)"),
     Scenario("second_daemon_socket", action="second_socket", stop="none", reasons=(),
              doc="a second daemon on the same operator socket: refused at once, the first goes on"),
@@ -150,6 +150,19 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="a second daemon on the same CAN bus (other socket): refused, or the first stops safely"),
     Scenario("operator_abuse", action="operator_abuse", stop="none", reasons=(), ci=True,
              doc="garbage, huge lines and commands in the wrong state on the operator socket mid-insertion"),
+    # operator socket abuse (issue 20): the insertion goes on, or the stop/e-stop sent under the abuse is served
+    Scenario("socket_nested_json", action="nested_json", state="APPROACH", delay_s=0.2, stop="none", ci=True,
+             overrides={"control.auto_retract": False},
+             doc="1500-deep nested JSON arrays/objects (under the line limit) on the operator socket mid-insertion"),
+    Scenario("socket_idle_flood", action="idle_flood", bound_ms=250.0, reasons=("OPERATOR_STOP",),
+             overrides={"control.auto_retract": False},
+             doc="48 idle connections held (3x the connection limit), then `stop`: served, a jerk-limited stop"),
+    Scenario("socket_slow_reader", action="slow_reader", state="APPROACH", delay_s=0.2, stop="none",
+             overrides={"control.auto_retract": False},
+             doc="a client sends status requests for 4 s and never reads the replies: dropped, memory bounded"),
+    Scenario("socket_churn", action="churn", bound_ms=250.0, stop="quick", reasons=("OPERATOR_ESTOP",),
+             overrides={"control.auto_retract": False},
+             doc="connections opened and closed as fast as possible (idle, 20 held), then `estop`: served"),
 ]}
 
 
@@ -252,6 +265,221 @@ class _Actor(threading.Thread):
             replies.append(json.dumps(send_command(sock, cmd)))
             time.sleep(0.05)
         self.notes["replies"] = replies
+
+
+    def _nested_json(self, sock):
+        self.notes["attack"] = attack_nested_json(sock)
+        self.notes["finish"] = _finish_insertion(sock)
+
+    def _slow_reader(self, sock):
+        self.notes["attack"] = attack_slow_reader(sock, rss_pid=os.getpid())
+        self.notes["finish"] = _finish_insertion(sock)
+
+    def _idle_flood(self, sock):
+        def mark():
+            self.t_fault_ns = time.monotonic_ns()
+
+        self.notes["attack"] = attack_idle_flood(sock, final="stop", before_final=mark)
+
+    def _churn(self, sock):
+        def mark():
+            self.t_fault_ns = time.monotonic_ns()
+
+        self.notes["attack"] = attack_churn(sock, final="estop", before_final=mark)
+
+
+# ------------------------------------------------------------------------------------------------ socket abuse
+def _raw_exchange(sock: str, payload: bytes, timeout: float = 2.0) -> str:
+    """Send ``payload`` on a fresh connection; the first reply line (or why there was none)."""
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.settimeout(timeout)
+    try:
+        c.connect(sock)
+        c.sendall(payload)
+        buf = b""
+        while b"\n" not in buf:
+            b = c.recv(4096)
+            if not b:
+                break
+            buf += b
+        return buf.split(b"\n")[0].decode("utf-8", "replace") or "closed without a reply"
+    except OSError as e:
+        return f"closed: {e}"
+    finally:
+        c.close()
+
+
+def _timed(sock: str, cmd: str, timeout: float = 3.0) -> dict:
+    from rt.daemon.operator import OperatorError, send_command
+
+    t0 = time.monotonic()
+    try:
+        r = send_command(sock, cmd, timeout=timeout)
+    except OperatorError as e:
+        r = {"ok": None, "error": str(e)}
+    r["_ms"] = round((time.monotonic() - t0) * 1e3, 1)
+    return r
+
+
+def attack_nested_json(sock: str) -> dict:
+    """Deeply nested JSON under the line limit (the old RecursionError), then a status request."""
+    payloads = [b"[" * 1500 + b"]" * 1500, b'{"a":' * 800 + b"1" + b"}" * 800,
+                b'{"cmd": "status", "x": ' + b"[" * 3000 + b"]" * 3000 + b"}"]
+    replies = [_raw_exchange(sock, p + b"\n") for p in payloads]
+    return {"replies": replies, "status": _timed(sock, "status")}
+
+
+def attack_idle_flood(sock: str, n: int = 0, hold_s: float = 1.0, probes: int = 5, final: str = "",
+                      before_final=None) -> dict:
+    """Hold ``n`` idle connections (default 3x MAX_CLIENTS), probe with status, then send ``final``."""
+    from rt.daemon.operator import MAX_CLIENTS
+
+    n = n or 3 * MAX_CLIENTS
+    held = []
+    try:
+        for _ in range(n):
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.settimeout(2.0)
+            try:
+                c.connect(sock)
+                held.append(c)
+            except OSError:
+                c.close()
+        time.sleep(hold_s)
+        out = {"held": len(held), "probes": [_timed(sock, "status") for _ in range(probes)]}
+        if final:
+            if before_final is not None:
+                before_final()
+            out["final"] = _timed(sock, final)
+        return out
+    finally:
+        for c in held:
+            c.close()
+
+
+def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "", before_final=None) -> dict:
+    """Open and close idle connections as fast as possible (``keep`` open at a time) for ``seconds`` while
+    probing with status; then ``final`` with the churn still running."""
+    stop = threading.Event()
+    count = [0]
+
+    def churn():
+        held = []
+        while not stop.is_set():
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.settimeout(0.2)
+            try:
+                c.connect(sock)
+            except OSError:
+                c.close()
+                continue
+            held.append(c)
+            count[0] += 1
+            if len(held) > keep:
+                held.pop(0).close()
+        for c in held:
+            c.close()
+
+    t = threading.Thread(target=churn, daemon=True)
+    t.start()
+    try:
+        probes = []
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            probes.append(_timed(sock, "status"))
+            time.sleep(0.1)
+        out = {"probes": probes}
+        if final:
+            if before_final is not None:
+                before_final()
+            out["final"] = _timed(sock, final)
+        return out
+    finally:
+        stop.set()
+        t.join(5.0)
+        out["connections"] = count[0]
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def attack_slow_reader(sock: str, seconds: float = 4.0, rss_pid: int | None = None) -> dict:
+    """Send status requests as fast as the socket takes them for ``seconds``, never reading a reply. Returns
+    bytes sent, whether (and after how long) the daemon dropped the connection, the daemon's RSS growth."""
+    line = b'{"cmd": "status"}\n' * 64
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.settimeout(0.2)
+    rss0 = _rss_mb(rss_pid) if rss_pid else None
+    sent, dropped_s = 0, None
+    t0 = time.monotonic()
+    try:
+        c.connect(sock)
+        while time.monotonic() - t0 < seconds:
+            try:
+                sent += c.send(line)
+            except socket.timeout:
+                continue
+            except OSError:  # EPIPE / ECONNRESET: the daemon dropped us
+                dropped_s = round(time.monotonic() - t0, 2)
+                break
+    finally:
+        c.close()
+    rss1 = _rss_mb(rss_pid) if rss_pid else None
+    return {"sent_bytes": sent, "dropped_after_s": dropped_s,
+            "rss_growth_mb": None if rss0 is None or rss1 is None else round(rss1 - rss0, 1),
+            "status": _timed(sock, "status")}
+
+
+def _finish_insertion(sock: str, timeout_s: float = 150.0) -> dict:
+    """After an attack (control.auto_retract off, so that the run outlasts it): wait for INJECTED, retract."""
+    if not _wait_state(sock, "INJECTED", timeout_s):
+        return {"error": "INJECTED never reached after the attack"}
+    return _timed(sock, "retract")
+
+
+def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
+    """What each socket-abuse row must show besides the insertion's outcome."""
+    from rt.daemon.operator import MAX_CLIENTS, WRITE_TIMEOUT_S
+
+    bad = []
+    a = notes.get("attack") or {}
+    if not a:
+        return ["the attack did not run"]
+    st = a.get("status")
+    if st is not None and not st.get("ok"):
+        bad.append(f"status not answered after the attack: {st}")
+    for p in a.get("probes") or []:
+        if not p.get("ok") or p["_ms"] > 1000.0:
+            bad.append(f"status probe during the attack: {p}")
+            break
+    fin = a.get("final")
+    if fin is not None and not (fin.get("ok") and fin.get("accepted")):
+        bad.append(f"{sc.action}: the final command was not served: {fin}")
+    if sc.action == "nested_json":
+        for r in a.get("replies") or []:
+            if '"ok": false' not in r or ("nested deeper" not in r and "longer than" not in r):
+                bad.append(f"nested JSON answered {r[:200]}")
+    if sc.action == "idle_flood" and (a.get("held") or 0) < 2 * MAX_CLIENTS:
+        bad.append(f"only {a.get('held')} idle connections held")
+    if sc.action == "slow_reader":
+        if a.get("dropped_after_s") is None or a["dropped_after_s"] > WRITE_TIMEOUT_S + 1.5:
+            bad.append(f"slow reader not dropped within {WRITE_TIMEOUT_S + 1.5:g} s: {a.get('dropped_after_s')}")
+        if a.get("rss_growth_mb") is not None and a["rss_growth_mb"] > 20.0:
+            bad.append(f"daemon memory grew {a['rss_growth_mb']} MB during the attack")
+    if sc.action == "churn" and (a.get("connections") or 0) < 3 * MAX_CLIENTS:
+        bad.append(f"only {a.get('connections')} connections churned")
+    fin = notes.get("finish")
+    if sc.stop == "none" and fin is not None and not fin.get("ok"):
+        bad.append(f"retract after the attack: {fin}")
+    return bad
 
 
 def _second_daemon(work: Path, sock: str, channel: str) -> dict:
@@ -376,7 +604,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     if sc.feedback_corrupt and t_fault_ns is not None:  # the measured travel is false after the fault
         contact = contact[t < t_fault_ns]
     res["max_travel_um"] = float(np.nanmax(contact)) * 1e6 if len(contact) else None
-    stopping = {int(State.STOPPING), int(State.FAULT), int(State.ESTOP)}
+    stopping = {int(State.STOPPING), int(State.FAULT), int(State.ESTOP), int(State.STOPPED)}
     if t_fault_ns is not None:
         after = np.nonzero((t >= t_fault_ns) & np.isin(state, list(stopping)))[0]
         if len(after):
@@ -423,7 +651,8 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     else:
         res["drives_disabled"] = ctl_stage == 4  # EXITED through master.shutdown(): drives disabled
     t0 = (t_fault_ns or 0) - 50_000_000
-    msgs = [e for e in events if e.get("kind") in ("fault", "signal", "process", "error") and int(e.get("t_ns", 0)) >= t0
+    msgs = [e for e in events if e.get("kind") in ("fault", "signal", "process", "error", "operator", "stop")
+            and int(e.get("t_ns", 0)) >= t0
             and " started (pid " not in str(e.get("text")) and " ready: " not in str(e.get("text"))]
     if sc.action == "enospc":  # the file ends at the fault: detection and stop from the daemon's own record
         evs = daemon_events or []
@@ -439,6 +668,9 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
         res["message"] = msgs[0].get("text")
     res.setdefault("final_state", State(int(state[-1])).name)
     return res
+
+
+SOCKET_ACTIONS = ("nested_json", "idle_flood", "slow_reader", "churn")
 
 
 def check(sc: Scenario, r: dict) -> list[str]:
@@ -489,6 +721,8 @@ def check(sc: Scenario, r: dict) -> list[str]:
                 bad.append(f"operator replies: {reps}")
             if not {"START", "RESUME", "INJECT"} <= set(r.get("refused") or []):
                 bad.append(f"wrong-state commands not recorded as refused in /control/cycle: {r.get('refused')}")
+        if sc.action in SOCKET_ACTIONS:
+            bad += _socket_checks(sc, notes)
         return bad
     if sc.stop == "any" and r.get("detected_ms") is None:
         if r.get("stop_reason") != "done":
@@ -521,6 +755,10 @@ def check(sc: Scenario, r: dict) -> list[str]:
     if sc.action in ("sigterm", "sigint"):
         if notes.get("rc") != 0 or "Traceback" in notes.get("stderr", ""):
             bad.append(f"exit status {notes.get('rc')} / stderr {notes.get('stderr', '')[-200:]}")
+    if sc.action in ("sigterm", "sigint", "idle_flood") and r.get("final_state") != "STOPPED":
+        bad.append(f"a controlled stop without a fault must end in STOPPED, not {r.get('final_state')}")
+    if sc.action in SOCKET_ACTIONS:
+        bad += _socket_checks(sc, notes)
     return bad
 
 
