@@ -319,7 +319,6 @@ def test_socket_attacks_against_a_running_insertion(tmp_path):
     from retinject.config import load_config
     from retinject.experiments import faults as fx
     from rt.daemon.daemon import Daemon
-    from rt.daemon.operator import WRITE_TIMEOUT_S
     from rt.daemon.telemetry import read_run
 
     sock = str(tmp_path / "op.sock")
@@ -359,7 +358,7 @@ def test_socket_attacks_against_a_running_insertion(tmp_path):
     assert fl["final"]["ok"] is False and fl["final"]["refusal"] == "WRONG_STATE", fl["final"]
     sl = notes["slow"]
     assert sl["sent_bytes"] > 100_000 and sl["dropped_after_s"] is not None, sl
-    assert sl["dropped_after_s"] <= WRITE_TIMEOUT_S + 1.5 and sl["rss_growth_mb"] < 20.0, sl
+    assert sl["dropped_after_s"] <= fx.SLOW_READER_DROP_S and sl["rss_growth_mb"] < 20.0, sl
     ch = notes["churn"]
     assert ch["connections"] > 48 and all(p["ok"] for p in ch["probes"]), ch
     assert ch["final"]["ok"] is False and "not accepted in" in ch["final"]["error"], ch["final"]

@@ -159,10 +159,11 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="48 idle connections held (3x the connection limit), then `stop`: served, a jerk-limited stop"),
     Scenario("socket_slow_reader", action="slow_reader", state="APPROACH", delay_s=0.2, stop="none",
              overrides={"control.auto_retract": False},
-             doc="a client sends status requests for 4 s and never reads the replies: dropped, memory bounded"),
-    Scenario("socket_churn", action="churn", bound_ms=250.0, stop="quick", reasons=("OPERATOR_ESTOP",),
+             doc="a client sends status requests and never reads the replies: dropped, memory bounded"),
+    # bound: the attacker keeps one of the two cores busy, the parent (normal priority) shares the other
+    Scenario("socket_churn", action="churn", bound_ms=500.0, stop="quick", reasons=("OPERATOR_ESTOP",),
              overrides={"control.auto_retract": False},
-             doc="connections opened and closed as fast as possible (idle, 20 held), then `estop`: served"),
+             doc="another process opens and closes connections as fast as it can (idle, 20 held), then `estop`: served"),
 ]}
 
 
@@ -357,47 +358,60 @@ def attack_idle_flood(sock: str, n: int = 0, hold_s: float = 1.0, probes: int = 
             c.close()
 
 
-def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "", before_final=None) -> dict:
-    """Open and close idle connections as fast as possible (``keep`` open at a time) for ``seconds`` while
-    probing with status; then ``final`` with the churn still running."""
-    stop = threading.Event()
-    count = [0]
-
-    def churn():
-        held = []
-        while not stop.is_set():
-            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            c.settimeout(0.2)
-            try:
-                c.connect(sock)
-            except OSError:
-                c.close()
-                continue
-            held.append(c)
-            count[0] += 1
-            if len(held) > keep:
-                held.pop(0).close()
-        for c in held:
-            c.close()
-
-    t = threading.Thread(target=churn, daemon=True)
-    t.start()
+_CHURN = """
+import signal, socket, sys, time
+path, keep, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+held, n, t_end, stop = [], 0, time.monotonic() + seconds, [False]
+signal.signal(signal.SIGTERM, lambda *a: stop.__setitem__(0, True))
+print("started", flush=True)
+while time.monotonic() < t_end and not stop[0]:
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.settimeout(0.2)
     try:
+        c.connect(path)
+    except OSError:
+        c.close()
+        continue
+    held.append(c)
+    n += 1
+    if len(held) > keep:
+        held.pop(0).close()
+print(n, flush=True)
+"""
+
+
+def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "", before_final=None) -> dict:
+    """Another process opens and closes idle connections as fast as it can (``keep`` open at a time) while this
+    one probes with status for ``seconds``; then ``final`` with the churn still running."""
+    p = subprocess.Popen([sys.executable, "-c", _CHURN, sock, str(keep), str(seconds + 30.0)], stdout=subprocess.PIPE,
+                         text=True)
+    out: dict = {}
+    try:
+        p.stdout.readline()  # started
         probes = []
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
             probes.append(_timed(sock, "status"))
             time.sleep(0.1)
-        out = {"probes": probes}
+        out["probes"] = probes
         if final:
             if before_final is not None:
                 before_final()
             out["final"] = _timed(sock, final)
         return out
     finally:
-        stop.set()
-        t.join(5.0)
-        out["connections"] = count[0]
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(5.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5.0)
+        out["connections"] = None
+        rest = p.stdout.read() if p.stdout else ""
+        p.stdout.close()
+        nums = [int(x) for x in rest.split() if x.isdigit()]
+        if nums:
+            out["connections"] = nums[-1]
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -411,9 +425,10 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
-def attack_slow_reader(sock: str, seconds: float = 4.0, rss_pid: int | None = None) -> dict:
-    """Send status requests as fast as the socket takes them for ``seconds``, never reading a reply. Returns
-    bytes sent, whether (and after how long) the daemon dropped the connection, the daemon's RSS growth."""
+def attack_slow_reader(sock: str, seconds: float = 10.0, rss_pid: int | None = None) -> dict:
+    """Send status requests as fast as the socket takes them, never reading a reply, until the daemon drops the
+    connection (at most ``seconds``). Returns bytes sent, after how long it was dropped (None: not within
+    ``seconds``), the daemon's RSS growth."""
     line = b'{"cmd": "status"}\n' * 64
     c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     c.settimeout(0.2)
@@ -438,6 +453,11 @@ def attack_slow_reader(sock: str, seconds: float = 4.0, rss_pid: int | None = No
             "status": _timed(sock, "status")}
 
 
+#: a client that never reads is dropped WRITE_TIMEOUT_S (2 s) after its replies back up; backing up (the socket
+#: buffer, then SOFT_OUTPUT) takes a few parent-loop polls, longer on the loaded machine
+SLOW_READER_DROP_S = 6.0
+
+
 def _finish_insertion(sock: str, timeout_s: float = 150.0) -> dict:
     """After an attack (control.auto_retract off, so that the run outlasts it): wait for INJECTED, retract."""
     if not _wait_state(sock, "INJECTED", timeout_s):
@@ -447,7 +467,7 @@ def _finish_insertion(sock: str, timeout_s: float = 150.0) -> dict:
 
 def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
     """What each socket-abuse row must show besides the insertion's outcome."""
-    from rt.daemon.operator import MAX_CLIENTS, WRITE_TIMEOUT_S
+    from rt.daemon.operator import MAX_CLIENTS
 
     bad = []
     a = notes.get("attack") or {}
@@ -470,8 +490,8 @@ def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
     if sc.action == "idle_flood" and (a.get("held") or 0) < 2 * MAX_CLIENTS:
         bad.append(f"only {a.get('held')} idle connections held")
     if sc.action == "slow_reader":
-        if a.get("dropped_after_s") is None or a["dropped_after_s"] > WRITE_TIMEOUT_S + 1.5:
-            bad.append(f"slow reader not dropped within {WRITE_TIMEOUT_S + 1.5:g} s: {a.get('dropped_after_s')}")
+        if a.get("dropped_after_s") is None or a["dropped_after_s"] > SLOW_READER_DROP_S:
+            bad.append(f"slow reader not dropped within {SLOW_READER_DROP_S:g} s: {a.get('dropped_after_s')}")
         if a.get("rss_growth_mb") is not None and a["rss_growth_mb"] > 20.0:
             bad.append(f"daemon memory grew {a['rss_growth_mb']} MB during the attack")
     if sc.action == "churn" and (a.get("connections") or 0) < 3 * MAX_CLIENTS:

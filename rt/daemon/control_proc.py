@@ -80,6 +80,11 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         master.activate()
         last_fb = master.cycle(zero_vel)  # first exchange: feedback flowing, nothing commanded
         ctl.reset(clock.now_ns())
+        # a command written before this loop was ready is not for it (the daemon refuses commands until READY)
+        op_ver = op_slot.version()
+        if op_slot.read(op) > 0:
+            op_seq = int(op["seq"])
+        ack_prev = [("prev_" + k, k) for k in ch.ACK_FIELDS]
         health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info, "bus_load": str(getattr(master, "bus_load", ""))},
                                                          default=str)[:399])
         freeze_gc()
@@ -141,8 +146,8 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             else:
                 ctl.step(now, est, fb, cmd, out, cmd_reason)
             if op_new:
-                for k in ch.ACK_FIELDS:
-                    ack["prev_" + k] = ack[k]
+                for pk, k in ack_prev:
+                    ack[pk] = ack[k]
                 ack["seq"] = op_new
                 ack["cmd"] = cmd
                 ack["accepted"] = 0 if (own or int(out["refused_cmd"])) else 1

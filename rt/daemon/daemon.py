@@ -119,6 +119,9 @@ class Daemon:
         cmd = req.get("cmd")
         if cmd == "status":
             return self._status()
+        if not self._ready:
+            return {"ok": False, "accepted": False, "refusal": "STARTING", "state": "INIT",
+                    "error": f"{cmd} refused: the daemon is starting (its processes are not ready yet)"}
         link = self._link
         it = link.submit(int(_CMD[cmd]))
         if it.result is not None:
@@ -189,6 +192,8 @@ class Daemon:
         self._status_ver = 0
         label_shape = self._label_shape()
         srv = OperatorServer(self.socket_path, self._operator)
+        self._srv = srv  # answered during start-up too (status; commands refused until READY)
+        self._ready = False
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
         from rt.daemon.oplink import CommandLink
@@ -261,6 +266,7 @@ class Daemon:
                 if name in procs:
                     self._event("process", f"{name} ready: {h['info']}")
             self.startup_s = (time.monotonic_ns() - t_begin) / 1e9
+            self._ready = True
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")
             self._loop(procs, drain, pump, srv, t_begin)
@@ -325,6 +331,8 @@ class Daemon:
                 return False
             if getattr(self, "_startup_drain", None) is not None:
                 self._startup_drain.drain_once()  # control may already be cycling: its ring must not overflow
+            if getattr(self, "_srv", None) is not None:
+                self._srv.poll(0.0)
             time.sleep(0.02)
         self.stop_reason = f"{name} process not ready after {timeout_s:.0f} s"
         return False
