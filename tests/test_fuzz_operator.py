@@ -164,7 +164,7 @@ def test_operator_socket_fuzz(payloads, vanish):
         h.close()
 
 
-def test_many_clients_beyond_the_limit_are_refused_not_fatal():
+def test_many_clients_beyond_the_limit_are_evicted_not_fatal():
     from rt.daemon.operator import MAX_CLIENTS
 
     h = Harness()
