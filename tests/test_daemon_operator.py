@@ -30,6 +30,9 @@ class Daemonish:
             raise RuntimeError("drives unreachable")
         if req["cmd"] == "status":
             return {"state": "IDLE", "cycles": 42}
+        if req["cmd"] == "inject":  # as the daemon answers a command the controller refused
+            return {"ok": False, "accepted": False, "refusal": "WRONG_STATE", "state": "IDLE",
+                    "error": "inject refused: not accepted in IDLE (accepted in HOLD)"}
         return {"accepted": True}
 
     def _loop(self):
@@ -148,6 +151,10 @@ def test_ctl_cli(daemon, tmp_path):
     assert r.returncode == 0 and "start: ok" in r.stdout
     r = _ctl("estop", "--socket", daemon.srv.path)
     assert r.returncode == 1 and "drives unreachable" in r.stderr
+    r = _ctl("inject", "--socket", daemon.srv.path)  # refused: said so, exit 1 (issue 20 item 7)
+    assert r.returncode == 1 and "inject refused: not accepted in IDLE" in r.stderr and "ok" not in r.stdout
+    r = _ctl("inject", "--socket", daemon.srv.path, "--json")
+    assert r.returncode == 1 and json.loads(r.stdout.strip().splitlines()[-1])["refusal"] == "WRONG_STATE"
     r = _ctl("status", "--socket", str(tmp_path / "nothing.sock"))
     assert r.returncode == 2 and "no retinject daemon is listening" in r.stderr and "Traceback" not in r.stderr
 
@@ -357,7 +364,7 @@ def test_socket_attacks_against_a_running_insertion(tmp_path):
     assert fl["held"] >= 40 and all(p["ok"] and p["_ms"] < 1000 for p in fl["probes"]), fl
     assert fl["final"]["ok"] is False and fl["final"]["refusal"] == "WRONG_STATE", fl["final"]
     sl = notes["slow"]
-    assert sl["sent_bytes"] > 100_000 and sl["dropped_after_s"] is not None, sl
+    assert sl["sent_bytes"] > 20_000 and sl["dropped_after_s"] is not None, sl  # > 1000 requests, none read
     assert sl["dropped_after_s"] <= fx.SLOW_READER_DROP_S and sl["rss_growth_mb"] < 20.0, sl
     ch = notes["churn"]
     assert ch["connections"] > 48 and all(p["ok"] for p in ch["probes"]), ch

@@ -217,3 +217,19 @@ def test_children_stop_and_exit_when_the_daemon_is_killed(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_max_duration_is_a_controlled_stop_with_its_own_reason(tmp_path):
+    """Issue 20 item 12: the time limit used to end as FAULT (OPERATOR_STOP) with a WATCHDOG fault event;
+    nothing failed, so it ends STOPPED (MAX_DURATION), with no faults."""
+    from rt.daemon.daemon import Daemon
+
+    cfg = _cfg(tmp_path, **{"daemon.max_duration_s": 2.0, "sim.frame_period_ms": 300.0})
+    s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()
+    assert s["stop_reason"] == "max duration exceeded", s["stop_reason"]
+    assert s["states"][0] == "INIT (NONE)", s["states"]
+    if "APPROACH (OPERATOR_START)" in s["states"]:  # started within the 2 s (not on a very loaded machine)
+        assert s["states"][-2:] == ["STOPPING (MAX_DURATION)", "STOPPED (MAX_DURATION)"], s["states"]
+    assert s["faults"] == [] and not any("FAULT" in x for x in s["states"]), s
+    run = read_run(s["telemetry"])
+    assert any(e["kind"] == "stop" and "max_duration_s" in e["text"] for e in run["/events"])

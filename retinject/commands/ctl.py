@@ -41,6 +41,7 @@ def run(args) -> int:
         else:
             print(f"{args.action}: ok" + (f" ({', '.join(f'{k}={v}' for k, v in rest.items())})" if rest else ""))
     if not reply.get("ok"):
-        print(f"retinject ctl {args.action}: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        # a refused command: the controller's reason (it names the command and the state), exit status 1
+        print(f"retinject ctl {args.action}: {reply.get('error') or 'refused (no reason given)'}", file=sys.stderr)
         return 1
     return 0
