@@ -199,12 +199,12 @@ class OperatorServer:
                 accept = True
                 continue
             c: _Conn = key.data
-            if c.fd not in self._conns:
+            if self._conns.get(c.fd) is not c:
                 continue
             try:
                 if mask & selectors.EVENT_WRITE:
                     self._write(c)
-                if mask & selectors.EVENT_READ and c.fd in self._conns:
+                if mask & selectors.EVENT_READ and self._conns.get(c.fd) is c:
                     self._read(c)
             except Exception as e:  # noqa: BLE001 - a client must never take the server down
                 self._abort(c, e)
@@ -232,9 +232,9 @@ class OperatorServer:
                 self._conns[c.fd] = c
                 # its request is usually already waiting: read and answer it now, before anything can evict it
                 self._read(c)
-                if c.fd in self._conns:
+                if self._conns.get(c.fd) is c:
                     handled += self._serve(c, budget, first=True)
-                if c.fd in self._conns:
+                if self._conns.get(c.fd) is c:
                     self._interest(c)
             except Exception as e:  # noqa: BLE001
                 if s.fileno() >= 0 and s.fileno() in self._conns:
@@ -291,7 +291,7 @@ class OperatorServer:
         for _ in range(64):
             progressed = False
             for c in conns:
-                if c.fd not in self._conns:
+                if self._conns.get(c.fd) is not c:
                     continue
                 try:
                     n = self._serve(c, budget, once=True)
@@ -312,7 +312,7 @@ class OperatorServer:
     def _serve(self, c: _Conn, budget, once: bool = False, first: bool = False) -> int:
         """Resolve ``c``'s pending reply and answer complete lines (one with ``once``); returns requests done."""
         n = 0
-        while c.fd in self._conns:
+        while self._conns.get(c.fd) is c:
             if c.pending is not None:
                 p = c.pending
                 res = p.check()
@@ -401,7 +401,7 @@ class OperatorServer:
         self._send(c, {"ok": False, "error": why})
         c.closing = True
         c.inbuf.clear()
-        if not c.outbuf and c.fd in self._conns:
+        if not c.outbuf and self._conns.get(c.fd) is c:
             self._drop(c)
 
     def _send(self, c: _Conn, obj: dict) -> None:
@@ -434,7 +434,7 @@ class OperatorServer:
 
     def _interest(self, c: _Conn) -> None:
         """Register what ``c`` waits for: READ while it may send more, WRITE while replies are queued."""
-        if c.fd not in self._conns:
+        if self._conns.get(c.fd) is not c:
             return
         ev = 0
         if not c.closing and c.pending is None and len(c.inbuf) <= MAX_LINE and len(c.outbuf) <= SOFT_OUTPUT:
@@ -461,8 +461,9 @@ class OperatorServer:
         self._drop(c)
 
     def _drop(self, c: _Conn) -> None:
-        if self._conns.pop(c.fd, None) is None:
+        if self._conns.get(c.fd) is not c:
             return
+        del self._conns[c.fd]
         self.dropped += 1
         if c.events:
             try:
