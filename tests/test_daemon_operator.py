@@ -344,7 +344,7 @@ def test_socket_attacks_against_a_running_insertion(tmp_path):
             notes["nested"] = fx.attack_nested_json(sock)
             notes["flood"] = fx.attack_idle_flood(sock, final="start")  # a wrong-state command under the flood
             notes["slow"] = fx.attack_slow_reader(sock, rss_pid=os.getpid())
-            notes["churn"] = fx.attack_churn(sock, seconds=1.5, final="inject")  # wrong state: not in HOLD
+            notes["churn"] = fx.attack_churn(sock, seconds=1.5, final="resume")  # wrong state: nothing is paused
             notes["state_at_end"] = fx._timed(sock, "status").get("state")
             notes["finish"] = fx._finish_insertion(sock)
         except Exception as e:  # reported by the assertions below
