@@ -2,7 +2,8 @@
 
 ``SCENARIOS`` is the table of docs/FAULTS.md in code: per fault, how it is injected (a fault-plan entry of
 ``rt/daemon/faults.py``, or an action from outside: a signal, SIGKILL of the control process, the telemetry
-file descriptor swapped for ``/dev/full`` (ENOSPC), a second daemon, garbage on the operator socket), the
+file descriptor swapped for ``/dev/full`` (ENOSPC), a second daemon, garbage on the operator socket, socket
+abuse: nested JSON, an idle-connection flood, a client that never reads, connection churn), the
 detection bound, the expected reaction (``jerk``: jerk-limited stop by the controller; ``quick``: quick stop
 on the drives; ``none``: the insertion goes on), and what must hold after it.
 
