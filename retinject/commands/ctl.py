@@ -36,9 +36,12 @@ def run(args) -> int:
         if args.action == "status":
             for k, v in rest.items():
                 print(f"{k}: {v}")
+        elif rest.get("accepted") is True and "from_state" in rest:
+            print(f"{args.action}: accepted ({rest['from_state']} -> {rest.get('state')}, {rest.get('reason')})")
         else:
             print(f"{args.action}: ok" + (f" ({', '.join(f'{k}={v}' for k, v in rest.items())})" if rest else ""))
     if not reply.get("ok"):
-        print(f"retinject ctl {args.action}: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        # a refused command: the controller's reason (it names the command and the state), exit status 1
+        print(f"retinject ctl {args.action}: {reply.get('error') or 'refused (no reason given)'}", file=sys.stderr)
         return 1
     return 0
