@@ -131,9 +131,10 @@ NOT_HOSTED = {
                                             "the commands it delivers in the wrong state are op_wrong",
 }
 
-_STOP_STATES = (int(State.STOPPING), int(State.FAULT), int(State.ESTOP))
-_SAFE_END = (int(State.FAULT), int(State.ESTOP), int(State.DONE))
-_NOT_IMAGE = (int(State.RETRACT), int(State.DONE), int(State.STOPPING), int(State.FAULT), int(State.ESTOP))
+_STOP_STATES = (int(State.STOPPING), int(State.FAULT), int(State.ESTOP), int(State.STOPPED))
+_SAFE_END = (int(State.FAULT), int(State.ESTOP), int(State.DONE), int(State.STOPPED))
+_NOT_IMAGE = (int(State.RETRACT), int(State.DONE), int(State.STOPPING), int(State.FAULT), int(State.ESTOP),
+              int(State.STOPPED))
 
 
 def draw(seed: int) -> dict:
@@ -532,7 +533,7 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
                                       f"(braking allows {allow * 1e6:.1f} um)")
     # detection, reasons
     must_stop = False
-    finals = {int(State.FAULT), int(State.ESTOP), int(State.DONE)}
+    finals = {int(State.FAULT), int(State.ESTOP), int(State.DONE), int(State.STOPPED)}
     out_faults = []
     spont = bool(len(stop_i)) and (not hooks.fired or t[stop_i[0]] < min(f["fired_ns"] for f in hooks.fired))
     reasons_ok: set = set()
@@ -584,6 +585,8 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
                                         f"({', '.join(sorted(reasons_ok))})")
     if must_stop:
         finals = {int(State.FAULT), int(State.ESTOP)}
+        if any(f["kind"] in ("op_stop", "perc_crash") for f in hooks.fired):
+            finals.add(int(State.STOPPED))  # the operator's (or the lost child's) stop came first: nothing failed then
         if len(ret) or any(f["kind"] == "op_retract" and expectation(f, cfg, None)["reaction"] == "retract"
                            for f in hooks.fired):
             finals.add(int(State.DONE))
@@ -604,7 +607,7 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
         if d["vel_before_m_s"] > 1e-6:
             bad(plan_names, "drives", f"stage still moving at the end ({d['vel_before_m_s'] * 1e6:.1f} um/s)")
         before = set(d["state_before"].values())
-        if not quick and fs in (int(State.FAULT), int(State.DONE)) and before != {"OPERATION_ENABLED"}:
+        if not quick and fs in (int(State.FAULT), int(State.DONE), int(State.STOPPED)) and before != {"OPERATION_ENABLED"}:
             bad(plan_names, "drives", f"jerk-limited stop, drives not holding: {d['state_before']}")
         if quick and "OPERATION_ENABLED" in before:
             bad(plan_names, "drives", f"quick stop issued, a drive still enabled: {d['state_before']}")
