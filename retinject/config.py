@@ -79,7 +79,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("ilm_refine_halfwidth_um", float, 600.0, "ILM refinement: label columns within this lateral distance of the tip "
             "(the spline fit's support there), in every slice", 0.0, 1e5, "um"),
         Key("drop_shadowed_layers", bool, True, "ILM/RPE labels below the needle top in the same A-scan (in its shadow) are "
-            "dropped and filled from unshadowed data"),
+            "dropped and filled from unshadowed data unless the intensities show the layer's edge there (under the needle's thin "
+            "end); labels given without intensities are kept"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
         Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
         Key("ilm_outlier_rows", float, 12.0, "observed ILM points more than this ABOVE the robust ILM fit are "
@@ -100,6 +101,8 @@ SCHEMA: dict[str, list[Key]] = {
             "coarse label pixel in the steep dent reads shallower; at most two label pixels, none for full-resolution labels; 0 = off)", 0.0, 1000.0, "um"),
         Key("tip_min_drop", float, 20.0, "tip refinement: minimum bright-to-dark step along the line (uint8 grey levels)", 0.0, 255.0, "grey"),
         Key("tip_min_slice_points", int, 5, "a slice is a tip candidate with at least this many needle points", 1, 10000),
+        Key("tip_slice_offset_rows", float, 25.0, "a slice whose needle points run parallel to the line but up to this far below it "
+            "(off the needle's axis: a 42 gauge needle's top is up to ~21 rows lower there) still tells how far the needle reaches", 0.0, 500.0, "rows"),
         Key("tip_max_gap_ascans", float, 12.0, "needle points further apart than this along a slice start a new run", 1.0, 1000.0, "A-scans"),
         Key("min_layer_points", int, 40, "fewer observed points than this (all slices): layer not found", 4, 100000),
         Key("inpaint_knots", int, 16, "layer fit: cubic B-spline intervals across the B-scan", 1, 256),

@@ -258,8 +258,9 @@ def test_ilm_under_a_pressing_tip_is_at_the_tip():
 
 def test_layer_labels_in_the_needle_shadow_are_dropped():
     """Under the needle the tissue signal is attenuated and a segmenter's ILM labels there are the least
-    reliable (here: 12 rows too deep under the whole shaft). Labels below the needle top in the same A-scan are
-    dropped and the ILM under the tip is filled from the unshadowed data."""
+    reliable (here: 12 rows too deep under the whole shaft). Labels below the needle top in the same A-scan whose
+    edge the intensities do not show (the shadow is dark) are dropped and the ILM under the tip is filled from the
+    unshadowed data."""
     c = synth_case(seed=63, depth_rows=-30, dent_rows=0.0)  # tip 30 rows above the ILM
     lab = c.labels.copy()
     s, a = c.tip_slice, int(round(c.tip_ascan))
@@ -271,10 +272,41 @@ def test_layer_labels_in_the_needle_shadow_are_dropped():
                 lab[ss, il + 12:il + 15, col] = 2  # a false ILM in the shadow
                 n += 1
     assert n > 500
-    on = _run(Geometry(GEOM, CFG), lab)
-    off = _run(Geometry(GEOM, CFG.with_overrides({"geometry.drop_shadowed_layers": False})), lab)
+    on = _run(Geometry(GEOM, CFG), lab, intensities=c.image)
+    off = _run(Geometry(GEOM, CFG.with_overrides({"geometry.drop_shadowed_layers": False})), lab, intensities=c.image)
     assert abs(on["ilm_row"] - c.ilm[s, a]) < 1.0, on["ilm_row"] - c.ilm[s, a]
     assert abs(off["ilm_row"] - c.ilm[s, a]) > 8.0  # kept, the false labels become the ILM at the tip
+    # labels alone (an annotation): what is labelled is what the annotator saw, and it is kept
+    alone = _run(Geometry(GEOM, CFG), lab)
+    assert abs(alone["ilm_row"] - c.ilm[s, a]) > 8.0
+
+
+def test_layers_seen_below_the_needle_end_are_kept():
+    """Where the needle is thin (its end) the layers below it are seen: a shadowed label whose edge the
+    intensities show is kept. Here the RPE is pressed 14 rows down under the tip, visible under the needle's last
+    A-scans and labelled there, and not labelled beyond the tip: filled from elsewhere it would be off."""
+    c = synth_case(seed=5, depth_rows=70, dent_rows=0.0)
+    s, a = c.tip_slice, int(round(c.tip_ascan))
+    lab, img = c.labels.copy(), c.image.copy()
+    ns, nr, na = lab.shape
+    for ss in range(ns):
+        lab[ss, :, a + 1:] = np.where(lab[ss, :, a + 1:] == 3, 0, lab[ss, :, a + 1:])  # no RPE beyond the tip
+        for col in range(a - 15, a + 1):
+            if np.isfinite(c.needle_top[ss, col]):
+                r = int(round(c.rpe[ss, col])) + 14
+                lab[ss, r:r + 3, col] = 3
+                img[ss, r - 20:r, col] = 60
+                img[ss, r:r + 12, col] = 220  # the RPE's bright band, seen below the needle's end
+    rec = _run(Geometry(GEOM, CFG), lab, intensities=img)
+    assert abs(rec["rpe_row"] - (c.rpe[s, a] + 14)) < 2.0, rec["rpe_row"] - c.rpe[s, a]
+    assert not int(rec["flags"]) & F_RPE_INPAINTED
+    dark = img.copy()
+    for ss in range(ns):
+        for col in range(a - 15, a + 1):
+            if np.isfinite(c.needle_top[ss, col]):
+                dark[ss, int(c.needle_top[ss, col]) + 5:, col] = 6  # the same labels in a dark shadow: not seen
+    rec = _run(Geometry(GEOM, CFG), lab, intensities=dark)
+    assert int(rec["flags"]) & F_RPE_INPAINTED
 
 
 def test_ilm_refined_on_intensities_minus_the_edge_offset():

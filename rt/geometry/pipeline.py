@@ -41,7 +41,7 @@ from rt.estimate import (
 )
 from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
 from rt.geometry.ransac import ransac_line
-from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows, refine_rows_range
+from rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
 from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
 from rt.scan import ScanGeometry
 
@@ -73,8 +73,8 @@ _drop_stale_chain_cache()
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
-FP_ILM_REFINE_HW_M = 20
-N_FP = 21
+FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS = 20, 21
+N_FP = 22
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -97,6 +97,17 @@ def _drop_outliers(rows, fit, ns, nc, above, below):
             v = rows[s, c]
             if np.isfinite(v) and (fit[s, c] - v > above or v - fit[s, c] > below):
                 rows[s, c] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def _n_below(rows, fit, ns, nc, below):
+    """Observed rows more than ``below`` rows below (deeper than) the fit."""
+    n = 0
+    for s in range(ns):
+        for c in range(nc):
+            if rows[s, c] - fit[s, c] > below:  # (False for NaN)
+                n += 1
+    return n
 
 
 @njit(cache=True, nogil=True)
@@ -155,17 +166,21 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         for c in range(nc):
             if np.isfinite(rpe[s, c]) and np.isfinite(ilm[s, c]) and rpe[s, c] <= ilm[s, c]:
                 rpe[s, c] = np.nan
-    # layer labels below the needle's top in the same A-scan lie in its shadow, where the tissue signal is
-    # attenuated and the labels are least reliable: dropped, the fit fills them from the unshadowed data
-    if ip[IP_DROP_SHADOWED] != 0:
+    # layer labels below the needle's top in the same A-scan may lie in its shadow, where the tissue signal is
+    # attenuated and a segmenter's labels are least reliable; but where the needle is thin (its end) the layers
+    # below it are seen, and there they are the best evidence there is. So a shadowed label is kept where the
+    # intensities show its edge and dropped (filled from the unshadowed data) where they do not; a label volume
+    # without intensities (annotations, simulator truth) says itself what is seen, and its labels are kept.
+    if ip[IP_DROP_SHADOWED] != 0 and has_int:
         for s in range(ns):
             for c in range(nc):
                 nv = rows[K_NEEDLE, s, c]
                 if np.isfinite(nv):
-                    if ilm[s, c] > nv:  # (False for NaN)
-                        ilm[s, c] = np.nan
-                    if rpe[s, c] > nv:
-                        rpe[s, c] = np.nan
+                    for k in range(1, 3):
+                        v = rows[k, s, c]
+                        if v > nv and not edge_visible(intens, s, c, v, row_scale, col_scale, fp[FP_REF_HW],
+                                                       ip[IP_SMOOTH], fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS], medbuf):
+                            rows[k, s, c] = np.nan
     despike(ilm, ns, nc, fp[FP_SPIKE])
     despike(rpe, ns, nc, fp[FP_SPIKE])
 
@@ -205,7 +220,8 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         min_run = ip[IP_MIN_SLICE_PTS] // 2
         if min_run < 2:
             min_run = 2
-        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, min_run, cand)
+        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, min_run, cand, ip[IP_MIN_SLICE_PTS], thr,
+                       fp[FP_SLICE_OFFSET_ROWS] * ax)
         for s in range(ns):
             if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
                 dg[DG_N_CAND] += 1
@@ -281,8 +297,23 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             _drop_outliers(src, fitbuf[1], ns, nc, fp[FP_RPE_OUTLIER], fp[FP_RPE_OUTLIER])
         if k == 1 and fp[FP_ILM_OUTLIER] > 0.0:
             # the needle drags the ILM down (dent, hook), never up into the vitreous: an observed ILM run far
-            # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM)
-            _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
+            # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM). A deep
+            # hook (the ILM pulled onto the shaft, ~100 rows down over a few A-scans) drags the smooth fit down
+            # with it, and the undeformed ILM beside it would look "far above": the test is then made against a
+            # fit of the ILM without its far-below points (filled[0] as scratch), and the ILM refitted after it
+            if _n_below(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER]) > 0:
+                tmp = filled[0]
+                for s in range(ns):
+                    for c in range(nc):
+                        v = src[s, c]
+                        tmp[s, c] = v if not (v - fitbuf[0, s, c] > fp[FP_ILM_OUTLIER]) else np.nan
+                if fit_surface(tmp, ns, nc, nk, fp[FP_LAM], fp[FP_HUBER], ip[IP_IRLS], A, rhs, coef, bb, fitbuf[0]) > 0:
+                    _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
+                if fit_surface(src, ns, nc, nk, fp[FP_LAM], fp[FP_HUBER], ip[IP_IRLS], A, rhs, coef, bb, fitbuf[0]) == 0:
+                    layers_ok = False
+                    continue
+            else:
+                _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
@@ -424,6 +455,7 @@ class Geometry:
         self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
         self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
         self.fp[FP_ILM_REFINE_HW_M] = g.ilm_refine_halfwidth_um * 1e-6
+        self.fp[FP_SLICE_OFFSET_ROWS] = g.tip_slice_offset_rows
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

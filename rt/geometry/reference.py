@@ -147,12 +147,34 @@ def ransac_line_ref(pts, trials, thr, min_sep, seed, max_score_points):
 
 
 # ----------------------------------------------------------------------------------------------- tip
-def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=None):
-    """-> (slice, tip_xyz) with the kernel's rule (deepest end of runs >= min_run, highest slice vs the line)."""
+def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=None, thr=0.0, max_offset=0.0):
+    """-> (slice, tip_xyz) with the kernel's rule (deepest end of runs >= min_run, highest slice vs the line, the
+    extent along the line from every candidate slice's lateral end, slices parallel to the line but up to
+    max_offset below it as extent-only candidates)."""
     min_run = max(2, min_pts // 2) if min_run is None else min_run
-    best_s, best_rz, best_tip = -1, np.inf, None
+    cands = []  # (slice, rz, t_end, x_end, res, offset_slice)
     for s in range(n_slices):
-        idx = np.flatnonzero((pt_s == s) & mask)
+        sel = pt_s == s
+        idx = np.flatnonzero(sel & mask)
+        offset = False
+        if len(idx) < min_pts and max_offset > 0 and sel.sum() >= min_pts:
+            all_idx = np.flatnonzero(sel)
+            u = pts[all_idx] - c
+            r = u - (u @ d)[:, None] * d[None, :]
+            h = np.linalg.norm(r, axis=1) * np.where(r[:, 2] >= 0, 1.0, -1.0)
+            win = (h >= 0) & (h <= max_offset)
+            if win.sum() >= min_pts:
+                h0 = h[win].mean()
+                m = 0
+                for _ in range(4):
+                    near = np.abs(h - h0) <= thr
+                    m = int(near.sum())
+                    if m == 0:
+                        break
+                    h0 = h[near].mean()
+                if m >= min_pts and h0 > thr:
+                    idx = all_idx[np.abs(h - h0) <= thr]
+                    offset = True
         if len(idx) < min_pts:
             continue
         cols = pt_c[idx]
@@ -165,11 +187,19 @@ def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=Non
         ok = (ends - starts + 1) >= min_run
         if not ok.any():
             continue
-        t_end = max(max(t[a], t[b]) for a, b, k in zip(starts, ends, ok) if k)
-        if res[2] < best_rz:
-            best_rz, best_s = res[2], s
-            best_tip = c + t_end * d + res
-    return best_s, best_tip
+        best_k = max((k for kk, k in zip(ok, range(len(starts))) if kk), key=lambda k: max(t[starts[k]], t[ends[k]]))
+        a, b = starts[best_k], ends[best_k]
+        t_end, x_end = (t[a], pts[idx[a], 0]) if t[a] > t[b] else (t[b], pts[idx[b], 0])
+        cands.append((s, res[2], t_end, x_end, res, offset))
+    heights = [cd for cd in cands if not cd[5]]
+    if not heights:
+        return -1, None
+    best = min(heights, key=lambda cd: cd[1])
+    t_tip = best[2]
+    if abs(d[0]) > 1e-3:
+        ext = max([0.0] + [(cd[3] - best[3]) / d[0] for cd in cands if cd[0] != best[0]])
+        t_tip += ext
+    return best[0], c + t_tip * d + best[4]
 
 
 # ----------------------------------------------------------------------------------------------- layers
@@ -309,9 +339,17 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     ilm, rpe = rows[1], rows[2]
     with np.errstate(invalid="ignore"):
         rpe = np.where(rpe <= ilm, np.nan, rpe)
-        if gcfg.drop_shadowed_layers:  # below the needle top in the same A-scan: in its shadow
-            ilm = np.where(ilm > rows[0], np.nan, ilm)
-            rpe = np.where(rpe > rows[0], np.nan, rpe)
+        if gcfg.drop_shadowed_layers and intensities is not None:  # below the needle top: in its shadow unless
+            contrast_ = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)  # its edge shows
+            for lay in (ilm, rpe):
+                for s_, c_ in zip(*np.nonzero(lay > rows[0])):
+                    a_mid = (c_ + 0.5) * col_scale
+                    w = min(col_scale, 4.0)
+                    a0 = max(int(math.floor(a_mid - 0.5 * w + 0.5)), 0)
+                    a1 = min(a0 + max(1, int(w + 0.5)), intensities.shape[2])
+                    hw = gcfg.refine_window_rows + 0.5 * (row_scale - 1.0)
+                    if not np.isfinite(edge_refine_ref(intensities, s_, a0, a1, lay[s_, c_], hw, 2, contrast_)):
+                        lay[s_, c_] = np.nan
     ilm = despike_ref(ilm, gcfg.despike_rows)
     rpe = despike_ref(rpe, gcfg.despike_rows)
     S, C = np.nonzero(np.isfinite(rows[0]))
@@ -325,7 +363,8 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         res["n_inliers"] = k
         if k >= gcfg.min_needle_points:
             gap = max(1, int(gcfg.tip_max_gap_ascans / col_scale + 0.5))
-            tip_s, tip = tip_ref(pts, S, C, mask, c, d, ns, gap, gcfg.tip_min_slice_points)
+            tip_s, tip = tip_ref(pts, S, C, mask, c, d, ns, gap, gcfg.tip_min_slice_points, thr=thr,
+                                 max_offset=gcfg.tip_slice_offset_rows * ax)
     if refine and gcfg.refine_ilm and tip_s >= 0:  # the ILM near the tip, minus the edge lag (see pipeline)
         ct = int(math.floor((tip[0] / lat + 0.5) / col_scale))
         hw_c = int(math.ceil(gcfg.ilm_refine_halfwidth_um * 1e-6 / (col_scale * lat)))

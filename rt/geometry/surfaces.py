@@ -244,3 +244,21 @@ def refine_rows_range(intens, coarse, row_scale, col_scale, half_window, smooth,
             else:
                 out[s, c] = v
     return n
+
+
+@njit(cache=True, nogil=True)
+def edge_visible(intens, s, c, row, row_scale, col_scale, half_window, smooth, min_contrast, max_ascans, work):
+    """True if the full-res A-scans of label column c (slice s) show a dark-to-bright edge of at least
+    ``min_contrast`` within the label pixel at full-res ``row`` (+/- ``half_window`` rows): the surface the label
+    names is seen there (in the needle's shadow it is not). Same window as ``refine_rows``."""
+    na = intens.shape[2]
+    a_mid = (c + 0.5) * col_scale
+    w = col_scale if col_scale < max_ascans else float(max_ascans)
+    a0 = int(np.floor(a_mid - 0.5 * w + 0.5))
+    a1 = a0 + max(1, int(w + 0.5))
+    if a0 < 0:
+        a0 = 0
+    if a1 > na:
+        a1 = na
+    hw = half_window + 0.5 * (row_scale - 1.0)
+    return np.isfinite(edge_refine_ascan(intens, s, a0, a1, row, hw, smooth, min_contrast, work))

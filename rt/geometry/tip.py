@@ -21,17 +21,97 @@ C_RX = 2  # mean residual vector of the run (m)
 C_RY = 3
 C_RZ = 4
 C_NSL = 5  # inliers in the slice
-N_CAND = 6
+C_XEND = 6  # x (m) of the tip-end point (the lateral end of the slice's needle evidence)
+C_OFFSET = 7  # 1: a slice parallel to the line but off it (its points are not RANSAC inliers): extent only
+N_CAND = 8
 
 
 @njit(cache=True, nogil=True)
-def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, cand):
+def _signed_offset(pts, k, cx, cy, cz, dx, dy, dz):
+    """Perpendicular distance (m) of point k from the line, positive below it (deeper), negative above."""
+    ux = pts[k, 0] - cx
+    uy = pts[k, 1] - cy
+    uz = pts[k, 2] - cz
+    t = ux * dx + uy * dy + uz * dz
+    rx = ux - t * dx
+    ry = uy - t * dy
+    rz = uz - t * dz
+    d = np.sqrt(rx * rx + ry * ry + rz * rz)
+    return d if rz >= 0.0 else -d
+
+
+@njit(cache=True, nogil=True)
+def _slice_runs(pts, pt_c, i, j, mask, use_mask, h0, thr, line, max_gap, min_run):
+    """Runs of slice points [i, j): the RANSAC inliers (use_mask) or the points within thr of the line shifted
+    by h0 (m, perpendicular). -> (points, t_end, x_end, mean residual x, y, z); t_end -1e300 if no run has
+    >= min_run points."""
+    cx, cy, cz, dx, dy, dz = line[0], line[1], line[2], line[3], line[4], line[5]
+    run_len = 0
+    run_a = -1
+    last = -1
+    nsl = 0
+    t_end = -1e300
+    x_end = 0.0
+    rx = 0.0
+    ry = 0.0
+    rz = 0.0
+    for k in range(i, j + 1):
+        close_run = k == j
+        if not close_run:
+            if use_mask:
+                if not mask[k]:
+                    continue
+            else:
+                h = _signed_offset(pts, k, cx, cy, cz, dx, dy, dz)
+                if h - h0 > thr or h0 - h > thr:
+                    continue
+            if run_len > 0 and pt_c[k] - pt_c[last] > max_gap:
+                close_run = True
+        if close_run and run_len >= min_run:
+            ta = (pts[run_a, 0] - cx) * dx + (pts[run_a, 1] - cy) * dy + (pts[run_a, 2] - cz) * dz
+            tb = (pts[last, 0] - cx) * dx + (pts[last, 1] - cy) * dy + (pts[last, 2] - cz) * dz
+            te = ta if ta > tb else tb
+            if te > t_end:
+                t_end = te
+                x_end = pts[run_a, 0] if ta > tb else pts[last, 0]
+        if k == j:
+            break
+        if close_run or run_len == 0:
+            run_len = 1
+            run_a = k
+        else:
+            run_len += 1
+        last = k
+        nsl += 1
+        ux = pts[k, 0] - cx
+        uy = pts[k, 1] - cy
+        uz = pts[k, 2] - cz
+        t = ux * dx + uy * dy + uz * dz
+        rx += ux - t * dx
+        ry += uy - t * dy
+        rz += uz - t * dz
+    if nsl > 0:
+        rx /= nsl
+        ry /= nsl
+        rz /= nsl
+    return nsl, t_end, x_end, rx, ry, rz
+
+
+@njit(cache=True, nogil=True)
+def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, cand, min_pts=0, thr=0.0,
+                   max_offset=0.0):
     """Fill cand (n_slices, N_CAND). Points must be ordered by slice, then column.
 
     Per slice: inliers are split into runs at column gaps > max_gap; the tip end is the deepest end (largest
     line parameter t) of any run with >= min_run points, so a needle broken by a few misfits keeps its tip
     piece while isolated spurs beyond the tip (short runs) are ignored. The residual (slice offset from the
     line) is the mean over all the slice's inliers. C_COUNT = the slice's inliers.
+
+    A slice with fewer than ``min_pts`` inliers whose needle points run parallel to the line but lower, by up
+    to ``max_offset`` (m; a slice off the needle's axis sees its top lower, beyond a line fit's ``thr``), is a
+    candidate too, with the points within ``thr`` of its own offset line (found by a mean shift from the mean
+    offset of its points 0..max_offset below the line); it is marked C_OFFSET = 1: it tells how far the needle
+    reaches, never the tip's height.
     """
     for s in range(n_slices):
         for j in range(N_CAND):
@@ -41,53 +121,47 @@ def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, c
     while i < n:
         s = pt_s[i]
         j = i
+        nin = 0
         while j < n and pt_s[j] == s:
+            if mask[j]:
+                nin += 1
             j += 1
         # points of slice s are [i, j)
-        run_len = 0
-        run_a = -1
-        last = -1
-        nsl = 0
-        t_end = -1e300
-        rx = 0.0
-        ry = 0.0
-        rz = 0.0
-        for k in range(i, j + 1):
-            close_run = k == j
-            if not close_run:
-                if not mask[k]:
-                    continue
-                if run_len > 0 and pt_c[k] - pt_c[last] > max_gap:
-                    close_run = True
-            if close_run and run_len >= min_run:
-                ta = (pts[run_a, 0] - cx) * dx + (pts[run_a, 1] - cy) * dy + (pts[run_a, 2] - cz) * dz
-                tb = (pts[last, 0] - cx) * dx + (pts[last, 1] - cy) * dy + (pts[last, 2] - cz) * dz
-                te = ta if ta > tb else tb
-                if te > t_end:
-                    t_end = te
-            if k == j:
-                break
-            if close_run or run_len == 0:
-                run_len = 1
-                run_a = k
-            else:
-                run_len += 1
-            last = k
-            nsl += 1
-            ux = pts[k, 0] - cx
-            uy = pts[k, 1] - cy
-            uz = pts[k, 2] - cz
-            t = ux * dx + uy * dy + uz * dz
-            rx += ux - t * dx
-            ry += uy - t * dy
-            rz += uz - t * dz
+        use_mask = True
+        h0 = 0.0
+        if nin < min_pts and max_offset > 0.0 and j - i >= min_pts:
+            acc = 0.0
+            m = 0
+            for k in range(i, j):
+                h = _signed_offset(pts, k, cx, cy, cz, dx, dy, dz)
+                if 0.0 <= h <= max_offset:
+                    acc += h
+                    m += 1
+            if m >= min_pts:
+                h0 = acc / m
+                for _ in range(4):  # mean shift onto the densest offset
+                    acc = 0.0
+                    m = 0
+                    for k in range(i, j):
+                        h = _signed_offset(pts, k, cx, cy, cz, dx, dy, dz)
+                        if h - h0 <= thr and h0 - h <= thr:
+                            acc += h
+                            m += 1
+                    if m == 0:
+                        break
+                    h0 = acc / m
+                if m >= min_pts and h0 > thr:
+                    use_mask = False
+        nsl, t_end, x_end, rx, ry, rz = _slice_runs(pts, pt_c, i, j, mask, use_mask, h0, thr, line, max_gap, min_run)
         if nsl > 0 and t_end > -1e300 and 0 <= s < n_slices:
             cand[s, C_COUNT] = nsl
             cand[s, C_TEND] = t_end
-            cand[s, C_RX] = rx / nsl
-            cand[s, C_RY] = ry / nsl
-            cand[s, C_RZ] = rz / nsl
+            cand[s, C_RX] = rx
+            cand[s, C_RY] = ry
+            cand[s, C_RZ] = rz
             cand[s, C_NSL] = nsl
+            cand[s, C_XEND] = x_end
+            cand[s, C_OFFSET] = 0.0 if use_mask else 1.0
         i = j
 
 
@@ -95,12 +169,17 @@ def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, c
 def select_tip(cand, line, n_slices, min_pts, tip_xyz):
     """The paper's rule: the highest candidate (relative to the line) is nearest the needle's centre.
 
-    Returns the chosen slice (-1: no slice has >= min_pts inliers) and fills tip_xyz (m).
+    The tip's height is the chosen slice's; its extent along the line is decided by the needle evidence of
+    every candidate slice: the needle ends where the furthest of them ends laterally (an off-centre slice sees
+    the needle's end no further out than the centre does, so this never overshoots a whole needle; a slice in
+    which the needle is labelled only part of its way - an annotator stopping at the ILM, a segmenter missing the
+    needle in tissue - no longer cuts the tip short). Returns the chosen slice (-1: no slice has >= min_pts
+    inliers) and fills tip_xyz (m); ``extension_m`` says how far the other slices carried the tip.
     """
     best = -1
     best_rz = 1e300
     for s in range(n_slices):
-        if cand[s, C_COUNT] >= min_pts and cand[s, C_RZ] < best_rz:
+        if cand[s, C_COUNT] >= min_pts and cand[s, C_OFFSET] == 0.0 and cand[s, C_RZ] < best_rz:
             best_rz = cand[s, C_RZ]
             best = s
     if best < 0:
@@ -109,10 +188,28 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz):
         tip_xyz[2] = np.nan
         return -1
     t = cand[best, C_TEND]
+    dx = line[3]
+    if dx > 1e-3 or dx < -1e-3:  # (a needle along the A-scans has no lateral extent to compare)
+        ext = 0.0  # along the line, past the chosen slice's own end
+        xb = cand[best, C_XEND]
+        for s in range(n_slices):
+            if s != best and cand[s, C_COUNT] >= min_pts:
+                e = (cand[s, C_XEND] - xb) / dx  # this slice's lateral end beyond the chosen one's, as line length
+                if e > ext:
+                    ext = e
+        t += ext
     tip_xyz[0] = line[0] + t * line[3] + cand[best, C_RX]
     tip_xyz[1] = line[1] + t * line[4] + cand[best, C_RY]
     tip_xyz[2] = line[2] + t * line[5] + cand[best, C_RZ]
     return best
+
+
+@njit(cache=True, nogil=True)
+def extension_m(cand, line, best, tip_xyz):
+    """How far (m, along the line) the other slices' evidence carried the tip past the chosen slice's own end."""
+    t = (tip_xyz[0] - line[0] - cand[best, C_RX]) * line[3] + (tip_xyz[1] - line[1] - cand[best, C_RY]) * line[4] \
+        + (tip_xyz[2] - line[2] - cand[best, C_RZ]) * line[5]
+    return t - cand[best, C_TEND]
 
 
 @njit(cache=True, nogil=True)

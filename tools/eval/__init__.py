@@ -1,0 +1,1 @@
+"""Offline evaluations of the real-time pipeline's parts (not used by the daemon)."""
