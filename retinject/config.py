@@ -148,6 +148,10 @@ SCHEMA: dict[str, list[Key]] = {
         Key("max_overruns_per_s", int, 50, "overrun storm: stop when more control periods than this are missed in one second", 1, 1000),
         Key("max_eye_jump_um", float, 150.0, "stop when the retina moves more than this between two frames", 10.0, 2000.0, "um", "max_eye_jump", _UM),
         Key("min_confidence", float, 0.3, "an estimate below this confidence counts as invalid", 0.0, 1.0),
+        Key("min_tip_confidence", float, 0.2, "an estimate whose tip confidence is below this is not used: it is "
+            "treated like a stale one (the last trusted estimate ages until ESTIMATE_STALE)", 0.0, 1.0),
+        Key("min_layer_confidence", float, 0.2, "the same for the ILM or RPE confidence at the tip A-scan (1 observed, "
+            "exp(-distance to the nearest observation / geometry.confidence_scale_um) where filled)", 0.0, 1.0),
         Key("backoff_um", float, 100.0, "after a depth or RPE stop, back off this far along the needle axis", 0.0, 2000.0, "um", "backoff", _UM),
     ],
     "pump": [

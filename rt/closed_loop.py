@@ -111,6 +111,8 @@ class TruthEstimates:
         self.enabled = True  # False: nothing is published any more (perception stalled; tests)
         self.tip_bias_m = 0.0  # added to the estimated tip depth (a wrong estimate; tests)
         self.drop_frames: set = set()  # frame numbers published invalid (tests)
+        self.low_conf: dict = {}  # confidence field -> value published instead (tests: a low-confidence tip/layer)
+        self.low_conf_frames: set | None = None  # frame numbers it applies to (None: every frame)
         self._ilm = np.zeros((geom.n_slices, geom.n_ascans))
         self._rpe = np.zeros((geom.n_slices, geom.n_ascans))
         self.reset()
@@ -175,6 +177,10 @@ class TruthEstimates:
         r["ilm_conf_m"] = 0.0
         r["rpe_conf_m"] = 0.0
         r["confidence"] = 0.95
+        r["tip_conf"] = r["ilm_conf"] = r["rpe_conf"] = 0.983  # (their product is the overall 0.95)
+        if self.low_conf and (self.low_conf_frames is None or self.seq in self.low_conf_frames):
+            for k, v in self.low_conf.items():
+                r[k] = v
         return r
 
 

@@ -18,6 +18,13 @@ F_BAD_INPUT = 1 << 4  # frame rejected (shape/dtype/NaN/blank/saturated)
 F_SEG_EMPTY = 1 << 5  # segmentation produced no usable classes
 F_TIP_ABOVE_ILM = 1 << 6  # tip is above the ILM (relative depth < 0)
 F_IMPLAUSIBLE = 1 << 7  # layers found but implausible against the previous frames (F_LAYERS_FOUND cleared)
+F_TIP_EXTENDED = 1 << 8  # the tip's end rests on other slices' needle evidence than the chosen slice's own
+
+#: per-quantity confidences (0..1; 0 where not estimated): ``tip_conf`` the needle's support (points on the line,
+#: slices seeing it, whether its end is the chosen slice's own), ``ilm_conf`` / ``rpe_conf`` 1 where the layer is
+#: observed at the tip A-scan, decaying with the distance to the nearest observation where it is filled. The
+#: safety envelope treats an estimate whose tip or layer confidence is below its limit like a stale one.
+CONFIDENCE_FIELDS = ("tip_conf", "ilm_conf", "rpe_conf")
 
 ESTIMATE_DTYPE = np.dtype(
     [
@@ -44,19 +51,22 @@ ESTIMATE_DTYPE = np.dtype(
         ("ilm_median_z_m", np.float64),  # median ILM depth over the frame (motion compensation)
         ("ilm_conf_m", np.float64),  # distance from the tip A-scan to the nearest observed ILM point (0 = observed)
         ("rpe_conf_m", np.float64),  # same for the RPE
-        ("confidence", np.float64),  # 0..1 overall
+        ("confidence", np.float64),  # 0..1 overall (tip_conf * ilm_conf * rpe_conf)
         ("n_needle_points", np.int32),
         ("n_inliers", np.int32),
+        ("tip_conf", np.float64),  # 0..1, see CONFIDENCE_FIELDS
+        ("ilm_conf", np.float64),
+        ("rpe_conf", np.float64),
     ],
     align=True,
 )
 
 
 def empty_estimate() -> np.ndarray:
-    """One zeroed record (shape ()), NaN for all float fields, frame_seq -1."""
+    """One zeroed record (shape ()), NaN for all float fields except the confidences (0), frame_seq -1."""
     rec = np.zeros((), dtype=ESTIMATE_DTYPE)
     for name in ESTIMATE_DTYPE.names:
-        if ESTIMATE_DTYPE[name].kind == "f":
+        if ESTIMATE_DTYPE[name].kind == "f" and name not in CONFIDENCE_FIELDS:
             rec[name] = np.nan
     rec["frame_seq"] = -1
     rec["tip_slice"] = -1

@@ -75,6 +75,40 @@ def test_single_invalid_frame_is_tolerated():
     assert r.reached, r.transitions
 
 
+@pytest.mark.parametrize("field", ["tip_conf", "ilm_conf", "rpe_conf"])
+def test_low_confidence_estimate_is_treated_as_stale(field):
+    """A tip or layer the geometry is not confident of (filled far from any observation, an end resting on other
+    slices alone) is not steered by: the trusted estimate in use ages and the stop is ESTIMATE_STALE, jerk-limited,
+    although every frame is valid (overall confidence above min_confidence, so not ESTIMATE_INVALID)."""
+    lp = loop(**{"safety.max_estimate_age_frames": 3.0, "safety.max_invalid_frames": 2})
+    lp.begin(30.0)
+    assert lp.run_until(S.INSERT, 10.0) == S.INSERT
+    lp.estimates.low_conf = {field: 0.1, "confidence": 0.5}
+    t0 = lp.clock.now_ns()
+    while lp.out["state"] == S.INSERT:
+        lp.cycle()
+    assert lp.out["state"] == S.STOPPING and lp.out["reason"] == R.ESTIMATE_STALE
+    assert lp.clock.now_ns() - t0 <= lp.controller.env.max_age_ns + 2 * DT * 1e9
+    st, _ = stop_reason(lp)
+    assert st == S.FAULT and lp.out["reason"] == R.ESTIMATE_STALE
+    assert_jerk_limited(lp)
+
+
+def test_low_confidence_for_a_frame_or_two_is_tolerated():
+    lp = loop(**{"safety.max_estimate_age_frames": 5.0})
+    lp.estimates.low_conf = {"rpe_conf": 0.05}
+    lp.estimates.low_conf_frames = {8, 12, 13, 20, 21, 25}
+    r = lp.run(30.0, until_state=S.INJECTED)
+    assert r.reached, r.transitions
+
+
+def test_envelope_trusts_by_each_confidence():
+    env = Envelope(load_config(), 0.115)
+    assert env.trusted(0.9, 0.9, 0.9)
+    for bad in ((0.1, 0.9, 0.9), (0.9, 0.1, 0.9), (0.9, 0.9, 0.1), (math.nan, 0.9, 0.9), (0.9, 0.9, math.nan)):
+        assert not env.trusted(*bad), bad
+
+
 def test_depth_limit_stops_and_backs_off():
     lp = loop()
     lp.begin(30.0)

@@ -88,6 +88,7 @@ def result_dict(rec, geom, diag: dict | None = None) -> dict:
         F_NEEDLE_FOUND,
         F_RPE_INPAINTED,
         F_TIP_ABOVE_ILM,
+        F_TIP_EXTENDED,
     )
 
     f = int(rec["flags"])
@@ -115,6 +116,8 @@ def result_dict(rec, geom, diag: dict | None = None) -> dict:
         "ilm_nearest_observed_um": _num(rec["ilm_conf_m"] * um, 2),
         "rpe_nearest_observed_um": _num(rec["rpe_conf_m"] * um, 2),
         "confidence": _num(rec["confidence"], 4),
+        "confidences": {"tip": _num(rec["tip_conf"], 4), "ilm": _num(rec["ilm_conf"], 4), "rpe": _num(rec["rpe_conf"], 4)},
+        "tip_extended": bool(f & F_TIP_EXTENDED),
         "n_needle_points": int(rec["n_needle_points"]),
         "n_inliers": int(rec["n_inliers"]),
         "flags": f,
@@ -216,4 +219,5 @@ def _print_human(d: dict) -> None:
     print(f"  ILM row {d['ilm_row']}, RPE row {d['rpe_row']} at the tip A-scan"
           f"{' (inpainted: ' + ', '.join(inp) + ')' if inp else ''}; thickness {d['thickness_um']} um")
     print(f"  relative depth {d['relative_depth']} (target p={d['target_p']}: {d['distance_to_target_um']} um to go);"
-          f" confidence {d['confidence']}")
+          f" confidence {d['confidence']} (tip {d['confidences']['tip']}, ILM {d['confidences']['ilm']},"
+          f" RPE {d['confidences']['rpe']}){'; tip end from other slices' if d['tip_extended'] else ''}")

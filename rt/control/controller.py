@@ -183,6 +183,10 @@ class Controller:
             self.invalid_reason = int(Reason.NO_LAYERS)
         elif not (conf >= self.min_conf and rpe - ilm > 0.0 and tip == tip and tacq <= now_ns and tacq > 0):
             self.invalid_reason = int(Reason.ESTIMATE_INVALID)
+        elif not self.env.trusted(t[_EI["tip_conf"]], t[_EI["ilm_conf"]], t[_EI["rpe_conf"]]):
+            # a low-confidence tip or layer is treated like a stale estimate: not taken, the trusted one in use
+            # ages (ESTIMATE_STALE after safety.max_estimate_age_frames), not counted as invalid
+            return False
         else:
             self.invalid_count = 0
             s_acq, z_acq, _ = self.ring.interp(tacq)

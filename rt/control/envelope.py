@@ -9,7 +9,9 @@ the controller turns a non-zero reason into a jerk-limited stop (STOPPING -> FAU
 3. image-guided states only: no estimate, or the estimate in use older than
    ``max_estimate_age_frames`` frame periods -> ESTIMATE_STALE; ``max_invalid_frames`` consecutive
    invalid estimates -> the invalidity's reason (NO_NEEDLE, NO_LAYERS, BAD_FRAME, ESTIMATE_INVALID);
-   the retina jumped more than ``max_eye_jump`` between frames -> EYE_JUMP;
+   the retina jumped more than ``max_eye_jump`` between frames -> EYE_JUMP. An estimate whose tip or layer
+   confidence is below ``min_tip_confidence`` / ``min_layer_confidence`` (``trusted``) is treated like a stale
+   one: the controller does not take it, so the last trusted estimate ages into ESTIMATE_STALE;
 4. in tissue: predicted relative depth beyond ``max_rel_depth`` -> MAX_REL_DEPTH, or predicted tip within
    ``min_rpe_distance`` of the RPE -> RPE_PROXIMITY (both back off);
 5. travel beyond ``max_insertion`` past the ILM contact point -> MAX_INSERTION.
@@ -47,6 +49,14 @@ class Envelope:
         self.max_insertion = float(sf.max_insertion)
         self.v_limit = float(sf.v_limit)
         self.max_overruns = int(sf.max_overruns_per_s)
+        self.min_tip_conf = float(sf.min_tip_confidence)
+        self.min_layer_conf = float(sf.min_layer_confidence)
+
+    def trusted(self, tip_conf: float, ilm_conf: float, rpe_conf: float) -> bool:
+        """True if the estimate's tip and layers are confident enough to steer by (False for NaN); an untrusted
+        estimate is handled as a stale one (not taken; the trusted one in use ages)."""
+        return (tip_conf >= self.min_tip_conf and ilm_conf >= self.min_layer_conf
+                and rpe_conf >= self.min_layer_conf)
 
     def check(self, state: int, drives_ok: int, drive_reason: int, fb_finite: bool, overruns: int,
               has_est: bool, age_ns: int, invalid_count: int, invalid_reason: int, eye_jump: bool,

@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 
 from rt.estimate import (
+    CONFIDENCE_FIELDS,
     ESTIMATE_DTYPE,
     F_BAD_INPUT,
     F_ILM_INPAINTED,
@@ -38,11 +39,12 @@ from rt.estimate import (
     F_NEEDLE_FOUND,
     F_RPE_INPAINTED,
     F_TIP_ABOVE_ILM,
+    F_TIP_EXTENDED,
 )
 from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
 from rt.geometry.ransac import ransac_line
 from rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
-from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
+from rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
 from rt.scan import ScanGeometry
 
 _KERNEL_FILES = ("surfaces.py", "ransac.py", "tip.py", "inpaint.py")
@@ -226,7 +228,10 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
                 dg[DG_N_CAND] += 1
         tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz)
+    extended = False
     if tip_s >= 0:
+        # the end carried past the chosen slice's own by more than a gap between needle points
+        extended = extension_m(cand, line, tip_s, tip_xyz) > fp[FP_GAP_ASCANS] * lat
         a_tip = tip_xyz[0] / lat
         r_tip = tip_xyz[2] / ax
         if not refine and col_scale > 1.0 and line[3] != 0.0:
@@ -348,10 +353,28 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     r.ilm_conf_m = np.nan
     r.rpe_conf_m = np.nan
     r.confidence = 0.0
+    r.tip_conf = 0.0
+    r.ilm_conf = 0.0
+    r.rpe_conf = 0.0
     r.n_needle_points = n
     r.n_inliers = n_in
     if tip_s >= 0:
         flags |= np.uint32(F_NEEDLE_FOUND)
+        # tip confidence: points on the line (and their share of all needle points) x slices seeing it x whether
+        # its end is the chosen slice's own (or confirmed on the full-res intensities)
+        q_n = n_in / (2.0 * ip[IP_MIN_NEEDLE])
+        if q_n > 1.0:
+            q_n = 1.0
+        q_n *= n_in / n
+        q_s = dg[DG_N_CAND] / 2.0
+        if q_s > 1.0:
+            q_s = 1.0
+        q_e = 1.0
+        if extended:
+            flags |= np.uint32(F_TIP_EXTENDED)
+            if dg[DG_TIP_REFINED] == 0.0:
+                q_e = 0.75
+        r.tip_conf = q_n * (0.5 + 0.5 * q_s) * q_e
         r.tip_slice = tip_s
         r.tip_ascan = a_tip
         r.tip_row = r_tip
@@ -405,16 +428,11 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             cr_m = nearest_observed_m(rpe, ns, nc, tip_s, a_tip, col_scale, lat, slm)
             r.ilm_conf_m = ci_m
             r.rpe_conf_m = cr_m
-            # confidence: needle support x layer support (1 where observed, decays with distance to data)
-            q_n = n_in / (2.0 * ip[IP_MIN_NEEDLE])
-            if q_n > 1.0:
-                q_n = 1.0
-            q_n *= n_in / n
-            q_s = dg[DG_N_CAND] / 2.0
-            if q_s > 1.0:
-                q_s = 1.0
+            # layer support: 1 where observed, decays with the distance to the nearest observation
             sc = fp[FP_CONF_SCALE_M]
-            r.confidence = q_n * (0.5 + 0.5 * q_s) * np.exp(-ci_m / sc) * np.exp(-cr_m / sc)
+            r.ilm_conf = np.exp(-ci_m / sc)
+            r.rpe_conf = np.exp(-cr_m / sc)
+            r.confidence = r.tip_conf * r.ilm_conf * r.rpe_conf
     r.flags = flags
 
 
@@ -559,6 +577,8 @@ class Geometry:
         out_rec["n_needle_points"] = 0
         out_rec["n_inliers"] = 0
         out_rec["confidence"] = 0.0
+        for name in CONFIDENCE_FIELDS:
+            out_rec[name] = 0.0
 
     def warmup(self) -> None:
         """Compile (or load from the numba cache) every specialisation the daemon uses, on synthetic frames:
