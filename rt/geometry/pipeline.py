@@ -6,10 +6,11 @@
 
 Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
 -> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> layer
-labels in the needle's shadow dropped -> needle points in metres -> RANSAC line
--> per-slice tip candidates and the paper's selection rule -> tip end refined along the line on the full-res
-intensities -> ILM/RPE robust spline fit across slices and gap filling -> values at the tip A-scan,
-relative depth, virtual target layer, median ILM depth, confidences, flags.
+labels in the needle's shadow dropped where the intensities do not show them -> needle points in metres ->
+RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the highest slice, extent
+from every slice's evidence) -> tip end refined along the line on the full-res intensities -> ILM/RPE robust
+spline fit across slices and gap filling -> values at the tip A-scan, relative depth, virtual target layer,
+median ILM depth, confidences (overall and per tip / ILM / RPE), flags.
 
 Rows and A-scans in the record are FULL-resolution scan units even when the labels are coarser:
 ``row_scale`` full rows per label row, ``col_scale`` full A-scans per label column (label pixel centres map

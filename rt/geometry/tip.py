@@ -3,11 +3,15 @@ and the full-resolution refinement of the tip end along the line.
 
 Per slice, the inlier needle points (in column order) are split into runs separated by more than
 ``max_gap`` label columns; the deepest end (largest line parameter ``t``) of any run with at least
-``min_run`` points is the slice's tip candidate (short isolated runs beyond the tip are spurs). The needle's cross-section is a circle, so the
-slice nearest its centre sees the top surface highest: among slices with at least ``min_pts`` run points,
-the one whose run lies highest relative to the fitted line (most negative mean z residual) is chosen, and
-the tip is that slice's end on the line shifted by the slice's mean residual. Slices where the needle is
-not visible simply have no candidate. ``@njit(cache=True, nogil=True)``, no allocation.
+``min_run`` points is the slice's tip candidate (short isolated runs beyond the tip are spurs). A slice whose
+points run parallel to the line but below its inlier band (off the needle's axis) is an extent-only candidate.
+The needle's cross-section is a circle, so the slice nearest its centre sees the top surface highest: among
+line-inlier slices with at least ``min_pts`` run points, the one whose run lies highest relative to the fitted
+line (most negative mean z residual) is chosen, and the tip is on the line shifted by that slice's mean
+residual - at the slice's own end, or further where another candidate slice's needle reaches further
+laterally (the extent is decided by all the needle evidence: a slice labelled only part of the way does not cut
+the tip short). Slices where the needle is not visible simply have no candidate.
+``@njit(cache=True, nogil=True)``, no allocation.
 """
 from __future__ import annotations
 
