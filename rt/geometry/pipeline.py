@@ -6,9 +6,10 @@
 
 Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
 -> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> layer
-labels in the needle's shadow dropped where the intensities do not show them -> needle points in metres ->
-RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the highest slice, extent
-from every slice's evidence) -> tip end refined along the line on the full-res intensities -> ILM/RPE robust
+needle points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from
+the highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
+intensities -> layer labels in the needle's shadow dropped (except under its thin end, where the intensities
+show them) -> ILM/RPE robust
 spline fit across slices and gap filling -> values at the tip A-scan, relative depth, virtual target layer,
 median ILM depth, confidences (overall and per tip / ILM / RPE), flags.
 
@@ -76,8 +77,8 @@ _drop_stale_chain_cache()
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
-FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS = 20, 21
-N_FP = 22
+FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS, FP_THIN_END_M = 20, 21, 22
+N_FP = 23
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -169,23 +170,6 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         for c in range(nc):
             if np.isfinite(rpe[s, c]) and np.isfinite(ilm[s, c]) and rpe[s, c] <= ilm[s, c]:
                 rpe[s, c] = np.nan
-    # layer labels below the needle's top in the same A-scan may lie in its shadow, where the tissue signal is
-    # attenuated and a segmenter's labels are least reliable; but where the needle is thin (its end) the layers
-    # below it are seen, and there they are the best evidence there is. So a shadowed label is kept where the
-    # intensities show its edge and dropped (filled from the unshadowed data) where they do not; a label volume
-    # without intensities (annotations, simulator truth) says itself what is seen, and its labels are kept.
-    if ip[IP_DROP_SHADOWED] != 0 and has_int:
-        for s in range(ns):
-            for c in range(nc):
-                nv = rows[K_NEEDLE, s, c]
-                if np.isfinite(nv):
-                    for k in range(1, 3):
-                        v = rows[k, s, c]
-                        if v > nv and not edge_visible(intens, s, c, v, row_scale, col_scale, fp[FP_REF_HW],
-                                                       ip[IP_SMOOTH], fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS], medbuf):
-                            rows[k, s, c] = np.nan
-    despike(ilm, ns, nc, fp[FP_SPIKE])
-    despike(rpe, ns, nc, fp[FP_SPIKE])
 
     # 2. needle points (metres), ordered by slice then column. The line is fitted in the x-z plane (y = 0
     #    for every point): the five slices span only 100 um of a needle ~200-300 um wide, so their top-surface
@@ -269,6 +253,27 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         dg[DG_ILM_REFINED] = refine_rows_range(intens, ilm[:ns, :nc], row_scale, col_scale, fp[FP_REF_HW],
                                                ip[IP_SMOOTH], fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS],
                                                fp[FP_ILM_EDGE], ct - hw_c, ct + hw_c + 1, ilm, medbuf)
+
+    # 3c. layer labels below the needle's top in the same A-scan lie in its shadow, where the tissue signal is
+    #     attenuated and a segmenter's labels are least reliable: dropped, the fit fills them from the unshadowed
+    #     data. Under the needle's end (within thin_end of the tip), where the needle is thin, the layers below
+    #     it are seen, and there they are the best evidence there is: kept where the intensities show their edge.
+    #     A label volume without intensities (annotations, simulator truth) says itself what is seen: kept.
+    if ip[IP_DROP_SHADOWED] != 0 and has_int:
+        thin = fp[FP_THIN_END_M]
+        for s in range(ns):
+            for c in range(nc):
+                nv = rows[K_NEEDLE, s, c]
+                if np.isfinite(nv):
+                    near_end = tip_s >= 0 and abs((c + 0.5) * col_scale - 0.5 - a_tip) * lat <= thin
+                    for k in range(1, 3):
+                        v = rows[k, s, c]
+                        if v > nv and not (near_end and edge_visible(intens, s, c, v, row_scale, col_scale,
+                                                                     fp[FP_REF_HW], ip[IP_SMOOTH], fp[FP_REF_CONTRAST],
+                                                                     ip[IP_MAX_ASCANS], medbuf)):
+                            rows[k, s, c] = np.nan
+    despike(ilm, ns, nc, fp[FP_SPIKE])
+    despike(rpe, ns, nc, fp[FP_SPIKE])
 
     # 4. layers: robust spline fit across slices + gap filling
     nk = ip[IP_KNOTS]
@@ -475,6 +480,7 @@ class Geometry:
         self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
         self.fp[FP_ILM_REFINE_HW_M] = g.ilm_refine_halfwidth_um * 1e-6
         self.fp[FP_SLICE_OFFSET_ROWS] = g.tip_slice_offset_rows
+        self.fp[FP_THIN_END_M] = g.thin_end_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

@@ -339,19 +339,6 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
     ilm, rpe = rows[1], rows[2]
     with np.errstate(invalid="ignore"):
         rpe = np.where(rpe <= ilm, np.nan, rpe)
-        if gcfg.drop_shadowed_layers and intensities is not None:  # below the needle top: in its shadow unless
-            contrast_ = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)  # its edge shows
-            for lay in (ilm, rpe):
-                for s_, c_ in zip(*np.nonzero(lay > rows[0])):
-                    a_mid = (c_ + 0.5) * col_scale
-                    w = min(col_scale, 4.0)
-                    a0 = max(int(math.floor(a_mid - 0.5 * w + 0.5)), 0)
-                    a1 = min(a0 + max(1, int(w + 0.5)), intensities.shape[2])
-                    hw = gcfg.refine_window_rows + 0.5 * (row_scale - 1.0)
-                    if not np.isfinite(edge_refine_ref(intensities, s_, a0, a1, lay[s_, c_], hw, 2, contrast_)):
-                        lay[s_, c_] = np.nan
-    ilm = despike_ref(ilm, gcfg.despike_rows)
-    rpe = despike_ref(rpe, gcfg.despike_rows)
     S, C = np.nonzero(np.isfinite(rows[0]))
     pts = np.stack([((C + 0.5) * col_scale - 0.5) * lat, np.zeros(len(C)), rows[0][S, C] * ax], axis=1)
     res = {"needle_found": False, "n_needle_points": len(pts), "n_inliers": 0, "tip_slice": -1}
@@ -372,6 +359,21 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         ilm = ilm.copy()
         ilm[:, c0:c1] = refine_rows_ref(intensities, ilm[:, c0:c1], row_scale, col_scale, gcfg.refine_window_rows, 2,
                                         contrast, 4, gcfg.ilm_edge_offset_rows, c_first=c0)
+    with np.errstate(invalid="ignore"):
+        if gcfg.drop_shadowed_layers and intensities is not None:  # below the needle top: in its shadow unless
+            contrast_ = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)  # under its end
+            for lay in (ilm, rpe):  # with its edge seen
+                for s_, c_ in zip(*np.nonzero(lay > rows[0])):
+                    near = tip_s >= 0 and abs((c_ + 0.5) * col_scale - 0.5 - tip[0] / lat) * lat <= gcfg.thin_end_um * 1e-6
+                    a_mid = (c_ + 0.5) * col_scale
+                    w = min(col_scale, 4.0)
+                    a0 = max(int(math.floor(a_mid - 0.5 * w + 0.5)), 0)
+                    a1 = min(a0 + max(1, int(w + 0.5)), intensities.shape[2])
+                    hw = gcfg.refine_window_rows + 0.5 * (row_scale - 1.0)
+                    if not (near and np.isfinite(edge_refine_ref(intensities, s_, a0, a1, lay[s_, c_], hw, 2, contrast_))):
+                        lay[s_, c_] = np.nan
+    ilm = despike_ref(ilm, gcfg.despike_rows)
+    rpe = despike_ref(rpe, gcfg.despike_rows)
     nk = max(1, min(gcfg.inpaint_knots, nc // 4))
     filled = []
     for layer in (ilm, rpe):
