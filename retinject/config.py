@@ -80,9 +80,11 @@ SCHEMA: dict[str, list[Key]] = {
             "(the spline fit's support there), in every slice", 0.0, 1e5, "um"),
         Key("drop_shadowed_layers", bool, True, "ILM/RPE labels below the needle top in the same A-scan (in its shadow) are "
             "dropped and filled from unshadowed data, except within thin_end_um of the tip where the intensities show the layer's "
-            "edge; labels given without intensities are kept"),
-        Key("thin_end_um", float, 60.0, "the needle's end, where it is thin and the layers below it are seen: within this lateral "
-            "distance of the tip a shadowed layer label whose edge the intensities show is kept", 0.0, 1000.0, "um"),
+            "edge; full-resolution labels given without intensities (annotations) are kept"),
+        Key("thin_end_um", float, 0.0, "the needle's end, where it is thin and the layers below it are seen: within this lateral "
+            "distance of the tip a shadowed layer label whose edge the intensities show is kept (0 = off: the simulator's "
+            "shadow hides the layers to the tip, and the segmenter's coarse labels there cost Table I ~1 um; try ~60 on real iOCT)",
+            0.0, 1000.0, "um"),
         Key("min_needle_points", int, 20, "fewer needle points than this: needle not found", 2, 100000),
         Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
         Key("ilm_outlier_rows", float, 12.0, "observed ILM points more than this ABOVE the robust ILM fit are "

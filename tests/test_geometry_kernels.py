@@ -132,7 +132,8 @@ def test_tip_candidates_and_selection_match_reference():
         ax = SMALL.spacing.axial_m
         s_ref, tip_ref = R.tip_ref(pts, pt_s, pt_c, m, geo.line[:3], geo.line[3:], 5, 12, 5,
                                    thr=CFG.geometry.ransac_threshold_rows * ax,
-                                   max_offset=CFG.geometry.tip_slice_offset_rows * ax)
+                                   max_offset=CFG.geometry.tip_slice_offset_rows * ax,
+                                   min_ext_m=CFG.geometry.tip_max_gap_ascans * SMALL.spacing.lateral_m)
         assert s_ref == int(rec["tip_slice"]) == c.tip_slice
         np.testing.assert_allclose([rec["tip_ascan"], rec["tip_row"]],
                                    [tip_ref[0] / SMALL.spacing.lateral_m, tip_ref[2] / SMALL.spacing.axial_m], atol=1e-6)

@@ -282,8 +282,8 @@ def test_layer_labels_in_the_needle_shadow_are_dropped():
 
 
 def test_layers_seen_below_the_needle_end_are_kept():
-    """Where the needle is thin (its end) the layers below it are seen: a shadowed label whose edge the
-    intensities show is kept. Here the RPE is pressed 14 rows down under the tip, visible under the needle's last
+    """Where the needle is thin (its end, geometry.thin_end_um) the layers below it are seen: a shadowed label
+    whose edge the intensities show is kept. Here the RPE is pressed 14 rows down under the tip, visible under the needle's last
     A-scans and labelled there, and not labelled beyond the tip: filled from elsewhere it would be off."""
     c = synth_case(seed=5, depth_rows=70, dent_rows=0.0)
     s, a = c.tip_slice, int(round(c.tip_ascan))
@@ -297,15 +297,17 @@ def test_layers_seen_below_the_needle_end_are_kept():
                 lab[ss, r:r + 3, col] = 3
                 img[ss, r - 20:r, col] = 60
                 img[ss, r:r + 12, col] = 220  # the RPE's bright band, seen below the needle's end
-    rec = _run(Geometry(GEOM, CFG), lab, intensities=img)
+    geo = Geometry(GEOM, CFG.with_overrides({"geometry.thin_end_um": 60.0}))
+    rec = _run(geo, lab, intensities=img)
     assert abs(rec["rpe_row"] - (c.rpe[s, a] + 14)) < 2.0, rec["rpe_row"] - c.rpe[s, a]
     assert not int(rec["flags"]) & F_RPE_INPAINTED
+    assert int(_run(Geometry(GEOM, CFG), lab, intensities=img)["flags"]) & F_RPE_INPAINTED  # off by default
     dark = img.copy()
     for ss in range(ns):
         for col in range(a - 15, a + 1):
             if np.isfinite(c.needle_top[ss, col]):
                 dark[ss, int(c.needle_top[ss, col]) + 5:, col] = 6  # the same labels in a dark shadow: not seen
-    rec = _run(Geometry(GEOM, CFG), lab, intensities=dark)
+    rec = _run(geo, lab, intensities=dark)
     assert int(rec["flags"]) & F_RPE_INPAINTED
 
 

@@ -212,7 +212,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         for s in range(ns):
             if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
                 dg[DG_N_CAND] += 1
-        tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz)
+        tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz, fp[FP_GAP_ASCANS] * lat)
     extended = False
     if tip_s >= 0:
         # the end carried past the chosen slice's own by more than a gap between needle points
@@ -258,9 +258,10 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     #     attenuated and a segmenter's labels are least reliable: dropped, the fit fills them from the unshadowed
     #     data. Under the needle's end (within thin_end of the tip), where the needle is thin, the layers below
     #     it are seen, and there they are the best evidence there is: kept where the intensities show their edge.
-    #     A label volume without intensities (annotations, simulator truth) says itself what is seen: kept.
-    if ip[IP_DROP_SHADOWED] != 0 and has_int:
-        thin = fp[FP_THIN_END_M]
+    #     Full-resolution labels without intensities (annotations, simulator truth) say themselves what is
+    #     seen: kept. Coarse labels without intensities (a segmenter's): dropped under the whole needle.
+    if ip[IP_DROP_SHADOWED] != 0 and (has_int or row_scale > 1.0 or col_scale > 1.0):
+        thin = fp[FP_THIN_END_M] if has_int else -1.0
         for s in range(ns):
             for c in range(nc):
                 nv = rows[K_NEEDLE, s, c]

@@ -147,7 +147,8 @@ def ransac_line_ref(pts, trials, thr, min_sep, seed, max_score_points):
 
 
 # ----------------------------------------------------------------------------------------------- tip
-def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=None, thr=0.0, max_offset=0.0):
+def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=None, thr=0.0, max_offset=0.0,
+            min_ext_m=0.0):
     """-> (slice, tip_xyz) with the kernel's rule (deepest end of runs >= min_run, highest slice vs the line, the
     extent along the line from every candidate slice's lateral end, slices parallel to the line but up to
     max_offset below it as extent-only candidates)."""
@@ -198,7 +199,8 @@ def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=Non
     t_tip = best[2]
     if abs(d[0]) > 1e-3:
         ext = max([0.0] + [(cd[3] - best[3]) / d[0] for cd in cands if cd[0] != best[0]])
-        t_tip += ext
+        if ext * abs(d[0]) > min_ext_m:
+            t_tip += ext
     return best[0], c + t_tip * d + best[4]
 
 
@@ -351,7 +353,8 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         if k >= gcfg.min_needle_points:
             gap = max(1, int(gcfg.tip_max_gap_ascans / col_scale + 0.5))
             tip_s, tip = tip_ref(pts, S, C, mask, c, d, ns, gap, gcfg.tip_min_slice_points, thr=thr,
-                                 max_offset=gcfg.tip_slice_offset_rows * ax)
+                                 max_offset=gcfg.tip_slice_offset_rows * ax,
+                                 min_ext_m=gcfg.tip_max_gap_ascans * lat)
     if refine and gcfg.refine_ilm and tip_s >= 0:  # the ILM near the tip, minus the edge lag (see pipeline)
         ct = int(math.floor((tip[0] / lat + 0.5) / col_scale))
         hw_c = int(math.ceil(gcfg.ilm_refine_halfwidth_um * 1e-6 / (col_scale * lat)))
@@ -360,11 +363,12 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         ilm[:, c0:c1] = refine_rows_ref(intensities, ilm[:, c0:c1], row_scale, col_scale, gcfg.refine_window_rows, 2,
                                         contrast, 4, gcfg.ilm_edge_offset_rows, c_first=c0)
     with np.errstate(invalid="ignore"):
-        if gcfg.drop_shadowed_layers and intensities is not None:  # below the needle top: in its shadow unless
-            contrast_ = gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)  # under its end
+        if gcfg.drop_shadowed_layers and (intensities is not None or row_scale > 1 or col_scale > 1):
+            contrast_ = (gcfg.refine_min_contrast / (255.0 if intensities.dtype != np.uint8 else 1.0)
+                         if intensities is not None else 0.0)  # under its end
             for lay in (ilm, rpe):  # with its edge seen
                 for s_, c_ in zip(*np.nonzero(lay > rows[0])):
-                    near = tip_s >= 0 and abs((c_ + 0.5) * col_scale - 0.5 - tip[0] / lat) * lat <= gcfg.thin_end_um * 1e-6
+                    near = intensities is not None and tip_s >= 0 and abs((c_ + 0.5) * col_scale - 0.5 - tip[0] / lat) * lat <= gcfg.thin_end_um * 1e-6
                     a_mid = (c_ + 0.5) * col_scale
                     w = min(col_scale, 4.0)
                     a0 = max(int(math.floor(a_mid - 0.5 * w + 0.5)), 0)

@@ -170,14 +170,16 @@ def tip_candidates(pts, pt_s, pt_c, n, mask, line, n_slices, max_gap, min_run, c
 
 
 @njit(cache=True, nogil=True)
-def select_tip(cand, line, n_slices, min_pts, tip_xyz):
+def select_tip(cand, line, n_slices, min_pts, tip_xyz, min_ext_m=0.0):
     """The paper's rule: the highest candidate (relative to the line) is nearest the needle's centre.
 
     The tip's height is the chosen slice's; its extent along the line is decided by the needle evidence of
     every candidate slice: the needle ends where the furthest of them ends laterally (an off-centre slice sees
     the needle's end no further out than the centre does, so this never overshoots a whole needle; a slice in
     which the needle is labelled only part of its way - an annotator stopping at the ILM, a segmenter missing the
-    needle in tissue - no longer cuts the tip short). Returns the chosen slice (-1: no slice has >= min_pts
+    needle in tissue - no longer cuts the tip short) when that is more than ``min_ext_m`` (m, laterally) beyond
+    the chosen slice's own end (less is the needle's motion between the slices' acquisitions, or label
+    quantisation). Returns the chosen slice (-1: no slice has >= min_pts
     inliers) and fills tip_xyz (m); ``extension_m`` says how far the other slices carried the tip.
     """
     best = -1
@@ -201,7 +203,8 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz):
                 e = (cand[s, C_XEND] - xb) / dx  # this slice's lateral end beyond the chosen one's, as line length
                 if e > ext:
                     ext = e
-        t += ext
+        if ext * abs(dx) > min_ext_m:  # (slices a few A-scans apart: the needle moved while they were acquired)
+            t += ext
     tip_xyz[0] = line[0] + t * line[3] + cand[best, C_RX]
     tip_xyz[1] = line[1] + t * line[4] + cand[best, C_RY]
     tip_xyz[2] = line[2] + t * line[5] + cand[best, C_RZ]
