@@ -5,13 +5,13 @@
     geo.run(labels, rec, intensities=vol, row_scale=4, col_scale=4, target_p=0.6)
 
 Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
--> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> layer
-needle points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from
-the highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
-intensities -> layer labels in the needle's shadow dropped (except under its thin end, where the intensities
-show them) -> ILM/RPE robust
-spline fit across slices and gap filling -> values at the tip A-scan, relative depth, virtual target layer,
-median ILM depth, confidences (overall and per tip / ILM / RPE), flags.
+-> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> needle
+points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the
+highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
+intensities -> layer labels in the needle's shadow dropped (except under its thin end where the intensities
+show them, and in full-resolution labels given alone) -> ILM/RPE robust spline fit across slices and gap
+filling -> values at the tip A-scan, relative depth, virtual target layer, median ILM depth, confidences
+(overall and per tip / ILM / RPE), flags.
 
 Rows and A-scans in the record are FULL-resolution scan units even when the labels are coarser:
 ``row_scale`` full rows per label row, ``col_scale`` full A-scans per label column (label pixel centres map
