@@ -130,6 +130,17 @@ for seed in range(6):
             rec = empty_estimate()
             geo.run(l2, rec, intensities=img, row_scale=scale, col_scale=scale)
             n += 1
+from rt.geometry.synth import ANNOTATION_KINDS, annotation_case, pool_labels
+geo2 = Geometry(g, load_config(None, ["geometry.thin_end_um=60"]))
+for i, kind in enumerate(ANNOTATION_KINDS):  # annotation shapes: extent from other slices, offset slices, hooks
+    a = annotation_case(g, seed=i, kind=kind, truncate=True)
+    for img in (None, c.image):
+        rec = empty_estimate()
+        geo2.run(a.labels, rec, intensities=img)
+        n += 1
+    rec = empty_estimate()
+    geo2.run(pool_labels(a.labels, 4, 4), rec, intensities=c.image, row_scale=4, col_scale=4)
+    n += 1
 print(json.dumps({"runs": n}))
 """
 
@@ -141,4 +152,4 @@ def test_kernels_with_bounds_checking(tmp_path):
     r = subprocess.run([sys.executable, "-c", BOUNDS_SCRIPT], env=env, capture_output=True, text=True, timeout=500,
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads(r.stdout.strip().splitlines()[-1])["runs"] == 54
+    assert json.loads(r.stdout.strip().splitlines()[-1])["runs"] == 66
