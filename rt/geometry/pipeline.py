@@ -5,11 +5,13 @@
     geo.run(labels, rec, intensities=vol, row_scale=4, col_scale=4, target_p=0.6)
 
 Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence of each class per A-scan
--> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> layer
-labels in the needle's shadow dropped -> needle points in metres -> RANSAC line
--> per-slice tip candidates and the paper's selection rule -> tip end refined along the line on the full-res
-intensities -> ILM/RPE robust spline fit across slices and gap filling -> values at the tip A-scan,
-relative depth, virtual target layer, median ILM depth, confidences, flags.
+-> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> needle
+points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the
+highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
+intensities -> layer labels in the needle's shadow dropped (except under its thin end where the intensities
+show them, and in full-resolution labels given alone) -> ILM/RPE robust spline fit across slices and gap
+filling -> values at the tip A-scan, relative depth, virtual target layer, median ILM depth, confidences
+(overall and per tip / ILM / RPE), flags.
 
 Rows and A-scans in the record are FULL-resolution scan units even when the labels are coarser:
 ``row_scale`` full rows per label row, ``col_scale`` full A-scans per label column (label pixel centres map
@@ -31,6 +33,7 @@ import numpy as np
 from numba import njit
 
 from rt.estimate import (
+    CONFIDENCE_FIELDS,
     ESTIMATE_DTYPE,
     F_BAD_INPUT,
     F_ILM_INPAINTED,
@@ -38,11 +41,12 @@ from rt.estimate import (
     F_NEEDLE_FOUND,
     F_RPE_INPAINTED,
     F_TIP_ABOVE_ILM,
+    F_TIP_EXTENDED,
 )
 from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
 from rt.geometry.ransac import ransac_line
-from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows, refine_rows_range
-from rt.geometry.tip import N_CAND, refine_tip_end, select_tip, tip_candidates
+from rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
+from rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
 from rt.scan import ScanGeometry
 
 _KERNEL_FILES = ("surfaces.py", "ransac.py", "tip.py", "inpaint.py")
@@ -73,8 +77,8 @@ _drop_stale_chain_cache()
 FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CONTRAST = 0, 1, 2, 3, 4, 5, 6
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
-FP_ILM_REFINE_HW_M = 20
-N_FP = 21
+FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS, FP_THIN_END_M = 20, 21, 22
+N_FP = 23
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -97,6 +101,17 @@ def _drop_outliers(rows, fit, ns, nc, above, below):
             v = rows[s, c]
             if np.isfinite(v) and (fit[s, c] - v > above or v - fit[s, c] > below):
                 rows[s, c] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def _n_below(rows, fit, ns, nc, below):
+    """Observed rows more than ``below`` rows below (deeper than) the fit."""
+    n = 0
+    for s in range(ns):
+        for c in range(nc):
+            if rows[s, c] - fit[s, c] > below:  # (False for NaN)
+                n += 1
+    return n
 
 
 @njit(cache=True, nogil=True)
@@ -155,19 +170,6 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         for c in range(nc):
             if np.isfinite(rpe[s, c]) and np.isfinite(ilm[s, c]) and rpe[s, c] <= ilm[s, c]:
                 rpe[s, c] = np.nan
-    # layer labels below the needle's top in the same A-scan lie in its shadow, where the tissue signal is
-    # attenuated and the labels are least reliable: dropped, the fit fills them from the unshadowed data
-    if ip[IP_DROP_SHADOWED] != 0:
-        for s in range(ns):
-            for c in range(nc):
-                nv = rows[K_NEEDLE, s, c]
-                if np.isfinite(nv):
-                    if ilm[s, c] > nv:  # (False for NaN)
-                        ilm[s, c] = np.nan
-                    if rpe[s, c] > nv:
-                        rpe[s, c] = np.nan
-    despike(ilm, ns, nc, fp[FP_SPIKE])
-    despike(rpe, ns, nc, fp[FP_SPIKE])
 
     # 2. needle points (metres), ordered by slice then column. The line is fitted in the x-z plane (y = 0
     #    for every point): the five slices span only 100 um of a needle ~200-300 um wide, so their top-surface
@@ -205,12 +207,16 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
         min_run = ip[IP_MIN_SLICE_PTS] // 2
         if min_run < 2:
             min_run = 2
-        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, min_run, cand)
+        tip_candidates(pts, pt_s, pt_c, n, mask, line, ns, gap, min_run, cand, ip[IP_MIN_SLICE_PTS], thr,
+                       fp[FP_SLICE_OFFSET_ROWS] * ax)
         for s in range(ns):
             if cand[s, 0] >= ip[IP_MIN_SLICE_PTS]:
                 dg[DG_N_CAND] += 1
-        tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz)
+        tip_s = select_tip(cand, line, ns, ip[IP_MIN_SLICE_PTS], tip_xyz, fp[FP_GAP_ASCANS] * lat)
+    extended = False
     if tip_s >= 0:
+        # the end carried past the chosen slice's own by more than a gap between needle points
+        extended = extension_m(cand, line, tip_s, tip_xyz) > fp[FP_GAP_ASCANS] * lat
         a_tip = tip_xyz[0] / lat
         r_tip = tip_xyz[2] / ax
         if not refine and col_scale > 1.0 and line[3] != 0.0:
@@ -248,6 +254,28 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                                                ip[IP_SMOOTH], fp[FP_REF_CONTRAST], ip[IP_MAX_ASCANS],
                                                fp[FP_ILM_EDGE], ct - hw_c, ct + hw_c + 1, ilm, medbuf)
 
+    # 3c. layer labels below the needle's top in the same A-scan lie in its shadow, where the tissue signal is
+    #     attenuated and a segmenter's labels are least reliable: dropped, the fit fills them from the unshadowed
+    #     data. Under the needle's end (within thin_end of the tip), where the needle is thin, the layers below
+    #     it are seen, and there they are the best evidence there is: kept where the intensities show their edge.
+    #     Full-resolution labels without intensities (annotations, simulator truth) say themselves what is
+    #     seen: kept. Coarse labels without intensities (a segmenter's): dropped under the whole needle.
+    if ip[IP_DROP_SHADOWED] != 0 and (has_int or row_scale > 1.0 or col_scale > 1.0):
+        thin = fp[FP_THIN_END_M] if has_int else -1.0
+        for s in range(ns):
+            for c in range(nc):
+                nv = rows[K_NEEDLE, s, c]
+                if np.isfinite(nv):
+                    near_end = tip_s >= 0 and abs((c + 0.5) * col_scale - 0.5 - a_tip) * lat <= thin
+                    for k in range(1, 3):
+                        v = rows[k, s, c]
+                        if v > nv and not (near_end and edge_visible(intens, s, c, v, row_scale, col_scale,
+                                                                     fp[FP_REF_HW], ip[IP_SMOOTH], fp[FP_REF_CONTRAST],
+                                                                     ip[IP_MAX_ASCANS], medbuf)):
+                            rows[k, s, c] = np.nan
+    despike(ilm, ns, nc, fp[FP_SPIKE])
+    despike(rpe, ns, nc, fp[FP_SPIKE])
+
     # 4. layers: robust spline fit across slices + gap filling
     nk = ip[IP_KNOTS]
     if nk > nc // 4:
@@ -281,8 +309,23 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             _drop_outliers(src, fitbuf[1], ns, nc, fp[FP_RPE_OUTLIER], fp[FP_RPE_OUTLIER])
         if k == 1 and fp[FP_ILM_OUTLIER] > 0.0:
             # the needle drags the ILM down (dent, hook), never up into the vitreous: an observed ILM run far
-            # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM)
-            _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
+            # ABOVE the robust fit is a segmentation outlier (speckle or the needle taken for the ILM). A deep
+            # hook (the ILM pulled onto the shaft, ~100 rows down over a few A-scans) drags the smooth fit down
+            # with it, and the undeformed ILM beside it would look "far above": the test is then made against a
+            # fit of the ILM without its far-below points (filled[0] as scratch), and the ILM refitted after it
+            if _n_below(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER]) > 0:
+                tmp = filled[0]
+                for s in range(ns):
+                    for c in range(nc):
+                        v = src[s, c]
+                        tmp[s, c] = v if not (v - fitbuf[0, s, c] > fp[FP_ILM_OUTLIER]) else np.nan
+                if fit_surface(tmp, ns, nc, nk, fp[FP_LAM], fp[FP_HUBER], ip[IP_IRLS], A, rhs, coef, bb, fitbuf[0]) > 0:
+                    _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
+                if fit_surface(src, ns, nc, nk, fp[FP_LAM], fp[FP_HUBER], ip[IP_IRLS], A, rhs, coef, bb, fitbuf[0]) == 0:
+                    layers_ok = False
+                    continue
+            else:
+                _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
@@ -317,10 +360,28 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     r.ilm_conf_m = np.nan
     r.rpe_conf_m = np.nan
     r.confidence = 0.0
+    r.tip_conf = 0.0
+    r.ilm_conf = 0.0
+    r.rpe_conf = 0.0
     r.n_needle_points = n
     r.n_inliers = n_in
     if tip_s >= 0:
         flags |= np.uint32(F_NEEDLE_FOUND)
+        # tip confidence: points on the line (and their share of all needle points) x slices seeing it x whether
+        # its end is the chosen slice's own (or confirmed on the full-res intensities)
+        q_n = n_in / (2.0 * ip[IP_MIN_NEEDLE])
+        if q_n > 1.0:
+            q_n = 1.0
+        q_n *= n_in / n
+        q_s = dg[DG_N_CAND] / 2.0
+        if q_s > 1.0:
+            q_s = 1.0
+        q_e = 1.0
+        if extended:
+            flags |= np.uint32(F_TIP_EXTENDED)
+            if dg[DG_TIP_REFINED] == 0.0:
+                q_e = 0.75
+        r.tip_conf = q_n * (0.5 + 0.5 * q_s) * q_e
         r.tip_slice = tip_s
         r.tip_ascan = a_tip
         r.tip_row = r_tip
@@ -374,16 +435,11 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             cr_m = nearest_observed_m(rpe, ns, nc, tip_s, a_tip, col_scale, lat, slm)
             r.ilm_conf_m = ci_m
             r.rpe_conf_m = cr_m
-            # confidence: needle support x layer support (1 where observed, decays with distance to data)
-            q_n = n_in / (2.0 * ip[IP_MIN_NEEDLE])
-            if q_n > 1.0:
-                q_n = 1.0
-            q_n *= n_in / n
-            q_s = dg[DG_N_CAND] / 2.0
-            if q_s > 1.0:
-                q_s = 1.0
+            # layer support: 1 where observed, decays with the distance to the nearest observation
             sc = fp[FP_CONF_SCALE_M]
-            r.confidence = q_n * (0.5 + 0.5 * q_s) * np.exp(-ci_m / sc) * np.exp(-cr_m / sc)
+            r.ilm_conf = np.exp(-ci_m / sc)
+            r.rpe_conf = np.exp(-cr_m / sc)
+            r.confidence = r.tip_conf * r.ilm_conf * r.rpe_conf
     r.flags = flags
 
 
@@ -424,6 +480,8 @@ class Geometry:
         self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
         self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
         self.fp[FP_ILM_REFINE_HW_M] = g.ilm_refine_halfwidth_um * 1e-6
+        self.fp[FP_SLICE_OFFSET_ROWS] = g.tip_slice_offset_rows
+        self.fp[FP_THIN_END_M] = g.thin_end_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
@@ -527,6 +585,8 @@ class Geometry:
         out_rec["n_needle_points"] = 0
         out_rec["n_inliers"] = 0
         out_rec["confidence"] = 0.0
+        for name in CONFIDENCE_FIELDS:
+            out_rec[name] = 0.0
 
     def warmup(self) -> None:
         """Compile (or load from the numba cache) every specialisation the daemon uses, on synthetic frames:
