@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("retinject.commands.report", "plots and an HTML page of a recorded run (MCAP)"),
     "experiment": ("retinject.commands.experiment", "the paper's protocols and the fault suite: accuracy|targeting|faults"),
     "train": ("retinject.commands.train", "train the segmenter on simulated (or Supervisely) data (needs the [train] extra)"),
+    "warmup": ("retinject.commands.warmup", "compile every Numba kernel of the daemon ahead of time (first start after an install or update)"),
     "config": ("retinject.commands.config", "validate a configuration file, print the effective values or the key table"),
 }
 

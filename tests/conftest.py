@@ -10,16 +10,8 @@ def warm_numba_cache():
 
     The kernels are ``cache=True``: compiling here writes the on-disk cache, so that the daemon's spawned
     processes load them in ~0.2 s each instead of compiling for tens of seconds on a fresh clone."""
-    from drivers.can import cycle_kernel
-    from drivers.sim.world import SimWorld
     from retinject.config import load_config
-    from rt.perception import Perception
+    from rt.daemon.warmup import warm_all
 
-    cfg = load_config()
-    cycle_kernel.warm()
-    Perception(cfg).warmup()
-    w = SimWorld(cfg)
-    tip0 = w.tip0_xyz_m
-    w.acquire(0, lambda t: tip0, labels=False)
-    w.acquire(w.frame_period_ns, lambda t: tip0, labels=True)
+    warm_all(load_config())  # what `retinject warmup` does (tests/test_daemon_coldstart.py starts cold instead)
     return True

@@ -195,7 +195,45 @@ def test_bad_channel_names_are_refused_clearly(bad):
         _bus(bad)
 
 
+def _default_sigint():
+    """In the child before exec: SIGINT back to its default, whatever this test process inherited (a shell
+    starts background jobs with SIGINT ignored, and an ignored signal survives exec: Python would then install
+    no KeyboardInterrupt handler and ``can.logger`` could not be stopped by Ctrl-C)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _end(p: subprocess.Popen, sig=signal.SIGINT, wait_s: float = 10.0) -> float | None:
+    """Stop ``p`` with ``sig``; returns how long it took, or None if it had to be killed (SIGTERM, SIGKILL)."""
+    if p.poll() is not None:
+        return 0.0
+    t0 = time.monotonic()
+    p.send_signal(sig)
+    try:
+        p.wait(wait_s)
+        return time.monotonic() - t0
+    except subprocess.TimeoutExpired:
+        p.terminate()
+        try:
+            p.wait(2.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5.0)
+        return None
+
+
+def _unread_bytes(sock) -> int:
+    """Bytes this end sent that the peer has not read yet (SIOCOUTQ on a Unix socket)."""
+    import fcntl
+    import struct
+    import termios
+
+    return struct.unpack("i", fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0"))[0]
+
+
 def test_python_can_logger_and_player_work_on_it(tmp_path):
+    """can.player feeds can.logger over the test bus; the logger ends promptly on SIGINT (KeyboardInterrupt in its
+    recv loop). Deterministic: the test waits until the logger has read every frame (its connection's unread
+    bytes are 0) instead of sleeping, and every process it starts is ended, also when an assertion fails."""
     env = dict(os.environ)
     log_file = tmp_path / "in.asc"
     log_file.write_text(
@@ -205,18 +243,66 @@ def test_python_can_logger_and_player_work_on_it(tmp_path):
         "   0.020000 1  701             Rx   d 1 05\n")
     out = tmp_path / "out.log"
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "retinject_uds", "-c", "cli", "-f", str(out)],
-                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              preexec_fn=_default_sigint)
+    me = None
+    took = None
     try:
-        t_end = time.monotonic() + 20
-        while len(list(channel_dir("cli").glob("p-*.sock"))) < 1 and time.monotonic() < t_end:
+        t_end = time.monotonic() + 60
+        while len(list(channel_dir("cli").glob("p-*.sock"))) < 1 and time.monotonic() < t_end and logger.poll() is None:
             time.sleep(0.05)
-        time.sleep(0.2)
+        assert logger.poll() is None, logger.communicate()[0]
         r = subprocess.run([sys.executable, "-m", "can.player", "-i", "retinject_uds", "-c", "cli", str(log_file)],
-                           env=env, capture_output=True, text=True, timeout=30)
+                           env=env, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
-        time.sleep(0.3)
+        # the player has exited, its frames wait in the logger's connection; a frame of ours after them: once
+        # the logger has read it (no unread bytes left on our connection) it has also read the player's
+        me = _bus("cli")
+        me.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))
+        socks = list(me._tx.values())
+        assert socks, "the logger is not on the bus"
+        t_end = time.monotonic() + 30
+        while any(_unread_bytes(s) for s in socks) and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert not any(_unread_bytes(s) for s in socks), "the logger did not read its frames within 30 s"
+        time.sleep(0.05)
     finally:
-        logger.send_signal(signal.SIGINT)
-        logger.wait(10)
+        if me is not None:
+            me.shutdown()
+        took = _end(logger, signal.SIGINT)
+    output = logger.communicate()[0] if logger.stdout else ""
+    assert took is not None, f"can.logger did not end within 10 s of SIGINT (killed): {output}"
     text = out.read_text()
     assert "181#0102030405060708" in text.replace(" ", "") and "281#3702" in text and "701#05" in text
+
+
+def test_a_blocked_recv_wakes_up_for_a_signal(tmp_path):
+    """The receive path wakes for signals: a process blocked in ``recv()`` with no timeout ends on SIGINT
+    (KeyboardInterrupt reaches its loop) and on SIGTERM within seconds, and the test ends it in any case."""
+    code = textwrap.dedent("""
+        import can, sys
+        import drivers.can.testbus  # noqa: F401  (registers the interface)
+        bus = can.Bus(interface="retinject_uds", channel="sig")
+        print("ready", flush=True)
+        try:
+            while True:
+                bus.recv()  # blocks without a timeout
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+        finally:
+            bus.shutdown()
+    """)
+    env = dict(os.environ)
+    for sig, want_rc in ((signal.SIGINT, 0), (signal.SIGTERM, -signal.SIGTERM)):
+        p = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True, preexec_fn=_default_sigint)
+        try:
+            assert p.stdout.readline().strip() == "ready"
+            time.sleep(0.2)
+            took = _end(p, sig, wait_s=10.0)
+            assert took is not None and took < 5.0, f"{sig.name}: did not end"
+            assert p.returncode == want_rc, (sig.name, p.returncode, p.stdout.read())
+        finally:
+            _end(p, signal.SIGKILL, wait_s=5.0)
+            if p.stdout:
+                p.stdout.close()

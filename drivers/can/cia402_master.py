@@ -60,6 +60,7 @@ import numpy as np
 
 from drivers.can import cycle_kernel as K
 from drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
+from drivers.can.cia402 import abort_description, drive_fact, emcy_text
 from drivers.can.drive_sim import DS402, state_of_statusword
 from retinject.config import ConfigError
 from retinject.errors import UserError
@@ -88,15 +89,6 @@ _BUS_ERROR = can.BusState.ERROR
 _BUS_PASSIVE = can.BusState.PASSIVE
 _BUS_OFF, _CAN_ERROR = Reason.BUS_OFF, Reason.CAN_ERROR
 
-_ABORTS = {
-    0x05030000: "toggle bit not alternated", 0x05040000: "SDO protocol timed out",
-    0x05040001: "command specifier not valid", 0x06010000: "unsupported access", 0x06010001: "write-only object",
-    0x06010002: "read-only object", 0x06020000: "object does not exist", 0x06040041: "object cannot be mapped",
-    0x06040042: "PDO length exceeded", 0x06040043: "general parameter incompatibility",
-    0x06070010: "data type length mismatch", 0x06090011: "sub-index does not exist",
-    0x06090030: "value range exceeded", 0x06090031: "value too high", 0x06090032: "value too low",
-    0x08000000: "general error", 0x08000020: "data cannot be stored", 0x08000022: "device state forbids it",
-}
 
 
 class Lifecycle(IntEnum):
@@ -114,8 +106,7 @@ class _SdoAbort(Exception):
         self.code = code
 
 
-def _abort_text(code: int) -> str:
-    return f"SDO abort 0x{code:08X} ({_ABORTS.get(code, 'unknown abort code')})"
+_abort_text = abort_description  # one table of SDO abort texts: drivers.can.cia402 (canopen's)
 
 
 class CanFeedback:
@@ -151,6 +142,7 @@ class CanFeedback:
         self.lifecycle = Lifecycle.UNCONFIGURED
         self.reason = Reason.NONE
         self.fault_node = 0
+        self.fault_axis = -1
         self.fault_code = 0
 
     def _flag(i):  # property factory over one slot of S
@@ -173,7 +165,8 @@ class CanFeedback:
         """One line for logs (not for the cycle)."""
         if self.reason == Reason.NONE:
             return "ok" if self.ok else "not ok (no fault latched)"
-        return f"{Reason(self.reason).name} node {self.fault_node} code 0x{self.fault_code:04X}"
+        return f"{Reason(self.reason).name}: " + drive_fact(Reason(self.reason).name, self.fault_node,
+                                                           self.fault_axis, self.fault_code)
 
 
 class Cia402Master:
@@ -354,7 +347,7 @@ class Cia402Master:
         if kind == 3 and len(m.data) >= 2:
             code = _EMCY.unpack_from(m.data)[0]
             if code:
-                log.warning("node %d: EMCY 0x%04X (outside the cycle)", self.nodes[i], code)
+                log.warning("node %d: EMCY 0x%04X %s (outside the cycle)", self.nodes[i], code, emcy_text(code))
         elif kind == 4 and len(m.data) >= 1:
             self._last_hb_ns[i] = self.clock.now_ns()
             self._nmt[i] = m.data[0]
@@ -757,6 +750,7 @@ class Cia402Master:
         fb.reason = Reason(int(S[K.G_REASON]))
         axis = int(S[K.G_FAULT_AXIS])
         fb.fault_node = self.nodes[axis] if axis >= 0 else 0
+        fb.fault_axis = axis
         fb.fault_code = int(S[K.G_FAULT_CODE])
         if self._active:
             self.lifecycle = Lifecycle.INACTIVE
@@ -764,7 +758,7 @@ class Cia402Master:
     def _clear_fault(self) -> None:
         S, fb = self._S, self.fb
         S[K.G_REASON], S[K.G_FAULT_AXIS], S[K.G_FAULT_CODE] = _R_NONE, -1, 0
-        fb.reason, fb.fault_node, fb.fault_code = Reason.NONE, 0, 0
+        fb.reason, fb.fault_node, fb.fault_axis, fb.fault_code = Reason.NONE, 0, -1, 0
 
     def cycle(self, axis_vel_m_s, now_ns: int | None = None) -> CanFeedback:
         """One control period: read feedback, check, send set-points + SYNC. Never raises for faults.

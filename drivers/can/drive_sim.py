@@ -940,11 +940,20 @@ class DriveSimRunner:
             now = clock()
             wait = next_step - now
             msg = self.bus.recv(wait if wait > 0 else 0.0)
-            now = clock()
-            if msg is not None:
+            # every frame that is already waiting is handled before the timers run: the frames arrived while
+            # this process was not running (a host pause, a busy CPU), and a real drive would have seen them
+            # on time; stepping first would take that pause for a lost SYNC / heartbeat of the master
+            burst = 0
+            while msg is not None:
+                now = clock()
                 self.frames_in += 1
                 for d in self.drives:
                     self._send(d.handle(msg, now))
+                burst += 1
+                if burst >= 1000:  # a flood must not starve the drives' own timers
+                    break
+                msg = self.bus.recv(0.0)
+            now = clock()
             if now >= next_step:
                 for d in self.drives:
                     self._send(d.step(now))

@@ -85,6 +85,80 @@ def rx_message(arb: int, ext: bool, rtr: bool, err: bool, fd: bool, brs: bool, e
     return m
 
 
+class _SignalWakeup:
+    """One process-wide self-pipe installed with ``signal.set_wakeup_fd`` (main thread only, and only when the
+    application has none of its own, e.g. asyncio's): every bus of this process also waits on its read end, so a
+    signal that arrives just before ``epoll_wait`` blocks (the C handler has run, the Python handler is pending)
+    wakes the wait at once and the Python handler runs - python-can's ``can.logger`` ends on the
+    ``KeyboardInterrupt`` of Ctrl-C / SIGINT that reaches its ``recv`` loop."""
+
+    rfd = -1
+    wfd = -1
+    users = 0
+
+    @classmethod
+    def acquire(cls) -> int:
+        """The read fd to wait on, or -1 (not the main thread, or the application has its own wakeup fd)."""
+        import signal
+        import threading
+
+        if cls.rfd >= 0:
+            cls.users += 1
+            return cls.rfd
+        if threading.current_thread() is not threading.main_thread():
+            return -1
+        r, w = os.pipe()
+        os.set_blocking(r, False)
+        os.set_blocking(w, False)
+        try:
+            old = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+        except (ValueError, OSError):
+            os.close(r)
+            os.close(w)
+            return -1
+        if old != -1:  # someone else's: put it back and do without
+            signal.set_wakeup_fd(old)
+            os.close(r)
+            os.close(w)
+            return -1
+        cls.rfd, cls.wfd, cls.users = r, w, 1
+        return r
+
+    @classmethod
+    def release(cls) -> None:
+        import signal
+        import threading
+
+        if cls.rfd < 0:
+            return
+        cls.users -= 1
+        if cls.users > 0:
+            return
+        if threading.current_thread() is threading.main_thread():
+            try:
+                old = signal.set_wakeup_fd(-1)
+                if old not in (-1, cls.wfd):  # not ours any more: leave the other in place
+                    signal.set_wakeup_fd(old)
+            except (ValueError, OSError):
+                pass
+            for fd in (cls.rfd, cls.wfd):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+            cls.rfd = cls.wfd = -1
+        else:  # cannot uninstall from here: keep the pipe for the next bus
+            cls.users = 0
+
+    @classmethod
+    def drain(cls) -> None:
+        try:
+            while os.read(cls.rfd, 512):
+                pass
+        except OSError:
+            pass
+
+
 def channel_dir(channel: str) -> Path:
     """Directory of a channel: ``$RETINJECT_CAN_DIR/<channel>`` or ``/tmp/retinject-can/<channel>``."""
     name = str(channel)
@@ -135,6 +209,9 @@ class UdsBus(can.BusABC):
         self._lfd = self._lsock.fileno()
         self._lfds = [self._lfd]
         self._ep.register(self._lfd, select.EPOLLIN)
+        self._wake_fd = _SignalWakeup.acquire()  # a signal wakes a blocked recv (see _SignalWakeup)
+        if self._wake_fd >= 0:
+            self._ep.register(self._wake_fd, select.EPOLLIN)
         for p in sorted(self._dir.glob("p-*.sock")):
             if p != self._path:
                 self._connect(p)
@@ -289,6 +366,12 @@ class UdsBus(can.BusABC):
                     self._ready.pop()
                     self._accept()
                     continue
+                if fd == self._wake_fd:  # a signal came: its Python handler runs as soon as this returns
+                    self._ready.pop()
+                    _SignalWakeup.drain()
+                    if timeout == 0 or (deadline is not None and time.monotonic() >= deadline):
+                        return None, False
+                    continue
                 s = self._peers.get(fd)
                 if s is None:
                     self._ready.pop()
@@ -399,10 +482,15 @@ class UdsBus(can.BusABC):
         super().shutdown()
         for fd in list(self._peers):
             self._drop_peer(fd)
-        try:
-            self._ep.unregister(self._lfd)
-        except (OSError, ValueError):
-            pass
+        for fd in (self._lfd, self._wake_fd):
+            try:
+                if fd >= 0:
+                    self._ep.unregister(fd)
+            except (OSError, ValueError):
+                pass
+        if self._wake_fd >= 0:
+            self._wake_fd = -1
+            _SignalWakeup.release()
         self._lsock.close()
         self._ep.close()
         try:

@@ -35,6 +35,8 @@ def run(args) -> int:
         rest = {k: v for k, v in reply.items() if k not in ("ok", "cmd")}
         if args.action == "status":
             for k, v in rest.items():
+                if k == "fault" and isinstance(v, dict):  # one line an operator can act on
+                    v = f"{v.get('reason')} {v.get('message', '')}".strip()
                 print(f"{k}: {v}")
         else:
             print(f"{args.action}: ok" + (f" ({', '.join(f'{k}={v}' for k, v in rest.items())})" if rest else ""))

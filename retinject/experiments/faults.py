@@ -356,7 +356,17 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     cyc = run.get("/control/cycle")
     tru = run.get("/sim/truth")
     events = run.get("/events") or []
+    # what survives a full disk: the daemon's own events (in memory) and its summary; the telemetry file ends at
+    # its last chunk written before the disk filled (up to telemetry flush_interval_s earlier), so a state entered
+    # just before the fault may be missing from it (issue 14)
+    survived = [str(x) for x in summary.get("states") or []]
+    survived += [str(e.get("text", "")) for e in daemon_events or [] if e.get("kind") in ("state", "fault")]
+    reached_in_events = any(x.split(" ", 1)[0] == sc.state for x in survived if x)
     if cyc is None or not len(cyc):
+        if sc.action == "enospc":
+            res["reached_state"] = reached_in_events
+            res["reached_state_from"] = "daemon events"
+            _enospc_from_events(res, summary, daemon_events, t_fault_ns)
         return res
     t = cyc["t_ns"].astype(np.int64)
     state = cyc["state"].astype(np.int64)
@@ -365,6 +375,9 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
         t_fault_ns = int(t[ins[0]]) + int(sc.plan[0]["delay_s"] * 1e9)
     res["t_fault_ns"] = t_fault_ns
     res["reached_state"] = bool(len(ins))
+    if not len(ins) and sc.action == "enospc" and reached_in_events:
+        res["reached_state"] = True
+        res["reached_state_from"] = "daemon events"
     gaps = np.diff(cyc["cycle"].astype(np.int64))
     lost = int(np.sum(np.clip(gaps - 1, 0, None)))
     period_ns = int(np.median(np.diff(t))) if len(t) > 1 else 2_000_000
@@ -426,19 +439,26 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     msgs = [e for e in events if e.get("kind") in ("fault", "signal", "process", "error") and int(e.get("t_ns", 0)) >= t0
             and " started (pid " not in str(e.get("text")) and " ready: " not in str(e.get("text"))]
     if sc.action == "enospc":  # the file ends at the fault: detection and stop from the daemon's own record
-        evs = daemon_events or []
-        tf = [e for e in evs if e.get("kind") == "fault" and str(e.get("text", "")).startswith("telemetry:")]
-        if tf and t_fault_ns is not None:
-            res["detected_ms"] = (int(tf[0]["t_ns"]) - t_fault_ns) / 1e6
-            res["message"] = tf[0]["text"]
-            res["reason"] = "TELEMETRY_FAULT"
-            states = summary.get("states") or []
-            res["reaction"] = "jerk" if any(x.startswith("STOPPING") for x in states) else None
-            res["final_state"] = next((x.split()[0] for x in reversed(states) if x.split()[0] in State.__members__), None)
+        _enospc_from_events(res, summary, daemon_events, t_fault_ns)
     elif msgs:
         res["message"] = msgs[0].get("text")
     res.setdefault("final_state", State(int(state[-1])).name)
     return res
+
+
+def _enospc_from_events(res: dict, summary: dict, daemon_events: list | None, t_fault_ns: int | None) -> None:
+    """Disk full: detection, message, reaction and final state from the daemon's own events and summary."""
+    from rt.states import State
+
+    evs = daemon_events or []
+    tf = [e for e in evs if e.get("kind") == "fault" and str(e.get("text", "")).startswith("telemetry:")]
+    if tf and t_fault_ns is not None:
+        res["detected_ms"] = (int(tf[0]["t_ns"]) - t_fault_ns) / 1e6
+        res["message"] = tf[0]["text"]
+        res["reason"] = "TELEMETRY_FAULT"
+        states = [str(x) for x in summary.get("states") or []]
+        res["reaction"] = "jerk" if any(x.startswith("STOPPING") for x in states) else None
+        res["final_state"] = next((x.split()[0] for x in reversed(states) if x and x.split()[0] in State.__members__), None)
 
 
 def check(sc: Scenario, r: dict) -> list[str]:

@@ -16,6 +16,8 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | opcmd      | slot  | parent     | control            | operator command with a sequence number |
 | pump       | slot  | parent     | control            | pump state and infused volume |
 | axes       | slot  | drives     | world              | simulated stage positions (m), every drive step (1 ms) |
+| go         | slot  | parent     | control            | "every other process is warm": control may configure the drives |
+| fault      | slot  | control    | parent             | the facts of the newest fault (``FAULT_DTYPE``): reason, node, axis, code, state it hit |
 | health     | slot x4 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
 """
 from __future__ import annotations
@@ -99,6 +101,16 @@ EXIT_DTYPE = np.dtype([("exit", np.uint8), ("reason", np.int32)], align=True)  #
 EXIT_CONTROL, EXIT_ALL = 1, 2
 
 AXES_DTYPE = np.dtype([("t_ns", np.int64), ("pos_m", np.float64, 8)], align=True)
+#: parent -> control: the processes that feed the control loop (drives, world, perception) are warm, so the
+#: drives may be configured and enabled and the watchdogs armed (``go`` = 1; ``t_ns`` when it was given)
+GO_DTYPE = np.dtype([("go", np.uint8), ("t_ns", np.int64)], align=True)
+#: control -> parent: one record per fault the controller entered (``seq`` counts them). ``reason`` a
+#: ``rt.states.Reason``; ``state`` the supervisor ``State`` it was in when the fault hit; ``drive_reason``,
+#: ``node`` (0 none), ``axis`` (-1 none), ``code`` (EMCY code, statusword, ...: see ``rt.daemon.faultinfo``)
+#: the CAN master's latched facts at that moment; ``emcy`` the last EMCY code of every axis.
+FAULT_DTYPE = np.dtype([("seq", np.int64), ("t_ns", np.int64), ("cycle", np.int64), ("reason", np.int32),
+                        ("state", np.int32), ("drive_reason", np.int32), ("node", np.int32), ("axis", np.int32),
+                        ("code", np.int64), ("emcy", np.int64, 8)], align=True)
 
 PROCS = ("drives", "world", "perception", "control")
 
@@ -133,12 +145,14 @@ class Channels:
         self.pump = mk(PUMP_DTYPE, "pump")
         self.exit = mk(EXIT_DTYPE, "exit")
         self.axes = mk(AXES_DTYPE, "axes")
+        self.go = mk(GO_DTYPE, "go")
+        self.fault = mk(FAULT_DTYPE, "fault")
         self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
         self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
         self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.pump,
-                     self.exit, self.axes, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
+                     self.exit, self.axes, self.go, self.fault, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
 
     @staticmethod
     def new_spec(geom, label_shape, control_rate_hz: float, frame_rate_hz: float) -> ChannelSpec:
@@ -156,6 +170,13 @@ class Channels:
             return False
         self.exit.read(rec)
         return int(rec["exit"]) >= level
+
+    def go_given(self, rec) -> bool:
+        """Control side: has the parent said that every other process is warm? ``rec``: a GO_DTYPE 0-d record."""
+        if self.go.version() == 0:
+            return False
+        self.go.read(rec)
+        return bool(rec["go"])
 
     def close(self) -> None:
         for c in self._all:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import signal
+import time
 
 import numpy as np
 
@@ -71,18 +72,35 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         miss_hist = np.zeros(hist_n, np.int64)  # missed-period counter per cycle
         storm_until = 0
         storm_ns = 0
-        # everything that allocates or may take long happens before the drives are enabled: from
-        # OPERATION ENABLED on, the master must produce SYNC and heartbeat without a gap
+        fault_rec = np.zeros((), ch.FAULT_DTYPE)
+        fault_seq = 0
+        n_ax = kin.n_axes
+        go_rec = np.zeros((), ch.GO_DTYPE)
+        # Start-up order (issue 14): everything that allocates, compiles or may take long happens before the
+        # drives are configured, and the drives are configured only when the parent says that every other
+        # process is warm (a cold Numba cache compiles for tens of seconds on these 2 cores). Configuring arms
+        # the drives' heartbeat consumer, the first SYNC their SYNC watchdog (100 ms): from then on the loop
+        # must run without a gap, so nothing but a few shared-memory writes lies between the two.
+        from drivers.can import cycle_kernel as K
+
+        K.warm()  # load (or compile) the cycle kernel before mlockall pins what compiling allocates
         rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
         master = Cia402Master(cfg)
+        health.set(info="warm: waiting for the drives, world and perception to be warm")
+        while not chans.go_given(go_rec):
+            if chans.exit_requested(exit_rec, ch.EXIT_CONTROL) or stop_signal[0]:
+                health.set(stage=ch.STAGE_EXITED, info="asked to exit before the drives were enabled")
+                return 0
+            time.sleep(0.005)
+        gc_info = freeze_gc()  # a full collection takes tens of ms: before any watchdog is armed
         master.configure()
         master.activate()
-        last_fb = master.cycle(zero_vel)  # first exchange: feedback flowing, nothing commanded
         ctl.reset(clock.now_ns())
-        health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info, "bus_load": str(getattr(master, "bus_load", ""))},
-                                                         default=str)[:399])
-        freeze_gc()
+        last_fb = master.cycle(zero_vel)  # first exchange (the first SYNC): feedback flowing, nothing commanded
         sched.start()
+        health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info, "gc": gc_info, "startup_s": round(master.startup_s, 3),
+                                                         "bus_load": str(getattr(master, "bus_load", ""))},
+                                                        default=str)[:399])
         cycle = 0
         exiting = False
         stop_sent_cycle = 0
@@ -126,7 +144,23 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 cmd = int(Command.ESTOP)  # the controlled stop did not bring the needle to rest in time
                 stop_sent_cycle = cycle
             # -- update -----------------------------------------------------------------------------
+            prev_st = int(out["state"])  # (ints: out["..."] of a 0-d record is a view that step() overwrites)
+            prev_rs = int(out["reason"])
             ctl.step(now, est, fb, cmd, out)
+            rs = int(out["reason"])
+            if rs >= 32 and rs != prev_rs:  # a fault hit in state prev_st: its facts for the parent (rare)
+                fault_seq += 1
+                fault_rec["seq"] = fault_seq
+                fault_rec["t_ns"] = now
+                fault_rec["cycle"] = cycle
+                fault_rec["reason"] = rs
+                fault_rec["state"] = prev_st
+                fault_rec["drive_reason"] = int(last_fb.reason)
+                fault_rec["node"] = last_fb.fault_node
+                fault_rec["axis"] = last_fb.fault_axis
+                fault_rec["code"] = last_fb.fault_code
+                fault_rec["emcy"][:n_ax] = last_fb.emcy[:n_ax]
+                chans.fault.write(fault_rec)
             kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
             # -- write ------------------------------------------------------------------------------
             if out["quick_stop"]:

@@ -68,6 +68,7 @@ class Daemon:
         self.progress = sys.stderr.isatty() if progress is None else progress
         self.quiet = quiet
         self.events: list[dict] = []
+        self.faults: list[dict] = []  # every fault the controller entered, with its facts (rt.daemon.faultinfo)
         self.stop_reason = ""
         self._signal = 0
         self.summary: dict = {}
@@ -82,6 +83,10 @@ class Daemon:
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
         t = time.monotonic_ns() if t_ns is None else t_ns
+        if kind == "fault" and "state" not in kw and getattr(self, "_status_rec", None) is not None:
+            st = int(self._status_rec["state"])  # the supervisor state the fault hit
+            kw["state"] = State(st).name if st in State._value2member_map_ else str(st)
+            text = f"{text} (in {kw['state']})"
         ev = {"t_ns": t, "kind": kind, "text": text, **kw}
         self.events.append(ev)
         if self.tw is not None:
@@ -106,6 +111,28 @@ class Daemon:
             out[n] = {"stage": int(rec["stage"]), "t_ns": int(rec["t_ns"]), "count": int(rec["count"]),
                       "error": rec["error"][()].decode("utf-8", "replace"), "info": rec["info"][()].decode("utf-8", "replace")}
         return out
+
+    def _read_fault(self) -> dict | None:
+        """The newest fault the control process recorded (``rt.daemon.faultinfo.facts`` + ``message``), or None;
+        every new one is kept in ``self.faults``."""
+        from rt.daemon import faultinfo
+        from rt.daemon.channels import FAULT_DTYPE
+
+        rec = np.zeros((), FAULT_DTYPE)
+        if self.ch is None or self.ch.fault.read(rec) <= 0:
+            return self.faults[-1] if self.faults else None
+        if not self.faults or self.faults[-1]["seq"] != int(rec["seq"]):
+            f = faultinfo.facts(rec, list(self.cfg.can.nodes))
+            f["seq"] = int(rec["seq"])
+            f["message"] = faultinfo.message(f)
+            self.faults.append(f)
+        return self.faults[-1]
+
+    @staticmethod
+    def _fault_brief(f: dict | None) -> dict | None:
+        if f is None:
+            return None
+        return {k: f[k] for k in ("reason", "state", "drive", "emcy", "message") if k in f}
 
     def _operator(self, req: dict) -> dict:
         cmd = req.get("cmd")
@@ -132,6 +159,8 @@ class Daemon:
             "refused": Command(int(r["refused_cmd"])).name if int(r["refused_cmd"]) else None,
             "frames": int(self._frames),
             "pump": {"state": int(self._pump_rec["state"]), "volume_ul": float(self._pump_rec["volume_ul"])},
+            # the newest fault: reason, the state it hit, which drive (node, axis), its code and what it means
+            "fault": self._fault_brief(self._read_fault()) if int(r["reason"]) >= 32 else None,
         }
 
     # ------------------------------------------------------------------ run
@@ -216,19 +245,27 @@ class Daemon:
 
             if cfg.daemon.sim_drives:
                 self._refuse_busy_bus()
-            # drives, world and perception start together (imports and model warm-up in parallel); the
-            # control process needs the drives answering on the bus before it configures them
-            for name in ("drives", "world", "perception"):
+            # every process starts together (imports, Numba kernels and model warm-up in parallel); the control
+            # process warms up, then waits for the go: it configures and enables the drives (which arms their
+            # heartbeat and SYNC watchdogs) only when every process that feeds it is warm (issue 14)
+            for name in ("drives", "world", "perception", "control"):
                 if name != "drives" or cfg.daemon.sim_drives:
                     start(name)
             self._startup_drain = drain
-            if cfg.daemon.sim_drives and not self._wait_ready("drives", procs, timeout_s=cfg.daemon.startup_timeout_s):
-                raise RuntimeError(self.stop_reason or "drives process did not become ready")
-            start("control")
-            for name in ("world", "perception", "control"):
+            for name in ("drives", "world", "perception"):
+                if name not in procs:
+                    continue
                 if not self._wait_ready(name, procs, timeout_s=cfg.daemon.startup_timeout_s):
                     raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
+            go = np.zeros((), chn.GO_DTYPE)
+            go["go"], go["t_ns"] = 1, time.monotonic_ns()
+            self.ch.go.write(go)
+            self._event("info", f"drives, world and perception warm after {(time.monotonic_ns() - t_begin) / 1e9:.2f} s: "
+                                "control enables the drives")
+            if not self._wait_ready("control", procs, timeout_s=cfg.daemon.startup_timeout_s):
+                raise RuntimeError(self.stop_reason or "control process did not become ready")
+            t_ready["control"] = (time.monotonic_ns() - t_begin) / 1e9
             health = self._read_health()
             for name, h in health.items():
                 if name in procs:
@@ -299,7 +336,11 @@ class Daemon:
             if getattr(self, "_startup_drain", None) is not None:
                 self._startup_drain.drain_once()  # control may already be cycling: its ring must not overflow
             time.sleep(0.02)
-        self.stop_reason = f"{name} process not ready after {timeout_s:.0f} s"
+        h = self._read_health()[name]
+        doing = f" (it said: {h['info'][:120]})" if h["info"] else ""
+        self.stop_reason = (f"{name} process not ready after {timeout_s:.0f} s{doing}; drives not enabled. A cold Numba "
+                            "cache compiles for a minute or more on 2 cores: run `retinject warmup` once, or raise "
+                            "daemon.startup_timeout_s")
         return False
 
     def _loop(self, procs, drain, pump, srv, t_begin) -> None:
@@ -328,7 +369,11 @@ class Daemon:
             if st != last_state or rs != last_reason:
                 rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
                 kind = "fault" if rs >= 32 else "state"
-                self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
+                text, extra = f"{State(st).name} ({rname})", {}
+                f = self._read_fault() if kind == "fault" else None
+                if f is not None and f["reason"] == rname:  # which drive, which code, the state it hit
+                    text, extra = f"{text} {f['message']}", {"fault": f}
+                self._event(kind, text, state=State(st).name, reason=rname, **extra)
                 last_state, last_reason = st, rs
             # pump: follow the controller's level
             pst, vol = pump.service(int(self._status_rec["pump_cmd"]))
@@ -591,6 +636,10 @@ class Daemon:
         out["processes"] = {n: {"stage": h["stage"], "error": h["error"]} for n, h in health.items()}
         if tru is not None and len(tru):
             out["truth_frames"] = int(len(tru))
+        self._read_fault()
+        out["faults"] = [self._fault_brief(f) for f in self.faults]  # each: reason, state, drive, emcy, message
+        out["fault"] = out["faults"][0] if self.faults else None  # the first: what stopped the run
+        out["fault_events"] = [e["text"] for e in self.events if e["kind"] == "fault"]
         out["events"] = len(self.events)
         out["rss_mb"] = getattr(self, "rss_mb", {})
         if self.floor is not None:

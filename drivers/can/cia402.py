@@ -1,0 +1,158 @@
+"""CANopen vocabulary for messages an operator reads: EMCY error codes (CiA 301 / CiA 402), SDO abort codes,
+axis names, and the one-line description of a drive fault.
+
+- ``emcy_text(code)``: the meaning of an EMCY error code (0x603F / 0x1003 use the same codes): the specific
+  CiA 301 / CiA 402 (IEC 61800-7-201) entry when there is one, else its class (the high byte, then the
+  high nibble), e.g. ``0x8700`` -> "sync controller (the drive lost the master's SYNC)".
+- ``sdo_abort_text(code)``: the CiA 301 text of an SDO abort code, from the ``canopen`` package's table
+  (``canopen.sdo.exceptions.SdoAbortedError.CODES``), the one table both the master and the tests use.
+- ``axis_name(i)``: "x", "y", "z" for the axes in ``can.nodes`` order (the Cartesian stage), else "axis <i>".
+- ``drive_fact(reason, node, axis, code)``: what the CAN master's latched fault says, in words (the meaning
+  of ``code`` depends on the reason: an EMCY code, a statusword, an NMT state, a position step in counts ...).
+"""
+from __future__ import annotations
+
+#: EMCY error codes (CiA 301 sec. 7.2.7.1 table 21, CiA 402 / IEC 61800-7-201 annex) with their meaning;
+#: the simulated drives (``drivers.can.drive_sim``) send 0x8130, 0x8140, 0x8210, 0x8400, 0x8611, 0x8612, 0x8700.
+EMCY_CODES: dict[int, str] = {
+    0x0000: "error reset or no error",
+    0x1000: "generic error",
+    0x2000: "current",
+    0x2100: "current, device input side",
+    0x2200: "current inside the device",
+    0x2300: "current, device output side",
+    0x2310: "continuous over-current",
+    0x2320: "short circuit / earth leakage",
+    0x2330: "earth leakage",
+    0x2340: "short circuit",
+    0x3000: "voltage",
+    0x3100: "mains voltage",
+    0x3110: "mains over-voltage",
+    0x3120: "mains under-voltage",
+    0x3130: "phase failure",
+    0x3200: "voltage inside the device",
+    0x3210: "DC link over-voltage",
+    0x3220: "DC link under-voltage",
+    0x3300: "output voltage",
+    0x4000: "temperature",
+    0x4100: "ambient temperature",
+    0x4200: "device temperature",
+    0x4210: "excess temperature, device",
+    0x4300: "drive temperature",
+    0x4310: "excess temperature, drive",
+    0x5000: "device hardware",
+    0x5100: "supply",
+    0x5500: "data storage",
+    0x6000: "device software",
+    0x6100: "internal software",
+    0x6200: "user software",
+    0x6300: "data set",
+    0x6320: "parameter error",
+    0x7000: "additional modules",
+    0x7100: "power",
+    0x7120: "motor",
+    0x7121: "motor blocked",
+    0x7300: "sensor",
+    0x7305: "incremental sensor 1 fault",
+    0x7310: "speed sensor",
+    0x7320: "position sensor",
+    0x8000: "monitoring",
+    0x8100: "communication",
+    0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
+    0x8130: "life guard error or heartbeat error (the drive lost the master's heartbeat)",
+    0x8140: "recovered from bus off",
+    0x8150: "CAN-ID collision",
+    0x8200: "protocol error",
+    0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded",
+    0x8240: "unexpected SYNC data length",
+    0x8250: "RPDO timeout",
+    0x8300: "torque control",
+    0x8311: "excess torque",
+    0x8400: "velocity speed controller (target velocity beyond the maximum motor speed 0x6080)",
+    0x8500: "position controller",
+    0x8600: "positioning controller",
+    0x8611: "following error",
+    0x8612: "reference limit (software position limit 0x607D)",
+    0x8700: "sync controller (the drive lost the master's SYNC)",
+    0x8800: "winding controller",
+    0x8900: "process data monitoring",
+    0x8A00: "control",
+    0x9000: "external error",
+    0xF000: "additional functions",
+    0xFF00: "device specific",
+}
+_EMCY_CLASSES = {0x0: "error reset / no error", 0x1: "generic error", 0x2: "current", 0x3: "voltage",
+                 0x4: "temperature", 0x5: "device hardware", 0x6: "device software", 0x7: "additional modules",
+                 0x8: "monitoring", 0x9: "external error", 0xF: "additional functions / device specific"}
+
+
+def emcy_text(code: int) -> str:
+    """Meaning of an EMCY error code (CiA 301 / 402); a code without an entry gets its class."""
+    code = int(code) & 0xFFFF
+    t = EMCY_CODES.get(code)
+    if t is not None:
+        return t
+    for key in (code & 0xFFF0, code & 0xFF00):
+        t = EMCY_CODES.get(key)
+        if t is not None:
+            return f"{t} (class of 0x{key:04X})"
+    return f"{_EMCY_CLASSES.get(code >> 12, 'unknown')} (class)"
+
+
+def sdo_abort_text(code: int) -> str:
+    """CiA 301 text of an SDO abort code (``canopen``'s table), e.g. 0x06020000 -> 'Object does not exist'."""
+    from canopen.sdo.exceptions import SdoAbortedError
+
+    return SdoAbortedError.CODES.get(int(code) & 0xFFFFFFFF, "unknown abort code")
+
+
+def abort_description(code: int) -> str:
+    """``SDO abort 0x06020000 (Object does not exist)``."""
+    return f"SDO abort 0x{int(code) & 0xFFFFFFFF:08X} ({sdo_abort_text(code)})"
+
+
+def axis_name(axis: int) -> str:
+    """Axis ``axis`` (index in ``can.nodes``) of the Cartesian stage: x, y, z."""
+    return ("x", "y", "z")[axis] if 0 <= axis < 3 else f"axis {axis}"
+
+
+_NMT = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
+
+
+def drive_fact(reason: str, node: int, axis: int, code: int) -> str:
+    """The CAN master's latched fault in words: which drive, and what ``code`` means for that ``reason``
+    (a ``rt.states.Reason`` name). '' when no drive fault is latched."""
+    from drivers.can.drive_sim import state_of_statusword
+
+    if not reason or reason == "NONE":
+        return ""
+    who = f"node {node} (axis {axis_name(axis)})" if node else "the bus"
+    code = int(code)
+    if reason == "DRIVE_EMCY":
+        what = f"EMCY 0x{code & 0xFFFF:04X} ({emcy_text(code)})"
+    elif reason == "DRIVE_FAULT":
+        if 0 <= code <= 0x7F and code in _NMT:
+            what = f"heartbeat says NMT {_NMT[code]} (0x{code:02X}), not operational"
+        else:
+            what = f"left OPERATION ENABLED: statusword 0x{code & 0xFFFF:04X} ({state_of_statusword(code).name})"
+    elif reason == "HEARTBEAT_LOST":
+        what = "no heartbeat within can.heartbeat_consumer_ms"
+    elif reason == "TPDO_TIMEOUT":
+        what = f"no position/velocity TPDO for {code} cycles (can.tpdo_timeout_cycles)"
+    elif reason == "POSITION_JUMP":
+        what = f"position step of {code} counts between two TPDOs"
+    elif reason == "POSITION_LIMIT":
+        what = "position beyond robot.axis_travel_mm"
+    elif reason == "SPEED_LIMIT":
+        what = "axis set-point beyond robot.axis_v_limit"
+    elif reason == "BAD_FRAME":
+        what = f"malformed frame with COB-ID 0x{code & 0x7FF:03X}"
+    elif reason == "CAN_LATENCY":
+        what = f"answers {code} ms late, several in a row (can.max_response_ms)"
+    elif reason in ("CAN_ERROR", "BUS_OFF"):
+        what = f"error frame id 0x{code:08X}" if code else "CAN controller error / failed send"
+    else:
+        what = f"code 0x{code:X}"
+    return f"{who}: {what}"
