@@ -204,7 +204,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("socket", str, "/tmp/retinject.sock", "operator Unix socket path"),
         Key("run_dir", str, "runs", "where telemetry (MCAP) is written"),
         Key("max_duration_s", float, 120.0, "give up and stop after this long", 1.0, 86400.0, "s"),
-        Key("startup_timeout_s", float, 180.0, "each process must be ready within this (a cold Numba cache compiles for a minute on 2 cores)", 5.0, 3600.0, "s"),
+        Key("startup_timeout_s", float, 600.0, "each process must be ready within this (a cold Numba cache compiles for one to several minutes on 2 cores, longer when they are busy; nothing is enabled meanwhile; `retinject warmup` compiles ahead)", 5.0, 3600.0, "s"),
         Key("spin_us", float, 150.0, "scheduler: sleep until this long before the deadline, then spin", 0.0, 2000.0, "us"),
         Key("record_frames_every", int, 10, "record every n-th B5-scan (decimated) in telemetry, 0 = never", 0, 10000),
         Key("telemetry_flush_s", float, 0.5, "telemetry chunk flush + fsync interval (a crash loses at most this much)", 0.05, 1.0, "s"),
