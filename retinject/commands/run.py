@@ -38,6 +38,8 @@ def print_summary(s: dict, as_json: bool) -> None:
     def f(x, nd=1):
         return "n/a" if x is None else f"{x:.{nd}f}"
     print(f"stop: {s.get('stop_reason')}")
+    if s.get("fault"):  # the first fault: reason, the state it hit, which drive and what its code means
+        print(f"fault: {s['fault'].get('reason')} {s['fault'].get('message', '')}")
     print(f"final error to the target layer: {f(s.get('final_error_um'))} um "
           f"(target p = {s.get('target_relative_depth')}, reached {f(s.get('final_relative_depth'), 3)})")
     print(f"success: {s.get('success')}   RPE breached: {s.get('rpe_breached')}   "

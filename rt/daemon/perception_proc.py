@@ -24,9 +24,9 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "perception")
     try:
-        # warm up unpinned and at normal priority, then pin and go SCHED_FIFO: a CPU-bound FIFO task (Numba
-        # compiling a cold cache) would eat the CPU's RT budget; unpinned, a cold compile may use both CPUs, and
-        # nothing real-time runs yet (the control process enables the drives only after this is READY)
+        # pin now, but SCHED_FIFO only after the warm-up: a CPU-bound FIFO task (Numba compiling a cold cache)
+        # would eat the CPU's RT budget and get the simulated drives on the same CPU throttled
+        apply_rt(cfg.daemon.perception_cpu, None, lock_memory=False, want_rt=cfg.daemon.rt)
         from rt.perception import Perception
 
         perc = Perception(cfg)
