@@ -83,7 +83,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         # must run without a gap, so nothing but a few shared-memory writes lies between the two.
         from drivers.can import cycle_kernel as K
 
-        K.warm()  # load (or compile) the cycle kernel before mlockall pins what compiling allocates
+        K.warm()  # load (or compile) the cycle kernel at normal priority: a cold compile must not run at SCHED_FIFO
         rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
         master = Cia402Master(cfg)
         health.set(info="warm: waiting for the drives, world and perception to be warm")

@@ -83,7 +83,7 @@ class Daemon:
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
         t = time.monotonic_ns() if t_ns is None else t_ns
-        if kind == "fault" and "state" not in kw and getattr(self, "_status_rec", None) is not None:
+        if kind in ("fault", "signal") and "state" not in kw and getattr(self, "_status_rec", None) is not None:
             st = int(self._status_rec["state"])  # the supervisor state the fault hit
             kw["state"] = State(st).name if st in State._value2member_map_ else str(st)
             text = f"{text} (in {kw['state']})"

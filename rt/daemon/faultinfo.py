@@ -33,6 +33,7 @@ _REASON_TEXT = {
     "PUMP_FAULT": "the syringe pump reported a fault",
     "TELEMETRY_FAULT": "the telemetry could not be written",
     "WATCHDOG": "a process or the run exceeded its time",
+    "BAD_FRAME": "B5-scans refused by perception (blank, saturated or a slice without signal)",
 }
 
 
