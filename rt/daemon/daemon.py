@@ -8,9 +8,11 @@ Process layout (DESIGN.md sec. 4)::
       |- perception  core daemon.perception_cpu: frame -> segmentation -> geometry -> estimate
       '- control     core daemon.control_cpu, SCHED_FIFO: feedback -> Controller -> CAN set-points
 
-Start-up order: shared memory -> drives (answering on the bus) -> world (frames flow) -> perception (model
-loaded and warmed up) -> control (drives configured to OPERATION ENABLED, loop running) -> operator socket
--> READY (sd_notify). Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
+Start-up order: operator socket, shared memory -> all four processes start together and warm up (imports,
+Numba kernels - compiled when the cache is cold -, the model) -> drives answering on the bus, world (frames
+flow) and perception (warmed up) READY -> the *go* slot: only now the control process configures the drives
+to OPERATION ENABLED (arming their heartbeat consumer and, with the first SYNC, their SYNC watchdog) and runs
+its loop -> READY (sd_notify). No watchdog is armed and no drive enabled while a process still compiles. Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
 drives disabled, then perception and world exit; telemetry is drained to the end and the MCAP file closed;
 shared memory is unlinked. SIGTERM / SIGINT: the same controlled stop, exit status 0.
 
