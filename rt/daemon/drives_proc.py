@@ -8,6 +8,7 @@ applied here.
 """
 from __future__ import annotations
 
+import gc
 import json
 import threading
 import time
@@ -52,7 +53,15 @@ def run_drives(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         runner = DriveSimRunner(bus, drives, positions_out=pos, on_step=on_step)
         rt_info = apply_rt(cfg.daemon.perception_cpu, cfg.daemon.drives_priority or None, lock_memory=False,
                            want_rt=cfg.daemon.rt)
-        health.set(stage=ch.STAGE_READY, info=json.dumps({"nodes": nodes, "rt": rt_info}, default=str)[:399])
+        # the long-lived heap (imports, the drives' object dictionaries: ~40k objects) out of the collector's
+        # view: a full collection of it takes 20-30 ms on these machines (more when they are busy), a stall
+        # that would make the drives answer SYNC late; later collections scan only the frames' own objects
+        t0 = time.perf_counter()
+        gc.collect()
+        gc.freeze()
+        gc_ms = round((time.perf_counter() - t0) * 1e3, 1)
+        health.set(stage=ch.STAGE_READY, info=json.dumps({"nodes": nodes, "rt": rt_info, "gc_collect_ms": gc_ms},
+                                                          default=str)[:399])
         runner.run(stop)
         health.set(stage=ch.STAGE_EXITED, info=json.dumps({"frames_in": runner.frames_in, "send_errors": runner.send_errors,
                                                              "faults_fired": [f["kind"] for f in faults.fired]}))
