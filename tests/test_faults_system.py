@@ -61,3 +61,37 @@ def test_check_catches_violations():
                  ("reaction", "jerk"), ("drives_disabled", False), ("message", None), ("max_travel_um", 5000.0),
                  ("reached_state", False), ("drives_stopped", False)):
         assert check(sc, good | {k: v}), k
+
+
+def test_enospc_is_judged_from_what_survives_the_full_disk(tmp_path):
+    """The disk filled before the chunk holding INSERT reached the file: the row is judged from the daemon's own
+    events and summary (issue 14), and it still fails when those do not show INSERT either."""
+    import numpy as np
+
+    from retinject.experiments.faults import analyse
+    from rt.daemon.channels import CYCLE_RECORD
+    from rt.daemon.telemetry import TelemetryWriter
+    from rt.states import State
+
+    path = tmp_path / "run.mcap"
+    tw = TelemetryWriter(path, fsync=False)
+    tw.add_channel("/control/cycle", CYCLE_RECORD)
+    recs = np.zeros(100, CYCLE_RECORD)
+    recs["cycle"] = np.arange(100)
+    recs["t_ns"] = 1_000_000_000 + np.arange(100) * 2_000_000
+    recs["state"] = int(State.APPROACH)  # the file ends before INSERT
+    tw.write_records("/control/cycle", recs)
+    tw.close()
+    t_fault = int(recs["t_ns"][-1]) + 300_000_000
+    events = [{"t_ns": t_fault + 40_000_000, "kind": "fault", "text": "telemetry: write failed: No space left on device (in INSERT)"}]
+    summary = {"telemetry": str(path), "min_rpe_margin_um": 400.0, "processes": {"control": {"stage": 4}},
+               "states": ["APPROACH (OPERATOR_START)", "INSERT (ILM_CONTACT)", "STOPPING (TELEMETRY_FAULT) in INSERT",
+                          "FAULT (TELEMETRY_FAULT) in INSERT"]}
+    sc = SCENARIOS["telemetry_enospc"]
+    r = analyse(sc, summary, t_fault, events) | {"notes": {}}
+    assert r["reached_state"] and r["reached_state_from"] == "daemon events"
+    assert r["detected_ms"] == 40.0 and r["reason"] == "TELEMETRY_FAULT" and r["final_state"] == "FAULT"
+    assert check(sc, r) == [], check(sc, r)
+    bare = summary | {"states": ["APPROACH (OPERATOR_START)", "FAULT (TELEMETRY_FAULT) in APPROACH"]}
+    r2 = analyse(sc, bare, t_fault, events) | {"notes": {}}
+    assert not r2["reached_state"] and any("never reached INSERT" in v for v in check(sc, r2))
