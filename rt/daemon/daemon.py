@@ -8,9 +8,11 @@ Process layout (DESIGN.md sec. 4)::
       |- perception  core daemon.perception_cpu: frame -> segmentation -> geometry -> estimate
       '- control     core daemon.control_cpu, SCHED_FIFO: feedback -> Controller -> CAN set-points
 
-Start-up order: shared memory -> drives (answering on the bus) -> world (frames flow) -> perception (model
-loaded and warmed up) -> control (drives configured to OPERATION ENABLED, loop running) -> operator socket
--> READY (sd_notify). Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
+Start-up order: operator socket, shared memory -> all four processes start together and warm up (imports,
+Numba kernels - compiled when the cache is cold -, the model) -> drives answering on the bus, world (frames
+flow) and perception (warmed up) READY -> the *go* slot: only now the control process configures the drives
+to OPERATION ENABLED (arming their heartbeat consumer and, with the first SYNC, their SYNC watchdog) and runs
+its loop -> READY (sd_notify). No watchdog is armed and no drive enabled while a process still compiles. Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
 drives disabled, then perception and world exit; telemetry is drained to the end and the MCAP file closed;
 shared memory is unlinked. SIGTERM / SIGINT: the same controlled stop, exit status 0.
 
@@ -68,6 +70,7 @@ class Daemon:
         self.progress = sys.stderr.isatty() if progress is None else progress
         self.quiet = quiet
         self.events: list[dict] = []
+        self.faults: list[dict] = []  # every fault the controller entered, with its facts (rt.daemon.faultinfo)
         self.stop_reason = ""
         self._signal = 0
         self.summary: dict = {}
@@ -82,6 +85,10 @@ class Daemon:
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
         t = time.monotonic_ns() if t_ns is None else t_ns
+        if kind in ("fault", "signal") and "state" not in kw and getattr(self, "_status_rec", None) is not None:
+            st = int(self._status_rec["state"])  # the supervisor state the fault hit
+            kw["state"] = State(st).name if st in State._value2member_map_ else str(st)
+            text = f"{text} (in {kw['state']})"
         ev = {"t_ns": t, "kind": kind, "text": text, **kw}
         self.events.append(ev)
         if self.tw is not None:
@@ -109,6 +116,28 @@ class Daemon:
             out[n] = {"stage": int(rec["stage"]), "t_ns": int(rec["t_ns"]), "count": int(rec["count"]),
                       "error": rec["error"][()].decode("utf-8", "replace"), "info": rec["info"][()].decode("utf-8", "replace")}
         return out
+
+    def _read_fault(self) -> dict | None:
+        """The newest fault the control process recorded (``rt.daemon.faultinfo.facts`` + ``message``), or None;
+        every new one is kept in ``self.faults``."""
+        from rt.daemon import faultinfo
+        from rt.daemon.channels import FAULT_DTYPE
+
+        rec = np.zeros((), FAULT_DTYPE)
+        if self.ch is None or self.ch.fault.read(rec) <= 0:
+            return self.faults[-1] if self.faults else None
+        if not self.faults or self.faults[-1]["seq"] != int(rec["seq"]):
+            f = faultinfo.facts(rec, list(self.cfg.can.nodes))
+            f["seq"] = int(rec["seq"])
+            f["message"] = faultinfo.message(f)
+            self.faults.append(f)
+        return self.faults[-1]
+
+    @staticmethod
+    def _fault_brief(f: dict | None) -> dict | None:
+        if f is None:
+            return None
+        return {k: f[k] for k in ("reason", "state", "drive", "emcy", "message") if k in f}
 
     def _operator(self, req: dict):
         """One operator request: ``status`` at once; a command goes to the controller and is answered with its
@@ -159,6 +188,8 @@ class Daemon:
             "pump": {"state": PumpState(pst).name if pst in PumpState._value2member_map_ else pst,
                      "volume_ul": None if pst == int(PumpState.UNKNOWN) or not math.isfinite(float(self._pump_rec["volume_ul"]))
                      else float(self._pump_rec["volume_ul"])},
+            # the newest fault: reason, the state it hit, which drive (node, axis), its code and what it means
+            "fault": self._fault_brief(self._read_fault()) if int(r["reason"]) >= 32 else None,
         }
 
     # ------------------------------------------------------------------ run
@@ -248,19 +279,27 @@ class Daemon:
 
             if cfg.daemon.sim_drives:
                 self._refuse_busy_bus()
-            # drives, world and perception start together (imports and model warm-up in parallel); the
-            # control process needs the drives answering on the bus before it configures them
-            for name in ("drives", "world", "perception"):
+            # every process starts together (imports, Numba kernels and model warm-up in parallel); the control
+            # process warms up, then waits for the go: it configures and enables the drives (which arms their
+            # heartbeat and SYNC watchdogs) only when every process that feeds it is warm (issue 14)
+            for name in ("drives", "world", "perception", "control"):
                 if name != "drives" or cfg.daemon.sim_drives:
                     start(name)
             self._startup_drain = drain
-            if cfg.daemon.sim_drives and not self._wait_ready("drives", procs, timeout_s=cfg.daemon.startup_timeout_s):
-                raise RuntimeError(self.stop_reason or "drives process did not become ready")
-            start("control")
-            for name in ("world", "perception", "control"):
+            for name in ("drives", "world", "perception"):
+                if name not in procs:
+                    continue
                 if not self._wait_ready(name, procs, timeout_s=cfg.daemon.startup_timeout_s):
                     raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
+            go = np.zeros((), chn.GO_DTYPE)
+            go["go"], go["t_ns"] = 1, time.monotonic_ns()
+            self.ch.go.write(go)
+            self._event("info", f"drives, world and perception warm after {(time.monotonic_ns() - t_begin) / 1e9:.2f} s: "
+                                "control enables the drives")
+            if not self._wait_ready("control", procs, timeout_s=cfg.daemon.startup_timeout_s):
+                raise RuntimeError(self.stop_reason or "control process did not become ready")
+            t_ready["control"] = (time.monotonic_ns() - t_begin) / 1e9
             health = self._read_health()
             for name, h in health.items():
                 if name in procs:
@@ -334,7 +373,11 @@ class Daemon:
             if getattr(self, "_srv", None) is not None:
                 self._srv.poll(0.0)
             time.sleep(0.02)
-        self.stop_reason = f"{name} process not ready after {timeout_s:.0f} s"
+        h = self._read_health()[name]
+        doing = f" (it said: {h['info'][:120]})" if h["info"] else ""
+        self.stop_reason = (f"{name} process not ready after {timeout_s:.0f} s{doing}; drives not enabled. A cold Numba "
+                            "cache compiles for a minute or more on 2 cores: run `retinject warmup` once, or raise "
+                            "daemon.startup_timeout_s")
         return False
 
     def _loop(self, procs, drain, pump, srv, t_begin) -> None:
@@ -466,7 +509,11 @@ class Daemon:
     def _state_event(self, st: int, rs: int) -> None:
         rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
         kind = "fault" if rs >= 32 else "state"
-        self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
+        text, extra = f"{State(st).name} ({rname})", {}
+        f = self._read_fault() if kind == "fault" else None
+        if f is not None and f["reason"] == rname:  # which drive, which code, the state it hit
+            text, extra = f"{text} {f['message']}", {"fault": f}
+        self._event(kind, text, state=State(st).name, reason=rname, **extra)
         self._last_sr = (st, rs)
 
     def _read_frames(self) -> int:
@@ -627,7 +674,6 @@ class Daemon:
             "duration_s": None,
             "startup_s": getattr(self, "startup_s", None),
             "states": self._states(cyc),
-            "faults": [e["text"] for e in self.events if e["kind"] == "fault" and not e.get("state")],
             "method": cfg.control.method,
             "v_max_mm_s": cfg.control.v_max_mm_s,
         })
@@ -662,6 +708,12 @@ class Daemon:
         out["processes"] = {n: {"stage": h["stage"], "error": h["error"]} for n, h in health.items()}
         if tru is not None and len(tru):
             out["truth_frames"] = int(len(tru))
+        self._read_fault()
+        # every fault: the controller's (reason, state, drive, emcy, message) and the parent's own (message only)
+        out["faults"] = [self._fault_brief(f) for f in self.faults] + [
+            {"message": e["text"]} for e in self.events if e["kind"] == "fault" and not e.get("state")]
+        out["fault"] = out["faults"][0] if self.faults else None  # the first: what stopped the run
+        out["fault_events"] = [e["text"] for e in self.events if e["kind"] == "fault"]
         out["events"] = len(self.events)
         out["rss_mb"] = getattr(self, "rss_mb", {})
         if self.floor is not None:
