@@ -145,6 +145,11 @@ SCHEMA: dict[str, list[Key]] = {
         Key("max_overruns_per_s", int, 50, "overrun storm: stop when more control periods than this are missed in one second", 1, 1000),
         Key("max_eye_jump_um", float, 150.0, "stop when the retina moves more than this between two frames", 10.0, 2000.0, "um", "max_eye_jump", _UM),
         Key("min_confidence", float, 0.3, "an estimate below this confidence counts as invalid", 0.0, 1.0),
+        Key("max_motion_error_um", float, 30.0, "controller motion supervision: stop (MOTION_MISMATCH) when the measured "
+            "insertion travel or Z differs from the integrated set-points by more than this (+ motion_lag_ms x the "
+            "recent peak commanded speed)", 1.0, 5000.0, "um", "max_motion_error", _UM),
+        Key("motion_lag_ms", float, 100.0, "controller motion supervision: how far (in time) the needle may lag its "
+            "set-points (drive response, feedback age, host pauses)", 5.0, 2000.0, "ms"),
         Key("backoff_um", float, 100.0, "after a depth or RPE stop, back off this far along the needle axis", 0.0, 2000.0, "um", "backoff", _UM),
     ],
     "pump": [
@@ -187,6 +192,11 @@ SCHEMA: dict[str, list[Key]] = {
             "axis velocity = K @ [v_insert, v_z]; rows are axes, columns insertion and axial (Z) motion", -10.0, 10.0, item=list),
         Key("axis_v_limit_mm_s", float, 1.0, "per-axis velocity limit checked in the driver", 0.01, 10.0, "mm/s", "axis_v_limit", _MM),
         Key("axis_travel_mm", float, 10.0, "per-axis position limit (+/-) checked in the driver", 0.1, 100.0, "mm", "axis_travel", _MM),
+        Key("following_window_um", float, 30.0, "driver motion supervision: an axis whose measured position differs "
+            "from its integrated set-points by more than this (+ following_lag_ms x its recent peak commanded speed) "
+            "does not follow -> FOLLOWING_ERROR", 1.0, 5000.0, "um", "following_window", _UM),
+        Key("following_lag_ms", float, 100.0, "driver motion supervision: how far (in time) an axis may lag its "
+            "set-points (drive response, host pauses)", 5.0, 2000.0, "ms"),
         Key("quick_stop_decel_mm_s2", float, 10.0, "drives' quick-stop deceleration (0x6085)", 0.1, 1000.0, "mm/s^2", "quick_stop_decel", _MM),
         Key("insertion_angle_deg", float, 45.0, "needle axis angle to the retina plane (sim: needle direction in x-z)", 10.0, 80.0, "deg"),
     ],
@@ -363,12 +373,18 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
     ctl, saf, can, rob = c["control"], c["safety"], c["can"], c["robot"]
     if ctl["v_max_mm_s"] > saf["v_limit_mm_s"]:
         raise ConfigError(f"control.v_max_mm_s={ctl['v_max_mm_s']} exceeds safety.v_limit_mm_s={saf['v_limit_mm_s']}")
+    if ctl["retract_speed_mm_s"] > saf["v_limit_mm_s"]:
+        raise ConfigError(f"control.retract_speed_mm_s={ctl['retract_speed_mm_s']} exceeds safety.v_limit_mm_s="
+                          f"{saf['v_limit_mm_s']} (it would be clipped at run time)")
+    if ctl["hold_v_max_mm_s"] > saf["v_limit_mm_s"]:
+        raise ConfigError(f"control.hold_v_max_mm_s={ctl['hold_v_max_mm_s']} exceeds safety.v_limit_mm_s={saf['v_limit_mm_s']}")
     if ctl["v_min_mm_s"] > ctl["v_max_mm_s"]:
         raise ConfigError(f"control.v_min_mm_s={ctl['v_min_mm_s']} exceeds control.v_max_mm_s={ctl['v_max_mm_s']}")
     if ctl["target_p"] >= saf["max_rel_depth"]:
         raise ConfigError(f"control.target_p={ctl['target_p']} must be below safety.max_rel_depth={saf['max_rel_depth']}")
     if len(rob["kinematics"]) != len(can["nodes"]) or len(rob["kinematics"][0]) != 2:
         raise ConfigError(f"robot.kinematics must have one row per axis in can.nodes ({len(can['nodes'])}) and 2 columns")
+    _check_kinematics(c)
     if len(set(can["nodes"])) != len(can["nodes"]):
         raise ConfigError(f"can.nodes has duplicate node ids: {can['nodes']}")
     dmn = c["daemon"]
@@ -379,6 +395,38 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
                           "simulated drives); use oct_source = replay with real drives")
     if can["heartbeat_consumer_ms"] <= can["heartbeat_producer_ms"]:
         raise ConfigError("can.heartbeat_consumer_ms must exceed can.heartbeat_producer_ms")
+
+
+def _check_kinematics(c: dict[str, dict[str, Any]]) -> None:
+    """``robot.kinematics`` must move the needle: a unit insertion column (1 m/s along the needle = 1 m/s of
+    stage motion), a Z column that is zero or independent of it (rank 2; needed for motion compensation), and
+    every axis within ``robot.axis_v_limit_mm_s`` when both motions run at ``safety.v_limit_mm_s``."""
+    import math
+
+    K = c["robot"]["kinematics"]
+    if len(K[0]) != 2:
+        return  # reported by the caller
+    ins = [r[0] for r in K]
+    axz = [r[1] for r in K]
+    n_ins = math.sqrt(sum(x * x for x in ins))
+    n_z = math.sqrt(sum(x * x for x in axz))
+    if abs(n_ins - 1.0) > 1e-3:
+        raise ConfigError(f"robot.kinematics: the insertion column {ins} has length {n_ins:.4g}; it must be the unit "
+                          "vector of the needle axis in axis coordinates (length 1: every commanded insertion moves "
+                          "the needle that far)")
+    if n_z > 0.0:
+        cos = abs(sum(a * b for a, b in zip(ins, axz))) / (n_ins * n_z)
+        if cos > 0.999:
+            raise ConfigError(f"robot.kinematics: the Z column {axz} is parallel to the insertion column {ins} "
+                              "(rank 1): insertion and Z motion cannot be told apart")
+    elif c["control"]["motion_compensation"]:
+        raise ConfigError("control.motion_compensation needs a non-zero Z column in robot.kinematics")
+    vl, vax = c["safety"]["v_limit_mm_s"], c["robot"]["axis_v_limit_mm_s"]
+    for i, (a, b) in enumerate(K):
+        worst = (abs(a) + abs(b)) * vl
+        if worst > vax * (1 + 1e-9):
+            raise ConfigError(f"robot.kinematics row {i}: at safety.v_limit_mm_s={vl} this axis would be commanded "
+                              f"{worst:.3g} mm/s, above robot.axis_v_limit_mm_s={vax}")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

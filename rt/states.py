@@ -73,6 +73,8 @@ class Reason(IntEnum):
     BAD_FRAME = 55
     POSITION_LIMIT = 56
     CAN_LATENCY = 57  # a drive's answers steadily later than can.max_response_ms (delayed frames)
+    FOLLOWING_ERROR = 58  # driver: an axis's measured position does not follow its commanded velocity
+    MOTION_MISMATCH = 59  # controller: the measured needle travel does not follow the commanded insertion
     # non-fault reasons added after the first release (values below 32 that were free)
     OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
     DRIVES_READY = 17  # drives enabled: INIT -> IDLE

@@ -206,6 +206,9 @@ FAULTS = [
     ("drive_delay_30ms", lambda inj, m: inj.write_req(2, 0x2F00, 4, "<I", 30000), {Reason.CAN_LATENCY}, 0.12),
     ("drive_delay_50ms", lambda inj, m: inj.write_req(1, 0x2F00, 4, "<I", 50000),
      {Reason.CAN_LATENCY, Reason.TPDO_TIMEOUT}, 0.12),
+    # drive 1 accepts its set-points (0.3 mm/s) and reports OPERATION ENABLED but does not move: motion
+    # supervision, bound window / v + lag = 30 um / 0.3 mm/s + 100 ms = 0.2 s (+ the SDO and a cycle)
+    ("drive_not_following", lambda inj, m: inj.write_req(1, 0x2F00, 8, "<B", 1), {Reason.FOLLOWING_ERROR}, 0.2 + 0.06),
 ]
 
 

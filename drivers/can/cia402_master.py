@@ -41,7 +41,10 @@ passive / failed send (CAN_ERROR), bus-off (BUS_OFF), a position step larger tha
 ``robot.axis_v_limit`` or not finite (SPEED_LIMIT; the set-point is clamped), a malformed frame with one of our
 COB-IDs (BAD_FRAME), a drive whose answers to the response probes (an SDO upload of 0x1018:1..4 every
 ``can.probe_ms``) come later than ``can.max_response_ms`` ``can.late_responses`` times in a row (CAN_LATENCY:
-a steady delay of its frames, which leaves no TPDO gap). With ``can.quick_stop_on_fault`` the driver itself
+a steady delay of its frames, which leaves no TPDO gap), an axis whose measured position does not follow the
+integrated set-points within ``robot.following_window_um`` + ``robot.following_lag_ms`` x its recent peak
+commanded speed (FOLLOWING_ERROR, code = the error in counts: a stalled or decoupled drive that accepts commands
+and stands still, or one that moves by itself). With ``can.quick_stop_on_fault`` the driver itself
 quick-stops all axes on the first fault.
 Limits are checked in drive units (counts, counts/s).
 
@@ -124,7 +127,8 @@ class CanFeedback:
 
     Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
     ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),
-    ``emcy`` (last EMCY code), ``response_ns`` (last response-probe round trip, ns). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
+    ``emcy`` (last EMCY code), ``response_ns`` (last response-probe round trip, ns),
+    ``following_error_counts`` (expected minus measured position, counts; 0 while not supervised). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
     fault latched), ``commanding`` (this cycle's set-points were the caller's), ``quick_stop``, ``reason``
     (first latched fault, ``Reason``), ``fault_node``, ``fault_code``, ``clamped`` (a set-point was limited this
     cycle), ``bus_state`` (0 active, 1 error passive, 2 bus-off), counters ``rx_frames``, ``bad_frames``,
@@ -135,9 +139,10 @@ class CanFeedback:
         self.n_axes = n
         self._S = S
         ax = S[K.AX0:K.AX0 + K.NA * n].reshape(K.NA, n)
-        fx = F[K.FX0:K.FX0 + 2 * n].reshape(2, n)
+        fx = F[K.FX0:K.FX0 + K.NX * n].reshape(K.NX, n)
         self.pos_m = fx[K.X_POS_M]
         self.vel_m_s = fx[K.X_VEL_M_S]
+        self.following_error_counts = fx[K.X_FE]
         self.pos_counts = ax[K.A_POS]
         self.vel_counts = ax[K.A_VEL]
         self.statusword = ax[K.A_SW]
@@ -245,6 +250,11 @@ class Cia402Master:
         F[K.P_CPM] = self.counts_per_m
         F[K.P_INV_CPM] = 1.0 / self.counts_per_m
         F[K.P_RESP_LIM_NS] = int(c.max_response_ms) * 1_000_000
+        # motion supervision: window (counts) + lag allowance (s) x the recent peak commanded axis speed
+        self.following_window_counts = float(r.following_window) * self.counts_per_m
+        self.following_lag_s = float(r.following_lag_ms) * 1e-3
+        F[K.P_FE_MIN] = self.following_window_counts
+        F[K.P_FE_LAG_S] = self.following_lag_s
         self.fb = CanFeedback(n, S, F)
         self.lifecycle = Lifecycle.UNCONFIGURED
         self._pump = None
@@ -675,6 +685,7 @@ class Cia402Master:
             self._tpdo_ns[i] = now
             self._have_pos[i] = True
             self._cmd_counts[i] = 0
+        self._S[K.G_FOLLOW] = 0  # motion supervision starts again from the measured positions
         self._publish()
 
     def _publish(self) -> None:

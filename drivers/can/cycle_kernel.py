@@ -7,7 +7,11 @@ the RPDOs and the SYNC / master heartbeat into preallocated wire records, and, o
 them with plain ``recv``/``send``/``poll`` system calls. It also measures each drive's response latency: every
 ``can.probe_ms`` an expedited SDO upload of 0x1018:1..4 (the sub-index tags the probe) goes to every drive, and
 ``can.late_responses`` answers in a row later than ``can.max_response_ms`` (counted when the answer arrives late or
-while it is still out) latch CAN_LATENCY. A steady delay of a drive's frames leaves no gap in its TPDOs and fools
+while it is still out) latch CAN_LATENCY. Motion supervision: per axis, the commanded velocity (the set-point sent
+the cycle before) is integrated into an expected position; when it and the measured position differ by more
+than ``robot.following_window_um`` + the recent peak commanded speed x ``robot.following_lag_ms`` the axis does
+not follow (a stalled or decoupled drive, or one that moves by itself) and FOLLOWING_ERROR latches. Detection
+of a drive that accepts commands but stands still, at axis speed v: within window / v + lag. A steady delay of a drive's frames leaves no gap in its TPDOs and fools
 every other check; a single late answer (a host pause) does not trip it. Why a kernel: the same logic in Python, with python-can
 ``Message`` objects and an exception for every empty socket, cost ~105 us per cycle on these machines (most of it
 cold-cache interpreter work after the 2 ms sleep); the kernel costs ~10-20 us including the system calls.
@@ -49,6 +53,7 @@ G_RX, G_BAD, G_EV, G_CLAMPED, G_COMMANDING, G_OK, G_DROPPED, G_EOF_MASK = range(
 G_TXGONE_MASK, G_STATE_CODE, G_HB, G_SYNC, G_NTX, G_NRXFD, G_NTXFD, G_LFD = range(16, 24)
 G_MAX_DRAIN, G_SEND_ERRORS, G_RAW, G_RX0, G_TX0, G_POLL0 = range(24, 30)
 G_PROBE_EVERY, G_PROBE_DUE, G_PROBE_SEQ, G_PROBE_MASK, G_PROBE_SUB, G_LATE_N, G_TMPL0 = range(32, 39)
+G_T_PREV, G_FOLLOW = 39, 40  # the previous cycle's time (ns); 1 when its set-points are supervised this cycle
 LUT0 = 48
 LUT_N = 2048  # 11-bit COB-IDs
 AX0 = LUT0 + LUT_N
@@ -66,8 +71,12 @@ EV_FAULT, EV_EOF, EV_TXGONE, EV_STATE, EV_NEWCOMER, EV_DROPPED = 1, 2, 4, 8, 16,
 # parameters in F
 P_JUMP_MIN, P_JUMP_PER_NS, P_HB_LIM_NS, P_TPDO_LIM, P_TRAVEL, P_VLIM, P_CPM, P_INV_CPM = range(8)
 P_RESP_LIM_NS = 8
-FX0 = 10
-X_POS_M, X_VEL_M_S = 0, 1
+P_FE_MIN, P_FE_LAG_S = 9, 10  # following window (counts; <= 0: no motion supervision), lag allowance (s)
+FX0 = 12
+# per-axis float rows: position (m), velocity (m/s), expected position (counts), decaying peak commanded speed
+# (counts/s), following error = expected - measured (counts)
+X_POS_M, X_VEL_M_S, X_EXP, X_VPK, X_FE = range(5)
+NX = 5
 
 CW_QUICK_STOP = 0x02
 CW_ENABLE_OPERATION = 0x0F
@@ -80,6 +89,7 @@ R_POSITION_JUMP, R_DRIVE_EMCY, R_TPDO_TIMEOUT = int(Reason.POSITION_JUMP), int(R
 R_HEARTBEAT_LOST, R_DRIVE_FAULT = int(Reason.HEARTBEAT_LOST), int(Reason.DRIVE_FAULT)
 R_POSITION_LIMIT, R_SPEED_LIMIT = int(Reason.POSITION_LIMIT), int(Reason.SPEED_LIMIT)
 R_CAN_LATENCY = int(Reason.CAN_LATENCY)
+R_FOLLOWING_ERROR = int(Reason.FOLLOWING_ERROR)
 
 MSG_DONTWAIT, MSG_NOSIGNAL = 0x40, 0x4000
 POLLIN = 0x1
@@ -101,7 +111,7 @@ def layout(n_axes: int, max_drain: int) -> dict:
     tmpl0 = tx0 + (2 * n_axes + 2) * REC
     poll0 = tmpl0 + (n_axes + 1) * REC
     fd0 = AX0 + NA * n_axes
-    return {"buf": poll0 + 8, "S": fd0 + 2 * MAX_FDS, "F": FX0 + 2 * n_axes, "tx0": tx0, "tmpl0": tmpl0,
+    return {"buf": poll0 + 8, "S": fd0 + 2 * MAX_FDS, "F": FX0 + NX * n_axes, "tx0": tx0, "tmpl0": tmpl0,
             "poll0": poll0, "fd0": fd0, "rx_cap": rx_cap}
 
 
@@ -270,6 +280,46 @@ def _parse(buf, S, F, nrx, now):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
+def _follow(S, F, now):
+    """Motion supervision (before this cycle's set-points overwrite ``A_CMD``, which still holds the last
+    cycle's): integrate the set-point sent last cycle into the expected position, compare with the measured
+    one. Returns False when an axis does not follow (FOLLOWING_ERROR latched, code = the error in counts)."""
+    n = S[G_N]
+    t_prev = S[G_T_PREV]
+    S[G_T_PREV] = now
+    lim0 = F[P_FE_MIN]
+    lag = F[P_FE_LAG_S]
+    on = lim0 > 0.0 and S[G_FOLLOW] != 0 and t_prev > 0 and now > t_prev
+    dt = (now - t_prev) * 1e-9 if on else 0.0
+    keep = 1.0 - dt / lag if lag > 0.0 else 0.0
+    if keep < 0.0:
+        keep = 0.0
+    ok = True
+    for i in range(n):
+        pos = np.float64(S[AX0 + A_POS * n + i])
+        if not on or S[AX0 + A_HAVE_POS * n + i] == 0:
+            F[FX0 + X_EXP * n + i] = pos
+            F[FX0 + X_VPK * n + i] = 0.0
+            F[FX0 + X_FE * n + i] = 0.0
+            continue
+        v = np.float64(S[AX0 + A_CMD * n + i])
+        exp = F[FX0 + X_EXP * n + i] + v * dt
+        av = v if v >= 0.0 else -v
+        vpk = F[FX0 + X_VPK * n + i] * keep
+        if av > vpk:
+            vpk = av
+        F[FX0 + X_VPK * n + i] = vpk
+        fe = exp - pos
+        F[FX0 + X_FE * n + i] = fe
+        lim = lim0 + vpk * lag
+        if fe > lim or fe < -lim:
+            ok = False
+            _latch(S, R_FOLLOWING_ERROR, i, np.int64(fe))
+        F[FX0 + X_EXP * n + i] = exp
+    return ok
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
 def _send_all(buf, S, ntx):
     """Raw port: send the transmit region to every peer, unless a participant is waiting to join (then Python
     accepts it first, so that it gets this cycle's frames too, as on a real bus)."""
@@ -313,7 +363,7 @@ def run_cycle(buf, S, F, vin, nrx, now):
     if S[G_RAW]:
         nrx = _receive(buf, S, nrx)
     _parse(buf, S, F, nrx, now)
-    ok = True
+    ok = _follow(S, F, now)
     hb_lim = F[P_HB_LIM_NS]
     tpdo_lim = F[P_TPDO_LIM]
     travel = F[P_TRAVEL]
@@ -414,6 +464,7 @@ def run_cycle(buf, S, F, vin, nrx, now):
         _send_all(buf, S, ntx)
     S[G_CLAMPED] = clamped
     S[G_COMMANDING] = commanding
+    S[G_FOLLOW] = 1 if (S[G_QS] == 0 and S[G_REASON] == 0) else 0  # next cycle checks these set-points
     S[G_OK] = ok and S[G_REASON] == 0
     return ntx
 

@@ -33,7 +33,9 @@ What it models (object dictionary from ``retinject_drive.eds``, shipped next to 
 - Fault injection, as Python calls or by SDO to the simulation-only object 0x2F00 (so any process can inject
   into drives served elsewhere): sub 1 drop TPDOs, sub 2 stop heartbeat, sub 3 raise a fault with that EMCY code,
   sub 4 delay every outgoing frame (us), sub 5 position jump (counts), sub 6 go bus-off for that many ms (the
-  drive neither sends nor hears; recovers with EMCY 0x8140), sub 7 ignore RPDOs.
+  drive neither sends nor hears; recovers with EMCY 0x8140), sub 7 ignore RPDOs, sub 8 stall (the drive accepts
+  every command and reports OPERATION ENABLED but its axis does not move: a jammed or decoupled motor, velocity
+  and position actual stay where they are; only the master's motion supervision can see it).
 
 ``DriveSimRunner(bus, drives)`` serves drives on a python-can bus: ``start()`` a real-time thread (used by
 ``retinject drive-sim`` in its own process), or ``poll_once(now_s)`` for deterministic lockstep runs (no threads,
@@ -234,6 +236,7 @@ class SimDrive:
         self.drop_tpdo = False
         self.heartbeat_stopped = False
         self.ignore_rpdo = False
+        self.stalled = False
         self.delay_s = 0.0
         self.bus_off_until = -1.0
         self._delayed.clear()
@@ -579,6 +582,8 @@ class SimDrive:
                 self.go_bus_off(val * 1e-3, now)
             elif sub == 7:
                 self.ignore_rpdo = bool(val)
+            elif sub == 8:
+                self.stalled = bool(val)
             return 0
         if key == (0x1016, 1):
             self._hb_consumer_last = None  # armed by the next heartbeat
@@ -671,6 +676,13 @@ class SimDrive:
         vals = self.values
         tracking = s is DS402.OPERATION_ENABLED and vals[(0x6061, 0)] == MODE_CSV
         ramp = s in (DS402.QUICK_STOP_ACTIVE, DS402.FAULT_REACTION_ACTIVE)
+        if self.stalled:  # commands accepted, the axis stands still (no fault of its own)
+            self.vel = 0.0
+            self._target_reached = False
+            if ramp:
+                self._ramp_done()
+            self._sync_actuals()
+            return
         if not tracking and self.vel == 0.0:
             if ramp:
                 self._ramp_done()
@@ -847,6 +859,55 @@ class SimDrive:
             return []
         out, self._out = self._out, []
         return out
+
+
+#: COB-ID bases of what a CANopen device with node id n transmits: EMCY, TPDO1..4, SDO answers, NMT error control
+PRODUCED_BASES = (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)
+
+
+def nodes_in_use(bus: can.BusABC, nodes, listen_s: float = 0.3, probe_s: float = 0.05) -> dict[int, str]:
+    """Which of ``nodes`` another device already serves on ``bus`` (node id -> what gave it away).
+
+    Listens ``listen_s`` for any frame with a COB-ID that a device of one of those node ids produces (its
+    TPDOs, EMCY, SDO answers, heartbeat / boot-up): a running system shows itself within a cycle, an idle one
+    within a heartbeat period. When the bus stayed silent (no master either, whose SDO exchanges a probe could
+    disturb), each node id is also asked for its device type (SDO upload of 0x1000): a configured-but-silent
+    drive answers within ``probe_s``. Two devices with one node id on a bus corrupt each other's frames; a
+    simulated drive must never join as a duplicate."""
+    ids = {int(n) for n in nodes}
+    own = {base + n: n for n in ids for base in PRODUCED_BASES}
+    found: dict[int, str] = {}
+    heard = False
+    t_end = time.monotonic() + max(0.0, float(listen_s))
+    while True:
+        left = t_end - time.monotonic()
+        if left <= 0:
+            break
+        m = bus.recv(min(left, 0.05))
+        if m is None or m.is_error_frame:
+            continue
+        heard = True
+        if not m.is_extended_id and m.arbitration_id in own:
+            n = own[m.arbitration_id]
+            found.setdefault(n, f"frame 0x{m.arbitration_id:03X} heard")
+    if heard or found:
+        return found
+    for n in sorted(ids):
+        bus.send(can.Message(arbitration_id=0x600 + n, data=bytes([0x40, 0x00, 0x10, 0, 0, 0, 0, 0]),
+                             is_extended_id=False))
+    t_end = time.monotonic() + max(0.0, float(probe_s))
+    while True:
+        left = t_end - time.monotonic()
+        if left <= 0:
+            break
+        m = bus.recv(min(left, 0.02))
+        if m is None or m.is_error_frame or m.is_extended_id:
+            continue
+        n = own.get(m.arbitration_id)
+        if n is not None:
+            found.setdefault(n, f"frame 0x{m.arbitration_id:03X} heard" if m.arbitration_id != 0x580 + n
+                             else "answered an SDO upload of 0x1000")
+    return found
 
 
 class DriveSimRunner:

@@ -1,7 +1,8 @@
 """``retinject drive-sim``: simulated CiA 402 drives served on a CAN bus until Ctrl-C / SIGTERM.
 
 Prints ``drive-sim ready: ...`` on stdout once the drives are on the bus (tests wait for that line) and, at
-exit, one JSON summary line. Faults are injected from any process by SDO to object 0x2F00 of a drive (see
+exit, one JSON summary line. Refuses (exit 2, nothing sent but an SDO probe on a silent bus) a bus on which a
+device with one of its node ids is already heard (``drivers.can.drive_sim.nodes_in_use``). Faults are injected from any process by SDO to object 0x2F00 of a drive (see
 ``drivers/can/drive_sim.py``).
 """
 from __future__ import annotations
@@ -9,16 +10,26 @@ from __future__ import annotations
 HELP = "simulated CiA 402 drives on a CAN bus"
 
 
+#: longest --duration (s): about 11.6 days; a timer beyond that is a typo, and 1e300 overflows threading.Timer
+MAX_DURATION_S = 1e6
+
+
 def add_arguments(p) -> None:
-    p.add_argument("--interface", default=None, help="python-can interface (default: can.interface of the config)")
-    p.add_argument("--channel", default=None, help="python-can channel (default: can.channel of the config)")
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("--interface", type=nonempty("--interface"), default=None,
+                   help="python-can interface (default: can.interface of the config)")
+    p.add_argument("--channel", type=nonempty("--channel"), default=None,
+                   help="python-can channel (default: can.channel of the config)")
     p.add_argument("--nodes", default=None, help="comma-separated node ids, e.g. 1,2,3 (default: can.nodes)")
-    p.add_argument("--eds", default=None, help="EDS file of the drives (default: the shipped retinject_drive.eds)")
-    p.add_argument("--config", help="TOML configuration (robot.counts_per_mm is used)")
+    p.add_argument("--eds", type=nonempty("--eds path"), default=None,
+                   help="EDS file of the drives (default: the shipped retinject_drive.eds)")
+    p.add_argument("--config", type=nonempty("--config path"), help="TOML configuration (robot.counts_per_mm is used)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a key")
-    p.add_argument("--poll-us", type=float, default=500.0,
-                   help="serve the bus every this many us (0 = wake on every frame; see DriveSimRunner.run)")
-    p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0 = run until signalled)")
+    p.add_argument("--poll-us", type=number(float, 0.0, 100000.0), default=500.0,
+                   help="serve the bus every this many us, 0..100000 (0 = wake on every frame; see DriveSimRunner.run)")
+    p.add_argument("--duration", type=number(float, 0.0, MAX_DURATION_S), default=0.0,
+                   help=f"exit after this many seconds, 0..{MAX_DURATION_S:g} (0 = run until signalled)")
 
 
 def _parse_nodes(text: str) -> list[int]:
@@ -40,7 +51,7 @@ def run(args) -> int:
 
     import can
 
-    from drivers.can.drive_sim import DriveSimRunner, SimDrive
+    from drivers.can.drive_sim import DriveSimRunner, SimDrive, nodes_in_use
     from retinject.config import load_config
     from retinject.errors import UserError
 
@@ -60,6 +71,17 @@ def run(args) -> int:
         bus = can.Bus(interface=interface, channel=channel, bitrate=cfg.can.bitrate)
     except Exception as e:  # noqa: BLE001 - python-can raises several kinds
         raise UserError(f"cannot open CAN interface {interface!r} channel {channel!r}: {e}") from None
+    try:
+        taken = nodes_in_use(bus, nodes, listen_s=max(0.3, 3e-3 * cfg.can.heartbeat_producer_ms))
+    except Exception as e:  # noqa: BLE001 - a broken interface: say so, never join blind
+        bus.shutdown()
+        raise UserError(f"cannot listen on CAN interface {interface!r} channel {channel!r}: {e}") from None
+    if taken:
+        bus.shutdown()
+        what = "; ".join(f"node {n}: {why}" for n, why in sorted(taken.items()))
+        raise UserError(f"node id(s) {sorted(taken)} already on the bus {interface} {channel} ({what}): another "
+                        "drive-sim, a daemon's simulated drives or real drives serve them; refusing to join with the "
+                        "same node ids (choose other --nodes or another --channel)")
     stop = threading.Event()
 
     def on_signal(signum, frame):

@@ -49,7 +49,7 @@ class Scenario:
 
     name: str
     plan: tuple = ()  # fault-plan entries (dicts), fired at ``state`` + ``delay_s``
-    action: str = ""  # sigterm | sigint | sigkill_control | enospc | second_socket | second_bus | operator_abuse
+    action: str = ""  # sigterm | sigint | sigkill_control | enospc | second_socket | second_bus | second_drive_sim | operator_abuse
     state: str = "INSERT"
     delay_s: float = 0.4
     bound_ms: float = 1000.0
@@ -127,6 +127,12 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="drive 2's frames 30 ms late: no TPDO gap to see, only the response probes see it"),
     Scenario("bus_error", _p("bus_error", bus_state="off"), bound_ms=50.0, stop="quick",
              reasons=("BUS_OFF", "CAN_ERROR"), doc="the bus reports bus-off to every participant"),
+    # motion supervision (safety.max_motion_error_um = robot.following_window_um = 30 um, lag 100 ms): at v_max
+    # 0.3 mm/s the controller sees the needle stand still after 30 um / 0.3 mm/s + 100 ms = 200 ms, the driver
+    # sees axis 1 (0.21 mm/s) after 240 ms; whichever first (the controller here: its stop is jerk-limited)
+    Scenario("drive_not_following", ({"kind": "drive_stall", "node": 1, "state": "APPROACH", "delay_s": 0.3},),
+             state="APPROACH", delay_s=0.3, bound_ms=350.0, stop="jerk", reasons=("MOTION_MISMATCH", "FOLLOWING_ERROR"),
+             ci=True, doc="drive 1 accepts its set-points and reports OPERATION ENABLED but does not move"),
     # control
     Scenario("overrun_storm", _p("overrun_storm", extra_ms=5.0, duration_s=2.0), bound_ms=1300.0,
              reasons=("OVERRUN",), doc="5 ms of extra work per 2 ms cycle for 2 s"),
@@ -148,6 +154,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              reasons=("DRIVE_FAULT", "DRIVE_EMCY", "HEARTBEAT_LOST", "POSITION_JUMP", "TPDO_TIMEOUT", "BAD_FRAME",
                       "CAN_ERROR"),
              doc="a second daemon on the same CAN bus (other socket): refused, or the first stops safely"),
+    Scenario("second_drive_sim", action="second_drive_sim", stop="none", reasons=(),
+             doc="retinject drive-sim with the daemon's node ids joins its bus mid-insertion: refused, the first goes on"),
     Scenario("operator_abuse", action="operator_abuse", stop="none", reasons=(), ci=True,
              doc="garbage, huge lines and commands in the wrong state on the operator socket mid-insertion"),
 ]}
@@ -231,6 +239,14 @@ class _Actor(threading.Thread):
     def _second_bus(self, sock):
         other = str(self.work / "op2.sock")
         self.notes["second"] = _second_daemon(self.work, other, self.cfg.can.channel)
+
+    def _second_drive_sim(self, sock):
+        cmd = [sys.executable, "-m", "retinject.cli", "drive-sim", "--channel", self.cfg.can.channel, "--nodes",
+               ",".join(str(n) for n in self.cfg.can.nodes), "--duration", "5"]
+        t0 = time.monotonic()
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT)
+        self.notes["second"] = {"rc": p.returncode, "stderr": p.stderr.strip()[-400:], "stdout": p.stdout.strip()[-200:],
+                                "s": round(time.monotonic() - t0, 2)}
 
     def _operator_abuse(self, sock):
         from rt.daemon.operator import send_command
@@ -483,6 +499,9 @@ def check(sc: Scenario, r: dict) -> list[str]:
         if sc.action == "second_socket" and (not second or second["rc"] == 0 or "already listening" not in second["stderr"]
                                               or "Traceback" in second["stderr"]):
             bad.append(f"second daemon not refused clearly: {second}")
+        if sc.action == "second_drive_sim" and (not second or second["rc"] == 0 or "already on the bus" not in second["stderr"]
+                                                or "Traceback" in second["stderr"] or "ready" in second.get("stdout", "")):
+            bad.append(f"second drive-sim not refused clearly: {second}")
         if sc.action == "operator_abuse":
             reps = notes.get("replies") or []
             if len(reps) < 8 or any("Traceback" in x for x in reps) or sum('"ok": false' in x for x in reps[:5]) < 4:

@@ -18,6 +18,10 @@ far the needle moved: ``tip_now = tip_z + (s_now - s(t_acq)) sin(angle) + (z_now
 With ``control.compression_prediction`` the layer is also predicted to follow a fraction ``k`` of that
 motion (``k`` learnt from consecutive frames, 0..1: how much the retina is dented with the tip).
 
+Motion supervision (``rt.control.motion``): the set-points sent are integrated and compared with the measured
+travel every cycle; a needle that does not move as commanded (or moves uncommanded) stops with
+MOTION_MISMATCH (no back-off: the axes are not to be trusted).
+
 After arrival (HOLD) small corrective motions both ways keep the tip on the layer; after ``hold_s`` and
 once settled, INJECT (pump_cmd INFUSE, position still held) until the pump reports DONE, then INJECTED,
 waiting for the operator's RETRACT (or ``control.auto_retract``). ``pump_cmd`` is a level: INFUSE
@@ -34,6 +38,7 @@ from rt.states import Command, Reason, State
 from . import law
 from .envelope import Envelope
 from .latency import FeedbackRing
+from .motion import MotionSupervisor
 from .records import (
     COMMAND_DTYPE,
     CF_BACKOFF,
@@ -72,6 +77,7 @@ _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCm
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
 _HOLDING = frozenset({_HOLD, _INJECT, _INJECTED})
+_R_MOTION = int(Reason.MOTION_MISMATCH)
 
 
 class Controller:
@@ -121,6 +127,7 @@ class Controller:
         self.ring = FeedbackRing(n)
         self.smoother = VelocitySmoother(self.dt, float(sf.v_limit), self.a_max, self.j_max)
         self.sup = Supervisor()
+        self.motion = MotionSupervisor(float(sf.max_motion_error), float(sf.motion_lag_ms) * 1e-3)
         self._est_obj = self._fb_obj = self._out_obj = None
         self._est_mv = self._fb_mv = self._out_mv = None
         self.reset(0)
@@ -129,6 +136,7 @@ class Controller:
     def reset(self, now_ns: int) -> None:
         """Back to INIT at rest; forgets estimates, targets and counters."""
         self.sup.reset(now_ns)
+        self.motion.reset()
         self.ring.clear()
         self.smoother.reset()
         self.cycle = 0
@@ -307,6 +315,8 @@ class Controller:
             z = ring._z[ring._head]
         else:
             s = z = 0.0
+        # motion supervision: did the last set-points move the needle? (a fault only through the envelope below)
+        not_following = self.motion.check(now_ns, s, z, fb_finite and drives_ok != 0)
 
         # newest estimate (full read only when its frame_seq changed)
         mv = self._est_mv
@@ -423,6 +433,8 @@ class Controller:
         reason, back = env.check(st, drives_ok, drive_reason, fb_finite, overruns, self.has_est, age_ns,
                                  self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
                                  self.contacted, travel)
+        if not reason and not_following:
+            reason, back = _R_MOTION, False
         if reason and st != _STOPPING and st != _FAULT and st != _ESTOP and st != _DONE and st != _INIT:
             self._fault(reason, now_ns, s, back)
             pump_cmd = _P_STOP
@@ -487,6 +499,7 @@ class Controller:
             v0 = env.clamp(v0)
             v1 = env.clamp(v1)
         st = sup.state
+        self.motion.sent(v0, v1, st != _INIT and st != _ESTOP)
         mv = self._out_mv
         if mv is not None:
             _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,

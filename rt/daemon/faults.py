@@ -24,6 +24,7 @@ drives process (the simulated CiA 402 drives and the bus)
     drive_pos_jump       drive ``node``'s position jumps by ``counts``
     drive_bus_off        drive ``node`` leaves the bus for ``duration_s``
     drive_delay          drive ``node`` delays its frames by ``delay_s``
+    drive_stall          drive ``node`` accepts commands and reports OPERATION ENABLED but does not move
     bus_error            the bus reports ``bus_state`` ("passive" | "off") to every participant
 perception process
     perc_crash / perc_hang / perc_slow (``extra_ms`` per frame)
@@ -41,7 +42,7 @@ from rt.states import State
 WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
                "oct_no_needle", "oct_no_layers", "oct_late", "eye_jump"}
 DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump", "drive_bus_off", "drive_delay",
-               "bus_error"}
+               "drive_stall", "bus_error"}
 PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
 CONTROL_KINDS = {"overrun_storm"}
 ALL_KINDS = WORLD_KINDS | DRIVE_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
@@ -132,6 +133,8 @@ class DriveFaults:
             d.go_bus_off(float(f.get("duration_s", 1.0)), now_s)
         elif k == "drive_delay":
             d.delay_s = float(f.get("frame_delay_s", 0.05))
+        elif k == "drive_stall":
+            d.stalled = True
         elif k == "bus_error":
             from can import BusState
 
