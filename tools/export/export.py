@@ -71,23 +71,12 @@ def fold_bn(core):
 
 
 def load_checkpoint(path: str):
-    import torch
+    """(checkpoint dict, SegCore in eval mode); ``tools.train.checkpoint``: plain data only
+    (``torch.load(weights_only=True)``), every defect a ``ValueError`` (``CheckpointError``) with one line."""
+    from tools.train.checkpoint import build_core, read_checkpoint
 
-    from tools.train.model import SegCore
-
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint {p} does not exist")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"checkpoint {p} cannot be read: {e}") from None
-    if not isinstance(ck, dict) or ck.get("format") != "retinject-segmenter-ckpt/1":
-        raise ValueError(f"checkpoint {p} is not a retinject segmenter checkpoint")
-    a = ck["arch"]
-    core = SegCore(a["k"], a["channels"], a.get("dec0", False), a.get("n_classes", 4))
-    core.load_state_dict(ck["state_dict"])
-    return ck, core.eval()
+    ck = read_checkpoint(path)
+    return ck, build_core(ck, str(path))
 
 
 def export_onnx(core, ck, out: Path, opset: int) -> None:

@@ -42,23 +42,25 @@ def git_revision() -> str:
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    from retinject.commands._args import number
+
     p = p or argparse.ArgumentParser(prog="python -m tools.train.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output directory (checkpoints, metrics)")
-    p.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the training data and the initial weights")
-    p.add_argument("--batch", type=int, default=16, help="B-scans per step (default 16)")
-    p.add_argument("--train-frames", type=int, default=600, help="simulated B5-scans in the training set")
-    p.add_argument("--val-frames", type=int, default=120, help="simulated B5-scans in the validation set")
-    p.add_argument("--lr", type=float, default=4e-3, help="peak learning rate (one-cycle)")
-    p.add_argument("--eval-every", type=int, default=500, help="validate and checkpoint every N steps")
-    p.add_argument("--crop-cols", type=int, default=32,
+    p.add_argument("--steps", type=number(int, 1, 10**7), default=3000, help="optimiser steps (default 3000)")
+    p.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=0, help="seed of the training data and the initial weights")
+    p.add_argument("--batch", type=number(int, 1, 4096), default=16, help="B-scans per step (default 16)")
+    p.add_argument("--train-frames", type=number(int, 1, 10**6), default=600, help="simulated B5-scans in the training set")
+    p.add_argument("--val-frames", type=number(int, 1, 10**6), default=120, help="simulated B5-scans in the validation set")
+    p.add_argument("--lr", type=number(float, 0.0, 10.0, lo_open=True), default=4e-3, help="peak learning rate (one-cycle)")
+    p.add_argument("--eval-every", type=number(int, 1, 10**7), default=500, help="validate and checkpoint every N steps")
+    p.add_argument("--crop-cols", type=number(int, 0, 100000), default=32,
                    help="train on random crops this many core-grid columns wide (k*pool A-scans each; 0 = full width)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: on a shared 2-core box one thread trains ~3x faster than two)")
+    p.add_argument("--threads", type=number(int, 1, 256), default=1, help="torch threads (default 1: on a shared 2-core box one thread trains ~3x faster than two)")
     p.add_argument("--supervisely", metavar="DIR", help="also train on a Supervisely dataset (real B-scans)")
-    p.add_argument("--supervisely-weight", type=float, default=0.5,
+    p.add_argument("--supervisely-weight", type=number(float, 0.0, 1.0), default=0.5,
                    help="fraction of each batch drawn from the Supervisely set (default 0.5)")
     p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's weights (fine-tuning)")
-    p.add_argument("--needle-weight", type=float, default=0.0,
+    p.add_argument("--needle-weight", type=number(float, 0.0, 1000.0), default=0.0,
                    help="extra cross-entropy weight on pixels within 3 label pixels of the needle (its end is "
                         "the tip, the surface error that matters most; 0 = off)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
@@ -115,6 +117,8 @@ def evaluate(core, x16, y, truths, norm, k, geom, pool, batch=20):
 
 def train(args) -> dict:
     import torch
+
+    from tools.train.checkpoint import FORMAT, plain
     import torch.nn.functional as F
     from tqdm import tqdm
 
@@ -124,6 +128,11 @@ def train(args) -> dict:
     from tools.train.model import DEFAULT_ARCH, SegNet, macs_per_slice
 
     t_start = time.monotonic()
+    init_ck = None
+    if args.init:  # checked before any work: plain weights only (a crafted pickle is refused, nothing of it runs)
+        from tools.train.checkpoint import read_checkpoint
+
+        init_ck = read_checkpoint(args.init)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "train.log", "a", encoding="utf-8")
@@ -172,9 +181,10 @@ def train(args) -> dict:
 
     model = SegNet(arch)
     core = model.core
-    if args.init:
-        ck = torch.load(args.init, map_location="cpu", weights_only=False)
-        core.load_state_dict(ck["state_dict"])
+    if init_ck is not None:
+        from tools.train.checkpoint import load_weights
+
+        load_weights(core, init_ck, str(args.init))
         say(f"init from {args.init}")
     say(f"model: {arch}, {sum(p.numel() for p in core.parameters())} parameters, "
         f"{macs_per_slice(core, *grid) / 1e6:.1f} M MAC per B-scan")
@@ -188,15 +198,15 @@ def train(args) -> dict:
     metrics = None
 
     def checkpoint(path, step, metrics):
-        torch.save({
-            "format": "retinject-segmenter-ckpt/1", "arch": arch, "state_dict": core.state_dict(),
+        torch.save({k: (v if k == "state_dict" else plain(v)) for k, v in {
+            "format": FORMAT, "arch": plain(arch), "state_dict": core.state_dict(),
             "norm": {"mean": norm[0], "std": norm[1]}, "pool": list(pool), "k": k, "grid": list(grid),
             "scan_shape": list(geom.shape), "spacing_um": list(geom.spacing.as_um()),
             "seed": args.seed, "val_seed": VAL_SEED, "train_frames": args.train_frames, "val_frames": args.val_frames,
             "supervisely": args.supervisely, "steps": step, "wall_s": time.monotonic() - t_start,
-            "git_revision": git_revision(), "val_metrics": metrics,
+            "git_revision": git_revision(), "val_metrics": plain(metrics),
             "command": " ".join(sys.argv) if sys.argv else "",
-        }, path)
+        }.items()}, path)
 
     bar = tqdm(range(1, args.steps + 1), desc="train", unit="step", disable=not progress, mininterval=2.0)
     run_loss = None
