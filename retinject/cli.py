@@ -3,7 +3,8 @@
 ``retinject --help`` stays fast and the real-time commands never import training code.
 
 Machine-readable output (``--json``): one JSON object on the last line of stdout. Errors: one line on
-stderr, non-zero exit, no traceback (set RETINJECT_DEBUG=1 to see one).
+stderr, non-zero exit, no traceback (set RETINJECT_DEBUG=1 to see one). A reader that goes away (``retinject
+config --doc | head -1``) ends the command quietly with status 141 (128 + SIGPIPE), as a C tool would.
 """
 from __future__ import annotations
 
@@ -28,8 +29,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def version() -> str:
+    """The installed distribution's version (the source tree's pyproject version when not installed)."""
+    try:
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as dist_version
+
+        return dist_version("retinject")
+    except PackageNotFoundError:
+        import tomllib
+        from pathlib import Path
+
+        try:
+            return tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["version"]
+        except (OSError, KeyError, ValueError):
+            return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="retinject", description="Autonomous subretinal injection under iOCT guidance.")
+    p.add_argument("--version", action="version", version=f"retinject {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, helptext) in COMMANDS.items():
         sp = sub.add_parser(name, help=helptext, description=helptext)
@@ -46,14 +65,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # the reader closed the pipe (| head): no traceback, and no second error when Python flushes stdout at exit
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+
+
+def _main(argv: list[str]) -> int:
     from retinject.config import ConfigError
     from retinject.errors import UserError
     from rt.scan import ScanError
 
-    argv = sys.argv[1:] if argv is None else argv
-    # Build only the chosen subcommand's parser fully (fast --help, lazy imports).
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help / --version (0) or a usage error (2), already printed by argparse
+        sys.stdout.flush()
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
     if not args.command:
         parser.print_help()
         return 2
@@ -61,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"retinject: command {args.command!r} is not available in this build", file=sys.stderr)
         return 2
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
+        rc = int(importlib.import_module(args._module).run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the BrokenPipeError handling of main()
+        return rc
     except (ConfigError, UserError, ScanError) as e:
         if os.environ.get("RETINJECT_DEBUG"):
             raise

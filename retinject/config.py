@@ -107,6 +107,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("inpaint_huber_rows", float, 4.0, "layer fit: Huber threshold of the robust reweighting", 0.1, 1000.0, "rows"),
         Key("inpaint_decay_um", float, 200.0, "filling: far from observations (further than this) the fill relaxes to the smooth fit", 1.0, 1e5, "um"),
         Key("despike_rows", float, 15.0, "an isolated one-A-scan jump larger than this is dropped as a segmentation spike", 1.0, 1000.0, "rows"),
+        Key("min_thickness_um", float, 50.0, "RPE minus ILM at the tip below this is no retina (the thinnest dented "
+            "retina under a needle is ~300 um; random or broken labels give a few um): layers not found", 0.0, 1000.0, "um"),
         Key("confidence_scale_um", float, 250.0, "confidence decays as exp(-distance to the nearest observed layer point / this)", 1.0, 1e5, "um"),
     ],
     "control": [
@@ -388,6 +390,11 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
     if len(set(can["nodes"])) != len(can["nodes"]):
         raise ConfigError(f"can.nodes has duplicate node ids: {can['nodes']}")
     dmn = c["daemon"]
+    for sec, key in (("can", "interface"), ("can", "channel"), ("daemon", "socket"), ("daemon", "run_dir"),
+                     ("segmenter", "model"), ("pump", "url")):
+        if not str(c[sec][key]).strip():
+            raise ConfigError(f"{sec}.{key} is empty (an empty name would silently mean something else: the current "
+                              "directory, the default bus or socket)")
     if dmn["oct_source"] == "replay" and not dmn["replay_file"]:
         raise ConfigError("daemon.oct_source = replay needs daemon.replay_file (a recording from retinject simulate)")
     if dmn["oct_source"] == "sim" and not dmn["sim_drives"]:
@@ -429,6 +436,31 @@ def _check_kinematics(c: dict[str, dict[str, Any]]) -> None:
                               f"{worst:.3g} mm/s, above robot.axis_v_limit_mm_s={vax}")
 
 
+def missing_files(cfg: "Config") -> list[str]:
+    """Files the configuration refers to that are not there (one line each; empty when all exist): the
+    segmenter model (relative paths from the repository / package root, as ``rt.segmenter`` takes them) and,
+    with ``daemon.oct_source = replay``, the recording (relative to the working directory). Checked by
+    ``retinject config`` and before ``retinject run`` starts anything."""
+    out = []
+    root = Path(__file__).resolve().parents[1]
+    model = Path(cfg.segmenter.model)
+    if not str(cfg.segmenter.model).strip():
+        out.append("segmenter.model is empty")
+    else:
+        mp = model if model.is_absolute() else root / model
+        if not mp.exists():
+            out.append(f"segmenter.model {cfg.segmenter.model}: {mp} does not exist")
+        elif not mp.is_file():
+            out.append(f"segmenter.model {cfg.segmenter.model}: {mp} is not a file")
+    if cfg.daemon.oct_source == "replay":
+        rp = Path(cfg.daemon.replay_file)
+        if not rp.exists():
+            out.append(f"daemon.replay_file {cfg.daemon.replay_file}: {rp.resolve()} does not exist")
+        elif not rp.is_file():
+            out.append(f"daemon.replay_file {cfg.daemon.replay_file}: is a directory, not a recording")
+    return out
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load and validate. ``path=None``: embedded defaults. Raises ConfigError with a clear message."""
     if path is None:
@@ -439,6 +471,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ConfigError(f"config file {p} does not exist") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config file {p} is a directory, not a TOML file") from None
         except (OSError, UnicodeDecodeError) as e:
             raise ConfigError(f"config file {p} cannot be read: {e}") from None
         try:

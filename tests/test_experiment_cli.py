@@ -65,10 +65,12 @@ def test_bad_arguments_are_one_line_errors(argv, msg, capsys, tmp_path):
 
 
 def test_unparseable_list_is_an_argparse_error(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["experiment", "targeting", "--p", "abc"])
-    assert e.value.code == 2
+    assert main(["experiment", "targeting", "--p", "abc"]) == 2  # main() returns argparse's status
     assert "comma-separated" in capsys.readouterr().err
+    for bad in (",", " , ", "nan", "inf,0.5"):  # issue 20: "--p ," was a StopIteration traceback
+        assert main(["experiment", "targeting", "--p", bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert "--p" in err and "Traceback" not in err, err
 
 
 def test_faults_dispatch_or_clear_message(capsys):

@@ -81,6 +81,24 @@ class SimWorld:
         self._lab = np.empty(self.geom.shape, np.uint8)
         self.frame_seq = 0
         self._last_t_ns: int | None = None
+        self._check_depth_range()
+
+    def _check_depth_range(self) -> None:
+        """The scan's depth range must hold the simulated retina (else every frame is blank tissue-wise, and a
+        recording or a run would look normal without a single layer): the ILM and RPE of the rest retina at the
+        scan's centre lie inside 0 .. n_rows. Raises ``ValueError`` (a configuration problem) otherwise."""
+        from rt.scan import ScanError
+
+        self.tissue.layer_rows(self._ilm, self._rpe)
+        g = self.geom
+        mid = g.n_slices // 2
+        ilm = float(np.median(self._ilm[mid]))
+        rpe = float(np.median(self._rpe[mid]))
+        if not (ilm >= 0.0 and rpe < g.n_rows):
+            ax_um = g.spacing.axial_m * 1e6
+            raise ScanError(f"the scan's depth range ({g.n_rows} rows x {ax_um:.3g} um = {g.n_rows * ax_um / 1e3:.3g} mm) "
+                            f"does not contain the simulated retina (ILM at {ilm * ax_um / 1e3:.3g} mm, RPE at "
+                            f"{rpe * ax_um / 1e3:.3g} mm below the top): raise scan.n_rows or scan.axial_um")
 
     @property
     def tip0_xyz_m(self) -> np.ndarray:

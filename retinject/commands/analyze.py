@@ -18,18 +18,63 @@ HELP = "geometry (and segmentation) of one B5 volume (.npy)"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("file", metavar="FILE", help=".npy volume (slice, row, A-scan); .npz accepted")
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("file", metavar="FILE", type=nonempty("volume file path"), help=".npy volume (slice, row, A-scan); .npz accepted")
     p.add_argument("--labels", action="store_true", help="FILE holds labels (0..3), not intensities")
     p.add_argument("--json", action="store_true", help="print one JSON object (last line of stdout)")
     p.add_argument("--spacing-um", metavar="AXIAL,LATERAL,SLICE", help="voxel spacing in um (default 3.30,4.0,25.0)")
-    p.add_argument("--p", type=float, default=None, metavar="P",
+    p.add_argument("--p", type=number(float, 0.0, 1.0), default=None, metavar="P",
                    help="relative depth of the virtual target layer, 0 ILM .. 1 RPE (default control.target_p)")
-    p.add_argument("--png", metavar="OUT", help="also write the five B-scans with surfaces, shadow fills, tip, target")
+    p.add_argument("--png", metavar="OUT", type=nonempty("--png path"),
+                   help="also write the five B-scans with surfaces, shadow fills, tip, target (an existing directory: "
+                        "FILE_analysis.png inside it; no extension: .png)")
     p.add_argument("--config", help="TOML configuration (default: embedded defaults)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config key")
 
 
+#: largest volume accepted from a file (bytes): 200 reference B5-scans of float32; a header that claims more is
+#: refused before anything is allocated
+MAX_VOLUME_BYTES = 1 << 30
+
+
+def _check_header(f, avail: int, where: str) -> None:
+    """Read an .npy header from ``f`` and refuse what must not be loaded: object dtypes (pickles), shapes that
+    are no B5 volume, and more data than the file (or zip member) holds or than ``MAX_VOLUME_BYTES``."""
+    import numpy as np
+
+    from retinject.errors import UserError
+
+    fmt = np.lib.format
+    try:
+        version = fmt.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = fmt.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = fmt.read_array_header_2_0(f)
+        else:
+            shape, _, dtype = fmt._read_array_header(f, version)
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
+        raise UserError(f"{where}: not a valid .npy array ({' '.join(str(e).split())[:120]})") from None
+    if dtype.hasobject:
+        raise UserError(f"{where}: holds Python objects (dtype {dtype}), not numbers: refused (loading it would unpickle)")
+    if len(shape) != 3:
+        raise UserError(f"{where}: expected a 3-D volume (slice, row, A-scan), the header says shape {shape}")
+    n = 1
+    for d in shape:
+        n *= int(d)
+    need = n * dtype.itemsize
+    if need > MAX_VOLUME_BYTES:
+        raise UserError(f"{where}: the header claims shape {shape} ({need / 2**30:.1f} GiB of {dtype}); at most "
+                        f"{MAX_VOLUME_BYTES / 2**30:.0f} GiB is accepted")
+    here = f.tell()
+    if avail - here < need:
+        raise UserError(f"{where}: the header claims shape {shape} of {dtype} ({need} bytes) but only "
+                        f"{max(avail - here, 0)} bytes follow: truncated or forged")
+
+
 def _load(path: str, labels: bool):
+    import zipfile
     from pathlib import Path
 
     import numpy as np
@@ -39,25 +84,79 @@ def _load(path: str, labels: bool):
     p = Path(path)
     if not p.exists():
         raise UserError(f"{path}: no such file")
+    if p.is_dir():
+        raise UserError(f"{path} is a directory, not a volume file")
     if not p.is_file():
-        raise UserError(f"{path}: not a file")
+        raise UserError(f"{path}: not a regular file")
     try:
-        obj = np.load(p, allow_pickle=False)
-    except (ValueError, OSError, EOFError):
-        raise UserError(f"{path}: not a NumPy .npy/.npz array file (or it is damaged)") from None
-    if isinstance(obj, np.lib.npyio.NpzFile):
-        with obj:
-            keys = list(obj.files)
-            order = ["labels", "label", "lab"] if labels else ["image", "images", "img", "vol", "volume", "intensities"]
-            key = next((k for k in order if k in keys), keys[0] if len(keys) == 1 else None)
-            if key is None:
-                raise UserError(f"{path}: .npz holds {keys}; expected a key named {' or '.join(order)}")
-            arr = obj[key]
+        with open(p, "rb") as f:
+            magic = f.read(6)
+    except OSError as e:
+        raise UserError(f"{path}: cannot be read: {e.strerror or e}") from None
+    if magic.startswith(b"PK"):  # .npz: a zip of .npy members
+        try:
+            with zipfile.ZipFile(p) as z:
+                members = {n[:-4] if n.endswith(".npy") else n: n for n in z.namelist()}
+                keys = list(members)
+                order = ["labels", "label", "lab"] if labels else ["image", "images", "img", "vol", "volume", "intensities"]
+                key = next((k for k in order if k in keys), keys[0] if len(keys) == 1 else None)
+                if key is None:
+                    raise UserError(f"{path}: .npz holds {keys}; expected a key named {' or '.join(order)}")
+                info = z.getinfo(members[key])
+                with z.open(info) as f:
+                    _check_header(f, info.file_size, f"{path} [{key}]")
+                with z.open(info) as f:
+                    arr = np.lib.format.read_array(f, allow_pickle=False)
+        except UserError:
+            raise
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, NotImplementedError) as e:
+            raise UserError(f"{path}: not a readable .npz archive ({' '.join(str(e).split())[:120]})") from None
+    elif magic.startswith(b"\x93NUMPY"):
+        try:
+            with open(p, "rb") as f:
+                _check_header(f, p.stat().st_size, str(path))
+                f.seek(0)
+                arr = np.lib.format.read_array(f, allow_pickle=False)
+        except UserError:
+            raise
+        except (ValueError, OSError, EOFError) as e:
+            raise UserError(f"{path}: damaged .npy array ({' '.join(str(e).split())[:120]})") from None
     else:
-        arr = obj
+        raise UserError(f"{path}: not a NumPy .npy/.npz array file")
     if not isinstance(arr, np.ndarray) or arr.dtype == object:
         raise UserError(f"{path}: does not hold a numeric array")
     return np.ascontiguousarray(arr)
+
+
+def _png_path(text: str, volume_file: str):
+    """Where ``--png`` writes: an existing directory gets ``<volume>_analysis.png`` inside it; no extension gets
+    ``.png``; an extension matplotlib cannot write, or a missing directory, is a ``UserError`` (before any work)."""
+    from pathlib import Path
+
+    from retinject.errors import UserError
+
+    p = Path(text)
+    if p.is_dir():
+        p = p / f"{Path(volume_file).stem}_analysis.png"
+    elif not p.suffix:
+        p = p.with_suffix(".png")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    if p.suffix.lower().lstrip(".") not in kinds:
+        raise UserError(f"--png {text}: unknown image type {p.suffix!r} (use one of {', '.join(sorted(kinds))})")
+    if not p.parent.is_dir():
+        raise UserError(f"--png {text}: directory {p.parent} does not exist")
+    if p.exists() and not p.is_file():
+        raise UserError(f"--png {text}: {p} exists and is not a file")
+    return p
+
+
+#: more labelled pixels than this fraction: not a segmentation (surfaces are thin bands; noise fills the volume)
+MAX_LABELLED_FRACTION = 0.35
 
 
 def _spacing(text: str | None):
@@ -70,8 +169,8 @@ def _spacing(text: str | None):
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um") from None
-    if len(vals) != 3:
-        raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um")
+    if len(vals) != 3 or not all(math.isfinite(v) and 0 < v <= 10000 for v in vals):
+        raise UserError(f"--spacing-um {text!r}: expected three positive numbers AXIAL,LATERAL,SLICE in um (<= 10000)")
     return Spacing.from_um(*vals)
 
 
@@ -140,6 +239,7 @@ def run(args) -> int:
     if not (math.isfinite(p) and 0.0 <= p <= 1.0):
         raise UserError(f"--p {args.p}: must be between 0 (ILM) and 1 (RPE)")
     spacing = _spacing(args.spacing_um)
+    png = _png_path(args.png, args.file) if args.png is not None else None
     vol = _load(args.file, args.labels)
     if vol.ndim != 3:
         raise UserError(f"{args.file}: expected a 3-D volume (slice, row, A-scan), got shape {vol.shape}")
@@ -148,6 +248,12 @@ def run(args) -> int:
     geom = ScanGeometry(vol.shape[0], vol.shape[1], vol.shape[2], spacing)
     what = "label volume" if args.labels else "intensity volume"
     vol = validate_volume(vol, geom, labels=args.labels, what=f"{args.file} ({what})")
+    if args.labels:  # surfaces are bands a few rows thick; random labels fill most of the volume
+        frac = np.count_nonzero(vol) / vol.size
+        if frac > MAX_LABELLED_FRACTION:
+            raise UserError(f"{args.file}: {100 * frac:.0f} % of the voxels are labelled; a segmentation labels "
+                            f"surfaces (thin bands, a few % of the voxels, at most {100 * MAX_LABELLED_FRACTION:.0f} %): "
+                            "this is not a label volume of needle / ILM / RPE surfaces")
     if not args.labels and vol.dtype == np.uint8 and 0 < int(vol.max()) <= 3:
         print(f"retinject analyze: warning: {args.file} looks like a label volume; did you mean --labels?", file=sys.stderr)
     geo = Geometry(geom, cfg)
@@ -162,11 +268,14 @@ def run(args) -> int:
     out["file"] = str(args.file)
     out["input"] = "labels" if args.labels else "intensities"
     out["label_scale"] = [rs, cs]
-    if args.png:
+    if png is not None:
         from rt.geometry.plot import plot_analysis
 
-        plot_analysis(args.png, vol if not args.labels else None, labels, rec, geo, rs, cs)
-        out["png"] = str(args.png)
+        try:
+            plot_analysis(png, vol if not args.labels else None, labels, rec, geo, rs, cs)
+        except OSError as e:
+            raise UserError(f"--png {args.png}: cannot write {png}: {e.strerror or e}") from None
+        out["png"] = str(png)
     if args.json:
         print(json.dumps(out))
     else:

@@ -16,14 +16,18 @@ HELP = "real-time figures of the whole daemon in simulation, with the machine's 
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--seconds", type=float, default=300.0, help="control-loop duration (default 300 = 5 min)")
-    p.add_argument("--frame-rate", type=float, default=None, help="OCT frame rate in Hz (default: sim.frame_period_ms)")
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("--seconds", type=number(float, 1.0, 3600.0), default=300.0,
+                   help="control-loop duration, 1..3600 (default 300 = 5 min)")
+    p.add_argument("--frame-rate", type=number(float, 1.0, 100.0), default=None,
+                   help="OCT frame rate in Hz, 1..100 (default: sim.frame_period_ms)")
     p.add_argument("--no-floor", action="store_true", help="skip the C timer floor")
     p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO / pinning / mlockall")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--config", help="TOML configuration (default: embedded simulation defaults)")
-    p.add_argument("--run-dir", default=None)
-    p.add_argument("--socket", default=None)
+    p.add_argument("--config", type=nonempty("--config path"), help="TOML configuration (default: embedded simulation defaults)")
+    p.add_argument("--run-dir", type=nonempty("--run-dir"), default=None)
+    p.add_argument("--socket", type=nonempty("--socket path"), default=None)
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
 

@@ -9,9 +9,12 @@ HELP = "operator commands to a running daemon: start|pause|resume|stop|retract|e
 def add_arguments(p) -> None:
     p.add_argument("action", metavar="COMMAND", choices=("start", "pause", "resume", "stop", "retract", "estop", "inject", "status"),
                    help="what to ask the daemon")
-    p.add_argument("--socket", help="operator socket path (default: daemon.socket of the configuration)")
-    p.add_argument("--config", help="TOML configuration to take the socket path from")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the answer (default 3)")
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("--socket", type=nonempty("--socket path"), help="operator socket path (default: daemon.socket of the configuration)")
+    p.add_argument("--config", type=nonempty("--config path"), help="TOML configuration to take the socket path from")
+    p.add_argument("--timeout", type=number(float, 0.0, 600.0, lo_open=True), default=3.0,
+                   help="seconds to wait for the answer, 0 < s <= 600 (default 3)")
     p.add_argument("--json", action="store_true", help="print the daemon's reply as one JSON object")
 
 

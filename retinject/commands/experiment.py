@@ -20,12 +20,23 @@ from pathlib import Path
 HELP = "the paper's protocols and the fault suite: accuracy|targeting|faults"
 
 
-def _csv(kind):
+def _csv(kind, lo=None, hi=None):
+    """A comma list of ``kind``: at least one item, numbers finite and within [lo, hi] (``--p ,`` and ``--p nan``
+    are usage errors)."""
+    import math
+
     def parse(s: str):
         try:
-            return [kind(x) for x in s.split(",") if x.strip()]
+            out = [kind(x.strip()) for x in s.split(",") if x.strip()]
         except ValueError:
             raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of {kind.__name__}") from None
+        if not out:
+            raise argparse.ArgumentTypeError(f"{s!r}: an empty list (give at least one {kind.__name__})")
+        if kind is float and not all(math.isfinite(v) for v in out):
+            raise argparse.ArgumentTypeError(f"{s!r}: every value must be a finite number")
+        if lo is not None and not all(lo <= v <= hi for v in out):
+            raise argparse.ArgumentTypeError(f"{s!r}: every value must be within {lo:g} .. {hi:g}")
+        return out
     return parse
 
 
@@ -36,31 +47,37 @@ def _processing(s: str):
         v = float(s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{s!r}: a processing time in ms or 'measured'") from None
+    if not 0.0 <= v <= 60000.0:  # also NaN
+        raise argparse.ArgumentTypeError(f"{s!r}: a processing time of 0..60000 ms or 'measured'")
     return v
 
 
 def add_arguments(p) -> None:
+    from retinject.commands._args import nonempty, number
+
     sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     a = sub.add_parser("accuracy", help="Table I: tip, ILM and RPE depth error per phase (outside / border / inside)")
-    a.add_argument("--frames", type=int, default=150, help="simulated B5-scans (cycled over the three phases; default 150)")
-    a.add_argument("--seed", type=int, default=0, help="first seed (sample i uses seed + i)")
+    a.add_argument("--frames", type=number(int, 1, 10**6), default=150, help="simulated B5-scans (cycled over the three phases; default 150)")
+    a.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=0, help="first seed (sample i uses seed + i)")
     a.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",
                    help="segmentation: the ONNX model, the renderer's exact labels, or auto (model if its validation Dice >= 0.5)")
-    a.add_argument("--out", default=None, help="output directory (default runs/experiment-accuracy)")
+    a.add_argument("--out", type=nonempty("--out directory"), default=None, help="output directory (default runs/experiment-accuracy)")
     a.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
     t = sub.add_parser("targeting", help="Table II: virtual layer vs fixed point, closed loop, with ablations")
-    t.add_argument("--trials", type=int, default=5, help="eyes per cell (default 5, as in the paper)")
-    t.add_argument("--seed", type=int, default=0, help="first eye seed (eye i uses seed + i)")
-    t.add_argument("--replay", type=int, nargs="+", metavar="SEED", help="run exactly these eye seeds")
+    t.add_argument("--trials", type=number(int, 1, 10**5), default=5, help="eyes per cell (default 5, as in the paper)")
+    t.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=0, help="first eye seed (eye i uses seed + i)")
+    t.add_argument("--replay", type=number(int, 0, 2**31 - 1), nargs="+", metavar="SEED", help="run exactly these eye seeds")
     t.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (simulated clock, deterministic, parallel) or realtime (the whole daemon, one at a time)")
-    t.add_argument("--workers", type=int, default=None, help="parallel lockstep trials (default: CPU cores)")
+    t.add_argument("--workers", type=number(int, 1, 256), default=None, help="parallel lockstep trials (default: CPU cores)")
     t.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto",
                    help="where lockstep trials run: Ray or Dask when installed (auto), else local processes")
     t.add_argument("--methods", type=_csv(str), default=["virtual_layer", "fixed_point"], help="comma list")
-    t.add_argument("--p", type=_csv(float), default=[0.4, 0.6], help="target relative depths, comma list")
-    t.add_argument("--vmax", type=_csv(float), default=[0.3, 0.4], help="v_max in mm/s, comma list")
+    t.add_argument("--p", type=_csv(float, 0.05, 0.95), default=[0.4, 0.6],
+                   help="target relative depths, comma list (0.05 .. 0.95, control.target_p)")
+    t.add_argument("--vmax", type=_csv(float, 0.01, 1.0), default=[0.3, 0.4],
+                   help="v_max in mm/s, comma list (0.01 .. 1, control.v_max_mm_s)")
     t.add_argument("--ablation", type=_csv(str), default=["baseline"],
                    help="comma list of: baseline, no_latcomp, paper_inpaint, rate_4hz, rate_30hz, no_bounce, "
                         "breathing, breathing_mc, or 'all'")
@@ -72,13 +89,13 @@ def add_arguments(p) -> None:
                    help="CiA 402 master + simulated drives on a virtual CAN bus, or a first-order lag stage")
     t.add_argument("--processing-ms", type=_processing, default=50.0,
                    help="lockstep: fixed perception time after a frame is complete (ms), or 'measured' (not deterministic)")
-    t.add_argument("--band-um", type=float, default=30.0, help="target band around L_target for success (um)")
-    t.add_argument("--traces", type=int, default=2, help="trials per method with depth traces in the report")
-    t.add_argument("--compare-realtime", type=int, default=0, metavar="K",
+    t.add_argument("--band-um", type=number(float, 0.0, 10000.0, lo_open=True), default=30.0, help="target band around L_target for success (um)")
+    t.add_argument("--traces", type=number(int, 0, 1000), default=2, help="trials per method with depth traces in the report")
+    t.add_argument("--compare-realtime", type=number(int, 0, 1000), default=0, metavar="K",
                    help="run K sampled trials in both modes and print whether they agree")
-    t.add_argument("--tolerance-um", type=float, default=10.0, help="agreement tolerance of --compare-realtime")
+    t.add_argument("--tolerance-um", type=number(float, 0.0, 10000.0), default=10.0, help="agreement tolerance of --compare-realtime")
     t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="configuration override for every trial")
-    t.add_argument("--out", default=None, help="output directory (default runs/experiment-targeting)")
+    t.add_argument("--out", type=nonempty("--out directory"), default=None, help="output directory (default runs/experiment-targeting)")
     t.add_argument("--no-report", action="store_true", help="skip the HTML/PNG report")
     t.add_argument("--json", action="store_true", help="one JSON object on the last line")
 

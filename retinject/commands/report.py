@@ -7,9 +7,12 @@ HELP = "plots and an HTML page of a recorded run (MCAP)"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("run", metavar="RUN.mcap", help="telemetry file written by 'retinject run'")
-    p.add_argument("--out", help="output directory (default: RUN_report/ next to the file)")
-    p.add_argument("--bscans", type=int, default=4, help="how many recorded B-scans to show (default 4)")
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("run", metavar="RUN.mcap", type=nonempty("run file path"),
+                   help="telemetry file written by 'retinject run' (or a B5-scan recording of 'retinject simulate')")
+    p.add_argument("--out", type=nonempty("--out directory"), help="output directory (default: RUN_report/ next to the file)")
+    p.add_argument("--bscans", type=number(int, 0, 32), default=4, help="how many recorded B-scans to show, 0..32 (default 4)")
     p.add_argument("--json", action="store_true", help="print paths and the run's summary as one JSON object")
 
 
@@ -19,13 +22,21 @@ def run(args) -> int:
     from retinject.errors import UserError
     from rt.daemon.report import make_report
 
-    if not Path(args.run).is_file():
+    import sys
+
+    p = Path(args.run)
+    if p.is_dir():
+        raise UserError(f"{args.run} is a directory, not a run file (give the .mcap inside it)")
+    if not p.is_file():
         raise UserError(f"{args.run}: no such file")
-    if not 0 <= args.bscans <= 32:
-        raise UserError(f"--bscans {args.bscans}: expected 0..32")
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise UserError(f"--out {args.out} is a file, not a directory")
     res = make_report(args.run, args.out, max_bscans=args.bscans)
+    for line in res["summary"].get("damaged") or []:
+        print(f"retinject report: damaged, skipped: {line}", file=sys.stderr)
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(res, default=str))
     else:
-        print(f"report: {res['html']} ({len(res['images'])} images)")
+        kind = " (a B5-scan recording, not a daemon run)" if res["summary"].get("kind") == "recording" else ""
+        print(f"report: {res['html']} ({len(res['images'])} images){kind}")
     return 0

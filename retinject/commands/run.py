@@ -10,12 +10,23 @@ SIM_DEFAULTS = {"control.auto_start": True, "control.auto_retract": True}
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", help="TOML configuration (default: embedded simulation defaults)")
+    from retinject.commands._args import nonempty
+
+    p.add_argument("--config", type=nonempty("--config path"), help="TOML configuration (default: embedded simulation defaults)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a key")
     p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO / pinning / mlockall (unprivileged use)")
-    p.add_argument("--run-dir", help="where the MCAP telemetry goes (default daemon.run_dir)")
-    p.add_argument("--socket", help="operator socket path (default daemon.socket)")
+    p.add_argument("--run-dir", type=nonempty("--run-dir"), help="where the MCAP telemetry goes (default daemon.run_dir)")
+    p.add_argument("--socket", type=nonempty("--socket path"), help="operator socket path (default daemon.socket)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on the last line")
+
+
+def _given(path: str) -> set[str]:
+    """``section.key`` names the TOML file sets itself (it was validated by ``load_config`` already)."""
+    import tomllib
+
+    with open(path, "rb") as f:
+        raw = tomllib.load(f)
+    return {f"{s}.{k}" for s, t in raw.items() if isinstance(t, dict) for k in t}
 
 
 def load(args):
@@ -24,6 +35,9 @@ def load(args):
     cfg = load_config(args.config)
     if args.config is None:
         cfg = cfg.with_overrides(SIM_DEFAULTS)
+    elif getattr(args, "sim_defaults", False):  # ``retinject sim --config FILE``: still the self-starting insertion,
+        given = _given(args.config)            # unless the file itself says otherwise
+        cfg = cfg.with_overrides({k: v for k, v in SIM_DEFAULTS.items() if k not in given})
     if args.set:
         cfg = cfg.with_overrides(args.set)
     if getattr(args, "no_rt", False):
@@ -53,7 +67,27 @@ def print_summary(s: dict, as_json: bool) -> None:
 def run(args) -> int:
     from rt.daemon.daemon import Daemon
 
+    import sys
+
+    from retinject.config import missing_files
+    from retinject.errors import UserError
+
     cfg = load(args)
+    missing = missing_files(cfg)
+    if missing:  # before any process, socket or telemetry file exists
+        raise UserError("; ".join(missing))
+    if cfg.daemon.oct_source == "replay":
+        from drivers.oct.recording import RecordingReader
+
+        g = RecordingReader(cfg.daemon.replay_file).geom  # RecordingError (a UserError) for a bad file
+        if tuple(g.shape) != tuple(cfg.scan_geometry().shape):
+            raise UserError(f"daemon.replay_file {cfg.daemon.replay_file} holds scans of shape {tuple(g.shape)}, the "
+                            f"configuration's scan is {tuple(cfg.scan_geometry().shape)}: set scan.* to the recording's")
+    if not cfg.control.auto_start:
+        sock = args.socket or cfg.daemon.socket
+        print(f"retinject {getattr(args, 'command', 'run')}: control.auto_start is off: the insertion waits in IDLE for "
+              f"'retinject ctl start --socket {sock}' (at most daemon.max_duration_s = {cfg.daemon.max_duration_s:g} s)",
+              file=sys.stderr)
     d = Daemon(cfg, run_dir=args.run_dir, socket_path=args.socket, quiet=False)
     s = d.run()
     print_summary(s, args.json)

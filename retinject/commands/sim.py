@@ -1,4 +1,8 @@
-"""``retinject sim``: the embedded-default simulated insertion (the whole daemon), summary as JSON."""
+"""``retinject sim``: the embedded-default simulated insertion (the whole daemon), summary as JSON.
+
+Always the insertion that starts and retracts by itself (``control.auto_start``, ``control.auto_retract``):
+with ``--config FILE`` too, unless the file sets those keys itself (``retinject run --config FILE`` waits for
+the operator's ``ctl start``, and says so)."""
 from __future__ import annotations
 
 HELP = "run the embedded-default simulated insertion; --json prints the summary"
@@ -13,5 +17,5 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from retinject.commands import run as runcmd
 
-    args.config = args.config  # same options as run
+    args.sim_defaults = True  # with --config FILE too: auto_start / auto_retract unless the file sets them
     return runcmd.run(args)

@@ -16,12 +16,15 @@ HELP = "write a recorded simulated insertion (images, labels, ground truth)"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output directory (created)")
-    p.add_argument("--frames", type=int, default=40, help="number of B5-scans (default 40)")
-    p.add_argument("--seed", type=int, default=None, help="seed of eye, OCT noise (default: sim.seed)")
-    p.add_argument("--speed-mm-s", type=float, default=None,
+    from retinject.commands._args import nonempty, number
+
+    p.add_argument("--out", required=True, type=nonempty("--out directory"), help="output directory (created)")
+    p.add_argument("--force", action="store_true", help="overwrite a recording already in --out")
+    p.add_argument("--frames", type=number(int, 1, 100000), default=40, help="number of B5-scans, 1..100000 (default 40)")
+    p.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=None, help="seed of eye, OCT noise (default: sim.seed)")
+    p.add_argument("--speed-mm-s", type=number(float, 0.001, 10.0), default=None,
                    help="insertion speed along the needle axis (default: chosen to reach --final-depth)")
-    p.add_argument("--final-depth", type=float, default=0.65,
+    p.add_argument("--final-depth", type=number(float, 0.0, 1.5, lo_open=True), default=0.65,
                    help="relative depth (0 ILM, 1 RPE) of the tip at the last frame, rest retina (default 0.65)")
     p.add_argument("--png", action="store_true", help="save PNGs (five B-scans + label overlay) of some frames")
     p.add_argument("--png-frames", default=None, metavar="I,J,..",
@@ -61,6 +64,11 @@ def run(args) -> int:
         if bad:
             raise UserError(f"--png-frames: {bad} outside 0 .. {args.frames - 1}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
+    if (out / "recording.mcap").exists() and not args.force:
+        raise UserError(f"--out {out}: already holds a recording (recording.mcap); choose another directory or "
+                        "pass --force to overwrite it")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -164,6 +164,12 @@ class Daemon:
         self._frames = 0
         label_shape = self._label_shape()
         srv = OperatorServer(self.socket_path, self._operator)
+        if cfg.daemon.sim_drives:  # a busy bus refuses the start before anything exists: no telemetry file, no summary
+            try:
+                self._refuse_busy_bus()
+            except BaseException:
+                srv.close()
+                raise
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
         self._op = np.zeros((), chn.OPCMD_DTYPE)
@@ -214,8 +220,6 @@ class Daemon:
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
-            if cfg.daemon.sim_drives:
-                self._refuse_busy_bus()
             # drives, world and perception start together (imports and model warm-up in parallel); the
             # control process needs the drives answering on the bus before it configures them
             for name in ("drives", "world", "perception"):

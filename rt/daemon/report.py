@@ -6,6 +6,11 @@ control lateness, cycle cost and perception latency, and a few B-scans with the 
 and the estimate's tip / layers. Works on whatever channels the file holds; fields are looked up by
 name, so a run logged with another record layout still gets the plots whose fields exist.
 Units: the plots show um, mm/s, us and ms; the file holds SI and ns.
+
+Damaged files are read past (``read_run``): the report names every skipped chunk / damaged message (summary
+``damaged``, a list of lines, also on the page). A B5-scan recording of ``retinject simulate`` /
+``retinject record`` (no control cycles, B5 frames) gets its own page: ground-truth depths over the frames and
+a few B-scans with their labels (``make_recording_report``).
 """
 from __future__ import annotations
 
@@ -16,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from rt.daemon.scheduler import percentiles_us
-from rt.daemon.telemetry import TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_LABELS, TelemetryError, read_run
+from rt.daemon.telemetry import (TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_LABELS, TelemetryError,
+                                 describe_damage, read_run)
 
 _LABEL_COLOURS = {1: (1.0, 0.2, 0.2), 2: (0.2, 1.0, 0.2), 3: (0.3, 0.5, 1.0)}  # needle, ILM, RPE
 
@@ -53,6 +59,9 @@ def summarize(run: dict) -> dict:
     cyc = run.get(TOPIC_CYCLE)
     frm = run.get(TOPIC_FRAME)
     out: dict = {"truncated": bool(run["_meta"]["truncated"])}
+    dmg = describe_damage(run["_meta"])
+    if dmg:
+        out["damaged"] = dmg
     if cyc is not None and len(cyc):
         c = _col(cyc, "cycle")
         t = _col(cyc, "t_ns")
@@ -103,6 +112,8 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
     run = read_run(mcap_path)
     cyc, frm = run.get(TOPIC_CYCLE), run.get(TOPIC_FRAME)
     if (cyc is None or not len(cyc)) and (frm is None or not len(frm)):
+        if "retinject.scan" in run["_meta"]["metadata"] or "/oct/b5scan" in run["_meta"]["other_topics"]:
+            return make_recording_report(mcap_path, out_dir, max_bscans)
         raise TelemetryError(f"{mcap_path} holds no control cycles and no frames: nothing to report")
     out = Path(out_dir) if out_dir else mcap_path.with_name(mcap_path.stem + "_report")
     try:
@@ -110,7 +121,8 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
     except OSError as e:
         raise TelemetryError(f"cannot create report directory {out}: {e.strerror or e}") from None
     t0 = min([float(x[0]) for x in (_col(cyc, "t_ns"), _col(frm, "t_acq_ns")) if x is not None and len(x)])
-    ev = run.get(TOPIC_EVENTS) or []
+    ev = [e for e in (run.get(TOPIC_EVENTS) or [])
+          if isinstance(e, dict) and isinstance(e.get("t_ns"), (int, float)) and not isinstance(e.get("t_ns"), bool)]
     state_ev = [e for e in ev if e.get("kind") == "state"]
     images = []
 
@@ -264,10 +276,121 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
 td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px}}</style></head><body>
 <h1>retinject run: {html.escape(mcap_path.name)}</h1>
 {"<p><b>The file is truncated (the writer did not close it); shown up to its last complete chunk.</b></p>" if summary["truncated"] else ""}
+{_damage_html(summary)}
 <h2>Summary</h2><table>{rows}</table>
 {imgs}
 <h2>Events</h2><table><tr><th>t [s]</th><th>kind</th><th>state</th><th>reason</th><th>text</th></tr>{evrows}</table>
 </body></html>"""
+    try:
+        html_path.write_text(page, encoding="utf-8")
+    except OSError as e:
+        raise TelemetryError(f"cannot write {html_path}: {e.strerror or e}") from None
+    return {"html": str(html_path), "images": [str(p) for p in images], "summary": summary}
+
+
+def _damage_html(summary: dict) -> str:
+    d = summary.get("damaged")
+    if not d:
+        return ""
+    items = "".join(f"<li>{html.escape(x)}</li>" for x in d)
+    return f"<p><b>The file is damaged; these parts were skipped, the rest is shown:</b></p><ul>{items}</ul>"
+
+
+def make_recording_report(path, out_dir=None, max_bscans: int = 4) -> dict:
+    """Page of a B5-scan recording (``drivers.oct.recording``): the scan geometry and source, the ground-truth
+    tip / ILM / RPE depth over the frames (when recorded), and ``max_bscans`` B-scans (middle slice) with their
+    labels. Returns ``{"html", "images", "summary"}`` like ``make_report`` (``summary["kind"] = "recording"``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from drivers.oct.recording import RecordingError, RecordingReader
+
+    path = Path(path)
+    try:
+        rec = RecordingReader(path, allow_truncated=True)
+        frames = []
+        for fr in rec.frames():
+            frames.append(fr)
+    except RecordingError as e:
+        raise TelemetryError(f"{path} is a B5-scan recording that cannot be read: {e}") from None
+    if not frames:
+        raise TelemetryError(f"{path} is a B5-scan recording without a single complete frame: nothing to report")
+    out = Path(out_dir) if out_dir else path.with_name(path.stem + "_report")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TelemetryError(f"cannot create report directory {out}: {e.strerror or e}") from None
+    g = rec.geom
+    images = []
+    t0 = frames[0].t_acq_ns
+    truths = [(fr.t_acq_ns, fr.truth) for fr in frames if isinstance(fr.truth, dict)]
+    if truths:
+        fig, ax = plt.subplots(figsize=(10, 4.5))
+        fig.subplots_adjust(left=0.08, right=0.98, top=0.92, bottom=0.12)
+        tt = np.array([(t - t0) / 1e9 for t, _ in truths])
+
+        def series(get):
+            vals = []
+            for _, d in truths:
+                try:
+                    vals.append(float(get(d)))
+                except (KeyError, TypeError, ValueError, IndexError):
+                    vals.append(np.nan)
+            return np.array(vals) * 1e6
+
+        ax.plot(tt, series(lambda d: d["tip_xyz_m"][2]), "C3", marker=".", label="tip (truth)")
+        ax.plot(tt, series(lambda d: d["ilm_z_m"]), "C2", marker=".", label="ILM under the tip (truth)")
+        ax.plot(tt, series(lambda d: d["rpe_z_m"]), "C0", marker=".", label="RPE under the tip (truth)")
+        ax.invert_yaxis()
+        ax.set_xlabel("acquisition time [s]")
+        ax.set_ylabel("depth z [um] (down = deeper)")
+        ax.set_title("Recorded ground truth")
+        ax.legend(fontsize=8)
+        p = out / "truth.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        images.append(p)
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(max(max_bscans, 0), len(frames))).round().astype(int))
+    if len(pick):
+        mid = g.n_slices // 2
+        fig, axs = plt.subplots(1, len(pick), figsize=(4.2 * len(pick), 4.4), squeeze=False)
+        fig.subplots_adjust(left=0.01, right=0.99, top=0.93, bottom=0.01, wspace=0.04)
+        for ax, i in zip(axs[0], pick):
+            fr = frames[i]
+            ax.imshow(fr.image[mid], cmap="gray", aspect="auto", interpolation="nearest")
+            if fr.labels is not None:
+                rgba = np.zeros(fr.labels[mid].shape + (4,))
+                for k, colour in _LABEL_COLOURS.items():
+                    m = fr.labels[mid] == k
+                    rgba[m, :3] = colour
+                    rgba[m, 3] = 0.55
+                ax.imshow(rgba, aspect="auto", interpolation="nearest")
+            phase = fr.truth.get("phase") if isinstance(fr.truth, dict) else None
+            ax.set_title(f"frame {fr.frame_seq} slice {mid}" + (f"  {phase}" if phase else ""), fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        p = out / "bscans.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        images.append(p)
+    summary = {"kind": "recording", "frames": len(frames), "scan_shape": list(g.shape),
+               "spacing_um": [round(x, 4) for x in g.spacing.as_um()], "labels": bool(rec.has_labels),
+               "ground_truth": bool(rec.has_truth), "duration_s": round((frames[-1].t_acq_ns - t0) / 1e9, 3),
+               "truncated": rec.truncated, "info": {k: v for k, v in (rec.info or {}).items() if k != "config"}}
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(json.dumps(v, default=str))}</td></tr>"
+                   for k, v in summary.items())
+    imgs = "".join(f'<p><img src="{p.name}" alt="{p.stem}" style="max-width:100%"></p>' for p in images)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>retinject recording {html.escape(path.name)}</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px}}</style></head><body>
+<h1>retinject B5-scan recording: {html.escape(path.name)}</h1>
+<p>A recording of B5-scans (retinject simulate / record), not a run of the daemon: no control data.</p>
+<h2>Summary</h2><table>{rows}</table>
+{imgs}
+</body></html>"""
+    html_path = out / "index.html"
     try:
         html_path.write_text(page, encoding="utf-8")
     except OSError as e:

@@ -400,73 +400,155 @@ def _fill_flat(arr: np.ndarray, decoded: list) -> bool:
 
 
 def read_run(path, topics: set[str] | None = None) -> dict:
-    """Read a telemetry file (complete or truncated by a crash) into numpy.
+    """Read a telemetry file (complete, truncated by a crash, or damaged) into numpy.
 
     Returns ``{topic: structured array}`` for record channels, ``{"/events": [dict, ...]}``, image topics
     as lists of ``{"t_ns", "frame_seq", "slice", "row_step", "col_step", "image"}``, and ``"_meta"``:
-    ``{"truncated": bool, "metadata": {...}, "error": str|None}``."""
+    ``{"truncated": bool, "metadata": {...}, "error": str|None, "damaged": [...], "other_topics": {...}}``.
+
+    Damage is read past, never fatal: a chunk that cannot be decompressed or parsed is skipped (``damaged``
+    names its file offset and the error; a chunk whose CRC does not match is parsed anyway and named), a
+    message that is not a JSON object of its channel is dropped and counted per topic (``damaged`` entries
+    ``{"topic", "messages", "first": "sequence S, log time T ns: error"}``). Channels that are not JSON (the
+    B5-scan frames of a ``retinject simulate`` recording) are listed in ``other_topics`` (topic -> message
+    encoding) and not decoded here."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Header, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
 
     path = Path(path)
+    if path.is_dir():
+        raise TelemetryError(f"{path} is a directory, not a telemetry file")
     try:
         f = open(path, "rb")
     except OSError as e:
         raise TelemetryError(f"cannot open telemetry file {path}: {e.strerror or e}") from None
     schemas, channels, msgs, meta = {}, {}, {}, {}
     truncated, error, header = False, None, False
+    damaged: list[dict] = []
+
+    def take(rec):
+        nonlocal header
+        if isinstance(rec, Header):
+            header = True
+        elif isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Message):
+            ch = channels.get(rec.channel_id)
+            if ch is not None and (topics is None or ch.topic in topics):
+                msgs.setdefault(ch.topic, []).append(rec)
+        elif isinstance(rec, Metadata):
+            meta[rec.name] = dict(rec.metadata)
+
     with f:
         try:
-            for rec in StreamReader(f, skip_magic=False).records:
-                if isinstance(rec, Header):
-                    header = True
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is not None and (topics is None or ch.topic in topics):
-                        msgs.setdefault(ch.topic, []).append(rec.data)
-                elif isinstance(rec, Metadata):
-                    meta[rec.name] = dict(rec.metadata)
+            for rec in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+                if not isinstance(rec, Chunk):
+                    take(rec)
+                    continue
+                where = f"chunk of log time {rec.message_start_time}..{rec.message_end_time} ns"
+                try:
+                    inner = breakup_chunk(rec, validate_crc=True)
+                except Exception as e_crc:  # noqa: BLE001 - decompression / CRC / record errors
+                    try:  # a CRC mismatch on an intact structure: keep what still parses, name the chunk
+                        inner = breakup_chunk(rec, validate_crc=False)
+                        damaged.append({"chunk": where, "error": f"{type(e_crc).__name__}: {e_crc}"[:200],
+                                        "kept": "messages that still decode"})
+                    except Exception as e:  # noqa: BLE001
+                        damaged.append({"chunk": where, "error": f"{type(e).__name__}: {e}"[:200], "kept": "nothing"})
+                        continue
+                for r in inner:
+                    take(r)
         except (McapError, EOFError, OSError, ValueError, KeyError) as e:
             truncated, error = True, f"{type(e).__name__}: {e}"
         except Exception as e:  # zstd/struct errors on a torn tail: keep what was read
             truncated, error = True, f"{type(e).__name__}: {e}"
     if not header:
         raise TelemetryError(f"{path} is not a readable MCAP telemetry file ({error or 'no channels'})")
-    out: dict = {"_meta": {"truncated": truncated, "metadata": meta, "error": error}}
+    out: dict = {"_meta": {"truncated": truncated, "metadata": meta, "error": error, "damaged": damaged,
+                           "other_topics": {}}}
     by_topic = {c.topic: c for c in channels.values()}
-    for topic, datas in msgs.items():
+    for topic, recs in msgs.items():
         ch = by_topic[topic]
+        if ch.message_encoding != "json":
+            out["_meta"]["other_topics"][topic] = ch.message_encoding
+            continue
         sch = schemas.get(ch.schema_id)
-        js = json.loads(sch.data) if sch is not None and sch.data else {}
+        try:
+            js = json.loads(sch.data) if sch is not None and sch.data else {}
+        except ValueError as e:
+            damaged.append({"topic": topic, "messages": len(recs), "first": f"schema: {e}"[:200]})
+            continue
+        datas = [r.data for r in recs]
         try:  # one parse of the whole channel is much cheaper than one per message
             decoded = json.loads(b"[" + b",".join(datas) + b"]")
+            if len(decoded) != len(datas):  # a damaged message that parses as two values
+                raise ValueError("message count")
         except ValueError:
-            decoded = [json.loads(d) for d in datas]
+            decoded = []
+            bad, first = 0, None
+            for r in recs:
+                try:
+                    m = json.loads(r.data)
+                    if not isinstance(m, dict):
+                        raise ValueError(f"a JSON {type(m).__name__}, not an object")
+                    decoded.append(m)
+                except ValueError as e:
+                    bad += 1
+                    if first is None:
+                        first = f"sequence {r.sequence}, log time {r.log_time} ns: {type(e).__name__}: {e}"[:200]
+            if bad:
+                damaged.append({"topic": topic, "messages": bad, "first": first})
         if "x-numpy-dtype" in js:
             dt = dtype_from_schema(js)
+            decoded = [m for m in decoded if isinstance(m, dict)]
             arr = np.zeros(len(decoded), dt)
             if _fill_flat(arr, decoded):
                 out[topic] = arr
                 continue
             for n in dt.names:
                 col = [m.get(n) for m in decoded]
-                if dt.fields[n][0].kind in "SU":
-                    arr[n] = [c if c is not None else "" for c in col]
-                else:
-                    arr[n] = np.array(col, dtype=np.float64 if dt.fields[n][0].kind == "f" else None)
+                kind = dt.fields[n][0].kind
+                try:
+                    if kind in "SU":
+                        arr[n] = [c if isinstance(c, str) else "" for c in col]
+                    else:
+                        arr[n] = np.array(col, dtype=np.float64 if kind == "f" else None)
+                except (TypeError, ValueError, OverflowError):  # damaged values: per record, NaN / 0 where unusable
+                    for i, c in enumerate(col):
+                        try:
+                            arr[n][i] = c
+                        except (TypeError, ValueError, OverflowError):
+                            arr[n][i] = np.nan if kind == "f" else 0
             out[topic] = arr
         elif js.get("title") == "foxglove.RawImage":
             imgs = []
+            bad, first = 0, None
             for m in decoded:
-                img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"])
+                try:
+                    img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"])
+                except (KeyError, TypeError, ValueError) as e:
+                    bad += 1
+                    first = first or f"image: {type(e).__name__}: {e}"[:200]
+                    continue
                 imgs.append({"t_ns": m.get("t_ns"), "frame_seq": m.get("frame_seq"), "slice": m.get("slice", 0),
                              "row_step": m.get("row_step", 1), "col_step": m.get("col_step", 1), "image": img})
+            if bad:
+                damaged.append({"topic": topic, "messages": bad, "first": first})
             out[topic] = imgs
         else:
             out[topic] = decoded
     return out
+
+
+def describe_damage(meta: dict) -> list[str]:
+    """One line per damaged chunk / topic of ``read_run(...)["_meta"]`` (empty when the file is intact)."""
+    lines = []
+    for d in meta.get("damaged") or []:
+        if "chunk" in d:
+            lines.append(f"{d['chunk']}: {d['error']} (kept: {d['kept']})")
+        else:
+            lines.append(f"{d['topic']}: {d['messages']} damaged message(s) skipped, first {d['first']}")
+    return lines

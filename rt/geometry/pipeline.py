@@ -74,7 +74,8 @@ FP_AXIAL, FP_LATERAL, FP_SLICE, FP_THR_ROWS, FP_MIN_SEP_PX, FP_REF_HW, FP_REF_CO
 FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASCANS = 7, 8, 9, 10, 11, 12, 13
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
 FP_ILM_REFINE_HW_M = 20
-N_FP = 21
+FP_MIN_THICK_M = 21  # thinner than this at the tip is no retina (random or broken labels): layers not found
+N_FP = 22
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -333,7 +334,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
             if not (refine and ip[IP_REFINE_ILM] != 0):  # (refined rows are at the label column's centre)
                 ilm_r += _slope_rows(filled[0], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
             rpe_r += _slope_rows(filled[1], tip_s, cf, nc) / col_scale * 0.5 * (col_scale - 1.0)
-        if np.isfinite(ilm_r) and np.isfinite(rpe_r) and rpe_r > ilm_r:
+        if np.isfinite(ilm_r) and np.isfinite(rpe_r) and rpe_r > ilm_r and (rpe_r - ilm_r) * ax >= fp[FP_MIN_THICK_M]:
             flags |= np.uint32(F_LAYERS_FOUND)
             ci = int(np.floor(cf + 0.5))
             if ci < 0:
@@ -424,6 +425,7 @@ class Geometry:
         self.fp[FP_ILM_CONTACT_OBS] = g.ilm_contact_observed_um * 1e-6
         self.fp[FP_ILM_EDGE] = g.ilm_edge_offset_rows
         self.fp[FP_ILM_REFINE_HW_M] = g.ilm_refine_halfwidth_um * 1e-6
+        self.fp[FP_MIN_THICK_M] = g.min_thickness_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed
