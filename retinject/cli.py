@@ -46,8 +46,15 @@ def version() -> str:
             return "unknown"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors as one line on stderr (the project's error convention), status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="retinject", description="Autonomous subretinal injection under iOCT guidance.")
+    p = _Parser(prog="retinject", description="Autonomous subretinal injection under iOCT guidance.")
     p.add_argument("--version", action="version", version=f"retinject {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (mod, helptext) in COMMANDS.items():

@@ -246,3 +246,52 @@ def test_fuzz_numeric_options_are_parsed_or_refused_in_one_line(opt, value, caps
     for x in (v if isinstance(v, list) else [v]):
         assert isinstance(x, (int, float)) and x == x and abs(x) != float("inf"), (opt, value, v)
         assert abs(x) < 1e12, (opt, value, v)
+
+
+# ---- fuzzing: .npy / .npz headers and payloads ------------------------------------------------------------
+def _npy_bytes(shape, descr, payload: bytes, version=(1, 0)) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    d = {"descr": descr, "fortran_order": False, "shape": tuple(shape)}
+    if version == (1, 0):
+        np.lib.format.write_array_header_1_0(buf, d)
+    else:
+        np.lib.format.write_array_header_2_0(buf, d)
+    return buf.getvalue() + payload
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(shape=st.lists(st.integers(0, 2**40), min_size=0, max_size=4),
+       descr=st.sampled_from(["|u1", "<f4", "<f8", "|O", "<i8", "|b1", "<U4", "|V3"]),
+       extra=st.integers(-64, 64), version=st.sampled_from([(1, 0), (2, 0)]), npz=st.booleans(),
+       flips=st.lists(st.tuples(st.integers(0, 200), st.integers(0, 255)), max_size=3))
+def test_fuzz_npy_npz_headers_are_loaded_exactly_or_refused(tmp_path, shape, descr, extra, version, npz, flips):
+    import zipfile
+
+    from retinject.commands.analyze import MAX_VOLUME_BYTES, _load
+    from retinject.errors import UserError
+
+    n = 1
+    for d in shape:
+        n *= d
+    item = np.dtype(descr).itemsize if descr != "|O" else 8
+    want = n * item
+    size = max(0, min(want, 1 << 16) + extra)  # never more than 64 KiB on disk, whatever the header claims
+    raw = bytearray(_npy_bytes(shape, descr, bytes(size), version))
+    for i, b in flips:
+        if i < len(raw):
+            raw[i] = b
+    p = tmp_path / ("f.npz" if npz else "f.npy")
+    if npz:
+        with zipfile.ZipFile(p, "w") as z:
+            z.writestr("labels.npy", bytes(raw))
+    else:
+        p.write_bytes(bytes(raw))
+    try:
+        arr = _load(str(p), labels=True)
+    except UserError as e:
+        assert "\n" not in str(e)
+        return
+    # accepted: exactly what a valid header promised, within the byte limit, numbers only
+    assert arr.ndim == 3 and arr.dtype != object and arr.nbytes <= MAX_VOLUME_BYTES

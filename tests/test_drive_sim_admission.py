@@ -101,7 +101,7 @@ def test_a_second_drive_sim_cannot_disturb_a_running_master():
 
 
 @pytest.mark.parametrize("argv,what", [
-    (["--duration", "nan"], "finite"), (["--duration", "1e300"], "<="), (["--duration", "-1"], ">="),
+    (["--duration", "nan"], "finite"), (["--duration", "1e300"], "between 0 and"), (["--duration", "-1"], "between 0 and"),
     (["--duration", "inf"], "finite"), (["--poll-us", "nan"], "finite"), (["--channel", ""], "empty --channel"),
     (["--interface", " "], "empty --interface"),
 ])

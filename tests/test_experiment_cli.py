@@ -48,8 +48,8 @@ def test_accuracy_reduced_end_to_end(tmp_path, capsys):
 @pytest.mark.parametrize("argv, msg", [
     (["targeting", "--trials", "0"], "--trials"),
     (["targeting", "--methods", "nearest"], "method"),
-    (["targeting", "--p", "1.5"], "p=1.5"),
-    (["targeting", "--vmax", "3"], "v_max"),
+    (["targeting", "--p", "1.5"], "argument --p: '1.5': every value must be within 0.05 .. 0.95"),
+    (["targeting", "--vmax", "3"], "argument --vmax"),
     (["targeting", "--ablation", "nope"], "ablation"),
     (["targeting", "--set", "control.bogus=1"], "bogus"),
     (["targeting", "--workers", "0"], "--workers"),

@@ -20,11 +20,14 @@ def number(kind: type = float, lo: float | None = None, hi: float | None = None,
             raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
         if kind is float and not math.isfinite(v):
             raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise argparse.ArgumentTypeError(f"{text!r}: must be {'>' if lo_open else '>='} {lo:g}"
-                                             + (f" and <= {hi:g}" if hi is not None else ""))
-        if hi is not None and v > hi:
-            raise argparse.ArgumentTypeError(f"{text!r}: must be <= {hi:g}" + (f" and >= {lo:g}" if lo is not None else ""))
+        if (lo is not None and (v < lo or (lo_open and v == lo))) or (hi is not None and v > hi):
+            if lo is not None and hi is not None:
+                rng = f"between {lo:g} and {hi:g}" + (f" ({lo:g} excluded)" if lo_open else "")
+            elif lo is not None:
+                rng = f"{'>' if lo_open else '>='} {lo:g}"
+            else:
+                rng = f"<= {hi:g}"
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {rng}")
         return v
 
     parse.__name__ = kind.__name__  # argparse names the type in its messages

@@ -53,9 +53,9 @@ def _check_header(f, avail: int, where: str) -> None:
         elif version == (2, 0):
             shape, _, dtype = fmt.read_array_header_2_0(f)
         else:
-            shape, _, dtype = fmt._read_array_header(f, version)
-    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as e:
-        raise UserError(f"{where}: not a valid .npy array ({' '.join(str(e).split())[:120]})") from None
+            raise ValueError(f"unsupported .npy format version {version}")
+    except Exception as e:  # noqa: BLE001 - a forged header makes numpy's parser raise many kinds
+        raise UserError(f"{where}: not a valid .npy array ({type(e).__name__}: {' '.join(str(e).split())[:120]})") from None
     if dtype.hasobject:
         raise UserError(f"{where}: holds Python objects (dtype {dtype}), not numbers: refused (loading it would unpickle)")
     if len(shape) != 3:
@@ -109,8 +109,9 @@ def _load(path: str, labels: bool):
                     arr = np.lib.format.read_array(f, allow_pickle=False)
         except UserError:
             raise
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, NotImplementedError) as e:
-            raise UserError(f"{path}: not a readable .npz archive ({' '.join(str(e).split())[:120]})") from None
+        except Exception as e:  # noqa: BLE001 - zipfile and numpy raise many kinds for a damaged archive
+            raise UserError(f"{path}: not a readable .npz archive ({type(e).__name__}: "
+                            f"{' '.join(str(e).split())[:120]})") from None
     elif magic.startswith(b"\x93NUMPY"):
         try:
             with open(p, "rb") as f:
@@ -119,8 +120,8 @@ def _load(path: str, labels: bool):
                 arr = np.lib.format.read_array(f, allow_pickle=False)
         except UserError:
             raise
-        except (ValueError, OSError, EOFError) as e:
-            raise UserError(f"{path}: damaged .npy array ({' '.join(str(e).split())[:120]})") from None
+        except Exception as e:  # noqa: BLE001 - numpy raises many kinds for a damaged array
+            raise UserError(f"{path}: damaged .npy array ({type(e).__name__}: {' '.join(str(e).split())[:120]})") from None
     else:
         raise UserError(f"{path}: not a NumPy .npy/.npz array file")
     if not isinstance(arr, np.ndarray) or arr.dtype == object:
@@ -170,7 +171,7 @@ def _spacing(text: str | None):
     except ValueError:
         raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um") from None
     if len(vals) != 3 or not all(math.isfinite(v) and 0 < v <= 10000 for v in vals):
-        raise UserError(f"--spacing-um {text!r}: expected three positive numbers AXIAL,LATERAL,SLICE in um (<= 10000)")
+        raise UserError(f"--spacing-um {text!r}: expected three numbers AXIAL,LATERAL,SLICE in um (each > 0, <= 10000)")
     return Spacing.from_um(*vals)
 
 
