@@ -128,7 +128,8 @@ class CanFeedback:
     Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
     ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),
     ``emcy`` (last EMCY code), ``response_ns`` (last response-probe round trip, ns),
-    ``following_error_counts`` (expected minus measured position, counts; 0 while not supervised). Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
+    ``following_error_counts`` (expected minus measured position, counts; 0 while not supervised).
+    Scalars: ``cycle``, ``t_ns``, ``lifecycle``, ``ok`` (all axes enabled and fresh, no
     fault latched), ``commanding`` (this cycle's set-points were the caller's), ``quick_stop``, ``reason``
     (first latched fault, ``Reason``), ``fault_node``, ``fault_code``, ``clamped`` (a set-point was limited this
     cycle), ``bus_state`` (0 active, 1 error passive, 2 bus-off), counters ``rx_frames``, ``bad_frames``,

@@ -11,8 +11,9 @@ while it is still out) latch CAN_LATENCY. Motion supervision: per axis, the comm
 the cycle before) is integrated into an expected position; when it and the measured position differ by more
 than ``robot.following_window_um`` + the recent peak commanded speed x ``robot.following_lag_ms`` the axis does
 not follow (a stalled or decoupled drive, or one that moves by itself) and FOLLOWING_ERROR latches. Detection
-of a drive that accepts commands but stands still, at axis speed v: within window / v + lag. A steady delay of a drive's frames leaves no gap in its TPDOs and fools
-every other check; a single late answer (a host pause) does not trip it. Why a kernel: the same logic in Python, with python-can
+of a drive that accepts commands but stands still, at axis speed v: within window / v + lag. A steady delay of
+a drive's frames leaves no gap in its TPDOs and fools every other check; a single late answer (a host pause)
+does not trip it. Why a kernel: the same logic in Python, with python-can
 ``Message`` objects and an exception for every empty socket, cost ~105 us per cycle on these machines (most of it
 cold-cache interpreter work after the 2 ms sleep); the kernel costs ~10-20 us including the system calls.
 

@@ -276,7 +276,8 @@ def _second_daemon(work: Path, sock: str, channel: str) -> dict:
     (work / "second").mkdir(exist_ok=True)
     t0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
-    return {"rc": p.returncode, "stderr": p.stderr.strip()[-400:], "s": round(time.monotonic() - t0, 2)}
+    return {"rc": p.returncode, "stderr": p.stderr.strip()[-400:], "s": round(time.monotonic() - t0, 2),
+            "stdout": p.stdout.strip()[-200:], "mcaps": len(list((work / "second").glob("*.mcap")))}
 
 
 def _run_cli_signal(sc: Scenario, work: Path, seed: int, overrides: dict | None = None) -> tuple[dict, dict, int]:
@@ -520,6 +521,8 @@ def check(sc: Scenario, r: dict) -> list[str]:
             refused = "another CANopen master is active" in err or "is in use" in err
             if second.get("rc", 0) == 0 or not refused or "Traceback" in err:
                 bad.append(f"the second daemon was not refused on a bus with an active master: {second}")
+            elif "is in use" in err and (second.get("mcaps") or second.get("stdout")):
+                bad.append(f"the refused second daemon left a telemetry file or printed a summary: {second}")
         return bad
     if r.get("detected_ms") is None:
         bad.append(f"not detected (stop reason {r.get('stop_reason')})")
