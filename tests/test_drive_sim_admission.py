@@ -109,3 +109,35 @@ def test_bad_numbers_and_empty_names_are_refused_at_once(argv, what):
     p = subprocess.run([sys.executable, "-m", "retinject.cli", "drive-sim", *argv], capture_output=True, text=True,
                        cwd=ROOT, timeout=30)
     assert p.returncode == 2 and what in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_a_daemon_refused_on_a_busy_bus_leaves_no_telemetry_and_no_summary(tmp_path):
+    """Issue 20 item 13: the refusal printed a UserError plus a whole summary and left an MCAP."""
+    import can
+
+    from drivers.can.testbus import UdsBus
+
+    bus = UdsBus("adm3")
+    stop = threading.Event()
+
+    def chatter():  # another device's heartbeat, every 20 ms
+        while not stop.is_set():
+            try:
+                bus.send(can.Message(arbitration_id=0x705, data=b"\x05", is_extended_id=False))
+            except can.CanError:
+                pass
+            time.sleep(0.02)
+
+    t = threading.Thread(target=chatter, daemon=True)
+    t.start()
+    try:
+        p = subprocess.run([sys.executable, "-m", "retinject.cli", "run", "--no-rt", "--json", "--run-dir",
+                            str(tmp_path / "runs"), "--socket", str(tmp_path / "op.sock"), "--set", "can.channel=adm3"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=120)
+    finally:
+        stop.set()
+        t.join(2)
+        bus.shutdown()
+    assert p.returncode == 2 and "is in use (frame 0x705 heard)" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert p.stdout.strip() == "", p.stdout
+    assert not list(tmp_path.rglob("*.mcap")) and not (tmp_path / "op.sock").exists()
