@@ -108,7 +108,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("inpaint_decay_um", float, 200.0, "filling: far from observations (further than this) the fill relaxes to the smooth fit", 1.0, 1e5, "um"),
         Key("despike_rows", float, 15.0, "an isolated one-A-scan jump larger than this is dropped as a segmentation spike", 1.0, 1000.0, "rows"),
         Key("min_thickness_um", float, 50.0, "RPE minus ILM at the tip below this is no retina (the thinnest dented "
-            "retina under a needle is ~300 um; random or broken labels give a few um): layers not found", 0.0, 1000.0, "um"),
+            "retina near the tip in the real annotations: 10th percentile 106 rows = 350 um; random or broken labels give a few um): "
+            "layers not found", 0.0, 1000.0, "um"),
         Key("confidence_scale_um", float, 250.0, "confidence decays as exp(-distance to the nearest observed layer point / this)", 1.0, 1e5, "um"),
     ],
     "control": [
