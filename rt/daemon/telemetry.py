@@ -438,7 +438,7 @@ def read_run(path, topics: set[str] | None = None) -> dict:
         elif isinstance(rec, Message):
             ch = channels.get(rec.channel_id)
             if ch is not None and (topics is None or ch.topic in topics):
-                msgs.setdefault(ch.topic, []).append(rec)
+                msgs.setdefault(ch.topic, (ch, []))[1].append(rec)  # the channel as it was when the message came
         elif isinstance(rec, Metadata):
             meta[rec.name] = dict(rec.metadata)
 
@@ -469,9 +469,7 @@ def read_run(path, topics: set[str] | None = None) -> dict:
         raise TelemetryError(f"{path} is not a readable MCAP telemetry file ({error or 'no channels'})")
     out: dict = {"_meta": {"truncated": truncated, "metadata": meta, "error": error, "damaged": damaged,
                            "other_topics": {}}}
-    by_topic = {c.topic: c for c in channels.values()}
-    for topic, recs in msgs.items():
-        ch = by_topic[topic]
+    for topic, (ch, recs) in msgs.items():
         if ch.message_encoding != "json":
             out["_meta"]["other_topics"][topic] = ch.message_encoding
             continue
