@@ -48,8 +48,8 @@ def test_accuracy_reduced_end_to_end(tmp_path, capsys):
 @pytest.mark.parametrize("argv, msg", [
     (["targeting", "--trials", "0"], "--trials"),
     (["targeting", "--methods", "nearest"], "method"),
-    (["targeting", "--p", "1.5"], "p=1.5"),
-    (["targeting", "--vmax", "3"], "v_max"),
+    (["targeting", "--p", "1.5"], "argument --p: '1.5': every value must be within 0.05 .. 0.95"),
+    (["targeting", "--vmax", "3"], "argument --vmax"),
     (["targeting", "--ablation", "nope"], "ablation"),
     (["targeting", "--set", "control.bogus=1"], "bogus"),
     (["targeting", "--workers", "0"], "--workers"),
@@ -65,10 +65,12 @@ def test_bad_arguments_are_one_line_errors(argv, msg, capsys, tmp_path):
 
 
 def test_unparseable_list_is_an_argparse_error(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["experiment", "targeting", "--p", "abc"])
-    assert e.value.code == 2
+    assert main(["experiment", "targeting", "--p", "abc"]) == 2  # main() returns argparse's status
     assert "comma-separated" in capsys.readouterr().err
+    for bad in (",", " , ", "nan", "inf,0.5"):  # issue 20: "--p ," was a StopIteration traceback
+        assert main(["experiment", "targeting", "--p", bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert "--p" in err and "Traceback" not in err, err
 
 
 def test_faults_dispatch_or_clear_message(capsys):

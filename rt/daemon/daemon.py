@@ -225,6 +225,12 @@ class Daemon:
         srv = OperatorServer(self.socket_path, self._operator)
         self._srv = srv  # answered during start-up too (status; commands refused until READY)
         self._ready = False
+        if cfg.daemon.sim_drives:  # a busy bus refuses the start before anything exists: no telemetry file, no summary
+            try:
+                self._refuse_busy_bus()
+            except BaseException:
+                srv.close()
+                raise
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
         from rt.daemon.oplink import CommandLink
@@ -277,8 +283,6 @@ class Daemon:
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
-            if cfg.daemon.sim_drives:
-                self._refuse_busy_bus()
             # every process starts together (imports, Numba kernels and model warm-up in parallel); the control
             # process warms up, then waits for the go: it configures and enables the drives (which arms their
             # heartbeat and SYNC watchdogs) only when every process that feeds it is warm (issue 14)
