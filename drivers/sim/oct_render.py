@@ -53,6 +53,9 @@ from numba import njit
 
 from rt.scan import ScanError, ScanGeometry
 
+#: layer labels over the whole width ("full", for training) or, in slices where the needle meets the ILM, only
+#: from the A-scan where it does rightwards ("from_entry": as annotators leave them; for the geometry's tests)
+LABEL_LAYERS = ("full", "from_entry")
 NO_NEEDLE = 1 << 28  # needle_rows value where a column does not see the needle
 _U = 4  # internal units per dB
 _NF = 200  # noise-floor level in internal units
@@ -65,6 +68,8 @@ _TEX_ROWS = 1024  # texture rows (power of two; rows wrap)
 _TEX_COLS = 2048  # texture columns (>= n_ascans + offset range; no wrap along a row)
 _BLOCK = 64  # A-scans per block (rows of a block outside any structure are pure noise copies)
 _SHADOW_FADE_ROWS = 250.0  # a needle this far above the image top no longer shadows (defocused beam)
+_ECHO_TAIL_ROWS = 3  # the needle echo: saturated plateau, then falls over its last rows ...
+_ECHO_TAIL_DB_PER_ROW = 6.0  # ... by this much per row
 _LABEL_VISIBLE_DB = 3.0  # a layer under the needle is labelled if its shadowed signal stays this far above noise
 
 
@@ -83,29 +88,45 @@ class Appearance:
     choroid_decay_db: float = 40.0  # dB per retina thickness below the RPE
     texture: int = 0  # pre-computed speckle texture: 0 medium grain, 1 coarse/heavier tail, 2 fine/heaviest tail
     axial_blur_rows: float = 1.0  # rows, sigma of the axial blur of the layer profile
-    needle_db: float = 12.0  # dB, needle top surface above the NFL (specular)
-    needle_echo_rows: int = 5  # rows, bright echo of the metal surface
+    needle_db: float = 16.0  # dB, needle top surface above the NFL (specular metal: saturates the display)
+    needle_echo_rows: int = 12  # rows, thickness of the saturated echo band of the metal surface
     needle_gain_var_db: float = 3.0  # dB, variation of the needle brightness along the shaft
     shadow_db: float = 40.0  # dB, attenuation of the tissue signal below the metal
+    tip_clear_um: float = 40.0  # um (lateral), the needle's end over which its shadow grows from none to full
     lateral_gain_var_db: float = 2.0  # dB, smooth signal attenuation variation across the B-scan
+    rolloff_db: float = 4.0  # dB, spectral-domain sensitivity roll-off from the image top to its bottom
+    rpe_db: float = 2.0  # dB, RPE band level relative to the NFL (the brightest outer band)
+    rpe_width: float = 0.07  # 1 (of the retina thickness), RPE / Bruch band thickness
+    ez_db: float = -8.0  # dB, the band above the RPE (ellipsoid zone) relative to the RPE band: dimmer
+    ez_gap: float = 0.05  # 1 (of the thickness), dark gap between the ellipsoid zone and the RPE's top edge
+    band_jitter_db: float = 0.0  # dB, random per-band level perturbation of the inner retina (std)
+    band_seed: int = 0  # seed of that perturbation (and of the band-edge jitter)
 
     RANGES = {
-        "snr_db": (18.0, 40.0),
-        "gain_db": (-6.0, 6.0),
+        "snr_db": (16.0, 42.0),
+        "gain_db": (-8.0, 8.0),
         "display_range_db": (28.0, 50.0),
         "black_offset_db": (-10.0, 4.0),
         "gamma": (0.7, 1.4),
-        "band_contrast": (0.5, 1.5),
-        "retina_atten_db": (1.0, 14.0),
+        "band_contrast": (0.4, 1.8),
+        "retina_atten_db": (0.0, 16.0),
         "choroid_db": (-14.0, 0.0),
         "choroid_decay_db": (20.0, 60.0),
         "texture": (0, 2),
-        "axial_blur_rows": (0.3, 3.0),
-        "needle_db": (3.0, 20.0),
-        "needle_echo_rows": (2, 12),
+        "axial_blur_rows": (0.3, 3.5),
+        "needle_db": (6.0, 45.0),
+        "needle_echo_rows": (6, 20),
         "needle_gain_var_db": (0.0, 8.0),
-        "shadow_db": (20.0, 60.0),
-        "lateral_gain_var_db": (0.0, 6.0),
+        "shadow_db": (25.0, 60.0),
+        "tip_clear_um": (0.0, 150.0),
+        "lateral_gain_var_db": (0.0, 8.0),
+        "rolloff_db": (0.0, 10.0),
+        "rpe_db": (-2.0, 6.0),
+        "rpe_width": (0.04, 0.11),
+        "ez_db": (-16.0, -4.0),
+        "ez_gap": (0.01, 0.10),
+        "band_jitter_db": (0.0, 4.0),
+        "band_seed": (0, 65535),
     }
 
     def __post_init__(self) -> None:
@@ -123,11 +144,22 @@ class Appearance:
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "Appearance":
+        """Domain randomisation: every field uniform over its range, except: the needle echo thickness
+        ~ N(12, 3) rows clipped to its range; the needle at least 2-8 dB above the display's white (a metal
+        surface saturates the detector) in 90 % of frames; the SNR at least 0.55 of the display range (the
+        retina recognisable); the ellipsoid zone dimmer than the RPE band by at least 4 dB."""
         kw = {}
         for f in fields(cls):
             lo, hi = cls.RANGES[f.name]
             kw[f.name] = int(rng.integers(lo, hi + 1)) if f.type in ("int", int) else float(rng.uniform(lo, hi))
         kw["snr_db"] = max(kw["snr_db"], kw["display_range_db"] * 0.55)  # keep the retina recognisable
+        lo, hi = cls.RANGES["needle_echo_rows"]
+        kw["needle_echo_rows"] = int(min(max(round(rng.normal(12.0, 3.0)), lo), hi))
+        if rng.random() < 0.9:
+            white = kw["black_offset_db"] + kw["display_range_db"]  # dB above the noise floor
+            need = white - (kw["snr_db"] + kw["gain_db"]) + rng.uniform(2.0, 8.0)
+            lo, hi = cls.RANGES["needle_db"]
+            kw["needle_db"] = float(min(max(kw["needle_db"], need), hi))
         return cls(**kw)
 
     def replace(self, **kw) -> "Appearance":
@@ -137,7 +169,8 @@ class Appearance:
         return asdict(self)
 
 
-# Retina reflectivity profile: (relative depth start, end, level dB relative to the NFL peak). 0 ILM, 1 RPE.
+# Inner-retina reflectivity profile: (relative depth start, end, level dB relative to the NFL peak). 0 ILM,
+# 1 RPE. The outer retina (ELM, ellipsoid zone, RPE) is built per appearance in ``_profile``.
 _BANDS = (
     (0.00, 0.03, 0.0),  # ILM / NFL surface, brightest
     (0.03, 0.12, -3.0),  # NFL
@@ -145,14 +178,32 @@ _BANDS = (
     (0.22, 0.32, -5.0),  # IPL
     (0.32, 0.42, -13.0),  # INL (dark)
     (0.42, 0.49, -7.0),  # OPL
-    (0.49, 0.71, -15.0),  # ONL (dark)
-    (0.71, 0.74, -8.0),  # ELM
-    (0.74, 0.80, -14.0),  # inner segments
-    (0.80, 0.85, -1.0),  # ellipsoid zone (bright)
-    (0.85, 0.93, -11.0),  # outer segments
-    (0.93, 1.00, -6.0),  # interdigitation
-    (1.00, 1.07, 1.0),  # RPE / Bruch complex (bright; its top edge is the RPE surface)
+    (0.49, 1.00, -15.0),  # ONL and photoreceptor segments (dark), down to the RPE
 )
+_ELM_DB = -10.0  # dB, the thin external limiting membrane (dimmer than the ellipsoid zone)
+_EZ_WIDTH = 0.035  # 1 (of the thickness), ellipsoid zone thickness
+
+
+def _profile(rel: np.ndarray, ap: "Appearance") -> np.ndarray:
+    """Retina reflectivity (dB relative to the NFL peak) against relative depth ``rel`` (0 ILM, 1 RPE top) for
+    appearance ``ap``, before attenuation and blur: the inner bands (levels scaled by ``band_contrast``,
+    jittered by ``band_jitter_db``, edges by up to +/-0.015), a thin ELM, the ellipsoid zone ``ez_gap`` above
+    the RPE and ``ez_db`` below the RPE band's level, the RPE band (``rpe_db``, ``rpe_width``: the brightest
+    band below the ONL, its top edge the RPE surface), then nothing (the choroid is added by the caller)."""
+    jr = np.random.default_rng([0xBA4D, int(ap.band_seed)])
+    prof = np.full(rel.shape, -30.0)
+    jit = jr.normal(0.0, 1.0, len(_BANDS)) * ap.band_jitter_db
+    edge = jr.uniform(-0.015, 0.015, len(_BANDS)) * (ap.band_jitter_db > 0)
+    for k, (r0, r1, lvl) in enumerate(_BANDS):
+        a = 0.0 if k == 0 else r0 + edge[k]
+        prof[(rel >= a) & (rel < r1)] = (lvl + jit[k]) * ap.band_contrast
+    ez1 = 1.0 - ap.ez_gap
+    ez0 = ez1 - _EZ_WIDTH
+    elm = ez0 - 0.05
+    prof[(rel >= elm) & (rel < elm + 0.015)] = _ELM_DB * ap.band_contrast
+    prof[(rel >= ez0) & (rel < ez1)] = ap.rpe_db + ap.ez_db
+    prof[(rel >= 1.0) & (rel < 1.0 + ap.rpe_width)] = ap.rpe_db
+    return prof
 
 
 def _texture(rng: np.random.Generator, sig_ax: float, sig_lat: float, k_shape: float) -> np.ndarray:
@@ -186,8 +237,10 @@ def texture(i: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl, gain_var, phase, shadow_db):
-    """Needle top row per column, brightness variation (units) and shadow attenuation level (0.._NLEV-1)."""
+def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl, gain_var, phase, shadow_db, clear_m):
+    """Needle top row per column, brightness variation (units) and shadow attenuation level (0.._NLEV-1); the
+    shadow grows linearly from none at the tip to full ``clear_m`` (m, lateral) behind it (the A-scans under
+    the needle's end cross only its thin bevelled tip)."""
     ns, na = ntop.shape
     ta = sa / ca
     half = 0.5 * (xs[1] - xs[0]) if na > 1 else 0.0  # the tip's nearest A-scan still shows it
@@ -221,6 +274,8 @@ def _needle_rows(tips, ys, xs, radius, ca, sa, axial, n_rows, ntop, ngain_u, lvl
                     f = 1.0 + r / _SHADOW_FADE_ROWS
                     if f < 0.0:
                         f = 0.0
+                if clear_m > 0.0 and x > ex - clear_m:
+                    f *= max(ex - x, 0.0) / clear_m
                 lvl[s, a] = min(int(f * shadow_db / _LEV_DB + 0.5), _NLEV - 1)
             else:
                 ntop[s, a] = NO_NEEDLE
@@ -304,7 +359,8 @@ def _render(img, ilm, kscale, ntop, ngain, lvl, lvc, lut, ext_rel, full_lvl, npe
             r1 = min(nt + n_echo, nr)
             for row in range(r0, r1):
                 nd = row - nt
-                hv = npeak + ngain[s, a] - nslope * max(nd - 1, 0) + np.int32(spk[(row + oy) & MR, a + ox]) // 2
+                hv = npeak + ngain[s, a] - nslope * max(nd - (n_echo - _ECHO_TAIL_ROWS), 0) + np.int32(
+                    spk[(row + oy) & MR, a + ox]) // 2
                 hv = max(0, min(hv, 1023))
                 img[s, row, a] = tone[hv]
 
@@ -319,12 +375,25 @@ def _tone_map(tex, base, tone, out):
 
 
 @njit(cache=True, nogil=True)
-def _labels(lab, ilm, rpe, ntop, lvl, label_lvl, band):
+def _labels(lab, ilm, rpe, ntop, lvl, label_lvl, band, from_entry):
     ns, nr, na = lab.shape
     lab[:] = 0
     for s in range(ns):
+        a_first = 0
+        if from_entry:
+            # as annotators leave them: no layer labels left of where the needle's top meets the ILM
+            for a in range(na):
+                nt = ntop[s, a]
+                if nt != NO_NEEDLE and nt >= int(math.floor(ilm[s, a] + 0.5)):
+                    a_first = a
+                    break
         for a in range(na):
             nt = ntop[s, a]
+            if a < a_first:
+                if nt != NO_NEEDLE and 0 <= nt < nr:
+                    for r in range(nt, min(nt + band, nr)):
+                        lab[s, r, a] = 1
+                continue
             lim = nr
             if nt != NO_NEEDLE:
                 if 0 <= nt < nr:
@@ -350,7 +419,7 @@ class OctRenderer:
 
     def __init__(self, geom: ScanGeometry, seed: int = 0, *, needle_radius_m: float = 55e-6, angle_deg: float = 45.0,
                  label_band_rows: int = 4, randomize: bool = False, appearance: Appearance | None = None,
-                 **appearance_kw):
+                 label_layers: str = "full", **appearance_kw):
         if not (10e-6 <= needle_radius_m <= 500e-6):
             raise ValueError(f"needle_radius_m={needle_radius_m} must be in [10e-6, 500e-6] m")
         if not (10.0 <= angle_deg <= 80.0):
@@ -363,6 +432,9 @@ class OctRenderer:
         self.needle_radius_m = float(needle_radius_m)
         self.angle_rad = math.radians(angle_deg)
         self.label_band_rows = int(label_band_rows)
+        if label_layers not in LABEL_LAYERS:
+            raise ValueError(f"label_layers={label_layers!r}: use one of {', '.join(LABEL_LAYERS)}")
+        self.label_layers = label_layers
         self.randomize = bool(randomize)
         base = appearance or Appearance()
         self.appearance = base.replace(**appearance_kw) if appearance_kw else base
@@ -399,13 +471,14 @@ class OctRenderer:
         if key == self._table_key:
             return
         rel = self._rel
-        prof = np.full(_NL, -30.0)
-        for r0, r1, lvl in _BANDS:
-            prof[(rel >= r0) & (rel < r1)] = lvl * ap.band_contrast
+        prof = _profile(rel, ap)
         inside = rel < 1.0
         prof[inside] -= ap.retina_atten_db * rel[inside]
-        below = rel >= 1.07
-        prof[below] = ap.choroid_db - ap.retina_atten_db - ap.choroid_decay_db * (rel[below] - 1.07)
+        rpe_end = 1.0 + ap.rpe_width
+        prof[(rel >= 1.0) & (rel < rpe_end)] -= ap.retina_atten_db
+        below = rel >= rpe_end
+        prof[below] = (min(ap.choroid_db, ap.rpe_db - 3.0) - ap.retina_atten_db
+                       - ap.choroid_decay_db * (rel[below] - rpe_end))
         sig = ap.axial_blur_rows / max(mean_thickness_rows, 10.0) * _LUT_PER_UNIT  # rows -> table entries
         if sig > 0.3:
             k = np.arange(-int(3 * sig) - 1, int(3 * sig) + 2)
@@ -429,7 +502,7 @@ class OctRenderer:
         self._label_lvl = int(min(max(math.ceil(lv_hide), 1), _NLEV))
         self._n_echo = int(ap.needle_echo_rows)
         self._npeak = int(round(_NF + _U * (ap.snr_db + ap.gain_db + ap.needle_db)))
-        self._nslope = int(round(_U * 14.0 / max(self._n_echo, 1)))
+        self._nslope = int(round(_U * _ECHO_TAIL_DB_PER_ROW))
         v = np.arange(1024) / _U
         black = _NF / _U + ap.black_offset_db
         x = np.clip((v - black) / ap.display_range_db, 0.0, 1.0) ** ap.gamma
@@ -458,7 +531,7 @@ class OctRenderer:
         g = self.geom
         _needle_rows(tips, self._ys, self._xs, self.needle_radius_m, math.cos(self.angle_rad), math.sin(self.angle_rad),
                      g.spacing.axial_m, g.n_rows, out, np.empty_like(self._ngain), np.empty_like(self._lvl), 0.0, 0.0,
-                     self.appearance.shadow_db)
+                     self.appearance.shadow_db, self.appearance.tip_clear_um * 1e-6)
         return out
 
     def render(self, tissue, tip_xyz_m, img_out=None, lab_out=None, frame_seed=None, *, labels: bool = True):
@@ -494,13 +567,15 @@ class OctRenderer:
         tips = self._tips_array(tips_xyz_m)
         _needle_rows(tips, self._ys, self._xs, self.needle_radius_m, math.cos(self.angle_rad), math.sin(self.angle_rad),
                      g.spacing.axial_m, g.n_rows, self._ntop, self._ngain, self._lvl, ap.needle_gain_var_db,
-                     float(rng.uniform(0, 2 * math.pi)), ap.shadow_db)
+                     float(rng.uniform(0, 2 * math.pi)), ap.shadow_db, ap.tip_clear_um * 1e-6)
         # smooth lateral gain variation (vignetting, tilt-dependent reflectivity): attenuation >= 0 dB per
         # A-scan; under the needle it adds to the shadow
         ph = rng.uniform(0, 2 * math.pi, 3)
         w = self._xs / max(self._xs[-1], 1e-9)
         att = ap.lateral_gain_var_db * (0.5 + 0.3 * np.sin(2 * math.pi * 0.8 * w + ph[0])
                                         + 0.2 * np.sin(2 * math.pi * 2.1 * w + ph[1]))
+        # spectral-domain sensitivity roll-off with depth, taken at the retina's depth in each A-scan
+        att = att + ap.rolloff_db * np.clip(ilm_rows[g.n_slices // 2], 0.0, g.n_rows) / g.n_rows
         self._lvc[:] = np.round(att / _LEV_DB).astype(np.int32)[None, :]
         np.minimum(self._lvl + self._lvc, _NLEV - 1, out=self._lvl_sh)
         self._offs[:, 0] = rng.integers(0, _TEX_ROWS, size=g.n_slices)
@@ -509,5 +584,6 @@ class OctRenderer:
                 self._full_lvl, self._npeak, self._nslope, self._n_echo, texture(int(ap.texture)), self._tnoise,
                 self._offs, self._tone, self._blo, self._bhi)
         if lab_out is not None:
-            _labels(lab_out, ilm_rows, rpe_rows, self._ntop, self._lvl, self._label_lvl, self.label_band_rows)
+            _labels(lab_out, ilm_rows, rpe_rows, self._ntop, self._lvl, self._label_lvl, self.label_band_rows,
+                    self.label_layers == "from_entry")
         return img_out, lab_out

@@ -89,11 +89,11 @@ class EyeParams:
 
     #: plausible ranges (lo, hi) used by ``sample`` and ``validate``
     RANGES = {
-        "ilm_center_z_m": (110 * _ROW, 260 * _ROW),
-        "thickness_m": (110 * _ROW, 200 * _ROW),
+        "ilm_center_z_m": (90 * _ROW, 300 * _ROW),
+        "thickness_m": (100 * _ROW, 260 * _ROW),
         "thickness_slope": (-0.12, 0.12),
         "thickness_undulation": (0.0, 0.06),
-        "tilt_x": (-0.21, 0.21),
+        "tilt_x": (-0.45, 0.45),
         "tilt_y": (-0.1, 0.1),
         "curvature_m_inv": (-20.0, 130.0),
         "undulation_amp_m": (0.0, 20e-6),
@@ -107,7 +107,7 @@ class EyeParams:
         "bounce_fraction": (0.0, 0.95),
         "bounce_tau_s": (0.08, 0.6),
         "relax_tau_s": (0.8, 6.0),
-        "residual_fraction": (0.0, 0.25),
+        "residual_fraction": (0.0, 1.0),
         "friction_drag": (0.0, 0.3),
         "min_thickness_frac": (0.1, 0.5),
         "breathing_amp_m": (0.0, 500e-6),
@@ -116,9 +116,9 @@ class EyeParams:
         "heartbeat_amp_m": (0.0, 200e-6),
         "heartbeat_hz": (0.3, 4.0),
         "heartbeat_phase_rad": (0.0, 2 * math.pi),
-        "start_x_frac": (0.3, 0.5),
+        "start_x_frac": (0.25, 0.6),
         "start_height_m": (200e-6, 400e-6),
-        "needle_y_m": (-40e-6, 40e-6),
+        "needle_y_m": (-60e-6, 60e-6),
     }
 
     def __post_init__(self) -> None:
@@ -133,14 +133,31 @@ class EyeParams:
             lo, hi = self.RANGES[f.name]
             if not (lo <= v <= hi):
                 raise ValueError(f"EyeParams.{f.name}={v!r} is out of range [{lo:.6g}, {hi:.6g}]")
+        if self.bounce_fraction + self.residual_fraction > 1.0 + 1e-12:
+            raise ValueError(f"EyeParams.bounce_fraction + residual_fraction = "
+                             f"{self.bounce_fraction + self.residual_fraction:.6g} must be <= 1 (parts of one dent)")
 
     @classmethod
     def default(cls) -> "EyeParams":
         return cls()
 
+    #: probability that a sampled eye's ILM stays hooked onto the shaft after puncture (little bounce-back, most
+    #: of the dent held by friction: the ILM bends down and ends at the needle where it entered)
+    P_HOOKED = 0.35
+    #: probability of a swollen (oedematous) retina, 190-250 rows thick
+    P_SWOLLEN = 0.06
+    #: reference scan used to keep sampled layers in view: rows, A-scans, axial and lateral spacing (m)
+    _REF_ROWS, _REF_WIDTH_M = 1024, 4.0e-3
+
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "EyeParams":
-        """A random eye within plausible ranges, calibrated to DESIGN.md sec. 6 (motion stays off)."""
+        """A random eye within plausible ranges, calibrated to DESIGN.md sec. 6 (motion stays off).
+
+        Shapes of the real annotations that it produces often enough to train and test on: thickness 10-90 %
+        ~130-170 rows (``P_SWOLLEN`` of eyes 190-250 rows); ILM tilts up to ~0.45 (~270 rows over 600 A-scans),
+        kept so that both layers stay inside the reference scan; in ``P_HOOKED`` of eyes the ILM stays hooked
+        onto the shaft after the puncture; the needle's slice offset up to 45 um, so that with the 110 um needle
+        it is absent from 0, 1 or 2 of the five slices."""
         u = rng.uniform
         R = cls.RANGES
 
@@ -148,14 +165,37 @@ class EyeParams:
             lo, hi = R[name]
             return float(min(max(v, lo), hi))
 
+        ilm_c = clip("ilm_center_z_m", rng.normal(180, 28) * _ROW)  # edges higher: median ~172
+        if rng.random() < cls.P_SWOLLEN:
+            th = clip("thickness_m", u(190, 250) * _ROW)
+        else:
+            th = clip("thickness_m", 148 * _ROW * math.exp(rng.normal(0.0, 0.1)))
+        curv = u(-10.0, 120.0)
+        tilt = clip("tilt_x", rng.normal(0, 0.12))
+        # keep the layers in view: ILM >= 15 rows from the top, RPE >= 100 rows above the bottom, at the edges
+        half = 0.5 * cls._REF_WIDTH_M
+        for _ in range(20):
+            edges = [ilm_c + tilt * d - 0.5 * curv * d * d for d in (-half, half)]
+            if min(edges) >= 15 * _ROW and max(edges) + 1.15 * th <= (cls._REF_ROWS - 100) * _ROW:
+                break
+            tilt *= 0.85
+        hooked = rng.random() < cls.P_HOOKED
+        if hooked:
+            bounce = u(0.0, 0.3)
+            resid = u(0.6, 1.0 - bounce)
+            drag = u(0.1, 0.3)
+        else:
+            bounce = u(0.5, 0.85)
+            resid = u(0.0, 0.2)
+            drag = u(0.0, 0.2)
         return cls(
-            ilm_center_z_m=clip("ilm_center_z_m", rng.normal(180, 28) * _ROW),  # edges higher: median ~172
-            thickness_m=clip("thickness_m", 148 * _ROW * math.exp(rng.normal(0.0, 0.065))),
+            ilm_center_z_m=ilm_c,
+            thickness_m=th,
             thickness_slope=clip("thickness_slope", rng.normal(0, 0.05)),
             thickness_undulation=u(0.0, 0.05),
-            tilt_x=clip("tilt_x", rng.normal(0, 0.08)),
+            tilt_x=tilt,
             tilt_y=clip("tilt_y", rng.normal(0, 0.03)),
-            curvature_m_inv=u(-10.0, 120.0),
+            curvature_m_inv=curv,
             undulation_amp_m=u(0.0, 15e-6),
             undulation_wavelength_m=u(0.8e-3, 3e-3),
             undulation_phase_rad=u(0, 2 * math.pi),
@@ -164,17 +204,17 @@ class EyeParams:
             hook_sharpness=u(0.2, 1.0),
             rpe_coupling=u(0.04, 0.2),
             rpe_width_factor=u(1.5, 2.8),
-            bounce_fraction=u(0.5, 0.85),
+            bounce_fraction=bounce,
             bounce_tau_s=u(0.1, 0.5),
             relax_tau_s=u(1.0, 5.0),
-            residual_fraction=u(0.0, 0.2),
-            friction_drag=u(0.0, 0.2),
+            residual_fraction=resid,
+            friction_drag=drag,
             min_thickness_frac=0.25,
             breathing_phase_rad=u(0, 2 * math.pi),
             heartbeat_phase_rad=u(0, 2 * math.pi),
-            start_x_frac=u(0.35, 0.48),
+            start_x_frac=u(0.3, 0.55),
             start_height_m=u(200e-6, 400e-6),
-            needle_y_m=u(-35e-6, 35e-6),
+            needle_y_m=u(-45e-6, 45e-6),
         )
 
     def replace(self, **kw) -> "EyeParams":

@@ -142,7 +142,7 @@ class SimWorld:
 
 
 def random_scene(geom, rng: np.random.Generator, renderer: OctRenderer, img_out=None, lab_out=None, *,
-                 angle_deg: float = 45.0, speed_m_s: float = 0.3e-3, max_rel_depth: float = 0.9):
+                 angle_deg: float = 45.0, speed_m_s: float = 0.3e-3, max_rel_depth: float = 0.98):
     """One random training frame: a random eye (``EyeParams.sample``), the needle advanced at ``speed_m_s``
     from its start to a random point between 60 um before the rest ILM and ``max_rel_depth`` (so that
     outside, denting, just punctured / bouncing back and inside states all occur), rendered with

@@ -8,9 +8,12 @@ eye (``EyeParams.sample``) with the needle in one of four poses:
 * ``above``    — tip 5 .. 600 um above the rest ILM (no contact),
 * ``pressing`` — tip below the rest ILM by 0 .. 98 % of the puncture depth (the ILM dented, not punctured),
 * ``inside``   — punctured, tip at relative depth 0.02 .. 0.95 between ILM and RPE, 0.01 .. 5 s after the
-  puncture (so the dent is anywhere between just-recoiling and relaxed),
+  puncture (so the dent is anywhere between just-recoiling and relaxed); the puncture is where the needle's
+  axis through the final tip crosses the dented ILM, so the ILM's hook sits on the shaft,
+* ``deep``     — as ``inside`` at relative depth 0.7 .. 0.98 (the shapes of deep real insertions: the ILM
+  hooked onto the shaft 30-60 A-scans behind the tip, the RPE visible under the needle's end),
 * ``trajectory`` — ``drivers.sim.world.random_scene``: the needle driven along its axis at 0.3 mm/s from its
-  start to a random point between 60 um above the ILM and relative depth 0.9 (physically consistent dent,
+  start to a random point between 60 um above the ILM and relative depth 0.98 (physically consistent dent,
   puncture, bounce-back and shaft friction).
 
 The tip's lateral position is uniform over 15 .. 85 % of the B-scan width and its slice offset within
@@ -36,8 +39,8 @@ import numpy as np
 from rt.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
 from rt.segmenter import pool_s2d
 
-KINDS = ("none", "above", "pressing", "inside", "trajectory")
-KIND_P = (0.12, 0.18, 0.15, 0.15, 0.40)
+KINDS = ("none", "above", "pressing", "inside", "deep", "trajectory")
+KIND_P = (0.10, 0.15, 0.13, 0.14, 0.10, 0.38)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -98,12 +101,24 @@ def _place_needle(rng, tissue, kind: str, geom: ScanGeometry) -> np.ndarray:
         tip = np.array([x, y, ilm + rng.uniform(0.0, 0.98) * p.puncture_depth_m])
         tissue.advance(0.0, tip)
         return tip
-    # inside: puncture, then move to a relative depth after a random time
-    tissue.advance(0.0, np.array([x, y, ilm + 1.01 * p.puncture_depth_m]))
+    # inside / deep: puncture where the axis through the final tip crosses the ILM, wait, then advance along
+    # the axis to the final tip (the ILM's hook stays where the needle entered)
+    rel = rng.uniform(0.7, 0.98) if kind == "deep" else rng.uniform(0.02, 0.95)
+    ca, sa = math.cos(tissue.angle_rad), math.sin(tissue.angle_rad)
+    i0, r0 = (float(v) for v in tissue.rest_z(x, y))
+    z_end = i0 + rel * (r0 - i0)  # first guess (rest layers); refined below on the dented layers
+    d = 0.0
+    for _ in range(4):  # hole on the axis at depth (rest ILM + puncture depth): fixed point in the travel d
+        xh = x - d * ca
+        zh = float(tissue.rest_z(xh, y)[0]) + tissue.eye_motion(0.0) + 1.01 * p.puncture_depth_m
+        d = max((z_end - zh) / sa, 0.0)
+    hole = np.array([x - d * ca, y, z_end - d * sa])
+    tissue.advance(0.0, hole)
     t = rng.uniform(0.01, 5.0)
-    tissue.advance(t, np.array([x, y, ilm + 1.01 * p.puncture_depth_m]))
+    tissue.advance(t, hole)
     zi, zr = tissue.layer_z(x, y)
-    tip = np.array([x, y, zi + rng.uniform(0.02, 0.95) * (zr - zi)])
+    z = zi + rel * (zr - zi)
+    tip = hole + np.array([ca, 0.0, sa]) * max((z - hole[2]) / sa, 0.0)
     tissue.advance(t + 1e-3, tip)
     return tip
 
