@@ -186,7 +186,7 @@ class EyeParams:
             drag = u(0.1, 0.3)
         else:
             bounce = u(0.5, 0.85)
-            resid = u(0.0, 0.2)
+            resid = u(0.0, min(0.2, 1.0 - bounce))
             drag = u(0.0, 0.2)
         return cls(
             ilm_center_z_m=ilm_c,
