@@ -402,16 +402,19 @@ def _labels(lab, ilm, rpe, ntop, lvl, label_lvl, band, from_entry):
                         lab[s, r, a] = 1
                 if lvl[s, a] >= label_lvl:
                     lim = max(min(nt, nr), 0)
+            # layer bands never overwrite the needle's (priority needle > layers, as in the coarse labels)
             ir = int(math.floor(ilm[s, a] + 0.5))
             if 0 <= ir < lim:
                 e = min(ir + band, lim)
                 for r in range(ir, e):
-                    lab[s, r, a] = 2
+                    if lab[s, r, a] != 1:
+                        lab[s, r, a] = 2
             rr = int(math.floor(rpe[s, a] + 0.5))
             if 0 <= rr < lim:
                 e = min(rr + band, lim)
                 for r in range(rr, e):
-                    lab[s, r, a] = 3
+                    if lab[s, r, a] != 1:
+                        lab[s, r, a] = 3
 
 
 class OctRenderer:
