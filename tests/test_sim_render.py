@@ -72,9 +72,14 @@ def test_shadow_hides_layers_under_the_shaft(renderer):
     in_img = (ntop[s] != NO_NEEDLE) & (ntop[s] >= 0)
     cols = np.nonzero(in_img)[0]
     assert cols.size > 100
-    for a in cols:
+    # the shaft proper (behind the needle's thin end, ``tip_clear_um`` = 40 um = 10 A-scans) hides the layers
+    clear = int(math.ceil(renderer.appearance.tip_clear_um * 1e-6 / G.spacing.lateral_m))
+    for a in cols[:-clear - 1]:
         below = lab[s, ntop[s, a]:, a]
         assert not np.isin(below, (LABEL_ILM, LABEL_RPE)).any()
+    # the A-scans under the needle's end cross only its thin tip: the RPE is seen (and labelled) there
+    end = cols[-3:]
+    assert all((lab[s, ntop[s, a]:, a] == LABEL_RPE).any() for a in end)
     # the image is dark (noise only) under the shaft where the retina would be, bright beside it
     a = cols[len(cols) // 2]
     ilm = np.empty((5, 1000))
@@ -187,14 +192,14 @@ def test_render_cost_generous_bound(renderer):
 
 def test_weak_shadow_shows_and_labels_the_layers_under_the_needle():
     t, tip = state(500e-6)
-    r = OctRenderer(G, seed=2, shadow_db=20.0, snr_db=38.0)
+    r = OctRenderer(G, seed=2, shadow_db=25.0, snr_db=40.0)
     img, lab = r.render(t, tip)
     ntop = r.needle_rows(tip)
     s = t.ground_truth().tip_slice
     cols = np.nonzero((ntop[s] != NO_NEEDLE) & (ntop[s] >= 0))[0]
     fr = first_rows(lab, LABEL_RPE)[s, cols]
     assert (fr >= 0).mean() > 0.9  # visible through a weak shadow -> labelled
-    strong = OctRenderer(G, seed=2)  # default: 40 dB shadow hides everything
+    strong = OctRenderer(G, seed=2, tip_clear_um=0.0)  # 40 dB shadow up to the very tip hides everything
     _, lab2 = strong.render(t, tip)
     assert (first_rows(lab2, LABEL_RPE)[s, cols] >= 0).mean() == 0.0
 

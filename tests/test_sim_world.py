@@ -120,7 +120,7 @@ def test_random_scene_for_training_is_deterministic_and_varied():
     for _ in range(2):
         r = OctRenderer(g, seed=0, randomize=True)
         rng = np.random.default_rng(5)
-        out.append([random_scene(g, rng, r) for _ in range(12)])
+        out.append([random_scene(g, rng, r) for _ in range(16)])
     phases = set()
     for (i1, l1, g1), (i2, l2, g2) in zip(*out):
         assert np.array_equal(i1, i2) and np.array_equal(l1, l2) and g1 == g2

@@ -402,15 +402,17 @@ def _labels(lab, ilm, rpe, ntop, lvl, label_lvl, band, from_entry):
                         lab[s, r, a] = 1
                 if lvl[s, a] >= label_lvl:
                     lim = max(min(nt, nr), 0)
-            # layer bands never overwrite the needle's (priority needle > layers, as in the coarse labels)
+            # a layer whose surface lies inside the needle's band (in contact with the metal) is not labelled in
+            # that A-scan, and layer bands never overwrite the needle's: the first row of every class stays exact
+            nb0 = nt if nt != NO_NEEDLE else -(1 << 30)
             ir = int(math.floor(ilm[s, a] + 0.5))
-            if 0 <= ir < lim:
+            if 0 <= ir < lim and not (nb0 <= ir < nb0 + band):
                 e = min(ir + band, lim)
                 for r in range(ir, e):
                     if lab[s, r, a] != 1:
                         lab[s, r, a] = 2
             rr = int(math.floor(rpe[s, a] + 0.5))
-            if 0 <= rr < lim:
+            if 0 <= rr < lim and not (nb0 <= rr < nb0 + band):
                 e = min(rr + band, lim)
                 for r in range(rr, e):
                     if lab[s, r, a] != 1:
