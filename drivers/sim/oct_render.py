@@ -201,6 +201,9 @@ def _profile(rel: np.ndarray, ap: "Appearance") -> np.ndarray:
     ez0 = ez1 - _EZ_WIDTH
     elm = ez0 - 0.05
     prof[(rel >= elm) & (rel < elm + 0.015)] = _ELM_DB * ap.band_contrast
+    # nothing between the OPL and the RPE is brighter than the ellipsoid zone (itself >= 4 dB under the RPE)
+    outer = (rel >= 0.49) & (rel < 1.0)
+    prof[outer] = np.minimum(prof[outer], ap.rpe_db + ap.ez_db)
     prof[(rel >= ez0) & (rel < ez1)] = ap.rpe_db + ap.ez_db
     prof[(rel >= 1.0) & (rel < 1.0 + ap.rpe_width)] = ap.rpe_db
     return prof
