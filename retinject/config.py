@@ -61,6 +61,9 @@ SCHEMA: dict[str, list[Key]] = {
         Key("needle_diameter_um", float, 110.0, "outer diameter of the simulated needle (38-41 G subretinal cannula ~100-130 um)", 30.0, 800.0, "um", "needle_diameter", _UM),
         Key("randomize_appearance", bool, False, "draw the OCT appearance (gain, contrast, speckle, blur ...) anew for every frame"),
         Key("label_band_rows", int, 4, "thickness of each rendered label band (starts at the surface row)", 1, 16, "rows"),
+        Key("label_layers", str, "full", "layer labels over the whole width (full), or in slices where the needle meets the ILM only from "
+            "there rightwards, as annotators leave them (from_entry; for the geometry's tests, not for training)",
+            choices=("full", "from_entry")),
     ],
     "segmenter": [
         Key("model", str, "models/onnx/segmenter.onnx", "ONNX model path (relative to the repository/package root or absolute)"),

@@ -33,13 +33,15 @@ def test_targeting_reduced_end_to_end(tmp_path, capsys):
 
 
 def test_accuracy_reduced_end_to_end(tmp_path, capsys):
-    rc = main(["experiment", "accuracy", "--frames", "3", "--labels", "truth", "--out", str(tmp_path), "--json"])
+    rc = main(["experiment", "accuracy", "--frames", "4", "--labels", "truth", "--out", str(tmp_path), "--json"])
     out = capsys.readouterr().out
     assert rc == 0
     s = _last_json(out)
-    assert set(s["phases"]) >= {"outside", "border", "inside", "all"}
+    assert set(s["phases"]) >= {"outside", "border", "inside", "deep", "all"}
     allp = s["phases"]["all"]
-    assert allp["n"] == 3 and allp["found"] >= 2
+    assert allp["n"] == 4 and allp["found"] >= 3
+    deep = s["phases"]["deep"]  # the fourth sample is drawn deep (relative depth >= 0.72)
+    assert deep["n"] >= 1 and deep["n"] <= s["phases"]["inside"]["n"]
     assert allp["tip"]["abs_mean"] < 20.0 and allp["ilm"]["abs_mean"] < 30.0
     assert (tmp_path / "accuracy_table.csv").exists() and (tmp_path / "accuracy.json").exists()
     assert "paper" in out

@@ -50,9 +50,10 @@ def test_sampled_eyes_cover_the_measured_ranges():
         assert 40e-6 <= p.puncture_depth_m <= 150e-6
         assert p.rpe_coupling < 0.3
     q10, q25, q50, q75, q90 = np.percentile(th, [10, 25, 50, 75, 90])
-    assert 142 <= q50 <= 154 and 133 <= q25 and q75 <= 162 and 125 <= q10 and q90 <= 178
+    assert 142 <= q50 <= 154 and 133 <= q25 and q75 <= 164 and 125 <= q10 and q90 <= 180
     assert 160 <= np.median(ilm_rows) <= 185
-    assert max(tilt_rows) > 150 and max(tilt_rows) < 330  # tilts up to ~250 rows across the scan
+    assert max(tilt_rows) > 250 and max(tilt_rows) < 420  # tilts up to ~250 rows and more across the scan
+    # (tests/test_sim_shapes.py checks the rest of the real shapes)
 
 
 def test_params_validated_with_the_field_named():

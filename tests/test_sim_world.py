@@ -90,6 +90,7 @@ def test_needle_labels_track_the_moving_tip():
     ("sim.needle_diameter_um=5", "sim.needle_diameter_um"),
     ("sim.breathing_amp_um=-3", "sim.breathing_amp_um"),
     ("sim.label_band_rows=0", "sim.label_band_rows"),
+    ("sim.label_layers=left", "sim.label_layers"),
     ("sim.randomize_appearance=3", "true or false"),
     ("sim.bogus=1", "unknown key sim.bogus"),
 ])
@@ -101,8 +102,10 @@ def test_bad_sim_config_rejected(override, needle):
 
 def test_config_reaches_the_world():
     cfg = load_config(overrides=["sim.frame_period_ms=50", "sim.breathing_amp_um=40", "sim.bounce_back=false",
-                                 "sim.needle_diameter_um=200", "scan.n_ascans=500", "scan.lateral_um=8"])
+                                 "sim.needle_diameter_um=200", "scan.n_ascans=500", "scan.lateral_um=8",
+                                 "sim.label_layers=from_entry"])
     w = SimWorld(cfg)
+    assert w.renderer.label_layers == "from_entry"
     assert w.frame_period_ns == 50_000_000
     assert w.params.breathing_amp_m == pytest.approx(40e-6) and w.params.bounce_fraction == 0.0
     assert w.renderer.needle_radius_m == pytest.approx(100e-6)

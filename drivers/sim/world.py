@@ -70,7 +70,7 @@ class SimWorld:
         angle = cfg.robot.insertion_angle_deg
         self.tissue = Tissue(params, self.geom, angle_deg=angle)
         self.renderer = OctRenderer(self.geom, seed=self.seed, needle_radius_m=0.5 * sim.needle_diameter,
-                                    angle_deg=angle, label_band_rows=sim.label_band_rows,
+                                    angle_deg=angle, label_band_rows=sim.label_band_rows, label_layers=sim.label_layers,
                                     randomize=sim.randomize_appearance)
         self.frame_period_ns = int(round(sim.frame_period * 1e9))
         ns = self.geom.n_slices

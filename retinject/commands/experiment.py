@@ -42,7 +42,7 @@ def _processing(s: str):
 def add_arguments(p) -> None:
     sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     a = sub.add_parser("accuracy", help="Table I: tip, ILM and RPE depth error per phase (outside / border / inside)")
-    a.add_argument("--frames", type=int, default=150, help="simulated B5-scans (cycled over the three phases; default 150)")
+    a.add_argument("--frames", type=int, default=150, help="simulated B5-scans (cycled over outside, border, inside, deep; default 150)")
     a.add_argument("--seed", type=int, default=0, help="first seed (sample i uses seed + i)")
     a.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",
                    help="segmentation: the ONNX model, the renderer's exact labels, or auto (model if its validation Dice >= 0.5)")
@@ -107,8 +107,8 @@ def _accuracy(args) -> int:
     from retinject.errors import UserError
     from retinject.experiments import accuracy
 
-    if args.frames < 3 or args.frames > 100000:
-        raise UserError(f"--frames {args.frames}: use 3..100000")
+    if args.frames < 4 or args.frames > 100000:
+        raise UserError(f"--frames {args.frames}: use 4..100000")
     if not 0 <= args.seed < 2**31:
         raise UserError(f"--seed {args.seed}: use 0..2^31-1")
     out = Path(args.out or "runs/experiment-accuracy")

@@ -7,11 +7,14 @@ tissue model stepping every 5 ms, until a randomly drawn state of one phase is r
 * outside: tip 15-250 um above the ILM,
 * border: pressing on the ILM, dent 5-98 % of the eye's puncture indentation (not yet through),
 * inside: through the ILM, relative depth 0.15-0.85,
+* deep: through the ILM, relative depth 0.72-0.97 (the real deep insertions: the ILM often hooked onto the
+  shaft where the needle entered, 30-60 A-scans behind the tip),
 
 then one B5-scan is acquired while the needle keeps moving (as during an insertion) and goes through the real
 perception (``rt.perception.Perception``: the ONNX segmenter, or the renderer's exact labels with
 ``labels="truth"``, then the Numba geometry). The phase of a sample is the simulator's ground-truth phase at
-the frame's mid-acquisition (``GroundTruth.phase``), not the drawn one.
+the frame's mid-acquisition (``GroundTruth.phase``), not the drawn one; the "deep" row holds every punctured sample
+whose true relative depth is >= ``DEEP_REL_DEPTH`` (0.7), whatever was drawn (they are also in "inside").
 
 Errors (estimate - truth, reported as |error| mean +/- std and p95 in um, plus the signed mean = bias):
 tip depth against the tip while the tip slice was acquired; ILM and RPE depth at the estimated tip A-scan of the
@@ -33,6 +36,8 @@ import numpy as np
 from retinject.experiments.lockstep import frame_errors, model_available, paper_fill, resolve_labels, world_layers
 
 PHASES = ("outside", "border", "inside")
+DRAWN = PHASES + ("deep",)  # the states drawn in turn
+DEEP_REL_DEPTH = 0.7  # the "deep" row: punctured, true relative depth >= this
 
 #: Table I of the paper (ex-vivo porcine eyes), overall, um (mean +/- std), from DESIGN.md sec. 1.
 PAPER_TABLE1 = {"tip": (10.7, 13.7), "ilm": (18.2, 16.3), "rpe": (26.5, 44.0)}
@@ -56,6 +61,10 @@ def _drive_to(world, rng, phase: str, v_m_s: float, dt_s: float = 0.005, t_max_s
     elif phase == "border":
         f = rng.uniform(0.05, 0.98)
         cond = lambda gt: (not gt.punctured) and gt.indentation_m >= f * p.puncture_depth_m
+    elif phase == "deep":
+        r = rng.uniform(0.72, 0.97)
+        cond = lambda gt: gt.punctured and gt.rel_depth >= r
+        t_max_s = max(t_max_s, 30.0)  # a thick retina at 0.1 mm/s: ~1.7 mm of travel
     else:
         r = rng.uniform(0.15, 0.85)
         cond = lambda gt: gt.punctured and gt.rel_depth >= r
@@ -121,8 +130,8 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
     from retinject.config import load_config
     from retinject.experiments.lockstep import _perception
 
-    if frames < 3:
-        raise ValueError(f"--frames {frames}: need at least 3 (one per phase)")
+    if frames < len(DRAWN):
+        raise ValueError(f"--frames {frames}: need at least {len(DRAWN)} (one per drawn phase)")
     if labels not in ("auto", "model", "truth"):
         raise ValueError(f"labels {labels!r}: use auto, model or truth")
     base = cfg or load_config()
@@ -139,7 +148,7 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
     for i in range(frames):
         sd = seed + i
         rng = np.random.default_rng([sd, 0xACC])
-        drawn = PHASES[i % 3]
+        drawn = DRAWN[i % len(DRAWN)]
         world = SimWorld(base, seed=sd)
         v = rng.uniform(0.1e-3, 0.4e-3)
         t_hit, tip_of_t = _drive_to(world, rng, drawn, v)
@@ -156,6 +165,7 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
         e = frame_errors(fr, layers, rec, geom)
         row = {"seed": sd, "drawn": drawn, "phase": fr.truth.phase, "speed_mm_s": v * 1e3,
                "true_rel_depth": fr.truth.rel_depth, "true_thickness_um": fr.truth.thickness_m * 1e6,
+               "punctured": bool(fr.truth.punctured),
                "found": e is not None, "flags": int(rec["flags"])}
         if e is not None:
             row.update({"tip_err_um": e["tip_m"] * 1e6, "ilm_err_um": e["ilm_m"] * 1e6, "rpe_err_um": e["rpe_m"] * 1e6,
@@ -170,8 +180,15 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
     wall = time.perf_counter() - t0
     res = {"labels": labels, "frames": frames, "seed": seed, "wall_s": wall,
            "perception_ms_p50": float(np.median(proc_ms)), "phases": {}, "paper": PAPER_TABLE1}
-    for ph in PHASES + ("all",):
-        sel = [r for r in rows if ph == "all" or r["phase"] == ph]
+    def member(r, ph):
+        if ph == "all":
+            return True
+        if ph == "deep":
+            return r["punctured"] and r["true_rel_depth"] >= DEEP_REL_DEPTH
+        return r["phase"] == ph
+
+    for ph in PHASES + ("deep", "all"):
+        sel = [r for r in rows if member(r, ph)]
         found = [r for r in sel if r["found"]]
         d = {"n": len(sel), "found": len(found)}
         for q in ("tip", "ilm", "rpe", "thickness"):
@@ -182,7 +199,7 @@ def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | 
         res["phases"][ph] = d
     res["shadow"] = {k: _stats(v) for k, v in shadow.items()}
     res["targets"] = {ph: all((res["phases"][ph][q]["abs_mean"] or 1e9) <= TARGET_MEAN_UM for q in ("tip", "ilm", "rpe"))
-                      for ph in PHASES if res["phases"][ph]["found"]}
+                      for ph in PHASES + ("deep",) if res["phases"][ph]["found"]}
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         with (out_dir / "accuracy_samples.csv").open("w", newline="") as f:
