@@ -3,7 +3,7 @@
 API (stable)::
 
     r = OctRenderer(geom, seed=0, needle_radius_m=55e-6, angle_deg=45.0, label_band_rows=4,
-                    randomize=False, appearance=None, **appearance_fields)
+                    randomize=False, appearance=None, label_layers="full", **appearance_fields)
     img, lab = r.render(tissue, tip_xyz_m, img_out=None, lab_out=None, frame_seed=None, labels=True)
     img, lab = r.render_layers(ilm_rows, rpe_rows, tips_xyz_m, img_out=None, lab_out=None, frame_seed=None)
     r.needle_rows(tips_xyz_m)           # (n_slices, n_ascans) int32 needle top rows, NO_NEEDLE where absent
@@ -18,22 +18,30 @@ the same seed and the same calls give identical frames.
 
 Image model (log-intensity, 1 internal unit = 0.25 dB). The deterministic part is a per-frame table of the
 retina's reflectivity against relative depth (0 = ILM, 1 = RPE): a bright nerve-fibre layer under the ILM,
-alternating plexiform (brighter) / nuclear (darker) bands, ELM, bright ellipsoid zone, bright RPE whose top
-edge is the RPE surface, the choroid decaying below; attenuation with depth; axial blur (Gaussian over the
-table); the noise floor added in the linear domain; tissue under the needle attenuated by ``shadow_db``
-(shadow: no signal below the metal; a needle far above the image top shadows less, defocused beam). The random
+alternating plexiform (brighter) / nuclear (darker) bands (levels and edges jittered per frame by
+``band_jitter_db``), a thin ELM, a dimmer ellipsoid zone ``ez_gap`` above the RPE, the RPE band - the brightest
+band below the outer nuclear layer, as real Leica iOCT shows it; its top edge is the RPE surface - and the
+choroid decaying below; attenuation with depth through the retina; axial blur (Gaussian over the table); a
+spectral-domain sensitivity roll-off with the retina's depth in the image (``rolloff_db`` from top to bottom);
+the noise floor added in the linear domain; tissue under the needle attenuated by ``shadow_db`` (shadow: no
+signal below the metal; a needle far above the image top shadows less, defocused beam; the needle's last
+``tip_clear_um``, its thin bevelled end, shadows from nothing at the tip to fully behind it). The random
 part is one pre-computed log-speckle texture per frame sampled at random offsets: a complex Gaussian field
 blurred by the system PSF (axial/lateral blur baked in) times a gamma-distributed reflectivity, so the
 intensity is K-distributed (multiplicative, heavy-tailed). Signal plus noise is one complex sum, so one
-speckle field multiplies their sum. The needle's top surface is a bright specular line with a short echo.
+speckle field multiplies their sum. The needle's top surface is a saturated specular band ``needle_echo_rows``
+thick (the metal saturates the detector; its last 3 rows fall off) over the dark shadow.
 A display curve (gain, range, gamma) maps to uint8.
 
 Labels (uint8, 0 background, 1 needle top surface, 2 ILM, 3 RPE): each surface is a band of
 ``label_band_rows`` (default 4) rows starting exactly at the surface row (``round`` of the float row), so the
 first occurrence of a class along an A-scan is the surface's row (as the public dataset's rasterised
 polylines). No layer label at or below the needle top where the shadow hides the tissue (the shadowed nerve-fibre
-layer less than 3 dB above the noise floor; with the default appearance everywhere under the needle); the
-needle band only where the needle's top surface is inside the image.
+layer less than 3 dB above the noise floor; with the default appearance everywhere under the shaft, but not
+under the needle's thin end); no layer label in an A-scan where the layer's surface lies inside the needle's
+band (in contact with the metal), and layer bands never overwrite the needle's; the needle band only where the
+needle's top surface is inside the image. ``label_layers="from_entry"``: in slices where the needle's top meets
+the ILM, no layer labels left of that A-scan (as annotators leave them; for the geometry's tests).
 
 Needle: a cylinder of radius ``needle_radius_m`` along u = (cos a, 0, sin a) whose top generatrix in its own
 plane y = tip_y ends at the tip (the bevel's sharp point). A slice at lateral offset dy sees it only when

@@ -32,6 +32,9 @@ Model (documented so that tests and control can reason about it):
   (bounce-back), the rest relaxes with ``relax_tau_s`` down to ``residual_fraction`` of the puncture dent
   (tissue held by friction around the shaft), plus ``friction_drag`` times how far the tip has gone deeper
   than the hole (the rim dragged along the shaft; capped at the puncture dent). The tip moves freely inside.
+  With little bounce-back and a large residual (``EyeParams.sample`` draws such "hooked" eyes, ``P_HOOKED``) the
+  ILM stays on the shaft where the needle entered: the hook of the real deep insertions, the needle running on
+  tens of A-scans past the ILM crossing. ``bounce_fraction + residual_fraction <= 1``.
 """
 from __future__ import annotations
 
