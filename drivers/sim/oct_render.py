@@ -100,7 +100,8 @@ class Appearance:
     needle_echo_rows: int = 12  # rows, thickness of the saturated echo band of the metal surface
     needle_gain_var_db: float = 3.0  # dB, variation of the needle brightness along the shaft
     shadow_db: float = 40.0  # dB, attenuation of the tissue signal below the metal
-    tip_clear_um: float = 40.0  # um (lateral), the needle's end over which its shadow grows from none to full
+    tip_clear_um: float = 30.0  # um (lateral), the needle's end over which its shadow grows from none to full (the
+    # thin bevelled point and the beam's lateral PSF: 0-15 A-scans)
     lateral_gain_var_db: float = 2.0  # dB, smooth signal attenuation variation across the B-scan
     rolloff_db: float = 4.0  # dB, spectral-domain sensitivity roll-off from the image top to its bottom
     rpe_db: float = 2.0  # dB, RPE band level relative to the NFL (the brightest outer band)
@@ -126,7 +127,7 @@ class Appearance:
         "needle_echo_rows": (6, 20),
         "needle_gain_var_db": (0.0, 8.0),
         "shadow_db": (25.0, 60.0),
-        "tip_clear_um": (0.0, 150.0),
+        "tip_clear_um": (0.0, 60.0),
         "lateral_gain_var_db": (0.0, 8.0),
         "rolloff_db": (0.0, 10.0),
         "rpe_db": (-2.0, 6.0),
