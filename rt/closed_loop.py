@@ -95,10 +95,12 @@ class TruthEstimates:
     """Estimates from the tissue's ground truth: one frame per ``frame_period_s``, sampled at the
     acquisition mid-point, published after a latency drawn uniformly from ``latency_s`` (s), with Gaussian
     noise (std, m) on the tip, ILM and RPE depths; ``dropout`` is the probability that a frame is published
-    invalid (no needle found)."""
+    invalid (no needle found). With ``motion_cfg`` (a Config) the records also carry the retina motion model
+    (``rt.motion.MotionEstimator`` fed with the eye's true axial offset at the slice times already acquired
+    when the frame is sampled, plus the ILM noise)."""
 
     def __init__(self, geom, target_p: float, frame_period_s: float = 0.115, latency_s=(0.020, 0.040),
-                 noise_m=(3e-6, 4e-6, 6e-6), dropout: float = 0.0, seed: int = 0) -> None:
+                 noise_m=(3e-6, 4e-6, 6e-6), dropout: float = 0.0, seed: int = 0, motion_cfg=None) -> None:
         if not (frame_period_s > 0 and 0 <= latency_s[0] <= latency_s[1]):
             raise ValueError(f"bad frame period {frame_period_s!r} s or latency range {latency_s!r} s")
         self.geom = geom
@@ -113,10 +115,19 @@ class TruthEstimates:
         self.drop_frames: set = set()  # frame numbers published invalid (tests)
         self._ilm = np.zeros((geom.n_slices, geom.n_ascans))
         self._rpe = np.zeros((geom.n_slices, geom.n_ascans))
+        self.motion = None
+        if motion_cfg is not None:
+            from rt.motion import MotionEstimator
+
+            self.motion = MotionEstimator(motion_cfg, geom)
+            self._moff = np.full(geom.n_slices, np.nan)
         self.reset()
 
     def reset(self) -> None:
+        if self.motion is not None:
+            self.motion.reset()
         self.rng = np.random.default_rng(self.seed)
+        self._mrng = np.random.default_rng([self.seed, 0x307])  # motion noise: the other draws stay as they were
         self.seq = 0
         self.next_acq_ns = self.T_ns // 2
         self.pending: list[tuple[int, np.ndarray]] = []  # (publish time, record)
@@ -142,6 +153,14 @@ class TruthEstimates:
         self.seq += 1
         r["frame_seq"] = self.seq
         r["t_acq_ns"] = t_acq_ns
+        mo = self.motion
+        if mo is not None and hasattr(tissue, "eye_motion"):
+            ns = self.geom.n_slices
+            dts = mo.acq_s / ns
+            for s in range(ns):
+                ts = t_acq_ns + int(round((s - 0.5 * (ns - 1)) * dts * 1e9))
+                self._moff[s] = (tissue.eye_motion(ts * 1e-9) + self._mrng.normal(0, self.noise[1])) if ts <= t_acq_ns else np.nan
+            mo.ingest(self._moff, t_acq_ns, r)
         if (self.dropout and self.rng.random() < self.dropout) or self.seq in self.drop_frames:
             r["flags"] = 0
             r["confidence"] = 0.0
@@ -355,8 +374,12 @@ class RigidEye:
         self.tip = self.tip0_xyz_m.copy()
 
     def _off(self) -> float:
+        return self.eye_motion(self.t_s)
+
+    def eye_motion(self, t_s: float) -> float:
+        """Axial offset of both layers at ``t_s`` (m)."""
         o = self.offset_m
-        return float(o(self.t_s)) if callable(o) else float(o)
+        return float(o(t_s)) if callable(o) else float(o)
 
     def advance(self, t_s: float, tip_xyz_m) -> None:
         self.t_s = float(t_s)
@@ -388,7 +411,7 @@ def make_trial(cfg, frame_period_s: float = 0.115, latency_s=(0.020, 0.040), see
     if eye is None:
         eye = EyeParams.sample(np.random.default_rng(seed)) if cfg.sim.randomize_eye else EyeParams.default()
     tissue = Tissue(eye, geom, angle_deg=cfg.robot.insertion_angle_deg)
-    est = TruthEstimates(geom, cfg.control.target_p, frame_period_s, latency_s, noise_m, dropout, seed)
+    est = TruthEstimates(geom, cfg.control.target_p, frame_period_s, latency_s, noise_m, dropout, seed, motion_cfg=cfg)
     return ClosedLoop(cfg, tissue, LagAxes(cfg), est, frame_period_s=frame_period_s)
 
 
@@ -397,7 +420,7 @@ def rigid_trial(cfg, frame_period_s: float = 0.115, latency_s=(0.020, 0.040), se
     """A closed loop on the rigid flat eye (``RigidEye``): fast, deterministic, for control tests."""
     geom = cfg.scan_geometry()
     tissue = RigidEye(geom, offset_m=offset_m, **eye)
-    est = TruthEstimates(geom, cfg.control.target_p, frame_period_s, latency_s, noise_m, 0.0, seed)
+    est = TruthEstimates(geom, cfg.control.target_p, frame_period_s, latency_s, noise_m, 0.0, seed, motion_cfg=cfg)
     return ClosedLoop(cfg, tissue, LagAxes(cfg), est, frame_period_s=frame_period_s)
 
 

@@ -19,6 +19,14 @@ F_SEG_EMPTY = 1 << 5  # segmentation produced no usable classes
 F_TIP_ABOVE_ILM = 1 << 6  # tip is above the ILM (relative depth < 0)
 F_IMPLAUSIBLE = 1 << 7  # layers found but implausible against the previous frames (F_LAYERS_FOUND cleared)
 
+# motion model bits (``mo_flags``, see ``rt.motion``)
+MO_VALID = 1 << 0  # the mo_* model fields hold a model
+MO_READY = 1 << 1  # warmed up: frequencies acquired over motion.warmup_s, variance within bounds
+MO_LOCK1 = 1 << 2  # oscillator 1 locked onto a significant component
+MO_LOCK2 = 1 << 3  # oscillator 2 locked
+MO_JUMP = 1 << 4  # an abrupt eye jump was absorbed in this frame
+MO_REJECTED = 1 << 5  # this frame's motion measurement was missing or rejected (the model coasts)
+
 ESTIMATE_DTYPE = np.dtype(
     [
         ("frame_seq", np.int64),  # frame number from the OCT source (monotonic)
@@ -47,6 +55,26 @@ ESTIMATE_DTYPE = np.dtype(
         ("confidence", np.float64),  # 0..1 overall
         ("n_needle_points", np.int32),
         ("n_inliers", np.int32),
+        # retina axial motion model (``rt.motion``): eye offset m(t) relative to the estimator's reference,
+        # m(t) = z + v (t - t_ref) + sum_k g_k Re((a_k + i b_k) exp(i w_k (t - t_ref))), variance var + rate (t - t_ref)
+        ("mo_flags", np.uint32),  # MO_* bits
+        ("mo_n_slices", np.int32),  # slices of this frame that gave a motion measurement
+        ("mo_t_ref_ns", np.int64),  # time the model refers to (last measurement used), 0 = none
+        ("mo_z_m", np.float64),  # slow drift part at t_ref
+        ("mo_v_m_s", np.float64),  # its velocity
+        ("mo_a1_m", np.float64),  # oscillator 1 (breathing band) phasor at t_ref
+        ("mo_b1_m", np.float64),
+        ("mo_w1_rad_s", np.float64),
+        ("mo_g1", np.float64),  # its compensation gain 0..1 (0: not trackable, leave alone)
+        ("mo_a2_m", np.float64),  # oscillator 2 (heartbeat band)
+        ("mo_b2_m", np.float64),
+        ("mo_w2_rad_s", np.float64),
+        ("mo_g2", np.float64),
+        ("mo_var_m2", np.float64),  # variance of m(t_ref)
+        ("mo_var_rate_m2_s", np.float64),  # growth of that variance per second of coasting
+        ("mo_pvv_m2_s2", np.float64),  # variance of the drift velocity (growth ~ dt^2)
+        ("mo_meas_z_m", np.float64),  # this frame's measured offset (mean over its slices), NaN when none
+        ("mo_pred_err_m", np.float64),  # this frame's measurement minus the previous frame's prediction of it
     ],
     align=True,
 )

@@ -4,6 +4,10 @@ Used by the perception process (real time) and by lockstep trials (simulated clo
 per frame after ``warmup()``. Bad frames never raise: they produce an estimate flagged ``F_BAD_INPUT``
 (wrong shape/dtype, NaN/inf, blank, saturated, a missing slice) with the reason in ``last_error``.
 
+Retina motion: after the geometry, ``rt.motion.MotionEstimator`` measures the eye's axial offset from the
+observed layers away from the needle and publishes its model in the ``mo_*`` fields (rejected frames: the
+coasting model).
+
 Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
 whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
 the frame's median ILM depth (which cancels eye motion), may change by at most
@@ -47,6 +51,9 @@ class Perception:
         self._ref_rpe = np.nan  # last plausible (rpe_z - median ilm_z), m
         self._n_implausible = 0
         self.implausible = 0  # frames rejected so far
+        from rt.motion import MotionEstimator
+
+        self.motion = MotionEstimator(cfg, self.geom)  # the retina's axial motion (mo_* fields)
 
     def warmup(self) -> None:
         """Compile/run every kernel once on a synthetic frame (numba cache loads take ~0.2 s each)."""
@@ -56,6 +63,7 @@ class Perception:
         vol = np.zeros(self.geom.shape, np.uint8)
         vol[:, self.geom.n_rows // 3 :, :] = 60
         self.process(vol, 0, 0, rec, None)
+        self.motion.reset()  # (the warm-up frame is no measurement)
 
     def check_frame(self, vol) -> str:
         """'' if the frame is usable, else why not."""
@@ -80,6 +88,7 @@ class Perception:
         """Forget the temporal reference (a new insertion or a new eye)."""
         self._ref_rpe = np.nan
         self._n_implausible = 0
+        self.motion.reset()
 
     def _plausibility(self, out) -> None:
         f = int(out["flags"])
@@ -107,6 +116,7 @@ class Perception:
         out["t_frame_done_ns"] = t0
         out["t_seg_done_ns"] = t1
         out["t_geom_done_ns"] = t1
+        self.motion.publish(out)  # the motion model coasts
         return False
 
     def process(self, vol, t_acq_ns: int, frame_seq: int, out, clock) -> bool:
@@ -139,5 +149,6 @@ class Perception:
         if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
             out["flags"] = int(out["flags"]) | F_SEG_EMPTY
         self._plausibility(out)
+        self.motion.update(out, self.geometry, self.segmenter.col_scale, t_acq_ns, labels.shape[-1])
         self.last_error = ""
         return True

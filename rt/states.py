@@ -73,6 +73,7 @@ class Reason(IntEnum):
     BAD_FRAME = 55
     POSITION_LIMIT = 56
     CAN_LATENCY = 57  # a drive's answers steadily later than can.max_response_ms (delayed frames)
+    MOTION_UNCERTAIN = 60  # motion compensation: the retina motion prediction's uncertainty beyond safety.max_motion_sigma_um
     # non-fault reasons added after the first release (values below 32 that were free)
     OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
     DRIVES_READY = 17  # drives enabled: INIT -> IDLE

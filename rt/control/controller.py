@@ -18,6 +18,17 @@ far the needle moved: ``tip_now = tip_z + (s_now - s(t_acq)) sin(angle) + (z_now
 With ``control.compression_prediction`` the layer is also predicted to follow a fraction ``k`` of that
 motion (``k`` learnt from consecutive frames, 0..1: how much the retina is dented with the tip).
 
+Motion compensation (``control.motion_compensation``): perception publishes a model of the retina's axial
+motion with every estimate (``rt.motion``: drift + two oscillators with never-amplify gains, at ``mo_t_ref_ns``).
+Each cycle the model is evaluated at now (+ ``motion.lead_ms``): the Z axis gets the predicted retina velocity
+plus ``mc_gain`` times the error between the predicted retina offset since START and the Z travel since START
+(Ruckig-limited like every command). Each oscillator's gain is lowered further so that its predicted
+acceleration and velocity stay within what the Z axis can follow (a component the axis cannot follow in
+phase is left alone rather than followed late). The layers of the estimate are moved by the predicted
+retina motion since the frame was acquired (the tip's prediction moves with the Z axis). START waits for a
+ready model (``motion.warmup_s``); the envelope stops when the prediction's uncertainty exceeds
+``safety.max_motion_sigma_um`` (the model coasting without measurements).
+
 After arrival (HOLD) small corrective motions both ways keep the tip on the layer; after ``hold_s`` and
 once settled, INJECT (pump_cmd INFUSE, position still held) until the pump reports DONE, then INJECTED,
 waiting for the operator's RETRACT (or ``control.auto_retract``). ``pump_cmd`` is a level: INFUSE
@@ -28,7 +39,7 @@ from __future__ import annotations
 import math
 import struct
 
-from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND
+from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID
 from rt.states import Command, Reason, State
 
 from . import law
@@ -72,6 +83,7 @@ _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCm
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
 _HOLDING = frozenset({_HOLD, _INJECT, _INJECTED})
+_MO_VALID, _MO_READY = int(MO_VALID), int(MO_READY)
 
 
 class Controller:
@@ -106,6 +118,10 @@ class Controller:
         self.retract_speed = min(float(c.retract_speed), float(sf.v_limit))
         self.mc = bool(c.motion_compensation)
         self.mc_gain = float(c.mc_gain)
+        self.mc_lead_ns = int(round(float(cfg.motion.lead) * 1e9))
+        self.mc_a_budget = 0.6 * self.a_max  # of the Z axis's acceleration limit, for the oscillators
+        self.mc_v_budget = 0.5 * float(sf.v_limit)
+        self.mc_start_margin_ns = 0  # (set below, two frame periods: START needs the model good for that long)
         self.min_conf = float(sf.min_confidence)
         self.backoff_dist = float(sf.backoff)
         self.max_eye_jump = float(sf.max_eye_jump)
@@ -113,6 +129,7 @@ class Controller:
         fp = float(cfg.sim.frame_period if frame_period_s is None else frame_period_s)
         self.frame_period_s = fp
         self.env = Envelope(cfg, fp)
+        self.mc_start_margin_ns = int(2.0 * fp * 1e9)
         pump = cfg.pump
         # injection must finish within 1.5x its nominal time plus the pump timeout, else PUMP_FAULT
         self.inject_timeout_ns = int((1.5 * pump.volume_ul / pump.rate_ul_min * 60.0 + 2.0 * pump.timeout_s) * 1e9)
@@ -158,6 +175,14 @@ class Controller:
         self.z_mc0 = 0.0
         self.med0 = _NAN
         self.pump_seen = False
+        # motion model (rt.motion), from the newest estimate record that carried one
+        self.m_valid = False
+        self.m_ready = False
+        self.m_tref = 0
+        self.m_d = self.m_v = self.m_a1 = self.m_b1 = self.m_w1 = self.m_g1 = 0.0
+        self.m_a2 = self.m_b2 = self.m_w2 = self.m_g2 = 0.0
+        self.m_var = self.m_rate = self.m_pvv = 0.0
+        self.m_start = _NAN  # predicted offset at START (the compensation's reference)
         self.refused_count = 0
         self.clamp_count = 0
         self.ruckig_errors = 0
@@ -217,6 +242,74 @@ class Controller:
         self.invalid_count += 1
         return False
 
+    def _take_motion(self, t) -> None:
+        """The motion model of a new estimate record (any record, valid for targeting or not)."""
+        mf = t[_EI["mo_flags"]]
+        if not mf & _MO_VALID:
+            return
+        tref = t[_EI["mo_t_ref_ns"]]
+        if tref < self.m_tref:
+            return
+        w1 = t[_EI["mo_w1_rad_s"]]
+        w2 = t[_EI["mo_w2_rad_s"]]
+        a1, b1, g1 = t[_EI["mo_a1_m"]], t[_EI["mo_b1_m"]], t[_EI["mo_g1"]]
+        a2, b2, g2 = t[_EI["mo_a2_m"]], t[_EI["mo_b2_m"]], t[_EI["mo_g2"]]
+        d, v, var = t[_EI["mo_z_m"]], t[_EI["mo_v_m_s"]], t[_EI["mo_var_m2"]]
+        if not (d - d == 0.0 and v - v == 0.0 and var >= 0.0 and a1 - a1 == 0.0 and a2 - a2 == 0.0 and w1 > 0.0
+                and w2 > 0.0 and 0.0 <= g1 <= 1.0 and 0.0 <= g2 <= 1.0):
+            return
+        # what the Z axis can follow: each oscillator's acceleration (w^2 A) and speed (w A) within budget,
+        # the slower one first; beyond it the gain is lowered (never followed late, never clipped)
+        amp1 = math.sqrt(a1 * a1 + b1 * b1)
+        amp2 = math.sqrt(a2 * a2 + b2 * b2)
+        acc1 = g1 * w1 * w1 * amp1
+        if acc1 > self.mc_a_budget:
+            g1 *= self.mc_a_budget / acc1
+            acc1 = self.mc_a_budget
+        vel1 = g1 * w1 * amp1
+        if vel1 > self.mc_v_budget:
+            g1 *= self.mc_v_budget / vel1
+            acc1 *= self.mc_v_budget / vel1
+            vel1 = self.mc_v_budget
+        acc2 = g2 * w2 * w2 * amp2
+        room = self.mc_a_budget - acc1
+        if acc2 > room:
+            g2 = g2 * room / acc2 if room > 0.0 else 0.0
+        vel2 = g2 * w2 * amp2
+        room = self.mc_v_budget - vel1
+        if vel2 > room:
+            g2 = g2 * room / vel2 if room > 0.0 else 0.0
+        self.m_valid = True
+        self.m_ready = bool(mf & _MO_READY)
+        self.m_tref = tref
+        self.m_d, self.m_v = d, v
+        self.m_a1, self.m_b1, self.m_w1, self.m_g1 = a1, b1, w1, g1
+        self.m_a2, self.m_b2, self.m_w2, self.m_g2 = a2, b2, w2, g2
+        self.m_var = var
+        self.m_rate = t[_EI["mo_var_rate_m2_s"]]
+        self.m_pvv = t[_EI["mo_pvv_m2_s2"]]
+
+    def _motion_at(self, t_ns: int) -> float:
+        """Predicted retina offset (m) at ``t_ns`` from the current model (the gated oscillators)."""
+        dt = (t_ns - self.m_tref) * 1e-9
+        x1 = self.m_w1 * dt
+        x2 = self.m_w2 * dt
+        return (self.m_d + self.m_v * dt + self.m_g1 * (self.m_a1 * math.cos(x1) - self.m_b1 * math.sin(x1))
+                + self.m_g2 * (self.m_a2 * math.cos(x2) - self.m_b2 * math.sin(x2)))
+
+    def _motion_velocity_at(self, t_ns: int) -> float:
+        dt = (t_ns - self.m_tref) * 1e-9
+        x1 = self.m_w1 * dt
+        x2 = self.m_w2 * dt
+        return (self.m_v - self.m_g1 * self.m_w1 * (self.m_a1 * math.sin(x1) + self.m_b1 * math.cos(x1))
+                - self.m_g2 * self.m_w2 * (self.m_a2 * math.sin(x2) + self.m_b2 * math.cos(x2)))
+
+    def _motion_var_at(self, t_ns: int) -> float:
+        dt = (t_ns - self.m_tref) * 1e-9
+        if dt < 0.0:
+            dt = 0.0
+        return self.m_var + self.m_rate * dt + self.m_pvv * dt * dt
+
     # ------------------------------------------------------------------ operator commands
     def _command(self, cmd: int, now_ns: int, s: float, z: float, drives_ok: int, age_ns: int) -> bool:
         sup = self.sup
@@ -252,6 +345,9 @@ class Controller:
         """IDLE -> APPROACH; needs enabled drives and a fresh valid estimate (the first B5-scan)."""
         if not (drives_ok and self.has_est and 0 <= age_ns <= self.env.max_age_ns and self.invalid_count == 0):
             return False
+        if self.mc and not (self.m_valid and self.m_ready
+                            and self._motion_var_at(now_ns + self.mc_start_margin_ns) <= self.env.max_motion_var):
+            return False  # motion compensation needs a ready motion model
         self.s_start = s
         self.contacted = False
         self.eye_jump = False
@@ -260,6 +356,7 @@ class Controller:
             self.s_goal = self.e_sacq + (L - self.e_tip) / self.sin_a
         self.z_mc0 = z
         self.med0 = self.e_med
+        self.m_start = self._motion_at(now_ns) if self.m_valid else _NAN
         return self.sup.go(_APPROACH, reason, now_ns)
 
     def _retract(self, now_ns, s, reason) -> bool:
@@ -314,7 +411,10 @@ class Controller:
         if seq != self.last_seq:
             self.last_seq = seq
             flags |= CF_NEW_ESTIMATE
-            if not self._take_estimate(_EST_STRUCT.unpack_from(mv) if mv is not None else est_rec.item(), now_ns):
+            et = _EST_STRUCT.unpack_from(mv) if mv is not None else est_rec.item()
+            if self.mc:
+                self._take_motion(et)
+            if not self._take_estimate(et, now_ns):
                 flags |= CF_ESTIMATE_INVALID
         elif self.invalid_count:
             flags |= CF_ESTIMATE_INVALID
@@ -333,9 +433,16 @@ class Controller:
             L = ilm + self.p * thick
             if self.compression:
                 L += self.k_comp * d_tip
+            rpe = self.e_rpe
+            if self.mc and self.m_valid:
+                # the retina moved since the frame was acquired (the tip's prediction holds the Z motion)
+                dm = self._motion_at(now_ns) - self._motion_at(self.e_tacq)
+                ilm += dm
+                L += dm
+                rpe += dm
             dist = L - tip
             rel = (tip - ilm) / thick
-            rpe_gap = self.e_rpe - tip
+            rpe_gap = rpe - tip
         else:
             age_ns = -1
             tip = dist = rel = thick = _NAN
@@ -423,6 +530,12 @@ class Controller:
         reason, back = env.check(st, drives_ok, drive_reason, fb_finite, overruns, self.has_est, age_ns,
                                  self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
                                  self.contacted, travel)
+        m_var = _NAN
+        if self.mc:
+            m_var = self._motion_var_at(now_ns) if self.m_valid else _NAN
+            if not reason:
+                reason = env.motion_check(st, m_var)
+                back = False
         if reason and st != _STOPPING and st != _FAULT and st != _ESTOP and st != _DONE and st != _INIT:
             self._fault(reason, now_ns, s, back)
             pump_cmd = _P_STOP
@@ -454,12 +567,14 @@ class Controller:
 
         # axial motion compensation (second DoF)
         tvz = 0.0
-        if self.mc and self.has_est and st in _MC_STATES and self.med0 == self.med0 and self.e_med == self.e_med:
-            age_s = age_ns * 1e-9
-            med_now = self.e_med + self.e_med_vel * age_s
-            z_goal = self.z_mc0 + (med_now - self.med0)
-            tvz = self.mc_gain * (z_goal - z) + self.e_med_vel
-            flags |= CF_MOTION_COMP
+        eye_z = _NAN
+        if self.mc and self.m_valid and self.m_start == self.m_start:
+            eye_z = self._motion_at(now_ns) - self.m_start
+            if st in _MC_STATES:
+                t_lead = now_ns + self.mc_lead_ns
+                z_goal = self.z_mc0 + (self._motion_at(t_lead) - self.m_start)
+                tvz = self._motion_velocity_at(t_lead) + self.mc_gain * (z_goal - z)
+                flags |= CF_MOTION_COMP
 
         # speed limit (rule 6) and smoothing
         c = env.clamp(tv)
@@ -490,7 +605,9 @@ class Controller:
         mv = self._out_mv
         if mv is not None:
             _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
-                                  pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv)
+                                  pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv,
+                            eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN)
         else:
             out_rec[...] = (now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
-                            pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv)
+                            pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv,
+                            eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN)

@@ -14,6 +14,10 @@ the controller turns a non-zero reason into a jerk-limited stop (STOPPING -> FAU
    ``min_rpe_distance`` of the RPE -> RPE_PROXIMITY (both back off);
 5. travel beyond ``max_insertion`` past the ILM contact point -> MAX_INSERTION.
 
+With motion compensation, ``motion_check`` (every cycle, image-guided states): the predicted retina motion's
+standard deviation beyond ``safety.max_motion_sigma_um`` (the motion model coasting without measurements)
+-> MOTION_UNCERTAIN.
+
 Speed clamping (``clamp``) is the sixth rule: any commanded speed above ``v_limit`` is clamped and the
 clamp recorded in the command flags.
 """
@@ -30,6 +34,7 @@ _R_EYE = int(Reason.EYE_JUMP)
 _R_DEPTH = int(Reason.MAX_REL_DEPTH)
 _R_RPE = int(Reason.RPE_PROXIMITY)
 _R_INS = int(Reason.MAX_INSERTION)
+_R_MOTION = int(Reason.MOTION_UNCERTAIN)
 _INIT = int(State.INIT)
 
 
@@ -47,6 +52,7 @@ class Envelope:
         self.max_insertion = float(sf.max_insertion)
         self.v_limit = float(sf.v_limit)
         self.max_overruns = int(sf.max_overruns_per_s)
+        self.max_motion_var = float(sf.max_motion_sigma) ** 2
 
     def check(self, state: int, drives_ok: int, drive_reason: int, fb_finite: bool, overruns: int,
               has_est: bool, age_ns: int, invalid_count: int, invalid_reason: int, eye_jump: bool,
@@ -74,6 +80,13 @@ class Envelope:
         if contacted and state in IN_TISSUE and travel_m > self.max_insertion:
             return _R_INS, False
         return 0, False
+
+    def motion_check(self, state: int, motion_var_m2: float) -> int:
+        """MOTION_UNCERTAIN in an image-guided state when the motion prediction's variance (m^2) exceeds the
+        bound (NaN: no model, also a violation), else 0."""
+        if state in IMAGE_GUIDED and not (motion_var_m2 <= self.max_motion_var):
+            return _R_MOTION
+        return 0
 
     def depth_violated(self, rel_depth: float, rpe_gap_m: float) -> int:
         """Rule 4 alone (used while already stopping): the reason, or 0."""

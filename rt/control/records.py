@@ -29,6 +29,8 @@ Command (written by ``Controller.step`` every cycle):
     refused_cmd        the last operator ``Command`` refused in this state (0 none)
     travel_m           insertion travel past the ILM contact point (m; 0 before contact)
     target_v_m_s       the law's (clamped) target insertion velocity before smoothing
+    eye_z_pred_m       motion compensation: predicted retina axial offset now since START (m; NaN when none)
+    motion_sigma_m     its standard deviation (m; NaN when no motion model)
 """
 from __future__ import annotations
 
@@ -100,6 +102,8 @@ COMMAND_DTYPE = np.dtype(
         ("refused_cmd", np.int32),
         ("travel_m", np.float64),
         ("target_v_m_s", np.float64),
+        ("eye_z_pred_m", np.float64),
+        ("motion_sigma_m", np.float64),
     ],
     align=True,
 )
@@ -115,7 +119,7 @@ def empty_command() -> np.ndarray:
     rec = np.zeros((), dtype=COMMAND_DTYPE)
     rec["est_age_ns"] = -1
     rec["est_frame_seq"] = -1
-    for k in ("pred_dist_m", "pred_rel_depth", "pred_tip_z_m"):
+    for k in ("pred_dist_m", "pred_rel_depth", "pred_tip_z_m", "eye_z_pred_m", "motion_sigma_m"):
         rec[k] = np.nan
     return rec
 

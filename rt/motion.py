@@ -1,0 +1,667 @@
+"""Retina axial motion (breathing, heartbeat, drift): measurement per B5-scan, online estimator, predictor.
+
+Measurement (``MotionEstimator.update``, once per frame in perception): the observed ILM rows of every slice
+(``Geometry.rows``, full-resolution rows at label columns) are compared with a reference profile of the same
+columns; a slice's offset is the robust mean of ``ilm - ref`` (median, then the mean of the differences within
+``motion.tolerance_rows`` of it: tilted layers dither the label quantisation) over the columns *away from the
+needle's deformation*: columns within ``motion.exclude_um`` of the tip, and between the tip and the needle's
+ILM crossing (the dent / hole), are left out. The RPE is the fallback when too few ILM columns remain. The
+reference is the first frame's profile and is extended to newly seen columns as ``ilm - offset``, so the
+offset is the whole-eye axial motion since the reference, in the scanner's frame (independent of the robot).
+Each slice is its own sample at its acquisition time ``t_acq + (s - (ns - 1) / 2) * period / ns`` (the
+B5-scan is acquired slice by slice): ~43 samples/s from a 8.7 Hz scanner.
+
+Estimator: a Kalman filter on ``x = [d, v, a1, b1, a2, b2]``: slow drift ``d`` with velocity ``v`` (white
+acceleration, ``motion.drift_q_um2_s3``) and two oscillators whose phasors ``a_k + i b_k`` rotate at ``w_k``
+(random-walk amplitude/phase, ``motion.osc_q_um2_s``); the measurement is ``d + a1 + a2``. The frequencies are
+acquired online every ``motion.acquire_every`` frames from the last ``motion.window_s`` of samples (detrended,
+least-squares periodogram in each band: breathing ``motion.band1_hz``, heartbeat ``motion.band2_hz``; a peak
+counts only when significant and inside the band). An innovation beyond the gate twice in a row is an abrupt
+eye jump: absorbed into the drift at once; a single one is an outlier and rejected.
+
+Never amplify: every oscillator carries a gain ``g_k`` in [0, 1], the least-squares gain of its prediction
+``p_k`` (made two frames earlier, i.e. across more than the control's horizon) against what the measurements
+later showed of it ``r_k``: ``g = clip(sum r p / sum p^2, 0, 1)`` (exponentially weighted). With that gain the
+residual power ``sum (r - g p)^2 <= sum r^2``; a component the predictor cannot follow (above what the
+sampling tracks, a frequency not locked) gets ``g ~ 0`` and is left alone. ``g = 0`` until locked.
+
+Published per frame in the ``mo_*`` fields of the estimate (``rt.estimate``), the model at ``t_ref`` (the last
+measurement used); ``predict`` / ``predict_velocity`` / ``sigma2`` evaluate it at any time (the controller does
+this every cycle: scalar math, no allocation). Without new measurements the model coasts and its variance
+grows (``var + rate dt + pvv dt^2``). SI units: m, s, rad/s; times in ns of the injected clock.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from rt.estimate import F_NEEDLE_FOUND, MO_JUMP, MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID
+from rt.geometry.inpaint import quickselect_median
+
+_TWO_PI = 2.0 * math.pi
+
+
+# ---------------------------------------------------------------------------------------------- kernels
+@njit(cache=True, nogil=True)
+def slice_offsets(cur, ref, ns, nc, lo_c, hi_c, tol, min_pts, buf, off, cnt):
+    """Per slice: robust mean of ``cur - ref`` (rows) over columns outside ``[lo_c, hi_c]`` where both are
+    finite; NaN where fewer than ``min_pts`` columns. ``buf``: scratch of >= nc. Fills ``off``/``cnt``."""
+    for s in range(ns):
+        m = 0
+        for c in range(nc):
+            if lo_c <= c <= hi_c:
+                continue
+            v = cur[s, c]
+            r = ref[s, c]
+            if np.isfinite(v) and np.isfinite(r):
+                buf[m] = v - r
+                m += 1
+        cnt[s] = m
+        if m < min_pts:
+            off[s] = np.nan
+            continue
+        # the median reorders buf: gather again for the mean
+        med = quickselect_median(buf, m)
+        acc = 0.0
+        k = 0
+        for c in range(nc):
+            if lo_c <= c <= hi_c:
+                continue
+            v = cur[s, c]
+            r = ref[s, c]
+            if np.isfinite(v) and np.isfinite(r):
+                d = v - r
+                if abs(d - med) <= tol:
+                    acc += d
+                    k += 1
+        off[s] = acc / k if k > 0 else med
+
+
+@njit(cache=True, nogil=True)
+def extend_reference(cur, ref, ns, nc, lo_c, hi_c, off):
+    """Columns outside ``[lo_c, hi_c]`` seen now but not yet in the reference: ``ref = cur - off[s]``."""
+    for s in range(ns):
+        o = off[s]
+        if not np.isfinite(o):
+            continue
+        for c in range(nc):
+            if lo_c <= c <= hi_c:
+                continue
+            if np.isfinite(cur[s, c]) and not np.isfinite(ref[s, c]):
+                ref[s, c] = cur[s, c] - o
+
+
+@njit(cache=True, nogil=True)
+def lsq_fit(t, y, n, t0, sc, wa, wb, A, coef):
+    """Least squares of y on [1, u, u^2] (u = (t - t0) / sc) plus [cos, sin](wa t) when wa > 0 plus
+    [cos, sin](wb t) when wb > 0. ``A``: (7, 8) scratch; the coefficients go to ``coef`` (7; trend first, then
+    the sines in that order). Returns the residual sum of squares."""
+    m = 3 + (2 if wa > 0.0 else 0) + (2 if wb > 0.0 else 0)
+    for i in range(m):
+        for j in range(m + 1):
+            A[i, j] = 0.0
+    bas = np.empty(7)
+    yy = 0.0
+    for k in range(n):
+        u = (t[k] - t0) / sc
+        bas[0] = 1.0
+        bas[1] = u
+        bas[2] = u * u
+        j = 3
+        if wa > 0.0:
+            bas[j] = math.cos(wa * t[k])
+            bas[j + 1] = math.sin(wa * t[k])
+            j += 2
+        if wb > 0.0:
+            bas[j] = math.cos(wb * t[k])
+            bas[j + 1] = math.sin(wb * t[k])
+        yk = y[k]
+        yy += yk * yk
+        for i in range(m):
+            bi = bas[i]
+            for j2 in range(i, m):
+                A[i, j2] += bi * bas[j2]
+            A[i, m] += bi * yk
+    for i in range(m):
+        for j2 in range(i):
+            A[i, j2] = A[j2, i]
+        A[i, i] += 1e-9 * (A[i, i] + 1.0)
+    # Gaussian elimination with partial pivoting
+    for c in range(m):
+        piv = c
+        for r in range(c + 1, m):
+            if abs(A[r, c]) > abs(A[piv, c]):
+                piv = r
+        if A[piv, c] == 0.0:
+            for i in range(7):
+                coef[i] = 0.0
+            return yy
+        if piv != c:
+            for j2 in range(m + 1):
+                tmp = A[c, j2]
+                A[c, j2] = A[piv, j2]
+                A[piv, j2] = tmp
+        for r in range(c + 1, m):
+            f = A[r, c] / A[c, c]
+            for j2 in range(c, m + 1):
+                A[r, j2] -= f * A[c, j2]
+    for i in range(7):
+        coef[i] = 0.0
+    for c in range(m - 1, -1, -1):
+        acc = A[c, m]
+        for j2 in range(c + 1, m):
+            acc -= A[c, j2] * coef[j2]
+        coef[c] = acc / A[c, c]
+    # RSS = y'y - coef' X'y  (X'y is the original last column: recompute from the sums)
+    rss = 0.0
+    for k in range(n):
+        u = (t[k] - t0) / sc
+        fit = coef[0] + coef[1] * u + coef[2] * u * u
+        j = 3
+        if wa > 0.0:
+            fit += coef[j] * math.cos(wa * t[k]) + coef[j + 1] * math.sin(wa * t[k])
+            j += 2
+        if wb > 0.0:
+            fit += coef[j] * math.cos(wb * t[k]) + coef[j + 1] * math.sin(wb * t[k])
+        r = y[k] - fit
+        rss += r * r
+    return rss
+
+
+@njit(cache=True, nogil=True)
+def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef):
+    """The frequency f in [f_lo, f_hi] (Hz) whose sinusoid, fitted jointly with the quadratic trend and (when
+    w_fixed > 0) a sinusoid at w_fixed, explains most: (f, rss at f, interior). Coarse grid, a fine grid over
+    +/- one step around the best, a parabola through the best three; ``interior`` False when the best is at
+    the band's edge (the true frequency may lie outside)."""
+    m = int((f_hi - f_lo) / df) + 1
+    if m < 3:
+        m = 3
+    step = (f_hi - f_lo) / (m - 1)
+    best = np.inf
+    kb = 0
+    for k in range(m):
+        f = f_lo + step * k
+        r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef)
+        if r < best:
+            best = r
+            kb = k
+    f = f_lo + step * kb
+    interior = 0 < kb < m - 1
+    if interior:
+        nf = 11
+        h = 2.0 * step / (nf - 1)
+        rs = np.empty(nf)
+        jb = 0
+        for j in range(nf):
+            rs[j] = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * (f - step + h * j), A, coef)
+            if rs[j] < rs[jb]:
+                jb = j
+        fb = f - step + h * jb
+        if 0 < jb < nf - 1:
+            p0, p1, p2 = rs[jb - 1], rs[jb], rs[jb + 1]
+            den = p0 - 2.0 * p1 + p2
+            if den > 0.0:
+                fb += 0.5 * (p0 - p2) / den * h
+        f = fb
+    r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef)
+    return f, r, interior
+
+
+# ---------------------------------------------------------------------------------------------- model evaluation
+def predict(d, v, a1, b1, w1, g1, a2, b2, w2, g2, dt_s):
+    """m(t_ref + dt) (m) of a published model (see the module docstring)."""
+    x1 = w1 * dt_s
+    x2 = w2 * dt_s
+    return (d + v * dt_s + g1 * (a1 * math.cos(x1) - b1 * math.sin(x1))
+            + g2 * (a2 * math.cos(x2) - b2 * math.sin(x2)))
+
+
+def predict_velocity(v, a1, b1, w1, g1, a2, b2, w2, g2, dt_s):
+    """dm/dt at t_ref + dt (m/s)."""
+    x1 = w1 * dt_s
+    x2 = w2 * dt_s
+    return (v - g1 * w1 * (a1 * math.sin(x1) + b1 * math.cos(x1))
+            - g2 * w2 * (a2 * math.sin(x2) + b2 * math.cos(x2)))
+
+
+def sigma2(var, rate, pvv, dt_s):
+    """Variance of m(t_ref + dt) (m^2) while coasting."""
+    if dt_s < 0.0:
+        dt_s = 0.0
+    return var + rate * dt_s + pvv * dt_s * dt_s
+
+
+# ---------------------------------------------------------------------------------------------- estimator
+class MotionEstimator:
+    """The measurement + Kalman filter + frequency acquisition of the module docstring, for one scan geometry.
+    ``cfg``: ``retinject.config.Config`` (section ``motion``; ``sim.frame_period`` is the acquisition time of a
+    B5-scan); ``geom``: ``rt.scan.ScanGeometry``."""
+
+    def __init__(self, cfg, geom) -> None:
+        mc = cfg.motion
+        self.enabled = bool(mc.enabled)
+        self.ns = geom.n_slices
+        self.na = geom.n_ascans
+        self.axial = geom.spacing.axial_m
+        self.lateral = geom.spacing.lateral_m
+        self.angle = math.radians(cfg.robot.insertion_angle_deg)
+        self.acq_s = float(cfg.sim.frame_period)
+        self.exclude_m = float(mc.exclude)
+        self.tol_rows = float(mc.tolerance_rows)
+        self.min_pts = int(mc.min_columns)
+        self.r = float(mc.meas_noise) ** 2
+        self.r_cap = 6.25 * self.r  # the adapted measurement noise stays within 2.5 x the configured one
+        self.q_drift = float(mc.drift_q_um2_s3) * 1e-12
+        self.q_osc = float(mc.osc_q_um2_s) * 1e-12
+        self.gate = float(mc.gate_sigma)
+        self.jump_min = float(mc.jump_min)
+        self.band = ((float(mc.band1_hz[0]), float(mc.band1_hz[1])), (float(mc.band2_hz[0]), float(mc.band2_hz[1])))
+        self.f0 = (float(mc.f1_init_hz), float(mc.f2_init_hz))
+        self.window_s = float(mc.window_s)
+        self.warmup_s = float(mc.warmup_s)
+        self.acquire_every = int(mc.acquire_every)
+        self.min_amp = float(mc.min_amplitude)
+        self.snr = float(mc.min_snr)
+        self.gain_tau = float(mc.gain_tau_s)
+        self.max_sigma = float(cfg.safety.max_motion_sigma)
+        self.p0_d = (200e-6) ** 2
+        nh = int(math.ceil(self.window_s / self.acq_s * self.ns)) + 2 * self.ns
+        self._ht = np.zeros(nh)  # sample history (s, relative to the first sample) for the acquisition
+        self._hy = np.zeros(nh)
+        self._tt = np.zeros(nh)  # scratch (time-ordered copies)
+        self._ty = np.zeros(nh)
+        self._off = np.full(self.ns, np.nan)
+        self._cnt = np.zeros(self.ns, np.int64)
+        self._buf = np.zeros(max(self.na, 16))
+        self._H = np.array([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+        self._A = np.zeros((7, 8))
+        self._coef = np.zeros(7)
+        self._ref_ilm = None
+        self._ref_rpe = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (a new eye)."""
+        self.x = np.zeros(6)
+        self.P = np.diag([self.p0_d, (200e-6) ** 2, 0.0, 0.0, 0.0, 0.0])  # oscillators join when locked
+        self.w = [_TWO_PI * self.f0[0], _TWO_PI * self.f0[1]]
+        self.g = [0.0, 0.0]
+        self.lock = [False, False]
+        self._srp = [0.0, 0.0]
+        self._spp = [0.0, 0.0]
+        self.t_ref_ns = 0
+        self.t_first_ns = 0
+        self.n_upd = 0
+        self.frames = 0
+        self.jumps = 0
+        self.rejected = 0
+        self._pending = None  # an innovation beyond the gate waiting for confirmation (jump vs outlier)
+        self.sbias = np.zeros(self.ns)  # per-slice measurement bias (m), mean zero
+        self.bias_rate = 0.05
+        self._snap = []  # model snapshots of the last frames: (t_ref_ns, x copy, w, g)
+        self._hn = 0
+        self._hh = 0
+        self.inn2 = (5e-6) ** 2  # EWMA of accepted innovations^2 (m^2)
+        self.err2 = (3e-6) ** 2  # EWMA of the one-frame prediction error^2 (m^2)
+        self.last_meas = math.nan
+        self.last_err = math.nan
+        if self._ref_ilm is not None:
+            self._ref_ilm[:] = np.nan
+            self._ref_rpe[:] = np.nan
+
+    # ------------------------------------------------------------------ Kalman filter
+    def _F(self, dt):
+        F = np.eye(6)
+        F[0, 1] = dt
+        for k in range(2):
+            c, s = math.cos(self.w[k] * dt), math.sin(self.w[k] * dt)
+            i = 2 + 2 * k
+            F[i, i], F[i, i + 1], F[i + 1, i], F[i + 1, i + 1] = c, -s, s, c
+        return F
+
+    def _Q(self, dt):
+        Q = np.zeros((6, 6))
+        q = self.q_drift
+        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = q * dt ** 3 / 3, q * dt ** 2 / 2, q * dt ** 2 / 2, q * dt
+        for k in range(2):
+            if self.lock[k]:
+                i = 2 + 2 * k
+                Q[i, i] = Q[i + 1, i + 1] = self.q_osc * dt * (1.0 if k == 0 else 0.25)
+        return Q
+
+    def _predict_to(self, t_ns):
+        dt = (t_ns - self.t_ref_ns) * 1e-9
+        if dt > 0.0:
+            F = self._F(dt)
+            self.x = F @ self.x
+            self.P = F @ self.P @ F.T + self._Q(dt)
+            self.t_ref_ns = t_ns
+
+    def _update(self, y):
+        """Measurement update; returns 'ok', 'outlier' or 'jump'."""
+        H = self._H
+        hph = float(H @ self.P @ H)
+        # measurement noise adapted to the innovations (what the model does not explain, e.g. a component above
+        # the bands, is noise to it: the drift must not chase it with a lag)
+        r = min(max(self.r, self.inn2 - hph), self.r_cap)
+        S = hph + r
+        inn = y - float(H @ self.x)
+        status = "ok"
+        # the gate scales with the innovations actually seen (a model still acquiring its frequencies
+        # predicts worse than its covariance says)
+        thr = max(self.gate * math.sqrt(max(S, self.inn2)), self.jump_min)
+        if self.n_upd > 0 and abs(inn) > thr:
+            p = self._pending
+            if p is None or abs(inn - p) > max(thr, 0.5 * abs(p)):
+                self._pending = inn
+                return "outlier"
+            # two in a row, consistent: an abrupt jump of the whole eye -> into the drift at once
+            self.P[0, 0] += inn * inn
+            self.jumps += 1
+            S = float(H @ self.P @ H) + r
+            status = "jump"
+        self._pending = None
+        if status == "ok":
+            self.inn2 = 0.98 * self.inn2 + 0.02 * inn * inn
+        K = (self.P @ H) / S
+        self.x = self.x + K * inn
+        I_KH = np.eye(6) - np.outer(K, H)
+        self.P = I_KH @ self.P @ I_KH.T + r * np.outer(K, K)
+        self.n_upd += 1
+        return status
+
+    # ------------------------------------------------------------------ frequency acquisition
+    def _history_push(self, t_ns, y):
+        n = self._ht.shape[0]
+        self._ht[self._hh] = (t_ns - self.t_first_ns) * 1e-9
+        self._hy[self._hh] = y
+        self._hh = (self._hh + 1) % n
+        if self._hn < n:
+            self._hn += 1
+
+    def _acquire(self):
+        """Frequencies from the last ``window_s`` of samples (module docstring). An oscillator that locks
+        starts from the fitted phasor (the drift gives up what the oscillator now explains); one that loses
+        its lock leaves the filter (state and covariance zero) and its gain goes to 0."""
+        n = self._hn
+        nh = self._ht.shape[0]
+        if n < 16:
+            return
+        start = (self._hh - n) % nh
+        idx = (start + np.arange(n)) % nh
+        t_all = self._ht[idx]
+        y_all = self._hy[idx]
+        k0 = int(np.searchsorted(t_all, t_all[-1] - self.window_s))
+        t = np.ascontiguousarray(t_all[k0:])
+        y = np.ascontiguousarray(y_all[k0:])
+        m = t.shape[0]
+        span = float(t[-1] - t[0]) if m else 0.0
+        if m < 16 or span < min(self.warmup_s, 0.5 * self.window_s) or span <= 0.0:
+            return
+        t0 = float(t.mean())
+        sc = max(0.5 * span, 1e-3)
+        A, coef = self._A, self._coef
+        rss0 = lsq_fit(t, y, m, t0, sc, 0.0, 0.0, A, coef)
+        df = min(0.01, 0.25 / span)
+        (l1, h1), (l2, h2) = self.band
+        f1, r1, in1 = band_search(t, y, m, t0, sc, 0.0, l1, h1, df, A, coef)
+        amp1 = math.hypot(coef[3], coef[4])
+        ok1 = self._significant(in1, amp1, r1, rss0, m, f1, span)
+        w1 = _TWO_PI * f1 if ok1 else 0.0
+        f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef)
+        amp2 = math.hypot(coef[5], coef[6]) if ok1 else math.hypot(coef[3], coef[4])
+        base2 = lsq_fit(t, y, m, t0, sc, w1, 0.0, A, coef)
+        ok2 = self._significant(in2, amp2, r2, base2, m, f2, span)
+        if ok2 and ok1:  # refine the breathing frequency with the heartbeat in the model
+            f1, r1, in1 = band_search(t, y, m, t0, sc, _TWO_PI * f2, l1, h1, df, A, coef)
+            ok1 = in1
+        # final joint fit -> phasors at t_ref for oscillators that lock now
+        wa = _TWO_PI * f1 if ok1 else 0.0
+        wb = _TWO_PI * f2 if ok2 else 0.0
+        lsq_fit(t, y, m, t0, sc, wa, wb, A, coef)
+        t_ref = (self.t_ref_ns - self.t_first_ns) * 1e-9
+        if (ok1 and not self.lock[0]) or (ok2 and not self.lock[1]):
+            # a new lock: drift from the joint fit's trend at t_ref (what the oscillators do not explain)
+            u = (t_ref - t0) / sc
+            self.x[0] = coef[0] + coef[1] * u + coef[2] * u * u
+            self.x[1] = (coef[1] + 2.0 * coef[2] * u) / sc
+        j = 3
+        for k, ok, f in ((0, ok1, f1), (1, ok2, f2)):
+            i = 2 + 2 * k
+            if ok:
+                w = _TWO_PI * f
+                a, b = coef[j], coef[j + 1]
+                j += 2
+                if not self.lock[k]:
+                    # a cos(wt) + b sin(wt) = Re((a - ib) e^{iwt}): phasor at t_ref
+                    c, s_ = math.cos(w * t_ref), math.sin(w * t_ref)
+                    za, zb = a * c + b * s_, a * s_ - b * c
+                    self.x[i], self.x[i + 1] = za, zb
+                    self.P[i, :] = 0.0
+                    self.P[:, i] = 0.0
+                    self.P[i + 1, :] = 0.0
+                    self.P[:, i + 1] = 0.0
+                    amp2 = a * a + b * b
+                    self.P[i, i] = self.P[i + 1, i + 1] = 0.05 * amp2 + (2e-6) ** 2
+                    self._srp[k] = self._spp[k] = 0.0
+                self.w[k] = w
+                self.lock[k] = True
+            else:
+                if self.lock[k]:
+                    self.x[0] += self.x[i]  # the drift takes over what the oscillator held now
+                self.x[i] = self.x[i + 1] = 0.0
+                self.P[i, :] = 0.0
+                self.P[:, i] = 0.0
+                self.P[i + 1, :] = 0.0
+                self.P[:, i + 1] = 0.0
+                self.lock[k] = False
+                self.g[k] = 0.0
+
+    def _significant(self, interior, amp, rss_with, rss_without, m, f, span) -> bool:
+        """A peak counts when inside its band, at least ``min_amplitude``, ``min_snr`` times the rest's RMS,
+        and with at least one period in the window."""
+        rest = math.sqrt(max(rss_with, 0.0) / m)
+        return bool(interior and amp >= self.min_amp and amp >= self.snr * rest and span * f >= 1.0
+                    and rss_with < rss_without)
+
+    # ------------------------------------------------------------------ gains (never amplify)
+    def _model_at(self, snap, t_ns):
+        """(drift part, oscillator 1, oscillator 2) of a snapshot model at t_ns (m)."""
+        t_ref, x, w = snap
+        dt = (t_ns - t_ref) * 1e-9
+        o = []
+        for k in range(2):
+            i = 2 + 2 * k
+            c, s = math.cos(w[k] * dt), math.sin(w[k] * dt)
+            o.append(x[i] * c - x[i + 1] * s)
+        return x[0] + x[1] * dt, o[0], o[1]
+
+    def _gain_stats(self, t_ns, y, dt_s):
+        if len(self._snap) < 2:
+            return
+        snap = self._snap[0]  # two frames old: a horizon beyond what the controller predicts across
+        d, o1, o2 = self._model_at(snap, t_ns)
+        lam = math.exp(-dt_s / self.gain_tau)
+        o = (o1, o2)
+        for k in range(2):
+            p = o[k]
+            r = y - d - o[1 - k]
+            self._srp[k] = lam * self._srp[k] + r * p
+            self._spp[k] = lam * self._spp[k] + p * p
+            if self.lock[k] and self._spp[k] > 0.0:
+                self.g[k] = min(1.0, max(0.0, self._srp[k] / self._spp[k]))
+            else:
+                self.g[k] = 0.0
+
+    # ------------------------------------------------------------------ per frame
+    def update(self, out, geometry, col_scale: float, t_acq_ns: int, n_cols: int | None = None) -> None:
+        """Measure this frame (``geometry.rows[:, :, :n_cols]`` of the frame just processed: the label columns,
+        ``out`` its estimate record), run the filter over its slices and publish the model into ``out``'s
+        ``mo_*`` fields."""
+        if not self.enabled:
+            self._publish_none(out)
+            return
+        rows = getattr(geometry, "rows", None)
+        if rows is None or rows.ndim != 3 or rows.shape[0] < 3 or rows.shape[1] < self.ns:
+            self.publish(out)  # a geometry without observed layer rows: no measurement
+            return
+        ns = self.ns
+        nc = rows.shape[2] if n_cols is None else min(int(n_cols), rows.shape[2])
+        ilm = rows[1, :ns, :nc]  # (the buffers are sized for full resolution: only the label columns are this frame's)
+        rpe = rows[2, :ns, :nc]
+        if self._ref_ilm is None or self._ref_ilm.shape != ilm.shape:
+            self._ref_ilm = np.full(ilm.shape, np.nan)
+            self._ref_rpe = np.full(ilm.shape, np.nan)
+        # the needle's deformation: around the tip and back to where the needle crosses the ILM
+        lo_c, hi_c = nc, -1  # (empty range)
+        if int(out["flags"]) & F_NEEDLE_FOUND:
+            a_tip = float(out["tip_ascan"])
+            ct = (a_tip + 0.5) / col_scale - 0.5
+            w = self.exclude_m / (self.lateral * col_scale)
+            back = 0.0
+            tip_r, ilm_r = float(out["tip_row"]), float(out["ilm_row"])
+            if math.isfinite(tip_r) and math.isfinite(ilm_r) and tip_r > ilm_r:
+                back = (tip_r - ilm_r) * self.axial / math.tan(self.angle) / (self.lateral * col_scale)
+            lo_c, hi_c = int(math.floor(ct - w - back)), int(math.ceil(ct + w))
+        first = not np.isfinite(self._ref_ilm).any()
+        off = self._off
+        if first:
+            # the first frame is the reference (offset 0 by definition)
+            off[:] = 0.0
+            extend_reference(ilm, self._ref_ilm, ns, nc, lo_c, hi_c, off)
+            extend_reference(rpe, self._ref_rpe, ns, nc, lo_c, hi_c, off)
+        slice_offsets(ilm, self._ref_ilm, ns, nc, lo_c, hi_c, self.tol_rows, self.min_pts, self._buf, off, self._cnt)
+        use_rpe = self._off.copy()
+        slice_offsets(rpe, self._ref_rpe, ns, nc, lo_c, hi_c, self.tol_rows, self.min_pts, self._buf, use_rpe, self._cnt)
+        for s in range(ns):
+            if not math.isfinite(off[s]):
+                off[s] = use_rpe[s]
+        extend_reference(ilm, self._ref_ilm, ns, nc, lo_c, hi_c, off)
+        extend_reference(rpe, self._ref_rpe, ns, nc, lo_c, hi_c, off)
+        off *= self.axial
+        self.ingest(off, t_acq_ns, out)
+
+    def ingest(self, off_m, t_acq_ns: int, out=None) -> None:
+        """Run the filter over one frame's per-slice offsets ``off_m`` (m, NaN = none; slice ``s`` acquired at
+        ``t_acq + (s - (ns-1)/2) * acquisition / ns``) and publish into ``out`` when given."""
+        ns = self.ns
+        off = off_m
+        self.frames += 1
+        dts = self.acq_s / ns
+        n_ok = 0
+        acc = 0.0
+        err_acc = 0.0
+        jump = False
+        prev = self._snap[-1] if self._snap else None
+        for s in range(ns):
+            o = off[s]
+            if not math.isfinite(o):
+                continue
+            y = o
+            t_s = int(t_acq_ns + round((s - 0.5 * (ns - 1)) * dts * 1e9))
+            if self.n_upd == 0:
+                self.t_first_ns = t_s
+                self.t_ref_ns = t_s
+                self.x[0] = y
+                self.P[0, 0] = self.r
+            # slice bias: each slice's reference profile was taken at its own instant of the first frame (and
+            # the slices lie at different y): a constant offset per slice, learnt from the innovations
+            # (relative to their mean) and removed
+            y = y - self.sbias[s]
+            if prev is not None:
+                d, o1, o2 = self._model_at(prev, t_s)
+                err_acc += y - (d + o1 + o2)
+            self._gain_stats(t_s, y, dts)
+            self._predict_to(t_s)
+            pred = float(self._H @ self.x)
+            st = self._update(y)
+            if st == "outlier":
+                continue
+            if st == "ok" and self.n_upd > 1:
+                self.sbias[s] += self.bias_rate * (y - pred)
+                self.sbias -= self.sbias.mean()
+            jump = jump or st == "jump"
+            self._history_push(t_s, y)
+            n_ok += 1
+            acc += y
+        if n_ok == 0:
+            self.rejected += 1
+        self.last_meas = acc / n_ok if n_ok else math.nan
+        if n_ok and prev is not None:
+            e = err_acc / n_ok
+            self.last_err = e
+            if not jump:
+                self.err2 = 0.8 * self.err2 + 0.2 * e * e
+        else:
+            self.last_err = math.nan
+        if self.frames % self.acquire_every == 0:
+            self._acquire()
+        if self.n_upd:
+            self._snap.append((self.t_ref_ns, self.x.copy(), tuple(self.w)))
+            if len(self._snap) > 2:
+                self._snap.pop(0)
+        if out is not None:
+            self._publish(out, n_ok, jump)
+
+    def ready(self, var: float) -> bool:
+        return (self.n_upd > 0 and (self.t_ref_ns - self.t_first_ns) * 1e-9 >= self.warmup_s
+                and var <= self.max_sigma ** 2)
+
+    def _publish_none(self, out) -> None:
+        out["mo_flags"] = 0
+        out["mo_n_slices"] = 0
+        out["mo_t_ref_ns"] = 0
+        for k in ("mo_z_m", "mo_v_m_s", "mo_a1_m", "mo_b1_m", "mo_w1_rad_s", "mo_g1", "mo_a2_m", "mo_b2_m",
+                  "mo_w2_rad_s", "mo_g2", "mo_var_m2", "mo_var_rate_m2_s", "mo_pvv_m2_s2", "mo_meas_z_m", "mo_pred_err_m"):
+            out[k] = np.nan
+
+    def publish(self, out) -> None:
+        """The coasting model into a record for a frame that gave no measurement (rejected frame)."""
+        if not self.enabled:
+            self._publish_none(out)
+            return
+        self.rejected += 1
+        self.last_meas = self.last_err = math.nan
+        self._publish(out, 0, False)
+
+    def _publish(self, out, n_ok: int, jump: bool) -> None:
+        if self.n_upd == 0:
+            self._publish_none(out)
+            out["mo_flags"] = MO_REJECTED
+            return
+        x, P = self.x, self.P
+        H = self._H
+        var = float(H @ P @ H)
+        rate = 2.0 * self.q_osc + self.err2 / self.acq_s
+        flags = MO_VALID
+        if self.ready(var):
+            flags |= MO_READY
+        if self.lock[0]:
+            flags |= MO_LOCK1
+        if self.lock[1]:
+            flags |= MO_LOCK2
+        if jump:
+            flags |= MO_JUMP
+        if n_ok == 0:
+            flags |= MO_REJECTED
+        out["mo_flags"] = flags
+        out["mo_n_slices"] = n_ok
+        out["mo_t_ref_ns"] = self.t_ref_ns
+        out["mo_z_m"] = x[0]
+        out["mo_v_m_s"] = x[1]
+        out["mo_a1_m"] = x[2]
+        out["mo_b1_m"] = x[3]
+        out["mo_w1_rad_s"] = self.w[0]
+        out["mo_g1"] = self.g[0]
+        out["mo_a2_m"] = x[4]
+        out["mo_b2_m"] = x[5]
+        out["mo_w2_rad_s"] = self.w[1]
+        out["mo_g2"] = self.g[1]
+        out["mo_var_m2"] = var
+        out["mo_var_rate_m2_s"] = rate
+        out["mo_pvv_m2_s2"] = float(P[1, 1])
+        out["mo_meas_z_m"] = self.last_meas
+        out["mo_pred_err_m"] = self.last_err
