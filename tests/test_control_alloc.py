@@ -6,7 +6,7 @@ import tracemalloc
 from rt.closed_loop import sim_config
 from rt.control.controller import Controller
 from rt.control.records import PumpState, empty_command, empty_feedback
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID, empty_estimate
 from rt.states import State
 
 
@@ -40,6 +40,14 @@ class Plant:
                 est["rpe_z_m"] = 1.49e-3
                 est["confidence"] = 1.0
                 est["ilm_median_z_m"] = 1.0e-3
+                # a ready motion model (breathing + heartbeat): the compensation's per-cycle prediction runs
+                est["mo_flags"] = MO_VALID | MO_READY
+                est["mo_t_ref_ns"] = tacq
+                for k, v in (("mo_z_m", 0.0), ("mo_v_m_s", 1e-6), ("mo_a1_m", 40e-6), ("mo_b1_m", 20e-6),
+                             ("mo_w1_rad_s", 1.8), ("mo_g1", 1.0), ("mo_a2_m", 8e-6), ("mo_b2_m", -3e-6),
+                             ("mo_w2_rad_s", 7.5), ("mo_g2", 0.9), ("mo_var_m2", 1e-12), ("mo_var_rate_m2_s", 1e-11),
+                             ("mo_pvv_m2_s2", 1e-12)):
+                    est[k] = v
             fb["t_ns"] = t
             fb["s_m"] = self.s
             c.step(t, est, fb, 0, out)

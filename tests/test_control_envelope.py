@@ -154,12 +154,13 @@ def test_pump_stall_is_a_fault():
 
 
 def test_speed_clamp_recorded():
-    # motion compensation asked to follow a 1.3 mm/s eye motion: Z speed clamped to v_limit and recorded
-    fast = lambda t: 200e-6 * math.sin(2 * math.pi * 1.0 * t)  # noqa: E731
-    lp = loop(**{"control.motion_compensation": True, "safety.max_eye_jump_um": 2000.0, "control.mc_gain": 20.0},
-              eye={"offset_m": fast})
+    # motion compensation asked to follow a 0.8 mm/s eye drift (the drift part is not limited like the
+    # oscillators): Z speed clamped to v_limit and recorded
+    fast = lambda t: 0.8e-3 * t  # noqa: E731
+    lp = loop(**{"control.motion_compensation": True, "safety.max_eye_jump_um": 2000.0, "control.mc_gain": 20.0,
+                 "motion.warmup_s": 1.0}, eye={"offset_m": fast})
     lp.begin(5.0)
-    for _ in range(1500):
+    for _ in range(2000):
         lp.cycle()
     lp.finish()
     flags = lp.log[:, 11].astype(int)

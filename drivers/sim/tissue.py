@@ -310,9 +310,14 @@ class Tissue:
 
     #: additive whole-eye axial offset in m (fault injection: a sudden eye jump, ``rt/daemon/faults.py``)
     jump_m = 0.0
+    #: richer motion (``drivers.sim.eye_motion.EyeMotion``: varying breathing/heartbeat, drift, jumps) in place
+    #: of the params' two sinusoids when set
+    motion = None
 
     def eye_motion(self, t_s: float) -> float:
         """Whole-eye axial offset m(t) in m (breathing + heartbeat + injected ``jump_m``)."""
+        if self.motion is not None:
+            return self.motion.z(t_s) + self.jump_m
         p = self.params
         return p.breathing_amp_m * math.sin(2 * math.pi * p.breathing_hz * t_s + p.breathing_phase_rad) + (
             p.heartbeat_amp_m * math.sin(2 * math.pi * p.heartbeat_hz * t_s + p.heartbeat_phase_rad)

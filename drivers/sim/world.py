@@ -16,6 +16,9 @@ shows up as it does on a real scanner. The frame is time-stamped at mid-acquisit
 ``t_acq_ns = t_start_ns + period // 2``, and its ground truth is the state at that instant.
 Consecutive acquisitions must not go back in time (the tissue is stateful).
 
+Motion: ``w.motion`` (``drivers.sim.eye_motion.EyeMotion`` or None) when ``sim.randomize_motion`` or the
+varying-motion keys are set; the tissue (and any evaluation tissue: ``tissue.motion = w.motion``) uses it.
+
 Eye: ``cfg.sim.randomize_eye`` false -> ``EyeParams.default()``, true -> ``EyeParams.sample`` from the seed;
 ``cfg.sim`` motion amplitudes/frequencies and ``bounce_back`` are applied on top. Seed: ``seed`` argument,
 else ``cfg.sim.seed``; the same seed and the same calls give identical frames.
@@ -69,6 +72,8 @@ class SimWorld:
         self.params = params
         angle = cfg.robot.insertion_angle_deg
         self.tissue = Tissue(params, self.geom, angle_deg=angle)
+        self.motion = make_motion(sim, params, rng)
+        self.tissue.motion = self.motion
         self.renderer = OctRenderer(self.geom, seed=self.seed, needle_radius_m=0.5 * sim.needle_diameter,
                                     angle_deg=angle, label_band_rows=sim.label_band_rows,
                                     randomize=sim.randomize_appearance)
@@ -139,6 +144,23 @@ class SimWorld:
         seq = self.frame_seq
         self.frame_seq += 1
         return SimFrame(img, lab, t_mid, t_start_ns, seq, truth, self._tips.copy())
+
+
+def make_motion(sim, params: EyeParams, rng: np.random.Generator):
+    """The eye's ``EyeMotion`` from ``cfg.sim`` (None: the params' plain sinusoids, as before). Drawn per eye
+    with ``sim.randomize_motion`` (from ``rng``, after the eye's parameters)."""
+    from drivers.sim.eye_motion import EyeMotion, MotionParams
+
+    base = MotionParams(breathing_amp_m=params.breathing_amp_m, breathing_hz=params.breathing_hz,
+                        breathing_phase_rad=params.breathing_phase_rad, heartbeat_amp_m=params.heartbeat_amp_m,
+                        heartbeat_hz=params.heartbeat_hz, heartbeat_phase_rad=params.heartbeat_phase_rad,
+                        freq_var=sim.motion_freq_var, amp_var=sim.motion_amp_var, drift_m_s=sim.drift,
+                        jump_rate_hz=sim.jump_rate_hz, jump_amp_m=sim.jump, seed=int(rng.integers(2**31)))
+    if sim.randomize_motion:
+        return EyeMotion(MotionParams.sample(rng, base))
+    if base.freq_var or base.amp_var or base.drift_m_s or (base.jump_rate_hz and base.jump_amp_m):
+        return EyeMotion(base)
+    return None
 
 
 def random_scene(geom, rng: np.random.Generator, renderer: OctRenderer, img_out=None, lab_out=None, *,

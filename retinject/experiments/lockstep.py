@@ -558,6 +558,7 @@ def run_trial(spec: TrialSpec) -> dict:
     world = SimWorld(cfg, seed=int(spec.seed))
     geom = world.geom
     tissue = Tissue(world.params, geom, angle_deg=cfg.robot.insertion_angle_deg)
+    tissue.motion = world.motion  # the same eye motion (None: the params' sinusoids)
     T = world.frame_period_ns * 1e-9
     p = float(cfg.control.target_p)
     labels = resolve_labels(cfg, spec.labels)
@@ -567,7 +568,7 @@ def run_trial(spec: TrialSpec) -> dict:
         est = PerceptionEstimates(world, perc, labels=labels, processing_s=proc, inpaint=spec.inpaint)
     elif spec.estimates == "truth":
         lat = (0.5 * T + (spec.processing_ms or 50.0) * 1e-3,) * 2
-        est = TruthEstimates(geom, p, T, lat, seed=int(spec.seed))
+        est = TruthEstimates(geom, p, T, lat, seed=int(spec.seed), motion_cfg=cfg)
         labels = "none"
     else:
         raise TrialError(f"estimates={spec.estimates!r}: use 'perception' or 'truth'")
@@ -631,6 +632,14 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
     max_rel = -math.inf
     st = int(State.INIT)
     band = spec.band_um * 1e-6
+    max_idle = spec.max_idle_s + (float(cfg.motion.warmup_s) if cfg.control.motion_compensation else 0.0)
+    tan_a = math.tan(math.radians(cfg.robot.insertion_angle_deg))
+    tip0 = np.asarray(tissue.tip0_xyz_m, np.float64)
+    m_start = math.nan
+    trk = {int(State.HOLD): [], int(State.INJECT): []}  # needle Z (beside insertion) minus eye motion, m
+    pred_err = []  # controller's predicted eye motion since START minus the true one, m
+    frame_err = []  # perception's one-frame prediction error, m
+    eye_hi = []  # the eye's motion during hold and injection (the disturbance), m
     for k in range(n):
         t_ns = clock.now_ns()
         if t_ns >= next_pump:
@@ -641,7 +650,10 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
         gt = tissue.ground_truth()
         if record_tip is not None:
             record_tip(t_ns, rob.axis_pos())
-        est.poll(t_ns, tissue, est_rec)
+        if est.poll(t_ns, tissue, est_rec):
+            fe = float(est_rec["mo_pred_err_m"])
+            if fe == fe and st >= int(State.APPROACH):
+                frame_err.append(fe)
         rob.fill_feedback(fb, t_ns)
         fb["pump_state"] = int(pump_state)
         fb["pump_volume_ul"] = pump_vol
@@ -655,6 +667,7 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
             t = t_ns * 1e-9
             if st == State.APPROACH and math.isnan(t_start):
                 t_start = t
+                m_start = gt.eye_motion_z_m
             if st == State.HOLD and math.isnan(t_arrive):
                 t_arrive = t
             if st == State.INJECT and math.isnan(t_inj0):
@@ -662,6 +675,14 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
             if st == State.INJECTED and math.isnan(t_inj1):
                 t_inj1 = t
             prev = st
+        if st in trk:
+            # the needle's axial motion that is not insertion (tip z minus travel * sin a) against the eye's
+            z_mc = (tip[2] - tip0[2]) - (tip[0] - tip0[0]) * tan_a
+            trk[st].append(z_mc - gt.eye_motion_z_m)
+            eye_hi.append(gt.eye_motion_z_m)
+            ez = float(out["eye_z_pred_m"])
+            if ez == ez:
+                pred_err.append(ez - (gt.eye_motion_z_m - m_start))
         if st == State.INJECT:
             inj_err.append(err)
             inj_rel.append(gt.rel_depth)
@@ -672,13 +693,14 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
         max_rel = max(max_rel, gt.rel_depth)
         if trace is not None and k % trace_every == 0:
             trace.append((t_ns * 1e-9, st, tip_z, gt.ilm_z_m, gt.rpe_z_m, L, float(est_rec["tip_z_m"]),
-                          float(est_rec["target_z_m"]), float(out["v_insert_m_s"])))
+                          float(est_rec["target_z_m"]), float(out["v_insert_m_s"]), float(out["v_z_m_s"]),
+                          gt.eye_motion_z_m, float(out["eye_z_pred_m"])))
         rob.command(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), bool(out["quick_stop"]))
         rob.step(dt)
         clock.advance(dt_ns)
         if st in _TERMINAL:
             break
-        if st <= _IDLE and t_ns * 1e-9 > spec.max_idle_s:
+        if st <= _IDLE and t_ns * 1e-9 > max_idle:
             break  # never started (e.g. no valid estimate to start from)
     ie = np.abs(np.asarray(inj_err))
     injected = not math.isnan(t_inj1)
@@ -706,8 +728,21 @@ def _loop(cfg, spec, tissue, rob, est, p, T) -> dict:
         "sim_s": clock.now_ns() * 1e-9,
         "transitions": transitions,
     }
+    # ILM tracking residual: change of the needle-to-ILM axial distance not caused by insertion (about its mean
+    # over the phase), and the motion predictor's error (control rate, about its mean; one frame ahead)
+    for name, st_ in (("hold", int(State.HOLD)), ("inject", int(State.INJECT))):
+        v = np.asarray(trk[st_])
+        res[f"track_{name}_rms_um"] = float(np.sqrt(np.mean((v - v.mean()) ** 2)) * 1e6) if v.size else None
+        res[f"track_{name}_max_um"] = float(np.abs(v - v.mean()).max() * 1e6) if v.size else None
+    pe = np.asarray(pred_err)
+    res["motion_pred_err_rms_um"] = float(np.sqrt(np.mean((pe - pe.mean()) ** 2)) * 1e6) if pe.size else None
+    res["motion_pred_err_max_um"] = float(np.abs(pe - pe.mean()).max() * 1e6) if pe.size else None
+    fe = np.asarray(frame_err)
+    res["motion_frame_err_rms_um"] = float(np.sqrt(np.mean(fe ** 2)) * 1e6) if fe.size else None
+    ev = np.asarray(eye_hi)
+    res["eye_motion_rms_um"] = float(np.sqrt(np.mean((ev - ev.mean()) ** 2)) * 1e6) if ev.size else None
     if trace is not None:
         res["trace_cols"] = ["t_s", "state", "tip_z_m", "ilm_z_m", "rpe_z_m", "target_z_m", "est_tip_z_m",
-                             "est_target_z_m", "v_insert_m_s"]
+                             "est_target_z_m", "v_insert_m_s", "v_z_m_s", "eye_z_m", "eye_z_pred_m"]
         res["trace"] = [list(map(float, r)) for r in trace]
     return res
