@@ -174,7 +174,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("warmup_s", float, 6.0, "the model counts as ready after this long of measurements (an insertion with motion compensation starts then)", 0.0, 120.0, "s"),
         Key("acquire_every", int, 4, "frequency acquisition every this many frames", 1, 1000),
         Key("min_amplitude_um", float, 2.0, "an oscillator locks only onto a component at least this large", 0.0, 1000.0, "um", "min_amplitude", _UM),
-        Key("min_snr", float, 3.0, "... and at least this many times the rest's RMS", 0.0, 100.0),
+        Key("min_snr", float, 1.5, "... and at least this many times the RMS of what the fit leaves", 0.0, 100.0),
         Key("gain_tau_s", float, 6.0, "time constant of the oscillators' never-amplify gains", 0.1, 600.0, "s"),
         Key("lead_ms", float, 6.0, "compensation: predict this far beyond now (drive and Ruckig lag)", 0.0, 200.0, "ms", "lead", _MS),
     ],

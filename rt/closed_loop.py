@@ -113,6 +113,7 @@ class TruthEstimates:
         self.enabled = True  # False: nothing is published any more (perception stalled; tests)
         self.tip_bias_m = 0.0  # added to the estimated tip depth (a wrong estimate; tests)
         self.drop_frames: set = set()  # frame numbers published invalid (tests)
+        self.motion_blind = False  # True: frames carry no motion measurement (the model coasts; tests)
         self._ilm = np.zeros((geom.n_slices, geom.n_ascans))
         self._rpe = np.zeros((geom.n_slices, geom.n_ascans))
         self.motion = None
@@ -159,7 +160,8 @@ class TruthEstimates:
             dts = mo.acq_s / ns
             for s in range(ns):
                 ts = t_acq_ns + int(round((s - 0.5 * (ns - 1)) * dts * 1e9))
-                self._moff[s] = (tissue.eye_motion(ts * 1e-9) + self._mrng.normal(0, self.noise[1])) if ts <= t_acq_ns else np.nan
+                ok = ts <= t_acq_ns and not self.motion_blind
+                self._moff[s] = (tissue.eye_motion(ts * 1e-9) + self._mrng.normal(0, self.noise[1])) if ok else np.nan
             mo.ingest(self._moff, t_acq_ns, r)
         if (self.dropout and self.rng.random() < self.dropout) or self.seq in self.drop_frames:
             r["flags"] = 0

@@ -261,6 +261,7 @@ class MotionEstimator:
         self.band = ((float(mc.band1_hz[0]), float(mc.band1_hz[1])), (float(mc.band2_hz[0]), float(mc.band2_hz[1])))
         self.f0 = (float(mc.f1_init_hz), float(mc.f2_init_hz))
         self.window_s = float(mc.window_s)
+        self.min_window_s = min(8.0, self.window_s)
         self.warmup_s = float(mc.warmup_s)
         self.acquire_every = int(mc.acquire_every)
         self.min_amp = float(mc.min_amplitude)
@@ -298,6 +299,7 @@ class MotionEstimator:
         self.frames = 0
         self.jumps = 0
         self.rejected = 0
+        self._miss = [0, 0]  # failed acquisitions in a row per oscillator
         self._pending = None  # an innovation beyond the gate waiting for confirmation (jump vs outlier)
         self.sbias = np.zeros(self.ns)  # per-slice measurement bias (m), mean zero
         self.bias_rate = 0.05
@@ -410,15 +412,40 @@ class MotionEstimator:
         f1, r1, in1 = band_search(t, y, m, t0, sc, 0.0, l1, h1, df, A, coef)
         amp1 = math.hypot(coef[3], coef[4])
         ok1 = self._significant(in1, amp1, r1, rss0, m, f1, span)
+        if ok1 and span > self.min_window_s and 2.5 / f1 < span:
+            # a faster breathing needs less history: 2.5 of its periods (at least min_window_s), so that a
+            # slowly varying frequency is followed
+            k1 = int(np.searchsorted(t, t[-1] - max(2.5 / f1, self.min_window_s)))
+            t = np.ascontiguousarray(t[k1:])
+            y = np.ascontiguousarray(y[k1:])
+            m = t.shape[0]
+            span = float(t[-1] - t[0])
+            t0 = float(t.mean())
+            sc = max(0.5 * span, 1e-3)
+            rss0 = lsq_fit(t, y, m, t0, sc, 0.0, 0.0, A, coef)
+            df = min(0.01, 0.25 / span)
+            f1, r1, in1 = band_search(t, y, m, t0, sc, 0.0, l1, h1, df, A, coef)
+            amp1 = math.hypot(coef[3], coef[4])
+            ok1 = self._significant(in1, amp1, r1, rss0, m, f1, span)
         w1 = _TWO_PI * f1 if ok1 else 0.0
         f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef)
         amp2 = math.hypot(coef[5], coef[6]) if ok1 else math.hypot(coef[3], coef[4])
         base2 = lsq_fit(t, y, m, t0, sc, w1, 0.0, A, coef)
         ok2 = self._significant(in2, amp2, r2, base2, m, f2, span)
+        # hysteresis: a locked oscillator keeps its lock (and frequency) through a few failed acquisitions
+        # (a component whose amplitude or frequency wanders makes the test flicker; each unlock costs a transient)
+        for k, ok in ((0, ok1), (1, ok2)):
+            self._miss[k] = 0 if ok else self._miss[k] + 1
+        keep1 = not ok1 and self.lock[0] and self._miss[0] < 3
+        keep2 = not ok2 and self.lock[1] and self._miss[1] < 3
         if ok2 and ok1:  # refine the breathing frequency with the heartbeat in the model
             f1, r1, in1 = band_search(t, y, m, t0, sc, _TWO_PI * f2, l1, h1, df, A, coef)
             ok1 = in1
         # final joint fit -> phasors at t_ref for oscillators that lock now
+        if keep1:
+            ok1, f1 = True, self.w[0] / _TWO_PI
+        if keep2:
+            ok2, f2 = True, self.w[1] / _TWO_PI
         wa = _TWO_PI * f1 if ok1 else 0.0
         wb = _TWO_PI * f2 if ok2 else 0.0
         lsq_fit(t, y, m, t0, sc, wa, wb, A, coef)

@@ -1,8 +1,9 @@
-"""``retinject experiment accuracy|targeting|faults``: the paper's protocols in simulation and the fault suite.
+"""``retinject experiment accuracy|targeting|motion|faults``: the paper's protocols in simulation and the fault suite.
 
 * ``accuracy``: Table I (tip / ILM / RPE depth error per phase) on simulated B5-scans through the real perception.
 * ``targeting``: Table II (virtual layer vs fixed point, p x v_max x N eyes), closed loop, lockstep or real time,
   with ablations; writes trials.jsonl (replayable), cells.csv, summary.json and report.html + PNGs.
+* ``motion --sweep``: motion compensation's residual / disturbance ratio over frequency (``retinject.experiments.motion``).
 * ``faults``: the fault suite (``retinject.experiments.faults``), when that module is installed.
 
 ``--json``: one JSON object on the last line of standard output.
@@ -17,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-HELP = "the paper's protocols and the fault suite: accuracy|targeting|faults"
+HELP = "the paper's protocols, the motion sweep and the fault suite: accuracy|targeting|motion|faults"
 
 
 def _csv(kind):
@@ -81,6 +82,21 @@ def add_arguments(p) -> None:
     t.add_argument("--out", default=None, help="output directory (default runs/experiment-targeting)")
     t.add_argument("--no-report", action="store_true", help="skip the HTML/PNG report")
     t.add_argument("--json", action="store_true", help="one JSON object on the last line")
+
+    m = sub.add_parser("motion", help="motion compensation: residual / disturbance over frequency (--sweep)")
+    m.add_argument("--sweep", action="store_true", help="sinusoidal eye motion over --freqs x --amps, closed loop in lockstep")
+    m.add_argument("--freqs", type=_csv(float), default=None, help="frequencies in Hz, comma list (default 0.05 .. 3)")
+    m.add_argument("--amps", type=_csv(float), default=None, help="amplitudes in um, comma list (default 10,50)")
+    m.add_argument("--seed", type=int, default=0, help="eye seed")
+    m.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",
+                   help="segmentation in lockstep perception (auto: the ONNX model if usable)")
+    m.add_argument("--estimates", choices=("perception", "truth"), default="perception",
+                   help="estimates from rendered frames through the real perception, or ground truth + latency")
+    m.add_argument("--robot", choices=("can", "lag"), default="can", help="CiA 402 drives on a virtual bus, or a lag stage")
+    m.add_argument("--workers", type=int, default=1, help="parallel points (processes)")
+    m.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="configuration override for every point")
+    m.add_argument("--out", default=None, help="output directory (default runs/experiment-motion)")
+    m.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
     f = sub.add_parser("faults", help="the fault suite (retinject.experiments.faults)")
     try:
@@ -246,4 +262,52 @@ def run(args) -> int:
         return _targeting(args)
     if args.experiment == "faults":
         return _faults(args)
-    raise UserError("choose an experiment: accuracy, targeting or faults (retinject experiment --help)")
+    if args.experiment == "motion":
+        return _motion(args)
+    raise UserError("choose an experiment: accuracy, targeting, motion or faults (retinject experiment --help)")
+
+
+def _motion(args) -> int:
+    from retinject.config import ConfigError, load_config, parse_override
+    from retinject.errors import UserError
+    from retinject.experiments import motion
+
+    if not args.sweep:
+        raise UserError("retinject experiment motion: say --sweep (the only protocol so far)")
+    freqs = args.freqs or list(motion.DEFAULT_FREQS)
+    amps = args.amps or list(motion.DEFAULT_AMPS_UM)
+    if not freqs or any(not 0.0 < f <= 20.0 for f in freqs):
+        raise UserError(f"--freqs {freqs}: frequencies in (0, 20] Hz")
+    if not amps or any(not 0.0 < a <= 500.0 for a in amps):
+        raise UserError(f"--amps {amps}: amplitudes in (0, 500] um")
+    if not 1 <= args.workers <= 64:
+        raise UserError(f"--workers {args.workers}: use 1..64")
+    if not 0 <= args.seed < 2**31:
+        raise UserError(f"--seed {args.seed}: use 0..2^31-1")
+    try:
+        overrides = dict(parse_override(o) for o in args.set)
+        load_config().with_overrides(overrides)
+    except ConfigError as e:
+        raise UserError(str(e)) from None
+    out = Path(args.out or "runs/experiment-motion")
+    t0 = time.time()
+
+    def prog(done, total, r):
+        if r.get("ok"):
+            print(f"  [{done}/{total}] {r['f_hz']:g} Hz {r['amp_um']:g} um: ratio {r['ratio_rms']:.3f}", file=sys.stderr, flush=True)
+        else:
+            print(f"  [{done}/{total}] {r['f_hz']:g} Hz {r['amp_um']:g} um: failed ({r.get('error') or r.get('final_reason')})",
+                  file=sys.stderr, flush=True)
+
+    rows = motion.sweep(freqs, amps, workers=args.workers, progress=prog, seed=args.seed, labels=args.labels,
+                        estimates=args.estimates, robot=args.robot, overrides=overrides)
+    v = motion.verdict(rows)
+    meta = {"command": "retinject experiment motion " + " ".join(sys.argv[3:]), "wall_s": time.time() - t0,
+            "load_avg": os.getloadavg(), "verdict": v}
+    files = motion.write(rows, out, meta)
+    print(motion.table(rows))
+    print(f"worst ratio {v['worst_ratio']}, below 0.5 Hz {v['worst_ratio_below_0.5hz']}; never amplifies: "
+          f"{v['never_amplifies']}, <= 0.2 below 0.5 Hz: {v['below_0.5hz_within_0.2']} ({meta['wall_s']:.0f} s)")
+    if args.json:
+        print(json.dumps({"verdict": v, "rows": rows, "files": files, "meta": meta}))
+    return 0
