@@ -132,7 +132,7 @@ class Perception:
         if not getattr(self.segmenter, "usable", True):  # the segmenter's own no-signal verdict
             return self._reject(out, f"segmenter: {self.segmenter.reason}", F_BAD_INPUT | F_SEG_EMPTY, frame_seq,
                                 t_acq_ns, t0, t1)
-        self.geometry.run(
+        geo_ok = self.geometry.run(
             labels,
             out,
             intensities=vol,
@@ -149,6 +149,9 @@ class Perception:
         if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
             out["flags"] = int(out["flags"]) | F_SEG_EMPTY
         self._plausibility(out)
-        self.motion.update(out, self.geometry, self.segmenter.col_scale, t_acq_ns, labels.shape[-1])
+        if geo_ok is not False and getattr(labels, "ndim", 0) == 3:
+            self.motion.update(out, self.geometry, self.segmenter.col_scale, t_acq_ns, labels.shape[-1])
+        else:  # labels the geometry rejected: no motion measurement, the model coasts
+            self.motion.publish(out)
         self.last_error = ""
         return True
