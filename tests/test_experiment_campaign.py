@@ -25,6 +25,8 @@ def test_plan_ablations_change_what_they_say():
     assert by["no_bounce"].overrides["sim.bounce_back"] is False
     assert by["breathing_mc"].overrides["control.motion_compensation"] is True
     assert by["breathing"].overrides["sim.breathing_amp_um"] > 0
+    assert by["breathing_heartbeat_mc"].overrides["sim.heartbeat_amp_um"] == 10.0
+    assert by["motion_random_mc"].overrides["sim.randomize_motion"] is True
     assert by["baseline"].overrides == {}
 
 

@@ -64,7 +64,7 @@ def add_arguments(p) -> None:
     t.add_argument("--vmax", type=_csv(float), default=[0.3, 0.4], help="v_max in mm/s, comma list")
     t.add_argument("--ablation", type=_csv(str), default=["baseline"],
                    help="comma list of: baseline, no_latcomp, paper_inpaint, rate_4hz, rate_30hz, no_bounce, "
-                        "breathing, breathing_mc, or 'all'")
+                        "breathing, breathing_mc, breathing_heartbeat_mc, motion_random_mc, or 'all'")
     t.add_argument("--estimates", choices=("perception", "truth"), default="perception",
                    help="estimates from rendered frames through the real perception, or ground truth + latency")
     t.add_argument("--labels", choices=("auto", "model", "truth"), default="auto",

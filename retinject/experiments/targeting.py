@@ -49,6 +49,14 @@ ABLATIONS = {
                   {"sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.25, "control.motion_compensation": False}),
     "breathing_mc": ("breathing 50 um at 0.25 Hz, with motion compensation", {},
                      {"sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.25, "control.motion_compensation": True}),
+    "breathing_heartbeat_mc": ("breathing 50 um at 0.3 Hz + heartbeat 10 um at 1.2 Hz, with motion compensation", {},
+                               {"sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.3, "sim.heartbeat_amp_um": 10.0,
+                                "sim.heartbeat_hz": 1.2, "control.motion_compensation": True}),
+    "motion_random_mc": ("a physiological motion drawn per eye (sim.randomize_motion: breathing ~50 um, heartbeat "
+                         "~10 um, varying, drift, jumps) and random OCT appearance, with motion compensation", {},
+                         {"sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.3, "sim.heartbeat_amp_um": 10.0,
+                          "sim.heartbeat_hz": 1.2, "sim.randomize_motion": True, "sim.randomize_appearance": True,
+                          "control.motion_compensation": True}),
 }
 
 TARGETS = {"vl_mean_um": 8.0, "vl_p95_um": 20.0, "vl_success": 0.98, "vl_rpe_breaches": 0}
