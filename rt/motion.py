@@ -284,6 +284,22 @@ class MotionEstimator:
         self._ref_rpe = None
         self.reset()
 
+    def warmup(self) -> None:
+        """Compile (or load from the numba cache) every kernel on synthetic data, then forget it: the first
+        frequency acquisition in the real-time loop must not compile."""
+        if not self.enabled:
+            return
+        n = int(2.0 * self.warmup_s / self.acq_s) + 8
+        for k in range(n):
+            t = int((k + 0.5) * self.acq_s * 1e9)
+            off = np.array([20e-6 * math.sin(_TWO_PI * 0.3 * (t * 1e-9 + 0.02 * s)) for s in range(self.ns)])
+            self.ingest(off, t, None)
+        self._acquire()
+        cur = np.zeros((self.ns, 8))
+        slice_offsets(cur, cur.copy(), self.ns, 8, 2, 3, 1.0, 2, np.zeros(8), np.zeros(self.ns), np.zeros(self.ns, np.int64))
+        extend_reference(cur, np.full((self.ns, 8), np.nan), self.ns, 8, 2, 3, np.zeros(self.ns))
+        self.reset()
+
     def reset(self) -> None:
         """Forget everything (a new eye)."""
         self.x = np.zeros(6)
@@ -406,12 +422,16 @@ class MotionEstimator:
         t0 = float(t.mean())
         sc = max(0.5 * span, 1e-3)
         A, coef = self._A, self._coef
-        rss0 = lsq_fit(t, y, m, t0, sc, 0.0, 0.0, A, coef)
-        df = min(0.01, 0.25 / span)
+        # the breathing band needs no more than ~9 samples/s: its search runs on every third sample
+        td = np.ascontiguousarray(t[::3])
+        yd = np.ascontiguousarray(y[::3])
+        md = td.shape[0]
+        rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef)
+        df = min(0.02, 0.4 / span)
         (l1, h1), (l2, h2) = self.band
-        f1, r1, in1 = band_search(t, y, m, t0, sc, 0.0, l1, h1, df, A, coef)
+        f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef)
         amp1 = math.hypot(coef[3], coef[4])
-        ok1 = self._significant(in1, amp1, r1, rss0, m, f1, span)
+        ok1 = self._significant(in1, amp1, r1, rss0, md, f1, span)
         if ok1 and span > self.min_window_s and 2.5 / f1 < span:
             # a faster breathing needs less history: 2.5 of its periods (at least min_window_s), so that a
             # slowly varying frequency is followed
@@ -422,11 +442,14 @@ class MotionEstimator:
             span = float(t[-1] - t[0])
             t0 = float(t.mean())
             sc = max(0.5 * span, 1e-3)
-            rss0 = lsq_fit(t, y, m, t0, sc, 0.0, 0.0, A, coef)
-            df = min(0.01, 0.25 / span)
-            f1, r1, in1 = band_search(t, y, m, t0, sc, 0.0, l1, h1, df, A, coef)
+            td = np.ascontiguousarray(t[::3])
+            yd = np.ascontiguousarray(y[::3])
+            md = td.shape[0]
+            rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef)
+            df = min(0.02, 0.4 / span)
+            f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef)
             amp1 = math.hypot(coef[3], coef[4])
-            ok1 = self._significant(in1, amp1, r1, rss0, m, f1, span)
+            ok1 = self._significant(in1, amp1, r1, rss0, md, f1, span)
         w1 = _TWO_PI * f1 if ok1 else 0.0
         f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef)
         amp2 = math.hypot(coef[5], coef[6]) if ok1 else math.hypot(coef[3], coef[4])
@@ -439,8 +462,10 @@ class MotionEstimator:
         keep1 = not ok1 and self.lock[0] and self._miss[0] < 3
         keep2 = not ok2 and self.lock[1] and self._miss[1] < 3
         if ok2 and ok1:  # refine the breathing frequency with the heartbeat in the model
-            f1, r1, in1 = band_search(t, y, m, t0, sc, _TWO_PI * f2, l1, h1, df, A, coef)
-            ok1 = in1
+            f1r, _, in1r = band_search(t, y, m, t0, sc, _TWO_PI * f2, max(l1, f1 - 2 * df), min(h1, f1 + 2 * df),
+                                       df / 2, A, coef)
+            if in1r:
+                f1 = f1r
         # final joint fit -> phasors at t_ref for oscillators that lock now
         if keep1:
             ok1, f1 = True, self.w[0] / _TWO_PI

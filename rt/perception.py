@@ -63,7 +63,7 @@ class Perception:
         vol = np.zeros(self.geom.shape, np.uint8)
         vol[:, self.geom.n_rows // 3 :, :] = 60
         self.process(vol, 0, 0, rec, None)
-        self.motion.reset()  # (the warm-up frame is no measurement)
+        self.motion.warmup()  # its kernels compiled; the warm-up frames are forgotten
 
     def check_frame(self, vol) -> str:
         """'' if the frame is usable, else why not."""
