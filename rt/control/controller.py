@@ -119,6 +119,7 @@ class Controller:
         self.mc = bool(c.motion_compensation)
         self.mc_gain = float(c.mc_gain)
         self.mc_lead_ns = int(round(float(cfg.motion.lead) * 1e9))
+        self.mc_lead = self.mc_lead_ns * 1e-9
         self.mc_a_budget = 0.6 * self.a_max  # of the Z axis's acceleration limit, for the oscillators
         self.mc_v_budget = 0.5 * float(sf.v_limit)
         self.mc_start_margin_ns = 0  # (set below, two frame periods: START needs the model good for that long)
@@ -183,6 +184,8 @@ class Controller:
         self.m_a2 = self.m_b2 = self.m_w2 = self.m_g2 = 0.0
         self.m_var = self.m_rate = self.m_pvv = 0.0
         self.m_start = _NAN  # predicted offset at START (the compensation's reference)
+        self.m_at_key = -1  # (e_tacq + m_tref) the cached offset at the estimate's acquisition belongs to
+        self.m_at_eacq = 0.0
         self.refused_count = 0
         self.clamp_count = 0
         self.ruckig_errors = 0
@@ -297,12 +300,15 @@ class Controller:
         return (self.m_d + self.m_v * dt + self.m_g1 * (self.m_a1 * math.cos(x1) - self.m_b1 * math.sin(x1))
                 + self.m_g2 * (self.m_a2 * math.cos(x2) - self.m_b2 * math.sin(x2)))
 
-    def _motion_velocity_at(self, t_ns: int) -> float:
+    def _motion_eval(self, t_ns: int):
+        """(offset m, velocity m/s) predicted at ``t_ns`` (one cos/sin pair per oscillator)."""
         dt = (t_ns - self.m_tref) * 1e-9
         x1 = self.m_w1 * dt
         x2 = self.m_w2 * dt
-        return (self.m_v - self.m_g1 * self.m_w1 * (self.m_a1 * math.sin(x1) + self.m_b1 * math.cos(x1))
-                - self.m_g2 * self.m_w2 * (self.m_a2 * math.sin(x2) + self.m_b2 * math.cos(x2)))
+        c1, s1, c2, s2 = math.cos(x1), math.sin(x1), math.cos(x2), math.sin(x2)
+        g1, g2, a1, b1, a2, b2 = self.m_g1, self.m_g2, self.m_a1, self.m_b1, self.m_a2, self.m_b2
+        return (self.m_d + self.m_v * dt + g1 * (a1 * c1 - b1 * s1) + g2 * (a2 * c2 - b2 * s2),
+                self.m_v - g1 * self.m_w1 * (a1 * s1 + b1 * c1) - g2 * self.m_w2 * (a2 * s2 + b2 * c2))
 
     def _motion_var_at(self, t_ns: int) -> float:
         dt = (t_ns - self.m_tref) * 1e-9
@@ -436,7 +442,10 @@ class Controller:
             rpe = self.e_rpe
             if self.mc and self.m_valid:
                 # the retina moved since the frame was acquired (the tip's prediction holds the Z motion)
-                dm = self._motion_at(now_ns) - self._motion_at(self.e_tacq)
+                if self.m_at_key != self.e_tacq + self.m_tref:  # model or estimate changed
+                    self.m_at_key = self.e_tacq + self.m_tref
+                    self.m_at_eacq = self._motion_at(self.e_tacq)
+                dm = self._motion_at(now_ns) - self.m_at_eacq
                 ilm += dm
                 L += dm
                 rpe += dm
@@ -569,11 +578,11 @@ class Controller:
         tvz = 0.0
         eye_z = _NAN
         if self.mc and self.m_valid and self.m_start == self.m_start:
-            eye_z = self._motion_at(now_ns) - self.m_start
+            m_lead, v_lead = self._motion_eval(now_ns + self.mc_lead_ns)
+            eye_z = m_lead - v_lead * self.mc_lead - self.m_start  # (now, to first order)
             if st in _MC_STATES:
-                t_lead = now_ns + self.mc_lead_ns
-                z_goal = self.z_mc0 + (self._motion_at(t_lead) - self.m_start)
-                tvz = self._motion_velocity_at(t_lead) + self.mc_gain * (z_goal - z)
+                z_goal = self.z_mc0 + (m_lead - self.m_start)
+                tvz = v_lead + self.mc_gain * (z_goal - z)
                 flags |= CF_MOTION_COMP
 
         # speed limit (rule 6) and smoothing
