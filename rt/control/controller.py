@@ -425,6 +425,14 @@ class Controller:
         elif self.invalid_count:
             flags |= CF_ESTIMATE_INVALID
 
+        # the retina's predicted motion (offset and velocity at now + lead; now to first order: the lead is ms)
+        m_ok = self.mc and self.m_valid
+        if m_ok:
+            m_lead, v_lead = self._motion_eval(now_ns + self.mc_lead_ns)
+            m_now = m_lead - v_lead * self.mc_lead
+        else:
+            m_lead = v_lead = m_now = 0.0
+
         # prediction of where the tip is now relative to the layers
         if self.has_est:
             age_ns = now_ns - self.e_tacq
@@ -440,12 +448,12 @@ class Controller:
             if self.compression:
                 L += self.k_comp * d_tip
             rpe = self.e_rpe
-            if self.mc and self.m_valid:
+            if m_ok:
                 # the retina moved since the frame was acquired (the tip's prediction holds the Z motion)
                 if self.m_at_key != self.e_tacq + self.m_tref:  # model or estimate changed
                     self.m_at_key = self.e_tacq + self.m_tref
                     self.m_at_eacq = self._motion_at(self.e_tacq)
-                dm = self._motion_at(now_ns) - self.m_at_eacq
+                dm = m_now - self.m_at_eacq
                 ilm += dm
                 L += dm
                 rpe += dm
@@ -577,9 +585,8 @@ class Controller:
         # axial motion compensation (second DoF)
         tvz = 0.0
         eye_z = _NAN
-        if self.mc and self.m_valid and self.m_start == self.m_start:
-            m_lead, v_lead = self._motion_eval(now_ns + self.mc_lead_ns)
-            eye_z = m_lead - v_lead * self.mc_lead - self.m_start  # (now, to first order)
+        if m_ok and self.m_start == self.m_start:
+            eye_z = m_now - self.m_start
             if st in _MC_STATES:
                 z_goal = self.z_mc0 + (m_lead - self.m_start)
                 tvz = v_lead + self.mc_gain * (z_goal - z)
