@@ -13,11 +13,16 @@ B5-scan is acquired slice by slice): ~43 samples/s from a 8.7 Hz scanner.
 
 Estimator: a Kalman filter on ``x = [d, v, a1, b1, a2, b2]``: slow drift ``d`` with velocity ``v`` (white
 acceleration, ``motion.drift_q_um2_s3``) and two oscillators whose phasors ``a_k + i b_k`` rotate at ``w_k``
-(random-walk amplitude/phase, ``motion.osc_q_um2_s``); the measurement is ``d + a1 + a2``. The frequencies are
-acquired online every ``motion.acquire_every`` frames from the last ``motion.window_s`` of samples (detrended,
-least-squares periodogram in each band: breathing ``motion.band1_hz``, heartbeat ``motion.band2_hz``; a peak
-counts only when significant and inside the band). An innovation beyond the gate twice in a row is an abrupt
-eye jump: absorbed into the drift at once; a single one is an outlier and rejected.
+(random-walk amplitude/phase, ``motion.osc_q_um2_s``); the measurement is ``d + a1 + a2`` plus a learnt bias
+per slice (each slice's reference was taken at its own instant). Unlocked oscillators are out of the filter.
+The frequencies are acquired online every ``motion.acquire_every`` frames from the recent samples (the last
+``motion.window_s``, or 2.5 breathing periods once breathing is found): least squares of a quadratic trend plus
+a sinusoid scanned over each band (breathing ``motion.band1_hz``, then heartbeat ``motion.band2_hz`` with the
+breathing in the model); a peak locks its oscillator only when inside the band, at least
+``motion.min_amplitude_um`` and ``motion.min_snr`` times what the fit leaves, with one period in the window; a
+new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise adapts
+to the innovations (up to 2.5 x ``motion.meas_noise_um``). An innovation beyond the gate twice in a row is an
+abrupt eye jump: absorbed into the drift at once; a single one is an outlier and rejected.
 
 Never amplify: every oscillator carries a gain ``g_k`` in [0, 1], the least-squares gain of its prediction
 ``p_k`` (made two frames earlier, i.e. across more than the control's horizon) against what the measurements
