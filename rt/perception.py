@@ -6,7 +6,9 @@ per frame after ``warmup()``. Bad frames never raise: they produce an estimate f
 
 Retina motion: after the geometry, ``rt.motion.MotionEstimator`` measures the eye's axial offset from the
 observed layers away from the needle and publishes its model in the ``mo_*`` fields (rejected frames: the
-coasting model).
+coasting model). Its filter works on small numpy arrays and does allocate temporaries per frame (~0.4 ms; the
+frequency acquisition every 4th frame ~5-17 ms): perception is not the control cycle, which only evaluates
+the published model.
 
 Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
 whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
