@@ -5,8 +5,10 @@
  * Overrun policy identical to rt/daemon/scheduler.py: a wake-up later than a whole period skips the
  * passed deadlines (counted), never catches up.
  *
- * usage: cyclic_baseline PERIOD_US SECONDS CPU PRIO [RAW_FILE]
- *        (CPU < 0: no pinning, PRIO <= 0: no FIFO; RAW_FILE: every cycle's lateness, int64 ns, in order)
+ * usage: cyclic_baseline PERIOD_US SECONDS CPU PRIO [RAW_FILE [PHASE_US]]
+ *        (CPU < 0: no pinning, PRIO <= 0: no FIFO; RAW_FILE: every cycle's lateness, int64 ns, in order;
+ *        PHASE_US: the first deadline this much after one period from now, e.g. half a period to run beside
+ *        another loop of the same period without colliding with it; t0_ns in the output is that deadline)
  * prints one JSON object: lateness p50/p99/p999/max in us, late_wakeups, missed, cycles, and what
  * the OS granted (fifo, pinned, mlockall).
  * build: cc -O2 -o cyclic_baseline cyclic_baseline.c   (benchmarks/bench_scheduler.py does this)
@@ -43,8 +45,8 @@ static double pct(const int64_t *s, size_t n, double p) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 5 && argc != 6) {
-        fprintf(stderr, "usage: %s PERIOD_US SECONDS CPU PRIO [RAW_FILE]\n", argv[0]);
+    if (argc < 5 || argc > 7) {
+        fprintf(stderr, "usage: %s PERIOD_US SECONDS CPU PRIO [RAW_FILE [PHASE_US]]\n", argv[0]);
         return 2;
     }
     long period_us = atol(argv[1]);
@@ -74,7 +76,9 @@ int main(int argc, char **argv) {
         fifo = sched_setscheduler(0, SCHED_FIFO, &sp) == 0;
     }
     const int64_t period = (int64_t)period_us * 1000;
-    int64_t next = now_ns() + period;
+    int64_t phase = argc == 7 ? (int64_t)atol(argv[6]) * 1000 : 0;
+    int64_t next = now_ns() + period + phase;
+    const int64_t t0 = next;
     long late_wakeups = 0, missed = 0;
     size_t i;
     for (i = 0; i < n; i++) {
@@ -91,7 +95,7 @@ int main(int argc, char **argv) {
         }
         next += period;
     }
-    if (argc == 6) {
+    if (argc >= 6) {
         FILE *f = fopen(argv[5], "wb");
         if (!f || fwrite(lat, sizeof *lat, n, f) != n) {
             fprintf(stderr, "cannot write %s\n", argv[5]);
@@ -102,9 +106,11 @@ int main(int argc, char **argv) {
     qsort(lat, n, sizeof *lat, cmp64);
     printf("{\"tool\": \"cyclic_baseline\", \"cycles\": %zu, \"period_us\": %ld, "
            "\"lateness_us\": {\"p50\": %.3f, \"p99\": %.3f, \"p999\": %.3f, \"max\": %.3f}, "
-           "\"late_wakeups\": %ld, \"missed_periods\": %ld, \"fifo\": %s, \"pinned\": %s, \"mlockall\": %s}\n",
+           "\"late_wakeups\": %ld, \"missed_periods\": %ld, \"fifo\": %s, \"pinned\": %s, \"mlockall\": %s, "
+           "\"t0_ns\": %lld}\n",
            n, period_us, pct(lat, n, 50), pct(lat, n, 99), pct(lat, n, 99.9), (double)lat[n - 1] / 1000.0,
-           late_wakeups, missed, fifo ? "true" : "false", pinned ? "true" : "false", locked ? "true" : "false");
+           late_wakeups, missed, fifo ? "true" : "false", pinned ? "true" : "false", locked ? "true" : "false",
+           (long long)t0);
     free(lat);
     return 0;
 }

@@ -19,6 +19,7 @@ class State(IntEnum):
     STOPPING = 10  # controlled jerk-limited stop in progress (after a stop command or a fault)
     FAULT = 11  # stopped after a fault; needs operator acknowledgement/retract
     ESTOP = 12  # quick stop issued on the drives
+    HOMING = 13  # after an operator reset: back to the start pose (out of the tissue), then INIT for a new insertion
 
 
 class Command(IntEnum):
@@ -30,6 +31,7 @@ class Command(IntEnum):
     RETRACT = 5
     ESTOP = 6
     INJECT = 7  # start the injection manually (when auto-inject is off)
+    RESET = 8  # end this insertion: (drives fault-reset and re-enabled if needed) back to the start pose, new insertion
 
 
 class Reason(IntEnum):
@@ -77,6 +79,8 @@ class Reason(IntEnum):
     OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
     DRIVES_READY = 17  # drives enabled: INIT -> IDLE
     AUTO_RETRACT = 18  # retract started automatically after the injection (control.auto_retract)
+    OPERATOR_RESET = 19  # operator reset: DONE/FAULT/ESTOP/IDLE -> HOMING
+    HOMED = 20  # back at the start pose: HOMING -> INIT (waits for the next insertion to be armed)
 
     @property
     def is_fault(self) -> bool:

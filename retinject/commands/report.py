@@ -10,6 +10,8 @@ def add_arguments(p) -> None:
     p.add_argument("run", metavar="RUN.mcap", help="telemetry file written by 'retinject run'")
     p.add_argument("--out", help="output directory (default: RUN_report/ next to the file)")
     p.add_argument("--bscans", type=int, default=4, help="how many recorded B-scans to show (default 4)")
+    p.add_argument("--insertion", type=int, default=None, metavar="K",
+                   help="a run with several insertions: report only insertion K (default: an index and a page each)")
     p.add_argument("--json", action="store_true", help="print paths and the run's summary as one JSON object")
 
 
@@ -23,9 +25,12 @@ def run(args) -> int:
         raise UserError(f"{args.run}: no such file")
     if not 0 <= args.bscans <= 32:
         raise UserError(f"--bscans {args.bscans}: expected 0..32")
-    res = make_report(args.run, args.out, max_bscans=args.bscans)
+    if args.insertion is not None and args.insertion < 0:
+        raise UserError(f"--insertion {args.insertion}: expected an insertion number >= 0")
+    res = make_report(args.run, args.out, max_bscans=args.bscans, insertion=args.insertion)
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"report: {res['html']} ({len(res['images'])} images)")
+        extra = f", {len(res['insertions'])} insertions" if res.get("insertions") else ""
+        print(f"report: {res['html']} ({len(res['images'])} images{extra})")
     return 0

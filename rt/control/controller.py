@@ -22,6 +22,13 @@ After arrival (HOLD) small corrective motions both ways keep the tip on the laye
 once settled, INJECT (pump_cmd INFUSE, position still held) until the pump reports DONE, then INJECTED,
 waiting for the operator's RETRACT (or ``control.auto_retract``). ``pump_cmd`` is a level: INFUSE
 while the pump should infuse, STOP while it must be stopped, NONE when it does not matter.
+
+Many insertions per run: the operator's RESET (in IDLE, DONE, FAULT or ESTOP, refused while the needle may
+be in the tissue, see ``reset_refusal``) starts HOMING: a jerk-limited move back to the start pose (travel
+and Z where the drives first became ready) at ``control.retract_speed``, then INIT with CF_AWAIT_ARM set.
+``arm(index, epoch_ns, p)`` (from the control process, once the next insertion is set up: a new eye in
+simulation) forgets everything of the last insertion, accepts only estimates acquired after ``epoch_ns``
+and lets INIT go to IDLE. START may carry a new target ``p`` (``step(..., op_p=p)``).
 """
 from __future__ import annotations
 
@@ -38,7 +45,9 @@ from .records import (
     COMMAND_DTYPE,
     CF_BACKOFF,
     CF_ESTIMATE_INVALID,
+    CF_AWAIT_ARM,
     CF_HOLD_SETTLED,
+    CF_IN_TISSUE,
     CF_MOTION_COMP,
     CF_NEW_ESTIMATE,
     CF_PREDICTED,
@@ -54,6 +63,12 @@ from .records import (
 from .smoothing import VelocitySmoother
 from .supervisor import Supervisor, command_allowed
 
+#: the needle counts as out of the tissue once its travel is this far (m, along the axis) behind the point
+#: where it crossed the ILM; RESET is refused before that
+RESET_CLEARANCE_M = 50e-6
+#: HOMING: arrived when both coordinates are this close to the start pose (m) and the smoother is at rest
+HOME_TOL_M = 5e-6
+
 _NAN = float("nan")
 _EI = {n: i for i, n in enumerate(ESTIMATE_DTYPE.names)}
 _EST_STRUCT = record_struct(ESTIMATE_DTYPE)
@@ -68,6 +83,8 @@ assert FEEDBACK_DTYPE.names == _FB_NAMES, "step() unpacks the feedback record in
 _INIT, _IDLE, _APPROACH, _INSERT, _PAUSED = int(State.INIT), int(State.IDLE), int(State.APPROACH), int(State.INSERT), int(State.PAUSED)
 _HOLD, _INJECT, _INJECTED, _RETRACT, _DONE = int(State.HOLD), int(State.INJECT), int(State.INJECTED), int(State.RETRACT), int(State.DONE)
 _STOPPING, _FAULT, _ESTOP = int(State.STOPPING), int(State.FAULT), int(State.ESTOP)
+_HOMING = int(State.HOMING)
+_RESET = int(Command.RESET)
 _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCmd.STOP)
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
@@ -123,6 +140,7 @@ class Controller:
         self.sup = Supervisor()
         self._est_obj = self._fb_obj = self._out_obj = None
         self._est_mv = self._fb_mv = self._out_mv = None
+        self.p0 = self.p
         self.reset(0)
 
     # ------------------------------------------------------------------ state
@@ -162,6 +180,74 @@ class Controller:
         self.clamp_count = 0
         self.ruckig_errors = 0
         self.last_refused = 0
+        self.p = self.p0
+        self.home_tvz = 0.0
+        self.home_set = False  # start pose (travel, Z) recorded when the drives first became ready
+        self.s_home = self.z_home = 0.0
+        self.await_arm = False
+        self.epoch_ns = 0  # estimates acquired at or before this are ignored (the last insertion's eye)
+        self.insertion = 0
+        self.last_s = 0.0
+
+    def _forget_insertion(self) -> None:
+        """Everything one insertion learnt: estimates, targets, contact, back-off (not the feedback ring)."""
+        self.last_seq = -1
+        self.has_est = False
+        self.e_seq = -1
+        self.e_tacq = 0
+        self.e_tip = self.e_ilm = self.e_rpe = self.e_thick = _NAN
+        self.e_sacq = self.e_zacq = 0.0
+        self.e_med = _NAN
+        self.e_med_vel = 0.0
+        self.prev_tip = _NAN
+        self.prev_L = _NAN
+        self.k_comp = 0.0
+        self.invalid_count = 0
+        self.invalid_reason = int(Reason.ESTIMATE_INVALID)
+        self.eye_jump = False
+        self.contacted = False
+        self.s_contact = 0.0
+        self.s_goal = _NAN
+        self.retract_goal = _NAN
+        self.backoff = False
+        self.backoff_goal = _NAN
+        self.stop_reason = 0
+        self.resume_state = _APPROACH
+        self.med0 = _NAN
+        self.pump_seen = False
+
+    def in_tissue(self, s: float | None = None) -> bool:
+        """True while the needle may be in the tissue: it crossed the ILM in this insertion and has not
+        backed out by ``RESET_CLEARANCE_M`` since (travel ``s``, default the last feedback)."""
+        s = self.last_s if s is None else s
+        return bool(self.contacted and s - self.s_contact > -RESET_CLEARANCE_M)
+
+    def reset_refusal(self, s: float | None = None) -> str:
+        """Why RESET is refused now ('' when it is accepted)."""
+        st = self.sup.state
+        if st == _HOMING or (st == _INIT and self.await_arm):
+            return "a reset is already in progress"
+        if not command_allowed(st, _RESET):
+            return f"reset is not possible in {State(st).name}: finish, stop or retract the insertion first"
+        if self.in_tissue(s):
+            s = self.last_s if s is None else s
+            return (f"the needle may be inside the retina ({(s - self.s_contact) * 1e6:.0f} um past the ILM entry "
+                    f"point): retract first")
+        return ""
+
+    def arm(self, index: int, epoch_ns: int, p: float | None = None) -> bool:
+        """Arm insertion ``index`` after a reset (called by the control process between steps): forget the
+        last insertion, use only estimates acquired after ``epoch_ns``; INIT may then go to IDLE. ``p``: a new
+        target relative depth (None/NaN: keep). False (nothing changed) unless homed and waiting for it."""
+        if not self.await_arm or self.sup.state != _INIT:
+            return False
+        self._forget_insertion()
+        self.epoch_ns = int(epoch_ns)
+        self.insertion = int(index)
+        if p is not None and p == p:
+            self.p = float(p)
+        self.await_arm = False
+        return True
 
     @property
     def state(self) -> State:
@@ -175,6 +261,8 @@ class Controller:
         rpe = t[_EI["rpe_z_m"]]
         tacq = t[_EI["t_acq_ns"]]
         conf = t[_EI["confidence"]]
+        if tacq <= self.epoch_ns:  # acquired before this insertion was armed (the last eye): ignored
+            return True
         if flags & F_BAD_INPUT:
             self.invalid_reason = int(Reason.BAD_FRAME)
         elif not flags & F_NEEDLE_FOUND:
@@ -246,6 +334,12 @@ class Controller:
         if cmd == Command.INJECT:
             self.pump_seen = False
             return sup.go(_INJECT, int(Reason.OPERATOR_INJECT), now_ns)
+        if cmd == _RESET:
+            if self.reset_refusal(s) or not drives_ok or not self.home_set:
+                return False
+            self.backoff = False
+            self.pump_seen = False
+            return sup.go(_HOMING, int(Reason.OPERATOR_RESET), now_ns)
         return False
 
     def _start(self, now_ns, s, z, drives_ok, age_ns, reason) -> bool:
@@ -277,8 +371,9 @@ class Controller:
         self.sup.go(_STOPPING, reason, now_ns)
 
     # ------------------------------------------------------------------ the cycle
-    def step(self, now_ns: int, est_rec, fb_rec, op_cmd: int, out_rec) -> None:
-        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE).
+    def step(self, now_ns: int, est_rec, fb_rec, op_cmd: int, out_rec, op_p: float = _NAN) -> None:
+        """One control cycle: see the module docstring. Writes ``out_rec`` (0-d COMMAND_DTYPE). ``op_p``: a
+        new target relative depth that comes with a START (NaN: keep the current one).
 
         The records are bound (raw-buffer views cached) on the first call with a new record object; a
         record of the wrong dtype is a wiring error and raises TypeError there, before any state changes."""
@@ -307,6 +402,7 @@ class Controller:
             z = ring._z[ring._head]
         else:
             s = z = 0.0
+        self.last_s = s
 
         # newest estimate (full read only when its frame_seq changed)
         mv = self._est_mv
@@ -344,7 +440,13 @@ class Controller:
         # operator command
         refused = 0
         if op_cmd:
-            if not self._command(op_cmd, now_ns, s, z, drives_ok, age_ns):
+            p_old = self.p
+            if op_cmd == Command.START and op_p == op_p and 0.0 < op_p < 1.0 and sup.state == _IDLE:
+                self.p = op_p  # the target of this insertion (restored below if START is refused)
+            ok = self._command(op_cmd, now_ns, s, z, drives_ok, age_ns)
+            if not ok:
+                self.p = p_old
+            if not ok:
                 refused = op_cmd
                 self.last_refused = op_cmd
                 self.refused_count += 1
@@ -355,8 +457,32 @@ class Controller:
         tv = 0.0
         pump_cmd = _P_NONE
         if st == _INIT:
-            if drives_ok and fb_finite:
+            if drives_ok and fb_finite and not self.await_arm:
+                if not self.home_set:
+                    self.home_set = True
+                    self.s_home = s
+                    self.z_home = z
                 sup.go(_IDLE, int(Reason.DRIVES_READY), now_ns)
+        elif st == _HOMING:
+            pump_cmd = _P_STOP
+            rem = s - self.s_home
+            brake = law.braking_distance(self.smoother.v0, self.a_max, self.j_max, self.smoother.a0)
+            if rem > brake and rem > HOME_TOL_M:
+                tv = -self.retract_speed
+            elif rem < -brake and rem < -HOME_TOL_M:
+                tv = self.retract_speed
+            ez = self.z_home - z
+            if ez > HOME_TOL_M or ez < -HOME_TOL_M:
+                tvz = 2.0 * ez
+                lim = self.retract_speed
+                tvz = lim if tvz > lim else (-lim if tvz < -lim else tvz)
+            else:
+                tvz = 0.0
+            self.home_tvz = tvz
+            if tv == 0.0 and tvz == 0.0 and -HOME_TOL_M - brake <= rem <= HOME_TOL_M + brake and self.smoother.at_rest(True):
+                self._forget_insertion()
+                self.await_arm = True
+                sup.go(_INIT, int(Reason.HOMED), now_ns)
         elif st == _IDLE:
             if self.auto_start:
                 self._start(now_ns, s, z, drives_ok, age_ns, int(Reason.OPERATOR_START))
@@ -452,8 +578,8 @@ class Controller:
         elif st == _PAUSED or st == _DONE or st == _IDLE or st == _INIT:
             tv = 0.0
 
-        # axial motion compensation (second DoF)
-        tvz = 0.0
+        # axial motion compensation (second DoF); HOMING brings Z back to the start pose
+        tvz = self.home_tvz if st == _HOMING else 0.0
         if self.mc and self.has_est and st in _MC_STATES and self.med0 == self.med0 and self.e_med == self.e_med:
             age_s = age_ns * 1e-9
             med_now = self.e_med + self.e_med_vel * age_s
@@ -487,6 +613,10 @@ class Controller:
             v0 = env.clamp(v0)
             v1 = env.clamp(v1)
         st = sup.state
+        if self.contacted and s - self.s_contact > -RESET_CLEARANCE_M:
+            flags |= CF_IN_TISSUE
+        if self.await_arm:
+            flags |= CF_AWAIT_ARM
         mv = self._out_mv
         if mv is not None:
             _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,

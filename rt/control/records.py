@@ -62,6 +62,8 @@ CF_MOTION_COMP = 1 << 5  # axial motion compensation active
 CF_RUCKIG_FALLBACK = 1 << 6  # Ruckig returned an error; a plain deceleration ramp was used
 CF_ESTIMATE_INVALID = 1 << 7  # the newest estimate was invalid (the last valid one is used)
 CF_HOLD_SETTLED = 1 << 8  # hold error within tolerance
+CF_IN_TISSUE = 1 << 9  # the needle may be in the tissue (past the ILM entry point, less RESET_CLEARANCE_M): no reset
+CF_AWAIT_ARM = 1 << 10  # homed after a reset, waiting for the next insertion to be armed (new eye, fresh estimates)
 
 FEEDBACK_DTYPE = np.dtype(
     [

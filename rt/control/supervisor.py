@@ -21,6 +21,8 @@ COMMAND_FROM: dict[int, frozenset] = {
     Command.RETRACT: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECTED, S.FAULT}),
     Command.ESTOP: frozenset(s for s in State if s != S.ESTOP),
     Command.INJECT: frozenset({S.HOLD}),
+    # a new insertion; the controller also refuses it while the needle may be in the tissue
+    Command.RESET: frozenset({S.IDLE, S.DONE, S.FAULT, S.ESTOP}),
 }
 
 _ALL = frozenset(State)
@@ -28,7 +30,7 @@ _ALL = frozenset(State)
 #: state -> states it may go to (besides STOPPING/FAULT/ESTOP, which are always allowed)
 ALLOWED: dict[int, frozenset] = {
     S.INIT: frozenset({S.IDLE}),
-    S.IDLE: frozenset({S.APPROACH}),
+    S.IDLE: frozenset({S.APPROACH, S.HOMING}),
     S.APPROACH: frozenset({S.INSERT, S.HOLD, S.PAUSED, S.RETRACT}),  # HOLD: fixed point reached
     S.INSERT: frozenset({S.HOLD, S.PAUSED, S.RETRACT}),
     S.PAUSED: frozenset({S.APPROACH, S.INSERT, S.HOLD, S.RETRACT}),
@@ -36,10 +38,11 @@ ALLOWED: dict[int, frozenset] = {
     S.INJECT: frozenset({S.INJECTED}),
     S.INJECTED: frozenset({S.RETRACT}),
     S.RETRACT: frozenset({S.DONE}),
-    S.DONE: frozenset(),
+    S.DONE: frozenset({S.HOMING}),
     S.STOPPING: frozenset(),
-    S.FAULT: frozenset({S.RETRACT}),
-    S.ESTOP: frozenset(),
+    S.FAULT: frozenset({S.RETRACT, S.HOMING}),
+    S.ESTOP: frozenset({S.HOMING}),
+    S.HOMING: frozenset({S.INIT}),
 }
 _ALWAYS = frozenset({S.STOPPING, S.FAULT, S.ESTOP})
 

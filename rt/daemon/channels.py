@@ -16,6 +16,8 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | opcmd      | slot  | parent     | control            | operator command with a sequence number |
 | pump       | slot  | parent     | control            | pump state and infused volume |
 | axes       | slot  | drives     | world              | simulated stage positions (m), every drive step (1 ms) |
+| insertion  | slot  | parent     | world, perception, control | the insertion in progress: index, eye seed, target p, armed + epoch |
+| eye        | slot  | world      | parent             | the eye in the world: insertion index, seed, when it was put in |
 | health     | slot x4 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
 """
 from __future__ import annotations
@@ -80,7 +82,15 @@ CYCLE_RECORD = np.dtype(
     align=True,
 )
 
-OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64)], align=True)
+OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64),
+                        ("p", np.float64)], align=True)  # p: a new target relative depth with START (NaN: keep)
+#: One insertion of a daemon run (parent -> children). The parent writes it unarmed after the controller
+#: homed (the world then puts in the eye of ``seed``), then armed with ``epoch_ns`` (the new eye's first
+#: acquisition may start then; older frames belong to the last insertion).
+INSERTION_DTYPE = np.dtype([("index", np.int64), ("seed", np.int64), ("p", np.float64), ("armed", np.uint8),
+                            ("epoch_ns", np.int64), ("t_ns", np.int64)], align=True)
+#: The eye the simulated world renders (world -> parent): for which insertion, its seed, when it was put in.
+EYE_DTYPE = np.dtype([("index", np.int64), ("seed", np.int64), ("t_swap_ns", np.int64)], align=True)
 PUMP_DTYPE = np.dtype([("state", np.int32), ("volume_ul", np.float64), ("t_ns", np.int64)], align=True)
 HEALTH_DTYPE = np.dtype(
     [
@@ -133,12 +143,14 @@ class Channels:
         self.pump = mk(PUMP_DTYPE, "pump")
         self.exit = mk(EXIT_DTYPE, "exit")
         self.axes = mk(AXES_DTYPE, "axes")
+        self.insertion = mk(INSERTION_DTYPE, "ins")
+        self.eye = mk(EYE_DTYPE, "eye")
         self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
         self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
         self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.pump,
-                     self.exit, self.axes, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
+                     self.exit, self.axes, self.insertion, self.eye, *self.health.values(), self.cycle_ring, self.perc_ring, self.truth_ring]
 
     @staticmethod
     def new_spec(geom, label_shape, control_rate_hz: float, frame_rate_hz: float) -> ChannelSpec:

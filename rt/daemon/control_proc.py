@@ -12,6 +12,11 @@ logging, no locks, no blocking call:
 4. ``Cia402Master.cycle`` with the axis velocities (RPDOs + SYNC; quick stop on ESTOP);
 5. status slot + one telemetry record into the cycle ring (every cycle, so a log has no gaps).
 
+Many insertions: the parent's ``insertion`` slot arms the next insertion after a RESET (``Controller.arm``);
+a RESET after a drive fault or a quick stop first re-runs the drives' 402 fault reset and enable sequence
+(``Cia402Master.recover``, outside the cycle, the master's SYNC and heartbeat kept going meanwhile so that no
+drive watchdog fires), then the loop is re-anchored (no catch-up, no overrun counted for the pause).
+
 A missed period is skipped, never caught up (drives hold the last set-point; Ruckig continues from its own
 state, the controller from the measured feedback). The loop ends when the parent asks and the needle is
 at rest, or at once on a fatal error (after a quick stop); ``shutdown()`` always leaves the drives disabled.
@@ -45,7 +50,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group: the parent decides
     master = None
     try:
-        from drivers.can.cia402_master import Cia402Master
+        from drivers.can.cia402_master import Cia402Master, Lifecycle
 
         kin = Kinematics.from_config(cfg)
         ctl = Controller(cfg)
@@ -59,6 +64,12 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         op = np.zeros((), ch.OPCMD_DTYPE)
         pump = np.zeros((), ch.PUMP_DTYPE)
         exit_rec = np.zeros((), ch.EXIT_DTYPE)
+        ins = np.zeros((), ch.INSERTION_DTYPE)
+        ins_slot = chans.insertion
+        ins_ver = 0
+        _reset = int(Command.RESET)
+        op_p = float("nan")
+        nan = op_p
         axis_vel = np.zeros(kin.n_axes)
         zero_vel = np.zeros(kin.n_axes)
         ring = chans.cycle_ring
@@ -112,12 +123,33 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             if v != est_ver and est_slot.read(est) >= 0:
                 est_ver = v
             cmd = 0
+            op_p = nan
             v = op_slot.version()
             if v != op_ver and op_slot.read(op) >= 0:
                 op_ver = v
                 if int(op["seq"]) != op_seq:
                     op_seq = int(op["seq"])
                     cmd = int(op["cmd"])
+                    op_p = float(op["p"])
+            v = ins_slot.version()
+            if v != ins_ver and ins_slot.read(ins) >= 0:
+                ins_ver = v
+                if ins["armed"] and ctl.await_arm:
+                    ctl.arm(int(ins["index"]), int(ins["epoch_ns"]), float(ins["p"]))
+            if cmd == _reset and not exiting and not ctl.reset_refusal() and (
+                    not last_fb.ok or last_fb.quick_stop or master.lifecycle is not Lifecycle.ACTIVE):
+                # outside the cycle: fault reset + enable of every drive, then re-anchor the schedule
+                err = _recover(master, cfg, period_ns)
+                health.set(info=json.dumps({"recover": err or "ok", "t_ns": clock.now_ns()})[:399])
+                last_fb = master.cycle(zero_vel)
+                sched.start()
+                if err:
+                    cmd = 0  # stays in FAULT/ESTOP; the parent reports why
+                s, z = kin.insertion_of_axes(last_fb.pos_m)
+                fb["s_m"] = s
+                fb["z_m"] = z
+                fb["drives_ok"] = 1 if last_fb.ok else 0
+                fb["drive_reason"] = int(last_fb.reason)
             if stop_signal[0] and not exiting:
                 cmd = int(Command.STOP)
                 exiting = True
@@ -126,7 +158,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 cmd = int(Command.ESTOP)  # the controlled stop did not bring the needle to rest in time
                 stop_sent_cycle = cycle
             # -- update -----------------------------------------------------------------------------
-            ctl.step(now, est, fb, cmd, out)
+            ctl.step(now, est, fb, cmd, out, op_p)
             kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
             # -- write ------------------------------------------------------------------------------
             if out["quick_stop"]:
@@ -211,3 +243,40 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         if master is not None:
             master.shutdown()
         chans.close()
+
+
+def _recover(master, cfg, period_ns: int) -> str:
+    """Fault reset and re-enable every drive (``Cia402Master.recover``), then ACTIVE; '' or why it failed.
+
+    While the SDO sequence runs the loop is not cycling, so the master's SYNC and heartbeat are sent from the
+    wait loop (every control period) and no drive's SYNC watchdog or heartbeat consumer fires meanwhile."""
+    import time
+
+    import can
+
+    c = cfg.can
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+    hb = can.Message(arbitration_id=0x700 + int(c.master_node_id), data=bytes([0x05]), is_extended_id=False)
+    hb_every = max(1, int(round(c.heartbeat_producer_ms * 1e6 / period_ns)))
+    last = [0, 0]
+
+    def keepalive():
+        now = time.monotonic_ns()
+        if now - last[0] >= period_ns:
+            last[0] = now
+            last[1] += 1
+            try:
+                if c.sync_producer:
+                    master.bus.send(sync)
+                if last[1] % hb_every == 0:
+                    master.bus.send(hb)
+            except can.CanError:
+                pass
+        time.sleep(0.0002)
+
+    try:
+        master.recover(pump=keepalive)
+        master.activate()
+        return ""
+    except Exception as e:  # noqa: BLE001 - a failed recovery leaves the drives disabled, the loop running
+        return f"{type(e).__name__}: {e}"

@@ -18,6 +18,15 @@ The parent loop (~50 Hz) drains the telemetry rings to MCAP, answers the operato
 driver on the controller's pump command, watches the children (a dead or silent child stops the run with a
 recorded reason), prints progress on a terminal, and ends the run when the insertion is done, failed, or
 exceeded ``daemon.max_duration_s``.
+
+Many insertions (``daemon.keep_running``, and the soak of ``retinject bench --soak``): the run does not end
+at DONE/FAULT/ESTOP. ``ctl reset`` (refused with a reason where unsafe, e.g. the needle in the retina) makes
+the controller re-enable faulted drives and bring the needle back to its start pose; the parent then writes
+the next insertion (index, eye seed = ``sim.seed`` + index unless given) into the ``insertion`` slot, the
+world puts in that eye and answers when, and the parent arms the insertion with that time as its epoch
+(older frames belong to the last eye). ``ctl start --p P`` starts it with a new target. Each insertion is
+bounded on ``/insertion`` in the run's one MCAP file (begin, and end with its outcome); the summary lists
+every insertion's outcome under ``insertions``.
 """
 from __future__ import annotations
 
@@ -38,7 +47,12 @@ from rt.states import Command, Reason, State
 log = logging.getLogger("retinject.daemon")
 
 _CMD = {"start": Command.START, "pause": Command.PAUSE, "resume": Command.RESUME, "stop": Command.STOP,
-        "retract": Command.RETRACT, "estop": Command.ESTOP, "inject": Command.INJECT}
+        "retract": Command.RETRACT, "estop": Command.ESTOP, "inject": Command.INJECT, "reset": Command.RESET}
+_RESET_FROM = {int(State.IDLE), int(State.DONE), int(State.FAULT), int(State.ESTOP)}
+#: states in which an insertion is under way (the per-insertion max_duration_s watchdog counts there)
+_ACTIVE = {int(s) for s in State} - {int(State.INIT), int(State.IDLE), int(State.DONE), int(State.FAULT),
+                                      int(State.ESTOP)}
+ARM_TIMEOUT_S = 10.0  # the world must put in the next eye within this
 _TERMINAL = {int(State.DONE), int(State.FAULT), int(State.ESTOP)}
 _HOLDING = {int(State.HOLD), int(State.INJECT), int(State.INJECTED)}
 PERCEPTION_SILENCE_S = 2.0  # a child that has not beaten its heart for this long is declared dead
@@ -57,7 +71,7 @@ class Daemon:
 
     def __init__(self, cfg, *, run_dir: str | None = None, fault_plan: list | None = None, progress: bool | None = None,
                  socket_path: str | None = None, quiet: bool = False, floor_seconds: float = 0.0,
-                 bench_seconds: float = 0.0) -> None:
+                 bench_seconds: float = 0.0, keep_running: bool | None = None, soak_seconds: float = 0.0) -> None:
         from rt.daemon.faults import validate_plan
 
         self.cfg = cfg
@@ -78,6 +92,15 @@ class Daemon:
         self.floor: dict | None = None
         self.ch = None
         self.tw = None
+        self.keep_running = bool(cfg.daemon.keep_running if keep_running is None else keep_running) or soak_seconds > 0
+        self.soak_seconds = float(soak_seconds)
+        self.soak = None  # rt.daemon.soak.SoakMonitor during a soak
+        self.insertions: list[dict] = []  # outcome of every finished insertion
+        self.ins: dict | None = None  # the insertion in progress
+        self._arming = None  # (index, seed, t_ns) while the next insertion is being set up
+        self._arm_after_cycle = -1
+        self._reset_seed = None
+        self._stopping = False
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
@@ -89,11 +112,12 @@ class Daemon:
         if not self.quiet and kind in ("fault", "process", "signal", "operator", "error"):
             print(f"retinject: {kind}: {text}", file=sys.stderr, flush=True)
 
-    def _send(self, cmd: Command) -> None:
+    def _send(self, cmd: Command, p: float = math.nan) -> None:
         self._op_seq += 1
         self._op["seq"] = self._op_seq
         self._op["cmd"] = int(cmd)
         self._op["t_ns"] = time.monotonic_ns()
+        self._op["p"] = p
         self.ch.opcmd.write(self._op)
 
     def _read_health(self) -> dict:
@@ -107,16 +131,197 @@ class Daemon:
                       "error": rec["error"][()].decode("utf-8", "replace"), "info": rec["info"][()].decode("utf-8", "replace")}
         return out
 
-    def _operator(self, req: dict) -> dict:
+    def _operator(self, req: dict, wait: bool = True) -> dict:
         cmd = req.get("cmd")
         if cmd == "status":
             return self._status()
+        if cmd == "reset":
+            return self._op_reset(req, wait)
+        p = math.nan
+        if cmd == "start" and req.get("p") is not None:
+            p, why = self._check_p(req.get("p"))
+            if why:
+                return {"ok": False, "error": why}
         c = _CMD[cmd]
         state = int(self._status_rec["state"])
-        self._send(c)
+        if cmd == "start" and state == int(State.IDLE) and self.ins is not None:
+            if p == p:
+                self.ins["target_p"] = p
+                self._write_insertion(self.ins["index"], self.ins["seed"], True, self.ins.get("epoch_ns", 0), p)
+        self._send(c, p)
         self._event("operator", f"operator command {cmd}", state=State(state).name)
         return {"accepted": True, "state": State(state).name,
                 "note": "the controller refuses commands that make no sense in its state (see status.refused)"}
+
+    # ------------------------------------------------------------------ many insertions
+    def _check_p(self, v) -> tuple[float, str]:
+        """A target relative depth from an operator request: (p, '') or (nan, why not)."""
+        lo, hi = 0.05, 0.95
+        lim = float(self.cfg.safety.max_rel_depth)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+            return math.nan, f"start: p={v!r} is not a number; expected {lo} <= p <= {hi}"
+        p = float(v)
+        if not (lo <= p <= hi) or p >= lim:
+            return math.nan, (f"start: p={p:g} is out of range: expected {lo} <= p <= {hi} and below "
+                              f"safety.max_rel_depth={lim:g} (0 ILM, 1 RPE)")
+        return p, ""
+
+    def _reset_refusal(self) -> str:
+        from rt.control.records import CF_AWAIT_ARM, CF_IN_TISSUE
+
+        r = self._status_rec
+        st, flags = int(r["state"]), int(r["flags"])
+        if self._stopping:
+            return "the daemon is shutting down"
+        if st == int(State.HOMING) or flags & CF_AWAIT_ARM or self._arming is not None:
+            return "a reset is already in progress"
+        if st not in _RESET_FROM:
+            return (f"reset is not possible in {State(st).name}: "
+                    + ("wait for the drives" if st == int(State.INIT) else "finish, stop or retract the insertion first"))
+        if flags & CF_IN_TISSUE:
+            return (f"the needle may be inside the retina ({float(r['travel_m']) * 1e6:.0f} um past the ILM): "
+                    "retract first")
+        return ""
+
+    def _op_reset(self, req: dict, wait: bool) -> dict:
+        """``reset [seed]``: end this insertion and prepare the next (see the module docstring)."""
+        seed = req.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31):
+            return {"ok": False, "error": f"reset: seed={seed!r}: expected an integer 0 <= seed < 2^31"}
+        why = self._reset_refusal()
+        if why:
+            return {"ok": False, "error": f"reset refused: {why}", "state": State(int(self._status_rec["state"])).name}
+        self._reset_seed = seed
+        t_sent = time.monotonic_ns()
+        self._send(Command.RESET)
+        self._event("operator", "operator command reset" + (f" (eye seed {seed})" if seed is not None else ""),
+                    state=State(int(self._status_rec["state"])).name)
+        if not wait:
+            return {"accepted": True}
+        from rt.control.records import CF_AWAIT_ARM
+
+        t_end = t_sent + int(2.5e9)
+        while time.monotonic_ns() < t_end:
+            time.sleep(0.01)
+            self.ch.status.read(self._status_rec)
+            st = int(self._status_rec["state"])
+            if st == int(State.HOMING) or int(self._status_rec["flags"]) & CF_AWAIT_ARM:
+                return {"accepted": True, "state": State(st).name, "next_insertion": self._next_index()}
+            info = self._read_health()["control"]["info"]
+            if '"recover"' in info:
+                try:
+                    rec = json.loads(info)
+                except ValueError:
+                    rec = {}
+                if int(rec.get("t_ns", 0)) >= t_sent and rec.get("recover") not in (None, "ok"):
+                    return {"ok": False, "error": f"reset refused: drive fault reset failed: {rec['recover']}",
+                            "state": State(st).name}
+            if getattr(self, "_startup_drain", None) is not None:
+                self._startup_drain.drain_once()
+        st = int(self._status_rec["state"])
+        return {"ok": False, "error": f"reset refused by the controller (still {State(st).name}; see ctl status)",
+                "state": State(st).name}
+
+    def _next_index(self) -> int:
+        return (self.ins["index"] + 1) if self.ins is not None else 0
+
+    def _write_insertion(self, index: int, seed: int, armed: bool, epoch_ns: int, p: float = math.nan) -> None:
+        from rt.daemon.channels import INSERTION_DTYPE
+
+        rec = np.zeros((), INSERTION_DTYPE)
+        rec["index"], rec["seed"], rec["p"] = index, seed, p
+        rec["armed"], rec["epoch_ns"], rec["t_ns"] = 1 if armed else 0, epoch_ns, time.monotonic_ns()
+        self.ch.insertion.write(rec)
+
+    def _begin_insertion(self, index: int, seed: int, t_ns: int, epoch_ns: int = 0) -> None:
+        self.ins = {"index": int(index), "seed": int(seed), "target_p": float(self.cfg.control.target_p),
+                    "t_begin_ns": int(t_ns), "epoch_ns": int(epoch_ns), "ev0": len(self.events)}
+        self.hold_truths = []
+        if self.tw is not None:
+            self.tw.write_insertion(t_ns, index, "begin", seed=int(seed), target_p=self.ins["target_p"])
+        if index:
+            self._event("info", f"insertion {index} armed (eye seed {seed})")
+
+    def _end_insertion(self, t_ns: int) -> dict | None:
+        """Close the insertion in progress: its outcome into ``insertions`` and ``/insertion``."""
+        ins = self.ins
+        if ins is None:
+            return None
+        self.ins = None
+        evs = self.events[ins["ev0"]:]
+        started = any(e["kind"] in ("state", "fault") and e.get("state") not in ("INIT", "IDLE", "HOMING", None)
+                      for e in evs)
+        out = self._outcome(self.hold_truths, self.truth_last, evs, ins["target_p"])
+        out.update({"index": ins["index"], "seed": ins["seed"], "started": started,
+                    "duration_s": round((t_ns - ins["t_begin_ns"]) / 1e9, 3),
+                    "faults": [e["text"] for e in evs if e["kind"] == "fault"]})
+        self.insertions.append(out)
+        if self.tw is not None:
+            self.tw.write_insertion(t_ns, ins["index"], "end", seed=ins["seed"], target_p=ins["target_p"], outcome=out)
+        return out
+
+    def _arm_step(self, now: int) -> None:
+        """Called every loop while the controller waits (homed after a reset): set up the next insertion."""
+        if self._arming is None:
+            k = self._next_index()
+            seed = self._reset_seed if self._reset_seed is not None else int(self.cfg.sim.seed) + k
+            self._reset_seed = None
+            self._end_insertion(now)
+            self._write_insertion(k, seed, False, 0)
+            self._arming = (k, seed, now)
+            return
+        k, seed, t0 = self._arming
+        if self.cfg.daemon.oct_source == "sim":
+            from rt.daemon.channels import EYE_DTYPE
+
+            eye = np.zeros((), EYE_DTYPE)
+            if self.ch.eye.read(eye) <= 0 or int(eye["index"]) != k:
+                if now - t0 > ARM_TIMEOUT_S * 1e9:
+                    self._event("fault", f"the simulated world did not put in the eye of insertion {k} within "
+                                f"{ARM_TIMEOUT_S:g} s", reason="WATCHDOG")
+                    self._arming = (k, seed, now)  # keep waiting, report again later
+                return
+            epoch = int(eye["t_swap_ns"])
+        else:
+            epoch = now
+        pump = getattr(self, "_pump", None)
+        if pump is not None:  # a new injection: the pump configured again (counter cleared, a latched fault reset)
+            from rt.control.records import PumpState
+
+            if pump.configure() == PumpState.FAULT:
+                self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
+            self._pump_rec["state"] = int(pump.state)
+            self._pump_rec["volume_ul"] = 0.0
+            self._pump_rec["t_ns"] = now
+            self.ch.pump.write(self._pump_rec)
+        self._write_insertion(k, seed, True, epoch)
+        self._arming = None
+        self._arm_after_cycle = int(self._status_rec["cycle"]) + 25  # the controller clears its flag meanwhile
+        self._begin_insertion(k, seed, now, epoch)
+
+    @staticmethod
+    def _outcome(hold_truths, tl, events, p: float) -> dict:
+        """One insertion's result from the ground truth while holding and the world's extremes."""
+        inj = [h for h in hold_truths if h[0] == int(State.INJECT)] or [h for h in hold_truths if h[0] in _HOLDING]
+        final_err = final_rel = None
+        band_ok = False
+        if inj:
+            errs = [abs(h[1] - (h[2] + p * (h[3] - h[2]))) for h in inj]
+            final_err = errs[-1] * 1e6
+            final_rel = inj[-1][4]
+            band_ok = max(errs) <= 30e-6 and all(0.0 < h[4] < 1.0 for h in inj)
+        rpe_breached = bool(tl is not None and float(tl["min_rpe_margin_m"]) < 0.0)
+        return {
+            "final_error_um": final_err,
+            "target_relative_depth": p,
+            "final_relative_depth": final_rel,
+            "success": bool(final_err is not None and band_ok and not rpe_breached
+                            and any(e["text"].startswith("INJECT") for e in events)),
+            "rpe_breached": rpe_breached,
+            "min_rpe_margin_um": None if tl is None else float(tl["min_rpe_margin_m"]) * 1e6,
+            "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
+            "states": [e["text"] for e in events if e["kind"] in ("state", "fault")],
+        }
 
     def _status(self) -> dict:
         r = self._status_rec
@@ -132,6 +337,9 @@ class Daemon:
             "refused": Command(int(r["refused_cmd"])).name if int(r["refused_cmd"]) else None,
             "frames": int(self._frames),
             "pump": {"state": int(self._pump_rec["state"]), "volume_ul": float(self._pump_rec["volume_ul"])},
+            "insertion": None if self.ins is None else {k: self.ins[k] for k in ("index", "seed", "target_p")},
+            "insertions_done": len(self.insertions),
+            "in_tissue": bool(int(r["flags"]) & (1 << 9)),
         }
 
     # ------------------------------------------------------------------ run
@@ -177,10 +385,12 @@ class Daemon:
 
             drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns"),
                                         "/perception/frame": (self.ch.perc_ring, "t_acq_ns"),
-                                        "/sim/truth": (self.ch.truth_ring, "t_ns")})
+                                        "/sim/truth": (self.ch.truth_ring, "t_ns")}, tap=self._tap)
+            self._drain = drain
             for s in (signal.SIGTERM, signal.SIGINT):
                 old_handlers[s] = signal.signal(s, self._on_signal)
             pump = PumpService.from_config(cfg)
+            self._pump = pump
             pump.configure()
             if pump.state == PumpState.FAULT:
                 self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
@@ -236,6 +446,9 @@ class Daemon:
             self.startup_s = (time.monotonic_ns() - t_begin) / 1e9
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")
+            self._begin_insertion(0, int(cfg.sim.seed), time.monotonic_ns())
+            if self.soak_seconds:
+                self._soak_begin(procs)
             self._loop(procs, drain, pump, srv, t_begin)
         except Exception as e:
             self.stop_reason = self.stop_reason or f"{type(e).__name__}: {e}"
@@ -247,6 +460,58 @@ class Daemon:
             for s, h in old_handlers.items():
                 signal.signal(s, h)
         return self.summary
+
+    def _tap(self, topic, recs) -> None:
+        if self.soak is not None:
+            self.soak.tap(topic, recs)
+
+    def _soak_pids(self, procs) -> dict:
+        pids = {"parent": os.getpid()}
+        pids.update({n: p.pid for n, p in procs.items() if p.is_alive()})
+        return pids
+
+    def _soak_begin(self, procs) -> None:
+        from rt.daemon.soak import FloorSampler, SoakMonitor, shm_bytes
+
+        cfg = self.cfg
+        now = time.monotonic_ns()
+        self.soak = SoakMonitor()
+        self.soak.begin(now)
+        self._soak_shm0 = shm_bytes(self.ch.spec.prefix)
+        rt = cfg.daemon.rt
+        self._floor_sampler = FloorSampler(self.soak_seconds, int(round(1e6 / cfg.control.rate_hz)),
+                                           cfg.daemon.control_cpu if rt else None,
+                                           min(99, cfg.daemon.fifo_priority + 1) if rt else None)
+        self._floor_sampler.start()  # (its pipes are open before the first descriptor count)
+        self.soak.sample(now, self._soak_pids(procs), force=True)
+        self._soak_t0 = now
+        self._soak_next_try = 0
+
+    def _soak_step(self, now: int, st: int) -> bool:
+        """Back-to-back insertions: reset + (auto) start after each one; True when the soak is over."""
+        from rt.control.records import CF_IN_TISSUE
+
+        if self._arming is not None or int(self._status_rec["flags"]) & (1 << 10):
+            return False
+        over = now - self._soak_t0 >= self.soak_seconds * 1e9
+        if st == int(State.DONE):
+            if over:
+                return True
+            if now >= self._soak_next_try:
+                self._soak_next_try = now + int(0.5e9)
+                self._operator({"cmd": "reset"}, wait=False)
+        elif st in (int(State.FAULT), int(State.ESTOP)) and now >= self._soak_next_try:
+            self._soak_next_try = now + int(2e9)
+            if over:
+                return True
+            if int(self._status_rec["flags"]) & CF_IN_TISSUE:
+                self._operator({"cmd": "retract"})
+            else:
+                self._operator({"cmd": "reset"}, wait=False)
+        if now - self._soak_t0 >= (self.soak_seconds + 180.0) * 1e9:
+            self._event("fault", "soak: the last insertion did not end within 180 s of the soak's end", reason="WATCHDOG")
+            return True
+        return False
 
     def _label_shape(self):
         """Loads the model once here too: a missing/corrupt/wrong-size model fails before anything starts."""
@@ -330,6 +595,11 @@ class Daemon:
                 kind = "fault" if rs >= 32 else "state"
                 self._event(kind, f"{State(st).name} ({rname})", state=State(st).name, reason=rname)
                 last_state, last_reason = st, rs
+                if st == int(State.APPROACH) and self.keep_running:
+                    t_limit = now + int(cfg.daemon.max_duration_s * 1e9)  # per insertion
+            if (int(self._status_rec["flags"]) & (1 << 10) or self._arming is not None) \
+                    and int(self._status_rec["cycle"]) > self._arm_after_cycle:
+                self._arm_step(now)
             # pump: follow the controller's level
             pst, vol = pump.service(int(self._status_rec["pump_cmd"]))
             if int(pst) != int(self._pump_rec["state"]) or abs(vol - float(self._pump_rec["volume_ul"])) > 1e-6:
@@ -347,6 +617,13 @@ class Daemon:
                     self.hold_truths.append((st, float(truth["tip_z_m"]), float(truth["ilm_z_m"]), float(truth["rpe_z_m"]),
                                              float(truth["rel_depth"]), int(truth["frame_seq"])))
             self._frames = int(self._read_frames())
+            if self.soak is not None:
+                self.soak.sample(now, self._soak_pids(procs))
+                if not stop_sent_ns and self._soak_step(now, st):
+                    self.stop_reason = "soak done"
+                    self._stopping = True
+                    self._send(Command.STOP)
+                    stop_sent_ns = now
             rec_every = cfg.daemon.record_frames_every
             if rec_every:
                 v = self.ch.labels.version()
@@ -395,20 +672,25 @@ class Daemon:
                 self.stop_reason = "bench done"
                 self._send(Command.STOP)
                 stop_sent_ns = now
-            elif now > t_limit and not stop_sent_ns:
+            elif now > t_limit and not stop_sent_ns and (not self.keep_running or st in _ACTIVE):
                 self._event("fault", f"run exceeded daemon.max_duration_s={cfg.daemon.max_duration_s}", reason="WATCHDOG")
                 self.stop_reason = "max duration exceeded"
                 self._send(Command.STOP)
                 stop_sent_ns = now
             # end of the run
             at_rest = abs(float(self._status_rec["v_insert_m_s"])) < 1e-9 and abs(float(self._status_rec["v_z_m_s"])) < 1e-9
-            if st in _TERMINAL or (stop_sent_ns and at_rest and st not in (int(State.STOPPING),)):
+            if stop_sent_ns:
+                self._stopping = True
+            if (st in _TERMINAL and not self.keep_running) or (
+                    stop_sent_ns and (st in _TERMINAL or (at_rest and st not in (int(State.STOPPING), int(State.HOMING))))):
                 if not done_ns:
                     done_ns = now
                 if now - done_ns > 0.3e9:  # let the last telemetry arrive
                     if not self.stop_reason:
                         self.stop_reason = State(st).name.lower()
                     return
+            else:
+                done_ns = 0
             if stop_sent_ns and now - stop_sent_ns > 10e9:
                 self.stop_reason = self.stop_reason or "stop did not complete in 10 s"
                 self._event("fault", "stop did not complete in 10 s: quick stop", reason="WATCHDOG")
@@ -452,6 +734,12 @@ class Daemon:
                 srv.close()
             return
         self.rss_mb = {n: self._rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
+        if self.soak is not None:
+            self._soak_t_end = time.monotonic_ns()
+            self.soak.sample(self._soak_t_end, self._soak_pids(procs), force=True)
+            from rt.daemon.soak import shm_bytes
+
+            self._soak_shm1 = shm_bytes(self.ch.spec.prefix)
         ex = np.zeros((), EXIT_DTYPE)
         # control first (it stops the needle and disables the drives), then the others
         for name in ("control", "perception", "world", "drives"):
@@ -486,6 +774,9 @@ class Daemon:
                 self._final_drain()
         except Exception as e:  # never lose the summary because of a telemetry error
             self._event("error", f"final telemetry drain: {e}")
+        last = self._end_insertion(time.monotonic_ns())
+        if last is not None and not last["started"] and len(self.insertions) > 1:
+            self.insertions.pop()  # armed after the last reset but never started
         self.summary = self._summarise(health)
         if self.tw is not None:
             self.tw.write_event(time.monotonic_ns(), "summary", json.dumps(self.summary, default=str))
@@ -514,6 +805,7 @@ class Daemon:
             n = ring.drain(buf)
             if n:
                 self.tw.write_records(topic, buf[:n])
+                self._tap(topic, buf[:n])
         self.cycle_drops = self.ch.cycle_ring.drops
 
     def _summarise(self, health: dict) -> dict:
@@ -521,42 +813,28 @@ class Daemon:
         from rt.daemon.telemetry import read_run
 
         cfg = self.cfg
-        p = float(cfg.control.target_p)
         out: dict = {"stop_reason": self.stop_reason, "telemetry": str(self.mcap_path)}
         try:
             self.tw.flush()
-            run = read_run(self.mcap_path)
+            # a soak's file is far too big to read back here: its figures come from the soak monitor
+            run = read_run(self.mcap_path) if self.soak is None else {}
         except Exception as e:
             out["telemetry_error"] = str(e)
             run = {}
         cyc = run.get("/control/cycle")
         frm = run.get("/perception/frame")
         tru = run.get("/sim/truth")
-        # final error: ground truth during the injection (INJECT) or else the last hold sample
-        ht = self.hold_truths
-        inj = [h for h in ht if h[0] == int(State.INJECT)] or [h for h in ht if h[0] in _HOLDING]
-        final_err = final_rel = None
-        band_ok = False
-        if inj:
-            errs = [abs(h[1] - (h[2] + p * (h[3] - h[2]))) for h in inj]
-            last = inj[-1]
-            final_err = errs[-1] * 1e6
-            final_rel = last[4]
-            band_ok = max(errs) <= 30e-6 and all(0.0 < h[4] < 1.0 for h in inj)
-        tl = self.truth_last
-        rpe_breached = bool(tl is not None and float(tl["min_rpe_margin_m"]) < 0.0)
+        # the last insertion's outcome (final error: ground truth during the injection, else the last hold
+        # sample); every insertion's under "insertions"
+        ins = self.insertions
+        last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p))
+        out.update({k: last.get(k) for k in ("final_error_um", "target_relative_depth", "final_relative_depth",
+                                             "success", "rpe_breached", "min_rpe_margin_um", "max_rel_depth")})
         out.update({
-            "final_error_um": final_err,
-            "target_relative_depth": p,
-            "final_relative_depth": final_rel,
-            "success": bool(final_err is not None and band_ok and not rpe_breached
-                            and any(e["text"].startswith("INJECT") for e in self.events)),
-            "rpe_breached": rpe_breached,
-            "min_rpe_margin_um": None if tl is None else float(tl["min_rpe_margin_m"]) * 1e6,
-            "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
             "duration_s": None,
             "startup_s": getattr(self, "startup_s", None),
             "states": [e["text"] for e in self.events if e["kind"] in ("state", "fault")],
+            "insertions": [{k: v for k, v in o.items() if k != "states"} for o in ins],
             "method": cfg.control.method,
             "v_max_mm_s": cfg.control.v_max_mm_s,
         })
@@ -595,4 +873,34 @@ class Daemon:
         out["rss_mb"] = getattr(self, "rss_mb", {})
         if self.floor is not None:
             out["floor"] = self.floor
+        if self.soak is not None:
+            out["soak"] = self._soak_report()
         return out
+
+    def _soak_report(self) -> dict:
+        fs = self._floor_sampler
+        t_end = getattr(self, "_soak_t_end", time.monotonic_ns())
+        left = max(5.0, (self._soak_t0 + self.soak_seconds * 1e9 - time.monotonic_ns()) / 1e9 + 30.0)
+        fl = fs.finish(timeout_s=left)
+        if fl is not None:
+            self.soak.floor = fl
+            self.soak.floor_info = {k: fs.info.get(k) for k in ("tool", "fifo", "pinned", "mlockall", "period_us")}
+            self.soak.floor_info["priority"] = fs.tool.prio
+            self.soak.floor_info["cpu"] = fs.tool.cpu
+            self.soak.floor_info["phase_us"] = fs.tool.period_us // 2
+        else:
+            self.soak.floor_info = {"error": fs.error}
+        rep = self.soak.report(t_end)
+        drains = getattr(self, "_drain", None)
+        rep["ring_high_water"] = {} if drains is None else {
+            t: {"max_records": drains.high_water[t], "capacity": drains.capacity[t]} for t in drains.high_water}
+        rep["ring_drops"] = {"cycles": int(self.ch.cycle_ring.drops), "frames": int(self.ch.perc_ring.drops),
+                             "truths": int(self.ch.truth_ring.drops)}
+        rep["shm_bytes"] = [getattr(self, "_soak_shm0", None), getattr(self, "_soak_shm1", None)]
+        tw = self.tw.summary() if self.tw is not None else {}
+        rep["telemetry_dropped"] = tw.get("dropped")
+        rep["telemetry_fault"] = tw.get("fault")
+        rep["telemetry_gap_free"] = bool(rep["cycle_gaps"] == 0 and not any(rep["ring_drops"].values())
+                                         and not tw.get("dropped") and not tw.get("fault"))
+        rep["minutes"] = round((t_end - self._soak_t0) / 6e10, 3)
+        return rep

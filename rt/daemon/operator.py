@@ -24,7 +24,7 @@ from typing import Callable
 
 from retinject.errors import UserError
 
-COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status")
+COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status", "reset")
 MAX_LINE = 4096  # bytes per request line
 MAX_CLIENTS = 16
 IDLE_TIMEOUT_S = 60.0

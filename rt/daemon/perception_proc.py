@@ -7,6 +7,9 @@ slot with every timestamp (acquisition, frame complete, segmentation, geometry, 
 the same record to the telemetry ring. A bad frame gives an estimate flagged ``F_BAD_INPUT``; it never
 stops the process. An exception inside the loop is reported in the health slot and ends the process: the
 controller then sees the estimate go stale and stops the needle.
+
+Many insertions: when the parent arms a new insertion (``insertion`` slot), the first frame acquired after
+its epoch (the new eye) starts with a fresh temporal reference (``Perception.reset``) and the new target p.
 """
 from __future__ import annotations
 
@@ -46,6 +49,11 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         freeze_gc()
         health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info}, default=str))
         last = chans.frame.version()
+        ins = np.zeros((), ch.INSERTION_DTYPE)
+        ins_ver = 0
+        ins_done = 0  # index of the insertion whose reset was done (0: the first, nothing to reset)
+        ins_epoch = -1
+        ins_p = float("nan")
         slow_ns = 0
         frames = 0
         names = est.dtype.names
@@ -70,6 +78,18 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             if chans.frame.read(frame) < 0:
                 continue
             last = v
+            iv = chans.insertion.version()
+            if iv != ins_ver and chans.insertion.read(ins) > 0:
+                ins_ver = iv
+                ins_p = float(ins["p"])
+                if ins_p == ins_p:
+                    perc.target_p = ins_p  # the target of the insertion (START --p)
+                if ins["armed"] and int(ins["index"]) != ins_done:
+                    ins_epoch = int(ins["epoch_ns"])
+            if ins_epoch >= 0 and int(frame["t_acq_ns"]) > ins_epoch:
+                perc.reset()
+                ins_done = int(ins["index"])
+                ins_epoch = -1
             perc.process(frame["image"], int(frame["t_acq_ns"]), int(frame["frame_seq"]), est, clock)
             if slow_ns:
                 t_end = clock.now_ns() + slow_ns

@@ -6,6 +6,11 @@ control lateness, cycle cost and perception latency, and a few B-scans with the 
 and the estimate's tip / layers. Works on whatever channels the file holds; fields are looked up by
 name, so a run logged with another record layout still gets the plots whose fields exist.
 Units: the plots show um, mm/s, us and ms; the file holds SI and ns.
+
+A daemon run with several insertions (``/insertion`` boundaries) gets an index page (one row per
+insertion: eye seed, target, outcome, link) and one page per insertion in ``insertion-K/``; a file over
+``MAX_FULL_READ_BYTES`` (a long soak) gets the index only, and ``insertion=K`` (``retinject report
+--insertion K``) reads and reports just that insertion.
 """
 from __future__ import annotations
 
@@ -16,7 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from rt.daemon.scheduler import percentiles_us
-from rt.daemon.telemetry import TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_LABELS, TelemetryError, read_run
+from rt.daemon.telemetry import (TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_INSERTION, TOPIC_LABELS,
+                                  TelemetryError, read_run)
+
+MAX_FULL_READ_BYTES = 64 << 20  # larger files: index page only, one insertion at a time on request
 
 _LABEL_COLOURS = {1: (1.0, 0.2, 0.2), 2: (0.2, 1.0, 0.2), 3: (0.3, 0.5, 1.0)}  # needle, ILM, RPE
 
@@ -90,25 +98,140 @@ def summarize(run: dict) -> dict:
     return out
 
 
-def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
+def insertions_of(mcap_path) -> list[dict]:
+    """The insertions of a run from its ``/insertion`` channel: index, t_begin_ns, t_end_ns (None while open),
+    seed, target_p, outcome (the end message's, None if the run ended without one)."""
+    msgs = read_run(mcap_path, topics={TOPIC_INSERTION}).get(TOPIC_INSERTION) or []
+    out: dict[int, dict] = {}
+    for m in msgs:
+        k = int(m["index"])
+        d = out.setdefault(k, {"index": k, "t_begin_ns": None, "t_end_ns": None, "seed": m.get("seed"),
+                               "target_p": m.get("target_p"), "outcome": None})
+        if m.get("event") == "begin":
+            d["t_begin_ns"] = int(m["t_ns"])
+        elif m.get("event") == "end":
+            d["t_end_ns"] = int(m["t_ns"])
+            d["outcome"] = m.get("outcome")
+            d["target_p"] = m.get("target_p", d["target_p"])
+    rows = [out[k] for k in sorted(out)]
+    for i, r in enumerate(rows):  # an insertion lasts until the next begins (its end may be missing: a crash)
+        nxt = rows[i + 1]["t_begin_ns"] if i + 1 < len(rows) else None
+        if r["t_end_ns"] is None or (nxt is not None and r["t_end_ns"] < nxt):
+            r["t_end_ns"] = nxt if nxt is not None else r["t_end_ns"]
+    return rows
+
+
+def _slice(run: dict, t0: int, t1: int | None) -> dict:
+    """The part of a read run within [t0, t1) (record time of each channel)."""
+    t1 = np.iinfo(np.int64).max if t1 is None else t1
+    out = {"_meta": run["_meta"]}
+    for topic, v in run.items():
+        if topic == "_meta":
+            continue
+        if isinstance(v, np.ndarray) and v.dtype.names:
+            tf = "t_ns" if "t_ns" in v.dtype.names else ("t_acq_ns" if "t_acq_ns" in v.dtype.names else None)
+            out[topic] = v if tf is None else v[(v[tf] >= t0) & (v[tf] < t1)]
+        elif isinstance(v, list):
+            out[topic] = [m for m in v if not isinstance(m, dict) or m.get("t_ns") is None or t0 <= int(m["t_ns"]) < t1]
+        else:
+            out[topic] = v
+    return out
+
+
+def make_report(mcap_path, out_dir=None, max_bscans: int = 4, insertion: int | None = None) -> dict:
     """Write PNGs and ``index.html`` for ``mcap_path`` into ``out_dir`` (default: ``<run>_report/``).
 
-    Returns ``{"html": path, "images": [paths], "summary": summarize(...)}``."""
+    Several insertions: see the module docstring (``insertion``: only that one). Returns ``{"html": path,
+    "images": [paths], "summary": summarize(...)}`` plus ``insertions`` (rows, with each page) when several."""
+    mcap_path = Path(mcap_path)
+    out = Path(out_dir) if out_dir else mcap_path.with_name(mcap_path.stem + "_report")
+    ins = insertions_of(mcap_path)
+    if insertion is not None:
+        row = next((r for r in ins if r["index"] == insertion), None)
+        if row is None:
+            have = ", ".join(str(r["index"]) for r in ins) or "none recorded"
+            raise TelemetryError(f"{mcap_path}: no insertion {insertion} (insertions: {have})")
+        run = read_run(mcap_path, t_range=(row["t_begin_ns"], row["t_end_ns"] or np.iinfo(np.int64).max))
+        return _page(run, mcap_path, _mkdir(out), max_bscans, f"insertion {insertion}", _ins_table([row], None))
+    if len(ins) <= 1:
+        return _page(read_run(mcap_path), mcap_path, _mkdir(out), max_bscans)
+    big = mcap_path.stat().st_size > MAX_FULL_READ_BYTES
+    run = None if big else read_run(mcap_path)
+    pages = {}
+    if run is not None:
+        for r in ins:
+            if r["t_begin_ns"] is None:
+                continue
+            sub = _slice(run, r["t_begin_ns"], r["t_end_ns"])
+            try:
+                res = _page(sub, mcap_path, _mkdir(out / f"insertion-{r['index']}"), max_bscans, f"insertion {r['index']}",
+                            _ins_table([r], None))
+            except TelemetryError:
+                continue  # an insertion without cycles or frames (armed, never run)
+            pages[r["index"]] = res["html"]
+    note = "" if run is not None else (
+        f"<p>The file is larger than {MAX_FULL_READ_BYTES >> 20} MB: report one insertion with "
+        f"<code>retinject report {html.escape(mcap_path.name)} --insertion K</code>.</p>")
+    whole = {"insertions": len(ins), "succeeded": sum(bool((r["outcome"] or {}).get("success")) for r in ins)}
+    if run is not None:
+        whole.update(summarize(run))
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(json.dumps(v))}</td></tr>"
+                   for k, v in whole.items() if k != "faults")
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>retinject run {html.escape(mcap_path.name)}</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px}}</style></head><body>
+<h1>retinject run: {html.escape(mcap_path.name)} ({len(ins)} insertions)</h1>{note}
+<h2>Insertions</h2>{_ins_table(ins, {k: Path(v).relative_to(_mkdir(out)).as_posix() for k, v in pages.items()})}
+<h2>Whole run</h2><table>{rows}</table></body></html>"""
+    html_path = _mkdir(out) / "index.html"
+    try:
+        html_path.write_text(page, encoding="utf-8")
+    except OSError as e:
+        raise TelemetryError(f"cannot write {html_path}: {e.strerror or e}") from None
+    return {"html": str(html_path), "images": [], "summary": whole,
+            "insertions": [{"index": r["index"], "seed": r["seed"], "target_p": r["target_p"],
+                            "success": (r["outcome"] or {}).get("success"),
+                            "final_error_um": (r["outcome"] or {}).get("final_error_um"),
+                            "html": pages.get(r["index"])} for r in ins]}
+
+
+def _mkdir(out: Path) -> Path:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TelemetryError(f"cannot create report directory {out}: {e.strerror or e}") from None
+    return out
+
+
+def _ins_table(rows, links) -> str:
+    def f(v, nd=1):
+        return "" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else html.escape(str(v)))
+
+    body = ""
+    for r in rows:
+        o = r.get("outcome") or {}
+        k = r["index"]
+        name = f'<a href="{html.escape(links[k])}">{k}</a>' if links and k in links else str(k)
+        dur = None if r["t_end_ns"] is None or r["t_begin_ns"] is None else (r["t_end_ns"] - r["t_begin_ns"]) / 1e9
+        body += (f"<tr><td>{name}</td><td>{f(r.get('seed'))}</td><td>{f(r.get('target_p'), 2)}</td>"
+                 f"<td>{f(o.get('success'))}</td><td>{f(o.get('final_error_um'))}</td>"
+                 f"<td>{f(o.get('final_relative_depth'), 3)}</td><td>{f(dur)}</td>"
+                 f"<td>{html.escape('; '.join(o.get('faults') or []))}</td></tr>")
+    return ("<table><tr><th>insertion</th><th>eye seed</th><th>target p</th><th>success</th><th>final error [um]</th>"
+            f"<th>final rel. depth</th><th>duration [s]</th><th>faults</th></tr>{body}</table>")
+
+
+def _page(run: dict, mcap_path: Path, out: Path, max_bscans: int, title: str | None = None, extra_html: str = "") -> dict:
+    """One report page (PNGs + index.html in ``out``) of ``run`` (a read run, or a slice of one)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mcap_path = Path(mcap_path)
-    run = read_run(mcap_path)
     cyc, frm = run.get(TOPIC_CYCLE), run.get(TOPIC_FRAME)
     if (cyc is None or not len(cyc)) and (frm is None or not len(frm)):
-        raise TelemetryError(f"{mcap_path} holds no control cycles and no frames: nothing to report")
-    out = Path(out_dir) if out_dir else mcap_path.with_name(mcap_path.stem + "_report")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise TelemetryError(f"cannot create report directory {out}: {e.strerror or e}") from None
+        raise TelemetryError(f"{mcap_path} holds no control cycles and no frames{' in ' + title if title else ''}: "
+                             "nothing to report")
     t0 = min([float(x[0]) for x in (_col(cyc, "t_ns"), _col(frm, "t_acq_ns")) if x is not None and len(x)])
     ev = run.get(TOPIC_EVENTS) or []
     state_ev = [e for e in ev if e.get("kind") == "state"]
@@ -262,7 +385,7 @@ def make_report(mcap_path, out_dir=None, max_bscans: int = 4) -> dict:
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>retinject run {html.escape(mcap_path.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px}}</style></head><body>
-<h1>retinject run: {html.escape(mcap_path.name)}</h1>
+<h1>retinject run: {html.escape(mcap_path.name)}{(" - " + html.escape(title)) if title else ""}</h1>{extra_html}
 {"<p><b>The file is truncated (the writer did not close it); shown up to its last complete chunk.</b></p>" if summary["truncated"] else ""}
 <h2>Summary</h2><table>{rows}</table>
 {imgs}

@@ -79,6 +79,21 @@ TOPIC_FRAME = "/perception/frame"
 TOPIC_EVENTS = "/events"
 TOPIC_BSCAN = "/oct/bscan"
 TOPIC_LABELS = "/oct/labels"
+TOPIC_INSERTION = "/insertion"  # one message when an insertion begins and one when it ends (its outcome)
+
+_INSERTION_SCHEMA = {
+    "title": "retinject.Insertion",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "index": {"type": "integer", "description": "insertion number in this daemon run, from 0"},
+        "event": {"type": "string", "description": "begin | end"},
+        "seed": {"type": ["integer", "null"], "description": "simulated eye seed"},
+        "target_p": {"type": ["number", "null"]},
+        "outcome": {"type": ["object", "null"], "description": "end: final error, success, states ..."},
+    },
+    "required": ["t_ns", "index", "event"],
+}
 
 _NONFINITE = re.compile(r"(?<=[:\[,\s])(?:-?Infinity|NaN)(?=[,\]\}\s])")
 _NONFINITE_PY = re.compile(r"(?<=:)(?:nan|-?inf)(?=[,}])")  # str() of a float in the fast template path
@@ -292,6 +307,18 @@ class TelemetryWriter:
         self._add(self._event_ch, TOPIC_EVENTS, t_ns, json.dumps(msg, default=str).encode())
         self.tick()
 
+    def write_insertion(self, t_ns: int, index: int, event: str, **fields) -> None:
+        """An insertion boundary on ``/insertion`` (``event`` begin | end; ``fields``: seed, target_p, outcome)."""
+        if TOPIC_INSERTION not in self.counts:
+            self._ins_ch = self._register(TOPIC_INSERTION, _INSERTION_SCHEMA, "retinject.Insertion")
+        msg = {"t_ns": int(t_ns), "index": int(index), "event": str(event)}
+        msg.update(fields)
+        s = json.dumps(msg, default=str)
+        if "N" in s or "I" in s:
+            s = _NONFINITE.sub("null", s)
+        self._add(self._ins_ch, TOPIC_INSERTION, t_ns, s.encode(), int(index))
+        self.tick()
+
     def write_image(self, topic: str, t_ns: int, frame_seq: int, img: np.ndarray, slice_index: int = 0,
                     row_step: int = 1, col_step: int = 1) -> None:
         """A 2-D uint8 image (a B-scan, or its labels) as ``foxglove.RawImage`` mono8."""
@@ -353,10 +380,16 @@ class TelemetryWriter:
 class RingDrain:
     """Moves records from shared-memory rings to a writer: ``drain_once()`` from the parent at >= 10 Hz.
 
-    ``channels`` maps topic -> (Ring, time_field). Buffers are preallocated at the ring's capacity."""
+    ``channels`` maps topic -> (Ring, time_field). Buffers are preallocated at the ring's capacity.
+    ``tap(topic, records)``: also called with every drained batch (e.g. the soak's statistics; the records are
+    a view of the reused buffer: copy what you keep). ``high_water``: the most records found in each ring at
+    one drain (its fill level at the worst moment the parent looked), against ``capacity``."""
 
-    def __init__(self, writer: TelemetryWriter, channels: dict):
+    def __init__(self, writer: TelemetryWriter, channels: dict, tap=None):
         self.writer = writer
+        self.tap = tap
+        self.high_water: dict[str, int] = {t: 0 for t in channels}
+        self.capacity: dict[str, int] = {t: int(r.capacity) for t, (r, _) in channels.items()}
         self._items = []
         for topic, (ring, tf) in channels.items():
             writer.add_channel(topic, ring.dtype, time_field=tf)
@@ -368,7 +401,11 @@ class RingDrain:
         for topic, ring, buf in self._items:
             n = ring.drain(buf)
             if n:
+                if n > self.high_water[topic]:
+                    self.high_water[topic] = n
                 self.writer.write_records(topic, buf[:n])
+                if self.tap is not None:
+                    self.tap(topic, buf[:n])
                 total += n
         self.writer.tick()
         return total
@@ -399,8 +436,11 @@ def _fill_flat(arr: np.ndarray, decoded: list) -> bool:
         return False
 
 
-def read_run(path, topics: set[str] | None = None) -> dict:
+def read_run(path, topics: set[str] | None = None, t_range: tuple[int, int] | None = None) -> dict:
     """Read a telemetry file (complete or truncated by a crash) into numpy.
+
+    ``t_range`` = (t0_ns, t1_ns): only messages whose record time (monotonic ns, as the records carry it)
+    lies in [t0, t1) are decoded (e.g. one insertion of a long run; the file is still streamed once).
 
     Returns ``{topic: structured array}`` for record channels, ``{"/events": [dict, ...]}``, image topics
     as lists of ``{"t_ns", "frame_seq", "slice", "row_step", "col_step", "image"}``, and ``"_meta"``:
@@ -416,6 +456,7 @@ def read_run(path, topics: set[str] | None = None) -> dict:
         raise TelemetryError(f"cannot open telemetry file {path}: {e.strerror or e}") from None
     schemas, channels, msgs, meta = {}, {}, {}, {}
     truncated, error, header = False, None, False
+    lo = hi = None
     with f:
         try:
             for rec in StreamReader(f, skip_magic=False).records:
@@ -428,9 +469,14 @@ def read_run(path, topics: set[str] | None = None) -> dict:
                 elif isinstance(rec, Message):
                     ch = channels.get(rec.channel_id)
                     if ch is not None and (topics is None or ch.topic in topics):
+                        if lo is not None and not lo <= rec.log_time < hi:
+                            continue
                         msgs.setdefault(ch.topic, []).append(rec.data)
                 elif isinstance(rec, Metadata):
                     meta[rec.name] = dict(rec.metadata)
+                    if t_range is not None and rec.name == "retinject.run":
+                        off = int(rec.metadata.get("time_offset_ns", 0))
+                        lo, hi = int(t_range[0]) + off, int(t_range[1]) + off
         except (McapError, EOFError, OSError, ValueError, KeyError) as e:
             truncated, error = True, f"{type(e).__name__}: {e}"
         except Exception as e:  # zstd/struct errors on a torn tail: keep what was read

@@ -12,6 +12,11 @@ starves the control loop. It
   came to the RPE (for the run summary and the fault suite).
 
 Needle tip = ``SimWorld.tip0_xyz_m`` + stage position (x, y, z) in m (a Cartesian 3-axis stage).
+
+Many insertions: when the parent's ``insertion`` slot names a new insertion (written after the controller
+brought the needle back to its start pose), the world puts in a new eye (``SimWorld`` with that seed, the
+eye drawn anew when ``sim.randomize_eye``), restarts its acquisition window at once (no frame mixes two
+eyes), resets the ground-truth extremes and answers in the ``eye`` slot with the time of the swap.
 """
 from __future__ import annotations
 
@@ -105,7 +110,36 @@ def run_world(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         t_start = clock.now_ns()
         frames = 0
         next_truth = 0
+        ins = np.zeros((), ch.INSERTION_DTYPE)
+        eye = np.zeros((), ch.EYE_DTYPE)
+        eye["seed"] = world.seed
+        eye["t_swap_ns"] = t_start
+        chans.eye.write(eye)
+        ins_ver = 0
         while not chans.exit_requested(exit_rec):
+            v = chans.insertion.version()
+            if v != ins_ver and chans.insertion.read(ins) > 0:
+                ins_ver = v
+                if int(ins["index"]) != int(eye["index"]):
+                    world = SimWorld(cfg, seed=int(ins["seed"]))
+                    world.acquire(0, lambda t, _p=world.tip0_xyz_m: _p, labels=False)  # loads the new renderer's kernels
+                    world.reset()
+                    faults.tissue = world.tissue
+                    faults.world = world
+                    hist = TipHistory(world.tip0_xyz_m)
+                    late.clear()
+                    if v := chans.axes.version():
+                        chans.axes.read(axes)
+                        axes_ver = v
+                        pos[:] = axes["pos_m"][:3]
+                    t_start = clock.now_ns()
+                    hist.record(t_start, pos)
+                    truth["min_rpe_margin_m"] = np.inf
+                    truth["max_rel_depth"] = -np.inf
+                    eye["index"] = ins["index"]
+                    eye["seed"] = world.seed
+                    eye["t_swap_ns"] = t_start
+                    chans.eye.write(eye)
             v = chans.axes.version()
             if v != axes_ver and chans.axes.read(axes) > 0:
                 axes_ver = v
