@@ -43,9 +43,14 @@ def loop_in(state):
             lp.cycle()
         assert lp.cycle(C.STOP) == S.STOPPING
         return lp
-    if state == S.FAULT:
+    if state in (S.FAULT, S.HOMING):
+        if state == S.HOMING:
+            for _ in range(150):  # away from the start pose (still above the ILM)
+                lp.cycle()
         lp.cycle(C.STOP)
         assert lp.run_until(S.FAULT, 2.0) == S.FAULT
+        if state == S.HOMING:  # stopped before the ILM: a reset brings the needle back to its start pose
+            assert lp.cycle(C.RESET) == S.HOMING
         return lp
     assert lp.run_until(S.INSERT, 10.0) == S.INSERT
     if state == S.INSERT:
@@ -80,6 +85,11 @@ ACCEPTED = {
     (S.APPROACH, C.RETRACT): S.RETRACT, (S.INSERT, C.RETRACT): S.RETRACT, (S.PAUSED, C.RETRACT): S.RETRACT,
     (S.HOLD, C.RETRACT): S.RETRACT, (S.INJECTED, C.RETRACT): S.RETRACT, (S.FAULT, C.RETRACT): S.RETRACT,
     (S.HOLD, C.INJECT): S.INJECT,
+    # a reset: back to the start pose (already there in IDLE: INIT at once, waiting to be armed); refused in
+    # DONE here because this trial's short retraction (0.2 mm) leaves the needle in the retina
+    # (FAULT and ESTOP here: stopped right after the start, still at the start pose)
+    (S.IDLE, C.RESET): S.INIT, (S.FAULT, C.RESET): S.INIT, (S.ESTOP, C.RESET): S.INIT,
+    (S.HOMING, C.STOP): S.STOPPING,
 }
 for st in S:
     if st != S.ESTOP:

@@ -17,7 +17,7 @@ COMMAND_FROM: dict[int, frozenset] = {
     Command.START: frozenset({S.IDLE}),
     Command.PAUSE: frozenset({S.APPROACH, S.INSERT, S.HOLD}),
     Command.RESUME: frozenset({S.PAUSED}),
-    Command.STOP: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECT, S.INJECTED, S.RETRACT}),
+    Command.STOP: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECT, S.INJECTED, S.RETRACT, S.HOMING}),
     Command.RETRACT: frozenset({S.APPROACH, S.INSERT, S.PAUSED, S.HOLD, S.INJECTED, S.FAULT}),
     Command.ESTOP: frozenset(s for s in State if s != S.ESTOP),
     Command.INJECT: frozenset({S.HOLD}),
