@@ -238,14 +238,14 @@ class Controller:
     def arm(self, index: int, epoch_ns: int, p: float | None = None) -> bool:
         """Arm insertion ``index`` after a reset (called by the control process between steps): forget the
         last insertion, use only estimates acquired after ``epoch_ns``; INIT may then go to IDLE. ``p``: a new
-        target relative depth (None/NaN: keep). False (nothing changed) unless homed and waiting for it."""
+        target relative depth (None/NaN: the configured ``control.target_p``; START may still change it).
+        False (nothing changed) unless homed and waiting for it."""
         if not self.await_arm or self.sup.state != _INIT:
             return False
         self._forget_insertion()
         self.epoch_ns = int(epoch_ns)
         self.insertion = int(index)
-        if p is not None and p == p:
-            self.p = float(p)
+        self.p = float(p) if (p is not None and p == p and 0.0 < p < 1.0) else self.p0
         self.await_arm = False
         return True
 

@@ -294,7 +294,7 @@ class Daemon:
             self._pump_rec["volume_ul"] = 0.0
             self._pump_rec["t_ns"] = now
             self.ch.pump.write(self._pump_rec)
-        self._write_insertion(k, seed, True, epoch)
+        self._write_insertion(k, seed, True, epoch, float(self.cfg.control.target_p))  # each insertion: the default p
         self._arming = None
         self._arm_after_cycle = int(self._status_rec["cycle"]) + 25  # the controller clears its flag meanwhile
         self._begin_insertion(k, seed, now, epoch)
