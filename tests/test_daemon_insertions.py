@@ -304,3 +304,47 @@ def test_soak_json_of_a_short_soak(tmp_path):
     assert set(w) >= {"t_min", "ratio_p99", "ratio_p999", "perception_p99_ms", "overruns"}
     assert out["telemetry_gap_free"], out
     assert r.returncode == (0 if out["targets_met"] else 1)
+
+
+@pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
+@pytest.mark.usefixtures("warm_numba_cache")
+def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_succeeds(tmp_path):
+    """A drive faults during the approach (needle still above the ILM): FAULT; ``reset`` re-runs the 402 fault
+    reset and enable sequence in the control process, homes the needle, and the next insertion succeeds."""
+    import threading
+
+    from rt.daemon.daemon import Daemon
+    from rt.daemon.operator import send_command
+
+    sock = str(tmp_path / "op.sock")
+    ov = dict(kv.split("=", 1) for kv in FAST)
+    ov.update({"can.channel": f"rf{os.getpid()}{tmp_path.name[-6:]}", "daemon.socket": sock})
+    cfg = load_config().with_overrides([f"{k}={v}" for k, v in ov.items()])
+    plan = [{"kind": "drive_fault", "state": "APPROACH", "delay_s": 0.3, "node": 2, "code": 0x5530}]
+    d = Daemon(cfg, run_dir=str(tmp_path), fault_plan=plan, progress=False, quiet=True)
+    seen: dict = {}
+
+    def drive():
+        try:
+            _start_when_ready(sock, None)
+            seen["fault"] = _wait(sock, {"FAULT", "DONE"}, timeout=60.0)
+            seen["reset"] = send_command(sock, "reset", timeout=3.0)
+            seen["idle"] = _wait(sock, {"IDLE"}, timeout=60.0)
+            _start_when_ready(sock, None)
+            seen["done"] = _wait(sock, {"DONE", "FAULT"}, timeout=120.0)
+        except BaseException as e:  # noqa: BLE001 - reported by the assertions below
+            seen["error"] = repr(e)
+        finally:
+            os.kill(os.getpid(), signal.SIGTERM)  # the daemon's handler: a controlled stop and the summary
+
+    th = threading.Thread(target=drive, daemon=True)
+    th.start()
+    s = d.run()
+    th.join(timeout=30)
+    assert "error" not in seen, seen
+    assert seen["fault"]["state"] == "FAULT" and not seen["fault"]["in_tissue"], seen["fault"]
+    assert seen["reset"]["ok"], seen["reset"]
+    assert seen["done"]["state"] == "DONE", seen["done"]
+    ins = s["insertions"]
+    assert len(ins) == 2 and ins[0]["faults"] and not ins[0]["success"], ins
+    assert ins[1]["success"] and not ins[1]["faults"], ins[1]
