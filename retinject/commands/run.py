@@ -15,6 +15,8 @@ def add_arguments(p) -> None:
     p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO / pinning / mlockall (unprivileged use)")
     p.add_argument("--run-dir", help="where the MCAP telemetry goes (default daemon.run_dir)")
     p.add_argument("--socket", help="operator socket path (default daemon.socket)")
+    p.add_argument("--keep-running", action="store_true",
+                   help="serve many insertions: after DONE/FAULT, 'ctl reset' then 'ctl start' (ends on SIGTERM/SIGINT)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on the last line")
 
 
@@ -28,6 +30,8 @@ def load(args):
         cfg = cfg.with_overrides(args.set)
     if getattr(args, "no_rt", False):
         cfg = cfg.with_overrides({"daemon.rt": False})
+    if getattr(args, "keep_running", False):
+        cfg = cfg.with_overrides({"daemon.keep_running": True})
     return cfg
 
 
@@ -58,4 +62,6 @@ def run(args) -> int:
     s = d.run()
     print_summary(s, args.json)
     ok = s.get("stop_reason") in ("done", "injected") or s.get("stop_reason", "").startswith("signal")
+    if cfg.daemon.keep_running and s.get("insertions"):  # a serving daemon: every insertion that started must succeed
+        ok = ok and all(i.get("success") for i in s["insertions"] if i.get("started"))
     return 0 if ok else 1

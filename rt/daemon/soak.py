@@ -171,8 +171,7 @@ class SoakMonitor:
         self._hist: dict[int, LogHist] = {}  # window -> control lateness
         self._all = LogHist()
         self._missed: dict[int, int] = {}  # window -> missed-period counter at its last cycle
-        self._frm_t: list[np.ndarray] = []
-        self._frm_ms: list[np.ndarray] = []
+        self._perc: dict[int, LogHist] = {}  # window -> perception latency (frame complete -> published), ns
         self.last_cycle: int | None = None
         self.cycle_gaps = 0
         self.cycles = 0
@@ -203,8 +202,11 @@ class SoakMonitor:
                 self._missed[int(wi)] = int(mis[m][-1])
             self._all.add(lat)
         elif topic == "/perception/frame":
-            self._frm_t.append(recs["t_pub_ns"].copy())
-            self._frm_ms.append((recs["t_pub_ns"] - recs["t_frame_done_ns"]) / 1e6)
+            t = recs["t_pub_ns"]
+            d = t - recs["t_frame_done_ns"]
+            w = (t - self.t0_ns) // self.window_ns
+            for wi in np.unique(w).tolist():
+                self._perc.setdefault(int(wi), LogHist()).add(d[w == wi])
 
     def sample(self, now_ns: int, pids: dict[str, int], force: bool = False) -> None:
         if not force and now_ns < self._next_sample:
@@ -230,8 +232,6 @@ class SoakMonitor:
 
     def report(self, t_end_ns: int) -> dict:
         t0 = self.t0_ns or 0
-        ft = np.concatenate(self._frm_t) if self._frm_t else np.zeros(0, np.int64)
-        fm = np.concatenate(self._frm_ms) if self._frm_ms else np.zeros(0)
         fl_t, fl_l = self.floor if self.floor is not None else (np.zeros(0, np.int64), np.zeros(0, np.int64))
         windows = []
         n_win = max(1, int(np.ceil((t_end_ns - t0) / self.window_ns)))
@@ -244,14 +244,14 @@ class SoakMonitor:
             fh = LogHist()
             fh.add(fl_l[fmask])
             flo = fh.percentiles_us() if fmask.any() else None
-            per = fm[(ft >= a) & (ft < b)]
+            per = self._perc.get(w)
             missed_end = self._missed.get(w, missed_before)
             row = {"t_min": round(w * self.window_ns / 6e10, 3),
                    "minutes": round((min(b, t_end_ns) - a) / 6e10, 3),
                    "cycles": h.n, "lateness_us": lat, "floor_us": flo,
                    "floor_cycles": int(fmask.sum()),
                    "ratio_p99": None, "ratio_p999": None,
-                   "perception_p99_ms": float(np.percentile(per, 99)) if per.size else None,
+                   "perception_p99_ms": None if per is None or not per.n else round(per.percentiles_us()["p99"] / 1e3, 3),
                    "overruns": missed_end - missed_before}
             missed_before = missed_end
             if flo is not None:
