@@ -443,10 +443,8 @@ class Controller:
             p_old = self.p
             if op_cmd == Command.START and op_p == op_p and 0.0 < op_p < 1.0 and sup.state == _IDLE:
                 self.p = op_p  # the target of this insertion (restored below if START is refused)
-            ok = self._command(op_cmd, now_ns, s, z, drives_ok, age_ns)
-            if not ok:
+            if not self._command(op_cmd, now_ns, s, z, drives_ok, age_ns):
                 self.p = p_old
-            if not ok:
                 refused = op_cmd
                 self.last_refused = op_cmd
                 self.refused_count += 1

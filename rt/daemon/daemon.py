@@ -672,7 +672,13 @@ class Daemon:
                 self.stop_reason = "bench done"
                 self._send(Command.STOP)
                 stop_sent_ns = now
-            elif now > t_limit and not stop_sent_ns and (not self.keep_running or st in _ACTIVE):
+            elif now > t_limit and not stop_sent_ns and self.keep_running and st in _ACTIVE:
+                # a serving daemon: this insertion is stopped (controlled, -> FAULT), the daemon stays up
+                self._event("fault", f"insertion exceeded daemon.max_duration_s={cfg.daemon.max_duration_s}: stop",
+                            reason="WATCHDOG")
+                self._send(Command.STOP)
+                t_limit = now + int(cfg.daemon.max_duration_s * 1e9)
+            elif now > t_limit and not stop_sent_ns and not self.keep_running:
                 self._event("fault", f"run exceeded daemon.max_duration_s={cfg.daemon.max_duration_s}", reason="WATCHDOG")
                 self.stop_reason = "max duration exceeded"
                 self._send(Command.STOP)
