@@ -309,8 +309,9 @@ def test_soak_json_of_a_short_soak(tmp_path):
 @pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
 @pytest.mark.usefixtures("warm_numba_cache")
 def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_succeeds(tmp_path):
-    """A drive faults during the approach (needle still above the ILM): FAULT; ``reset`` re-runs the 402 fault
-    reset and enable sequence in the control process, homes the needle, and the next insertion succeeds."""
+    """A drive faults inside the retina: FAULT; ``reset`` is refused (retract first); ``retract`` re-runs the 402
+    fault reset and enable sequence in the control process and backs out; ``reset`` homes the needle, and the
+    next insertion succeeds."""
     import threading
 
     from rt.daemon.daemon import Daemon
@@ -320,7 +321,7 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
     ov = dict(kv.split("=", 1) for kv in FAST)
     ov.update({"can.channel": f"rf{os.getpid()}{tmp_path.name[-6:]}", "daemon.socket": sock})
     cfg = load_config().with_overrides([f"{k}={v}" for k, v in ov.items()])
-    plan = [{"kind": "drive_fault", "state": "APPROACH", "delay_s": 0.3, "node": 2, "code": 0x5530}]
+    plan = [{"kind": "drive_fault", "state": "INSERT", "delay_s": 0.3, "node": 2, "code": 0x5530}]
     d = Daemon(cfg, run_dir=str(tmp_path), fault_plan=plan, progress=False, quiet=True)
     seen: dict = {}
 
@@ -328,6 +329,9 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
         try:
             _start_when_ready(sock, None)
             seen["fault"] = _wait(sock, {"FAULT", "DONE"}, timeout=60.0)
+            seen["reset_in_tissue"] = send_command(sock, "reset", timeout=3.0)
+            seen["retract"] = send_command(sock, "retract", timeout=3.0)
+            seen["retracted"] = _wait(sock, {"DONE"}, timeout=30.0)
             seen["reset"] = send_command(sock, "reset", timeout=3.0)
             seen["idle"] = _wait(sock, {"IDLE"}, timeout=60.0)
             _start_when_ready(sock, None)
@@ -342,7 +346,10 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
     s = d.run()
     th.join(timeout=30)
     assert "error" not in seen, seen
-    assert seen["fault"]["state"] == "FAULT" and not seen["fault"]["in_tissue"], seen["fault"]
+    assert seen["fault"]["state"] == "FAULT" and seen["fault"]["in_tissue"], seen["fault"]
+    r = seen["reset_in_tissue"]
+    assert not r["ok"] and "inside the retina" in r["error"] and "retract first" in r["error"], r
+    assert seen["retracted"]["state"] == "DONE" and not seen["retracted"]["in_tissue"], seen["retracted"]
     assert seen["reset"]["ok"], seen["reset"]
     assert seen["done"]["state"] == "DONE", seen["done"]
     ins = s["insertions"]

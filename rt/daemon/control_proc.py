@@ -13,7 +13,8 @@ logging, no locks, no blocking call:
 5. status slot + one telemetry record into the cycle ring (every cycle, so a log has no gaps).
 
 Many insertions: the parent's ``insertion`` slot arms the next insertion after a RESET (``Controller.arm``);
-a RESET after a drive fault or a quick stop first re-runs the drives' 402 fault reset and enable sequence
+a RESET after a drive fault or a quick stop, and a RETRACT in FAULT after a drive fault (the needle may be
+in the retina: it must be able to back out), first re-run the drives' 402 fault reset and enable sequence
 (``Cia402Master.recover``, outside the cycle, the master's SYNC and heartbeat kept going meanwhile so that no
 drive watchdog fires), then the loop is re-anchored (no catch-up, no overrun counted for the pause).
 
@@ -67,7 +68,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         ins = np.zeros((), ch.INSERTION_DTYPE)
         ins_slot = chans.insertion
         ins_ver = 0
-        _reset = int(Command.RESET)
+        _reset, _retract, _fault = int(Command.RESET), int(Command.RETRACT), int(State.FAULT)
         op_p = float("nan")
         nan = op_p
         axis_vel = np.zeros(kin.n_axes)
@@ -136,8 +137,8 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 ins_ver = v
                 if ins["armed"] and ctl.await_arm:
                     ctl.arm(int(ins["index"]), int(ins["epoch_ns"]), float(ins["p"]))
-            if cmd == _reset and not exiting and not ctl.reset_refusal() and (
-                    not last_fb.ok or last_fb.quick_stop or master.lifecycle is not Lifecycle.ACTIVE):
+            if not exiting and ((cmd == _reset and not ctl.reset_refusal()) or (cmd == _retract and ctl.sup.state == _fault)) \
+                    and (not last_fb.ok or last_fb.quick_stop or master.lifecycle is not Lifecycle.ACTIVE):
                 # outside the cycle: fault reset + enable of every drive, then re-anchor the schedule
                 err = _recover(master, cfg, period_ns)
                 health.set(info=json.dumps({"recover": err or "ok", "t_ns": clock.now_ns()})[:399])
