@@ -481,7 +481,7 @@ class Daemon:
         rt = cfg.daemon.rt
         self._floor_sampler = FloorSampler(self.soak_seconds, int(round(1e6 / cfg.control.rate_hz)),
                                            cfg.daemon.control_cpu if rt else None,
-                                           min(99, cfg.daemon.fifo_priority + 1) if rt else None)
+                                           cfg.daemon.fifo_priority if rt else None)
         self._floor_sampler.start()  # (its pipes are open before the first descriptor count)
         self.soak.sample(now, self._soak_pids(procs), force=True)
         self._soak_t0 = now

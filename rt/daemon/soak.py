@@ -7,12 +7,15 @@ percentiles, the same percentiles of the machine's floor measured *in the same w
 the perception latency p99 and the periods the loop missed.
 
 The floor (``FloorSampler``): the C timer loop of ``benchmarks/cyclic_baseline.c`` runs for the whole soak,
-beside the control loop, on the control CPU, at one SCHED_FIFO priority above it and half a period out of
-phase. So it sees the same host pauses, the same kernel and the same load as the loop at the same moments
-(the world, perception, drives and parent keep running); at the higher priority its own lateness is never
-the control loop's work, and its wake-ups (a few us each, between the loop's) take almost nothing from the
-loop. Measuring the floor after the soak or in slices between insertions would compare different moments
-of a machine whose pauses come and go with the other tenants' load.
+beside the control loop, on the control CPU, at the loop's own SCHED_FIFO priority and half a period out of
+phase. So it sees the same host pauses, the same kernel, the same load and the same competition at that
+priority as the loop at the same moments (the world, perception, drives and parent keep running; on a
+shared machine, other daemons' FIFO tasks on that CPU too); half a period apart, the two only delay each
+other when one of them is already a millisecond late, and the sampler's wake-ups cost a few us. (One
+priority above the loop it would be immune to an equal-priority hog on the CPU that stalls the loop: a
+12-minute soak here showed 241 ms control stalls while such a sampler saw 22 ms at most, with two other
+daemons' control loops at FIFO 80 on the same CPU.) Measuring the floor after the soak or in slices between
+insertions would compare different moments of a machine whose pauses come and go with the tenants' load.
 
 Units: lateness in us, perception in ms, RSS in MB (MiB), slopes in MB per hour (least squares over the
 samples after the first window's warm-up, or over all when shorter).
