@@ -20,6 +20,7 @@ class State(IntEnum):
     FAULT = 11  # stopped after a fault; needs operator acknowledgement/retract
     ESTOP = 12  # quick stop issued on the drives
     STOPPED = 13  # a controlled stop finished and nothing failed (operator stop, signal, time limit): at rest
+    HOMING = 14  # after an operator reset: back to the start pose (out of the tissue), then INIT for a new insertion
 
 
 class Command(IntEnum):
@@ -31,6 +32,7 @@ class Command(IntEnum):
     RETRACT = 5
     ESTOP = 6
     INJECT = 7  # start the injection manually (when auto-inject is off)
+    RESET = 8  # end this insertion: (drives fault-reset and re-enabled if needed) back to the start pose, new insertion
 
 
 class Reason(IntEnum):
@@ -86,6 +88,8 @@ class Reason(IntEnum):
     MAX_DURATION = 20  # the run reached daemon.max_duration_s
     BENCH_DONE = 21  # a benchmark run's measuring time is over
     SHUTDOWN = 22  # the daemon asked the control process to exit while the needle moved
+    OPERATOR_RESET = 23  # operator reset: DONE/FAULT/ESTOP/IDLE -> HOMING
+    HOMED = 24  # back at the start pose: HOMING -> INIT (waits for the next insertion to be armed)
 
     @property
     def is_fault(self) -> bool:

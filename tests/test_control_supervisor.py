@@ -52,6 +52,13 @@ def loop_in(state):
         lp.cycle(C.STOP)
         assert lp.run_until(S.STOPPED, 2.0) == S.STOPPED and lp.out["reason"] == R.OPERATOR_STOP
         return lp
+    if state == S.HOMING:
+        for _ in range(150):  # away from the start pose (still above the ILM)
+            lp.cycle()
+        lp.cycle(C.STOP)
+        assert lp.run_until(S.STOPPED, 2.0) == S.STOPPED
+        assert lp.cycle(C.RESET) == S.HOMING  # stopped before the ILM: a reset brings the needle back to its start pose
+        return lp
     assert lp.run_until(S.INSERT, 10.0) == S.INSERT
     if state == S.INSERT:
         return lp
@@ -86,6 +93,11 @@ ACCEPTED = {
     (S.HOLD, C.RETRACT): S.RETRACT, (S.INJECTED, C.RETRACT): S.RETRACT, (S.FAULT, C.RETRACT): S.RETRACT,
     (S.STOPPED, C.RETRACT): S.RETRACT,
     (S.HOLD, C.INJECT): S.INJECT,
+    # a reset: back to the start pose (already there in IDLE: INIT at once, waiting to be armed); refused in
+    # DONE here because this trial's short retraction (0.2 mm) leaves the needle in the retina
+    # (FAULT and ESTOP here: stopped right after the start, still at the start pose)
+    (S.IDLE, C.RESET): S.INIT, (S.FAULT, C.RESET): S.INIT, (S.ESTOP, C.RESET): S.INIT,
+    (S.HOMING, C.STOP): S.STOPPING,
 }
 for st in S:
     if st != S.ESTOP:

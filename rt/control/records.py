@@ -65,6 +65,8 @@ CF_RUCKIG_FALLBACK = 1 << 6  # Ruckig returned an error; a plain deceleration ra
 CF_ESTIMATE_INVALID = 1 << 7  # the newest estimate was invalid (the last valid one is used)
 CF_HOLD_SETTLED = 1 << 8  # hold error within tolerance
 CF_CONTACTED = 1 << 9  # the tip has reached the ILM in this insertion: travel_m is a measured value
+CF_IN_TISSUE = 1 << 10  # the needle may be in the tissue (past the ILM entry point, less RESET_CLEARANCE_M): no reset
+CF_AWAIT_ARM = 1 << 11  # homed after a reset, waiting for the next insertion to be armed (new eye, fresh estimates)
 
 FEEDBACK_DTYPE = np.dtype(
     [

@@ -39,7 +39,7 @@ from typing import Callable
 
 from retinject.errors import UserError
 
-COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status")
+COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status", "reset")
 URGENT = ("stop", "estop")  # served beyond the per-poll budget
 MAX_LINE = 4096  # bytes per request line
 MAX_DEPTH = 16  # nesting of JSON arrays/objects in a request

@@ -10,6 +10,7 @@ acknowledgement within ``ack_timeout_s`` (the control process is gone or hung) i
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ class CommandItem:
     t_sent: float = 0.0
     result: dict | None = None
     extra: dict = field(default_factory=dict)
+    p: float = math.nan  # a START's target relative depth for this insertion (NaN: keep)
 
 
 def refusal_text(cmd: int, refusal: int, state: int) -> str:
@@ -80,9 +82,9 @@ class CommandLink:
         self.last_refused: dict | None = None
         self.counts = {"sent": 0, "accepted": 0, "refused": 0, "superseded": 0, "busy": 0, "no_ack": 0}
 
-    def submit(self, cmd: int, reason: int = 0, origin: str = "operator") -> CommandItem:
+    def submit(self, cmd: int, reason: int = 0, origin: str = "operator", p: float = math.nan) -> CommandItem:
         """Queue (or, for stop/estop, send at once) ``cmd``; returns the item (its ``result`` may already be set)."""
-        it = CommandItem(int(cmd), int(reason), origin)
+        it = CommandItem(int(cmd), int(reason), origin, p=float(p))
         if it.cmd in URGENT:
             self.service()  # take any verdict already there first
             self._send(it)
@@ -121,6 +123,7 @@ class CommandLink:
         r["seq"] = it.seq
         r["cmd"] = it.cmd
         r["reason"] = it.reason
+        r["p"] = it.p
         r["t_ns"] = time.monotonic_ns()
         self._slot.write(r)
         self.inflight.append(it)
