@@ -19,6 +19,7 @@ class Plant:
         self.fb["drives_ok"] = 1
         self.fb["pump_state"] = int(PumpState.IDLE)
         self.s = 0.0
+        self.z = 0.0
         self.k = 0
         self.seq = 0
 
@@ -51,10 +52,12 @@ class Plant:
                     est[k] = v
             fb["t_ns"] = t
             fb["s_m"] = self.s
+            fb["z_m"] = self.z
             c.step(t, est, fb, 0, out)
             if out["pump_cmd"] == 1:
                 fb["pump_state"] = int(PumpState.INFUSING)
             self.s += out["v_insert_m_s"].item() * c.dt
+            self.z += out["v_z_m_s"].item() * c.dt  # ideal Z axis (the compensation moves it; motion supervision checks it)
 
 
 def test_no_allocation_in_steady_state():

@@ -96,7 +96,7 @@ ACCEPTED = {
     # a reset: back to the start pose (already there in IDLE: INIT at once, waiting to be armed); refused in
     # DONE here because this trial's short retraction (0.2 mm) leaves the needle in the retina
     # (FAULT and ESTOP here: stopped right after the start, still at the start pose)
-    (S.IDLE, C.RESET): S.INIT, (S.FAULT, C.RESET): S.INIT, (S.ESTOP, C.RESET): S.INIT,
+    (S.IDLE, C.RESET): S.INIT, (S.FAULT, C.RESET): S.INIT, (S.ESTOP, C.RESET): S.INIT, (S.STOPPED, C.RESET): S.INIT,
     (S.HOMING, C.STOP): S.STOPPING,
 }
 for st in S:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.states import Command, State
+from rt.states import Command, Reason, State
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
@@ -70,21 +70,23 @@ def test_homing_brings_the_needle_back_and_arm_starts_a_fresh_insertion():
     out = empty_command()
     dt = c.dt_ns
     now = 1_000_000_000
-    s = 0.0
+    s = z = 0.0
     c.step(now, est, fb, 0, out)  # INIT -> IDLE, start pose s = 0 recorded
     assert State(int(out["state"])) == State.IDLE and c.home_set
     # pretend an insertion happened: DONE 0.6 mm behind the start pose... ahead of it, out of the tissue
     c.sup.state = int(State.DONE)
     s = 0.6e-3
     c.contacted, c.s_contact = True, 0.45e-3 + 0.4e-3
+    c.motion.reset()  # the pretend insertion moved the needle without set-points: not a motion mismatch
     for cmd in (int(Command.RESET),) + (0,) * 20000:
         now += dt
-        fb["t_ns"], fb["s_m"] = now, s
+        fb["t_ns"], fb["s_m"], fb["z_m"] = now, s, z
         c.step(now, est, fb, cmd, out)
         s += float(out["v_insert_m_s"]) * dt * 1e-9  # ideal drives
+        z += float(out["v_z_m_s"]) * dt * 1e-9
         if int(out["state"]) == int(State.INIT):
             break
-    assert State(int(out["state"])) == State.INIT and int(out["reason"]) == 20  # HOMED
+    assert State(int(out["state"])) == State.INIT and int(out["reason"]) == int(Reason.HOMED)
     assert abs(s) < 20e-6, s
     assert int(out["flags"]) & CF_AWAIT_ARM
     for _ in range(5):  # not armed: stays in INIT
@@ -96,6 +98,7 @@ def test_homing_brings_the_needle_back_and_arm_starts_a_fresh_insertion():
     # an estimate acquired before the epoch is ignored; one after it is taken
     est["flags"] = F_NEEDLE_FOUND | F_LAYERS_FOUND
     est["tip_z_m"], est["ilm_z_m"], est["rpe_z_m"], est["confidence"] = 1.0e-3, 1.3e-3, 1.8e-3, 1.0
+    est["tip_conf"] = est["ilm_conf"] = est["rpe_conf"] = 1.0
     est["t_acq_ns"], est["frame_seq"] = epoch - 1000, 7
     now += dt
     c.step(now, est, fb, 0, out)
@@ -105,12 +108,12 @@ def test_homing_brings_the_needle_back_and_arm_starts_a_fresh_insertion():
     c.step(now, est, fb, 0, out)
     assert c.has_est
     now += dt
-    c.step(now, est, fb, int(Command.START), out, 0.4)
+    c.step(now, est, fb, int(Command.START), out, op_p=0.4)
     assert State(int(out["state"])) == State.APPROACH and c.p == 0.4
     # p out of range is ignored by the controller (the daemon refuses it with a reason first)
     c2 = _ctl()
     c2.step(now, est, fb, 0, out)
-    c2.step(now + dt, est, fb, int(Command.START), out, 1.5)
+    c2.step(now + dt, est, fb, int(Command.START), out, op_p=1.5)
     assert c2.p == load_config().control.target_p
 
 
