@@ -272,7 +272,7 @@ def test_two_insertions_in_one_daemon_via_ctl_reset_and_start(tmp_path):
         r = send_command(sock, "reset", timeout=3.0)  # mid-insertion: refused, with the reason
         assert not r["ok"] and "reset refused" in r["error"], r
         s = _wait(sock, {"DONE", "FAULT"}, timeout=120.0, proc=p)
-        assert s["state"] == "DONE", s
+        assert s["state"] == "DONE", json.dumps(s)
         assert s["insertion"]["target_p"] == 0.45
         r = send_command(sock, "reset", timeout=3.0, seed=77)
         assert r["ok"], r
@@ -281,7 +281,7 @@ def test_two_insertions_in_one_daemon_via_ctl_reset_and_start(tmp_path):
         assert s["insertion"]["index"] == k and s["insertion"]["seed"] == 77, s
         _start_when_ready(sock, p)
         s = _wait(sock, {"DONE", "FAULT"}, timeout=120.0, proc=p)
-        assert s["state"] == "DONE", s
+        assert s["state"] == "DONE", json.dumps(s)
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=60)
     finally:

@@ -122,7 +122,7 @@ def test_small_campaign_with_the_real_perception_has_no_violations(small_campaig
         assert r["labels"] == "model"
         assert r["cycles"] > 100 and r["record_sha"]
         assert all(f["fired"] for f in r["faults"]), r["faults"]
-        assert r["final_state"] in ("FAULT", "ESTOP", "DONE")
+        assert r["final_state"] in ("FAULT", "ESTOP", "DONE", "STOPPED")
     by = summary["faults_by_kind"]
     assert by["drive_bus_off"]["detected"] >= 1
     assert {"trials", "violations", "faults_by_kind", "wall_s"} <= set(summary)

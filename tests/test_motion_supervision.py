@@ -56,6 +56,7 @@ class Plant:
             est["ilm_z_m"] = 1.0e-3
             est["rpe_z_m"] = 1.49e-3
             est["confidence"] = 1.0
+            est["tip_conf"] = est["ilm_conf"] = est["rpe_conf"] = 1.0
             est["ilm_median_z_m"] = 1.0e-3
         fb["t_ns"] = t
         fb["s_m"] = self.s

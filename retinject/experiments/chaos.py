@@ -107,6 +107,7 @@ KINDS = {
     "drive_bus_off": ("drive", _ALL_M, lambda r: {"node": int(r.integers(1, 4)), "duration_s": _u(r, 0.2, 2.0)}),
     "drive_delay": ("drive", _ALL_M, lambda r: {"node": int(r.integers(1, 4)), "frame_delay_s": _u(r, 0.025, 0.06)}),
     "bus_error": ("drive", _ALL_M, lambda r: {"bus_state": "off" if r.random() < 0.7 else "passive"}),
+    "drive_stall": ("drive", _ALL_M, lambda r: {"node": int(r.integers(1, 4))}),  # does not follow its set-points
     # control process
     "overrun_storm": ("control", _ALL_M, lambda r: {"extra_ms": _u(r, 3.0, 8.0), "duration_s": _u(r, 0.5, 3.0)}),
     # pump
@@ -420,6 +421,12 @@ def expectation(f: dict, cfg, t_inject_ns: int | None) -> dict:
     if group == "drive":
         if stopped:
             return {**e, "detect": "none", "reaction": "quick"}
+        if k == "drive_stall":  # seen only where the axis is commanded to move (motion supervision: window / v + lag)
+            e["reasons"] = SCENARIOS["drive_not_following"].reasons
+            e["bound_ms"] = SCENARIOS["drive_not_following"].bound_ms
+            e["detect"] = "must" if (int(f.get("node", 0)) in (1, 3) and f.get("moment") == "approach") else "may"
+            e["reaction"] = "jerk"
+            return e
         sc = {"drive_delay": "drive_delay"}.get(k, k)
         e["reasons"] = SCENARIOS[sc].reasons + (("CAN_ERROR",) if k == "bus_error" else ())
         e["bound_ms"] = SCENARIOS[sc].bound_ms
