@@ -109,10 +109,11 @@ SCHEMA: dict[str, list[Key]] = {
             "(the shadow ends at the tip; 0 = the top band alone)", 0, 400, "rows"),
         Key("tip_smooth_px", int, 8, "tip refinement: samples averaged on each side of a candidate step along the line", 1, 32, "px"),
         Key("tip_shadow_weight", float, 1.0, "tip refinement: weight of the shadow's rise against the band's drop", 0.0, 10.0),
-        Key("tip_clear_um", float, 60.0, "tip refinement: the needle's thin end may leave up to this much (lateral) "
-            "unshadowed: the shadow bounds the tip from behind, the top echo places it (0 = the shadow ends at the tip)", 0.0, 500.0, "um"),
-        Key("tip_clear_penalty", float, 0.5, "tip refinement: the shadow's rise counts (1 - this x clear / tip_clear_um) "
-            "for an end that needs a shadow-free stretch 'clear' behind it", 0.0, 1.0),
+        Key("tip_clear_um", float, 60.0, "tip refinement: the needle's thin end shadows less and less towards its point: "
+            "its shadow may rise to the tissue's level over up to this much (lateral) behind the tip; where the shadow's "
+            "step dominates the top echo's, the tip is where that rise ends (0 = at the step)", 0.0, 500.0, "um"),
+        Key("tip_rise_fraction", float, 0.85, "tip refinement: the shadow's rise ends where it reaches this fraction of "
+            "the way from the shadow's level to the tissue's", 0.5, 1.0),
         Key("ilm_contact_um", float, 50.0, "ILM under the tip in the needle's shadow, tip below the filled ILM by at "
             "most this: the tip presses on it, the ILM there is at the tip (0 = off)", 0.0, 1000.0, "um"),
         Key("ilm_contact_observed_um", float, 25.0, "as ilm_contact_um where the ILM under the tip is observed (a "

@@ -173,32 +173,29 @@ def test_refine_tip_end_follows_the_shadow_where_the_band_has_no_contrast():
     assert np.isnan(band_only) or abs(a0 + band_only * ua - 80.0) > 1.5  # the band alone does not find it
 
 
-def test_refine_tip_end_finds_the_end_past_a_shadow_that_stops_short():
-    """The needle's thin end leaves the last A-scans unshadowed (their beam crosses only the point): the shadow
-    stops behind the tip, the top echo runs on to it. With the shadow-free end modelled (``clear`` samples) the
-    end is put where the echo ends, not where the shadow does; the shadow still keeps it from running on into
-    bright tissue beyond."""
+def test_refine_tip_end_finds_where_the_thin_ends_shadow_rise_ends():
+    """In tissue (the retina beyond the tip as bright as the needle's top echo) the needle's thin end shadows
+    less and less towards its point: the shadow rises over the last ``ramp`` A-scans and ends at the tip. With
+    that rise modelled (``clear`` samples) the end is put where the rise ends; the old step rule finds its
+    middle, short of the tip."""
     rng = np.random.default_rng(4)
     ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
     prof = np.zeros(256)
-    for clear_a in (0, 6, 12):
-        img = rng.integers(70, 130, size=(1, 140, 140)).astype(np.uint8)  # speckled tissue
+    clear = int(np.ceil(15 / ua))  # up to 15 A-scans, in samples along the line
+    for ramp in (0, 6, 10, 14):
+        img = rng.integers(110, 150, size=(1, 140, 140)).astype(np.float64)  # speckled tissue
         for a in range(0, 81):
             r = 10 + int(round(a * 0.8))
-            img[0, r:r + 3, a] = 250  # the saturated top echo, to the tip at A-scan 80
-            if a <= 80 - clear_a:
-                img[0, r + 3:, a] = rng.integers(0, 30, size=137 - r)  # shadow, ending clear_a A-scans behind it
-        for a in range(81, 140):  # a bright band (the ILM) beyond the tip, along the line's continuation
-            r = 10 + int(round(a * 0.8))
-            if r + 3 <= 140:
-                img[0, r:r + 3, a] = 190
+            img[0, r:r + 3, a] = rng.integers(110, 150, size=3)  # the top echo: no brighter than the tissue
+            f = 1.0 if ramp == 0 or a <= 80 - ramp else (80 - a) / ramp  # shadow strength, none at the point
+            img[0, r + 3:, a] *= 1.0 - 0.85 * f
+        img = img.astype(np.uint8)
         a0, r0 = 72.0, 10 + 72 * 0.8
-        clear = int(np.ceil(15 / ua))  # up to 15 A-scans unshadowed, in samples along the line
-        sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 30, 1.0, clear, 0.5)
-        assert abs(a0 + sh * ua - 80.0) < 1.5, (clear_a, a0 + sh * ua)
-        if clear_a >= 6:  # the old rule (the shadow ends at the tip) stops short
+        sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 30, 1.0, clear, 0.85)
+        assert abs(a0 + sh * ua - 80.0) < 2.0, (ramp, a0 + sh * ua)  # (8 um: a 15 % short threshold on the rise)
+        if ramp >= 6:
             old = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 30, 1.0)
-            assert a0 + old * ua < 80.0 - 2.0, (clear_a, a0 + old * ua)
+            assert 80.0 - (a0 + old * ua) > abs(a0 + sh * ua - 80.0) + 1.0, (ramp, a0 + old * ua, a0 + sh * ua)
 
 
 def test_fit_surface_fill_and_despike_match_reference():

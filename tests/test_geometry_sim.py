@@ -26,7 +26,8 @@ def _frames(seed, n=24, keep=(3, 9, 13, 17, 20, 23)):
     for i in range(n):
         f = w.acquire(i * w.frame_period_ns, lambda tn: tip0 + u * v * tn * 1e-9)
         if i in keep:
-            out.append((f.labels.copy(), f.image.copy(), f.truth, f.tips_xyz_m.copy()))
+            ilm, rpe = w.last_layer_rows
+            out.append((f.labels.copy(), f.image.copy(), f.truth, f.tips_xyz_m.copy(), ilm.copy(), rpe.copy()))
     return cfg, w.geom, out
 
 
@@ -40,7 +41,7 @@ def _errors(geo, geom, frames, coarse):
     lat = geom.spacing.lateral_m * 1e6
     rec = empty_estimate()
     errs, phases = [], []
-    for lab, img, gt, tips in frames:
+    for lab, img, gt, tips, ilm_rows, rpe_rows in frames:
         if coarse:
             geo.run(pool_labels(lab, 4, 4), rec, intensities=img, row_scale=4, col_scale=4)
         else:
@@ -50,10 +51,17 @@ def _errors(geo, geom, frames, coarse):
         s = int(rec["tip_slice"])
         assert abs(s - gt.tip_slice) <= 1
         tip_s = tips[s]  # the needle while the chosen slice was acquired
+        # the layers as that slice drew them, at the estimated tip A-scan (as the accuracy experiment compares):
+        # not ``gt``'s, which are under the tip at mid-acquisition - off the slice's plane and, in a frame that
+        # punctures or presses, a moving dent later (seed 7: a just-punctured frame's hook, 2.5 rows apart)
+        cols = np.arange(ilm_rows.shape[1])
+        ilm_t = np.interp(float(rec["tip_ascan"]), cols, ilm_rows[s])
+        rpe_t = np.interp(float(rec["tip_ascan"]), cols, rpe_rows[s])
+        rel_t = (tip_s[2] / geom.spacing.axial_m - ilm_t) / (rpe_t - ilm_t)
         errs.append([(rec["tip_row"] - tip_s[2] / geom.spacing.axial_m) * ax,
                      (rec["tip_ascan"] - tip_s[0] / geom.spacing.lateral_m) * lat,
-                     (rec["ilm_row"] - gt.ilm_row) * ax, (rec["rpe_row"] - gt.rpe_row) * ax,
-                     (rec["rel_depth"] - gt.rel_depth) * 100])
+                     (rec["ilm_row"] - ilm_t) * ax, (rec["rpe_row"] - rpe_t) * ax,
+                     (rec["rel_depth"] - rel_t) * 100])
         phases.append(gt.phase)
     return np.abs(np.array(errs)), phases
 

@@ -8,7 +8,7 @@ Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence
 -> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> needle
 points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the
 highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
-intensities (where the top echo ends; the shadow bounds it from behind, up to ``tip_clear_um`` short of it) -> layer labels in the needle's shadow dropped (except under its thin end where the intensities
+intensities (in tissue, where the shadow's rise - up to ``tip_clear_um`` long behind the tip - ends) -> layer labels in the needle's shadow dropped (except under its thin end where the intensities
 show them, and in full-resolution labels given alone) -> ILM/RPE robust spline fit across slices and gap
 filling -> values at the tip A-scan, relative depth, virtual target layer, median ILM depth, confidences
 (overall and per tip / ILM / RPE), flags.
@@ -79,7 +79,7 @@ FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASC
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
 FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS, FP_THIN_END_M = 20, 21, 22
 FP_MIN_THICK_M = 23  # thinner than this at the tip is no retina (random or broken labels): layers not found
-FP_TIP_CLEAR_M, FP_TIP_CLEAR_PEN = 24, 25
+FP_TIP_CLEAR_M, FP_TIP_RISE_FRAC = 24, 25
 N_FP = 26
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
@@ -243,7 +243,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     clear = 2 * srch
                 sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, srch, ip[IP_TIP_BAND], slack,
                                     ip[IP_TIP_SMOOTH], fp[FP_TIP_DROP], prof, ip[IP_TIP_SHADOW], fp[FP_TIP_SHADOW_W],
-                                    clear, fp[FP_TIP_CLEAR_PEN])
+                                    clear, fp[FP_TIP_RISE_FRAC])
                 if np.isfinite(sh):
                     a_tip += sh * ua
                     r_tip += sh * ur
@@ -491,7 +491,7 @@ class Geometry:
         self.fp[FP_THIN_END_M] = g.thin_end_um * 1e-6
         self.fp[FP_MIN_THICK_M] = g.min_thickness_um * 1e-6
         self.fp[FP_TIP_CLEAR_M] = g.tip_clear_um * 1e-6
-        self.fp[FP_TIP_CLEAR_PEN] = g.tip_clear_penalty
+        self.fp[FP_TIP_RISE_FRAC] = g.tip_rise_fraction
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

@@ -267,49 +267,15 @@ def _sample_shadow(intens, s, a, r, off, rows):
 
 
 @njit(cache=True, nogil=True)
-def _shadow_rise(prof, m, k, smooth, clear, clear_pen):
-    """The shadow's rise with the tip at k: the mean of ``smooth`` shadow samples after k (tissue beyond the
-    tip) minus the darkest mean of ``smooth`` samples ending g = 0..``clear`` samples before k (the shadow under
-    the shaft), the needle's shadow-free thin end lying between. A g > 0 costs ``clear_pen`` x g / clear of the
-    rise (an end that needs a longer clear stretch is less likely), so a tip set past the rise's lit end scores
-    less. NaN where the samples after k are not all finite or no dark window is."""
-    sa = 0.0
-    for q in range(smooth):
-        va = prof[m + k + 1 + q]
-        if not np.isfinite(va):
-            return np.nan
-        sa += va
-    sa /= smooth
-    best = np.nan
-    for g in range(clear + 1):
-        j = k - g
-        if j - smooth + 1 < 0:
-            break
-        sb = 0.0
-        ok = True
-        for q in range(smooth):
-            vb = prof[m + j - q]
-            if not np.isfinite(vb):
-                ok = False
-                break
-            sb += vb
-        if not ok:
-            continue
-        d = sa - sb / smooth
-        if d > 0.0 and clear > 0:
-            d *= 1.0 - clear_pen * g / clear
-        if not (d <= best):  # (NaN best: first finite)
-            best = d
-    return best
-
-
-@njit(cache=True, nogil=True)
-def _step_score(prof, m, k, smooth, w, clear, clear_pen):
-    """Bright-to-dark step of the band (prof[:m]) at k (means of ``smooth`` samples up to k and after k) plus
-    ``w`` times the shadow's rise behind it (prof[m:2m], ``_shadow_rise``). NaN where the band leaves the
-    volume; the shadow term counts only where it is finite."""
+def _step_score(prof, m, k, smooth, w):
+    """Bright-to-dark step of the band (prof[:m]) at k plus ``w`` times the dark-to-bright step of the shadow
+    (prof[m:2m]) at k: means of ``smooth`` samples up to k and after k. NaN where the band leaves the volume;
+    the shadow term counts only where its samples are all finite."""
     sb = 0.0
     sa = 0.0
+    hb = 0.0
+    ha = 0.0
+    sh_ok = w > 0.0
     for q in range(smooth):
         vb = prof[k - q]
         va = prof[k + 1 + q]
@@ -317,28 +283,75 @@ def _step_score(prof, m, k, smooth, w, clear, clear_pen):
             return np.nan
         sb += vb
         sa += va
+        if sh_ok:
+            xb = prof[m + k - q]
+            xa = prof[m + k + 1 + q]
+            if np.isfinite(xb) and np.isfinite(xa):
+                hb += xb
+                ha += xa
+            else:
+                sh_ok = False
     d = (sb - sa) / smooth
-    if w > 0.0:
-        h = _shadow_rise(prof, m, k, smooth, clear, clear_pen)
-        if np.isfinite(h):
-            d += w * h
+    if sh_ok:
+        d += w * (ha - hb) / smooth
     return d
 
 
 @njit(cache=True, nogil=True)
+def _rise_end(prof, m, k0, smooth, clear, frac):
+    """Where the shadow (prof[m:2m]) that rises at k0 reaches ``frac`` of the way from its dark level (mean of
+    ``smooth`` samples up to k0) to the tissue's level (the brightest mean of ``smooth`` samples starting within
+    ``clear`` samples after k0), on a 3-sample running mean, sub-sample by linear interpolation, at most
+    ``clear`` samples after k0. NaN where the samples are not finite."""
+    dark = 0.0
+    for q in range(smooth):
+        v = prof[m + k0 - q]
+        if not np.isfinite(v):
+            return np.nan
+        dark += v
+    dark /= smooth
+    hi = k0 + clear
+    if hi > m - smooth - 1:
+        hi = m - smooth - 1
+    lit = -1e30
+    for k in range(k0, hi + 1):
+        acc = 0.0
+        for q in range(smooth):
+            acc += prof[m + k + 1 + q]
+        if np.isfinite(acc) and acc / smooth > lit:
+            lit = acc / smooth
+    if not lit > dark:
+        return np.nan
+    thr = dark + frac * (lit - dark)
+    prev = np.nan
+    for k in range(k0, hi + 1):
+        rm = (prof[m + k - 1] + prof[m + k] + prof[m + k + 1]) / 3.0
+        if not np.isfinite(rm):
+            return np.nan
+        if rm >= thr:
+            if k > k0 and np.isfinite(prev) and rm > prev:
+                return k - 1 + (thr - prev) / (rm - prev)
+            return float(k)
+        prev = rm
+    return float(hi)
+
+
+@njit(cache=True, nogil=True)
 def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof,
-                   shadow_rows=0, shadow_w=0.0, clear=0, clear_pen=0.5):
+                   shadow_rows=0, shadow_w=0.0, clear=0, frac=0.85):
     """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
 
     Samples, along the line from ``-search_px`` to ``+search_px`` around the coarse tip, the needle's bright top
     band (brightest ``band``-row mean within +/- ``slack`` rows) and, with ``shadow_rows`` > 0, the mean of
-    ``shadow_rows`` rows starting ``band + slack`` rows below the line (the needle's shadow: in tissue the
-    strongest cue, where the band's contrast to the bright retina beyond the tip is weak). The top echo ends at
-    the tip; the shadow ends up to ``clear`` samples behind it (the A-scans under the needle's thin end cross
-    only its point and are not shadowed), so the shadow bounds the end from behind and the band places it.
-    Returns the position of the largest step score (band drop + ``shadow_w`` x shadow rise, see
-    ``_step_score``), sub-pixel by a parabola; NaN when the score is below ``min_drop`` or the samples leave
-    the volume. ``prof``: work buffer of >= 2 * (2*search_px+1) floats.
+    ``shadow_rows`` rows starting ``band + slack`` rows below the line (the needle's shadow, which ends at the
+    tip: in tissue the strongest cue, where the band's contrast to the bright retina beyond the tip is weak).
+    Returns the position of the largest step score (band drop + ``shadow_w`` x shadow rise, each the mean of
+    ``smooth`` samples up to k minus the mean after), sub-pixel by a parabola; NaN when the score is below
+    ``min_drop`` or the samples leave the volume. With ``clear`` > 0, where that step is the shadow's more than
+    the band's (in tissue, where the bright retina beyond the tip leaves the band little contrast): the end of
+    the shadow's rise instead (``_rise_end``, up to ``clear`` samples further). The needle's thin end shadows
+    less and less towards its point, so the shadow rises over up to ``clear`` samples behind the tip and ends
+    there, and a step detector finds the rise's middle. ``prof``: work buffer of >= 2 * (2*search_px+1) floats.
     """
     m = 2 * search_px + 1
     if prof.shape[0] < 2 * m:
@@ -353,19 +366,34 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smoo
     best = -1e30
     bk = -1
     for k in range(smooth - 1, m - smooth):
-        d = _step_score(prof, m, k, smooth, w, clear, clear_pen)
+        d = _step_score(prof, m, k, smooth, w)
         if np.isfinite(d) and d > best:
             best = d
             bk = k
     if bk < 0 or best < min_drop:
         return np.nan
+    if w > 0.0 and clear > 0:
+        hb = 0.0
+        ha = 0.0
+        bb = 0.0
+        ba = 0.0
+        for q in range(smooth):
+            hb += prof[m + bk - q]
+            ha += prof[m + bk + 1 + q]
+            bb += prof[bk - q]
+            ba += prof[bk + 1 + q]
+        rise = w * (ha - hb) / smooth
+        if np.isfinite(rise) and rise >= min_drop and rise > (bb - ba) / smooth:
+            e = _rise_end(prof, m, bk, smooth, clear, frac)
+            if np.isfinite(e):
+                return e - search_px
     # parabola through the neighbouring scores
     sl = np.nan
     sr = np.nan
     if bk - 1 >= smooth - 1:
-        sl = _step_score(prof, m, bk - 1, smooth, w, clear, clear_pen)
+        sl = _step_score(prof, m, bk - 1, smooth, w)
     if bk + 1 < m - smooth:
-        sr = _step_score(prof, m, bk + 1, smooth, w, clear, clear_pen)
+        sr = _step_score(prof, m, bk + 1, smooth, w)
     delta = 0.0
     if np.isfinite(sl) and np.isfinite(sr):
         den = sl - 2.0 * best + sr
