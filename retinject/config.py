@@ -114,6 +114,8 @@ SCHEMA: dict[str, list[Key]] = {
             "step dominates the top echo's, the tip is where that rise ends (0 = at the step)", 0.0, 500.0, "um"),
         Key("tip_rise_fraction", float, 0.85, "tip refinement: the shadow's rise ends where it reaches this fraction of "
             "the way from the shadow's level to the tissue's", 0.5, 1.0),
+        Key("tip_first_step_fraction", float, 0.5, "tip refinement: the end is the first step along the line from the shaft "
+            "of at least this fraction of the strongest (the tissue's layers beyond the tip make steps too; 0 = the strongest)", 0.0, 1.0),
         Key("ilm_contact_um", float, 50.0, "ILM under the tip in the needle's shadow, tip below the filled ILM by at "
             "most this: the tip presses on it, the ILM there is at the tip (0 = off)", 0.0, 1000.0, "um"),
         Key("ilm_contact_observed_um", float, 25.0, "as ilm_contact_um where the ILM under the tip is observed (a "

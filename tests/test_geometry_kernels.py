@@ -198,6 +198,26 @@ def test_refine_tip_end_finds_where_the_thin_ends_shadow_rise_ends():
             assert 80.0 - (a0 + old * ua) > abs(a0 + sh * ua - 80.0) + 1.0, (ramp, a0 + old * ua, a0 + sh * ua)
 
 
+def test_refine_tip_end_takes_the_first_strong_step_not_a_layer_beyond():
+    """Beyond the tip the line runs on through the retina's layers: a bright NFL (a small drop from the saturated
+    echo) and then a dark layer (a larger drop). The needle's end is the first strong step from the shaft."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 20, size=(1, 140, 140)).astype(np.uint8)
+    for a in range(0, 140):
+        r = 10 + int(round(a * 0.8))
+        if r + 3 > 140:
+            break
+        level = 255 if a <= 80 else (185 if a <= 92 else 70)  # echo to A-scan 80, bright NFL, darker layer
+        img[0, r:r + 3, a] = level
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(256)
+    a0, r0 = 76.0, 10 + 76 * 0.8
+    first = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 0, 0.0, 0, 0.85, 0.5)
+    assert abs(a0 + first * ua - 80.0) < 1.0, a0 + first * ua
+    strongest = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof)
+    assert abs(a0 + strongest * ua - 92.0) < 1.0, a0 + strongest * ua  # the old rule: the layer beyond
+
+
 def test_fit_surface_fill_and_despike_match_reference():
     rng = np.random.default_rng(0)
     for nc, nk in ((1000, 16), (250, 16), (40, 8)):

@@ -79,8 +79,8 @@ FP_LAM, FP_HUBER, FP_DECAY_M, FP_SPIKE, FP_TIP_DROP, FP_CONF_SCALE_M, FP_GAP_ASC
 FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_OBS, FP_ILM_EDGE = 14, 15, 16, 17, 18, 19
 FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS, FP_THIN_END_M = 20, 21, 22
 FP_MIN_THICK_M = 23  # thinner than this at the tip is no retina (random or broken labels): layers not found
-FP_TIP_CLEAR_M, FP_TIP_RISE_FRAC = 24, 25
-N_FP = 26
+FP_TIP_CLEAR_M, FP_TIP_RISE_FRAC, FP_TIP_FIRST_FRAC = 24, 25, 26
+N_FP = 27
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -243,7 +243,7 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     clear = 2 * srch
                 sh = refine_tip_end(intens, tip_s, a_tip, r_tip, ua, ur, srch, ip[IP_TIP_BAND], slack,
                                     ip[IP_TIP_SMOOTH], fp[FP_TIP_DROP], prof, ip[IP_TIP_SHADOW], fp[FP_TIP_SHADOW_W],
-                                    clear, fp[FP_TIP_RISE_FRAC])
+                                    clear, fp[FP_TIP_RISE_FRAC], fp[FP_TIP_FIRST_FRAC])
                 if np.isfinite(sh):
                     a_tip += sh * ua
                     r_tip += sh * ur
@@ -492,6 +492,7 @@ class Geometry:
         self.fp[FP_MIN_THICK_M] = g.min_thickness_um * 1e-6
         self.fp[FP_TIP_CLEAR_M] = g.tip_clear_um * 1e-6
         self.fp[FP_TIP_RISE_FRAC] = g.tip_rise_fraction
+        self.fp[FP_TIP_FIRST_FRAC] = g.tip_first_step_fraction
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

@@ -338,7 +338,7 @@ def _rise_end(prof, m, k0, smooth, clear, frac):
 
 @njit(cache=True, nogil=True)
 def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof,
-                   shadow_rows=0, shadow_w=0.0, clear=0, frac=0.85):
+                   shadow_rows=0, shadow_w=0.0, clear=0, frac=0.85, first_frac=0.0):
     """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
 
     Samples, along the line from ``-search_px`` to ``+search_px`` around the coarse tip, the needle's bright top
@@ -346,7 +346,8 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smoo
     ``shadow_rows`` rows starting ``band + slack`` rows below the line (the needle's shadow, which ends at the
     tip: in tissue the strongest cue, where the band's contrast to the bright retina beyond the tip is weak).
     Returns the position of the largest step score (band drop + ``shadow_w`` x shadow rise, each the mean of
-    ``smooth`` samples up to k minus the mean after), sub-pixel by a parabola; NaN when the score is below
+    ``smooth`` samples up to k minus the mean after) - with ``first_frac`` > 0 the first local maximum from the
+    shaft's side of at least ``first_frac`` x the largest -, sub-pixel by a parabola; NaN when the score is below
     ``min_drop`` or the samples leave the volume. With ``clear`` > 0, where that step is the shadow's more than
     the band's (in tissue, where the bright retina beyond the tip leaves the band little contrast): the end of
     the shadow's rise instead (``_rise_end``, up to ``clear`` samples further). The needle's thin end shadows
@@ -372,6 +373,23 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smoo
             bk = k
     if bk < 0 or best < min_drop:
         return np.nan
+    if first_frac > 0.0:
+        # the needle's evidence runs unbroken from the shaft to the tip: its end is the first strong step from the
+        # shaft's side (a local maximum of at least first_frac x the strongest and min_drop); further along the
+        # line lie the tissue's own layers, whose steps can be larger (a bright NFL beyond the tip, then darker)
+        lim = first_frac * best
+        if lim < min_drop:
+            lim = min_drop
+        prev = np.nan
+        for k in range(smooth - 1, bk):
+            d = _step_score(prof, m, k, smooth, w)
+            if np.isfinite(d) and d >= lim and (not np.isfinite(prev) or d >= prev):
+                nx = _step_score(prof, m, k + 1, smooth, w)
+                if not (nx > d):  # (NaN next: a maximum at the band's end)
+                    best = d
+                    bk = k
+                    break
+            prev = d
     if w > 0.0 and clear > 0:
         hb = 0.0
         ha = 0.0
