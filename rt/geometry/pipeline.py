@@ -8,8 +8,9 @@ Steps (one ``@njit(cache=True, nogil=True)`` call, ``_chain``): first occurrence
 -> full-res rows (needle and ILM refined on the full-res intensities when the labels are coarser) -> needle
 points in metres -> RANSAC line -> per-slice tip candidates and the paper's selection rule (height from the
 highest slice, extent from every slice's evidence) -> tip end refined along the line on the full-res
-intensities (in tissue, where the shadow's rise - up to ``tip_clear_um`` long behind the tip - ends) -> layer labels in the needle's shadow dropped (except under its thin end where the intensities
-show them, and in full-resolution labels given alone) -> ILM/RPE robust spline fit across slices and gap
+intensities (the first strong step from the shaft; in tissue where the shadow's rise, up to ``tip_clear_um``
+behind the tip, ends) -> layer labels in the needle's shadow dropped (except under its thin end where the
+intensities show them, and in full-resolution labels given alone) -> ILM/RPE robust spline fit across slices and gap
 filling -> values at the tip A-scan, relative depth, virtual target layer, median ILM depth, confidences
 (overall and per tip / ILM / RPE), flags.
 

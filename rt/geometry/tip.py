@@ -325,7 +325,8 @@ def _rise_end(prof, m, k0, smooth, clear, frac):
     thr = dark + frac * (lit - dark)
     prev = np.nan
     for k in range(k0, hi + 1):
-        rm = (prof[m + k - 1] + prof[m + k] + prof[m + k + 1]) / 3.0
+        kl = k - 1 if k >= 1 else 0
+        rm = (prof[m + kl] + prof[m + k] + prof[m + k + 1]) / 3.0
         if not np.isfinite(rm):
             return np.nan
         if rm >= thr:
