@@ -173,6 +173,51 @@ def test_refine_tip_end_follows_the_shadow_where_the_band_has_no_contrast():
     assert np.isnan(band_only) or abs(a0 + band_only * ua - 80.0) > 1.5  # the band alone does not find it
 
 
+def test_refine_tip_end_finds_where_the_thin_ends_shadow_rise_ends():
+    """In tissue (the retina beyond the tip as bright as the needle's top echo) the needle's thin end shadows
+    less and less towards its point: the shadow rises over the last ``ramp`` A-scans and ends at the tip. With
+    that rise modelled (``clear`` samples) the end is put where the rise ends; the old step rule finds its
+    middle, short of the tip."""
+    rng = np.random.default_rng(4)
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(256)
+    clear = int(np.ceil(15 / ua))  # up to 15 A-scans, in samples along the line
+    for ramp in (0, 6, 10, 14):
+        img = rng.integers(110, 150, size=(1, 140, 140)).astype(np.float64)  # speckled tissue
+        for a in range(0, 81):
+            r = 10 + int(round(a * 0.8))
+            img[0, r:r + 3, a] = rng.integers(110, 150, size=3)  # the top echo: no brighter than the tissue
+            f = 1.0 if ramp == 0 or a <= 80 - ramp else (80 - a) / ramp  # shadow strength, none at the point
+            img[0, r + 3:, a] *= 1.0 - 0.85 * f
+        img = img.astype(np.uint8)
+        a0, r0 = 72.0, 10 + 72 * 0.8
+        sh = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 30, 1.0, clear, 0.85)
+        assert abs(a0 + sh * ua - 80.0) < 2.0, (ramp, a0 + sh * ua)  # (8 um: a 15 % short threshold on the rise)
+        if ramp >= 6:
+            old = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 30, 1.0)
+            assert 80.0 - (a0 + old * ua) > abs(a0 + sh * ua - 80.0) + 1.0, (ramp, a0 + old * ua, a0 + sh * ua)
+
+
+def test_refine_tip_end_takes_the_first_strong_step_not_a_layer_beyond():
+    """Beyond the tip the line runs on through the retina's layers: a bright NFL (a small drop from the saturated
+    echo) and then a dark layer (a larger drop). The needle's end is the first strong step from the shaft."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 20, size=(1, 140, 140)).astype(np.uint8)
+    for a in range(0, 140):
+        r = 10 + int(round(a * 0.8))
+        if r + 3 > 140:
+            break
+        level = 255 if a <= 80 else (185 if a <= 92 else 70)  # echo to A-scan 80, bright NFL, darker layer
+        img[0, r:r + 3, a] = level
+    ua, ur = 1 / np.hypot(1, 0.8), 0.8 / np.hypot(1, 0.8)
+    prof = np.zeros(256)
+    a0, r0 = 76.0, 10 + 76 * 0.8
+    first = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof, 0, 0.0, 0, 0.85, 0.5)
+    assert abs(a0 + first * ua - 80.0) < 1.0, a0 + first * ua
+    strongest = tip.refine_tip_end(img, 0, a0, r0, ua, ur, 30, 3, 3, 4, 20.0, prof)
+    assert abs(a0 + strongest * ua - 92.0) < 1.0, a0 + strongest * ua  # the old rule: the layer beyond
+
+
 def test_fit_surface_fill_and_despike_match_reference():
     rng = np.random.default_rng(0)
     for nc, nk in ((1000, 16), (250, 16), (40, 8)):

@@ -298,8 +298,48 @@ def _step_score(prof, m, k, smooth, w):
 
 
 @njit(cache=True, nogil=True)
+def _rise_end(prof, m, k0, smooth, clear, frac):
+    """Where the shadow (prof[m:2m]) that rises at k0 reaches ``frac`` of the way from its dark level (mean of
+    ``smooth`` samples up to k0) to the tissue's level (the brightest mean of ``smooth`` samples starting within
+    ``clear`` samples after k0), on a 3-sample running mean, sub-sample by linear interpolation, at most
+    ``clear`` samples after k0. NaN where the samples are not finite."""
+    dark = 0.0
+    for q in range(smooth):
+        v = prof[m + k0 - q]
+        if not np.isfinite(v):
+            return np.nan
+        dark += v
+    dark /= smooth
+    hi = k0 + clear
+    if hi > m - smooth - 1:
+        hi = m - smooth - 1
+    lit = -1e30
+    for k in range(k0, hi + 1):
+        acc = 0.0
+        for q in range(smooth):
+            acc += prof[m + k + 1 + q]
+        if np.isfinite(acc) and acc / smooth > lit:
+            lit = acc / smooth
+    if not lit > dark:
+        return np.nan
+    thr = dark + frac * (lit - dark)
+    prev = np.nan
+    for k in range(k0, hi + 1):
+        kl = k - 1 if k >= 1 else 0
+        rm = (prof[m + kl] + prof[m + k] + prof[m + k + 1]) / 3.0
+        if not np.isfinite(rm):
+            return np.nan
+        if rm >= thr:
+            if k > k0 and np.isfinite(prev) and rm > prev:
+                return k - 1 + (thr - prev) / (rm - prev)
+            return float(k)
+        prev = rm
+    return float(hi)
+
+
+@njit(cache=True, nogil=True)
 def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smooth, min_drop, prof,
-                   shadow_rows=0, shadow_w=0.0):
+                   shadow_rows=0, shadow_w=0.0, clear=0, frac=0.85, first_frac=0.0):
     """Shift (in full-res pixels along the unit direction (ua, ur) in (A-scan, row)) of the tip end.
 
     Samples, along the line from ``-search_px`` to ``+search_px`` around the coarse tip, the needle's bright top
@@ -307,8 +347,13 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smoo
     ``shadow_rows`` rows starting ``band + slack`` rows below the line (the needle's shadow, which ends at the
     tip: in tissue the strongest cue, where the band's contrast to the bright retina beyond the tip is weak).
     Returns the position of the largest step score (band drop + ``shadow_w`` x shadow rise, each the mean of
-    ``smooth`` samples up to k minus the mean after), sub-pixel by a parabola; NaN when the score is below
-    ``min_drop`` or the samples leave the volume. ``prof``: work buffer of >= 2 * (2*search_px+1) floats.
+    ``smooth`` samples up to k minus the mean after) - with ``first_frac`` > 0 the first local maximum from the
+    shaft's side of at least ``first_frac`` x the largest -, sub-pixel by a parabola; NaN when the score is below
+    ``min_drop`` or the samples leave the volume. With ``clear`` > 0, where that step is the shadow's more than
+    the band's (in tissue, where the bright retina beyond the tip leaves the band little contrast): the end of
+    the shadow's rise instead (``_rise_end``, up to ``clear`` samples further). The needle's thin end shadows
+    less and less towards its point, so the shadow rises over up to ``clear`` samples behind the tip and ends
+    there, and a step detector finds the rise's middle. ``prof``: work buffer of >= 2 * (2*search_px+1) floats.
     """
     m = 2 * search_px + 1
     if prof.shape[0] < 2 * m:
@@ -329,6 +374,38 @@ def refine_tip_end(intens, s, a_tip, r_tip, ua, ur, search_px, band, slack, smoo
             bk = k
     if bk < 0 or best < min_drop:
         return np.nan
+    if first_frac > 0.0:
+        # the needle's evidence runs unbroken from the shaft to the tip: its end is the first strong step from the
+        # shaft's side (a local maximum of at least first_frac x the strongest and min_drop); further along the
+        # line lie the tissue's own layers, whose steps can be larger (a bright NFL beyond the tip, then darker)
+        lim = first_frac * best
+        if lim < min_drop:
+            lim = min_drop
+        prev = np.nan
+        for k in range(smooth - 1, bk):
+            d = _step_score(prof, m, k, smooth, w)
+            if np.isfinite(d) and d >= lim and (not np.isfinite(prev) or d >= prev):
+                nx = _step_score(prof, m, k + 1, smooth, w)
+                if not (nx > d):  # (NaN next: a maximum at the band's end)
+                    best = d
+                    bk = k
+                    break
+            prev = d
+    if w > 0.0 and clear > 0:
+        hb = 0.0
+        ha = 0.0
+        bb = 0.0
+        ba = 0.0
+        for q in range(smooth):
+            hb += prof[m + bk - q]
+            ha += prof[m + bk + 1 + q]
+            bb += prof[bk - q]
+            ba += prof[bk + 1 + q]
+        rise = w * (ha - hb) / smooth
+        if np.isfinite(rise) and rise >= min_drop and rise > (bb - ba) / smooth:
+            e = _rise_end(prof, m, bk, smooth, clear, frac)
+            if np.isfinite(e):
+                return e - search_px
     # parabola through the neighbouring scores
     sl = np.nan
     sr = np.nan
