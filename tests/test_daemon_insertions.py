@@ -364,7 +364,7 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
     th.start()
     s = d.run()
     th.join(timeout=30)
-    assert "error" not in seen, seen
+    assert "error" not in seen, json.dumps(seen, default=str)
     assert seen["fault"]["state"] == "FAULT" and seen["fault"]["in_tissue"], seen["fault"]
     r = seen["reset_in_tissue"]
     assert not r["ok"] and "inside the retina" in r["error"] and "retract first" in r["error"], r

@@ -67,7 +67,9 @@ scene = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: CI runs the same 60 scenes every time (a new counterexample found while exploring goes into an
+# explicit test below, as the one of 2026-12-16 did, instead of failing a random CI run)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(p=scene, gap_frac=st.floats(0, 0.9), n_out=st.integers(0, 300), drop=st.sampled_from([None, 1, 2, 3]),
        scale=st.sampled_from([1, 2, 4]), with_int=st.booleans(), data=st.data())
 def test_chain_never_crashes_and_reports_validity(p, gap_frac, n_out, drop, scale, with_int, data):
@@ -91,6 +93,18 @@ def test_chain_never_crashes_and_reports_validity(p, gap_frac, n_out, drop, scal
             and np.isfinite(c.needle_top).sum() > 60 and p["band"] >= 2):
         assert int(rec["flags"]) & F_NEEDLE_FOUND
         assert abs(rec["tip_row"] - c.tip_row) < 6 and abs(rec["tip_ascan"] - c.tip_ascan) < 6
+
+
+@pytest.mark.xfail(strict=True, reason="known geometry defect (found by the property test above on 2026-12-16, "
+                   "present since before issue 15): a needle at 25 degrees whose tip sits on the ILM 20 A-scans from "
+                   "the left edge (dent 0, 2-row bands) is found 12 A-scans short")
+def test_tip_on_the_ilm_near_the_left_edge_at_a_shallow_angle():
+    c = synth_case(G, noise=0.2, seed=0, needle=True, depth_rows=0.0, flip=False, centre_slice_offset=0.0,
+                   radius_um=51.0, angle_deg=25.0, band=2, ilm_visible_under_shaft=1.0, dent_rows=0.0, tip_ascan=20.0)
+    rec = empty_estimate()
+    assert GEO.run(c.labels.copy(), rec, intensities=None, row_scale=1, col_scale=1, target_p=0.5)
+    assert int(rec["flags"]) & F_NEEDLE_FOUND
+    assert abs(rec["tip_row"] - c.tip_row) < 6 and abs(rec["tip_ascan"] - c.tip_ascan) < 6
 
 
 @settings(max_examples=25, deadline=None)

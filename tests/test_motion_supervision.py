@@ -18,7 +18,7 @@ import pytest
 from retinject.config import ConfigError, load_config
 from rt.closed_loop import sim_config
 from rt.control.controller import Controller
-from rt.control.motion import MotionSupervisor
+from rt.control.following import MotionSupervisor
 from rt.control.records import PumpState, empty_command, empty_feedback
 from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 from rt.states import Command, Reason, State

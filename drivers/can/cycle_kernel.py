@@ -222,7 +222,8 @@ def _parse(buf, S, F, nrx, now):
             vel = _i32(buf, d + 4)
             if S[AX0 + A_HAVE_POS * n + i]:
                 step = pos - S[AX0 + A_POS * n + i]
-                lim = jmin + jrate * (now - S[AX0 + A_TPDO_NS * n + i])
+                dt_ns = now - S[AX0 + A_TPDO_NS * n + i]
+                lim = jmin + jrate * (dt_ns if dt_ns > 0 else 0)  # a caller's clock behind the last TPDO: no time passed
                 if step > lim or step < -lim:
                     _latch(S, R_POSITION_JUMP, i, step)
             S[AX0 + A_HAVE_POS * n + i] = 1

@@ -18,7 +18,7 @@ far the needle moved: ``tip_now = tip_z + (s_now - s(t_acq)) sin(angle) + (z_now
 With ``control.compression_prediction`` the layer is also predicted to follow a fraction ``k`` of that
 motion (``k`` learnt from consecutive frames, 0..1: how much the retina is dented with the tip).
 
-Motion supervision (``rt.control.motion``): the set-points sent are integrated and compared with the measured
+Motion supervision (``rt.control.following``): the set-points sent are integrated and compared with the measured
 travel every cycle; a needle that does not move as commanded (or moves uncommanded) stops with
 MOTION_MISMATCH (no back-off: the axes are not to be trusted).
 
@@ -56,7 +56,7 @@ from rt.states import Command, Reason, Refusal, State
 from . import law
 from .envelope import Envelope
 from .latency import FeedbackRing
-from .motion import MotionSupervisor
+from .following import MotionSupervisor
 from .records import (
     COMMAND_DTYPE,
     CF_BACKOFF,

@@ -172,6 +172,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 health.set(info=json.dumps({"recover": err or "ok", "t_ns": clock.now_ns()})[:399])
                 last_fb = master.cycle(zero_vel)
                 sched.start()
+                now = clock.now_ns()  # the recovery took a while: this cycle's clock must not lie before its frames
                 if err:
                     cmd = 0  # stays in FAULT/ESTOP; the parent reports why
                 s, z = kin.insertion_of_axes(last_fb.pos_m)
