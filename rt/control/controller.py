@@ -181,6 +181,24 @@ class Controller:
         self.smoother.reset()
         self.cycle = 0
         self.last_now_ns = -1  # time of the previous step (ns), -1 before the first
+        self._forget_insertion()
+        self.refused_count = 0
+        self.clamp_count = 0
+        self.ruckig_errors = 0
+        self.last_refused = 0
+        self.refusal = 0  # rt.states.Refusal of the last refused command (why), 0 after an accepted one
+        self.p = self.p0
+        self.home_tvz = 0.0
+        self.home_set = False  # start pose (travel, Z) recorded when the drives first became ready
+        self.s_home = self.z_home = 0.0
+        self.await_arm = False
+        self.epoch_ns = 0  # estimates acquired at or before this are ignored (the last insertion's eye)
+        self.insertion = 0
+        self.last_s = 0.0
+
+    def _forget_insertion(self) -> None:
+        """Everything one insertion learnt: estimates, targets, contact, back-off, the eye's motion model (a new
+        eye has its own: START waits for it to be ready again); not the feedback ring nor the counters."""
         self.last_seq = -1
         self.has_est = False
         self.e_seq = -1
@@ -217,46 +235,6 @@ class Controller:
         self.m_start = _NAN  # predicted offset at START (the compensation's reference)
         self.m_at_key = -1  # (e_tacq + m_tref) the cached offset at the estimate's acquisition belongs to
         self.m_at_eacq = 0.0
-        self.refused_count = 0
-        self.clamp_count = 0
-        self.ruckig_errors = 0
-        self.last_refused = 0
-        self.refusal = 0  # rt.states.Refusal of the last refused command (why), 0 after an accepted one
-        self.p = self.p0
-        self.home_tvz = 0.0
-        self.home_set = False  # start pose (travel, Z) recorded when the drives first became ready
-        self.s_home = self.z_home = 0.0
-        self.await_arm = False
-        self.epoch_ns = 0  # estimates acquired at or before this are ignored (the last insertion's eye)
-        self.insertion = 0
-        self.last_s = 0.0
-
-    def _forget_insertion(self) -> None:
-        """Everything one insertion learnt: estimates, targets, contact, back-off (not the feedback ring)."""
-        self.last_seq = -1
-        self.has_est = False
-        self.e_seq = -1
-        self.e_tacq = 0
-        self.e_tip = self.e_ilm = self.e_rpe = self.e_thick = _NAN
-        self.e_sacq = self.e_zacq = 0.0
-        self.e_med = _NAN
-        self.e_med_vel = 0.0
-        self.prev_tip = _NAN
-        self.prev_L = _NAN
-        self.k_comp = 0.0
-        self.invalid_count = 0
-        self.invalid_reason = int(Reason.ESTIMATE_INVALID)
-        self.eye_jump = False
-        self.contacted = False
-        self.s_contact = 0.0
-        self.s_goal = _NAN
-        self.retract_goal = _NAN
-        self.backoff = False
-        self.backoff_goal = _NAN
-        self.stop_reason = 0
-        self.resume_state = _APPROACH
-        self.med0 = _NAN
-        self.pump_seen = False
 
     def in_tissue(self, s: float | None = None) -> bool:
         """True while the needle may be in the tissue: it crossed the ILM in this insertion and has not
