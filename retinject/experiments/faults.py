@@ -860,7 +860,7 @@ def run(args) -> int:
             sc = SCENARIOS[n]
             print(f"{n:<22} bound {sc.bound_ms:>6.0f} ms  {sc.stop:<6} {'CI ' if sc.ci else '   '}{sc.doc}")
         return 0
-    out = Path(getattr(args, "out", "runs/faults"))
+    out = Path(getattr(args, "out", "runs/faults")).resolve()  # absolute: the second daemons and drive-sims run in the repository root
     from retinject.config import load_config, parse_override
 
     ov = dict(parse_override(o) for o in (getattr(args, "set", None) or []))
