@@ -56,15 +56,7 @@ def run(args) -> int:
     cfg = load_config(args.config)
     ov = {"control.auto_start": True, "control.auto_retract": False,
           "daemon.max_duration_s": args.seconds + 120.0}
-    if args.frame_rate is not None:
-        if not (1.0 <= args.frame_rate <= 100.0):
-            raise UserError("--frame-rate must be within 1 .. 100 Hz")
-        ov["sim.frame_period_ms"] = 1000.0 / args.frame_rate
-    if args.no_rt:
-        ov["daemon.rt"] = False
-    cfg = cfg.with_overrides(ov)
-    if args.set:
-        cfg = cfg.with_overrides(args.set)
+    cfg = _with_bench_overrides(cfg, ov, args)
     d = Daemon(cfg, run_dir=args.run_dir or "runs/bench", socket_path=args.socket, quiet=args.json,
                floor_seconds=0.0 if args.no_floor else args.seconds, bench_seconds=args.seconds)
     s = d.run()
@@ -111,15 +103,7 @@ def _soak(args) -> int:
     cfg = load_config(args.config)
     ov = {"control.auto_start": True, "control.auto_retract": True, "daemon.keep_running": True,
           "sim.randomize_eye": True, "daemon.max_duration_s": 120.0}
-    if args.frame_rate is not None:
-        if not (1.0 <= args.frame_rate <= 100.0):
-            raise UserError("--frame-rate must be within 1 .. 100 Hz")
-        ov["sim.frame_period_ms"] = 1000.0 / args.frame_rate
-    if args.no_rt:
-        ov["daemon.rt"] = False
-    cfg = cfg.with_overrides(ov)
-    if args.set:
-        cfg = cfg.with_overrides(args.set)
+    cfg = _with_bench_overrides(cfg, ov, args)
     d = Daemon(cfg, run_dir=args.run_dir or "runs/soak", socket_path=args.socket, quiet=args.json,
                keep_running=True, soak_seconds=args.soak * 60.0)
     s = d.run()
@@ -177,3 +161,19 @@ def soak_summary(s: dict, minutes: float) -> dict:
         "cycles": sk.get("cycles"), "startup_s": s.get("startup_s"), "telemetry": s.get("telemetry"),
         "checks": checks, "targets_met": all(checks.values()),
     }
+
+
+def _with_bench_overrides(cfg, ov: dict, args):
+    """``cfg`` with the benchmark's own overrides ``ov``, ``--frame-rate``, ``--no-rt`` and then ``--set``."""
+    from retinject.errors import UserError
+
+    if args.frame_rate is not None:
+        if not (1.0 <= args.frame_rate <= 100.0):
+            raise UserError("--frame-rate must be within 1 .. 100 Hz")
+        ov["sim.frame_period_ms"] = 1000.0 / args.frame_rate
+    if args.no_rt:
+        ov["daemon.rt"] = False
+    cfg = cfg.with_overrides(ov)
+    if args.set:
+        cfg = cfg.with_overrides(args.set)
+    return cfg

@@ -432,14 +432,9 @@ def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "
 
 
 def _rss_mb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+    from rt.daemon.rtutil import rss_mb
+
+    return rss_mb(pid)
 
 
 def attack_slow_reader(sock: str, seconds: float = 10.0, rss_pid: int | None = None) -> dict:

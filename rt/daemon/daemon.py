@@ -46,6 +46,7 @@ import numpy as np
 
 from rt.states import Command, Reason, State
 from rt.control.records import CF_AWAIT_ARM, CF_IN_TISSUE
+from rt.daemon.rtutil import rss_mb
 
 log = logging.getLogger("retinject.daemon")
 
@@ -809,17 +810,6 @@ class Daemon:
     def _read_frames(self) -> int:
         return self.ch.estimate.version()
 
-    @staticmethod
-    def _rss_mb(pid: int) -> float | None:
-        try:
-            with open(f"/proc/{pid}/status") as f:
-                for line in f:
-                    if line.startswith("VmRSS:"):
-                        return int(line.split()[1]) / 1024.0
-        except OSError:
-            return None
-        return None
-
     def _shutdown(self, procs, srv) -> None:
         from rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
 
@@ -829,7 +819,7 @@ class Daemon:
             if srv is not None:
                 srv.close()
             return
-        self.rss_mb = {n: self._rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
+        self.rss_mb = {n: rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
         if self.soak is not None:
             self._soak_t_end = time.monotonic_ns()
             self.soak.sample(self._soak_t_end, self._soak_pids(procs), force=True)

@@ -138,3 +138,15 @@ def apply_rt(cpu: int | None, fifo_priority: int | None, lock_memory: bool = Tru
     for w in warns:
         log.warning("%s", w)
     return report
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident set size of process ``pid`` in MB (``/proc/PID/status`` VmRSS), None where /proc cannot tell."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None

@@ -76,15 +76,9 @@ class LogHist:
 
 def proc_sample(pid: int) -> tuple[float | None, int | None]:
     """(RSS in MB, number of open file descriptors) of ``pid``; None where /proc cannot tell."""
-    rss = None
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    rss = int(line.split()[1]) / 1024.0
-                    break
-    except OSError:
-        pass
+    from rt.daemon.rtutil import rss_mb
+
+    rss = rss_mb(pid)
     try:
         fds = len(os.listdir(f"/proc/{pid}/fd"))
     except OSError:
