@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rt.closed_loop import compare, make_trial, sim_config  # noqa: E402
-from rt.states import State  # noqa: E402
+from retinject.vocab.states import State  # noqa: E402
 
 
 def time_steps(trials: int = 3, mc: bool = False):
@@ -64,8 +64,8 @@ def replay_steps(trials: int = 2, sleep_s: float = 0.0):
     situation: no simulation in the same process). ``sleep_s`` between steps lets caches cool as in a
     real fixed-rate loop."""
     from rt.control.controller import Controller
-    from rt.control.records import FEEDBACK_DTYPE, empty_command, empty_feedback
-    from rt.estimate import ESTIMATE_DTYPE, empty_estimate
+    from retinject.vocab.records import FEEDBACK_DTYPE, empty_command, empty_feedback
+    from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate
 
     all_us = []
     for seed in range(trials):

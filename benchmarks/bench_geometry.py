@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             print(f"warning: cannot pin to CPU {a.cpu}: {e}", file=sys.stderr)
 
     from retinject.config import load_config
-    from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+    from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
     from rt.geometry import reference as R
     from rt.geometry.pipeline import Geometry
     from tools.train.data import coarse_labels

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
 
     from drivers.sim.oct_render import OctRenderer
     from drivers.sim.tissue import EyeParams, Tissue
-    from rt.scan import ScanGeometry
+    from retinject.vocab.scan import ScanGeometry
 
     g = ScanGeometry()
     t = Tissue(EyeParams.default(), g)

@@ -26,13 +26,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from rt.clock import MonotonicClock  # noqa: E402
+from retinject.vocab.clock import MonotonicClock  # noqa: E402
 from rt.daemon.baseline import FloorTool, measure_floor, summarize_lateness  # noqa: E402
 from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc  # noqa: E402
 from rt.daemon.scheduler import FixedRateScheduler  # noqa: E402
 from rt.daemon.shm import Ring, SeqlockSlot  # noqa: E402
 from rt.daemon.telemetry import CYCLE_DTYPE  # noqa: E402
-from rt.estimate import ESTIMATE_DTYPE, empty_estimate  # noqa: E402
+from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate  # noqa: E402
 
 
 def _python_loop(conn, seconds, rate_hz, cpu, prio, spin_us, rt):

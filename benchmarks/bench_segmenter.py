@@ -221,7 +221,7 @@ def accuracy(seg, frames, geom, overrides=()):
 
     cfg = load_config(overrides=list(overrides))  # a bad override is the caller's error, not "geometry unavailable"
     try:
-        from rt.estimate import ESTIMATE_DTYPE, F_NEEDLE_FOUND
+        from retinject.vocab.estimate import ESTIMATE_DTYPE, F_NEEDLE_FOUND
         from rt.geometry.pipeline import Geometry
 
         geo = Geometry(geom, cfg)
@@ -291,7 +291,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     cpu = pin(args.cpu)
-    from rt.scan import ScanGeometry
+    from retinject.vocab.scan import ScanGeometry
     from rt.segmenter import ModelError, Segmenter
 
     geom = ScanGeometry()

@@ -30,8 +30,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from retinject.errors import UserError
-from rt.control.records import PumpCmd, PumpState
+from retinject.vocab.errors import UserError
+from retinject.vocab.records import PumpCmd, PumpState
 
 STX = b"\x02"
 ETX = b"\x03"

@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str]) -> int:
     from retinject.config import ConfigError
-    from retinject.errors import UserError
-    from rt.scan import ScanError
+    from retinject.vocab.errors import UserError
+    from retinject.vocab.scan import ScanError
 
     parser = build_parser()
     try:

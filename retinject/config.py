@@ -15,9 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """Invalid configuration; the message names the key, the value and what is allowed."""
+from retinject.vocab.errors import ConfigError  # noqa: F401  (re-exported: the base configuration error lives in the vocabulary)
 
 
 @dataclass(frozen=True)
@@ -332,7 +330,7 @@ class Config:
         return {s: dict(v) for s, v in self.raw.items()}
 
     def scan_geometry(self):
-        from rt.scan import ScanGeometry, Spacing
+        from retinject.vocab.scan import ScanGeometry, Spacing
 
         s = self.scan
         return ScanGeometry(s.n_slices, s.n_rows, s.n_ascans, Spacing(s.axial, s.lateral, s.slice))

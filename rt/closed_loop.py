@@ -25,12 +25,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from rt.clock import SimClock
+from retinject.vocab.clock import SimClock
 from rt.control.controller import Controller
-from rt.control.records import empty_command, empty_feedback
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
+from retinject.vocab.records import empty_command, empty_feedback
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
 from rt.kinematics import Kinematics
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 
 class LagAxes:

@@ -30,7 +30,7 @@ later showed of it ``r_k``: ``g = clip(sum r p / sum p^2, 0, 1)`` (exponentially
 residual power ``sum (r - g p)^2 <= sum r^2``; a component the predictor cannot follow (above what the
 sampling tracks, a frequency not locked) gets ``g ~ 0`` and is left alone. ``g = 0`` until locked.
 
-Published per frame in the ``mo_*`` fields of the estimate (``rt.estimate``), the model at ``t_ref`` (the last
+Published per frame in the ``mo_*`` fields of the estimate (``retinject.vocab.estimate``), the model at ``t_ref`` (the last
 measurement used); ``predict`` / ``predict_velocity`` / ``sigma2`` evaluate it at any time (the controller does
 this every cycle: scalar math, no allocation). Without new measurements the model coasts and its variance
 grows (``var + rate dt + pvv dt^2``). SI units: m, s, rad/s; times in ns of the injected clock.
@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit
 
-from rt.estimate import F_NEEDLE_FOUND, MO_JUMP, MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID
+from retinject.vocab.estimate import F_NEEDLE_FOUND, MO_JUMP, MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID
 from rt.geometry.inpaint import quickselect_median
 
 _TWO_PI = 2.0 * math.pi
@@ -243,7 +243,7 @@ def sigma2(var, rate, pvv, dt_s):
 class MotionEstimator:
     """The measurement + Kalman filter + frequency acquisition of the module docstring, for one scan geometry.
     ``cfg``: ``retinject.config.Config`` (section ``motion``; ``sim.frame_period`` is the acquisition time of a
-    B5-scan); ``geom``: ``rt.scan.ScanGeometry``."""
+    B5-scan); ``geom``: ``retinject.vocab.scan.ScanGeometry``."""
 
     def __init__(self, cfg, geom) -> None:
         mc = cfg.motion

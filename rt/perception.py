@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_SEG_EMPTY, empty_estimate
-from rt.scan import ScanError, ScanGeometry, validate_volume
+from retinject.vocab.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_SEG_EMPTY, empty_estimate
+from retinject.vocab.scan import ScanError, ScanGeometry, validate_volume
 
 # Frame-level sanity thresholds on the mean intensity of a subsample (uint8 scale).
 BLANK_MEAN = 1.0  # all (or nearly all) zeros

@@ -29,8 +29,8 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
-from retinject.errors import UserError
-from rt.scan import CLASS_NAMES, ScanError, ScanGeometry
+from retinject.vocab.errors import UserError
+from retinject.vocab.scan import CLASS_NAMES, ScanError, ScanGeometry
 
 METADATA_FORMAT = "retinject-segmenter/1"
 

@@ -332,7 +332,7 @@ def _lockstep(seconds: float, vel_mm_s):
     """Master and drives in one process on python-can's virtual bus, simulated clock, no threads."""
     from drivers.can.cia402_master import Cia402Master
     from retinject.config import load_config
-    from rt.clock import SimClock
+    from retinject.vocab.clock import SimClock
 
     ch = f"lockstep-{id(vel_mm_s)}"
     clock = SimClock(0)

@@ -21,7 +21,7 @@ from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycl
 from drivers.can.drive_sim import DEFAULT_EDS, DS402, state_of_statusword
 from drivers.can.testbus import UdsBus
 from retinject.config import ConfigError, load_config
-from rt.states import Reason
+from retinject.vocab.states import Reason
 
 CH = "mtest"
 NODES = (1, 2, 3)

@@ -55,7 +55,7 @@ def test_analyze_header_claiming_a_huge_volume_allocates_nothing(tmp_path, capsy
 
 def _labels(tmp_path):
     from rt.geometry.synth import synth_case
-    from rt.scan import ScanGeometry
+    from retinject.vocab.scan import ScanGeometry
 
     case = synth_case(ScanGeometry(5, 256, 250), seed=3)
     p = tmp_path / "lab.npy"
@@ -270,7 +270,7 @@ def test_fuzz_npy_npz_headers_are_loaded_exactly_or_refused(tmp_path, shape, des
     import zipfile
 
     from retinject.commands.analyze import MAX_VOLUME_BYTES, _load
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     n = 1
     for d in shape:

@@ -5,9 +5,9 @@ import tracemalloc
 
 from rt.closed_loop import sim_config
 from rt.control.controller import Controller
-from rt.control.records import PumpState, empty_command, empty_feedback
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID, empty_estimate
-from rt.states import State
+from retinject.vocab.records import PumpState, empty_command, empty_feedback
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID, empty_estimate
+from retinject.vocab.states import State
 
 
 class Plant:

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from rt.closed_loop import LATENCY_MODELS, main, make_trial, rigid_trial, sim_config
-from rt.states import Command as C
-from rt.states import State as S
+from retinject.vocab.states import Command as C
+from retinject.vocab.states import State as S
 
 
 def trial(p, vm, period=0.115, lc=True, latency="fast", seed=0, **o):

@@ -8,10 +8,10 @@ from retinject.config import load_config
 from rt.closed_loop import rigid_trial, sim_config
 from rt.control.controller import Controller
 from rt.control.envelope import Envelope
-from rt.control.records import CF_BACKOFF, CF_SPEED_CLAMPED, empty_command, empty_feedback
-from rt.estimate import empty_estimate
-from rt.states import Reason as R
-from rt.states import State as S
+from retinject.vocab.records import CF_BACKOFF, CF_SPEED_CLAMPED, empty_command, empty_feedback
+from retinject.vocab.estimate import empty_estimate
+from retinject.vocab.states import Reason as R
+from retinject.vocab.states import State as S
 
 DT = 0.002
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from rt.closed_loop import make_trial, rigid_trial, sim_config
-from rt.states import State as S
+from retinject.vocab.states import State as S
 
 DT = 0.002
 

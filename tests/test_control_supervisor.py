@@ -2,12 +2,12 @@
 import pytest
 
 from rt.closed_loop import rigid_trial, sim_config
-from rt.control.records import CF_REFUSED
+from retinject.vocab.records import CF_REFUSED
 from rt.control.supervisor import Supervisor, command_allowed, transition_allowed
-from rt.states import Command as C
-from rt.states import Reason as R
-from rt.states import Refusal
-from rt.states import State as S
+from retinject.vocab.states import Command as C
+from retinject.vocab.states import Reason as R
+from retinject.vocab.states import Refusal
+from retinject.vocab.states import State as S
 
 
 def cfg(**o):

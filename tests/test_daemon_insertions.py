@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.states import Command, Reason, State
+from retinject.vocab.states import Command, Reason, State
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
@@ -60,8 +60,8 @@ def test_reset_is_refused_with_a_reason_where_unsafe():
 def test_homing_brings_the_needle_back_and_arm_starts_a_fresh_insertion():
     """Pure controller: DONE -> RESET -> HOMING moves back to the start pose (jerk-limited, both ways), INIT
     waits for arm(); estimates older than the epoch are ignored; START may carry a new p."""
-    from rt.control.records import CF_AWAIT_ARM, FEEDBACK_DTYPE, empty_command
-    from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+    from retinject.vocab.records import CF_AWAIT_ARM, FEEDBACK_DTYPE, empty_command
+    from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 
     c = _ctl()
     fb = np.zeros((), FEEDBACK_DTYPE)

@@ -5,10 +5,10 @@ import numpy as np
 
 from rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE, OPCMD_DTYPE
 from rt.daemon.oplink import CommandItem, CommandLink
-from rt.states import Command as C
-from rt.states import Reason as R
-from rt.states import Refusal
-from rt.states import State as S
+from retinject.vocab.states import Command as C
+from retinject.vocab.states import Reason as R
+from retinject.vocab.states import Refusal
+from retinject.vocab.states import State as S
 
 
 class Slot:

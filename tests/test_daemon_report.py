@@ -11,7 +11,7 @@ import pytest
 from rt.daemon.report import make_report
 from rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_FRAME, TOPIC_LABELS,
                                  TelemetryError, TelemetryWriter)
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 
 def synthetic_run(path, seconds=6.0, missed_at=1234):

@@ -7,7 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from rt.clock import MonotonicClock, SimClock
+from retinject.vocab.clock import MonotonicClock, SimClock
 from rt.daemon.scheduler import FixedRateScheduler, percentiles_us
 
 P = 2_000_000  # 2 ms

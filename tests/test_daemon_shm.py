@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rt.daemon.shm import Ring, SeqlockSlot, ShmError
-from rt.estimate import ESTIMATE_DTYPE, empty_estimate
+from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate
 
 BIG = np.dtype([("k", np.int64), ("a", np.float64, (1024,)), ("z", np.int64)])
 REC = np.dtype([("i", np.int64), ("x", np.float64), ("y", np.int32)])

@@ -12,7 +12,7 @@ import pytest
 
 from retinject.experiments import chaos
 from rt.daemon.faults import ALL_KINDS, LOCKSTEP_KINDS, OPERATOR_KINDS, PUMP_KINDS
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,7 @@ from retinject.experiments.lockstep import (
     run_trial,
     trial_config,
 )
-from rt.estimate import empty_estimate
+from retinject.vocab.estimate import empty_estimate
 
 # a short insertion: small injection volume and hold, so a whole trial takes a few simulated seconds
 SHORT = {"pump.volume_ul": 5.0, "control.hold_s": 0.5}
@@ -30,7 +30,7 @@ def test_can_robot_moves_along_the_needle_axis():
     rob = CanRobot(cfg)
     try:
         rob.reset(np.zeros(3))
-        fb = np.zeros((), dtype=__import__("rt.control.records", fromlist=["FEEDBACK_DTYPE"]).FEEDBACK_DTYPE)
+        fb = np.zeros((), dtype=__import__("retinject.vocab.records", fromlist=["FEEDBACK_DTYPE"]).FEEDBACK_DTYPE)
         for _ in range(500):  # 1 s at 500 Hz, 0.2 mm/s along the axis
             rob.command(0.2e-3, 0.0, False)
             rob.step(0.002)

@@ -60,7 +60,7 @@ def test_master_describes_an_injected_emcy_with_node_axis_and_meaning():
     """Lockstep: a drive raises a fault with EMCY 0x8611; the master's feedback names node, axis, code, meaning."""
     from drivers.can.cia402_master import Cia402Master
     from retinject.config import load_config
-    from rt.clock import SimClock
+    from retinject.vocab.clock import SimClock
 
     cfg = load_config().with_overrides({"can.interface": "virtual", "can.channel": "fi1", "can.probe_ms": 0})
     clock = SimClock()

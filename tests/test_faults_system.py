@@ -71,7 +71,7 @@ def test_enospc_is_judged_from_what_survives_the_full_disk(tmp_path):
     from retinject.experiments.faults import analyse
     from rt.daemon.channels import CYCLE_RECORD
     from rt.daemon.telemetry import TelemetryWriter
-    from rt.states import State
+    from retinject.vocab.states import State
 
     path = tmp_path / "run.mcap"
     tw = TelemetryWriter(path, fsync=False)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rt.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+from retinject.vocab.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
@@ -41,7 +41,7 @@ def setup():
 
 
 def _perceive(cfg, img):
-    from rt.clock import MonotonicClock
+    from retinject.vocab.clock import MonotonicClock
     from rt.perception import Perception
 
     p = _perceive.p = getattr(_perceive, "p", None) or Perception(cfg)

@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 
 from drivers.can.drive_sim import DriveSimRunner, SimDrive
 from retinject.config import load_config
-from rt.clock import SimClock
-from rt.states import Reason
+from retinject.vocab.clock import SimClock
+from retinject.vocab.states import Reason
 
 SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 NODES = (1, 2, 3)

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
-from rt.scan import ScanGeometry, Spacing
+from retinject.vocab.scan import ScanGeometry, Spacing
 
 SETTINGS = settings(max_examples=120, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

@@ -12,7 +12,7 @@ SCRIPT = r"""
 import json, tracemalloc, numpy as np
 from numba.core.runtime import rtsys
 from retinject.config import load_config
-from rt.estimate import ESTIMATE_DTYPE
+from retinject.vocab.estimate import ESTIMATE_DTYPE
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import synth_case
 geo = Geometry(None, load_config())

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.estimate import ESTIMATE_DTYPE
+from retinject.vocab.estimate import ESTIMATE_DTYPE
 from rt.geometry import inpaint, ransac, reference as R, surfaces, tip
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import synth_case
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
 SMALL = ScanGeometry(5, 200, 160)

@@ -10,10 +10,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from retinject.config import load_config
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_RPE_INPAINTED, F_TIP_EXTENDED, empty_estimate
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_RPE_INPAINTED, F_TIP_EXTENDED, empty_estimate
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import annotation_case, draw_polyline
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
 GEOM = ScanGeometry()

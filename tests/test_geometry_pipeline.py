@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.estimate import (
+from retinject.vocab.estimate import (
     ESTIMATE_DTYPE,
     F_BAD_INPUT,
     F_ILM_INPAINTED,
@@ -15,7 +15,7 @@ from rt.estimate import (
 )
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import pool_labels, synth_case
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
 GEOM = ScanGeometry()

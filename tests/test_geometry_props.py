@@ -13,10 +13,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from retinject.config import load_config
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import synth_case
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
 G = ScanGeometry(5, 256, 240)
@@ -125,10 +125,10 @@ def test_random_label_noise(seed, density, rows, cols, scale):
 BOUNDS_SCRIPT = r"""
 import json, numpy as np
 from retinject.config import load_config
-from rt.estimate import empty_estimate
+from retinject.vocab.estimate import empty_estimate
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import synth_case
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 g = ScanGeometry(5, 128, 96)
 geo = Geometry(g, load_config())
 n = 0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 from rt.geometry.pipeline import Geometry
 from rt.geometry.synth import pool_labels
 

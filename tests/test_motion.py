@@ -9,7 +9,7 @@ import pytest
 
 from retinject.cli import main
 from retinject.config import load_config
-from rt.estimate import MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID, empty_estimate
+from retinject.vocab.estimate import MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID, empty_estimate
 from rt.motion import MotionEstimator, predict, sigma2, slice_offsets
 
 T = 0.115
@@ -171,7 +171,7 @@ def test_world_randomize_motion_draws_per_eye():
 
 def test_uncertainty_bound_stops_the_insertion():
     from rt.closed_loop import rigid_trial, sim_config
-    from rt.states import Reason, State
+    from retinject.vocab.states import Reason, State
 
     br = lambda t: 40e-6 * math.sin(2 * math.pi * 0.3 * t)  # noqa: E731
     cfg = sim_config({"control.motion_compensation": True, "motion.warmup_s": 4.0, "pump.volume_ul": 200.0,
@@ -191,7 +191,7 @@ def test_uncertainty_bound_stops_the_insertion():
 
 def test_start_waits_for_a_ready_model():
     from rt.closed_loop import rigid_trial, sim_config
-    from rt.states import State
+    from retinject.vocab.states import State
 
     cfg = sim_config({"control.motion_compensation": True, "motion.warmup_s": 3.0})
     lp = rigid_trial(cfg, offset_m=lambda t: 30e-6 * math.sin(2 * math.pi * 0.3 * t))

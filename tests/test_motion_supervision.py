@@ -19,9 +19,9 @@ from retinject.config import ConfigError, load_config
 from rt.closed_loop import sim_config
 from rt.control.controller import Controller
 from rt.control.following import MotionSupervisor
-from rt.control.records import PumpState, empty_command, empty_feedback
-from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
-from rt.states import Command, Reason, State
+from retinject.vocab.records import PumpState, empty_command, empty_feedback
+from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+from retinject.vocab.states import Command, Reason, State
 
 ROOT = Path(__file__).resolve().parents[1]
 

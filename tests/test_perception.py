@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.clock import MonotonicClock
-from rt.estimate import F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate, estimate_valid
+from retinject.vocab.clock import MonotonicClock
+from retinject.vocab.estimate import F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate, estimate_valid
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "onnx" / "segmenter.onnx"
 pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")

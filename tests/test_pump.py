@@ -6,8 +6,8 @@ import pytest
 import serial
 
 from drivers.pump import (PumpError, PumpService, SimPumpDevice, SimPumpSerial, SyringePump, ne_number, open_port)
-from retinject.errors import UserError
-from rt.control.records import PumpCmd, PumpState
+from retinject.vocab.errors import UserError
+from retinject.vocab.records import PumpCmd, PumpState
 
 
 class Clock:

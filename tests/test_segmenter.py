@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rt.scan import ScanError, ScanGeometry
+from retinject.vocab.scan import ScanError, ScanGeometry
 from rt.segmenter import (STATUS_BLACK, STATUS_OK, STATUS_SATURATED, ModelError, Segmenter, argmax_d2s,
                           label_first_occurrence, pool_s2d)
 

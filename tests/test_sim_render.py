@@ -7,7 +7,7 @@ import pytest
 
 from drivers.sim.oct_render import NO_NEEDLE, Appearance, OctRenderer
 from drivers.sim.tissue import EyeParams, Tissue
-from rt.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanError, ScanGeometry, validate_volume
+from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanError, ScanGeometry, validate_volume
 
 G = ScanGeometry()
 U45 = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4)])

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.tissue import EyeParams, Tissue
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 G = ScanGeometry()
 ROW = G.spacing.axial_m

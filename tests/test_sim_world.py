@@ -6,7 +6,7 @@ import pytest
 
 from drivers.sim.world import SimWorld
 from retinject.config import ConfigError, load_config
-from rt.scan import LABEL_NEEDLE
+from retinject.vocab.scan import LABEL_NEEDLE
 
 U45 = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4)])
 
@@ -116,7 +116,7 @@ def test_config_reaches_the_world():
 def test_random_scene_for_training_is_deterministic_and_varied():
     from drivers.sim.oct_render import OctRenderer
     from drivers.sim.world import random_scene
-    from rt.scan import ScanGeometry, validate_volume
+    from retinject.vocab.scan import ScanGeometry, validate_volume
 
     g = ScanGeometry()
     out = []

@@ -123,7 +123,7 @@ _NMT = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operat
 
 def drive_fact(reason: str, node: int, axis: int, code: int) -> str:
     """The CAN master's latched fault in words: which drive, and what ``code`` means for that ``reason``
-    (a ``rt.states.Reason`` name). '' when no drive fault is latched."""
+    (a ``retinject.vocab.states.Reason`` name). '' when no drive fault is latched."""
     from drivers.can.drive_sim import state_of_statusword
 
     if not reason or reason == "NONE":

@@ -32,7 +32,7 @@ heartbeat. The work is one Numba kernel (``drivers.can.cycle_kernel``) over prea
 ``retinject_uds`` it also reads and writes the sockets itself (its *raw port*: no python-can ``Message`` objects,
 one ``send`` per peer); on any other python-can bus Python feeds it the received messages and sends the
 preallocated ones (``send_many`` when the bus offers it). It never raises: faults are facts in the feedback
-(``reason`` a ``rt.states.Reason``, ``fault_node``,
+(``reason`` a ``retinject.vocab.states.Reason``, ``fault_node``,
 ``fault_code``), latched until ``recover()``. Facts: drive left OPERATION ENABLED (DRIVE_FAULT, code = statusword,
 or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code), heartbeat lost
 (HEARTBEAT_LOST), TPDO1 missing more than ``can.tpdo_timeout_cycles`` (TPDO_TIMEOUT), error frames / error
@@ -65,9 +65,9 @@ from drivers.can import cycle_kernel as K
 from drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
 from drivers.can.cia402 import abort_description, drive_fact, emcy_text
 from drivers.can.drive_sim import DS402, state_of_statusword
-from retinject.config import ConfigError
-from retinject.errors import UserError
-from rt.states import Reason
+from retinject.vocab.errors import ConfigError
+from retinject.vocab.errors import UserError
+from retinject.vocab.states import Reason
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +176,7 @@ class CanFeedback:
 
 
 class Cia402Master:
-    """CiA 402 CSV master for ``cfg.can.nodes`` (see the module docstring). ``clock``: an ``rt.clock`` object
+    """CiA 402 CSV master for ``cfg.can.nodes`` (see the module docstring). ``clock``: an ``retinject.vocab.clock`` object
     (``now_ns``); default real time."""
 
     def __init__(self, cfg, bus: can.BusABC | None = None, clock=None) -> None:
@@ -209,7 +209,7 @@ class Cia402Master:
             raise ConfigError(f"refusing the CAN configuration: {self.bus_load} (lower control.rate_hz, raise "
                               f"can.bitrate or use fewer axes)")
         if clock is None:
-            from rt.clock import MonotonicClock
+            from retinject.vocab.clock import MonotonicClock
 
             clock = MonotonicClock()
         self.clock = clock

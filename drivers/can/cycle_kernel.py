@@ -40,7 +40,7 @@ import numpy as np
 from numba.core import types
 
 from drivers.can.drive_sim import DS402, state_of_statusword
-from rt.states import Reason
+from retinject.vocab.states import Reason
 
 REC = 80  # bytes per wire record
 DATA = 16  # offset of the data bytes in a record

@@ -40,8 +40,8 @@ from typing import Iterator
 
 import numpy as np
 
-from retinject.errors import UserError
-from rt.scan import ScanGeometry, ScanError, Spacing
+from retinject.vocab.errors import UserError
+from retinject.vocab.scan import ScanGeometry, ScanError, Spacing
 
 FORMAT_VERSION = "1"
 TOPIC_IMAGE = "/oct/b5scan"

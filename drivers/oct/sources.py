@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rt.scan import ScanError, ScanGeometry
+from retinject.vocab.scan import ScanError, ScanGeometry
 
 
 @dataclass

@@ -10,7 +10,7 @@ API (stable)::
     r.last_appearance                   # the Appearance used for the last frame
     Appearance.default() / Appearance.sample(rng)   # per-frame appearance (domain randomisation)
 
-``tip_xyz_m`` is (3,) or one tip per slice (n_slices, 3), m in scan coordinates (``rt/scan.py``);
+``tip_xyz_m`` is (3,) or one tip per slice (n_slices, 3), m in scan coordinates (``retinject/vocab/scan.py``);
 ``ilm_rows``/``rpe_rows`` are (n_slices, n_ascans) float rows (``Tissue.layer_rows``). ``lab_out=None`` in
 ``render_layers`` skips the labels. Randomness per frame (texture offsets, and the appearance when
 ``randomize``) comes from ``frame_seed`` when given, else from the renderer's own generator seeded by ``seed``:
@@ -59,7 +59,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 from numba import njit
 
-from rt.scan import ScanError, ScanGeometry
+from retinject.vocab.scan import ScanError, ScanGeometry
 
 #: layer labels over the whole width ("full", for training) or, in slices where the needle meets the ILM, only
 #: from the A-scan where it does rightwards ("from_entry": as annotators leave them; for the geometry's tests)

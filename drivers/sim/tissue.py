@@ -12,7 +12,7 @@ API (stable; used by the OCT renderer, the simulated world and control tests)::
     t.layer_z(x_m, y_m)                # deformed (ilm_z, rpe_z) in m at arbitrary points
     gt = t.ground_truth()              # GroundTruth at the last advance(); gt.as_dict() for JSON
 
-Coordinates are the scan's (``rt/scan.py``): x = ascan * lateral, y = (slice - (n-1)/2) * slice spacing,
+Coordinates are the scan's (``retinject/vocab/scan.py``): x = ascan * lateral, y = (slice - (n-1)/2) * slice spacing,
 z = row * axial, +z deeper; all SI (m, s). The needle advances along u = (cos a, 0, sin a).
 
 Model (documented so that tests and control can reason about it):
@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 from numba import njit
 
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 _ROW = 3.379e-3 / 1024  # reference axial spacing, used only to express calibration figures in rows
 

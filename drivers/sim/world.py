@@ -92,7 +92,7 @@ class SimWorld:
         """The scan's depth range must hold the simulated retina (else every frame is blank tissue-wise, and a
         recording or a run would look normal without a single layer): the ILM and RPE of the rest retina at the
         scan's centre lie inside 0 .. n_rows. Raises ``ValueError`` (a configuration problem) otherwise."""
-        from rt.scan import ScanError
+        from retinject.vocab.scan import ScanError
 
         self.tissue.layer_rows(self._ilm, self._rpe)
         g = self.geom

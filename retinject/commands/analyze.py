@@ -43,7 +43,7 @@ def _check_header(f, avail: int, where: str) -> None:
     are no B5 volume, and more data than the file (or zip member) holds or than ``MAX_VOLUME_BYTES``."""
     import numpy as np
 
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     fmt = np.lib.format
     try:
@@ -79,7 +79,7 @@ def _load(path: str, labels: bool):
 
     import numpy as np
 
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     p = Path(path)
     if not p.exists():
@@ -134,7 +134,7 @@ def _png_path(text: str, volume_file: str):
     ``.png``; an extension matplotlib cannot write, or a missing directory, is a ``UserError`` (before any work)."""
     from pathlib import Path
 
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     p = Path(text)
     if p.is_dir():
@@ -161,8 +161,8 @@ MAX_LABELLED_FRACTION = 0.35
 
 
 def _spacing(text: str | None):
-    from retinject.errors import UserError
-    from rt.scan import Spacing
+    from retinject.vocab.errors import UserError
+    from retinject.vocab.scan import Spacing
 
     if text is None:
         return Spacing()
@@ -182,7 +182,7 @@ def _num(v, nd=3):
 
 def result_dict(rec, geom, diag: dict | None = None) -> dict:
     """JSON-able summary of one estimate record (rows/A-scans full-res, depths um)."""
-    from rt.estimate import (
+    from retinject.vocab.estimate import (
         F_ILM_INPAINTED,
         F_LAYERS_FOUND,
         F_NEEDLE_FOUND,
@@ -233,10 +233,10 @@ def run(args) -> int:
     import numpy as np
 
     from retinject.config import load_config
-    from retinject.errors import UserError
-    from rt.estimate import empty_estimate
+    from retinject.vocab.errors import UserError
+    from retinject.vocab.estimate import empty_estimate
     from rt.geometry.pipeline import Geometry
-    from rt.scan import ScanGeometry, validate_volume
+    from retinject.vocab.scan import ScanGeometry, validate_volume
 
     cfg = load_config(args.config, args.set)
     p = cfg.control.target_p if args.p is None else float(args.p)
@@ -292,7 +292,7 @@ def run(args) -> int:
 
 
 def _segment(cfg, geom, vol):
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     try:
         from rt.segmenter import ModelError, Segmenter

@@ -46,7 +46,7 @@ def run(args) -> int:
     import resource
 
     from retinject.config import load_config
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from rt.daemon.daemon import Daemon
 
     if args.soak is not None:
@@ -95,7 +95,7 @@ SOAK_RATIO_P999 = 2.0
 
 def _soak(args) -> int:
     from retinject.config import load_config
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from rt.daemon.daemon import Daemon
 
     if not (0.5 <= args.soak <= 24 * 60):
@@ -165,7 +165,7 @@ def soak_summary(s: dict, minutes: float) -> dict:
 
 def _with_bench_overrides(cfg, ov: dict, args):
     """``cfg`` with the benchmark's own overrides ``ov``, ``--frame-rate``, ``--no-rt`` and then ``--set``."""
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     if args.frame_rate is not None:
         if not (1.0 <= args.frame_rate <= 100.0):

@@ -26,7 +26,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import sys
 
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from rt.daemon.operator import send_command
 
     if not (0 < args.timeout <= 600):

@@ -33,7 +33,7 @@ def add_arguments(p) -> None:
 
 
 def _parse_nodes(text: str) -> list[int]:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     try:
         nodes = [int(x) for x in text.split(",") if x.strip()]
@@ -53,7 +53,7 @@ def run(args) -> int:
 
     from drivers.can.drive_sim import DriveSimRunner, SimDrive, nodes_in_use
     from retinject.config import load_config
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     cfg = load_config(args.config, args.set)
     interface = args.interface or cfg.can.interface

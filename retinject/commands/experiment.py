@@ -152,7 +152,7 @@ def _progress(done, total, r):
 
 
 def _accuracy(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from retinject.experiments import accuracy
 
     if args.frames < 4 or args.frames > 100000:
@@ -174,7 +174,7 @@ def _accuracy(args) -> int:
 
 def _targeting(args) -> int:
     from retinject.config import ConfigError, load_config, parse_override
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from retinject.experiments import targeting
     from retinject.experiments.campaign import run_many, stderr_progress
     from retinject.experiments.lockstep import TrialError, model_available, model_usable
@@ -278,7 +278,7 @@ def _targeting(args) -> int:
 
 
 def _faults(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     if not getattr(args, "_faults_module", False):
         raise UserError("the fault suite is not available in this build (retinject.experiments.faults is missing)")
@@ -286,7 +286,7 @@ def _faults(args) -> int:
 
 
 def _chaos(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from retinject.experiments import chaos
     from retinject.experiments.lockstep import model_available
 
@@ -335,7 +335,7 @@ def _chaos(args) -> int:
 
 
 def run(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     if args.experiment == "accuracy":
         return _accuracy(args)
@@ -352,7 +352,7 @@ def run(args) -> int:
 
 def _motion(args) -> int:
     from retinject.config import ConfigError, load_config, parse_override
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from retinject.experiments import motion
 
     if not args.sweep:

@@ -21,7 +21,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
     from rt.daemon.report import make_report
 
     import sys

@@ -76,7 +76,7 @@ def run(args) -> int:
     import sys
 
     from retinject.config import missing_files
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     cfg = load(args)
     missing = missing_files(cfg)

@@ -41,7 +41,7 @@ def run(args) -> int:
     import numpy as np
 
     from retinject.config import load_config
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     if not (1 <= args.frames <= 100000):
         raise UserError(f"--frames {args.frames}: must be in 1 .. 100000")

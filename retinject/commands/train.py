@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     try:
         import torch  # noqa: F401

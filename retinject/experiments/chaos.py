@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rt.states import Command, Reason, State
+from retinject.vocab.states import Command, Reason, State
 
 HOLD_S = 1.0  # a safe terminal state held this long (simulated) ends the trial
 TWO_FAULTS_P = 0.3  # share of trials with a second, overlapping fault

@@ -46,7 +46,7 @@ FRAME_MS = 115.0  # the default OCT frame period (sim.frame_period_ms) the bound
 @dataclass(frozen=True)
 class Scenario:
     """One row of docs/FAULTS.md. ``bound_ms``: detection bound from the fault's injection;
-    ``reasons``: acceptable ``rt.states.Reason`` names of the stop; ``stop``: jerk | quick | none."""
+    ``reasons``: acceptable ``retinject.vocab.states.Reason`` names of the stop; ``stop``: jerk | quick | none."""
 
     name: str
     plan: tuple = ()  # fault-plan entries (dicts), fired at ``state`` + ``delay_s``
@@ -598,7 +598,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     import numpy as np
 
     from rt.daemon.telemetry import read_run
-    from rt.states import Reason, State
+    from retinject.vocab.states import Reason, State
 
     res: dict = {"name": sc.name, "stop_reason": summary.get("stop_reason"), "summary_states": summary.get("states"),
                  "detected_ms": None, "reaction": None, "reason": None, "max_depth_rel_rpe_um": None,
@@ -685,7 +685,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
         res["drives_stopped"] = bool(abs(float(cyc["v_meas_m_s"][-1])) < 1e-6)
     if sc.stop == "none":
         res["drives_stopped"] = None  # the insertion goes on: the stage moves
-    from rt.states import Command
+    from retinject.vocab.states import Command
 
     ref = {int(x) for x in np.unique(cyc["refused_cmd"]) if int(x)}
     res["refused"] = sorted(Command(x).name if x in Command._value2member_map_ else str(x) for x in ref)
@@ -710,7 +710,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
 
 def _enospc_from_events(res: dict, summary: dict, daemon_events: list | None, t_fault_ns: int | None) -> None:
     """Disk full: detection, message, reaction and final state from the daemon's own events and summary."""
-    from rt.states import State
+    from retinject.vocab.states import State
 
     evs = daemon_events or []
     tf = [e for e in evs if e.get("kind") == "fault" and str(e.get("text", "")).startswith("telemetry:")]
@@ -844,7 +844,7 @@ def table(results: list[dict]) -> str:
 
 
 def run(args) -> int:
-    from retinject.errors import UserError
+    from retinject.vocab.errors import UserError
 
     names = [n.strip() for n in (getattr(args, "only", "") or "").split(",") if n.strip()] or list(SCENARIOS)
     unknown = [n for n in names if n not in SCENARIOS]

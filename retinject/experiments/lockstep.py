@@ -44,10 +44,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from rt.clock import SimClock
-from rt.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
+from retinject.vocab.clock import SimClock
+from retinject.vocab.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 from rt.kinematics import Kinematics
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 BAND_UM = 30.0  # the anatomical target band around L_target (paper: 25-30 um)
 _IDLE = int(State.IDLE)
@@ -696,7 +696,7 @@ class _TrialParts:
 def _loop(cfg, spec, tissue, rob, est, p, T, hooks=None, world=None) -> dict:
     from drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
     from rt.control.controller import Controller
-    from rt.control.records import empty_command, empty_feedback
+    from retinject.vocab.records import empty_command, empty_feedback
 
     clock = SimClock(0)
     ctl = Controller(cfg, frame_period_s=T)

@@ -34,12 +34,12 @@ def sweep_point(f_hz: float, amp_um: float, seed: int = 0, labels: str = "auto",
     from drivers.sim.eye_motion import EyeMotion, MotionParams
     from drivers.sim.tissue import Tissue
     from drivers.sim.world import SimWorld
-    from rt.clock import SimClock
+    from retinject.vocab.clock import SimClock
     from rt.closed_loop import LagAxes, TruthEstimates
     from rt.control.controller import Controller
-    from rt.control.records import empty_command, empty_feedback
-    from rt.estimate import empty_estimate
-    from rt.states import Command, State
+    from retinject.vocab.records import empty_command, empty_feedback
+    from retinject.vocab.estimate import empty_estimate
+    from retinject.vocab.states import Command, State
 
     from .lockstep import CanRobot, PerceptionEstimates, TrialError, TrialSpec, _perception, resolve_labels, trial_config
 
@@ -127,7 +127,7 @@ def sweep_point(f_hz: float, amp_um: float, seed: int = 0, labels: str = "auto",
     finally:
         if hasattr(rob, "close"):
             rob.close()
-    from rt.states import Reason
+    from retinject.vocab.states import Reason
 
     row = {"f_hz": float(f_hz), "amp_um": float(amp_um), "seed": int(seed), "labels": labels, "robot": robot,
            "final_state": State(st).name, "final_reason": Reason(int(out["reason"])).name,

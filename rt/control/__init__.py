@@ -1,9 +1,9 @@
 """Control: velocity law, safety envelope, supervisor, Ruckig smoothing, latency compensation.
 
 ``Controller`` (``rt.control.controller``) is the one object the control process uses; the records it
-reads and writes are in ``rt.control.records``.
+reads and writes are in ``retinject.vocab.records``.
 """
 from .controller import Controller
-from .records import COMMAND_DTYPE, FEEDBACK_DTYPE, PumpCmd, PumpState, empty_command, empty_feedback
+from retinject.vocab.records import COMMAND_DTYPE, FEEDBACK_DTYPE, PumpCmd, PumpState, empty_command, empty_feedback
 
 __all__ = ["Controller", "COMMAND_DTYPE", "FEEDBACK_DTYPE", "PumpCmd", "PumpState", "empty_command", "empty_feedback"]

@@ -1,7 +1,7 @@
 """The control step: supervisor + targeting law + safety envelope + Ruckig, once per control cycle.
 
 ``Controller(cfg).step(now_ns, est_rec, fb_rec, op_cmd, out_rec)`` reads the newest estimate
-(``rt.estimate.ESTIMATE_DTYPE``, 0-d record), the drive feedback (``FEEDBACK_DTYPE``) and an operator
+(``retinject.vocab.estimate.ESTIMATE_DTYPE``, 0-d record), the drive feedback (``FEEDBACK_DTYPE``) and an operator
 ``Command`` and writes one ``COMMAND_DTYPE`` record. It does no I/O, never raises for faults (they are
 states and reasons) and allocates nothing that survives the cycle (see ``tests/test_control_alloc.py``).
 
@@ -50,14 +50,14 @@ from __future__ import annotations
 import math
 import struct
 
-from rt.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID
-from rt.states import Command, Reason, Refusal, State
+from retinject.vocab.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID
+from retinject.vocab.states import Command, Reason, Refusal, State
 
 from . import law
 from .envelope import Envelope
 from .latency import FeedbackRing
 from .following import MotionSupervisor
-from .records import (
+from retinject.vocab.records import (
     COMMAND_DTYPE,
     CF_BACKOFF,
     CF_CONTACTED,
@@ -186,7 +186,7 @@ class Controller:
         self.clamp_count = 0
         self.ruckig_errors = 0
         self.last_refused = 0
-        self.refusal = 0  # rt.states.Refusal of the last refused command (why), 0 after an accepted one
+        self.refusal = 0  # retinject.vocab.states.Refusal of the last refused command (why), 0 after an accepted one
         self.p = self.p0
         self.home_tvz = 0.0
         self.home_set = False  # start pose (travel, Z) recorded when the drives first became ready

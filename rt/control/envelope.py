@@ -25,7 +25,7 @@ clamp recorded in the command flags.
 """
 from __future__ import annotations
 
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 from .supervisor import IMAGE_GUIDED, IN_TISSUE
 

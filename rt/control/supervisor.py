@@ -9,7 +9,7 @@ FAULT/STOPPING/ESTOP are reachable from every state. A stop ends in FAULT when i
 """
 from __future__ import annotations
 
-from rt.states import Command, Reason, State
+from retinject.vocab.states import Command, Reason, State
 
 S = State
 

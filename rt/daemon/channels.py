@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rt.control.records import COMMAND_DTYPE
+from retinject.vocab.records import COMMAND_DTYPE
 from rt.daemon.shm import Ring, SeqlockSlot
 from rt.daemon.telemetry import CYCLE_DTYPE, FRAME_DTYPE
-from rt.estimate import ESTIMATE_DTYPE
+from retinject.vocab.estimate import ESTIMATE_DTYPE
 
 
 def frame_dtype(shape: tuple[int, int, int]) -> np.dtype:
@@ -88,7 +88,7 @@ CYCLE_RECORD = np.dtype(
 OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64), ("reason", np.int32),
                         ("p", np.float64)], align=True)  # reason: a STOP's; p: a new target relative depth with START (NaN: keep)
 #: the control process's acknowledgement of operator command ``seq``: accepted (1) or refused (0, with a
-#: ``rt.states.Refusal``), the state it was in and the state/reason after the cycle that applied it; the
+#: ``retinject.vocab.states.Refusal``), the state it was in and the state/reason after the cycle that applied it; the
 #: ``prev_*`` fields repeat the one before (a stop may be acknowledged right after the command it overtook)
 _ACK_FIELDS = [("seq", np.int64), ("cmd", np.int32), ("accepted", np.int32), ("refusal", np.int32),
                ("state_before", np.int32), ("state", np.int32), ("reason", np.int32), ("t_ns", np.int64)]
@@ -123,7 +123,7 @@ AXES_DTYPE = np.dtype([("t_ns", np.int64), ("pos_m", np.float64, 8)], align=True
 #: drives may be configured and enabled and the watchdogs armed (``go`` = 1; ``t_ns`` when it was given)
 GO_DTYPE = np.dtype([("go", np.uint8), ("t_ns", np.int64)], align=True)
 #: control -> parent: one record per fault the controller entered (``seq`` counts them). ``reason`` a
-#: ``rt.states.Reason``; ``state`` the supervisor ``State`` it was in when the fault hit; ``drive_reason``,
+#: ``retinject.vocab.states.Reason``; ``state`` the supervisor ``State`` it was in when the fault hit; ``drive_reason``,
 #: ``node`` (0 none), ``axis`` (-1 none), ``code`` (EMCY code, statusword, ...: see ``rt.daemon.faultinfo``)
 #: the CAN master's latched facts at that moment; ``emcy`` the last EMCY code of every axis.
 FAULT_DTYPE = np.dtype([("seq", np.int64), ("t_ns", np.int64), ("cycle", np.int64), ("reason", np.int32),
@@ -249,7 +249,7 @@ def attach_child(cfg_raw: dict, spec: ChannelSpec, role: str):
     """A child process's start: its configuration, clock, the parent's channels and its own health slot
     (``role``: its key in ``Channels.health``), announced as STARTING. Returns (cfg, clock, chans, health)."""
     from retinject.config import Config
-    from rt.clock import MonotonicClock
+    from retinject.vocab.clock import MonotonicClock
 
     cfg = Config(cfg_raw, "<daemon>")
     clock = MonotonicClock()

@@ -33,14 +33,14 @@ import numpy as np
 
 def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from rt.control.controller import Controller
-    from rt.control.records import FEEDBACK_DTYPE, empty_command
+    from retinject.vocab.records import FEEDBACK_DTYPE, empty_command
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
     from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc
     from rt.daemon.scheduler import FixedRateScheduler
-    from rt.estimate import empty_estimate
+    from retinject.vocab.estimate import empty_estimate
     from rt.kinematics import Kinematics
-    from rt.states import Command, Reason, Refusal, State
+    from retinject.vocab.states import Command, Reason, Refusal, State
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "control")
     stop_signal = [0]

@@ -44,8 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rt.states import Command, Reason, State
-from rt.control.records import CF_AWAIT_ARM, CF_IN_TISSUE
+from retinject.vocab.states import Command, Reason, State
+from retinject.vocab.records import CF_AWAIT_ARM, CF_IN_TISSUE
 from rt.daemon.rtutil import rss_mb
 
 log = logging.getLogger("retinject.daemon")
@@ -331,7 +331,7 @@ class Daemon:
             epoch = now
         pump = getattr(self, "_pump", None)
         if pump is not None:  # a new injection: the pump configured again (counter cleared, a latched fault reset)
-            from rt.control.records import PumpState
+            from retinject.vocab.records import PumpState
 
             if pump.configure() == PumpState.FAULT:
                 self._event("fault", f"pump: {pump.error}", reason="PUMP_FAULT")
@@ -371,7 +371,7 @@ class Daemon:
     def _status(self) -> dict:
         """The operator's view; a value not (yet) measured is ``None``, never 0.0: before the control loop runs
         every figure, travel before the tip reached the ILM, the pump's volume while it is not connected."""
-        from rt.control.records import CF_CONTACTED, PumpState
+        from retinject.vocab.records import CF_CONTACTED, PumpState
 
         r = self._status_rec
         st = int(r["state"])
@@ -403,7 +403,7 @@ class Daemon:
     # ------------------------------------------------------------------ run
     def run(self) -> dict:
         from drivers.pump import PumpService
-        from rt.control.records import PumpState, empty_command
+        from retinject.vocab.records import PumpState, empty_command
         from rt.daemon import channels as chn
         from rt.daemon.operator import OperatorServer
         from rt.daemon.sdnotify import SdNotifier
@@ -416,14 +416,14 @@ class Daemon:
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:  # before anything starts: one line for the operator, exit 2
-            from retinject.errors import UserError
+            from retinject.vocab.errors import UserError
 
             raise UserError(f"telemetry directory {self.run_dir} cannot be created: {e.strerror or e}") from None
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.mcap_path = self.run_dir / f"run-{stamp}-{os.getpid()}.mcap"
         # the operator socket first: a second daemon on the same socket must fail before touching the bus
         self._status_rec = empty_command()
-        from rt.control.records import PumpState as _PS
+        from retinject.vocab.records import PumpState as _PS
 
         self._pump_rec = np.zeros((), chn.PUMP_DTYPE)
         self._pump_rec["state"] = int(_PS.UNKNOWN)
@@ -602,7 +602,7 @@ class Daemon:
         else a second set of drives with the same node ids would disturb the running system."""
         import can
 
-        from retinject.errors import UserError
+        from retinject.vocab.errors import UserError
 
         c = self.cfg.can
         try:

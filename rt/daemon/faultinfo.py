@@ -10,7 +10,7 @@ events) and ``message(facts, state)`` into the line a fault event prints, e.g.::
 from __future__ import annotations
 
 from drivers.can.cia402 import axis_name, drive_fact, emcy_text
-from rt.states import Reason, State
+from retinject.vocab.states import Reason, State
 
 #: Reasons that come from the CAN master (a drive or the bus); the others are the controller's own.
 DRIVE_REASONS = {"DRIVE_FAULT", "DRIVE_EMCY", "HEARTBEAT_LOST", "TPDO_TIMEOUT", "CAN_ERROR", "BUS_OFF",

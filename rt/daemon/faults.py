@@ -50,7 +50,7 @@ import time
 
 import numpy as np
 
-from rt.states import State
+from retinject.vocab.states import State
 
 WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
                "oct_no_needle", "oct_no_layers", "oct_late", "eye_jump"}
@@ -86,7 +86,7 @@ class Trigger:
     Reads the controller's ``status`` slot (cheap: only when its version changed)."""
 
     def __init__(self, plan: list[dict], kinds: set[str], status_slot) -> None:
-        from rt.control.records import empty_command
+        from retinject.vocab.records import empty_command
 
         self.items = [f for f in validate_plan(plan, LOCKSTEP_KINDS) if f["kind"] in kinds]
         self.status = status_slot

@@ -37,7 +37,7 @@ import stat
 import time
 from typing import Callable
 
-from retinject.errors import UserError
+from retinject.vocab.errors import UserError
 
 COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status", "reset")
 URGENT = ("stop", "estop")  # served beyond the per-poll budget

@@ -20,7 +20,7 @@ import numpy as np
 
 from rt.control.supervisor import COMMAND_FROM
 from rt.daemon.channels import OPACK_DTYPE, OPCMD_DTYPE
-from rt.states import Command, Reason, Refusal, State
+from retinject.vocab.states import Command, Reason, Refusal, State
 
 URGENT = (int(Command.STOP), int(Command.ESTOP))
 

@@ -44,7 +44,7 @@ def _col(arr, *names):
 
 
 def _state_name(v) -> str:
-    from rt.states import State
+    from retinject.vocab.states import State
 
     try:
         return State(int(v)).name
@@ -53,7 +53,7 @@ def _state_name(v) -> str:
 
 
 def _reason_name(v) -> str:
-    from rt.states import Reason
+    from retinject.vocab.states import Reason
 
     try:
         return Reason(int(v)).name

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rt.clock import MonotonicClock
+from retinject.vocab.clock import MonotonicClock
 
 
 class FixedRateScheduler:

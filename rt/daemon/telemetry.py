@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from retinject.errors import UserError
-from rt.estimate import ESTIMATE_DTYPE
+from retinject.vocab.errors import UserError
+from retinject.vocab.estimate import ESTIMATE_DTYPE
 
 # -- record layouts ------------------------------------------------------------------------------------
 #: One control cycle (what the control process pushes into its telemetry ring each period). Speeds in
@@ -46,8 +46,8 @@ CYCLE_DTYPE = np.dtype(
         ("lateness_ns", np.int64),  # wake-up minus deadline
         ("cost_ns", np.int64),  # previous cycle's work time
         ("missed", np.int64),  # periods skipped so far (overrun policy)
-        ("state", np.int32),  # rt.states.State
-        ("reason", np.int32),  # rt.states.Reason of the last transition
+        ("state", np.int32),  # retinject.vocab.states.State
+        ("reason", np.int32),  # retinject.vocab.states.Reason of the last transition
         ("v_cmd_m_s", np.float64),  # commanded insertion speed (after Ruckig)
         ("vz_cmd_m_s", np.float64),  # commanded axial (motion compensation) speed
         ("v_meas_m_s", np.float64),  # measured insertion speed (drive feedback)

@@ -16,7 +16,7 @@ filling -> values at the tip A-scan, relative depth, virtual target layer, media
 
 Rows and A-scans in the record are FULL-resolution scan units even when the labels are coarser:
 ``row_scale`` full rows per label row, ``col_scale`` full A-scans per label column (label pixel centres map
-to ``(i + 0.5) * scale - 0.5``). Depths are metres (``rt.scan`` coordinates, +z deeper).
+to ``(i + 0.5) * scale - 0.5``). Depths are metres (``retinject.vocab.scan`` coordinates, +z deeper).
 
 Never raises for bad frames in ``run``: a label volume of the wrong dtype/shape, or intensities that do not
 match the configured scan, give a record flagged ``F_BAD_INPUT`` with NaN values; a frame with no needle or
@@ -33,7 +33,7 @@ import numba
 import numpy as np
 from numba import njit
 
-from rt.estimate import (
+from retinject.vocab.estimate import (
     CONFIDENCE_FIELDS,
     ESTIMATE_DTYPE,
     F_BAD_INPUT,
@@ -48,7 +48,7 @@ from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observe
 from rt.geometry.ransac import ransac_line
 from rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
 from rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 _KERNEL_FILES = ("surfaces.py", "ransac.py", "tip.py", "inpaint.py")
 

@@ -14,7 +14,7 @@ def plot_analysis(path, image, labels, rec, geo, row_scale: float = 1.0, col_sca
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND
+    from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND
 
     ns, nr, na = geo.geom.shape
     nc = labels.shape[2]

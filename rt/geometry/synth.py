@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rt.scan import ScanGeometry
+from retinject.vocab.scan import ScanGeometry
 
 
 @dataclass

@@ -29,7 +29,7 @@ TIP_MAX_ROWS = 10.0
 
 def case_errors(case, rec) -> dict:
     """Errors of one estimate record against an AnnotationCase's truth (rows; NaN where not estimated)."""
-    from rt.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND
+    from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND
 
     f = int(rec["flags"])
     out = {"tip_rows": math.inf, "tip_ascans": math.inf, "ilm_rows": math.nan, "rpe_rows": math.nan,
@@ -51,7 +51,7 @@ def case_errors(case, rec) -> dict:
 
 def evaluate(n: int = 200, seed: int = 0, kinds=None, overrides=()) -> dict:
     from retinject.config import load_config
-    from rt.estimate import empty_estimate
+    from retinject.vocab.estimate import empty_estimate
     from rt.geometry.pipeline import Geometry
     from rt.geometry.synth import ANNOTATION_KINDS, annotation_case
 

@@ -102,7 +102,7 @@ def export_onnx(core, ck, out: Path, opset: int) -> None:
 
 
 def metadata(ck, onnx_path: Path, opset: int, argv) -> dict:
-    from rt.scan import CLASS_NAMES
+    from retinject.vocab.scan import CLASS_NAMES
     from rt.segmenter import METADATA_FORMAT
 
     S, R, A = ck["scan_shape"]
@@ -275,7 +275,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(2)
-    from rt.scan import ScanGeometry, Spacing
+    from retinject.vocab.scan import ScanGeometry, Spacing
     from rt.segmenter import Segmenter
     from tools.train.metrics import format_surface_table
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from rt.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
+from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
 from rt.segmenter import pool_s2d
 
 KINDS = ("none", "above", "pressing", "inside", "deep", "trajectory")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rt.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE
+from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE
 
 CLASS_OF_TITLE = {"tool": LABEL_NEEDLE, "needle": LABEL_NEEDLE, "ilm": LABEL_ILM, "rpe": LABEL_RPE}
 DEFAULT_THICKNESS = 4

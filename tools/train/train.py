@@ -122,7 +122,7 @@ def train(args) -> dict:
     import torch.nn.functional as F
     from tqdm import tqdm
 
-    from rt.scan import ScanGeometry
+    from retinject.vocab.scan import ScanGeometry
     from tools.train.data import class_counts, grid_for
     from tools.train.metrics import format_surface_table
     from tools.train.model import DEFAULT_ARCH, SegNet, macs_per_slice

@@ -1,7 +1,7 @@
 """The estimate record: what perception publishes per B5-scan and control consumes.
 
 A fixed-layout numpy structured dtype so one record can live in a shared-memory seqlock slot.
-Depths ``*_z_m`` are scan coordinates in metres (+z deeper, see ``rt.scan``); rows are in
+Depths ``*_z_m`` are scan coordinates in metres (+z deeper, see ``retinject.vocab.scan``); rows are in
 (sub-pixel) row units of the scan. Times are ``time.monotonic_ns`` (or the injected clock's) ns.
 ``t_acq_ns`` is the middle of the frame's acquisition: every consumer judges age from it.
 """

@@ -9,7 +9,7 @@ Feedback (filled by the CAN master / simulated drives, and by the daemon for the
     s_m, v_s_m_s    insertion travel along the needle axis and its velocity (``rt.kinematics``)
     z_m, v_z_m_s    axial (Z-only, motion compensation) coordinate and its velocity
     drives_ok       1 when every drive is in OPERATION ENABLED without fault
-    drive_reason    a ``rt.states.Reason`` of a drive/CAN fault (0 none)
+    drive_reason    a ``retinject.vocab.states.Reason`` of a drive/CAN fault (0 none)
     pump_state      a ``PumpState``
     pump_volume_ul  volume infused so far in this injection (ul)
     overruns_1s     control periods missed in the last second
