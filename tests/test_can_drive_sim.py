@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can.drive_sim import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
-                                   EMCY_VELOCITY, DriveSimRunner, SimDrive, state_of_statusword)
+from drivers.can.cia402 import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
+                                EMCY_VELOCITY, state_of_statusword)
+from drivers.can.drive_sim import DriveSimRunner, SimDrive
 
 NID = 5
 

@@ -18,7 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
-from drivers.can.drive_sim import DEFAULT_EDS, DS402, state_of_statusword
+from drivers.can.cia402 import DS402, state_of_statusword
+from drivers.can.drive_sim import DEFAULT_EDS
 from drivers.can.testbus import UdsBus
 from retinject.config import ConfigError, load_config
 from retinject.vocab.states import Reason
@@ -424,7 +425,7 @@ def twin_masters(drives):
     ubus = UdsBus("twin-u")
     utx = UdsBus("twin-u")
     mv, mu = Cia402Master(cfg, bus=vbus), Cia402Master(cfg, bus=ubus)
-    assert mv._raw is None and mu._raw is ubus
+    assert mv._port_io is None and mu._port_io.port.bus is ubus  # the test bus offers its record port
     for m in (mv, mu):
         m.lifecycle = Lifecycle.ACTIVE
     yield mv, vtx, mu, utx, [0]
@@ -462,7 +463,7 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
     m = Cia402Master(cfg_for())
     try:
         m.configure()
-        assert m._raw is m.bus
+        assert m._port_io is not None and m._port_io.port.bus is m.bus
         m.activate()
         fb = run(m, np.zeros(3), 0.1)
         base_peers = m.bus.peers

@@ -20,11 +20,11 @@ def test_every_emcy_code_has_a_meaning_specific_or_its_class(code, words):
 
 
 def test_sdo_abort_texts_come_from_one_table_and_unknown_codes_say_so():
-    from drivers.can import cia402_master
+    from drivers.can import sdo_client
 
     assert sdo_abort_text(0x06020000) == "Object does not exist"
     assert abort_description(0x06090011) == "SDO abort 0x06090011 (Subindex does not exist)"
-    assert cia402_master._abort_text is abort_description  # the master uses the same table
+    assert sdo_client.abort_description is abort_description  # the master's SDO client uses the same table
     assert sdo_abort_text(0x12345678) == "unknown abort code"
     assert axis_name(0) == "x" and axis_name(2) == "z" and axis_name(5) == "axis 5"
 

@@ -18,13 +18,15 @@ does not trip it. Why a kernel: the same logic in Python, with python-can
 cold-cache interpreter work after the 2 ms sleep); the kernel costs ~10-20 us including the system calls.
 
 Two feeders, one logic:
-- raw port (the ``retinject_uds`` test bus, ``drivers.can.testbus``): the kernel reads the peers' sockets itself
-  into the receive region and sends the transmit region to every peer (one ``send`` per peer). Membership changes,
-  injected bus states and end-of-file are reported back as events for Python to handle outside the hot path.
-- any other python-can bus (SocketCAN, PEAK, Kvaser, ``virtual``): Python packs the received ``Message`` objects
-  into the same records, the kernel runs without I/O, Python copies the set-points into the preallocated messages.
+- raw port (a bus's ``drivers.can.record_port.RecordPort``, e.g. the ``retinject_uds`` test bus): the kernel
+  reads the peers' sockets itself into the receive region and sends the transmit region to every peer (one
+  ``send`` per peer). Membership changes, injected bus states and end-of-file are reported back as events that
+  ``drivers.can.cycle_io.PortIO`` hands to the port outside the hot path.
+- any other python-can bus (SocketCAN, PEAK, Kvaser, ``virtual``): ``drivers.can.cycle_io.MessageIO`` packs the
+  received ``Message`` objects into the same records, the kernel runs without I/O, then copies the set-points
+  into the preallocated messages and sends them.
 
-Records: the test bus's 80-byte wire format ``<BBBBId64s`` (kind, flags, dlc, state, arbitration id, timestamp,
+Records: the 80-byte wire records of ``drivers.can.wire`` (kind, flags, dlc, state, arbitration id, timestamp,
 data); kind 0 = frame, 1 = bus state injection. All memory is preallocated by the master:
 - ``buf`` (uint8): receive region ``[0, rx_cap + RX_CHUNK)``, transmit region at ``tx0`` (one record per axis,
   then SYNC if the master produces it, then the master heartbeat), 8 bytes of ``struct pollfd`` at ``poll0``;
@@ -39,14 +41,11 @@ import numba as nb
 import numpy as np
 from numba.core import types
 
-from drivers.can.drive_sim import DS402, state_of_statusword
+from drivers.can.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, DS402, NMT_OPERATIONAL, state_of_statusword
+from drivers.can.wire import DATA, F_ERR, F_EXT, F_RTR, KIND_FRAME, KIND_STATE, MAX_BATCH, REC, STATE_BUS_OFF
 from retinject.vocab.states import Reason
 
-REC = 80  # bytes per wire record
-DATA = 16  # offset of the data bytes in a record
-RX_CHUNK = 32 * REC  # one recv offers room for the largest packet (MAX_BATCH records): never truncated
-KIND_FRAME, KIND_STATE = 0, 1
-F_EXT, F_RTR, F_ERR = 1, 2, 4
+RX_CHUNK = MAX_BATCH * REC  # one recv offers room for the largest packet (MAX_BATCH records): never truncated
 
 # globals in S
 G_N, G_REASON, G_FAULT_AXIS, G_FAULT_CODE, G_QS, G_QS_ON_FAULT, G_ACTIVE, G_BUS_STATE = range(8)
@@ -79,9 +78,6 @@ FX0 = 12
 X_POS_M, X_VEL_M_S, X_EXP, X_VPK, X_FE = range(5)
 NX = 5
 
-CW_QUICK_STOP = 0x02
-CW_ENABLE_OPERATION = 0x0F
-NMT_OPERATIONAL = 0x05
 _OE = int(DS402.OPERATION_ENABLED)
 _QSA = int(DS402.QUICK_STOP_ACTIVE)
 STATE_LUT = np.array([int(state_of_statusword(k)) for k in range(0x70)], np.int64)  # statusword & 0x6F -> DS402
@@ -164,7 +160,7 @@ def _receive(buf, S, nrx):
                 if r == REC and buf[nrx] == KIND_STATE:  # an injected bus state: Python applies it
                     S[G_STATE_CODE] = buf[nrx + 3]
                     S[G_EV] |= EV_STATE
-                    if buf[nrx + 3] == 2:  # bus-off: the controller hears nothing more
+                    if buf[nrx + 3] == STATE_BUS_OFF:  # bus-off: the controller hears nothing more
                         return nrx
                     continue
                 nrx += r - r % REC

@@ -26,10 +26,14 @@ Design (why not datagrams or a broker):
   channel (from any process), ``bus.state = ...`` on one. In ``BusState.ERROR`` (bus-off) ``send`` raises
   ``can.CanOperationError`` and received frames are discarded, as a controller that left the bus would.
 
-Wire format: one fixed 80-byte record per frame (``_PKT``); kind 0 = CAN frame, kind 1 = state injection. A
-packet carries one record, or up to ``MAX_BATCH`` records from ``send_many`` (an extension of this bus: one
-system call for all frames of a control cycle; on these KVM guests a system call after a sleep costs ~10-20 us,
-so this is most of the driver's cost per cycle). Receivers see the frames one by one, in order.
+Wire format: one fixed 80-byte record per frame (``drivers.can.wire``); kind 0 = CAN frame, kind 1 = state
+injection. A packet carries one record, or up to ``MAX_BATCH`` records from ``send_many`` (an extension of this
+bus: one system call for all frames of a control cycle; a system call after a sleep is most of the driver's cost
+per cycle, see ``benchmarks/bench_can.py``). Receivers see the frames one by one, in order.
+
+Record port: ``bus.record_port()`` gives a ``drivers.can.record_port.RecordPort`` over this participant's
+sockets, for a caller that reads and writes the wire records itself (the CiA 402 master's cycle kernel: one
+``recv`` per packet and one ``send`` per peer, no ``Message`` objects).
 """
 from __future__ import annotations
 
@@ -38,19 +42,17 @@ import errno
 import os
 import select
 import socket
-import struct
 import time
 from pathlib import Path
 
 import can
 from can import BusState, CanOperationError, Message
 
-_PKT = struct.Struct("<BBBBId64s")  # kind, flags, dlc, state, arbitration_id, timestamp, data
-_KIND_FRAME = 0
-_KIND_STATE = 1
-_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
-_STATE_CODE = {BusState.ACTIVE: 0, BusState.PASSIVE: 1, BusState.ERROR: 2}
-_CODE_STATE = {v: k for k, v in _STATE_CODE.items()}
+from drivers.can.record_port import RecordPort
+from drivers.can.wire import (CODE_STATE as _CODE_STATE, F_BRS as _F_BRS, F_ERR as _F_ERR, F_ESI as _F_ESI,
+                              F_EXT as _F_EXT, F_FD as _F_FD, F_RTR as _F_RTR, KIND_FRAME as _KIND_FRAME,
+                              KIND_STATE as _KIND_STATE, MAX_BATCH, MAX_DATA, RECORD as _PKT,
+                              STATE_CODE as _STATE_CODE)
 # SocketCAN error frame convention (linux/can/error.h)
 CAN_ERR_CRTL = 0x00000004
 CAN_ERR_BUSOFF = 0x00000040
@@ -58,7 +60,6 @@ CAN_ERR_RESTARTED = 0x00000100
 CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 _SNDBUF = 1 << 20
-MAX_BATCH = 32
 _NO_FDS: list = []
 _RECV_SIZE = _PKT.size * MAX_BATCH
 _new_message = object.__new__
@@ -195,7 +196,7 @@ class UdsBus(can.BusABC):
         self._tx: dict[int, socket.socket] = {}  # those still open for sending
         self._ready: list[int] = []
         self.dropped = 0
-        self.raw_port_generation = 0  # bumped on every membership change (see ``raw_port_fds``)
+        self._generation = 0  # bumped on every membership change (the record port's fds are stale then)
         self._ep = select.epoll()
         self._lsock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -227,7 +228,7 @@ class UdsBus(can.BusABC):
         self._peers[s.fileno()] = s
         self._tx[s.fileno()] = s
         self._ep.register(s.fileno(), select.EPOLLIN)
-        self.raw_port_generation += 1
+        self._generation += 1
 
     def _connect(self, path: Path) -> None:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -259,7 +260,7 @@ class UdsBus(can.BusABC):
     def _drop_peer(self, fd: int) -> None:
         s = self._peers.pop(fd, None)
         self._tx.pop(fd, None)
-        self.raw_port_generation += 1
+        self._generation += 1
         if s is not None:
             try:
                 self._ep.unregister(fd)
@@ -336,7 +337,7 @@ class UdsBus(can.BusABC):
             # the peer closed: stop sending to it, but keep reading what it sent before (until EOF)
             for fd in gone:
                 self._tx.pop(fd, None)
-            self.raw_port_generation += 1
+            self._generation += 1
 
     def _encode(self, msg: Message) -> bytes:
         flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
@@ -344,7 +345,7 @@ class UdsBus(can.BusABC):
                  | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
         data = msg.data
         n = len(data) if data is not None else 0
-        if n > 64:
+        if n > MAX_DATA:
             raise ValueError(f"retinject_uds: frame data too long ({n} bytes)")
         dlc = msg.dlc if msg.is_remote_frame else n
         pkt = _PKT.pack(_KIND_FRAME, flags, dlc, 0, msg.arbitration_id, 0.0, bytes(data) if n else b"")
@@ -424,7 +425,7 @@ class UdsBus(can.BusABC):
             if state is not None:
                 self._set_state(state)
             return None
-        if kind != _KIND_FRAME or self._state is BusState.ERROR or dlc > 64:
+        if kind != _KIND_FRAME or self._state is BusState.ERROR or dlc > MAX_DATA:
             return None
         rtr = bool(flags & _F_RTR)
         return rx_message(arb, bool(flags & _F_EXT), rtr, bool(flags & _F_ERR), bool(flags & _F_FD),
@@ -439,42 +440,9 @@ class UdsBus(can.BusABC):
     def fileno(self) -> int:
         return self._ep.fileno()
 
-    # ---- raw port: the CAN master's cycle kernel does its own I/O on these sockets ---------------------------
-    # (drivers.can.cycle_kernel: one recv per packet and one send per peer, no Message objects). The kernel reads
-    # and writes the wire records above; what needs Python (membership, state) comes back through these methods.
-    def raw_port_fds(self) -> tuple[list[int], list[int], int]:
-        """(fds to read, fds to send to, listening fd) now; valid until ``raw_port_generation`` changes."""
-        self._accept()
-        return list(self._peers), list(self._tx), self._lfd
-
-    @property
-    def raw_port_usable(self) -> bool:
-        """The raw port may be used this cycle: no software filters, no own-message loopback, no queued local
-        (error) frames, not bus-off, not shut down; otherwise use ``recv``/``send``."""
-        return (not self._local and self._state is not BusState.ERROR and self._filters is None and not self._own
-                and not self._is_shutdown)
-
-    def raw_port_lost(self, fd: int) -> None:
-        """A raw read found end-of-file (or an error) on ``fd``: the peer left."""
-        self._drop_peer(fd)
-
-    def raw_port_tx_lost(self, fd: int) -> None:
-        """A raw send to ``fd`` failed (the peer closed): stop sending to it, keep reading what it sent."""
-        if self._tx.pop(fd, None) is not None:
-            self.raw_port_generation += 1
-
-    def raw_port_state(self, code: int) -> None:
-        """A raw read found a state injection record (code as in the wire format)."""
-        state = _CODE_STATE.get(code)
-        if state is not None:
-            self._set_state(state)
-
-    def raw_send(self, pkt: bytes) -> None:
-        """Send whole wire records (a multiple of 80 bytes, at most ``MAX_BATCH``) to every peer, newcomers
-        included; as ``send``."""
-        if not pkt or len(pkt) % _PKT.size or len(pkt) > _RECV_SIZE:
-            raise ValueError(f"retinject_uds: raw packet of {len(pkt)} bytes is not 1..{MAX_BATCH} records")
-        self._fanout(pkt)
+    def record_port(self) -> "UdsRecordPort":
+        """This participant's sockets as a ``RecordPort`` (see ``drivers.can.record_port``)."""
+        return UdsRecordPort(self)
 
     def shutdown(self) -> None:
         if self._is_shutdown:
@@ -506,17 +474,6 @@ class UdsBus(can.BusABC):
         return [{"interface": "retinject_uds", "channel": d.name} for d in sorted(base.iterdir()) if d.is_dir()]
 
     # ---- fault injection --------------------------------------------------------------------------------
-    def broadcast_state(self, state: BusState) -> None:
-        """Set ``state`` on every other participant of this channel (and on this one)."""
-        pkt = _PKT.pack(_KIND_STATE, 0, 0, _STATE_CODE[state], 0, time.time(), b"")
-        self._accept()
-        for s in list(self._peers.values()):
-            try:
-                s.send(pkt, socket.MSG_DONTWAIT)
-            except OSError:
-                pass
-        self._set_state(state)
-
     @classmethod
     def inject_state(cls, channel: str, state: BusState) -> None:
         """From any process: put every participant of ``channel`` into ``state`` (ERROR = bus-off)."""
@@ -530,3 +487,50 @@ class UdsBus(can.BusABC):
                     pass
         finally:
             b.shutdown()
+
+
+class UdsRecordPort(RecordPort):
+    """The ``RecordPort`` of one ``UdsBus`` participant: its peer connections, read and written in wire records by
+    the caller (the cycle kernel); what needs Python (membership, injected states) comes back through the methods."""
+
+    __slots__ = ("bus",)
+
+    def __init__(self, bus: UdsBus) -> None:
+        self.bus = bus
+
+    @property
+    def generation(self) -> int:
+        return self.bus._generation
+
+    @property
+    def usable(self) -> bool:
+        """No software filters, no own-message loopback, no queued local (error) frames, not bus-off, not shut down."""
+        b = self.bus
+        return not b._local and b._state is not BusState.ERROR and b._filters is None and not b._own \
+            and not b._is_shutdown
+
+    def fds(self) -> tuple[list[int], list[int], int]:
+        b = self.bus
+        b._accept()
+        return list(b._peers), list(b._tx), b._lfd
+
+    def lost(self, fd: int) -> None:
+        self.bus._drop_peer(fd)
+
+    def tx_lost(self, fd: int) -> None:
+        b = self.bus
+        if b._tx.pop(fd, None) is not None:
+            b._generation += 1
+
+    def apply_state(self, code: int) -> None:
+        state = _CODE_STATE.get(code)
+        if state is not None:
+            self.bus._set_state(state)
+
+    def send_records(self, pkt: bytes) -> None:
+        if not pkt or len(pkt) % _PKT.size or len(pkt) > _RECV_SIZE:
+            raise ValueError(f"retinject_uds: raw packet of {len(pkt)} bytes is not 1..{MAX_BATCH} records")
+        self.bus._fanout(pkt)
+
+    def count_dropped(self, n: int) -> None:
+        self.bus.dropped += int(n)
