@@ -1,4 +1,4 @@
-"""Simulated CiA 402 servo axes (cyclic synchronous velocity) and a runner that serves them on a CAN bus.
+"""Simulated CiA 402 servo axes (cyclic synchronous velocity): the CANopen protocol side of the drive.
 
 ``SimDrive(node_id)`` is a pure device model (no threads, no clock of its own): feed it every bus frame with
 ``handle(msg, now_s)`` and call ``step(now_s)`` now and then (<= 1 ms apart for accurate timers); both return
@@ -11,8 +11,9 @@ What it models (object dictionary from ``retinject_drive.eds``, shipped next to 
   Loss of the master's heartbeat or SYNC: EMCY 0x8130 / 0x8700 and the reaction of 0x6007 (abort connection
   option code: 1 fault, 2 disable voltage, 3 quick stop; default 3), so a drive stops itself when the control
   process dies.
-- SDO server: expedited and segmented upload/download, standard abort codes (0x06020000 no object, 0x06090011
-  no sub-index, 0x06010002 read only, 0x06090030..32 value range, 0x06070010 length, 0x06040041/42/43 PDO mapping).
+- SDO server (``drivers.can.sdo_server``): expedited and segmented upload/download, standard abort codes
+  (0x06020000 no object, 0x06090011 no sub-index, 0x06010002 read only, 0x06090030..32 value range, 0x06070010
+  length, 0x06040041/42/43 PDO mapping).
 - 4 RPDOs / 4 TPDOs, configurable by SDO (0x1400/0x1600/0x1800/0x1A00; COB-ID bit 31 = not valid, mapping
   writable only while sub 0 is 0). Transmission types 0..240 synchronous (RPDO data act at the next SYNC, TPDOs
   sampled at every n-th SYNC), 254/255 event-driven (RPDO at once; TPDO on change, with inhibit time and event
@@ -45,12 +46,12 @@ from pathlib import Path
 
 import can
 
-from drivers.can.cia402 import (ABORT_COMMAND, ABORT_HIGH, ABORT_LENGTH, ABORT_LOW, ABORT_NO_OBJECT, ABORT_NO_SUB,
-                                ABORT_NOT_MAPPABLE, ABORT_PARAM_INCOMPATIBLE, ABORT_PDO_LENGTH, ABORT_RANGE,
-                                ABORT_READ_WO, ABORT_TOGGLE, ABORT_WRITE_RO, COB_HEARTBEAT, COB_SDO_TX, DS402,
-                                EMCY_BUS_OFF_RECOVERED, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, EMCY_SYNC_LOST, MODE_CSV,
-                                NMT_BOOT, NMT_CMD_PREOP, NMT_CMD_RESET_COMM, NMT_CMD_RESET_NODE, NMT_CMD_START,
-                                NMT_CMD_STOP, NMT_OPERATIONAL, NMT_PREOP, NMT_STOPPED)
+from drivers.can.cia402 import (ABORT_HIGH, ABORT_LOW, ABORT_NOT_MAPPABLE, ABORT_PARAM_INCOMPATIBLE, ABORT_PDO_LENGTH,
+                                ABORT_RANGE, COB_HEARTBEAT, COB_SDO_TX, DS402, EMCY_BUS_OFF_RECOVERED, EMCY_HEARTBEAT,
+                                EMCY_PDO_LENGTH, EMCY_SYNC_LOST, MODE_CSV, NMT_BOOT, NMT_CMD_PREOP, NMT_CMD_RESET_COMM,
+                                NMT_CMD_RESET_NODE, NMT_CMD_START, NMT_CMD_STOP, NMT_OPERATIONAL, NMT_PREOP,
+                                NMT_STOPPED)
+from drivers.can.sdo_server import ODVar, SdoServer, load_object_dictionary
 from drivers.can.sim_axis import SimAxis
 
 log = logging.getLogger(__name__)
@@ -63,30 +64,6 @@ DEFAULT_EDS = Path(__file__).with_name("retinject_drive.eds")
 SYNC_WATCHDOG_MIN_S = 0.100
 
 
-# data type -> struct format (CiA 301 basic types used here)
-_FMT = {0x1: "<?", 0x2: "<b", 0x3: "<h", 0x4: "<i", 0x5: "<B", 0x6: "<H", 0x7: "<I", 0x8: "<f"}
-_STRUCT = {k: struct.Struct(v) for k, v in _FMT.items()}
-_STR_TYPES = (0x9, 0xA, 0xF)  # visible string, octet string, domain
-
-
-class _Var:
-    __slots__ = ("index", "sub", "name", "dt", "access", "default", "lo", "hi", "mappable", "st")
-
-    def __init__(self, v) -> None:
-        self.index, self.sub, self.name = v.index, v.subindex, v.name
-        self.dt, self.access = v.data_type, v.access_type
-        self.default = v.default if v.default is not None else (b"" if v.data_type in _STR_TYPES else 0)
-        if v.data_type in _STR_TYPES and isinstance(self.default, str):
-            self.default = self.default.encode("latin-1")
-        self.lo, self.hi = v.min, v.max
-        self.mappable = bool(v.pdo_mappable)
-        self.st = _STRUCT.get(v.data_type)
-
-    @property
-    def bits(self) -> int:
-        return self.st.size * 8 if self.st else 0
-
-
 class _Pdo:
     __slots__ = ("num", "cob", "ttype", "inhibit_s", "event_s", "mapping", "length", "sync_count",
                  "last_sent", "last_data", "pending")
@@ -97,7 +74,7 @@ class _Pdo:
         self.ttype = 255
         self.inhibit_s = 0.0
         self.event_s = 0.0
-        self.mapping: list[_Var] = []
+        self.mapping: list[ODVar] = []
         self.length = 0
         self.sync_count = 0
         self.last_sent = -1e30
@@ -114,8 +91,6 @@ class SimDrive:
 
     def __init__(self, node_id: int, eds_path: str | Path | None = None, *, counts_per_mm: float = 10000.0,
                  start_s: float = 0.0) -> None:
-        import canopen
-
         if not isinstance(node_id, int) or not 1 <= node_id <= 127:
             raise ValueError(f"CANopen node id must be 1..127, got {node_id!r}")
         if not counts_per_mm > 0:
@@ -123,21 +98,12 @@ class SimDrive:
         self.node_id = node_id
         self.counts_per_mm = float(counts_per_mm)
         path = Path(eds_path) if eds_path is not None else DEFAULT_EDS
-        try:
-            od = canopen.import_od(str(path), node_id)
-        except Exception as e:  # the EDS parser raises many kinds
-            raise ValueError(f"cannot load EDS {path}: {e}") from None
-        self._vars: dict[tuple[int, int], _Var] = {}
-        self._objects: dict[int, list[int]] = {}
-        for obj in od.values():
-            items = [obj] if isinstance(obj, canopen.objectdictionary.ODVariable) else list(obj.values())
-            for v in items:
-                self._vars[(v.index, v.subindex)] = _Var(v)
-                self._objects.setdefault(v.index, []).append(v.subindex)
+        self._vars, self._objects = load_object_dictionary(path, node_id)
         for need in ((0x6040, 0), (0x6041, 0), (0x6060, 0), (0x6064, 0), (0x606C, 0), (0x60FF, 0), (0x1017, 0)):
             if need not in self._vars:
                 raise ValueError(f"EDS {path} lacks object 0x{need[0]:04X} (needed by a CiA 402 CSV drive)")
         self.values: dict[tuple[int, int], object] = {}
+        self._sdo = SdoServer(self._vars, self._objects, self.values, self._sdo_write, self._sdo_tx)
         self.axis = SimAxis(self.values, self._emcy, (0x1001, 0) in self._vars, t=start_s)
         self._out: list[can.Message] = []
         self._delayed: deque[tuple[float, can.Message]] = deque()
@@ -161,7 +127,7 @@ class SimDrive:
     def _reset_comm_state(self, now: float) -> None:
         self.nmt = NMT_BOOT
         self._boot_pending = True
-        self._sdo = None  # segmented transfer in progress
+        self._sdo.reset()  # no segmented transfer in progress
         self._hb_next = now
         self._hb_consumer_last = None
         self._last_sync = None
@@ -221,7 +187,7 @@ class SimDrive:
             self._nmt(data, now_s)
         elif cob == 0x600 + nid:
             if self.nmt in (NMT_PREOP, NMT_OPERATIONAL):
-                self._sdo_request(bytes(data))
+                self._sdo.request(bytes(data))
         elif cob == (self.values.get((0x1005, 0), 0x80) & 0x7FF):
             self._on_sync(now_s)
         elif (cob & 0x780) == COB_HEARTBEAT:
@@ -410,7 +376,7 @@ class SimDrive:
             self._write_local(v, val, now)
 
     # ---- internals: object dictionary ---------------------------------------------------------------------
-    def _write_local(self, v: _Var, val, now: float) -> int:
+    def _write_local(self, v: ODVar, val, now: float) -> int:
         """Write a value with its side effects; returns 0 or an SDO abort code."""
         key = (v.index, v.sub)
         idx, sub = key
@@ -505,107 +471,12 @@ class SimDrive:
         if not cob & 0x80000000:
             self._emit(cob & 0x7FF, struct.pack("<HB5x", code, reg), self.axis.t)
 
-    # ---- internals: SDO server ----------------------------------------------------------------------------
-    def _sdo_request(self, d: bytes) -> None:
-        if len(d) < 8:
-            if len(d) >= 4:
-                self._sdo_abort(d[1] | d[2] << 8, d[3], ABORT_COMMAND)
-            return
-        ccs = d[0] >> 5
-        idx, sub = d[1] | d[2] << 8, d[3]
-        if ccs == 4:  # abort from the client
-            self._sdo = None
-            return
-        if ccs == 1:  # initiate download
-            self._sdo = None
-            var = self._vars.get((idx, sub))
-            code = self._check_access(idx, sub, var, write=True)
-            if code:
-                return self._sdo_abort(idx, sub, code)
-            if d[0] & 0x02:  # expedited
-                n = 4 - ((d[0] >> 2) & 3) if d[0] & 0x01 else 4
-                code = self._store(var, d[4:4 + n])
-                if code:
-                    return self._sdo_abort(idx, sub, code)
-            else:
-                self._sdo = ["dl", idx, sub, bytearray(), 0]
-            self._sdo_tx(bytes([0x60, d[1], d[2], sub, 0, 0, 0, 0]))
-        elif ccs == 0:  # download segment
-            st = self._sdo
-            if st is None or st[0] != "dl":
-                return self._sdo_abort(0, 0, ABORT_COMMAND)
-            t = (d[0] >> 4) & 1
-            if t != st[4]:
-                self._sdo = None
-                return self._sdo_abort(st[1], st[2], ABORT_TOGGLE)
-            n = 7 - ((d[0] >> 1) & 7)
-            st[3] += d[1:1 + n]
-            st[4] ^= 1
-            if d[0] & 0x01:
-                self._sdo = None
-                code = self._store(self._vars[(st[1], st[2])], bytes(st[3]))
-                if code:
-                    return self._sdo_abort(st[1], st[2], code)
-            self._sdo_tx(bytes([0x20 | t << 4, 0, 0, 0, 0, 0, 0, 0]))
-        elif ccs == 2:  # initiate upload
-            self._sdo = None
-            var = self._vars.get((idx, sub))
-            code = self._check_access(idx, sub, var, write=False)
-            if code:
-                return self._sdo_abort(idx, sub, code)
-            raw = self._encode(var)
-            if len(raw) <= 4:
-                self._sdo_tx(bytes([0x43 | ((4 - len(raw)) << 2), d[1], d[2], sub]) + raw + bytes(4 - len(raw)))
-            else:
-                self._sdo = ["ul", idx, sub, raw, 0]
-                self._sdo_tx(bytes([0x41, d[1], d[2], sub]) + struct.pack("<I", len(raw)))
-        elif ccs == 3:  # upload segment
-            st = self._sdo
-            if st is None or st[0] != "ul":
-                return self._sdo_abort(0, 0, ABORT_COMMAND)
-            t = (d[0] >> 4) & 1
-            if t != st[4]:
-                self._sdo = None
-                return self._sdo_abort(st[1], st[2], ABORT_TOGGLE)
-            chunk, st[3] = st[3][:7], st[3][7:]
-            last = not st[3]
-            st[4] ^= 1
-            if last:
-                self._sdo = None
-            self._sdo_tx(bytes([(t << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)]) + chunk + bytes(7 - len(chunk)))
-        else:  # block transfers are not supported
-            self._sdo = None
-            self._sdo_abort(idx, sub, ABORT_COMMAND)
-
-    def _check_access(self, idx: int, sub: int, var, write: bool) -> int:
-        if var is None:
-            return ABORT_NO_SUB if idx in self._objects else ABORT_NO_OBJECT
-        if write and var.access in ("ro", "const"):
-            return ABORT_WRITE_RO
-        if not write and var.access == "wo":
-            return ABORT_READ_WO
-        return 0
-
-    def _encode(self, var: _Var) -> bytes:
-        val = self.values[(var.index, var.sub)]
-        if var.st is not None:
-            return var.st.pack(val)
-        return bytes(val) if not isinstance(val, str) else val.encode("latin-1")
-
-    def _store(self, var: _Var, raw: bytes) -> int:
-        if var.st is not None:
-            if len(raw) != var.st.size:
-                return ABORT_LENGTH
-            val = var.st.unpack(raw)[0]
-        else:
-            val = bytes(raw)
+    # ---- internals: SDO server (drivers.can.sdo_server) ----------------------------------------------------
+    def _sdo_write(self, var: ODVar, val) -> int:
         return self._write_local(var, val, self.axis.t)
 
     def _sdo_tx(self, data: bytes) -> None:
         self._emit(COB_SDO_TX + self.node_id, data, self.axis.t)
-
-    def _sdo_abort(self, idx: int, sub: int, code: int) -> None:
-        self._sdo_tx(struct.pack("<BHBI", 0x80, idx, sub, code))
 
     # ---- internals: output --------------------------------------------------------------------------------
     def _emit(self, cob: int, data: bytes, now: float) -> None:
