@@ -93,8 +93,9 @@ def test_blank_and_saturated_frames_are_bad_input(setup, kind):
 
 def test_corruption_lasts_the_given_number_of_frames_and_late_frames_are_held():
     from drivers.sim.world import SimWorld
+    from retinject.config import load_config
 
-    w = SimWorld()
+    w = SimWorld(load_config())
     wf = _faults(w, "oct_zeros", frames=2)
     img = np.full((2, 4, 4), 9, np.uint8)
     assert wf.corrupt_frame(img.copy(), 0).max() == 0
@@ -106,8 +107,9 @@ def test_corruption_lasts_the_given_number_of_frames_and_late_frames_are_held():
 
 def test_eye_jump_moves_the_whole_retina_in_the_truth():
     from drivers.sim.world import SimWorld
+    from retinject.config import load_config
 
-    w = SimWorld()
+    w = SimWorld(load_config())
     tip0 = w.tip0_xyz_m
     a = w.acquire(0, lambda t: tip0, labels=False).truth
     _faults(w, "eye_jump", amplitude_um=300.0)

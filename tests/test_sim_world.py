@@ -17,7 +17,7 @@ def mover(world, speed):
 
 
 def test_timing_mid_acquisition_and_per_slice_sampling():
-    w = SimWorld()
+    w = SimWorld(load_config())
     assert w.frame_period_ns == 115_000_000
     calls = []
     f0 = mover(w, 1e-3)
@@ -52,7 +52,7 @@ def test_same_seed_same_frames_other_seed_differs():
 
 
 def test_insertion_shows_dent_puncture_and_bounce_back():
-    w = SimWorld()
+    w = SimWorld(load_config())
     f = mover(w, 0.3e-3)
     gts = []
     for k in range(45):
@@ -73,7 +73,7 @@ def test_insertion_shows_dent_puncture_and_bounce_back():
 
 
 def test_needle_labels_track_the_moving_tip():
-    w = SimWorld()
+    w = SimWorld(load_config())
     f = mover(w, 0.3e-3)
     last = []
     for k in range(3):
@@ -135,7 +135,7 @@ def test_random_scene_for_training_is_deterministic_and_varied():
 
 
 def test_travel_to_rel_depth():
-    w = SimWorld()
+    w = SimWorld(load_config())
     t = w.tissue
     for rel in (0.0, 0.5, 0.9):
         s = t.travel_to_rel_depth(rel)
@@ -145,7 +145,7 @@ def test_travel_to_rel_depth():
 
 
 def test_bad_tip_function_rejected_clearly():
-    w = SimWorld()
+    w = SimWorld(load_config())
     with pytest.raises(ValueError, match="3 finite coordinates"):
         w.acquire(0, lambda t: [0.0, 0.0])
     with pytest.raises(ValueError, match="3 finite coordinates"):
@@ -153,7 +153,7 @@ def test_bad_tip_function_rejected_clearly():
 
 
 def test_last_layer_rows_are_what_was_rendered():
-    w = SimWorld()
+    w = SimWorld(load_config())
     fr = w.acquire(0, mover(w, 1e-3))
     ilm, rpe = w.last_layer_rows
     lab = fr.labels

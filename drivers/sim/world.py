@@ -2,7 +2,7 @@
 
 API (stable)::
 
-    w = SimWorld(cfg=None, seed=None)      # cfg: retinject.config.Config (None: embedded defaults)
+    w = SimWorld(cfg, seed=None)           # cfg: a configuration (read only: its sim, robot and scan keys)
     w.geom, w.tissue, w.renderer, w.params, w.frame_period_ns, w.tip0_xyz_m
     f = w.acquire(t_start_ns, tip_of_t, img_out=None, lab_out=None, labels=True)   # -> SimFrame
     img, lab, gt = random_scene(geom, rng, renderer)   # one random training frame (random eye, pose, look)
@@ -49,11 +49,9 @@ class SimFrame:
 class SimWorld:
     """Tissue + renderer + acquisition timing (see the module docstring)."""
 
-    def __init__(self, cfg=None, seed: int | None = None, *, params: EyeParams | None = None):
-        if cfg is None:
-            from retinject.config import load_config
-
-            cfg = load_config()
+    def __init__(self, cfg, seed: int | None = None, *, params: EyeParams | None = None):
+        if cfg is None:  # drivers do not import the configuration module (layer rule): the caller loads it
+            raise TypeError("SimWorld needs a configuration (e.g. retinject.config.load_config())")
         self.cfg = cfg
         sim = cfg.sim
         self.seed = int(sim.seed if seed is None else seed)
