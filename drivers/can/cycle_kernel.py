@@ -13,9 +13,10 @@ than ``robot.following_window_um`` + the recent peak commanded speed x ``robot.f
 not follow (a stalled or decoupled drive, or one that moves by itself) and FOLLOWING_ERROR latches. Detection
 of a drive that accepts commands but stands still, at axis speed v: within window / v + lag. A steady delay of
 a drive's frames leaves no gap in its TPDOs and fools every other check; a single late answer (a host pause)
-does not trip it. Why a kernel: the same logic in Python, with python-can
-``Message`` objects and an exception for every empty socket, cost ~105 us per cycle on these machines (most of it
-cold-cache interpreter work after the 2 ms sleep); the kernel costs ~10-20 us including the system calls.
+does not trip it. Why a kernel: the same logic in Python, with python-can ``Message`` objects and an exception
+for every empty socket, cost several times as much per cycle (most of it cold-cache interpreter work after the
+2 ms sleep); ``benchmarks/bench_can.py`` prints what the cycle costs on the machine it runs on (``--message-path``
+for the python-can path).
 
 Two feeders, one logic:
 - raw port (a bus's ``drivers.can.record_port.RecordPort``, e.g. the ``retinject_uds`` test bus): the kernel
