@@ -306,3 +306,38 @@ def test_a_blocked_recv_wakes_up_for_a_signal(tmp_path):
             _end(p, signal.SIGKILL, wait_s=5.0)
             if p.stdout:
                 p.stdout.close()
+
+
+def test_record_port_is_an_optional_interface_that_only_the_test_bus_offers():
+    """The master asks a bus for its record port once: python-can buses have none; the test bus's port sends whole
+    wire records to its peers, refuses anything else clearly, and hands back what a reader found."""
+    from drivers.can.localbus import LocalBus
+    from drivers.can.record_port import RecordPort, record_port
+    from drivers.can.wire import KIND_FRAME, REC, RECORD, STATE_CODE
+
+    v, lb = can.Bus(interface="virtual", channel="rp"), LocalBus("rp")
+    a, b = _bus("rp"), _bus("rp")
+    try:
+        assert record_port(v) is None and record_port(lb) is None and record_port(object()) is None
+        port = record_port(a)
+        assert isinstance(port, RecordPort) and port.usable
+        rx, tx, lfd = port.fds()
+        assert len(rx) == len(tx) == 1 and lfd >= 0
+        gen = port.generation
+        port.send_records(RECORD.pack(KIND_FRAME, 0, 2, 0, 0x181, 0.0, b"\x01\x02"))
+        m = b.recv(1.0)
+        assert m.arbitration_id == 0x181 and bytes(m.data) == b"\x01\x02"
+        for bad in (b"", b"x" * 79, bytes(REC * 33)):
+            with pytest.raises(ValueError, match="records"):
+                port.send_records(bad)
+        port.apply_state(STATE_CODE[can.BusState.PASSIVE])
+        assert a.state is can.BusState.PASSIVE and not port.usable  # the error frame waits: recv's turn
+        assert a.recv(0.0).is_error_frame and port.usable
+        port.apply_state(99)  # unknown code: ignored
+        port.count_dropped(3)
+        assert a.dropped == 3
+        port.tx_lost(tx[0])
+        assert port.generation > gen and port.fds()[1] == []
+    finally:
+        for x in (v, lb, a, b):
+            x.shutdown()
