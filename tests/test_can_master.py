@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -17,8 +18,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
 from drivers.can.cia402 import DS402, state_of_statusword
+from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
 from drivers.can.drive_sim import DEFAULT_EDS
 from drivers.can.testbus import UdsBus
 from retinject.config import ConfigError, load_config
@@ -480,3 +481,15 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
         assert m.bus.peers == base_peers
     finally:
         m.shutdown()
+
+
+def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
+    """Drivers by role: the real master shares its vocabulary with the simulated drive (``drivers.can.cia402``)
+    and knows no bus type (the record port is asked for, not imported)."""
+    code = ("import sys, drivers.can.cia402_master; "
+            "print(sorted(m for m in sys.modules if m in ('drivers.can.drive_sim', 'drivers.can.sim_axis', "
+            "'drivers.can.testbus', 'drivers.can.localbus') or m.startswith('rt.')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
