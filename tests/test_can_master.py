@@ -493,3 +493,65 @@ def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
+
+
+@pytest.mark.parametrize("path", ["record port", "python-can messages"])
+def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypatch):
+    """The cycle kernel over preallocated state: 2000 steady cycles (a TPDO in and the set-points out every
+    cycle, faults latched, the probes' tail) leave no allocation behind in the master on either feeder; on the
+    record port a cycle's transient peak is a few hundred bytes (ints, argument boxing), on the python-can path
+    the bus itself copies every frame (freed again)."""
+    import gc
+    import tracemalloc
+
+    from drivers.can.localbus import LocalBus
+
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+    cfg = cfg_for(can__channel="alloc")
+    if path == "record port":
+        bus, peer = UdsBus("alloc"), UdsBus("alloc")
+    else:
+        bus, peer = LocalBus("alloc"), LocalBus("alloc")
+    m = Cia402Master(cfg, bus=bus)
+    assert (m._port_io is not None) == (path == "record port")
+    m.lifecycle = Lifecycle.ACTIVE
+    v = np.array([1e-4, 0.0, -1e-4])
+    tpdo = can.Message(arbitration_id=0x181, data=struct.pack("<ii", 0, 0), is_extended_id=False)
+    t = [0]
+    peaks = []
+    traced = tracemalloc.get_traced_memory
+
+    def cycles(k, measure=False):
+        for _ in range(k):
+            peer.send(tpdo)
+            t[0] += 2_000_000
+            if measure:
+                tracemalloc.reset_peak()
+                cur0 = traced()[0]
+                m.cycle(v, t[0])
+                peaks.append(traced()[1] - cur0)
+            else:
+                m.cycle(v, t[0])
+            while peer.recv(0.0) is not None:
+                pass
+
+    try:
+        cycles(200)  # warm: the faults of a bus without drives latch, the kernel is loaded
+        gc.collect()
+        tracemalloc.start()
+        try:
+            cycles(2000, measure=True)
+            gc.collect()
+            snap = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        mine = [s for s in snap.statistics("filename")
+                if s.traceback[0].filename.endswith(("drivers/can/cia402_master.py", "drivers/can/cycle_io.py",
+                                                     "drivers/can/can_feedback.py"))]
+        assert sum(s.size for s in mine) < 1024, [str(s) for s in mine]
+        if path == "record port":  # (a few int objects and numba's argument boxing, freed in the cycle)
+            assert np.median(peaks) < 256 and max(peaks) < 1024, (np.median(peaks), max(peaks))
+        assert m.fb.rx_frames >= 2000
+    finally:
+        bus.shutdown()
+        peer.shutdown()
