@@ -9,8 +9,9 @@ counts/s^2, seconds.
 - ``controlword(cw)``: the CiA 402 state machine (shutdown, switch on, enable operation, disable voltage, quick
   stop, fault reset on the rising edge of bit 7 -> EMCY 0x0000).
 - ``advance(now)``: in OPERATION ENABLED the velocity follows 0x60FF with a first-order lag (0x2F01 sub 1, us)
-  and the acceleration limit 0x60C5; quick stop / fault reaction ramp with 0x6085 (0x605A / 0x605E decide what
-  follows). Limits raise FAULT with an EMCY: |target| > 0x6080 -> 0x8400, beyond the software position limits
+  and the acceleration limit 0x60C5; position integrates velocity. Quick stop active ramps with 0x6085 (0x605A
+  option code: 1..4 ramp then SWITCH ON DISABLED, 5..8 ramp and stay), fault reaction active ramps too unless
+  0x605E = 0 (coast), then FAULT. Limits raise FAULT with an EMCY: |target| > 0x6080 -> 0x8400, beyond the software position limits
   0x607D moving outward -> 0x8612.
 - ``fault(code)`` (FAULT via fault reaction, EMCY), ``abort_connection(code)`` (0x6007), ``jump_position``
   (encoder glitch), ``stalled`` (commands accepted, the axis stands still).
