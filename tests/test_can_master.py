@@ -555,3 +555,26 @@ def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypa
     finally:
         bus.shutdown()
         peer.shutdown()
+
+
+@pytest.mark.parametrize("bad", [{"nodes": ()}, {"nodes": (1, 1)}, {"nodes": (0,)}, {"nodes": (1, 2.5)},
+                                 {"rate_hz": 0.0}, {"rate_hz": float("nan")}, {"axis_v_limit": -1e-3},
+                                 {"heartbeat_producer_ms": 0}, {"probe_ms": -1}, {"master_node_id": 128}])
+def test_master_params_built_by_hand_are_checked(bad):
+    """``CanMasterParams`` (what the example and a daemon hand the master) refuses nonsense with a clear
+    ``ConfigError`` instead of a master that divides by zero or serves no axis."""
+    from drivers.can.master_params import CanMasterParams
+
+    kw = {"nodes": (1, 2, 3), "rate_hz": 500.0} | bad
+    with pytest.raises(ConfigError, match="CAN master: "):
+        CanMasterParams(**kw)
+
+
+def test_master_params_from_the_configuration_match_it():
+    from drivers.can.master_params import CanMasterParams
+
+    cfg = load_config()
+    p = CanMasterParams.from_config(cfg)
+    assert p.nodes == tuple(cfg.can.nodes) and p.rate_hz == cfg.control.rate_hz
+    assert p.v_limit_counts == cfg.robot.axis_v_limit * cfg.robot.counts_per_mm * 1e3
+    assert Cia402Master(p, bus=None).bus_load.load == Cia402Master(cfg, bus=None).bus_load.load

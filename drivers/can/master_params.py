@@ -7,7 +7,10 @@ units (``counts_per_m``, ``v_limit_counts`` ...) are properties.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from retinject.vocab.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,23 @@ class CanMasterParams:
     following_window: float = 30e-6  # m
     following_lag_ms: float = 100.0
     quick_stop_decel: float = 0.01  # m/s^2 (the drives' 0x6085)
+
+    def __post_init__(self) -> None:
+        """A record built by hand (not through the validated configuration) is checked too: ``ConfigError``."""
+        nodes = self.nodes
+        if not 1 <= len(nodes) <= 8 or len(set(nodes)) != len(nodes) or \
+                not all(isinstance(n, int) and 1 <= n <= 127 for n in nodes):
+            raise ConfigError(f"CAN master: nodes {nodes!r} must be 1..8 distinct node ids in 1..127")
+        if not 1 <= self.master_node_id <= 127:
+            raise ConfigError(f"CAN master: master_node_id {self.master_node_id!r} must be in 1..127")
+        for name in ("rate_hz", "counts_per_mm", "axis_v_limit", "axis_travel", "startup_timeout_s",
+                     "heartbeat_producer_ms", "heartbeat_consumer_ms", "tpdo_timeout_cycles", "bitrate",
+                     "max_response_ms", "late_responses", "following_window", "following_lag_ms", "quick_stop_decel"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"CAN master: {name} = {v!r} must be a positive number")
+        if not (isinstance(self.probe_ms, int) and self.probe_ms >= 0):
+            raise ConfigError(f"CAN master: probe_ms = {self.probe_ms!r} must be >= 0 (0 = off)")
 
     @classmethod
     def from_config(cls, cfg) -> "CanMasterParams":
