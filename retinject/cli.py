@@ -13,20 +13,20 @@ import importlib
 import os
 import sys
 
-# name -> (module, one-line help). Order is the order of ``retinject --help``.
-COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("retinject.commands.run", "run the real-time daemon (no config: a whole simulated autonomous insertion)"),
-    "sim": ("retinject.commands.sim", "run the embedded-default simulated insertion; --json prints the summary"),
-    "bench": ("retinject.commands.bench", "real-time figures of the whole daemon in simulation, with the machine's floor"),
-    "ctl": ("retinject.commands.ctl", "operator commands to a running daemon: start|pause|resume|stop|retract|estop|status"),
-    "simulate": ("retinject.commands.simulate", "write a recorded simulated insertion (images, labels, ground truth)"),
-    "analyze": ("retinject.commands.analyze", "geometry (and segmentation) of one B5 volume (.npy)"),
-    "drive-sim": ("retinject.commands.drive_sim", "simulated CiA 402 drives on a CAN bus"),
-    "report": ("retinject.commands.report", "plots and an HTML page of a recorded run (MCAP)"),
-    "experiment": ("retinject.commands.experiment", "the paper's protocols and the fault suite: accuracy|targeting|faults"),
-    "train": ("retinject.commands.train", "train the segmenter on simulated (or Supervisely) data (needs the [train] extra)"),
-    "warmup": ("retinject.commands.warmup", "compile every Numba kernel of the daemon ahead of time (first start after an install or update)"),
-    "config": ("retinject.commands.config", "validate a configuration file, print the effective values or the key table"),
+# name -> module (its ``HELP`` is the one-line help). Order is the order of ``retinject --help``.
+COMMANDS: dict[str, str] = {
+    "run": "retinject.commands.run",
+    "sim": "retinject.commands.sim",
+    "bench": "retinject.commands.bench",
+    "ctl": "retinject.commands.ctl",
+    "simulate": "retinject.commands.simulate",
+    "analyze": "retinject.commands.analyze",
+    "drive-sim": "retinject.commands.drive_sim",
+    "report": "retinject.commands.report",
+    "experiment": "retinject.commands.experiment",
+    "train": "retinject.commands.train",
+    "warmup": "retinject.commands.warmup",
+    "config": "retinject.commands.config",
 }
 
 
@@ -58,16 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="retinject", description="Autonomous subretinal injection under iOCT guidance.")
     p.add_argument("--version", action="version", version=f"retinject {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (mod, helptext) in COMMANDS.items():
-        sp = sub.add_parser(name, help=helptext, description=helptext)
-        sp.set_defaults(_module=mod)
+    for name, mod in COMMANDS.items():
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:
-            if e.name == mod:
-                sp.set_defaults(_missing=True)
-                continue
-            raise
+            if e.name != mod:
+                raise
+            sub.add_parser(name, help="(not available in this build)").set_defaults(_module=mod, _missing=True)
+            continue
+        sp = sub.add_parser(name, help=m.HELP, description=m.HELP)
+        sp.set_defaults(_module=mod)
         m.add_arguments(sp)
     return p
 
