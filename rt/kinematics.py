@@ -39,8 +39,3 @@ class Kinematics:
             s += P[0, i] * axis_pos[i]
             z += P[1, i] * axis_pos[i]
         return s, z
-
-    def insertion_direction(self) -> np.ndarray:
-        """Unit vector of the needle axis in (x, y, z) for a Cartesian 3-axis stage."""
-        d = self.K[:3, 0] if self.n_axes >= 3 else np.r_[self.K[:, 0], np.zeros(3 - self.n_axes)]
-        return d / np.linalg.norm(d)

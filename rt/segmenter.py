@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 from retinject.vocab.errors import UserError
-from retinject.vocab.scan import CLASS_NAMES, ScanError, ScanGeometry
+from retinject.vocab.scan import ScanError, ScanGeometry
 
 METADATA_FORMAT = "retinject-segmenter/1"
 
@@ -384,7 +384,3 @@ class Segmenter:
         for _ in range(max(1, n)):
             self.segment(vol)
         self.usable, self.status, self.reason = False, STATUS_BLACK, "not run yet"
-
-
-def class_map() -> dict[str, str]:
-    return {str(i): n for i, n in enumerate(CLASS_NAMES)}

@@ -52,15 +52,6 @@ def _state_name(v) -> str:
         return str(v)
 
 
-def _reason_name(v) -> str:
-    from retinject.vocab.states import Reason
-
-    try:
-        return Reason(int(v)).name
-    except ValueError:
-        return str(v)
-
-
 def summarize(run: dict) -> dict:
     """Figures of one run (JSON-friendly): cycles, gaps, lateness, perception latency, final depth."""
     cyc = run.get(TOPIC_CYCLE)

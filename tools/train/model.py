@@ -83,11 +83,6 @@ class SegNet(nn.Module):
         return F.pixel_shuffle(self.core(F.pixel_unshuffle(pooled, k)), k)
 
 
-def build_model(arch: dict | None = None) -> SegNet:
-    """Model from its architecture record (as stored in checkpoints and metadata)."""
-    return SegNet(arch)
-
-
 def macs_per_slice(core: SegCore, grid_h: int, grid_w: int) -> int:
     """Multiply-accumulates of the convolutions for one slice on a (grid_h, grid_w) core grid."""
     total = 0
