@@ -494,12 +494,13 @@ def missing_files(cfg: "Config") -> list[str]:
     with ``daemon.oct_source = replay``, the recording (relative to the working directory). Checked by
     ``retinject config`` and before ``retinject run`` starts anything."""
     out = []
-    root = Path(__file__).resolve().parents[1]
+    from retinject.vocab.resources import resolve
+
     model = Path(cfg.segmenter.model)
     if not str(cfg.segmenter.model).strip():
         out.append("segmenter.model is empty")
     else:
-        mp = model if model.is_absolute() else root / model
+        mp = resolve(model)
         if not mp.exists():
             out.append(f"segmenter.model {cfg.segmenter.model}: {mp} does not exist")
         elif not mp.is_file():

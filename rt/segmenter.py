@@ -318,11 +318,14 @@ class Segmenter:
 
     @classmethod
     def from_config(cls, cfg, root: str | Path | None = None) -> "Segmenter":
-        """Build from the ``[segmenter]`` section; relative model paths are taken from ``root`` (default: repo)."""
+        """Build from the ``[segmenter]`` section; relative model paths are taken from ``root`` (default: the
+        resource root, ``retinject.vocab.resources``: the repository in a checkout, the package in a wheel)."""
+        from retinject.vocab.resources import resolve
+
         sec = cfg.segmenter
         p = Path(sec.model)
         if not p.is_absolute():
-            p = (Path(root) if root else Path(__file__).resolve().parent.parent) / p
+            p = Path(root) / p if root else resolve(p)
         return cls(p, cfg.scan_geometry(), sec.threads, min_mean_intensity=sec.min_mean_intensity,
                    max_saturated_fraction=sec.max_saturated_fraction)
 

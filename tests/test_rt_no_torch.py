@@ -12,7 +12,8 @@ RT_MODULES = [
 
 def test_real_time_path_imports_no_torch():
     code = ("import sys\n" + "".join(f"import {m}\n" for m in RT_MODULES)
-            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'monai', 'onnx', 'tools'))\n"
+            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'monai', 'onnx', 'tools')\n"
+            + "      or m.startswith('retinject.tools'))  # the training and export tools, by either name\n"
             + "print(bad)\nsys.exit(1 if bad else 0)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -301,11 +301,9 @@ def _segment(cfg, geom, vol):
     c = cfg.with_overrides({"scan.n_slices": geom.n_slices, "scan.n_rows": geom.n_rows, "scan.n_ascans": geom.n_ascans,
                             "scan.axial_um": geom.spacing.axial_m * 1e6, "scan.lateral_um": geom.spacing.lateral_m * 1e6,
                             "scan.slice_um": geom.spacing.slice_m * 1e6})
-    from pathlib import Path
+    from retinject.vocab.resources import resolve
 
-    model = Path(c.segmenter.model)
-    if not model.is_absolute():
-        model = Path(__file__).resolve().parents[2] / model
+    model = resolve(c.segmenter.model)
     if not model.is_file():
         raise UserError(f"segmenter model {model} does not exist: export one (tools/export) or analyze a label "
                         "volume with --labels")

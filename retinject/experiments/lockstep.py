@@ -519,12 +519,9 @@ MIN_MODEL_DICE = 0.5  # 'auto' uses the ONNX model only when its recorded valida
 
 
 def model_path(cfg):
-    from pathlib import Path
+    from retinject.vocab.resources import resolve
 
-    p = Path(cfg.segmenter.model)
-    if not p.is_absolute():
-        p = Path(__file__).resolve().parents[2] / p
-    return p
+    return resolve(cfg.segmenter.model)
 
 
 def model_available(cfg) -> bool:
