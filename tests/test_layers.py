@@ -124,6 +124,7 @@ def entry_point(name: str) -> bool:
 
 def violation(importer: str, imported: str) -> str | None:
     """Why ``importer`` may not import ``imported`` (None when it may)."""
+    importer, imported = short(importer), short(imported)
     a, b = layer(importer), layer(imported)
     if b == "external":
         if a == "vocab":
@@ -186,8 +187,9 @@ def test_the_rules_themselves(tmp_path):
 
 def test_imports_point_down():
     bad = all_edges()
-    new = {k: v for k, v in bad.items() if k not in ALLOWED_VIOLATIONS}
-    gone = sorted(ALLOWED_VIOLATIONS - set(bad))
+    allowed = {(short(a), short(b)) for a, b in ALLOWED_VIOLATIONS}
+    new = {k: v for k, v in bad.items() if k not in allowed}
+    gone = sorted(allowed - set(bad))
     msg = [f"{a} imports {b}: {why}" for (a, b), why in sorted(new.items())]
     msg += [f"allowlisted import {a} -> {b} no longer occurs: remove it from ALLOWED_VIOLATIONS in "
             f"tests/test_layers.py" for a, b in gone]
