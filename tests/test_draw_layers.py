@@ -1,0 +1,33 @@
+"""tools/docs/draw_layers.py: the layer picture of docs/ARCHITECTURE.md, drawn from the code's imports."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from tools.docs import draw_layers as dl
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_graph_has_every_layer_and_points_down_mostly():
+    nodes, edges = dl.graph(ROOT)
+    assert {dl.layer(n) for n in nodes} == {"vocab", "config", "drivers", "rt", "top"}
+    assert {"retinject.vocab", "retinject.config", "rt.daemon", "drivers.can", "retinject.commands"} <= nodes
+    assert ("rt.daemon", "drivers.can") in edges and dl.kind("rt.daemon", "drivers.can") == "entry"
+    assert dl.kind("drivers.can", "rt.kinematics") == "breaks" and dl.kind("rt.control", "retinject.vocab") == "ok"
+    ok = sum(1 for e in edges if dl.kind(*e) == "ok")
+    assert ok > len(edges) // 2
+
+
+def test_draws_the_same_svg_twice(tmp_path):
+    a, b = tmp_path / "a.svg", tmp_path / "b.svg"
+    ra, rb = dl.draw(ROOT, a), dl.draw(ROOT, b)
+    assert ra["packages"] == rb["packages"] > 15
+    text = a.read_text()
+    assert text.lstrip().startswith("<?xml") and "<svg" in text
+    assert a.read_bytes() == b.read_bytes()  # deterministic: regenerating changes nothing when the code did not
+
+
+def test_refuses_a_directory_that_is_not_the_tree(tmp_path, capsys):
+    assert dl.main(["--root", str(tmp_path), "--out", str(tmp_path / "x.svg")]) == 2
+    assert "not a retinject source tree" in capsys.readouterr().err
+    assert not (tmp_path / "x.svg").exists()
