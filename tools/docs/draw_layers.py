@@ -71,6 +71,7 @@ def node_of(mod: str) -> str:
 
 
 def layer(node: str) -> str:
+    node = short(node)
     if node in ("retinject", "retinject.vocab"):
         return "vocab"
     if node == "retinject.config":
@@ -96,6 +97,7 @@ def graph(root: Path) -> tuple[set[str], Counter]:
 
 def kind(a: str, b: str) -> str:
     """ok | breaks (against the layers) | entry (rt.daemon -> drivers: allowed from the process entry points)."""
+    a, b = short(a), short(b)
     la, lb = layer(a), layer(b)
     if (la, lb) == ("rt", "drivers"):
         return "entry" if a == "rt.daemon" else "breaks"
