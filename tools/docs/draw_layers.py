@@ -100,7 +100,7 @@ def kind(a: str, b: str) -> str:
     a, b = short(a), short(b)
     la, lb = layer(a), layer(b)
     if (la, lb) == ("rt", "drivers"):
-        return "entry" if a == "rt.daemon" else "breaks"
+        return "entry" if a == short("rt.daemon") else "breaks"  # short(): the same after the mapping
     if LAYERS[lb][0] > LAYERS[la][0] or (la, lb) in (("drivers", "config"), ("config", "drivers")):
         return "breaks"
     return "ok"
