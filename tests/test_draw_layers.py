@@ -26,6 +26,8 @@ def test_draws_the_same_svg_twice(tmp_path):
     assert ra["packages"] == rb["packages"] > 15
     text = a.read_text()
     assert text.lstrip().startswith("<?xml") and "<svg" in text
+    for name in ("retinject.vocab", "retinject.config", "retinject.commands"):  # text stays text
+        assert f">{name}<" in text, name
     assert a.read_bytes() == b.read_bytes()  # deterministic: regenerating changes nothing when the code did not
 
 

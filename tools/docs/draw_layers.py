@@ -130,6 +130,7 @@ def draw(root: Path, out: Path) -> dict:
 
     matplotlib.use("Agg")
     matplotlib.rcParams["svg.hashsalt"] = "retinject-layers"  # stable ids: the same code draws the same file
+    matplotlib.rcParams["svg.fonttype"] = "none"  # text stays text (small, searchable)
     import matplotlib.pyplot as plt
     from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
 
