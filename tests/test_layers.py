@@ -30,7 +30,6 @@ MAPPED = ("rt", "drivers", "tools")  # installed as retinject.rt, retinject.driv
 #: (importer, imported) pairs that break a layer rule today. Remove an entry when its import goes.
 ALLOWED_VIOLATIONS: set[tuple[str, str]] = {
     # the simulated world loads the default configuration itself (should take a parameter record)
-    ("drivers.sim.world", "retinject.config"),
     # the in-process closed loop (a harness) lives in rt/ and builds the simulated tissue and pump itself
     ("rt.closed_loop", "drivers.sim.tissue"),
     ("rt.closed_loop", "drivers.pump"),
@@ -51,7 +50,6 @@ MAX_LINES = 600
 LONG_MARKER = "Long because:"
 ALLOWED_LONG: set[str] = {
     "drivers/can/cia402_master.py",
-    "drivers/can/drive_sim.py",
     "drivers/sim/oct_render.py",
     "retinject/experiments/chaos.py",
     "retinject/experiments/faults.py",
