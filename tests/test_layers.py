@@ -29,7 +29,6 @@ MAPPED = ("rt", "drivers", "tools")  # installed as retinject.rt, retinject.driv
 
 #: (importer, imported) pairs that break a layer rule today. Remove an entry when its import goes.
 ALLOWED_VIOLATIONS: set[tuple[str, str]] = {
-    # the simulated world loads the default configuration itself (should take a parameter record)
     # the in-process closed loop (a harness) lives in rt/ and builds the simulated tissue and pump itself
     ("rt.closed_loop", "drivers.sim.tissue"),
     ("rt.closed_loop", "drivers.pump"),
