@@ -38,9 +38,9 @@ def time_steps(trials: int = 3, mc: bool = False):
         n = [0]
         pc = time.perf_counter_ns
 
-        def timed(now_ns, est, fb, cmd, out, raw=raw, buf=buf, n=n, pc=pc):
+        def timed(now_ns, est, fb, cmd, out, *more, raw=raw, buf=buf, n=n, pc=pc):
             t0 = pc()
-            raw(now_ns, est, fb, cmd, out)
+            raw(now_ns, est, fb, cmd, out, *more)
             buf[n[0]] = pc() - t0
             n[0] += 1
 
@@ -79,13 +79,13 @@ def replay_steps(trials: int = 2, sleep_s: float = 0.0):
         nows = np.zeros(n_max, np.int64)
         n = [0]
 
-        def rec(now_ns, est, fb, cmd, out):
+        def rec(now_ns, est, fb, cmd, out, *more):
             k = n[0]
             fbs[k] = fb
             ests[k] = est
             nows[k] = now_ns
             n[0] = k + 1
-            raw(now_ns, est, fb, cmd, out)
+            raw(now_ns, est, fb, cmd, out, *more)
 
         ctl.step = rec
         lp.run(40.0, until_state=State.DONE, record=False)
