@@ -3,7 +3,7 @@ transient peak is a few hundred bytes (Python floats/tuples that are freed in th
 import gc
 import tracemalloc
 
-from rt.closed_loop import sim_config
+from retinject.harness import sim_config
 from rt.control.controller import Controller
 from retinject.vocab.records import PumpState, empty_command, empty_feedback
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID, empty_estimate
@@ -63,7 +63,7 @@ class Plant:
 def test_no_allocation_in_steady_state():
     cfg = sim_config({"control.motion_compensation": True, "control.compression_prediction": True,
                       "control.auto_inject": True, "control.hold_s": 1.0})
-    c = Controller(cfg)
+    c = Controller.from_config(cfg)
     p = Plant(c)
     p.steps(4000)  # through APPROACH and INSERT into HOLD/INJECT: every code path warmed up
     assert c.state in (State.HOLD, State.INJECT, State.INSERT), c.state

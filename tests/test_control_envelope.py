@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.closed_loop import rigid_trial, sim_config
+from retinject.harness import rigid_trial, sim_config
 from rt.control.controller import Controller
 from rt.control.envelope import Envelope
+from rt.control.params import ControllerParams, EnvelopeParams
 from retinject.vocab.records import CF_BACKOFF, CF_SPEED_CLAMPED, empty_command, empty_feedback
 from retinject.vocab.estimate import empty_estimate
 from retinject.vocab.states import Reason as R
@@ -103,7 +104,7 @@ def test_low_confidence_for_a_frame_or_two_is_tolerated():
 
 
 def test_envelope_trusts_by_each_confidence():
-    env = Envelope(load_config(), 0.115)
+    env = Envelope(EnvelopeParams.from_config(load_config()), 0.115)
     assert env.trusted(0.9, 0.9, 0.9)
     for bad in ((0.1, 0.9, 0.9), (0.9, 0.1, 0.9), (0.9, 0.9, 0.1), (math.nan, 0.9, 0.9), (0.9, 0.9, math.nan)):
         assert not env.trusted(*bad), bad
@@ -204,7 +205,7 @@ def test_speed_clamp_recorded():
 
 
 def test_envelope_unit_rules():
-    env = Envelope(load_config(overrides=["safety.max_estimate_age_frames=3.0"]), 0.1)
+    env = Envelope(EnvelopeParams.from_config(load_config(overrides=["safety.max_estimate_age_frames=3.0"])), 0.1)
     ok = dict(state=int(S.INSERT), drives_ok=1, drive_reason=0, fb_finite=True, overruns=0, has_est=True, age_ns=10**8,
               invalid_count=0, invalid_reason=int(R.NO_LAYERS), eye_jump=False, rel_depth=0.5, rpe_gap_m=100e-6,
               contacted=True, travel_m=100e-6)
@@ -221,11 +222,11 @@ def test_envelope_unit_rules():
     assert env.check(**{**ok, "state": int(S.RETRACT), "age_ns": 10**10, "rel_depth": 0.95}) == (0, False)
     assert env.clamp(1.0) == env.v_limit and env.clamp(-1.0) == -env.v_limit and env.clamp(1e-4) == 1e-4
     with pytest.raises(ValueError, match="frame period"):
-        Envelope(load_config(), 0.0)
+        Envelope(EnvelopeParams.from_config(load_config()), 0.0)
 
 
 def test_controller_never_raises_on_garbage():
-    c = Controller(sim_config({}))
+    c = Controller.from_config(sim_config({}))
     est, fb, out = empty_estimate(), empty_feedback(), empty_command()
     rng = np.random.default_rng(1)
     fb["drives_ok"] = 1
@@ -245,7 +246,7 @@ def test_controller_never_raises_on_garbage():
 
 
 def test_wrong_record_types_are_named_once_at_first_step():
-    c = Controller(sim_config({}))
+    c = Controller.from_config(sim_config({}))
     est, fb, out = empty_estimate(), empty_feedback(), empty_command()
     with pytest.raises(TypeError, match="expected a record of the control dtype"):
         c.step(1, est, np.zeros((), dtype=[("x", "f8")]), 0, out)
@@ -258,3 +259,24 @@ def test_wrong_record_types_are_named_once_at_first_step():
     out1 = np.zeros(1, dtype=out.dtype)
     c.step(2_000_000, est, ro, 0, out1)
     assert out1[0]["state"] == S.IDLE and out1[0]["cycle"] == 1  # the refused calls changed nothing
+
+
+def test_controller_takes_its_own_parameter_record():
+    """The controller is built from a frozen ``ControllerParams`` record, not the configuration; the estimate-age
+    limit counts in the frame period the record carries (the OCT source's), not sim.frame_period_ms."""
+    import dataclasses
+
+    cfg = sim_config({})
+    with pytest.raises(TypeError, match="ControllerParams"):
+        Controller(cfg)
+    with pytest.raises(TypeError, match="EnvelopeParams"):
+        Envelope(cfg, 0.115)
+    p = ControllerParams.from_config(cfg)
+    assert p.frame_period_ns == 115_000_000 and p.v_max_m_s == pytest.approx(0.3e-3)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.v_max_m_s = 1.0
+    with pytest.raises(ValueError, match="frame period"):
+        ControllerParams.from_config(cfg, frame_period_ns=0)
+    slow = Controller(p.with_frame_period(250_000_000))  # a 4 Hz source
+    assert slow.env.max_age_ns == int(round(cfg.safety.max_estimate_age_frames * 0.25e9))
+    assert Controller(p).env.max_age_ns == int(round(cfg.safety.max_estimate_age_frames * 0.115e9))

@@ -29,7 +29,7 @@ FAST = ["pump.volume_ul=1", "control.hold_s=0.2", "daemon.keep_running=true", "c
 def _ctl():
     from rt.control.controller import Controller
 
-    return Controller(load_config())
+    return Controller.from_config(load_config())
 
 
 def test_reset_is_refused_with_a_reason_where_unsafe():

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from retinject.config import ConfigError, load_config
-from rt.closed_loop import sim_config
+from retinject.harness import sim_config
 from rt.control.controller import Controller
 from rt.control.following import MotionSupervisor
 from retinject.vocab.records import PumpState, empty_command, empty_feedback
@@ -75,7 +75,7 @@ class Plant:
 
 
 def _ctl(**over):
-    return Controller(sim_config({"control.auto_start": True, **over}))
+    return Controller.from_config(sim_config({"control.auto_start": True, **over}))
 
 
 def test_a_needle_that_does_not_move_stops_within_the_bound():
@@ -88,8 +88,8 @@ def test_a_needle_that_does_not_move_stops_within_the_bound():
     p.stalled = True
     t1 = p.run_until(lambda st: st in (State.STOPPING, State.FAULT), 2.0)
     assert t1 is not None, "a needle that does not follow its commands was not stopped"
-    sf = c.cfg.safety
-    bound = sf.max_motion_error / c.v_max + sf.motion_lag_ms * 1e-3 + 2 * c.dt
+    sf = c.params
+    bound = sf.max_motion_error_m / c.v_max + sf.motion_lag_s + 2 * c.dt
     print(f"no motion at {c.v_max * 1e3:.1f} mm/s detected after {(t1 - t0) * 1e3:.0f} ms (bound {bound * 1e3:.0f} ms)")
     assert t1 - t0 <= bound
     assert int(p.out["reason"]) == Reason.MOTION_MISMATCH
@@ -108,7 +108,7 @@ def test_uncommanded_motion_stops_too():
     t0 = p.k * c.dt
     t1 = p.run_until(lambda st: st in (State.STOPPING, State.FAULT), 2.0)
     assert t1 is not None and int(p.out["reason"]) == Reason.MOTION_MISMATCH
-    assert t1 - t0 <= c.cfg.safety.max_motion_error / 0.1e-3 + 2 * c.dt
+    assert t1 - t0 <= c.params.max_motion_error_m / 0.1e-3 + 2 * c.dt
 
 
 def test_a_following_needle_is_never_flagged_through_a_whole_insertion():

@@ -90,6 +90,13 @@ ESTIMATE_DTYPE = np.dtype(
 )
 
 
+def target_layer_z(ilm_z_m: float, thickness_m: float, p: float) -> float:
+    """Depth of the virtual target layer (m, scan z): ``L_target = ilm + p (rpe - ilm)`` with ``thickness_m`` =
+    rpe - ilm and the relative depth ``p`` (0 ILM, 1 RPE). The one definition that perception (the Numba
+    kernel writes the same expression into ``target_z_m``), control, the harness and the scores share."""
+    return ilm_z_m + p * thickness_m
+
+
 def empty_estimate() -> np.ndarray:
     """One zeroed record (shape ()), NaN for all float fields except the confidences (0), frame_seq -1."""
     rec = np.zeros((), dtype=ESTIMATE_DTYPE)

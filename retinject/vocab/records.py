@@ -31,6 +31,8 @@ Command (written by ``Controller.step`` every cycle):
     target_v_m_s       the law's (clamped) target insertion velocity before smoothing
     eye_z_pred_m       motion compensation: predicted retina axial offset now since START (m; NaN when none)
     motion_sigma_m     its standard deviation (m; NaN when no motion model)
+    target_z_m         L_target of the estimate in use (``retinject.vocab.estimate.target_layer_z`` with the
+                       controller's p, scan z, m; NaN before one): what telemetry logs as the target layer
 """
 from __future__ import annotations
 
@@ -107,6 +109,7 @@ COMMAND_DTYPE = np.dtype(
         ("target_v_m_s", np.float64),
         ("eye_z_pred_m", np.float64),
         ("motion_sigma_m", np.float64),
+        ("target_z_m", np.float64),
     ],
     align=True,
 )
@@ -122,7 +125,7 @@ def empty_command() -> np.ndarray:
     rec = np.zeros((), dtype=COMMAND_DTYPE)
     rec["est_age_ns"] = -1
     rec["est_frame_seq"] = -1
-    for k in ("pred_dist_m", "pred_rel_depth", "pred_tip_z_m", "eye_z_pred_m", "motion_sigma_m"):
+    for k in ("pred_dist_m", "pred_rel_depth", "pred_tip_z_m", "eye_z_pred_m", "motion_sigma_m", "target_z_m"):
         rec[k] = np.nan
     return rec
 

@@ -1,13 +1,13 @@
 """The control step: supervisor + targeting law + safety envelope + Ruckig, once per control cycle.
 
-``Controller(cfg).step(now_ns, est_rec, fb_rec, op_cmd, out_rec)`` reads the newest estimate
+``Controller(ControllerParams.from_config(cfg)).step(now_ns, est_rec, fb_rec, op_cmd, out_rec)`` reads the newest estimate
 (``retinject.vocab.estimate.ESTIMATE_DTYPE``, 0-d record), the drive feedback (``FEEDBACK_DTYPE``) and an operator
 ``Command`` and writes one ``COMMAND_DTYPE`` record. It does no I/O, never raises for faults (they are
 states and reasons) and allocates nothing that survives the cycle (see ``tests/test_control_alloc.py``).
 
 Targeting (``control.method``):
   * ``virtual_layer``: each new estimate gives the tip and the ILM/RPE at its A-scan; the controller
-    computes ``L_target = ilm + p (rpe - ilm)`` with its own ``p`` and drives with paper eq. 3
+    computes ``L_target = ilm + p (rpe - ilm)`` (``retinject.vocab.estimate.target_layer_z``) with its own ``p`` and drives with paper eq. 3
     (``law.virtual_layer_speed``) on the *predicted* distance (latency compensation);
   * ``fixed_point``: the target point is computed once from the estimate at START and turned into a
     travel along the needle axis; the needle advances at ``v_max`` until the robot has travelled that
@@ -50,13 +50,15 @@ from __future__ import annotations
 import math
 import struct
 
-from retinject.vocab.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID
+from retinject.vocab.estimate import (ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID,
+                                      target_layer_z)
 from retinject.vocab.states import Command, Reason, Refusal, State
 
 from . import law
 from .envelope import Envelope
 from .latency import FeedbackRing
 from .following import MotionSupervisor
+from .params import ControllerParams
 from retinject.vocab.records import (
     COMMAND_DTYPE,
     CF_BACKOFF,
@@ -104,6 +106,7 @@ _R_WRONG_STATE, _R_DRIVES, _R_ESTIMATE, _R_TRANSITION = (int(Refusal.WRONG_STATE
                                                          int(Refusal.NO_FRESH_ESTIMATE), int(Refusal.TRANSITION))
 _HOMING = int(State.HOMING)
 _RESET = int(Command.RESET)
+_START = int(Command.START)
 _P_NONE, _P_INFUSE, _P_STOP = int(PumpCmd.NONE), int(PumpCmd.INFUSE), int(PumpCmd.STOP)
 _PS_INFUSING, _PS_DONE, _PS_FAULT = int(PumpState.INFUSING), int(PumpState.DONE), int(PumpState.FAULT)
 _MC_STATES = frozenset({_APPROACH, _INSERT, _PAUSED, _HOLD, _INJECT, _INJECTED, _RETRACT})
@@ -113,64 +116,92 @@ _R_MOTION = int(Reason.MOTION_MISMATCH)
 _MO_VALID, _MO_READY = int(MO_VALID), int(MO_READY)
 
 
-class Controller:
-    """One insertion's control. ``cfg``: ``retinject.config.Config``; ``frame_period_s``: the OCT frame
-    period the estimate-age limit is counted in (default ``cfg.sim.frame_period``)."""
+class _Cycle:
+    """What the phases of one ``Controller.step`` hand on to the next (SI; slots: cheap attribute access)."""
 
-    def __init__(self, cfg, geom=None, frame_period_s: float | None = None) -> None:
-        c, sf = cfg.control, cfg.safety
-        self.cfg = cfg
-        self.geom = geom
+    __slots__ = ("s", "z", "drives_ok", "drive_reason", "pump_state", "overruns", "fb_finite", "not_following", "m_ok",
+                 "m_lead", "v_lead", "m_now", "age_ns", "tip", "ilm", "dist", "rel", "thick", "rpe_gap", "tv", "tvz",
+                 "pump_cmd", "travel", "m_var", "eye_z", "v0", "v1")
+
+    def __init__(self) -> None:
+        self.s = self.z = 0.0
+        self.drives_ok = self.drive_reason = self.pump_state = self.overruns = 0
+        self.fb_finite = self.not_following = self.m_ok = False
+        self.m_lead = self.v_lead = self.m_now = 0.0
+        self.age_ns = -1
+        self.tip = self.ilm = self.dist = self.rel = self.thick = self.rpe_gap = _NAN
+        self.tv = self.tvz = 0.0
+        self.pump_cmd = _P_NONE
+        self.travel = 0.0
+        self.m_var = self.eye_z = _NAN
+        self.v0 = self.v1 = 0.0
+
+
+class Controller:
+    """One insertion's control, from its own parameter record (``rt.control.params.ControllerParams``,
+    ``ControllerParams.from_config(cfg, frame_period_ns)``); ``Controller.from_config(cfg)`` for short."""
+
+    def __init__(self, params: ControllerParams) -> None:
+        if not isinstance(params, ControllerParams):
+            raise TypeError("Controller takes a ControllerParams record (ControllerParams.from_config(cfg) or "
+                            f"Controller.from_config(cfg)), got {type(params).__name__}")
+        c, sf = params, params.envelope
+        self.params = params
         self.rate_hz = float(c.rate_hz)
         self.dt_ns = int(round(1e9 / self.rate_hz))
         self.dt = self.dt_ns * 1e-9
         self.fixed_point = c.method == "fixed_point"
+        self.e_ilm = self.e_thick = _NAN
         self.p = float(c.target_p)
-        self.v_max = float(c.v_max)
-        self.v_min = float(c.v_min)
+        self.v_max = float(c.v_max_m_s)
+        self.v_min = float(c.v_min_m_s)
         self.alpha = float(c.alpha)
-        self.a_max = float(c.a_max)
-        self.j_max = float(c.j_max)
+        self.a_max = float(c.a_max_m_s2)
+        self.j_max = float(c.j_max_m_s3)
         self.latcomp = bool(c.latency_compensation)
         self.compression = bool(c.compression_prediction)
         self.hold_ns = int(round(c.hold_s * 1e9))
         self.hold_gain = float(c.hold_gain)
-        self.hold_tol = float(c.hold_tolerance)
-        self.hold_deadband = float(c.hold_deadband)
-        self.hold_v_max = min(float(c.hold_v_max), float(sf.v_limit))
+        self.hold_tol = float(c.hold_tolerance_m)
+        self.hold_deadband = float(c.hold_deadband_m)
+        self.hold_v_max = min(float(c.hold_v_max_m_s), float(sf.v_limit_m_s))
         self.auto_inject = bool(c.auto_inject)
         self.auto_start = bool(c.auto_start)
         self.auto_retract = bool(c.auto_retract)
-        self.retract_dist = float(c.retract)
-        self.retract_speed = min(float(c.retract_speed), float(sf.v_limit))
+        self.retract_dist = float(c.retract_m)
+        self.retract_speed = min(float(c.retract_speed_m_s), float(sf.v_limit_m_s))
         self.mc = bool(c.motion_compensation)
         self.mc_gain = float(c.mc_gain)
-        self.mc_lead_ns = int(round(float(cfg.motion.lead) * 1e9))
+        self.mc_lead_ns = int(round(float(c.mc_lead_s) * 1e9))
         self.mc_lead = self.mc_lead_ns * 1e-9
         self.mc_a_budget = 0.6 * self.a_max  # of the Z axis's acceleration limit, for the oscillators
-        self.mc_v_budget = 0.5 * float(sf.v_limit)
-        self.mc_start_margin_ns = 0  # (set below, two frame periods: START needs the model good for that long)
-        self.min_conf = float(sf.min_confidence)
-        self.backoff_dist = float(sf.backoff)
-        self.max_eye_jump = float(sf.max_eye_jump)
-        self.sin_a = math.sin(math.radians(cfg.robot.insertion_angle_deg))
-        fp = float(cfg.sim.frame_period if frame_period_s is None else frame_period_s)
+        self.mc_v_budget = 0.5 * float(sf.v_limit_m_s)
+        self.min_conf = float(c.min_confidence)
+        self.backoff_dist = float(c.backoff_m)
+        self.max_eye_jump = float(c.max_eye_jump_m)
+        self.sin_a = math.sin(math.radians(c.insertion_angle_deg))
+        fp = c.frame_period_ns * 1e-9
         self.frame_period_s = fp
-        self.env = Envelope(cfg, fp)
-        self.mc_start_margin_ns = int(2.0 * fp * 1e9)
-        pump = cfg.pump
+        self.env = Envelope(sf, fp)
+        self.mc_start_margin_ns = int(2.0 * fp * 1e9)  # START needs the motion model good for two frame periods
         # injection must finish within 1.5x its nominal time plus the pump timeout, else PUMP_FAULT
-        self.inject_timeout_ns = int((1.5 * pump.volume_ul / pump.rate_ul_min * 60.0 + 2.0 * pump.timeout_s) * 1e9)
-        self.pump_start_timeout_ns = int(2.0 * pump.timeout_s * 1e9 + 0.5e9)
+        self.inject_timeout_ns = int((1.5 * c.pump_volume_ul / c.pump_rate_ul_min * 60.0 + 2.0 * c.pump_timeout_s) * 1e9)
+        self.pump_start_timeout_ns = int(2.0 * c.pump_timeout_s * 1e9 + 0.5e9)
         n = int(math.ceil((sf.max_estimate_age_frames + 2.0) * fp * self.rate_hz)) + 16
         self.ring = FeedbackRing(n)
-        self.smoother = VelocitySmoother(self.dt, float(sf.v_limit), self.a_max, self.j_max)
+        self.smoother = VelocitySmoother(self.dt, float(sf.v_limit_m_s), self.a_max, self.j_max)
         self.sup = Supervisor()
-        self.motion = MotionSupervisor(float(sf.max_motion_error), float(sf.motion_lag_ms) * 1e-3)
+        self.motion = MotionSupervisor(float(c.max_motion_error_m), float(c.motion_lag_s))
         self._est_obj = self._fb_obj = self._out_obj = None
         self._est_mv = self._fb_mv = self._out_mv = None
         self.p0 = self.p
+        self._c = _Cycle()
         self.reset(0)
+
+    @classmethod
+    def from_config(cls, cfg, frame_period_ns: int | None = None) -> Controller:
+        """``Controller(ControllerParams.from_config(cfg, frame_period_ns))``."""
+        return cls(ControllerParams.from_config(cfg, frame_period_ns))
 
     # ------------------------------------------------------------------ state
     def reset(self, now_ns: int) -> None:
@@ -204,6 +235,7 @@ class Controller:
         self.e_seq = -1
         self.e_tacq = 0
         self.e_tip = self.e_ilm = self.e_rpe = self.e_thick = _NAN
+        self.e_target = _NAN  # L_target of the estimate in use (target_layer_z with p; kept when p changes)
         self.e_sacq = self.e_zacq = 0.0
         self.e_med = _NAN
         self.e_med_vel = 0.0
@@ -270,6 +302,16 @@ class Controller:
         return True
 
     @property
+    def p(self) -> float:
+        """The target relative depth of this insertion (0 ILM, 1 RPE)."""
+        return self._p
+
+    @p.setter
+    def p(self, value: float) -> None:
+        self._p = float(value)
+        self.e_target = target_layer_z(self.e_ilm, self.e_thick, self._p)  # (NaN without an estimate)
+
+    @property
     def state(self) -> State:
         return State(self.sup.state)
 
@@ -299,7 +341,7 @@ class Controller:
             self.invalid_count = 0
             s_acq, z_acq, _ = self.ring.interp(tacq)
             thick = rpe - ilm
-            L = ilm + self.p * thick
+            L = target_layer_z(ilm, thick, self.p)
             if self.compression and self.has_est:
                 dtip = tip - self.prev_tip
                 if dtip > 10e-6 or dtip < -10e-6:
@@ -322,6 +364,7 @@ class Controller:
             self.e_ilm = ilm
             self.e_rpe = rpe
             self.e_thick = thick
+            self.e_target = L
             self.e_sacq = s_acq if s_acq == s_acq else 0.0
             self.e_zacq = z_acq if z_acq == z_acq else 0.0
             self.has_est = True
@@ -459,7 +502,7 @@ class Controller:
         self.contacted = False
         self.eye_jump = False
         if self.fixed_point:
-            L = self.e_ilm + self.p * self.e_thick
+            L = target_layer_z(self.e_ilm, self.e_thick, self.p)
             self.s_goal = self.e_sacq + (L - self.e_tip) / self.sin_a
         self.z_mc0 = z
         self.med0 = self.e_med
@@ -487,7 +530,46 @@ class Controller:
         ``op_p``: a new target relative depth that comes with a START (NaN: keep the current one).
 
         The records are bound (raw-buffer views cached) on the first call with a new record object; a
-        record of the wrong dtype is a wiring error and raises TypeError there, before any state changes."""
+        record of the wrong dtype is a wiring error and raises TypeError there, before any state changes.
+
+        The phases, in order (each reads what the ones before it left in this cycle's ``_Cycle`` record):
+        read (feedback, estimate) -> predict -> operator command -> supervisor and law -> safety envelope ->
+        actuate (motion compensation, speed limit, smoothing) -> write (the command record)."""
+        if fb_rec is not self._fb_obj or est_rec is not self._est_obj or out_rec is not self._out_obj:
+            self._bind(est_rec, fb_rec, out_rec)
+        self.cycle += 1
+        c = self._c
+        flags = _read(self, c, est_rec, fb_rec, now_ns)
+        flags |= _predict(self, c, now_ns)
+        refused = 0
+        if op_cmd:
+            refused = self._operator(c, op_cmd, now_ns, op_reason, op_p)
+            if refused:
+                flags |= CF_REFUSED
+        flags |= _law(self, c, now_ns)
+        flags |= _guard(self, c, now_ns)
+        flags |= _actuate(self, c, now_ns)
+        # write: the command record of this cycle
+        st = self.sup.state
+        if self.contacted and c.s - self.s_contact > -RESET_CLEARANCE_M:
+            flags |= CF_IN_TISSUE
+        if self.await_arm:
+            flags |= CF_AWAIT_ARM
+        sm = self.smoother
+        m_var = c.m_var
+        mv = self._out_mv
+        if mv is not None:
+            _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, self.sup.reason, c.v0, c.v1, sm.a0, sm.a1,
+                                  1 if st == _ESTOP else 0, c.pump_cmd, c.dist, c.rel, c.tip, c.age_ns, self.e_seq,
+                                  flags, refused, c.travel, c.tv, c.eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN,
+                                  self.e_target)
+        else:
+            out_rec[...] = (now_ns, self.cycle, st, self.sup.reason, c.v0, c.v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
+                            c.pump_cmd, c.dist, c.rel, c.tip, c.age_ns, self.e_seq, flags, refused, c.travel, c.tv,
+                            c.eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN, self.e_target)
+
+    def _bind(self, est_rec, fb_rec, out_rec) -> None:
+        """Cache the raw buffers of the three records (TypeError for a record of the wrong dtype)."""
         if fb_rec is not self._fb_obj:
             self._fb_mv = record_buffer(fb_rec, FEEDBACK_DTYPE, False)
             self._fb_obj = fb_rec
@@ -497,10 +579,11 @@ class Controller:
         if out_rec is not self._out_obj:
             self._out_mv = record_buffer(out_rec, COMMAND_DTYPE, True)
             self._out_obj = out_rec
-        self.cycle += 1
-        sup = self.sup
-        env = self.env
-        flags = 0
+
+    def _read(self, c, est_rec, fb_rec, now_ns: int) -> int:
+        """Drive feedback: travel and Z (the last finite ones when this is not finite) into the latency ring;
+        motion supervision (did the last set-points move the needle? a fault only through the envelope); the
+        newest estimate (read in full only when its frame_seq changed) and its motion model."""
         mv = self._fb_mv
         t_fb, s, vs, z, vz, drives_ok, drive_reason, pump_state, pump_vol, overruns = (
             _FB_STRUCT.unpack_from(mv) if mv is not None else fb_rec.item())
@@ -513,44 +596,54 @@ class Controller:
             z = ring._z[ring._head]
         else:
             s = z = 0.0
-        # motion supervision: did the last set-points move the needle? (a fault only through the envelope below)
-        not_following = self.motion.check(now_ns, s, z, fb_finite and drives_ok != 0)
-        self.last_s = s
-
-        # newest estimate (full read only when its frame_seq changed)
+        c.not_following = self.motion.check(now_ns, s, z, fb_finite and drives_ok != 0)
+        self.last_s = c.s = s
+        c.z = z
+        c.fb_finite = fb_finite
+        c.drives_ok = drives_ok
+        c.drive_reason = drive_reason
+        c.pump_state = pump_state
+        c.overruns = overruns
         mv = self._est_mv
         seq = _INT64.unpack_from(mv, _SEQ_OFF)[0] if mv is not None else int(est_rec["frame_seq"])
         if seq != self.last_seq:
             self.last_seq = seq
-            flags |= CF_NEW_ESTIMATE
             et = _EST_STRUCT.unpack_from(mv) if mv is not None else est_rec.item()
             if self.mc:
                 self._take_motion(et)
             if not self._take_estimate(et, now_ns):
-                flags |= CF_ESTIMATE_INVALID
-        elif self.invalid_count:
-            flags |= CF_ESTIMATE_INVALID
+                return CF_NEW_ESTIMATE | CF_ESTIMATE_INVALID
+            return CF_NEW_ESTIMATE
+        if self.invalid_count:
+            return CF_ESTIMATE_INVALID
+        return 0
 
+    def _predict(self, c, now_ns: int) -> int:
+        """Where the tip is now relative to the layers: the estimate moved on by the travel since its acquisition
+        (latency compensation), the layer by the learnt compression and by the retina's predicted motion."""
+        flags = 0
         # the retina's predicted motion (offset and velocity at now + lead; now to first order: the lead is ms)
-        m_ok = self.mc and self.m_valid
+        m_ok = c.m_ok = self.mc and self.m_valid
         if m_ok:
             m_lead, v_lead = self._motion_eval(now_ns + self.mc_lead_ns)
             m_now = m_lead - v_lead * self.mc_lead
         else:
             m_lead = v_lead = m_now = 0.0
-
-        # prediction of where the tip is now relative to the layers
+        c.m_lead = m_lead
+        c.v_lead = v_lead
+        c.m_now = m_now
         if self.has_est:
-            age_ns = now_ns - self.e_tacq
+            s = c.s
+            c.age_ns = now_ns - self.e_tacq
             if self.latcomp:
-                d_tip = (s - self.e_sacq) * self.sin_a + (z - self.e_zacq)
-                flags |= CF_PREDICTED
+                d_tip = (s - self.e_sacq) * self.sin_a + (c.z - self.e_zacq)
+                flags = CF_PREDICTED
             else:
                 d_tip = 0.0
             tip = self.e_tip + d_tip
             ilm = self.e_ilm
             thick = self.e_thick
-            L = ilm + self.p * thick
+            L = self.e_target  # target_layer_z(ilm, thick, p)
             if self.compression:
                 L += self.k_comp * d_tip
             rpe = self.e_rpe
@@ -563,87 +656,78 @@ class Controller:
                 ilm += dm
                 L += dm
                 rpe += dm
-            dist = L - tip
-            rel = (tip - ilm) / thick
-            rpe_gap = rpe - tip
+            c.tip = tip
+            c.ilm = ilm
+            c.thick = thick
+            c.dist = L - tip
+            c.rel = (tip - ilm) / thick
+            c.rpe_gap = rpe - tip
         else:
-            age_ns = -1
-            tip = dist = rel = thick = _NAN
-            rpe_gap = _NAN
+            c.age_ns = -1
+            c.tip = c.dist = c.rel = c.thick = c.rpe_gap = _NAN
+        return flags
 
-        # operator command
-        refused = 0
-        if op_cmd:
-            p_old = self.p
-            if op_cmd == Command.START and op_p == op_p and 0.0 < op_p < 1.0 and sup.state == _IDLE:
-                self.p = op_p  # the target of this insertion (restored below if START is refused)
-            if self._command(op_cmd, now_ns, s, z, drives_ok, age_ns, op_reason):
-                self.refusal = 0
-            else:
-                self.p = p_old
-                refused = op_cmd
-                self.last_refused = op_cmd
-                self.refused_count += 1
-                flags |= CF_REFUSED
+    def _operator(self, c, op_cmd: int, now_ns: int, op_reason: int, op_p: float) -> int:
+        """Apply an operator command; the command when it was refused (``self.refusal`` says why), else 0."""
+        p_old = self.p
+        if op_cmd == _START and op_p == op_p and 0.0 < op_p < 1.0 and self.sup.state == _IDLE:
+            self.p = op_p  # the target of this insertion (restored below if START is refused)
+        if self._command(op_cmd, now_ns, c.s, c.z, c.drives_ok, c.age_ns, op_reason):
+            self.refusal = 0
+            return 0
+        self.p = p_old
+        self.last_refused = op_cmd
+        self.refused_count += 1
+        return op_cmd
 
-        # supervisor automatic transitions + targeting law
+    def _law(self, c, now_ns: int) -> int:
+        """The supervisor's automatic transitions and the targeting law of the state: the target insertion speed
+        and the pump level of this cycle (``c.tv``, ``c.pump_cmd``)."""
+        sup = self.sup
         st = sup.state
+        s = c.s
+        drives_ok = c.drives_ok
+        flags = 0
         tv = 0.0
         pump_cmd = _P_NONE
         if st == _INIT:
-            if drives_ok and fb_finite and not self.await_arm:
+            if drives_ok and c.fb_finite and not self.await_arm:
                 if not self.home_set:
                     self.home_set = True
                     self.s_home = s
-                    self.z_home = z
+                    self.z_home = c.z
                 sup.go(_IDLE, int(Reason.DRIVES_READY), now_ns)
         elif st == _HOMING:
             pump_cmd = _P_STOP
-            rem = s - self.s_home
-            brake = law.braking_distance(self.smoother.v0, self.a_max, self.j_max, self.smoother.a0)
-            if rem > brake and rem > HOME_TOL_M:
-                tv = -self.retract_speed
-            elif rem < -brake and rem < -HOME_TOL_M:
-                tv = self.retract_speed
-            ez = self.z_home - z
-            if ez > HOME_TOL_M or ez < -HOME_TOL_M:
-                tvz = 2.0 * ez
-                lim = self.retract_speed
-                tvz = lim if tvz > lim else (-lim if tvz < -lim else tvz)
-            else:
-                tvz = 0.0
-            self.home_tvz = tvz
-            if tv == 0.0 and tvz == 0.0 and -HOME_TOL_M - brake <= rem <= HOME_TOL_M + brake and self.smoother.at_rest(True):
-                self._forget_insertion()
-                self.await_arm = True
-                sup.go(_INIT, int(Reason.HOMED), now_ns)
+            tv = self._homing(now_ns, s, c.z)
         elif st == _IDLE:
             if self.auto_start:
-                self._start(now_ns, s, z, drives_ok, age_ns, int(Reason.OPERATOR_START))
+                self._start(now_ns, s, c.z, drives_ok, c.age_ns, int(Reason.OPERATOR_START))
         elif st == _APPROACH or st == _INSERT:
+            rel = c.rel
             if not self.contacted and rel >= 0.0:
                 self.contacted = True
-                self.s_contact = s - (tip - ilm) / self.sin_a
+                self.s_contact = s - (c.tip - c.ilm) / self.sin_a
                 if st == _APPROACH:
                     sup.go(_INSERT, int(Reason.ILM_CONTACT), now_ns)
             if self.fixed_point:
                 tv = law.fixed_point_speed(self.s_goal - s, self.smoother.v0, self.v_max, self.a_max, self.j_max, self.smoother.a0)
                 if tv == 0.0:
                     sup.go(_HOLD, int(Reason.TARGET_REACHED), now_ns)
-            elif sup.state == _INSERT and law.arrived(dist, thick, self.alpha):
+            elif sup.state == _INSERT and law.arrived(c.dist, c.thick, self.alpha):
                 sup.go(_HOLD, int(Reason.TARGET_REACHED), now_ns)
             else:
-                tv = law.virtual_layer_speed(dist, thick, rel, self.v_max, self.v_min, self.alpha)
+                tv = law.virtual_layer_speed(c.dist, c.thick, rel, self.v_max, self.v_min, self.alpha)
         elif st in _HOLDING:
             if self.fixed_point:
                 err_axis = self.s_goal - s
             else:
-                err_axis = dist / self.sin_a
+                err_axis = c.dist / self.sin_a
             tv = law.hold_speed(err_axis, self.hold_gain, self.hold_v_max, self.hold_deadband / self.sin_a)
             err_ax = err_axis * self.sin_a
             settled = -self.hold_tol <= err_ax <= self.hold_tol
             if settled:
-                flags |= CF_HOLD_SETTLED
+                flags = CF_HOLD_SETTLED
             if st == _HOLD:
                 if self.auto_inject and settled and now_ns - sup.since_ns >= self.hold_ns:
                     self.pump_seen = False
@@ -651,6 +735,7 @@ class Controller:
                     pump_cmd = _P_INFUSE
             elif st == _INJECT:
                 pump_cmd = _P_INFUSE
+                pump_state = c.pump_state
                 if pump_state == _PS_INFUSING:
                     self.pump_seen = True
                 elif pump_state == _PS_DONE and self.pump_seen:
@@ -676,16 +761,53 @@ class Controller:
                 sup.go(_DONE, int(Reason.RETRACT_DONE), now_ns)
         elif st == _STOPPING or st == _FAULT or st == _ESTOP or st == _STOPPED:
             pump_cmd = _P_STOP
+        c.tv = tv
+        c.pump_cmd = pump_cmd
+        return flags
 
-        # safety envelope, every cycle, independent of the law
+    def _homing(self, now_ns: int, s: float, z: float) -> float:
+        """HOMING: the insertion speed back to the start pose (the Z speed into ``home_tvz``); INIT when there."""
+        tv = 0.0
+        rem = s - self.s_home
+        brake = law.braking_distance(self.smoother.v0, self.a_max, self.j_max, self.smoother.a0)
+        if rem > brake and rem > HOME_TOL_M:
+            tv = -self.retract_speed
+        elif rem < -brake and rem < -HOME_TOL_M:
+            tv = self.retract_speed
+        ez = self.z_home - z
+        if ez > HOME_TOL_M or ez < -HOME_TOL_M:
+            tvz = 2.0 * ez
+            lim = self.retract_speed
+            tvz = lim if tvz > lim else (-lim if tvz < -lim else tvz)
+        else:
+            tvz = 0.0
+        self.home_tvz = tvz
+        if tv == 0.0 and tvz == 0.0 and -HOME_TOL_M - brake <= rem <= HOME_TOL_M + brake and self.smoother.at_rest(True):
+            self._forget_insertion()
+            self.await_arm = True
+            self.sup.go(_INIT, int(Reason.HOMED), now_ns)
+        return tv
+
+    def _guard(self, c, now_ns: int) -> int:
+        """The safety envelope, every cycle, independent of the law: a violation stops (jerk-limited, backing
+        off where the rule says so); while stopping, the back-off and the end of the stop."""
+        sup = self.sup
+        env = self.env
         st = sup.state
+        s = c.s
+        rel = c.rel
+        rpe_gap = c.rpe_gap
+        drives_ok = c.drives_ok
+        fb_finite = c.fb_finite
+        flags = 0
         travel = s - self.s_contact if self.contacted else 0.0
+        c.travel = travel
         if self.contacted:
-            flags |= CF_CONTACTED
-        reason, back = env.check(st, drives_ok, drive_reason, fb_finite, overruns, self.has_est, age_ns,
-                                 self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
+            flags = CF_CONTACTED
+        reason, back = env.check(st, drives_ok, c.drive_reason, fb_finite, c.overruns, self.has_est,
+                                 c.age_ns, self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
                                  self.contacted, travel)
-        if not reason and not_following:
+        if not reason and c.not_following:
             reason, back = _R_MOTION, False
         m_var = _NAN
         if self.mc:
@@ -693,12 +815,13 @@ class Controller:
             if not reason:
                 reason = env.motion_check(st, m_var)
                 back = False
+        c.m_var = m_var
         if reason and st != _STOPPING and st != _FAULT and st != _ESTOP and st != _DONE and st != _INIT and st != _STOPPED:
             self._fault(reason, now_ns, s, back)
-            pump_cmd = _P_STOP
+            c.pump_cmd = _P_STOP
         st = sup.state
         if st == _STOPPING or st == _FAULT or st == _STOPPED:
-            pump_cmd = _P_STOP
+            c.pump_cmd = _P_STOP
             if drives_ok and fb_finite and not self.backoff and self.has_est and self.contacted and self.smoother.at_rest(True):
                 r2 = env.depth_violated(rel, rpe_gap)
                 if r2 and self.backoff_dist > 0.0:  # still (or again) deeper than allowed once at rest: back off again
@@ -714,36 +837,44 @@ class Controller:
                     tv = -self.retract_speed
                 else:
                     self.backoff = False
+            c.tv = tv
             if st == _STOPPING and not self.backoff and self.smoother.at_rest():
                 # at rest: FAULT when the stop's reason is a fault, else STOPPED (nothing failed)
                 sup.go(_FAULT if self.stop_reason >= 32 else _STOPPED, self.stop_reason, now_ns)
         elif st == _ESTOP:
-            tv = 0.0
-            pump_cmd = _P_STOP
+            c.tv = 0.0
+            c.pump_cmd = _P_STOP
         elif st == _PAUSED or st == _DONE or st == _IDLE or st == _INIT:
-            tv = 0.0
+            c.tv = 0.0
+        return flags
 
-        # axial motion compensation (second DoF); HOMING brings Z back to the start pose
-        tvz = self.home_tvz if st == _HOMING else 0.0  # HOMING brings Z back to the start pose
+    def _actuate(self, c, now_ns: int) -> int:
+        """The Z speed (axial motion compensation, the second DoF, while it is on; HOMING brings Z back to the
+        start pose), the speed limit (envelope rule 6) and Ruckig smoothing of both speeds, as many periods as
+        passed."""
+        st = self.sup.state
+        tvz = self.home_tvz if st == _HOMING else 0.0
+        flags = 0
         eye_z = _NAN
-        if m_ok and self.m_start == self.m_start:
+        if c.m_ok and self.m_start == self.m_start:
+            m_now = c.m_now
             eye_z = m_now - self.m_start
             if st in _MC_STATES:
-                z_goal = self.z_mc0 + (m_lead - self.m_start)
-                tvz = v_lead + self.mc_gain * (z_goal - z)
-                flags |= CF_MOTION_COMP
-
-        # speed limit (rule 6) and smoothing
-        c = env.clamp(tv)
-        if c != tv:
+                z_goal = self.z_mc0 + (c.m_lead - self.m_start)
+                tvz = c.v_lead + self.mc_gain * (z_goal - c.z)
+                flags = CF_MOTION_COMP
+        c.eye_z = eye_z
+        env = self.env
+        lim = env.v_limit  # (Envelope.clamp, inlined: two calls fewer per cycle)
+        tv = c.tv
+        if not -lim <= tv <= lim:  # (NaN too, as Envelope.clamp's caller counted it)
             flags |= CF_SPEED_CLAMPED
             self.clamp_count += 1
-            tv = c
-        c = env.clamp(tvz)
-        if c != tvz:
+            tv = c.tv = lim if tv > lim else (-lim if tv < -lim else tv)
+        if not -lim <= tvz <= lim:  # (NaN too, as Envelope.clamp's caller counted it)
             flags |= CF_SPEED_CLAMPED
             self.clamp_count += 1
-            tvz = c
+            tvz = lim if tvz > lim else (-lim if tvz < -lim else tvz)
         sm = self.smoother
         # the set-points follow the time that passed: after a late cycle (missed periods: host pause, overrun
         # storm) the smoother steps once per elapsed period, so that a stop decelerates at a_max in real time and
@@ -760,31 +891,27 @@ class Controller:
         while ok and m > 1:
             ok = sm.update(tv, tvz)
             m -= 1
+        st = self.sup.state
         if not ok:
             flags |= CF_RUCKIG_FALLBACK
             self.ruckig_errors += 1
             if st != _STOPPING and st != _FAULT and st != _ESTOP and st != _STOPPED:
-                self._fault(int(Reason.RUCKIG_ERROR), now_ns, s, False)
+                self._fault(int(Reason.RUCKIG_ERROR), now_ns, c.s, False)
         v0 = sm.v0
         v1 = sm.v1
-        lim = env.v_limit
         if v0 > lim or v0 < -lim or v1 > lim or v1 < -lim:
             flags |= CF_SPEED_CLAMPED
             self.clamp_count += 1
             v0 = env.clamp(v0)
             v1 = env.clamp(v1)
-        st = sup.state
+        st = self.sup.state
         self.motion.sent(v0, v1, st != _INIT and st != _ESTOP)
-        if self.contacted and s - self.s_contact > -RESET_CLEARANCE_M:
-            flags |= CF_IN_TISSUE
-        if self.await_arm:
-            flags |= CF_AWAIT_ARM
-        mv = self._out_mv
-        if mv is not None:
-            _OUT_STRUCT.pack_into(mv, 0, now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
-                                  pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv,
-                            eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN)
-        else:
-            out_rec[...] = (now_ns, self.cycle, st, sup.reason, v0, v1, sm.a0, sm.a1, 1 if st == _ESTOP else 0,
-                            pump_cmd, dist, rel, tip, age_ns, self.e_seq, flags, refused, travel, tv,
-                            eye_z, math.sqrt(m_var) if m_var >= 0.0 else _NAN)
+        c.v0 = v0
+        c.v1 = v1
+        return flags
+
+
+# the phases called as plain functions: a method lookup on the controller (an instance with ~120 attributes) costs
+# ~50 ns more per call than a global's, measured on this machine (the cycle's median is ~8 us)
+_read, _predict, _law, _guard, _actuate = (Controller._read, Controller._predict, Controller._law, Controller._guard,
+                                           Controller._actuate)

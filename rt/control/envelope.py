@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from retinject.vocab.states import Reason, State
 
+from .params import EnvelopeParams
 from .supervisor import IMAGE_GUIDED, IN_TISSUE
 
 _R_DRIVE = int(Reason.DRIVE_FAULT)
@@ -41,22 +42,25 @@ _INIT = int(State.INIT)
 
 
 class Envelope:
-    """Limits from ``cfg.safety`` (SI) and the frame period (s) that the age limit is counted in."""
+    """Limits from an ``EnvelopeParams`` record (``rt.control.params``, SI) and the frame period (s) that the
+    estimate-age limit is counted in."""
 
-    def __init__(self, cfg, frame_period_s: float) -> None:
-        sf = cfg.safety
+    def __init__(self, params: EnvelopeParams, frame_period_s: float) -> None:
+        if not isinstance(params, EnvelopeParams):
+            raise TypeError(f"Envelope takes an EnvelopeParams record (EnvelopeParams.from_config(cfg)), got {type(params).__name__}")
         if not (frame_period_s > 0):
             raise ValueError(f"frame period must be positive, got {frame_period_s!r} s")
+        sf = params
         self.max_age_ns = int(round(sf.max_estimate_age_frames * frame_period_s * 1e9))
         self.max_invalid = int(sf.max_invalid_frames)
         self.max_rel_depth = float(sf.max_rel_depth)
-        self.min_rpe_distance = float(sf.min_rpe_distance)
-        self.max_insertion = float(sf.max_insertion)
-        self.v_limit = float(sf.v_limit)
+        self.min_rpe_distance = float(sf.min_rpe_distance_m)
+        self.max_insertion = float(sf.max_insertion_m)
+        self.v_limit = float(sf.v_limit_m_s)
         self.max_overruns = int(sf.max_overruns_per_s)
         self.min_tip_conf = float(sf.min_tip_confidence)
         self.min_layer_conf = float(sf.min_layer_confidence)
-        self.max_motion_var = float(sf.max_motion_sigma) ** 2
+        self.max_motion_var = float(sf.max_motion_sigma_m) ** 2
 
     def trusted(self, tip_conf: float, ilm_conf: float, rpe_conf: float) -> bool:
         """True if the estimate's tip and layers are confident enough to steer by (False for NaN); an untrusted
