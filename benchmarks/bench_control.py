@@ -5,7 +5,7 @@ Runs whole simulated insertions (default eye, 500 Hz, 9 Hz estimates) and times 
 lockstep harness (simulation in the same process: the pessimistic case for caches), and replayed alone
 from the recorded inputs (the control process's situation), hot and with a 0.5 ms sleep between steps.
 Prints the median / p99 / max in us, the allocation check, and with ``--compare`` the latency-compensation table
-of ``rt.closed_loop``. ``--json``: one JSON object on the last line.
+of ``retinject.harness.trials``. ``--json``: one JSON object on the last line.
 
     .venv/bin/python benchmarks/bench_control.py [--trials 3] [--compare] [--json]
 """
@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rt.closed_loop import compare, make_trial, sim_config  # noqa: E402
+from retinject.harness.trials import compare, make_trial, sim_config  # noqa: E402
 from retinject.vocab.states import State  # noqa: E402
 
 
@@ -89,7 +89,7 @@ def replay_steps(trials: int = 2, sleep_s: float = 0.0):
 
         ctl.step = rec
         lp.run(40.0, until_state=State.DONE, record=False)
-        c2 = Controller(cfg, frame_period_s=0.115)
+        c2 = Controller.from_config(cfg, 115_000_000)
         est, fb, out = empty_estimate(), empty_feedback(), empty_command()
         us = np.zeros(n[0], np.int64)
         pc = time.perf_counter_ns

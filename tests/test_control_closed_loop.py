@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from rt.closed_loop import LATENCY_MODELS, main, make_trial, rigid_trial, sim_config
+from retinject.harness import LATENCY_MODELS, make_trial, rigid_trial, sim_config
+from retinject.harness.trials import main
 from retinject.vocab.states import Command as C
 from retinject.vocab.states import State as S
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from rt.closed_loop import make_trial, rigid_trial, sim_config
+from retinject.harness import make_trial, rigid_trial, sim_config
 from retinject.vocab.states import State as S
 
 DT = 0.002

@@ -1,7 +1,7 @@
 """Supervisor: every operator command in every state, allowed and refused, on the real controller."""
 import pytest
 
-from rt.closed_loop import rigid_trial, sim_config
+from retinject.harness import rigid_trial, sim_config
 from retinject.vocab.records import CF_REFUSED
 from rt.control.supervisor import Supervisor, command_allowed, transition_allowed
 from retinject.vocab.states import Command as C

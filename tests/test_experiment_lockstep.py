@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from retinject.experiments.lockstep import (
-    CanRobot,
     TrialError,
     TrialSpec,
     frame_errors,
@@ -15,7 +14,9 @@ from retinject.experiments.lockstep import (
     run_trial,
     trial_config,
 )
+from retinject.harness import CanRobot
 from retinject.vocab.estimate import empty_estimate
+from rt.kinematics import Kinematics
 
 # a short insertion: small injection volume and hold, so a whole trial takes a few simulated seconds
 SHORT = {"pump.volume_ul": 5.0, "control.hold_s": 0.5}
@@ -28,13 +29,16 @@ def _strip(r: dict) -> dict:
 def test_can_robot_moves_along_the_needle_axis():
     cfg = trial_config(TrialSpec(seed=0))
     rob = CanRobot(cfg)
+    kin = Kinematics.from_config(cfg)
     try:
         rob.reset(np.zeros(3))
-        fb = np.zeros((), dtype=__import__("retinject.vocab.records", fromlist=["FEEDBACK_DTYPE"]).FEEDBACK_DTYPE)
+        vel = kin.axis_velocity(0.2e-3, 0.0, np.zeros(3))
         for _ in range(500):  # 1 s at 500 Hz, 0.2 mm/s along the axis
-            rob.command(0.2e-3, 0.0, False)
+            rob.command(vel, False)
             rob.step(0.002)
-        rob.fill_feedback(fb, 0)
+        f = rob.feedback()
+        s_m, _ = kin.insertion_of_axes(f.pos_m)
+        fb = {"s_m": s_m, "drives_ok": int(f.ok)}
         tip = rob.tip_xyz()
         a = math.radians(cfg.robot.insertion_angle_deg)
         travel = float(np.hypot(tip[0], tip[2]))

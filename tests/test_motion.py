@@ -170,7 +170,7 @@ def test_world_randomize_motion_draws_per_eye():
 
 
 def test_uncertainty_bound_stops_the_insertion():
-    from rt.closed_loop import rigid_trial, sim_config
+    from retinject.harness import rigid_trial, sim_config
     from retinject.vocab.states import Reason, State
 
     br = lambda t: 40e-6 * math.sin(2 * math.pi * 0.3 * t)  # noqa: E731
@@ -190,7 +190,7 @@ def test_uncertainty_bound_stops_the_insertion():
 
 
 def test_start_waits_for_a_ready_model():
-    from rt.closed_loop import rigid_trial, sim_config
+    from retinject.harness import rigid_trial, sim_config
     from retinject.vocab.states import State
 
     cfg = sim_config({"control.motion_compensation": True, "motion.warmup_s": 3.0})

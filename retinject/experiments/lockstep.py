@@ -1,16 +1,11 @@
 """One insertion trial in lockstep on a simulated clock: the daemon's control, perception and simulation code,
 deterministic for a seed, as fast as the CPU allows.
 
-Per control period ``dt`` (``control.rate_hz``), in the daemon's order (``rt.closed_loop`` is the pattern):
-pump service (every 20 ms) -> the evaluation eye advances to now with the needle where the drives put it ->
-estimate source polled -> drive feedback -> ``Controller.step`` -> set-points to the robot -> the clock advances.
+The loop is the one lockstep harness (``retinject.harness.Lockstep``: the daemon's read -> update -> write
+control cycle per control period, in the daemon's order); this module chooses its parts and scores the trial:
 
-Pluggable parts (same interfaces as ``rt.closed_loop``):
-
-* robot ``CanRobot``: the real ``drivers.can.cia402_master.Cia402Master`` over an in-process python-can bus
-  (``drivers.can.localbus.LocalBus``, a channel of its own per trial) to ``drivers.can.drive_sim.SimDrive`` axes served by
-  ``DriveSimRunner.poll_once`` on the same simulated clock (start-up included). ``LagAxes`` (first-order lag
-  stage, ``rt.closed_loop``) is the cheap alternative (``robot="lag"``).
+* robot ``retinject.harness.CanRobot``: the real CiA 402 master over an in-process python-can bus to simulated
+  drives on the same simulated clock (start-up included); ``LagAxes`` is the cheap alternative (``robot="lag"``).
 * estimates ``PerceptionEstimates``: the scanner acquires back-to-back B5-scans (``SimWorld.acquire`` with the
   recorded tip history, so needle motion during the 115 ms acquisition is in the image); when a window has
   passed, the frame goes through the real ``rt.perception.Perception`` (ONNX segmenter + Numba geometry) and
@@ -18,167 +13,32 @@ Pluggable parts (same interfaces as ``rt.closed_loop``):
   measured wall time of ``Perception.process`` with ``processing_s=None``). A frame that completes while the
   previous one is still being processed waits; a newer one replaces it (never queue up), as in the daemon.
   ``labels="truth"`` replaces the segmenter by the renderer's exact labels (geometry still real).
-  ``TruthEstimates`` (``rt.closed_loop``) is the perception-free alternative (``estimates="truth"``).
+  ``retinject.harness.TruthEstimates`` is the perception-free alternative (``estimates="truth"``).
 
 The evaluation eye is a second ``Tissue`` with the world's parameters, advanced every control period, so the
 scores use the exact state at 500 Hz while the world's own tissue is only sampled at the slices' times.
 
 Outcome (``run_trial`` -> dict; lengths um, times s), the definitions used by ``retinject experiment targeting``:
-
-* ``final_error_um``: |tip - L_target| (true, axial) at the end of the injection, ``L_target = ILM + p (RPE - ILM)``
-  of the deformed tissue under the tip (the daemon's summary uses the same definition);
-  ``final_error_signed_um`` (+ = too deep), ``final_error_pct`` = of the local retina thickness.
-* ``success``: the injection ran to the end (pump DONE -> INJECTED), and during the whole injection the tip was
-  inside the retina (0 < relative depth < 1) and within ``band_um`` (default 30 um, the anatomical target band
-  the paper cites as 25-30 um) of ``L_target``, and the tip never reached the RPE at any time of the trial.
-* ``rpe_breach``: the tip reached (or passed) the deformed RPE at any control period.
-* ``insertion_time_s``: START (leaving IDLE) -> arrival (HOLD).
+final error, success, RPE breach and band are the one score ``rt.scoring.InsertionScore`` (the daemon's summary
+uses it too), fed at every control period; ``insertion_time_s``: START (leaving IDLE) -> arrival (HOLD).
 """
 from __future__ import annotations
 
-import itertools
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from retinject.vocab.clock import SimClock
-from retinject.vocab.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
-from rt.kinematics import Kinematics
+from retinject.harness.lockstep import Lockstep, LoopHooks, Observer, ScoreObserver  # noqa: F401 (LoopHooks: for chaos)
+from retinject.vocab.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate, target_layer_z
 from retinject.vocab.states import Reason, State
+from rt.scoring import BAND_UM
 
-BAND_UM = 30.0  # the anatomical target band around L_target (paper: 25-30 um)
-_IDLE = int(State.IDLE)
-_TERMINAL = (int(State.INJECTED), int(State.DONE), int(State.FAULT), int(State.ESTOP), int(State.STOPPED))
-_CH = itertools.count()
 
 
 class TrialError(Exception):
     """A trial could not be set up (bad specification, drives did not start)."""
-
-
-# ---------------------------------------------------------------------------------------------- robots
-class CanRobot:
-    """The CiA 402 master and simulated drives on a private in-process channel (``drivers.can.localbus``, python-can
-    ``BusABC`` like ``virtual`` without its deep copies), in lockstep.
-
-    ``reset(tip0)`` records the needle start (the stage is at 0 after start-up); ``command`` sets the axis
-    velocity set-points through ``rt.kinematics``; ``step(dt)`` = one ``master.cycle`` (reads the TPDOs of the
-    previous SYNC, sends RPDOs + SYNC), the drives handle them and step their dynamics to now, then the clock
-    advances. ``tip_xyz`` is the true tip (drive positions), feedback is what the master read from the bus."""
-
-    def __init__(self, cfg) -> None:
-        from drivers.can.cia402_master import Cia402Master
-        from drivers.can.localbus import LocalBus
-        from drivers.can.drive_sim import DriveSimRunner, SimDrive
-
-        self.kin = Kinematics.from_config(cfg)
-        n = len(cfg.can.nodes)
-        if self.kin.n_axes != n or n != 3:
-            raise TrialError(f"CanRobot simulates a Cartesian 3-axis stage: robot.kinematics has {self.kin.n_axes} "
-                             f"rows and can.nodes {n} entries (need 3 and 3)")
-        self.clock = SimClock(0)
-        ch = f"retinject-lockstep-{os.getpid()}-{next(_CH)}"
-        self._bus_m = LocalBus(ch)
-        self._bus_d = LocalBus(ch)
-        cpm = float(cfg.robot.counts_per_mm)
-        self.drives = [SimDrive(int(nid), counts_per_mm=cpm, start_s=0.0) for nid in cfg.can.nodes]
-        self.runner = DriveSimRunner(self._bus_d, self.drives, clock=lambda: self.clock.now_ns() * 1e-9)
-        self.master = Cia402Master(cfg, bus=self._bus_m, clock=self.clock)
-        self._sp = np.zeros(n)
-        self._pos = np.zeros(n)
-        self.tip0 = np.zeros(3)
-        self.quick_stopped = False
-
-        def pump() -> None:
-            self.clock.advance(1_000_000)
-            self.runner.poll_once(self.clock.now_ns() * 1e-9)
-
-        try:
-            self.master.configure(pump=pump)
-            self.master.activate()
-        except Exception as e:  # Cia402StartupError / RuntimeError, with the node and object named
-            self.close()
-            raise TrialError(f"simulated drives did not start: {e}") from None
-        self.startup_sim_s = self.clock.now_ns() * 1e-9
-
-    def reset(self, tip0_xyz_m) -> None:
-        self.tip0 = np.asarray(tip0_xyz_m, np.float64).copy()
-        self._base = np.array([d.position_m for d in self.drives])
-        self._sp[:] = 0.0
-        self.quick_stopped = False
-
-    def command(self, v_insert: float, v_z: float, quick_stop: bool) -> None:
-        if quick_stop and not self.quick_stopped:
-            self.quick_stopped = True
-            self.master.quick_stop()
-        self.kin.axis_velocity(v_insert, v_z, self._sp)
-
-    def step(self, dt_s: float) -> None:
-        now = self.clock.now_ns()
-        self.master.cycle(self._sp, now)
-        self.runner.poll_once(now * 1e-9)
-        self.clock.advance(int(round(dt_s * 1e9)))
-
-    def axis_pos(self) -> np.ndarray:
-        for i, d in enumerate(self.drives):
-            self._pos[i] = d.position_m - self._base[i]
-        return self._pos
-
-    def tip_xyz(self) -> np.ndarray:
-        return self.tip0 + self.axis_pos()
-
-    def fill_feedback(self, fb, t_ns: int) -> None:
-        f = self.master.fb
-        s, z = self.kin.insertion_of_axes(f.pos_m - self._base)
-        vs, vz = self.kin.insertion_of_axes(f.vel_m_s)
-        fb["t_ns"] = t_ns
-        fb["s_m"] = s
-        fb["v_s_m_s"] = vs
-        fb["z_m"] = z
-        fb["v_z_m_s"] = vz
-        fb["drives_ok"] = 1 if f.ok else 0
-        fb["drive_reason"] = int(f.reason)
-
-    def close(self) -> None:
-        for b in (self._bus_m, self._bus_d):
-            try:
-                b.shutdown()
-            except Exception:
-                pass
-
-
-class LagRobot:
-    """``rt.closed_loop.LagAxes`` with the ``axis_pos`` accessor used for the tip history."""
-
-    def __init__(self, cfg) -> None:
-        from rt.closed_loop import LagAxes
-
-        self._a = LagAxes(cfg)
-        self.startup_sim_s = 0.0
-
-    def reset(self, tip0):
-        self._a.reset(tip0)
-
-    def command(self, v, vz, qs):
-        self._a.command(v, vz, qs)
-
-    def step(self, dt):
-        self._a.step(dt)
-
-    def axis_pos(self):
-        return self._a.pos
-
-    def tip_xyz(self):
-        return self._a.tip_xyz()
-
-    def fill_feedback(self, fb, t_ns):
-        self._a.fill_feedback(fb, t_ns)
-
-    def close(self):
-        pass
 
 
 # ---------------------------------------------------------------------------------------------- estimates
@@ -310,8 +170,8 @@ def paper_inpaint(perception, rec, geom, target_p: float) -> str:
     rec["rpe_row"] = rpe / ax
     rec["thickness_m"] = th
     rec["rel_depth"] = (tip - ilm) / th
-    rec["target_z_m"] = ilm + target_p * th
-    rec["dist_m"] = ilm + target_p * th - tip
+    rec["target_z_m"] = target_layer_z(ilm, th, target_p)
+    rec["dist_m"] = target_layer_z(ilm, th, target_p) - tip
     return hows[0]
 
 
@@ -596,7 +456,7 @@ def run_trial(spec: TrialSpec, hooks=None) -> dict:
     ``hooks``: a ``LoopHooks`` (fault campaigns) or None."""
     from drivers.sim.tissue import Tissue
     from drivers.sim.world import SimWorld
-    from rt.closed_loop import TruthEstimates
+    from retinject.harness import CanRobot, LagAxes, RobotError, TruthEstimates
 
     wall0 = time.perf_counter()
     cfg = trial_config(spec)
@@ -618,16 +478,26 @@ def run_trial(spec: TrialSpec, hooks=None) -> dict:
         labels = "none"
     else:
         raise TrialError(f"estimates={spec.estimates!r}: use 'perception' or 'truth'")
-    if spec.robot == "can":
-        rob = CanRobot(cfg)
-    elif spec.robot == "lag":
-        rob = LagRobot(cfg)
-    else:
-        raise TrialError(f"robot={spec.robot!r}: use 'can' or 'lag'")
     try:
-        out = _loop(cfg, spec, tissue, rob, est, p, T, hooks, world)
+        if spec.robot == "can":
+            rob = CanRobot(cfg)
+        elif spec.robot == "lag":
+            rob = LagAxes(cfg)
+        else:
+            raise TrialError(f"robot={spec.robot!r}: use 'can' or 'lag'")
+    except RobotError as e:
+        raise TrialError(str(e)) from None
+    rec = TrialRecorder(cfg, spec, p)
+    score = ScoreObserver(p, spec.band_um)
+    loop = Lockstep(cfg, tissue, rob, est, hooks=hooks, observers=[score, rec], world=world)
+    try:
+        loop.begin()
+        n = int(spec.max_s / (loop.controller.dt_ns * 1e-9)) + 1
+        max_idle = spec.max_idle_s + (float(cfg.motion.warmup_s) if cfg.control.motion_compensation else 0.0)
+        loop.loop(n, max_idle_s=max_idle)
     finally:
         rob.close()
+    out = rec.result(loop, score.score)
     out["labels"] = labels
     out["eye"] = {k: float(v) for k, v in world.params.as_dict().items()}
     out["wall_s"] = time.perf_counter() - wall0
@@ -643,222 +513,97 @@ def run_trial(spec: TrialSpec, hooks=None) -> dict:
     return out
 
 
-class LoopHooks:
-    """Where a lockstep trial lets faults in: the points of the one loop that correspond to where the daemon's
-    processes apply a fault plan (``rt.daemon.faults``). The default methods do nothing; a fault campaign
-    (``retinject.experiments.chaos``) overrides them.
+class TrialRecorder(Observer):
+    """What a targeting / motion trial reports besides the score: transitions and their times, the needle's
+    tracking of the eye's motion during hold and injection, the motion predictor's errors, a decimated trace."""
 
-    * ``begin(trial)``: once, before the first cycle; ``trial`` has the parts (``cfg``, ``tissue``
-      (evaluation eye), ``world``, ``robot``, ``estimates``, ``pump_device``, ``controller``, ``clock``, ``out``);
-    * ``before_cycle(t_ns)``: at the top of each cycle (world, drives, perception and pump faults due now);
-    * ``overruns(t_ns)``: the control periods missed in the last second (the scheduler's count; fault
-      ``overrun_storm``);
-    * ``command(t_ns)``: the operator command of this cycle (0 none);
-    * ``after_cycle(t_ns, gt)``: after ``Controller.step`` (record the cycle; ``gt``: the evaluation eye's truth);
-    * ``periods(t_ns)``: how many control periods this cycle took (1; more while the cycle overran: the
-      scheduler skips the deadlines that passed, the drives hold the last set-point meanwhile);
-    * ``finished(t_ns, state)``: True ends the trial (None: the default rule, a terminal state);
-    * ``end(t_ns)``: after the last cycle, with the drives still on the bus (shut them down, check them).
-    """
+    def __init__(self, cfg, spec: TrialSpec, p: float) -> None:
+        self.spec = spec
+        self.p = float(p)
+        self.tan_a = math.tan(math.radians(cfg.robot.insertion_angle_deg))
 
-    def begin(self, trial) -> None:
-        pass
+    def begin(self, loop) -> None:
+        dt = loop.controller.dt_ns * 1e-9
+        self.trace_every = max(1, int(round(0.01 / dt)))
+        self.trace = [] if self.spec.trace else None
+        self.transitions = []
+        self.prev = -1
+        self.st = int(State.INIT)
+        self.t_start = self.t_arrive = self.t_inj0 = self.t_inj1 = math.nan
+        self.tip0 = np.asarray(loop.eye.tip0_xyz_m, np.float64)
+        self.m_start = math.nan
+        self.trk = {int(State.HOLD): [], int(State.INJECT): []}  # needle Z (beside insertion) minus eye motion, m
+        self.pred_err = []  # controller's predicted eye motion since START minus the true one, m
+        self.frame_err = []  # perception's one-frame prediction error, m
+        self.eye_hi = []  # the eye's motion during hold and injection (the disturbance), m
 
-    def before_cycle(self, t_ns: int) -> None:
-        pass
-
-    def overruns(self, t_ns: int) -> int:
-        return 0
-
-    def command(self, t_ns: int) -> int:
-        return 0
-
-    def after_cycle(self, t_ns: int, gt) -> None:
-        pass
-
-    def periods(self, t_ns: int) -> int:
-        return 1
-
-    def finished(self, t_ns: int, state: int):
-        return None
-
-    def end(self, t_ns: int) -> None:
-        """After the last cycle, before the robot is closed (drives still on the bus)."""
-
-
-class _TrialParts:
-    """What ``LoopHooks.begin`` gets (attributes only)."""
-
-    def __init__(self, **kw) -> None:
-        self.__dict__.update(kw)
-
-
-def _loop(cfg, spec, tissue, rob, est, p, T, hooks=None, world=None) -> dict:
-    from drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
-    from rt.control.controller import Controller
-    from retinject.vocab.records import empty_command, empty_feedback
-
-    clock = SimClock(0)
-    ctl = Controller(cfg, frame_period_s=T)
-    dev = SimPumpDevice(now_s=lambda: clock.now_ns() * 1e-9)
-    pc = cfg.pump
-    pump = PumpService(SyringePump(SimPumpSerial(dev), pc.address, pc.timeout_s), pc.syringe_diameter_mm,
-                       pc.rate_ul_min, pc.volume_ul)
-    est_rec, fb, out = empty_estimate(), empty_feedback(), empty_command()
-    dt_ns = ctl.dt_ns
-    dt = dt_ns * 1e-9
-    rob.reset(tissue.tip0_xyz_m)
-    tissue.reset()
-    est.reset()
-    ctl.reset(clock.now_ns())
-    pump.configure()
-    pump_state, pump_vol = pump.state, 0.0
-    if hooks is not None:
-        hooks.begin(_TrialParts(cfg=cfg, tissue=tissue, world=world, robot=rob, estimates=est, pump_device=dev,
-                                pump=pump, controller=ctl, clock=clock, out=out, est_rec=est_rec, fb=fb))
-    next_pump, pump_ns = 0, 20_000_000
-    record_tip = getattr(est, "record_tip", None)
-    n = int(spec.max_s / dt) + 1
-    trace_every = max(1, int(round(0.01 / dt)))
-    trace = [] if spec.trace else None
-    transitions = []
-    prev = -1
-    t_start = t_arrive = t_inj0 = t_inj1 = math.nan
-    inj_err, inj_rel = [], []
-    last_inj = None
-    past_rpe = False
-    min_margin = math.inf
-    max_rel = -math.inf
-    st = int(State.INIT)
-    band = spec.band_um * 1e-6
-    op = 0
-    max_idle = spec.max_idle_s + (float(cfg.motion.warmup_s) if cfg.control.motion_compensation else 0.0)
-    tan_a = math.tan(math.radians(cfg.robot.insertion_angle_deg))
-    tip0 = np.asarray(tissue.tip0_xyz_m, np.float64)
-    m_start = math.nan
-    trk = {int(State.HOLD): [], int(State.INJECT): []}  # needle Z (beside insertion) minus eye motion, m
-    pred_err = []  # controller's predicted eye motion since START minus the true one, m
-    frame_err = []  # perception's one-frame prediction error, m
-    eye_hi = []  # the eye's motion during hold and injection (the disturbance), m
-    for k in range(n):
-        t_ns = clock.now_ns()
-        if hooks is not None:
-            hooks.before_cycle(t_ns)
-        if t_ns >= next_pump:
-            pump_state, pump_vol = pump.service(int(out["pump_cmd"]))
-            next_pump += pump_ns
-        tip = rob.tip_xyz()
-        tissue.advance(t_ns * 1e-9, tip)
-        gt = tissue.ground_truth()
-        if record_tip is not None:
-            record_tip(t_ns, rob.axis_pos())
-        if est.poll(t_ns, tissue, est_rec):
+    def cycle(self, loop, t_ns, st, gt, new) -> None:
+        out, est_rec = loop.out, loop.est_rec
+        if new:
             fe = float(est_rec["mo_pred_err_m"])
-            if fe == fe and st >= int(State.APPROACH):
-                frame_err.append(fe)
-        rob.fill_feedback(fb, t_ns)
-        fb["pump_state"] = int(pump_state)
-        fb["pump_volume_ul"] = pump_vol
-        if hooks is not None:
-            fb["overruns_1s"] = hooks.overruns(t_ns)
-            op = hooks.command(t_ns)
-        ctl.step(t_ns, est_rec, fb, op, out)
-        st = int(out["state"])
-        tip_z = gt.tip_xyz_m[2]
-        L = gt.ilm_z_m + p * gt.thickness_m
-        err = tip_z - L
-        if st != prev:
-            transitions.append((round(t_ns * 1e-9, 4), State(st).name, Reason(int(out["reason"])).name))
+            if fe == fe and self.st >= int(State.APPROACH):  # (the state before this cycle's step)
+                self.frame_err.append(fe)
+        self.st = st
+        if st != self.prev:
+            self.transitions.append((round(t_ns * 1e-9, 4), State(st).name, Reason(int(out["reason"])).name))
             t = t_ns * 1e-9
-            if st == State.APPROACH and math.isnan(t_start):
-                t_start = t
-                m_start = gt.eye_motion_z_m
-            if st == State.HOLD and math.isnan(t_arrive):
-                t_arrive = t
-            if st == State.INJECT and math.isnan(t_inj0):
-                t_inj0 = t
-            if st == State.INJECTED and math.isnan(t_inj1):
-                t_inj1 = t
-            prev = st
-        if st in trk:
+            if st == State.APPROACH and math.isnan(self.t_start):
+                self.t_start = t
+                self.m_start = gt.eye_motion_z_m
+            if st == State.HOLD and math.isnan(self.t_arrive):
+                self.t_arrive = t
+            if st == State.INJECT and math.isnan(self.t_inj0):
+                self.t_inj0 = t
+            if st == State.INJECTED and math.isnan(self.t_inj1):
+                self.t_inj1 = t
+            self.prev = st
+        if st in self.trk:
             # the needle's axial motion that is not insertion (tip z minus travel * sin a) against the eye's
-            z_mc = (tip[2] - tip0[2]) - (tip[0] - tip0[0]) * tan_a
-            trk[st].append(z_mc - gt.eye_motion_z_m)
-            eye_hi.append(gt.eye_motion_z_m)
+            tip, tip0 = loop.robot.tip_xyz(), self.tip0
+            z_mc = (tip[2] - tip0[2]) - (tip[0] - tip0[0]) * self.tan_a
+            self.trk[st].append(z_mc - gt.eye_motion_z_m)
+            self.eye_hi.append(gt.eye_motion_z_m)
             ez = float(out["eye_z_pred_m"])
             if ez == ez:
-                pred_err.append(ez - (gt.eye_motion_z_m - m_start))
-        if st == State.INJECT:
-            inj_err.append(err)
-            inj_rel.append(gt.rel_depth)
-            last_inj = (err, gt.thickness_m, gt.rel_depth)
-        margin = gt.rpe_z_m - tip_z
-        min_margin = min(min_margin, margin)
-        past_rpe = past_rpe or margin <= 0.0
-        max_rel = max(max_rel, gt.rel_depth)
-        if trace is not None and k % trace_every == 0:
-            trace.append((t_ns * 1e-9, st, tip_z, gt.ilm_z_m, gt.rpe_z_m, L, float(est_rec["tip_z_m"]),
-                          float(est_rec["target_z_m"]), float(out["v_insert_m_s"]), float(out["v_z_m_s"]),
-                          gt.eye_motion_z_m, float(out["eye_z_pred_m"])))
-        rob.command(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), bool(out["quick_stop"]))
-        if hooks is None:
-            rob.step(dt)
-            clock.advance(dt_ns)
-            if st in _TERMINAL:
-                break
-        else:
-            hooks.after_cycle(t_ns, gt)
-            m = hooks.periods(t_ns)
-            rob.step(dt * m)
-            clock.advance(dt_ns * m)
-            end = hooks.finished(t_ns, st)
-            if end or (end is None and st in _TERMINAL):
-                break
-        if st <= _IDLE and t_ns * 1e-9 > max_idle:
-            break  # never started (e.g. no valid estimate to start from)
-    if hooks is not None:
-        hooks.end(clock.now_ns())
-    ie = np.abs(np.asarray(inj_err))
-    injected = not math.isnan(t_inj1)
-    inside = bool(len(inj_rel)) and all(0.0 < r < 1.0 for r in inj_rel)
-    in_band = bool(ie.size) and float(ie.max()) <= band
-    res = {
-        "spec": spec.as_dict(),
-        "seed": int(spec.seed), "ablation": spec.ablation, "method": spec.method, "p": float(spec.p), "v_max_mm_s": float(spec.v_max_mm_s),
-        "final_state": State(st).name, "final_reason": Reason(int(out["reason"])).name,
-        "injected": injected,
-        "final_error_um": abs(last_inj[0]) * 1e6 if last_inj else None,
-        "final_error_signed_um": last_inj[0] * 1e6 if last_inj else None,
-        "final_error_pct": abs(last_inj[0]) / last_inj[1] * 100.0 if last_inj else None,
-        "thickness_um": last_inj[1] * 1e6 if last_inj else None,
-        "final_rel_depth": last_inj[2] if last_inj else None,
-        "inject_err_abs_max_um": float(ie.max() * 1e6) if ie.size else None,
-        "inside_during_injection": inside,
-        "in_band_during_injection": in_band,
-        "rpe_breach": bool(past_rpe),
-        "min_rpe_margin_um": min_margin * 1e6,
-        "max_rel_depth": max_rel,
-        "success": bool(injected and inside and in_band and not past_rpe),
-        "insertion_time_s": t_arrive - t_start if not (math.isnan(t_arrive) or math.isnan(t_start)) else None,
-        "t_inject_s": None if math.isnan(t_inj0) else t_inj0,
-        "sim_s": clock.now_ns() * 1e-9,
-        "transitions": transitions,
-    }
-    # ILM tracking residual: change of the needle-to-ILM axial distance not caused by insertion (about its mean
-    # over the phase), and the motion predictor's error (control rate, about its mean; one frame ahead)
-    for name, st_ in (("hold", int(State.HOLD)), ("inject", int(State.INJECT))):
-        v = np.asarray(trk[st_])
-        res[f"track_{name}_rms_um"] = float(np.sqrt(np.mean((v - v.mean()) ** 2)) * 1e6) if v.size else None
-        res[f"track_{name}_max_um"] = float(np.abs(v - v.mean()).max() * 1e6) if v.size else None
-    pe = np.asarray(pred_err)
-    res["motion_pred_err_rms_um"] = float(np.sqrt(np.mean((pe - pe.mean()) ** 2)) * 1e6) if pe.size else None
-    res["motion_pred_err_max_um"] = float(np.abs(pe - pe.mean()).max() * 1e6) if pe.size else None
-    fe = np.asarray(frame_err)
-    res["motion_frame_err_rms_um"] = float(np.sqrt(np.mean(fe ** 2)) * 1e6) if fe.size else None
-    ev = np.asarray(eye_hi)
-    res["eye_motion_rms_um"] = float(np.sqrt(np.mean((ev - ev.mean()) ** 2)) * 1e6) if ev.size else None
-    if trace is not None:
-        res["trace_cols"] = ["t_s", "state", "tip_z_m", "ilm_z_m", "rpe_z_m", "target_z_m", "est_tip_z_m",
-                             "est_target_z_m", "v_insert_m_s", "v_z_m_s", "eye_z_m", "eye_z_pred_m"]
-        res["trace"] = [list(map(float, r)) for r in trace]
-    return res
+                self.pred_err.append(ez - (gt.eye_motion_z_m - self.m_start))
+        if self.trace is not None and loop.cycles % self.trace_every == 0:
+            tip_z = gt.tip_xyz_m[2]
+            self.trace.append((t_ns * 1e-9, st, tip_z, gt.ilm_z_m, gt.rpe_z_m, target_layer_z(gt.ilm_z_m, gt.thickness_m, self.p),
+                               float(est_rec["tip_z_m"]), float(est_rec["target_z_m"]), float(out["v_insert_m_s"]),
+                               float(out["v_z_m_s"]), gt.eye_motion_z_m, float(out["eye_z_pred_m"])))
+
+    def result(self, loop, score) -> dict:
+        spec, out = self.spec, loop.out
+        sc = score.result()
+        st = loop.state
+        res = {
+            "spec": spec.as_dict(),
+            "seed": int(spec.seed), "ablation": spec.ablation, "method": spec.method, "p": float(spec.p), "v_max_mm_s": float(spec.v_max_mm_s),
+            "final_state": State(st).name, "final_reason": Reason(int(out["reason"])).name,
+            "injected": sc["injected"],
+            **{k: sc[k] for k in ("final_error_um", "final_error_signed_um", "final_error_pct", "thickness_um",
+                                  "final_rel_depth", "inject_err_abs_max_um", "inside_during_injection",
+                                  "in_band_during_injection", "rpe_breach", "min_rpe_margin_um", "max_rel_depth", "success")},
+            "insertion_time_s": self.t_arrive - self.t_start if not (math.isnan(self.t_arrive) or math.isnan(self.t_start)) else None,
+            "t_inject_s": None if math.isnan(self.t_inj0) else self.t_inj0,
+            "sim_s": loop.clock.now_ns() * 1e-9,
+            "transitions": self.transitions,
+        }
+        # ILM tracking residual: change of the needle-to-ILM axial distance not caused by insertion (about its mean
+        # over the phase), and the motion predictor's error (control rate, about its mean; one frame ahead)
+        for name, st_ in (("hold", int(State.HOLD)), ("inject", int(State.INJECT))):
+            v = np.asarray(self.trk[st_])
+            res[f"track_{name}_rms_um"] = float(np.sqrt(np.mean((v - v.mean()) ** 2)) * 1e6) if v.size else None
+            res[f"track_{name}_max_um"] = float(np.abs(v - v.mean()).max() * 1e6) if v.size else None
+        pe = np.asarray(self.pred_err)
+        res["motion_pred_err_rms_um"] = float(np.sqrt(np.mean((pe - pe.mean()) ** 2)) * 1e6) if pe.size else None
+        res["motion_pred_err_max_um"] = float(np.abs(pe - pe.mean()).max() * 1e6) if pe.size else None
+        fe = np.asarray(self.frame_err)
+        res["motion_frame_err_rms_um"] = float(np.sqrt(np.mean(fe ** 2)) * 1e6) if fe.size else None
+        ev = np.asarray(self.eye_hi)
+        res["eye_motion_rms_um"] = float(np.sqrt(np.mean((ev - ev.mean()) ** 2)) * 1e6) if ev.size else None
+        if self.trace is not None:
+            res["trace_cols"] = ["t_s", "state", "tip_z_m", "ilm_z_m", "rpe_z_m", "target_z_m", "est_tip_z_m",
+                                 "est_target_z_m", "v_insert_m_s", "v_z_m_s", "eye_z_m", "eye_z_pred_m"]
+            res["trace"] = [list(map(float, r)) for r in self.trace]
+        return res

@@ -34,14 +34,10 @@ def sweep_point(f_hz: float, amp_um: float, seed: int = 0, labels: str = "auto",
     from drivers.sim.eye_motion import EyeMotion, MotionParams
     from drivers.sim.tissue import Tissue
     from drivers.sim.world import SimWorld
-    from retinject.vocab.clock import SimClock
-    from rt.closed_loop import LagAxes, TruthEstimates
-    from rt.control.controller import Controller
-    from retinject.vocab.records import empty_command, empty_feedback
-    from retinject.vocab.estimate import empty_estimate
-    from retinject.vocab.states import Command, State
+    from retinject.harness import CanRobot, LagAxes, Lockstep, RobotError, TruthEstimates
+    from retinject.vocab.states import State
 
-    from .lockstep import CanRobot, PerceptionEstimates, TrialError, TrialSpec, _perception, resolve_labels, trial_config
+    from .lockstep import PerceptionEstimates, TrialError, TrialSpec, _perception, resolve_labels, trial_config
 
     if not (0.0 < f_hz <= 20.0 and 0.0 < amp_um <= 500.0):
         raise TrialError(f"sweep point {f_hz} Hz, {amp_um} um: use 0 < f <= 20 Hz, 0 < A <= 500 um")
@@ -67,66 +63,19 @@ def sweep_point(f_hz: float, amp_um: float, seed: int = 0, labels: str = "auto",
         labels = "none"
     else:
         raise TrialError(f"estimates={estimates!r}: use 'perception' or 'truth'")
-    rob = CanRobot(cfg) if robot == "can" else LagAxes(cfg)
     try:
-        clock = SimClock(0)
-        ctl = Controller(cfg, frame_period_s=T)
-        est_rec, fb, out = empty_estimate(), empty_feedback(), empty_command()
-        fb["pump_state"] = 1
-        rob.reset(tissue.tip0_xyz_m)
-        tissue.reset()
-        est.reset()
-        ctl.reset(0)
-        dt_ns = ctl.dt_ns
-        settle = max(float(cfg.motion.warmup_s), 1.5 / f_hz + 2.0)
-        window = max(8.0, 2.0 / f_hz)
-        tan_a = math.tan(math.radians(cfg.robot.insertion_angle_deg))
-        tip0 = np.asarray(tissue.tip0_xyz_m, np.float64)
-        record_tip = getattr(est, "record_tip", None)
-        t_pause = math.nan
-        t_end = math.inf
-        res_t, res_r, res_m = [], [], []
-        paused = False
-        op = 0
-        k = 0
-        max_k = int((settle + window + 30.0) / (dt_ns * 1e-9))
-        st = 0
-        while k < max_k:
-            k += 1
-            t_ns = clock.now_ns()
-            t = t_ns * 1e-9
-            tip = rob.tip_xyz()
-            tissue.advance(t, tip)
-            if record_tip is not None:
-                record_tip(t_ns, rob.axis_pos())
-            est.poll(t_ns, tissue, est_rec)
-            rob.fill_feedback(fb, t_ns)
-            fb["pump_state"] = 1
-            ctl.step(t_ns, est_rec, fb, op, out)
-            op = 0
-            st = int(out["state"])
-            if st == int(State.APPROACH) and not paused:
-                op = int(Command.PAUSE)  # next cycle: hold the insertion, keep compensating
-            if st == int(State.PAUSED) and not paused:
-                paused = True
-                t_pause = t
-                t_end = max(t_pause + 1.0, settle) + window
-            if paused and st != int(State.PAUSED):
-                break  # a stop (e.g. MOTION_UNCERTAIN): the point is reported as failed
-            if paused and t >= max(t_pause + 1.0, settle):
-                z_mc = (tip[2] - tip0[2]) - (tip[0] - tip0[0]) * tan_a
-                m = motion.z(t)
-                res_t.append(t)
-                res_r.append(z_mc - m)
-                res_m.append(m)
-            if t >= t_end:
-                break
-            rob.command(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), bool(out["quick_stop"]))
-            rob.step(ctl.dt)
-            clock.advance(dt_ns)
+        rob = CanRobot(cfg) if robot == "can" else LagAxes(cfg)
+    except RobotError as e:
+        raise TrialError(str(e)) from None
+    sweep = _SweepHooks(motion, tissue.tip0_xyz_m, float(cfg.motion.warmup_s), f_hz, cfg.robot.insertion_angle_deg)
+    loop = Lockstep(cfg, tissue, rob, est, hooks=sweep)
+    try:
+        loop.begin()
+        loop.loop(int((sweep.settle + sweep.window + 30.0) / (loop.controller.dt_ns * 1e-9)))
     finally:
-        if hasattr(rob, "close"):
-            rob.close()
+        rob.close()
+    st, out = loop.state, loop.out
+    res_t, res_r, res_m, t_pause = sweep.res_t, sweep.res_r, sweep.res_m, sweep.t_pause
     from retinject.vocab.states import Reason
 
     row = {"f_hz": float(f_hz), "amp_um": float(amp_um), "seed": int(seed), "labels": labels, "robot": robot,
@@ -241,3 +190,68 @@ def write(rows: list[dict], out_dir: Path, meta: dict) -> dict:
     plt.close(fig)
     files["png"] = str(out_dir / "sweep.png")
     return files
+
+
+class _SweepHooks:
+    """The sweep's part of the lockstep loop (``retinject.harness.LoopHooks``): PAUSE right after START (hold the
+    insertion, keep compensating), then after ``settle`` record the needle's axial motion beside the insertion
+    against the eye's for ``window`` seconds; a stop out of PAUSED ends the point (reported as failed)."""
+
+    def __init__(self, motion, tip0_xyz_m, warmup_s: float, f_hz: float, angle_deg: float) -> None:
+        self.motion = motion
+        self.tip0 = np.asarray(tip0_xyz_m, np.float64)
+        self.settle = max(float(warmup_s), 1.5 / f_hz + 2.0)
+        self.window = max(8.0, 2.0 / f_hz)
+        self.tan_a = math.tan(math.radians(angle_deg))
+        self.t_pause = math.nan
+        self.t_end = math.inf
+        self.res_t, self.res_r, self.res_m = [], [], []
+        self.paused = False
+        self.op = 0
+        self.done = False
+
+    def begin(self, trial) -> None:
+        self.trial = trial
+
+    def before_cycle(self, t_ns: int) -> None:
+        pass
+
+    def overruns(self, t_ns: int) -> int:
+        return 0
+
+    def command(self, t_ns: int) -> int:
+        op, self.op = self.op, 0
+        return op
+
+    def after_cycle(self, t_ns: int, gt) -> None:
+        from retinject.vocab.states import Command, State
+
+        st = self.trial.state
+        t = t_ns * 1e-9
+        if st == int(State.APPROACH) and not self.paused:
+            self.op = int(Command.PAUSE)  # next cycle: hold the insertion, keep compensating
+        if st == int(State.PAUSED) and not self.paused:
+            self.paused = True
+            self.t_pause = t
+            self.t_end = max(self.t_pause + 1.0, self.settle) + self.window
+        if self.paused and st != int(State.PAUSED):
+            self.done = True  # a stop (e.g. MOTION_UNCERTAIN): the point is reported as failed
+            return
+        if self.paused and t >= max(self.t_pause + 1.0, self.settle):
+            tip = self.trial.robot.tip_xyz()  # (where the needle was this cycle: the set-points move it in step())
+            z_mc = (tip[2] - self.tip0[2]) - (tip[0] - self.tip0[0]) * self.tan_a
+            m = self.motion.z(t)
+            self.res_t.append(t)
+            self.res_r.append(z_mc - m)
+            self.res_m.append(m)
+        if t >= self.t_end:
+            self.done = True
+
+    def periods(self, t_ns: int) -> int:
+        return 1
+
+    def finished(self, t_ns: int, state: int) -> bool:
+        return self.done  # (never the terminal-state rule: a point runs until its window or a stop)
+
+    def end(self, t_ns: int) -> None:
+        pass

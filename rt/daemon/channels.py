@@ -12,7 +12,7 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | labels     | slot  | perception | parent             | the newest segmentation (for decimated telemetry) |
 | perc_ring  | ring  | perception | parent             | every processed frame (``FRAME_DTYPE``) |
 | status     | slot  | control    | parent             | the newest ``COMMAND_DTYPE`` record |
-| cycle_ring | ring  | control    | parent             | every control cycle (``CYCLE_RECORD``) |
+| cycle_ring | ring  | control    | parent             | every control cycle (``CYCLE_SLOT``; telemetry reads it as ``CYCLE_RECORD``) |
 | opcmd      | slot  | parent     | control            | operator command with a sequence number (and a STOP's reason) |
 | opack      | slot  | control    | parent             | the controller's answer to the last command: accepted or why refused |
 | pump       | slot  | parent     | control            | pump state and infused volume |
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from retinject.vocab.records import COMMAND_DTYPE
+from retinject.vocab.records import COMMAND_DTYPE, FEEDBACK_DTYPE
 from rt.daemon.shm import Ring, SeqlockSlot
 from rt.daemon.telemetry import CYCLE_DTYPE, FRAME_DTYPE
 from retinject.vocab.estimate import ESTIMATE_DTYPE
@@ -67,23 +67,60 @@ TRUTH_DTYPE = np.dtype(
 )
 PHASES = ("outside", "border", "inside")
 
-#: One control cycle in telemetry: the default telemetry layout plus what the controller adds.
-CYCLE_RECORD = np.dtype(
-    [(n, CYCLE_DTYPE.fields[n][0]) for n in CYCLE_DTYPE.names]
-    + [
-        ("flags", np.uint32),
-        ("pump_cmd", np.int32),
-        ("pump_state", np.int32),
-        ("target_v_m_s", np.float64),
-        ("travel_m", np.float64),
-        ("pred_rel_depth", np.float64),
-        ("refused_cmd", np.int32),
-        ("drive_reason", np.int32),
+#: One control cycle as the control process writes it into ``cycle_ring``: the scheduler's figures, the whole
+#: command record (``cmd``) and feedback record (``fb``) of the cycle as sub-records (two copies per cycle), the
+#: layers of the newest estimate and the axes.
+CYCLE_SLOT = np.dtype(
+    [
+        ("cycle", np.int64),
+        ("t_ns", np.int64),
+        ("lateness_ns", np.int64),
+        ("cost_ns", np.int64),
+        ("missed", np.int64),
+        ("cmd", COMMAND_DTYPE),
+        ("fb", FEEDBACK_DTYPE),
+        ("ilm_z_m", np.float64),
+        ("rpe_z_m", np.float64),
         ("axis_pos_m", np.float64, 3),
         ("axis_vel_cmd_m_s", np.float64, 3),
     ],
     align=True,
 )
+
+
+def _cycle_record() -> np.dtype:
+    """The flat ``/control/cycle`` telemetry record (``CYCLE_DTYPE``'s fields plus what the controller adds), as a
+    view of ``CYCLE_SLOT``: each field sits where the slot holds it (no copy when the parent drains the ring)."""
+    sub = {  # telemetry name -> (sub-record, field)
+        "state": ("cmd", "state"), "reason": ("cmd", "reason"), "v_cmd_m_s": ("cmd", "v_insert_m_s"),
+        "vz_cmd_m_s": ("cmd", "v_z_m_s"), "v_meas_m_s": ("fb", "v_s_m_s"), "s_meas_m": ("fb", "s_m"),
+        "z_meas_m": ("fb", "z_m"), "tip_z_pred_m": ("cmd", "pred_tip_z_m"), "target_z_m": ("cmd", "target_z_m"),
+        "dist_m": ("cmd", "pred_dist_m"), "est_age_ns": ("cmd", "est_age_ns"), "est_frame_seq": ("cmd", "est_frame_seq"),
+        "drives_ok": ("fb", "drives_ok"), "quick_stop": ("cmd", "quick_stop"), "flags": ("cmd", "flags"),
+        "pump_cmd": ("cmd", "pump_cmd"), "pump_state": ("fb", "pump_state"), "target_v_m_s": ("cmd", "target_v_m_s"),
+        "travel_m": ("cmd", "travel_m"), "pred_rel_depth": ("cmd", "pred_rel_depth"), "refused_cmd": ("cmd", "refused_cmd"),
+        "drive_reason": ("fb", "drive_reason"),
+    }
+    names = list(CYCLE_DTYPE.names) + ["flags", "pump_cmd", "pump_state", "target_v_m_s", "travel_m", "pred_rel_depth",
+                                       "refused_cmd", "drive_reason", "axis_pos_m", "axis_vel_cmd_m_s"]
+    formats, offsets = [], []
+    for n in names:
+        if n in sub:
+            rec, f = sub[n]
+            dt, off = CYCLE_SLOT.fields[rec][0].fields[f][:2]
+            off += CYCLE_SLOT.fields[rec][1]
+        else:
+            dt, off = CYCLE_SLOT.fields[n][:2]
+        want = (CYCLE_DTYPE.fields[n][0] if n in CYCLE_DTYPE.names else dt)
+        if dt.base != want.base and n in CYCLE_DTYPE.names:
+            raise TypeError(f"cycle record field {n}: {dt} in the slot, {want} in telemetry")
+        formats.append(dt)
+        offsets.append(off)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": CYCLE_SLOT.itemsize})
+
+
+#: One control cycle in telemetry (``/control/cycle``): a view of ``CYCLE_SLOT`` with the flat field names.
+CYCLE_RECORD = _cycle_record()
 
 OPCMD_DTYPE = np.dtype([("seq", np.int64), ("cmd", np.int32), ("t_ns", np.int64), ("reason", np.int32),
                         ("p", np.float64)], align=True)  # reason: a STOP's; p: a new target relative depth with START (NaN: keep)
@@ -169,7 +206,7 @@ class Channels:
         self.insertion = mk(INSERTION_DTYPE, "ins")
         self.eye = mk(EYE_DTYPE, "eye")
         self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
-        self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
+        self.cycle_ring = ring(CYCLE_SLOT, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
         self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.opack, self.pump,

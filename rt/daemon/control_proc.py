@@ -6,11 +6,12 @@ loop. Per cycle (``control.rate_hz``, default 500 Hz), with no allocation that s
 logging, no locks, no blocking call:
 
 1. wait for the deadline (``FixedRateScheduler``: sleep, then spin the last ``daemon.spin_us``);
-2. feedback: the CAN master's last drained TPDOs -> insertion travel and Z (``rt.kinematics``); pump state
-   and the newest operator command from their slots; the newest estimate when its version changed;
-3. ``Controller.step`` (supervisor + law + envelope + Ruckig);
-4. ``Cia402Master.cycle`` with the axis velocities (RPDOs + SYNC; quick stop on ESTOP);
-5. status slot + one telemetry record into the cycle ring (every cycle, so a log has no gaps).
+2. read (``rt.control.cycle.ControlCycle.read``): the CAN master's last drained TPDOs -> insertion travel and Z;
+   pump state and the newest operator command from their slots; the newest estimate when its version changed;
+3. update: ``Controller.step`` (supervisor + law + envelope + Ruckig);
+4. write: the axis velocities to ``Cia402Master.cycle`` (RPDOs + SYNC; quick stop on ESTOP);
+5. status slot + one telemetry record into the cycle ring (every cycle, so a log has no gaps): the command and
+   feedback records copied whole (``channels.CYCLE_SLOT``).
 
 Many insertions: the parent's ``insertion`` slot arms the next insertion after a RESET (``Controller.arm``);
 a RESET after a drive fault or a quick stop, and a RETRACT in FAULT after a drive fault (the needle may be
@@ -33,14 +34,13 @@ import numpy as np
 
 def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     from rt.control.controller import Controller
-    from retinject.vocab.records import FEEDBACK_DTYPE, empty_command
+    from rt.control.cycle import ControlCycle
     from rt.daemon import channels as ch
     from rt.daemon import faults as flt
     from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc
     from rt.daemon.scheduler import FixedRateScheduler
-    from retinject.vocab.estimate import empty_estimate
     from rt.kinematics import Kinematics
-    from retinject.vocab.states import Command, Reason, Refusal, State
+    from retinject.vocab.states import Command, Reason, State
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "control")
     stop_signal = [0]
@@ -55,16 +55,15 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         from drivers.can.cia402_master import Cia402Master, Lifecycle
 
         kin = Kinematics.from_config(cfg)
-        ctl = Controller(cfg)
+        # the estimate-age limit counts in the OCT source's frame period where the channel spec carries it
+        ctl = Controller.from_config(cfg, getattr(spec, "frame_period_ns", None))
+        cc = ControlCycle(ctl, kin)
+        est, fb, out = cc.est, cc.fb, cc.out
         period_ns = int(round(1e9 / cfg.control.rate_hz))
         sched = FixedRateScheduler(period_ns, clock, spin_ns=min(int(cfg.daemon.spin_us * 1e3), period_ns // 2))
-        trig = flt.Trigger(fault_plan or [], flt.CONTROL_KINDS, chans.status)
-
-        est = empty_estimate()
-        fb = np.zeros((), FEEDBACK_DTYPE)
-        out = empty_command()
+        storm = _OverrunStorm(flt.Trigger(fault_plan or [], flt.CONTROL_KINDS, chans.status), clock)
         op = np.zeros((), ch.OPCMD_DTYPE)
-        ack = np.zeros((), ch.OPACK_DTYPE)
+        ack = _Acks(chans.opack)
         pump = np.zeros((), ch.PUMP_DTYPE)
         exit_rec = np.zeros((), ch.EXIT_DTYPE)
         ins = np.zeros((), ch.INSERTION_DTYPE)
@@ -73,21 +72,13 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         _reset, _retract, _fault = int(Command.RESET), int(Command.RETRACT), int(State.FAULT)
         op_p = float("nan")
         nan = op_p
-        axis_vel = np.zeros(kin.n_axes)
         zero_vel = np.zeros(kin.n_axes)
         ring = chans.cycle_ring
-        est_slot, op_slot, pump_slot, status, ack_slot = chans.estimate, chans.opcmd, chans.pump, chans.status, chans.opack
+        est_slot, op_slot, pump_slot, status = chans.estimate, chans.opcmd, chans.pump, chans.status
         est_ver = op_ver = pump_ver = 0
         op_seq = 0
-        win = max(1, int(cfg.control.rate_hz))  # one second of cycles: the overruns-in-1s window
-        hist_n = 1 << (2 * win - 1).bit_length()  # power of two >= 2 s of cycles
-        hist_mask = hist_n - 1
-        miss_hist = np.zeros(hist_n, np.int64)  # missed-period counter per cycle
-        storm_until = 0
-        storm_ns = 0
-        fault_rec = np.zeros((), ch.FAULT_DTYPE)
-        fault_seq = 0
-        n_ax = kin.n_axes
+        overruns = _OverrunWindow(max(1, int(cfg.control.rate_hz)))  # missed periods in the last second
+        faults = _FaultFacts(chans.fault, kin.n_axes)
         go_rec = np.zeros((), ch.GO_DTYPE)
         # Start-up order (issue 14): everything that allocates, compiles or may take long happens before the
         # drives are configured, and the drives are configured only when the parent says that every other
@@ -113,7 +104,6 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         op_ver = op_slot.version()
         if op_slot.read(op) > 0:
             op_seq = int(op["seq"])
-        ack_prev = [("prev_" + k, k) for k in ch.ACK_FIELDS]
         last_fb = master.cycle(zero_vel)  # first exchange (the first SYNC): feedback flowing, nothing commanded
         sched.start()
         health.set(stage=ch.STAGE_READY, info=json.dumps({"rt": rt_info, "gc": gc_info, "startup_s": round(master.startup_s, 3),
@@ -127,23 +117,12 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             cycle = sched.wait()
             now = clock.now_ns()
             # -- read -------------------------------------------------------------------------------
-            s, z = kin.insertion_of_axes(last_fb.pos_m)
-            vs, vz = kin.insertion_of_axes(last_fb.vel_m_s)
-            fb["t_ns"] = last_fb.t_ns
-            fb["s_m"] = s
-            fb["v_s_m_s"] = vs
-            fb["z_m"] = z
-            fb["v_z_m_s"] = vz
-            fb["drives_ok"] = 1 if last_fb.ok else 0
-            fb["drive_reason"] = int(last_fb.reason)
             v = pump_slot.version()
             if v != pump_ver and pump_slot.read(pump) >= 0:
                 pump_ver = v
-                fb["pump_state"] = pump["state"]
-                fb["pump_volume_ul"] = pump["volume_ul"]
-            m = sched.missed
-            miss_hist[cycle & hist_mask] = m
-            fb["overruns_1s"] = m - miss_hist[(cycle - win) & hist_mask] if cycle >= win else m
+                cc.pump(pump["state"], pump["volume_ul"])
+            n_over = overruns.update(cycle, sched.missed)
+            cc.read(last_fb.t_ns, last_fb.pos_m, last_fb.vel_m_s, last_fb.ok, last_fb.reason, n_over)
             v = est_slot.version()
             if v != est_ver and est_slot.read(est) >= 0:
                 est_ver = v
@@ -175,11 +154,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 now = clock.now_ns()  # the recovery took a while: this cycle's clock must not lie before its frames
                 if err:
                     cmd = 0  # stays in FAULT/ESTOP; the parent reports why
-                s, z = kin.insertion_of_axes(last_fb.pos_m)
-                fb["s_m"] = s
-                fb["z_m"] = z
-                fb["drives_ok"] = 1 if last_fb.ok else 0
-                fb["drive_reason"] = int(last_fb.reason)
+                cc.read(last_fb.t_ns, last_fb.pos_m, last_fb.vel_m_s, last_fb.ok, last_fb.reason, n_over)
             own = 0
             if stop_signal[0] and not exiting:
                 own = int(Command.STOP)
@@ -192,41 +167,20 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 cmd_reason = 0
                 stop_sent_cycle = cycle
             st_before = int(out["state"])
-            # -- update -----------------------------------------------------------------------------
             prev_rs = int(out["reason"])  # (ints: out["..."] of a 0-d record is a view that step() overwrites)
+            # -- update -----------------------------------------------------------------------------
             if own:
-                ctl.step(now, est, fb, own, out, cmd_reason)
+                cc.update(now, own, cmd_reason)
             else:
-                ctl.step(now, est, fb, cmd, out, cmd_reason, op_p)
+                cc.update(now, cmd, cmd_reason, op_p)
             if op_new:
-                for pk, k in ack_prev:
-                    ack[pk] = ack[k]
-                ack["seq"] = op_new
-                ack["cmd"] = cmd
-                ack["accepted"] = 0 if (own or int(out["refused_cmd"])) else 1
-                ack["refusal"] = int(Refusal.SUPERSEDED) if own else (ctl.refusal if int(out["refused_cmd"]) else 0)
-                ack["state_before"] = st_before
-                ack["state"] = out["state"]
-                ack["reason"] = out["reason"]
-                ack["t_ns"] = now
-                ack_slot.write(ack)
+                ack.send(op_new, cmd, own, ctl.refusal, st_before, out, now)
             rs = int(out["reason"])
             if rs >= 32 and rs != prev_rs:  # a fault hit in state st_before: its facts for the parent (rare)
-                fault_seq += 1
-                fault_rec["seq"] = fault_seq
-                fault_rec["t_ns"] = now
-                fault_rec["cycle"] = cycle
-                fault_rec["reason"] = rs
-                fault_rec["state"] = st_before
-                fault_rec["drive_reason"] = int(last_fb.reason)
-                fault_rec["node"] = last_fb.fault_node
-                fault_rec["axis"] = last_fb.fault_axis
-                fault_rec["code"] = last_fb.fault_code
-                fault_rec["emcy"][:n_ax] = last_fb.emcy[:n_ax]
-                chans.fault.write(fault_rec)
-            kin.axis_velocity(float(out["v_insert_m_s"]), float(out["v_z_m_s"]), axis_vel)
+                faults.send(now, cycle, rs, st_before, last_fb)
             # -- write ------------------------------------------------------------------------------
-            if out["quick_stop"]:
+            axis_vel = cc.write()
+            if cc.quick_stop:
                 master.quick_stop()
             last_fb = master.cycle(axis_vel, now)
             status.write(out)
@@ -237,52 +191,20 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 r["lateness_ns"] = sched.last_lateness_ns
                 r["cost_ns"] = sched.last_cost_ns
                 r["missed"] = sched.missed
-                r["state"] = out["state"]
-                r["reason"] = out["reason"]
-                r["v_cmd_m_s"] = out["v_insert_m_s"]
-                r["vz_cmd_m_s"] = out["v_z_m_s"]
-                r["v_meas_m_s"] = vs
-                r["s_meas_m"] = s
-                r["z_meas_m"] = z
-                r["tip_z_pred_m"] = out["pred_tip_z_m"]
-                r["target_z_m"] = ctl.e_ilm + ctl.p * ctl.e_thick  # L_target of the estimate in use (NaN before one)
+                r["cmd"] = out
+                r["fb"] = fb
                 r["ilm_z_m"] = est["ilm_z_m"]
                 r["rpe_z_m"] = est["rpe_z_m"]
-                r["dist_m"] = out["pred_dist_m"]
-                r["est_age_ns"] = out["est_age_ns"]
-                r["est_frame_seq"] = out["est_frame_seq"]
-                r["drives_ok"] = fb["drives_ok"]
-                r["quick_stop"] = out["quick_stop"]
-                r["flags"] = out["flags"]
-                r["pump_cmd"] = out["pump_cmd"]
-                r["pump_state"] = fb["pump_state"]
-                r["target_v_m_s"] = out["target_v_m_s"]
-                r["travel_m"] = out["travel_m"]
-                r["pred_rel_depth"] = out["pred_rel_depth"]
-                r["refused_cmd"] = out["refused_cmd"]
-                r["drive_reason"] = fb["drive_reason"]
                 r["axis_pos_m"] = last_fb.pos_m
                 r["axis_vel_cmd_m_s"] = axis_vel
                 ring.publish()
-            if storm_until:
-                if now < storm_until:
-                    t_end = clock.now_ns() + storm_ns
-                    while clock.now_ns() < t_end:
-                        pass
-                else:
-                    storm_until = 0
-            if trig.items and (cycle & 63) == 0:
-                for f in trig.due(now):
-                    storm_ns = int(float(f.get("extra_ms", 5.0)) * 1e6)
-                    storm_until = now + int(float(f.get("duration_s", 1.0)) * 1e9)
+            storm.apply(now, cycle)
             if (cycle & 255) == 0:
                 health.beat(cycle)
                 # exit when the parent asks or is gone (an orphaned loop must not keep commanding the drives), or
                 # when a signal came to this process directly: always bring the needle to rest first
                 if chans.exit_requested(exit_rec, ch.EXIT_CONTROL) or stop_signal[0]:
-                    st = int(out["state"])
-                    at_rest = abs(float(out["v_insert_m_s"])) < 1e-9 and abs(float(out["v_z_m_s"])) < 1e-9
-                    if at_rest or st in (int(State.FAULT), int(State.ESTOP), int(State.DONE)):
+                    if _at_rest_or_stopped(out):
                         break
                     if not exiting:  # parent wants out while moving: stop first (jerk-limited), then exit
                         stop_signal[0] = stop_signal[0] or 1
@@ -308,6 +230,110 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         if master is not None:
             master.shutdown()
         chans.close()
+
+
+def _at_rest_or_stopped(out) -> bool:
+    """The loop may end: the needle is at rest, or the insertion is over (FAULT, ESTOP, DONE)."""
+    from retinject.vocab.states import State
+
+    st = int(out["state"])
+    at_rest = abs(float(out["v_insert_m_s"])) < 1e-9 and abs(float(out["v_z_m_s"])) < 1e-9
+    return at_rest or st in (int(State.FAULT), int(State.ESTOP), int(State.DONE))
+
+
+class _OverrunWindow:
+    """Control periods missed in the last ``win`` cycles (one second): the feedback's ``overruns_1s``."""
+
+    def __init__(self, win: int) -> None:
+        self.win = int(win)
+        n = 1 << (2 * self.win - 1).bit_length()  # power of two >= 2 s of cycles
+        self.mask = n - 1
+        self.hist = np.zeros(n, np.int64)  # the scheduler's missed-period counter per cycle
+
+    def update(self, cycle: int, missed: int) -> int:
+        self.hist[cycle & self.mask] = missed
+        return int(missed - self.hist[(cycle - self.win) & self.mask]) if cycle >= self.win else int(missed)
+
+
+class _Acks:
+    """The acknowledgement of each operator command (``opack`` slot): accepted or why refused; the one before
+    is repeated in the ``prev_*`` fields."""
+
+    def __init__(self, slot) -> None:
+        from rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE
+
+        self.slot = slot
+        self.rec = np.zeros((), OPACK_DTYPE)
+        self.prev = [("prev_" + k, k) for k in ACK_FIELDS]
+
+    def send(self, seq: int, cmd: int, superseded: int, refusal: int, state_before: int, out, now: int) -> None:
+        from retinject.vocab.states import Refusal
+
+        ack = self.rec
+        for pk, k in self.prev:
+            ack[pk] = ack[k]
+        refused = int(out["refused_cmd"])
+        ack["seq"] = seq
+        ack["cmd"] = cmd
+        ack["accepted"] = 0 if (superseded or refused) else 1
+        ack["refusal"] = int(Refusal.SUPERSEDED) if superseded else (refusal if refused else 0)
+        ack["state_before"] = state_before
+        ack["state"] = out["state"]
+        ack["reason"] = out["reason"]
+        ack["t_ns"] = now
+        self.slot.write(ack)
+
+
+class _FaultFacts:
+    """The facts of a fault the controller just entered (``fault`` slot, ``FAULT_DTYPE``): reason, the state it
+    hit, and the drive's node, axis, code and EMCY codes from the CAN master's feedback."""
+
+    def __init__(self, slot, n_axes: int) -> None:
+        from rt.daemon.channels import FAULT_DTYPE
+
+        self.slot = slot
+        self.rec = np.zeros((), FAULT_DTYPE)
+        self.seq = 0
+        self.n = int(n_axes)
+
+    def send(self, now: int, cycle: int, reason: int, state_before: int, last_fb) -> None:
+        f = self.rec
+        self.seq += 1
+        f["seq"] = self.seq
+        f["t_ns"] = now
+        f["cycle"] = cycle
+        f["reason"] = reason
+        f["state"] = state_before
+        f["drive_reason"] = int(last_fb.reason)
+        f["node"] = last_fb.fault_node
+        f["axis"] = last_fb.fault_axis
+        f["code"] = last_fb.fault_code
+        f["emcy"][:self.n] = last_fb.emcy[:self.n]
+        self.slot.write(f)
+
+
+class _OverrunStorm:
+    """Fault ``overrun_storm`` (``rt.daemon.faults``): from its time on, every cycle works ``extra_ms`` longer
+    (a busy wait, so the scheduler sees real overruns) for ``duration_s``."""
+
+    def __init__(self, trigger, clock) -> None:
+        self.trig = trigger
+        self.clock = clock
+        self.until = 0
+        self.extra_ns = 0
+
+    def apply(self, now: int, cycle: int) -> None:
+        if self.until:
+            if now < self.until:
+                t_end = self.clock.now_ns() + self.extra_ns
+                while self.clock.now_ns() < t_end:
+                    pass
+            else:
+                self.until = 0
+        if self.trig.items and (cycle & 63) == 0:
+            for f in self.trig.due(now):
+                self.extra_ns = int(float(f.get("extra_ms", 5.0)) * 1e6)
+                self.until = now + int(float(f.get("duration_s", 1.0)) * 1e9)
 
 
 def _recover(master, cfg, period_ns: int) -> str:

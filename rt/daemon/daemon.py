@@ -452,7 +452,7 @@ class Daemon:
                                       metadata={"config": json.dumps(cfg.as_dict()), "fault_plan": json.dumps(self.fault_plan)})
             from rt.daemon.telemetry import RingDrain
 
-            drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns"),
+            drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns", chn.CYCLE_RECORD),
                                         "/perception/frame": (self.ch.perc_ring, "t_acq_ns"),
                                         "/sim/truth": (self.ch.truth_ring, "t_ns")}, tap=self._tap)
             self._drain = drain
@@ -888,15 +888,16 @@ class Daemon:
                                    cfg.daemon.fifo_priority if rt else None)
 
     def _final_drain(self) -> None:
-        from rt.daemon.telemetry import CYCLE_DTYPE  # noqa: F401
+        from rt.daemon.channels import CYCLE_RECORD
 
-        for topic, ring, tf in (("/control/cycle", self.ch.cycle_ring, "t_ns"), ("/perception/frame", self.ch.perc_ring, "t_acq_ns"),
-                                ("/sim/truth", self.ch.truth_ring, "t_ns")):
+        for topic, ring, view in (("/control/cycle", self.ch.cycle_ring, CYCLE_RECORD), ("/perception/frame", self.ch.perc_ring, None),
+                                  ("/sim/truth", self.ch.truth_ring, None)):
             buf = np.zeros(ring.capacity, ring.dtype)
             n = ring.drain(buf)
             if n:
-                self.tw.write_records(topic, buf[:n])
-                self._tap(topic, buf[:n])
+                recs = buf[:n] if view is None else buf[:n].view(view)
+                self.tw.write_records(topic, recs)
+                self._tap(topic, recs)
         self.cycle_drops = self.ch.cycle_ring.drops
 
     def _states(self, cyc) -> list[str]:

@@ -380,7 +380,9 @@ class TelemetryWriter:
 class RingDrain:
     """Moves records from shared-memory rings to a writer: ``drain_once()`` from the parent at >= 10 Hz.
 
-    ``channels`` maps topic -> (Ring, time_field). Buffers are preallocated at the ring's capacity.
+    ``channels`` maps topic -> (Ring, time_field) or (Ring, time_field, record_dtype): a ``record_dtype`` of the
+    ring's item size is the layout written to the file (a view of the ring's records, e.g. ``CYCLE_RECORD`` of the
+    control process's ``CYCLE_SLOT``). Buffers are preallocated at the ring's capacity.
     ``tap(topic, records)``: also called with every drained batch (e.g. the soak's statistics; the records are
     a view of the reused buffer: copy what you keep). ``high_water``: the most records found in each ring at
     one drain (its fill level at the worst moment the parent looked), against ``capacity``."""
@@ -389,30 +391,32 @@ class RingDrain:
         self.writer = writer
         self.tap = tap
         self.high_water: dict[str, int] = {t: 0 for t in channels}
-        self.capacity: dict[str, int] = {t: int(r.capacity) for t, (r, _) in channels.items()}
+        self.capacity: dict[str, int] = {t: int(c[0].capacity) for t, c in channels.items()}
         self._items = []
-        for topic, (ring, tf) in channels.items():
-            writer.add_channel(topic, ring.dtype, time_field=tf)
-            self._items.append((topic, ring, np.zeros(ring.capacity, ring.dtype)))
+        for topic, (ring, tf, *rec) in channels.items():
+            buf = np.zeros(ring.capacity, ring.dtype)
+            view = buf.view(rec[0]) if rec and rec[0] is not None else buf
+            writer.add_channel(topic, view.dtype, time_field=tf)
+            self._items.append((topic, ring, buf, view))
 
     def drain_once(self) -> int:
         """Drain every ring completely; returns the number of records written."""
         total = 0
-        for topic, ring, buf in self._items:
+        for topic, ring, buf, view in self._items:
             n = ring.drain(buf)
             if n:
                 if n > self.high_water[topic]:
                     self.high_water[topic] = n
-                self.writer.write_records(topic, buf[:n])
+                self.writer.write_records(topic, view[:n])
                 if self.tap is not None:
-                    self.tap(topic, buf[:n])
+                    self.tap(topic, view[:n])
                 total += n
         self.writer.tick()
         return total
 
     def drops(self) -> dict:
         """Records each producer could not push (ring full): should stay 0."""
-        return {topic: ring.drops for topic, ring, _ in self._items}
+        return {topic: ring.drops for topic, ring, _, _ in self._items}
 
 
 # -- reading -------------------------------------------------------------------------------------------
