@@ -51,6 +51,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("seed", int, 0, "seed of the simulated eye, OCT noise and faults", 0, 2**31 - 1),
         Key("randomize_eye", bool, False, "draw the eye's parameters from their ranges (False: the default eye)"),
         Key("frame_period_ms", float, 115.0, "OCT frame period (B5-scan acquisition)", 10.0, 2000.0, "ms", "frame_period", _MS),
+        Key("success_band_um", float, 30.0, "scoring (rt.scoring): an insertion succeeds when the true tip stays within this of "
+            "L_target during the whole injection (the anatomical target band, paper: 25-30 um)", 1.0, 500.0, "um"),
         Key("breathing_amp_um", float, 0.0, "axial breathing motion amplitude (0 = off)", 0.0, 500.0, "um", "breathing_amp", _UM),
         Key("breathing_hz", float, 0.25, "breathing frequency", 0.05, 2.0, "Hz"),
         Key("heartbeat_amp_um", float, 0.0, "axial heartbeat motion amplitude (0 = off)", 0.0, 200.0, "um", "heartbeat_amp", _UM),

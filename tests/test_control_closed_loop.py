@@ -101,7 +101,11 @@ def test_motion_compensation_follows_breathing():
         res[mc] = r
     assert res[True].injected
     assert res[True].err_abs_mean_inject_um < 8.0
-    assert res[True].err_abs_mean_inject_um < res[False].err_abs_mean_inject_um or not res[False].injected
+    # without compensation the same eye is injected too, but the breathing carries the layer away from the tip
+    # during the injection (measured: 37 um mean |error| against 1.2 um): both runs must inject for the comparison
+    assert res[False].injected, res[False].transitions
+    assert res[False].err_abs_mean_inject_um > 15.0
+    assert res[False].err_abs_mean_inject_um > 4.0 * res[True].err_abs_mean_inject_um
 
 
 def test_cli_bad_override_is_one_line(capsys):

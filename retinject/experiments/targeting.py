@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from retinject.experiments.lockstep import BAND_UM, METHODS, TrialSpec
+from retinject.experiments.lockstep import METHODS, TrialSpec
 
 PS = (0.4, 0.6)
 VMAXS = (0.3, 0.4)
@@ -199,14 +199,16 @@ def write_outputs(out_dir: Path, results: list[dict], rows: list[dict], meta: di
 
 
 # ---------------------------------------------------------------------------------------------- real time
-def run_realtime(spec: TrialSpec, run_dir: Path, band_um: float = BAND_UM) -> dict:
-    """One trial through the whole daemon (processes, CAN test bus, real-time loop). One at a time."""
+def run_realtime(spec: TrialSpec, run_dir: Path, band_um: float | None = None) -> dict:
+    """One trial through the whole daemon (processes, CAN test bus, real-time loop). One at a time. Scored by the
+    daemon with the one score (``rt.scoring``) and the success band ``band_um`` (default the spec's)."""
     import os
 
     from retinject.experiments.lockstep import trial_config
     from rt.daemon.daemon import Daemon
 
-    cfg = trial_config(spec)
+    band = float(spec.band_um if band_um is None else band_um)
+    cfg = trial_config(spec).with_overrides({"sim.success_band_um": band})
     run_dir.mkdir(parents=True, exist_ok=True)
     sock = f"/tmp/retinject-exp-{os.getpid()}-{spec.seed}-{int(time.time() * 1e3) % 100000}.sock"
     t0 = time.perf_counter()
@@ -218,7 +220,7 @@ def run_realtime(spec: TrialSpec, run_dir: Path, band_um: float = BAND_UM) -> di
         "spec": spec.as_dict(), "mode": "realtime", "seed": spec.seed, "method": spec.method, "p": spec.p,
         "v_max_mm_s": spec.v_max_mm_s, "ablation": spec.ablation,
         "final_error_um": fe, "final_rel_depth": rel, "success": bool(s.get("success")),
-        "rpe_breach": bool(s.get("rpe_breached")), "injected": any(str(x).startswith("INJECTED") for x in s.get("states", [])),
+        "rpe_breach": bool(s.get("rpe_breached")), "injected": bool(s.get("injected")), "band_um": s.get("band_um"),
         "thickness_um": None, "final_error_pct": None, "insertion_time_s": None,
         "duration_s": s.get("duration_s"), "perception_ms": s.get("perception_ms"),
         "control_lateness_us": s.get("control_lateness_us"), "overruns": s.get("overruns"),

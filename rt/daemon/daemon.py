@@ -92,6 +92,7 @@ class Daemon:
         self.summary: dict = {}
         self.truth_last = None
         self.hold_truths = []
+        self._injected_seen = False  # the insertion in progress reached INJECTED (from the cycle telemetry)
         self.floor_seconds = float(floor_seconds)
         self.bench_seconds = float(bench_seconds)
         self.floor: dict | None = None
@@ -282,6 +283,7 @@ class Daemon:
         self.ins = {"index": int(index), "seed": int(seed), "target_p": float(self.cfg.control.target_p),
                     "t_begin_ns": int(t_ns), "epoch_ns": int(epoch_ns), "ev0": len(self.events)}
         self.hold_truths = []
+        self._injected_seen = False
         if self.tw is not None:
             self.tw.write_insertion(t_ns, index, "begin", seed=int(seed), target_p=self.ins["target_p"])
         if index:
@@ -296,7 +298,7 @@ class Daemon:
         evs = self.events[ins["ev0"]:]
         started = any(e["kind"] in ("state", "fault") and e.get("state") not in ("INIT", "IDLE", "HOMING", None)
                       for e in evs)
-        out = self._outcome(self.hold_truths, self.truth_last, evs, ins["target_p"])
+        out = self._outcome(self.hold_truths, self.truth_last, evs, ins["target_p"], self._injected_seen)
         out.update({"index": ins["index"], "seed": ins["seed"], "started": started,
                     "duration_s": round((t_ns - ins["t_begin_ns"]) / 1e9, 3),
                     "faults": [e["text"] for e in evs if e["kind"] == "fault"]})
@@ -344,27 +346,33 @@ class Daemon:
         self._arm_after_cycle = int(self._status_rec["cycle"]) + 25  # the controller clears its flag meanwhile
         self._begin_insertion(k, seed, now, epoch)
 
-    @staticmethod
-    def _outcome(hold_truths, tl, events, p: float) -> dict:
-        """One insertion's result from the ground truth while holding and the world's extremes."""
-        inj = [h for h in hold_truths if h[0] == int(State.INJECT)] or [h for h in hold_truths if h[0] in _HOLDING]
-        final_err = final_rel = None
-        band_ok = False
-        if inj:
-            errs = [abs(h[1] - (h[2] + p * (h[3] - h[2]))) for h in inj]
-            final_err = errs[-1] * 1e6
-            final_rel = inj[-1][4]
-            band_ok = max(errs) <= 30e-6 and all(0.0 < h[4] < 1.0 for h in inj)
-        rpe_breached = bool(tl is not None and float(tl["min_rpe_margin_m"]) < 0.0)
+    def _outcome(self, hold_truths, tl, events, p: float, injected: bool = False) -> dict:
+        """One insertion's result (``rt.scoring.InsertionScore``, the score of the lockstep trials too) from the ground
+        truth of every frame while holding or injecting, whether it reached INJECTED, and the world's extremes."""
+        from rt.scoring import InsertionScore
+
+        sc = InsertionScore(p, float(self.cfg.sim.success_band_um))
+        for h in hold_truths:
+            sc.sample(h[0], h[1], h[2], h[3], h[3] - h[2], h[4])
+        if injected or any(e["kind"] == "state" and str(e.get("state")) == "INJECTED" for e in events):
+            sc.saw(int(State.INJECTED))
+        if tl is not None:
+            sc.extremes(float(tl["min_rpe_margin_m"]), float(tl["max_rel_depth"]))
+        r = sc.result()
         return {
-            "final_error_um": final_err,
+            "final_error_um": r["final_error_um"],
             "target_relative_depth": p,
-            "final_relative_depth": final_rel,
-            "success": bool(final_err is not None and band_ok and not rpe_breached
-                            and any(e["text"].startswith("INJECT") for e in events)),
-            "rpe_breached": rpe_breached,
-            "min_rpe_margin_um": None if tl is None else float(tl["min_rpe_margin_m"]) * 1e6,
-            "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
+            "final_relative_depth": r["final_rel_depth"],
+            "success": r["success"],
+            "rpe_breached": bool(tl is not None and r["rpe_breach"]),
+            "min_rpe_margin_um": None if tl is None else r["min_rpe_margin_um"],
+            "max_rel_depth": None if tl is None else r["max_rel_depth"],
+            "injected": r["injected"],
+            "final_error_signed_um": r["final_error_signed_um"],
+            "hold_error_um": r["hold_error_um"],
+            "in_band_during_injection": r["in_band_during_injection"],
+            "inside_during_injection": r["inside_during_injection"],
+            "band_um": r["band_um"],
             "states": [e["text"] for e in events if e["kind"] in ("state", "fault")],
         }
 
@@ -538,6 +546,9 @@ class Daemon:
         return self.summary
 
     def _tap(self, topic, recs) -> None:
+        if topic == "/control/cycle" and len(recs) and not self._injected_seen:
+            # INJECTED lasts one cycle with auto-retract: the parent's status polls miss it, the cycle log does not
+            self._injected_seen = bool(np.any(recs["state"] == int(State.INJECTED)))
         if self.soak is not None:
             self.soak.tap(topic, recs)
 
@@ -943,9 +954,11 @@ class Daemon:
         # the last insertion's outcome (final error: ground truth during the injection, else the last hold
         # sample); every insertion's under "insertions"
         ins = self.insertions
-        last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p))
+        last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p),
+                                                 self._injected_seen)
         out.update({k: last.get(k) for k in ("final_error_um", "target_relative_depth", "final_relative_depth",
-                                             "success", "rpe_breached", "min_rpe_margin_um", "max_rel_depth")})
+                                             "success", "rpe_breached", "min_rpe_margin_um", "max_rel_depth",
+                                             "injected", "band_um")})
         out.update({
             "duration_s": None,
             "startup_s": getattr(self, "startup_s", None),
