@@ -44,6 +44,8 @@ and Z where the drives first became ready) at ``control.retract_speed``, then IN
 ``arm(index, epoch_ns, p)`` (from the control process, once the next insertion is set up: a new eye in
 simulation) forgets everything of the last insertion, accepts only estimates acquired after ``epoch_ns``
 and lets INIT go to IDLE. START may carry a new target ``p`` (``step(..., op_p=p)``).
+
+(Over 600 lines: one class whose state every phase of the cycle shares; this docstring is its specification.)
 """
 from __future__ import annotations
 
