@@ -951,8 +951,8 @@ class Daemon:
         cyc = run.get("/control/cycle")
         frm = run.get("/perception/frame")
         tru = run.get("/sim/truth")
-        # the last insertion's outcome (final error: ground truth during the injection, else the last hold
-        # sample); every insertion's under "insertions"
+        # the last insertion's outcome (rt.scoring: final error at the end of the injection, success only when it
+        # ran to the end); every insertion's under "insertions"
         ins = self.insertions
         last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p),
                                                  self._injected_seen)
