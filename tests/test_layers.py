@@ -29,9 +29,6 @@ MAPPED = ("rt", "drivers", "tools")  # installed as retinject.rt, retinject.driv
 
 #: (importer, imported) pairs that break a layer rule today. Remove an entry when its import goes.
 ALLOWED_VIOLATIONS: set[tuple[str, str]] = {
-    # the in-process closed loop (a harness) lives in rt/ and builds the simulated tissue and pump itself
-    ("rt.closed_loop", "drivers.sim.tissue"),
-    ("rt.closed_loop", "drivers.pump"),
     # fault texts for the daemon's status come from the CiA 402 vocabulary in drivers/
     ("rt.daemon.faultinfo", "drivers.can.cia402"),
     # the fault plan opens the test bus to inject bus faults

@@ -5,11 +5,8 @@ encoding ``jsonschema``), the combination Foxglove and every ``mcap`` reader ope
 schema is generated from the record's numpy structured dtype (so any dtype can be logged: the control
 process's command/feedback records, ``ESTIMATE_DTYPE`` ...) and carries the exact dtype
 (``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Flat numeric records are
-encoded with one %-template per dtype (about half the cost of ``json.dumps``). Cost, measured on this
-2-core VM while it was heavily loaded by other work: 40-100 us per 25-field cycle record, about half of
-it the ``mcap`` library's own framing, i.e. 2-5 % of one core in the parent at 500 Hz; ~180 B per
-record on disk after zstd (5 min at 500 Hz ~ 27 MB). A binary flat record would be cheaper to encode
-but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
+encoded with one %-template per dtype (about half the cost of ``json.dumps``). A binary flat record would be
+cheaper to encode but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
 
 Non-finite floats (NaN = "not measured") are written as JSON ``null`` and read back as NaN.
 
