@@ -89,6 +89,8 @@ class Daemon:
         self.faults: list[dict] = []  # every fault the controller entered, with its facts (rt.daemon.faultinfo)
         self.stop_reason = ""
         self._signal = 0
+        self._estop_signals = 0  # SIGUSR1s received (each one an e-stop)
+        self._estop_signals_done = 0
         self.summary: dict = {}
         self.truth_last = None
         self.hold_truths = []
@@ -405,7 +407,7 @@ class Daemon:
         from drivers.pump import PumpService
         from retinject.vocab.records import PumpState, empty_command
         from rt.daemon import channels as chn
-        from rt.daemon.operator import OperatorServer
+        from rt.daemon.operator import OperatorServer, urgent_path
         from rt.daemon.sdnotify import SdNotifier
         from rt.daemon.telemetry import TelemetryWriter
 
@@ -431,6 +433,11 @@ class Daemon:
         self._status_ver = 0
         label_shape = self._label_shape()
         srv = OperatorServer(self.socket_path, self._operator)
+        try:  # the urgent lane (stop/estop only), polled first and waited on between loop iterations
+            self._urgent = OperatorServer(urgent_path(self.socket_path), self._operator, urgent=True)
+        except BaseException:
+            srv.close()
+            raise
         self._srv = srv  # answered during start-up too (status; commands refused until READY)
         self._ready = False
         if cfg.daemon.sim_drives:  # a busy bus refuses the start before anything exists: no telemetry file, no summary
@@ -438,6 +445,7 @@ class Daemon:
                 self._refuse_busy_bus()
             except BaseException:
                 srv.close()
+                self._urgent.close()
                 raise
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
@@ -458,6 +466,7 @@ class Daemon:
             self._drain = drain
             for s in (signal.SIGTERM, signal.SIGINT):
                 old_handlers[s] = signal.signal(s, self._on_signal)
+            old_handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self._on_estop_signal)
             pump = PumpService.from_config(cfg)
             self._pump = pump
             pump.configure()
@@ -485,11 +494,14 @@ class Daemon:
                                 daemon=False)
                 # children start with SIGINT ignored (an ignored signal survives exec, and Python then installs
                 # no KeyboardInterrupt handler): Ctrl-C goes to the whole process group, the parent decides
+                # (SIGUSR1, the e-stop signal, too: `systemctl kill -s SIGUSR1` reaches every process of the unit)
                 h = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                hu = signal.signal(signal.SIGUSR1, signal.SIG_IGN)
                 try:
                     p.start()
                 finally:
                     signal.signal(signal.SIGINT, h)
+                    signal.signal(signal.SIGUSR1, hu)
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
@@ -622,6 +634,10 @@ class Daemon:
     def _on_signal(self, signum, frame) -> None:
         self._signal = signum
 
+    def _on_estop_signal(self, signum, frame) -> None:
+        """SIGUSR1: an e-stop that needs no socket (the loop sends it; every signal is one more ESTOP)."""
+        self._estop_signals += 1
+
     def _wait_ready(self, name: str, procs, timeout_s: float) -> bool:
         from rt.daemon.channels import STAGE_FAILED, STAGE_READY
 
@@ -636,11 +652,17 @@ class Daemon:
             if self._signal:
                 self.stop_reason = f"signal {signal.Signals(self._signal).name} during start-up"
                 return False
+            if self._estop_signals:
+                self.stop_reason = "SIGUSR1 (e-stop) during start-up"
+                return False
             if getattr(self, "_startup_drain", None) is not None:
                 self._startup_drain.drain_once()  # control may already be cycling: its ring must not overflow
             if getattr(self, "_srv", None) is not None:
+                self._urgent.poll(0.0)
                 self._srv.poll(0.0)
-            time.sleep(0.02)
+                self._urgent.wait(0.02)
+            else:
+                time.sleep(0.02)
         h = self._read_health()[name]
         doing = f" (it said: {h['info'][:120]})" if h["info"] else ""
         self.stop_reason = (f"{name} process not ready after {timeout_s:.0f} s{doing}; drives not enabled. A cold Numba "
@@ -669,6 +691,7 @@ class Daemon:
             now = time.monotonic_ns()
             self._status_ver = max(self._status_ver, self.ch.status.read(self._status_rec))
             self._link.service()
+            self._urgent.poll(0.0)  # the urgent lane first (stop/estop only)
             srv.poll(0.0)
             st = int(self._status_rec["state"])
             rs = int(self._status_rec["reason"])
@@ -742,6 +765,10 @@ class Daemon:
                     if not stop_sent_ns:
                         self._send(Command.STOP, Reason.PERCEPTION_DEAD if name == "perception" else Reason.WATCHDOG)
                         stop_sent_ns = now
+            if self._estop_signals != self._estop_signals_done:
+                self._estop_signals_done = self._estop_signals
+                self._event("signal", "SIGUSR1: e-stop", reason="OPERATOR_ESTOP")
+                self._send(Command.ESTOP, Reason.OPERATOR_ESTOP)
             if self._signal and not stop_sent_ns:
                 name = signal.Signals(self._signal).name
                 self._event("signal", f"{name}: controlled stop", reason="SIGNAL_STOP")
@@ -795,7 +822,7 @@ class Daemon:
                                  f"speed {s['v_insert_mm_s']:.3f} mm/s  travel {s['travel_um']:.0f} um  "
                                  f"frames {s['frames']}   ")
                 sys.stderr.flush()
-            time.sleep(0.02)
+            self._urgent.wait(0.02)  # instead of sleeping: a stop/estop on the urgent lane is served at once
 
     def _state_event(self, st: int, rs: int) -> None:
         rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
@@ -818,6 +845,7 @@ class Daemon:
         if self.ch is None:
             if srv is not None:
                 srv.close()
+                self._urgent.close()
             return
         self.rss_mb = {n: rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
         if self.soak is not None:
@@ -873,6 +901,7 @@ class Daemon:
             self.tw.write_event(time.monotonic_ns(), "summary", json.dumps(self.summary, default=str))
             self.tw.close()
         srv.close()
+        self._urgent.close()
         self.ch.close()
         self.ch.unlink()
 

@@ -22,6 +22,16 @@ Nothing a client sends can stop the daemon, nor keep another client from being s
 * work per ``poll`` is bounded (``MAX_REQUESTS_PER_POLL`` requests round-robin over the connections,
   ``MAX_ACCEPTS_PER_POLL`` accepts); ``stop`` and ``estop`` requests are served beyond that budget.
 
+The urgent lane. A client that floods or churns connections fills the listen backlog of the socket it
+attacks, and a new connection then waits for a free slot (it used to wait 2.5 s behind a churner). So the
+daemon listens on a second socket, ``urgent_path(path)`` = ``<path>.urgent`` (same owner and mode), that
+takes only ``stop`` and ``estop`` (anything else: an error reply, closed), holds ``URGENT_MAX_CLIENTS``
+connections, closes one without a complete request after ``URGENT_IDLE_TIMEOUT_S``, and that the daemon
+polls first and waits on between its loop iterations (``wait``): a connection there wakes the parent at
+once. ``send_command`` (``retinject ctl`` and every other client) sends ``stop``/``estop`` there first and
+falls back to the normal socket, alternating between the two while both backlogs are full. A third path
+that needs no socket at all: SIGUSR1 to the daemon's main process is an e-stop (``rt.daemon.daemon``).
+
 The server runs in the daemon's (parent's) supervision loop: ``poll(timeout_s)`` is non-blocking
 (``selectors``), handles whatever is ready and returns. Start-up refuses to take over a socket another
 daemon is listening on, removes a stale socket file left by a crash, and never deletes a non-socket file.
@@ -40,7 +50,10 @@ from typing import Callable
 from retinject.vocab.errors import UserError
 
 COMMANDS = ("start", "pause", "resume", "stop", "retract", "estop", "inject", "status", "reset")
-URGENT = ("stop", "estop")  # served beyond the per-poll budget
+URGENT = ("stop", "estop")  # served beyond the per-poll budget, and the only commands of the urgent lane
+URGENT_SUFFIX = ".urgent"  # the urgent lane's socket: <socket>.urgent
+URGENT_MAX_CLIENTS = 4  # connections the urgent lane holds
+URGENT_IDLE_TIMEOUT_S = 1.0  # an urgent connection without a complete request for this long: closed
 MAX_LINE = 4096  # bytes per request line
 MAX_DEPTH = 16  # nesting of JSON arrays/objects in a request
 MAX_CLIENTS = 16  # connections held (a new one evicts the longest idle)
@@ -51,7 +64,14 @@ WRITE_TIMEOUT_S = 2.0  # replies queued and none taken for this long: the slow r
 MAX_REQUESTS_PER_POLL = 32  # over all connections, round-robin (urgent ones beyond)
 MAX_ACCEPTS_PER_POLL = 64
 LISTEN_BACKLOG = 128
+URGENT_BACKLOG = 16
+MAX_PATH = 107  # bytes in sockaddr_un.sun_path
 _READ = 65536
+
+
+def urgent_path(path: str) -> str:
+    """The urgent lane's socket path for the operator socket ``path``."""
+    return str(path) + URGENT_SUFFIX
 
 
 class OperatorError(UserError):
@@ -139,11 +159,17 @@ class OperatorServer:
     """Non-blocking JSON-lines server. ``handler(request: dict)`` runs in the caller's thread (of ``poll``) for
     every valid request and returns a dict (merged into ``{"ok": True, "cmd": ...}``; ``"ok": False`` with an
     ``"error"`` refuses) or a ``Pending``. Counters: ``requests``, ``errors``, ``dropped`` (slow readers,
-    idle, evicted), ``evicted``."""
+    idle, evicted), ``evicted``. ``urgent=True``: the urgent lane (``URGENT`` commands only, its own small
+    connection budget and idle timeout; see the module docstring)."""
 
-    def __init__(self, path: str, handler: Callable[[dict], "dict | Pending"], mode: int = 0o660):
+    def __init__(self, path: str, handler: Callable[[dict], "dict | Pending"], mode: int = 0o660,
+                 urgent: bool = False):
         self.path = str(path)
         self.handler = handler
+        self.urgent = bool(urgent)
+        self.commands = URGENT if urgent else COMMANDS
+        self.max_clients = URGENT_MAX_CLIENTS if urgent else MAX_CLIENTS
+        self.idle_timeout_s = URGENT_IDLE_TIMEOUT_S if urgent else IDLE_TIMEOUT_S
         self.requests = 0
         self.errors = 0
         self.dropped = 0
@@ -151,8 +177,9 @@ class OperatorServer:
         self._rr = 0
         if not self.path:
             raise OperatorError("operator socket path is empty")
-        if len(os.fsencode(self.path)) > 107:
-            raise OperatorError(f"operator socket path too long (max 107 bytes): {self.path}")
+        if len(os.fsencode(self.path)) > MAX_PATH:
+            raise OperatorError(f"operator socket path too long (max {MAX_PATH - len(URGENT_SUFFIX)} bytes: the urgent "
+                                f"lane adds {URGENT_SUFFIX!r}): {self.path}")
         try:
             st = os.lstat(self.path)
         except FileNotFoundError:
@@ -170,7 +197,7 @@ class OperatorServer:
         try:
             self._lsock.bind(self.path)
             os.chmod(self.path, mode)
-            self._lsock.listen(LISTEN_BACKLOG)
+            self._lsock.listen(URGENT_BACKLOG if urgent else LISTEN_BACKLOG)
         except OSError as e:
             self._lsock.close()
             raise OperatorError(f"cannot listen on operator socket {self.path}: {e.strerror or e}") from None
@@ -215,9 +242,23 @@ class OperatorServer:
         for c in list(self._conns.values()):
             if c.outbuf and now - c.t_write > WRITE_TIMEOUT_S:
                 self._drop(c)  # a client that does not read its replies
-            elif c.pending is None and now - c.last > IDLE_TIMEOUT_S:
+            elif c.pending is None and now - c.last > self.idle_timeout_s:
                 self._drop(c)
         return handled
+
+    def wait(self, timeout_s: float) -> int:
+        """Serve for ``timeout_s`` (the daemon's loop waits here instead of sleeping): returns as soon as the time
+        is over, having answered whatever arrived meanwhile, at once; a reply the controller must acknowledge
+        first is checked every 2 ms. Returns the number of requests handled."""
+        t_end = time.monotonic() + max(0.0, float(timeout_s))
+        n = 0
+        while not self._closed:
+            rem = t_end - time.monotonic()
+            if rem <= 0:
+                break
+            busy = any(c.pending is not None for c in self._conns.values())
+            n += self.poll(min(rem, 0.002) if busy else rem)
+        return n
 
     def _accept_all(self, budget) -> int:
         handled = 0
@@ -242,7 +283,7 @@ class OperatorServer:
                 else:
                     s.close()
                 continue
-            if len(self._conns) > MAX_CLIENTS:
+            if len(self._conns) > self.max_clients:
                 self._evict(keep=c)
         return handled
 
@@ -368,9 +409,13 @@ class OperatorServer:
             self._fail(c, "request must be a JSON object like {\"cmd\": \"status\"}")
             return
         cmd = req.get("cmd")
-        if not isinstance(cmd, str) or cmd not in COMMANDS:
-            self.errors += 1
+        if not isinstance(cmd, str) or cmd not in self.commands:
             shown = repr(cmd) if len(repr(cmd)) <= 40 else repr(cmd)[:37] + "..."
+            if self.urgent:  # nothing but stop/estop here: the lane must stay free for them
+                self._fail(c, f"the urgent socket takes only {' and '.join(URGENT)}, not {shown}; "
+                              "send other commands to the operator socket")
+                return
+            self.errors += 1
             self._send(c, {"ok": False, "error": f"unknown command {shown}; expected one of {', '.join(COMMANDS)}"})
             return
         try:
@@ -503,37 +548,72 @@ class OperatorServer:
         self.close()
 
 
-def _connect(s: socket.socket, path: str, timeout: float) -> None:
-    """Connect ``s`` (timeout mode) to ``path``; retries while the listen backlog is full (a connection flood:
-    the daemon accepts a batch every poll). Raises ``OperatorError`` with a clear message."""
+def _try_connect(path: str):
+    """One non-blocking connect to ``path``: the connected socket, ``None`` while its listen backlog is full
+    (a connection flood: the daemon accepts a batch every poll), or raises ``OSError``."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+    s.setblocking(False)
+    try:
+        s.connect(path)  # a Unix socket connects at once or not at all (EAGAIN), never "in progress"
+        return s
+    except (BlockingIOError, InterruptedError):
+        s.close()
+        return None
+    except OSError as e:
+        s.close()
+        if e.errno in (errno.EAGAIN, errno.EINTR):
+            return None
+        raise
+
+
+def connect(path: str, cmd: str = "status", timeout: float = 2.0) -> "tuple[socket.socket, str]":
+    """A connection to the daemon on operator socket ``path`` for ``cmd``: ``(socket, lane)`` with lane
+    ``"urgent"`` or ``"normal"``. ``stop``/``estop`` go to the urgent lane (``urgent_path(path)``) first and
+    to the normal socket when that lane is missing (an older daemon) or full; while both backlogs are full the
+    two are tried in turn, every millisecond, until ``timeout``. Raises ``OperatorError`` with a clear message."""
+    path = str(path)
+    lanes = [(urgent_path(path), "urgent"), (path, "normal")] if cmd in URGENT else [(path, "normal")]
     deadline = time.monotonic() + timeout
+    gone: set[str] = set()
     while True:
-        try:
-            s.connect(str(path))
-            return
-        except (FileNotFoundError, ConnectionRefusedError):
-            raise OperatorError(f"no retinject daemon is listening on {path} (is 'retinject run' running?)") from None
-        except OSError as e:
-            if e.errno in (errno.EAGAIN, errno.EINTR) or isinstance(e, (BlockingIOError, InterruptedError)):
-                if time.monotonic() >= deadline:
-                    raise OperatorError(f"the daemon on {path} did not accept the connection within {timeout:g} s") from None
-                time.sleep(0.005)
+        for p, lane in lanes:
+            if lane in gone:
                 continue
-            if e.errno in (errno.ENOTSOCK, errno.EACCES, errno.EPERM):
-                raise OperatorError(f"cannot connect to {path}: {e.strerror}") from None
-            raise OperatorError(f"cannot connect to {path}: {e}") from None
+            try:
+                s = _try_connect(p)
+            except (FileNotFoundError, ConnectionRefusedError):
+                if lane == "normal":
+                    if "urgent" in gone or len(lanes) == 1:
+                        raise OperatorError(f"no retinject daemon is listening on {path} (is 'retinject run' running?)") from None
+                gone.add(lane)  # the urgent lane alone is still worth trying
+                continue
+            except OSError as e:
+                if lane == "urgent":
+                    gone.add(lane)
+                    continue
+                if e.errno in (errno.ENOTSOCK, errno.EACCES, errno.EPERM):
+                    raise OperatorError(f"cannot connect to {path}: {e.strerror}") from None
+                raise OperatorError(f"cannot connect to {path}: {e}") from None
+            if s is not None:
+                s.settimeout(max(0.01, deadline - time.monotonic()))
+                return s, lane
+        if len(gone) == len(lanes):
+            raise OperatorError(f"no retinject daemon is listening on {path} (is 'retinject run' running?)")
+        if time.monotonic() >= deadline:
+            raise OperatorError(f"the daemon on {path} did not accept the connection within {timeout:g} s")
+        time.sleep(0.001 if cmd in URGENT else 0.005)
 
 
 def send_command(path: str, cmd: str, timeout: float = 2.0, **args) -> dict:
-    """Send one command to the daemon on ``path`` and return its reply (a dict with ``ok``).
+    """Send one command to the daemon on ``path`` and return its reply (a dict with ``ok``). The one client
+    path of every operator front end (``retinject ctl``, the browser console): ``stop`` and ``estop`` take the
+    urgent lane (``connect``).
 
     Raises ``OperatorError`` with a clear message when no daemon listens or it does not answer."""
     if cmd not in COMMANDS:
         raise OperatorError(f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}")
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-    s.settimeout(timeout)
+    s, _lane = connect(path, cmd, timeout)
     try:
-        _connect(s, path, timeout)
         req = dict(args)
         req["cmd"] = cmd
         s.sendall((json.dumps(req) + "\n").encode())
