@@ -172,7 +172,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # bound: the attacker keeps one of the two cores busy, the parent (normal priority) shares the other
     Scenario("socket_churn", action="churn", bound_ms=500.0, stop="quick", reasons=("OPERATOR_ESTOP",),
              overrides={"control.auto_retract": False},
-             doc="another process opens and closes connections as fast as it can (idle, 20 held), then `estop`: served"),
+             doc="another process opens and closes connections on the operator socket as fast as it can (idle, 20 "
+                 "held), then `estop`: served through the urgent lane (<socket>.urgent) within the bound"),
 ]}
 
 
@@ -412,6 +413,10 @@ def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "
             time.sleep(0.1)
         out["probes"] = probes
         if final:
+            from rt.daemon.operator import URGENT, urgent_path
+
+            # stop/estop take the urgent lane (send_command); the normal socket is the one under the churn
+            out["urgent_lane"] = final in URGENT and os.path.exists(urgent_path(sock))
             if before_final is not None:
                 before_final()
             out["final"] = _timed(sock, final)
@@ -508,6 +513,8 @@ def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
             bad.append(f"daemon memory grew {a['rss_growth_mb']} MB during the attack")
     if sc.action == "churn" and (a.get("connections") or 0) < 3 * MAX_CLIENTS:
         bad.append(f"only {a.get('connections')} connections churned")
+    if sc.action == "churn" and sc.stop != "none" and not a.get("urgent_lane"):
+        bad.append("the daemon offers no urgent lane for stop/estop")
     fin = notes.get("finish")
     if sc.stop == "none" and fin is not None and not fin.get("ok"):
         bad.append(f"retract after the attack: {fin}")
