@@ -99,15 +99,14 @@ def extend_reference(cur, ref, ns, nc, lo_c, hi_c, off):
 
 
 @njit(cache=True, nogil=True)
-def lsq_fit(t, y, n, t0, sc, wa, wb, A, coef):
+def lsq_fit(t, y, n, t0, sc, wa, wb, A, coef, bas):
     """Least squares of y on [1, u, u^2] (u = (t - t0) / sc) plus [cos, sin](wa t) when wa > 0 plus
-    [cos, sin](wb t) when wb > 0. ``A``: (7, 8) scratch; the coefficients go to ``coef`` (7; trend first, then
-    the sines in that order). Returns the residual sum of squares."""
+    [cos, sin](wb t) when wb > 0. ``A``: (7, 8) scratch, ``bas``: (7) scratch; the coefficients go to ``coef``
+    (7; trend first, then the sines in that order). Returns the residual sum of squares. Allocates nothing."""
     m = 3 + (2 if wa > 0.0 else 0) + (2 if wb > 0.0 else 0)
     for i in range(m):
         for j in range(m + 1):
             A[i, j] = 0.0
-    bas = np.empty(7)
     yy = 0.0
     for k in range(n):
         u = (t[k] - t0) / sc
@@ -176,11 +175,12 @@ def lsq_fit(t, y, n, t0, sc, wa, wb, A, coef):
 
 
 @njit(cache=True, nogil=True)
-def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef):
+def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef, bas, rs):
     """The frequency f in [f_lo, f_hi] (Hz) whose sinusoid, fitted jointly with the quadratic trend and (when
     w_fixed > 0) a sinusoid at w_fixed, explains most: (f, rss at f, interior). Coarse grid, a fine grid over
     +/- one step around the best, a parabola through the best three; ``interior`` False when the best is at
-    the band's edge (the true frequency may lie outside)."""
+    the band's edge (the true frequency may lie outside). Scratch: ``A`` (7, 8), ``bas`` (7), ``rs`` (>= 11);
+    allocates nothing."""
     m = int((f_hi - f_lo) / df) + 1
     if m < 3:
         m = 3
@@ -189,7 +189,7 @@ def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef):
     kb = 0
     for k in range(m):
         f = f_lo + step * k
-        r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef)
+        r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef, bas)
         if r < best:
             best = r
             kb = k
@@ -198,10 +198,9 @@ def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef):
     if interior:
         nf = 11
         h = 2.0 * step / (nf - 1)
-        rs = np.empty(nf)
         jb = 0
         for j in range(nf):
-            rs[j] = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * (f - step + h * j), A, coef)
+            rs[j] = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * (f - step + h * j), A, coef, bas)
             if rs[j] < rs[jb]:
                 jb = j
         fb = f - step + h * jb
@@ -211,8 +210,161 @@ def band_search(t, y, n, t0, sc, w_fixed, f_lo, f_hi, df, A, coef):
             if den > 0.0:
                 fb += 0.5 * (p0 - p2) / den * h
         f = fb
-    r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef)
+    r = lsq_fit(t, y, n, t0, sc, w_fixed, _TWO_PI * f, A, coef, bas)
     return f, r, interior
+
+
+@njit(cache=True, nogil=True)
+def ref_any_finite(ref, ns, nc):
+    """Whether the reference profile holds any finite row."""
+    for s in range(ns):
+        for c in range(nc):
+            if np.isfinite(ref[s, c]):
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def ring_gather(ht, hy, start, n, tt, ty):
+    """The ``n`` samples of the history ring from ``start`` on, in time order, into ``tt``/``ty``."""
+    nh = ht.shape[0]
+    for k in range(n):
+        i = (start + k) % nh
+        tt[k] = ht[i]
+        ty[k] = hy[i]
+
+
+@njit(cache=True, nogil=True)
+def first_at_or_after(t, lo, n, t_min):
+    """The first index k in [lo, n) with t[k] >= t_min (``t`` ascending), n if none (``np.searchsorted``)."""
+    a, b = lo, n
+    while a < b:
+        m = (a + b) // 2
+        if t[m] < t_min:
+            a = m + 1
+        else:
+            b = m
+    return a
+
+
+@njit(cache=True, nogil=True)
+def decimate(t, y, lo, n, step, td, yd):
+    """Every ``step``-th sample of ``t[lo:n]``/``y[lo:n]`` into ``td``/``yd``; returns how many."""
+    m = 0
+    for k in range(lo, n, step):
+        td[m] = t[k]
+        yd[m] = y[k]
+        m += 1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def shift_front(t, y, lo, n):
+    """``t[:n - lo] = t[lo:n]`` (and ``y``), in place."""
+    for k in range(lo, n):
+        t[k - lo] = t[k]
+        y[k - lo] = y[k]
+
+
+@njit(cache=True, nogil=True)
+def mean_of(t, lo, n):
+    acc = 0.0
+    for k in range(lo, n):
+        acc += t[k]
+    return acc / (n - lo) if n > lo else 0.0
+
+
+@njit(cache=True, nogil=True)
+def kf_predict(x, P, dt, w1, w2, q_drift, q1, q2, F, T, v):
+    """Kalman time update in place over ``dt`` (s): ``x = F x``, ``P = F P F' + Q`` with the drift's white
+    acceleration ``q_drift`` and the oscillators' random walks ``q1``, ``q2`` (0: not in the filter).
+    ``F``, ``T``: (6, 6) scratch, ``v``: (6) scratch."""
+    for i in range(6):
+        for j in range(6):
+            F[i, j] = 0.0
+        F[i, i] = 1.0
+    F[0, 1] = dt
+    for k in range(2):
+        w = w1 if k == 0 else w2
+        c, s = math.cos(w * dt), math.sin(w * dt)
+        i = 2 + 2 * k
+        F[i, i] = c
+        F[i, i + 1] = -s
+        F[i + 1, i] = s
+        F[i + 1, i + 1] = c
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += F[i, j] * x[j]
+        v[i] = acc
+    for i in range(6):
+        x[i] = v[i]
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += F[i, k] * P[k, j]
+            T[i, j] = acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += T[i, k] * F[j, k]
+            P[i, j] = acc
+    P[0, 0] += q_drift * dt ** 3 / 3.0
+    P[0, 1] += q_drift * dt ** 2 / 2.0
+    P[1, 0] += q_drift * dt ** 2 / 2.0
+    P[1, 1] += q_drift * dt
+    P[2, 2] += q1 * dt
+    P[3, 3] += q1 * dt
+    P[4, 4] += q2 * dt
+    P[5, 5] += q2 * dt
+
+
+@njit(cache=True, nogil=True)
+def kf_hph(H, P):
+    """H P H' (the measurement's prior variance)."""
+    acc = 0.0
+    for i in range(6):
+        for j in range(6):
+            acc += H[i] * P[i, j] * H[j]
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def kf_hx(H, x):
+    acc = 0.0
+    for i in range(6):
+        acc += H[i] * x[i]
+    return acc
+
+
+@njit(cache=True, nogil=True)
+def kf_update(x, P, H, inn, S, r, K, T, U):
+    """Kalman measurement update in place (Joseph form): ``K = P H' / S``, ``x += K inn``,
+    ``P = (I - K H) P (I - K H)' + r K K'``. ``K``: (6), ``T``, ``U``: (6, 6) scratch."""
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += P[i, j] * H[j]
+        K[i] = acc / S
+    for i in range(6):
+        x[i] += K[i] * inn
+    for i in range(6):
+        for j in range(6):
+            T[i, j] = (1.0 if i == j else 0.0) - K[i] * H[j]
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += T[i, k] * P[k, j]
+            U[i, j] = acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += U[i, k] * T[j, k]
+            P[i, j] = acc + r * K[i] * K[j]
 
 
 # ---------------------------------------------------------------------------------------------- model evaluation
@@ -279,12 +431,26 @@ class MotionEstimator:
         self._hy = np.zeros(nh)
         self._tt = np.zeros(nh)  # scratch (time-ordered copies)
         self._ty = np.zeros(nh)
+        self._td = np.zeros(nh)  # scratch (the decimated samples of the breathing search)
+        self._yd = np.zeros(nh)
         self._off = np.full(self.ns, np.nan)
+        self._off_rpe = np.full(self.ns, np.nan)
         self._cnt = np.zeros(self.ns, np.int64)
         self._buf = np.zeros(max(self.na, 16))
         self._H = np.array([1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
         self._A = np.zeros((7, 8))
         self._coef = np.zeros(7)
+        self._bas = np.zeros(7)
+        self._rs = np.zeros(16)
+        self._F = np.zeros((6, 6))  # Kalman scratch: nothing is allocated per frame after the warm-up
+        self._T = np.zeros((6, 6))
+        self._U = np.zeros((6, 6))
+        self._v6 = np.zeros(6)
+        self._K = np.zeros(6)
+        # model snapshots of the last two frames (slot 0 the older): t_ref_ns, x, (w1, w2)
+        self._snap_t = np.zeros(2, np.int64)
+        self._snap_x = np.zeros((2, 6))
+        self._snap_w = np.zeros((2, 2))
         self._ref_ilm = None
         self._ref_rpe = None
         self.reset()
@@ -303,6 +469,7 @@ class MotionEstimator:
         cur = np.zeros((self.ns, 8))
         slice_offsets(cur, cur.copy(), self.ns, 8, 2, 3, 1.0, 2, np.zeros(8), np.zeros(self.ns), np.zeros(self.ns, np.int64))
         extend_reference(cur, np.full((self.ns, 8), np.nan), self.ns, 8, 2, 3, np.zeros(self.ns))
+        ref_any_finite(cur, self.ns, 8)
         self.reset()
 
     def reset(self) -> None:
@@ -324,54 +491,36 @@ class MotionEstimator:
         self._pending = None  # an innovation beyond the gate waiting for confirmation (jump vs outlier)
         self.sbias = np.zeros(self.ns)  # per-slice measurement bias (m), mean zero
         self.bias_rate = 0.05
-        self._snap = []  # model snapshots of the last frames: (t_ref_ns, x copy, w, g)
+        self._nsnap = 0  # model snapshots held (``_snap_*``, at most 2)
         self._hn = 0
         self._hh = 0
         self.inn2 = (5e-6) ** 2  # EWMA of accepted innovations^2 (m^2)
         self.err2 = (3e-6) ** 2  # EWMA of the one-frame prediction error^2 (m^2)
         self.last_meas = math.nan
         self.last_err = math.nan
+        self._ref_set = False  # the reference profiles hold a first frame
         if self._ref_ilm is not None:
             self._ref_ilm[:] = np.nan
             self._ref_rpe[:] = np.nan
 
     # ------------------------------------------------------------------ Kalman filter
-    def _F(self, dt):
-        F = np.eye(6)
-        F[0, 1] = dt
-        for k in range(2):
-            c, s = math.cos(self.w[k] * dt), math.sin(self.w[k] * dt)
-            i = 2 + 2 * k
-            F[i, i], F[i, i + 1], F[i + 1, i], F[i + 1, i + 1] = c, -s, s, c
-        return F
-
-    def _Q(self, dt):
-        Q = np.zeros((6, 6))
-        q = self.q_drift
-        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = q * dt ** 3 / 3, q * dt ** 2 / 2, q * dt ** 2 / 2, q * dt
-        for k in range(2):
-            if self.lock[k]:
-                i = 2 + 2 * k
-                Q[i, i] = Q[i + 1, i + 1] = self.q_osc * dt * (1.0 if k == 0 else 0.25)
-        return Q
-
     def _predict_to(self, t_ns):
         dt = (t_ns - self.t_ref_ns) * 1e-9
         if dt > 0.0:
-            F = self._F(dt)
-            self.x = F @ self.x
-            self.P = F @ self.P @ F.T + self._Q(dt)
+            kf_predict(self.x, self.P, dt, self.w[0], self.w[1], self.q_drift,
+                       self.q_osc if self.lock[0] else 0.0, 0.25 * self.q_osc if self.lock[1] else 0.0,
+                       self._F, self._T, self._v6)
             self.t_ref_ns = t_ns
 
     def _update(self, y):
         """Measurement update; returns 'ok', 'outlier' or 'jump'."""
         H = self._H
-        hph = float(H @ self.P @ H)
+        hph = kf_hph(H, self.P)
         # measurement noise adapted to the innovations (what the model does not explain, e.g. a component above
         # the bands, is noise to it: the drift must not chase it with a lag)
         r = min(max(self.r, self.inn2 - hph), self.r_cap)
         S = hph + r
-        inn = y - float(H @ self.x)
+        inn = y - kf_hx(H, self.x)
         status = "ok"
         # the gate scales with the innovations actually seen (a model still acquiring its frequencies
         # predicts worse than its covariance says)
@@ -384,15 +533,12 @@ class MotionEstimator:
             # two in a row, consistent: an abrupt jump of the whole eye -> into the drift at once
             self.P[0, 0] += inn * inn
             self.jumps += 1
-            S = float(H @ self.P @ H) + r
+            S = kf_hph(H, self.P) + r
             status = "jump"
         self._pending = None
         if status == "ok":
             self.inn2 = 0.98 * self.inn2 + 0.02 * inn * inn
-        K = (self.P @ H) / S
-        self.x = self.x + K * inn
-        I_KH = np.eye(6) - np.outer(K, H)
-        self.P = I_KH @ self.P @ I_KH.T + r * np.outer(K, K)
+        kf_update(self.x, self.P, H, inn, S, r, self._K, self._T, self._U)
         self.n_upd += 1
         return status
 
@@ -413,52 +559,48 @@ class MotionEstimator:
         nh = self._ht.shape[0]
         if n < 16:
             return
-        start = (self._hh - n) % nh
-        idx = (start + np.arange(n)) % nh
-        t_all = self._ht[idx]
-        y_all = self._hy[idx]
-        k0 = int(np.searchsorted(t_all, t_all[-1] - self.window_s))
-        t = np.ascontiguousarray(t_all[k0:])
-        y = np.ascontiguousarray(y_all[k0:])
-        m = t.shape[0]
-        span = float(t[-1] - t[0]) if m else 0.0
+        # the samples in time order into the scratch (no array is allocated here: the frequency search runs
+        # in the perception process every few frames, on views of preallocated buffers)
+        tt, ty = self._tt, self._ty
+        ring_gather(self._ht, self._hy, (self._hh - n) % nh, n, tt, ty)
+        k0 = first_at_or_after(tt, 0, n, tt[n - 1] - self.window_s)
+        m = n - k0
+        span = float(tt[n - 1] - tt[k0]) if m else 0.0
         if m < 16 or span < min(self.warmup_s, 0.5 * self.window_s) or span <= 0.0:
             return
-        t0 = float(t.mean())
+        t0 = mean_of(tt, k0, n)
         sc = max(0.5 * span, 1e-3)
-        A, coef = self._A, self._coef
+        A, coef, bas, rs = self._A, self._coef, self._bas, self._rs
         # the breathing band needs no more than ~9 samples/s: its search runs on every third sample
-        td = np.ascontiguousarray(t[::3])
-        yd = np.ascontiguousarray(y[::3])
-        md = td.shape[0]
-        rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef)
+        td, yd = self._td, self._yd
+        md = decimate(tt, ty, k0, n, 3, td, yd)
+        rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef, bas)
         df = min(0.02, 0.4 / span)
         (l1, h1), (l2, h2) = self.band
-        f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef)
+        f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef, bas, rs)
         amp1 = math.hypot(coef[3], coef[4])
         ok1 = self._significant(in1, amp1, r1, rss0, md, f1, span)
         if ok1 and span > self.min_window_s and 2.5 / f1 < span:
             # a faster breathing needs less history: 2.5 of its periods (at least min_window_s), so that a
             # slowly varying frequency is followed
-            k1 = int(np.searchsorted(t, t[-1] - max(2.5 / f1, self.min_window_s)))
-            t = np.ascontiguousarray(t[k1:])
-            y = np.ascontiguousarray(y[k1:])
-            m = t.shape[0]
-            span = float(t[-1] - t[0])
-            t0 = float(t.mean())
+            k0 = first_at_or_after(tt, k0, n, tt[n - 1] - max(2.5 / f1, self.min_window_s))
+            m = n - k0
+            span = float(tt[n - 1] - tt[k0])
+            t0 = mean_of(tt, k0, n)
             sc = max(0.5 * span, 1e-3)
-            td = np.ascontiguousarray(t[::3])
-            yd = np.ascontiguousarray(y[::3])
-            md = td.shape[0]
-            rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef)
+            md = decimate(tt, ty, k0, n, 3, td, yd)
+            rss0 = lsq_fit(td, yd, md, t0, sc, 0.0, 0.0, A, coef, bas)
             df = min(0.02, 0.4 / span)
-            f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef)
+            f1, r1, in1 = band_search(td, yd, md, t0, sc, 0.0, l1, h1, df, A, coef, bas, rs)
             amp1 = math.hypot(coef[3], coef[4])
             ok1 = self._significant(in1, amp1, r1, rss0, md, f1, span)
         w1 = _TWO_PI * f1 if ok1 else 0.0
-        f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef)
+        # the full-rate samples from k0 on: moved to the front of the scratch (the kernels index from 0)
+        shift_front(tt, ty, k0, n)
+        t, y = tt, ty
+        f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef, bas, rs)
         amp2 = math.hypot(coef[5], coef[6]) if ok1 else math.hypot(coef[3], coef[4])
-        base2 = lsq_fit(t, y, m, t0, sc, w1, 0.0, A, coef)
+        base2 = lsq_fit(t, y, m, t0, sc, w1, 0.0, A, coef, bas)
         ok2 = self._significant(in2, amp2, r2, base2, m, f2, span)
         # hysteresis: a locked oscillator keeps its lock (and frequency) through a few failed acquisitions
         # (a component whose amplitude or frequency wanders makes the test flicker; each unlock costs a transient)
@@ -468,7 +610,7 @@ class MotionEstimator:
         keep2 = not ok2 and self.lock[1] and self._miss[1] < 3
         if ok2 and ok1:  # refine the breathing frequency with the heartbeat in the model
             f1r, _, in1r = band_search(t, y, m, t0, sc, _TWO_PI * f2, max(l1, f1 - 2 * df), min(h1, f1 + 2 * df),
-                                       df / 2, A, coef)
+                                       df / 2, A, coef, bas, rs)
             if in1r:
                 f1 = f1r
         # final joint fit -> phasors at t_ref for oscillators that lock now
@@ -478,7 +620,7 @@ class MotionEstimator:
             ok2, f2 = True, self.w[1] / _TWO_PI
         wa = _TWO_PI * f1 if ok1 else 0.0
         wb = _TWO_PI * f2 if ok2 else 0.0
-        lsq_fit(t, y, m, t0, sc, wa, wb, A, coef)
+        lsq_fit(t, y, m, t0, sc, wa, wb, A, coef, bas)
         t_ref = (self.t_ref_ns - self.t_first_ns) * 1e-9
         if (ok1 and not self.lock[0]) or (ok2 and not self.lock[1]):
             # a new lock: drift from the joint fit's trend at t_ref (what the oscillators do not explain)
@@ -525,22 +667,35 @@ class MotionEstimator:
                     and rss_with < rss_without)
 
     # ------------------------------------------------------------------ gains (never amplify)
-    def _model_at(self, snap, t_ns):
-        """(drift part, oscillator 1, oscillator 2) of a snapshot model at t_ns (m)."""
-        t_ref, x, w = snap
-        dt = (t_ns - t_ref) * 1e-9
-        o = []
-        for k in range(2):
-            i = 2 + 2 * k
-            c, s = math.cos(w[k] * dt), math.sin(w[k] * dt)
-            o.append(x[i] * c - x[i + 1] * s)
-        return x[0] + x[1] * dt, o[0], o[1]
+    def _model_at(self, j, t_ns):
+        """(drift part, oscillator 1, oscillator 2) of snapshot ``j`` (0 the older) at t_ns (m)."""
+        x = self._snap_x[j]
+        w = self._snap_w[j]
+        dt = (t_ns - int(self._snap_t[j])) * 1e-9
+        x2, x3, x4, x5 = float(x[2]), float(x[3]), float(x[4]), float(x[5])
+        w1, w2 = float(w[0]) * dt, float(w[1]) * dt
+        return (float(x[0]) + float(x[1]) * dt, x2 * math.cos(w1) - x3 * math.sin(w1),
+                x4 * math.cos(w2) - x5 * math.sin(w2))
+
+    def _snapshot(self) -> None:
+        """Keep this frame's model (the last two are kept: slot 0 the older)."""
+        j = self._nsnap
+        if j == 2:
+            self._snap_t[0] = self._snap_t[1]
+            self._snap_x[0] = self._snap_x[1]
+            self._snap_w[0] = self._snap_w[1]
+            j = 1
+        self._snap_t[j] = self.t_ref_ns
+        self._snap_x[j] = self.x
+        self._snap_w[j, 0] = self.w[0]
+        self._snap_w[j, 1] = self.w[1]
+        self._nsnap = j + 1
 
     def _gain_stats(self, t_ns, y, dt_s):
-        if len(self._snap) < 2:
+        if self._nsnap < 2:
             return
-        snap = self._snap[0]  # two frames old: a horizon beyond what the controller predicts across
-        d, o1, o2 = self._model_at(snap, t_ns)
+        # snapshot 0: two frames old, a horizon beyond what the controller predicts across
+        d, o1, o2 = self._model_at(0, t_ns)
         lam = math.exp(-dt_s / self.gain_tau)
         o = (o1, o2)
         for k in range(2):
@@ -570,8 +725,9 @@ class MotionEstimator:
         ilm = rows[1, :ns, :nc]  # (the buffers are sized for full resolution: only the label columns are this frame's)
         rpe = rows[2, :ns, :nc]
         if self._ref_ilm is None or self._ref_ilm.shape != ilm.shape:
-            self._ref_ilm = np.full(ilm.shape, np.nan)
+            self._ref_ilm = np.full(ilm.shape, np.nan)  # (once per label size, not per frame)
             self._ref_rpe = np.full(ilm.shape, np.nan)
+            self._ref_set = False
         # the needle's deformation: around the tip and back to where the needle crosses the ILM
         lo_c, hi_c = nc, -1  # (empty range)
         if int(out["flags"]) & F_NEEDLE_FOUND:
@@ -583,15 +739,16 @@ class MotionEstimator:
             if math.isfinite(tip_r) and math.isfinite(ilm_r) and tip_r > ilm_r:
                 back = (tip_r - ilm_r) * self.axial / math.tan(self.angle) / (self.lateral * col_scale)
             lo_c, hi_c = int(math.floor(ct - w - back)), int(math.ceil(ct + w))
-        first = not np.isfinite(self._ref_ilm).any()
+        first = not self._ref_set
         off = self._off
         if first:
             # the first frame is the reference (offset 0 by definition)
             off[:] = 0.0
             extend_reference(ilm, self._ref_ilm, ns, nc, lo_c, hi_c, off)
             extend_reference(rpe, self._ref_rpe, ns, nc, lo_c, hi_c, off)
+            self._ref_set = bool(ref_any_finite(self._ref_ilm, ns, nc))
         slice_offsets(ilm, self._ref_ilm, ns, nc, lo_c, hi_c, self.tol_rows, self.min_pts, self._buf, off, self._cnt)
-        use_rpe = self._off.copy()
+        use_rpe = self._off_rpe
         slice_offsets(rpe, self._ref_rpe, ns, nc, lo_c, hi_c, self.tol_rows, self.min_pts, self._buf, use_rpe, self._cnt)
         for s in range(ns):
             if not math.isfinite(off[s]):
@@ -612,7 +769,7 @@ class MotionEstimator:
         acc = 0.0
         err_acc = 0.0
         jump = False
-        prev = self._snap[-1] if self._snap else None
+        prev = self._nsnap - 1 if self._nsnap else None
         for s in range(ns):
             o = off[s]
             if not math.isfinite(o):
@@ -633,7 +790,7 @@ class MotionEstimator:
                 err_acc += y - (d + o1 + o2)
             self._gain_stats(t_s, y, dts)
             self._predict_to(t_s)
-            pred = float(self._H @ self.x)
+            pred = kf_hx(self._H, self.x)
             st = self._update(y)
             if st == "outlier":
                 continue
@@ -657,9 +814,7 @@ class MotionEstimator:
         if self.frames % self.acquire_every == 0:
             self._acquire()
         if self.n_upd:
-            self._snap.append((self.t_ref_ns, self.x.copy(), tuple(self.w)))
-            if len(self._snap) > 2:
-                self._snap.pop(0)
+            self._snapshot()
         if out is not None:
             self._publish(out, n_ok, jump)
 
@@ -691,7 +846,7 @@ class MotionEstimator:
             return
         x, P = self.x, self.P
         H = self._H
-        var = float(H @ P @ H)
+        var = kf_hph(H, P)
         rate = 2.0 * self.q_osc + self.err2 / self.acq_s
         flags = MO_VALID
         if self.ready(var):
