@@ -2,13 +2,15 @@
 
 Used by the perception process (real time) and by lockstep trials (simulated clock); it allocates nothing
 per frame after ``warmup()``. Bad frames never raise: they produce an estimate flagged ``F_BAD_INPUT``
-(wrong shape/dtype, NaN/inf, blank, saturated, a missing slice) with the reason in ``last_error``.
+(wrong shape/dtype - the segmenter takes uint8, or float32 in [0, 1] - NaN/inf, blank, saturated, a missing
+slice, or anything else the segmenter refuses with ``ScanError``) with the reason in ``last_error``.
 
 Retina motion: after the geometry, ``rt.motion.MotionEstimator`` measures the eye's axial offset from the
 observed layers away from the needle and publishes its model in the ``mo_*`` fields (rejected frames: the
-coasting model). Its filter works on small numpy arrays and does allocate temporaries per frame (~0.4 ms; the
-frequency acquisition every 4th frame ~5-17 ms): perception is not the control cycle, which only evaluates
-the published model.
+coasting model). Its filter and frequency search run as Numba kernels on preallocated scratch and allocate
+nothing per frame either (~0.4 ms per frame; the frequency acquisition every 4th frame ~5-17 ms).
+``motion_blind`` (the fault suite's ``perc_motion_blind``): no motion measurement any more, the model coasts
+while the needle and layers are still estimated.
 
 Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
 whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
@@ -29,6 +31,7 @@ from retinject.vocab.scan import ScanError, ScanGeometry, validate_volume
 BLANK_MEAN = 1.0  # all (or nearly all) zeros
 SATURATED_MEAN = 250.0  # nearly all 255
 SLICE_BLANK_STD = 0.5  # a slice with no structure at all (dropped slice)
+INPUT_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))  # what the segmenter takes (floats in [0, 1])
 
 
 class Perception:
@@ -56,6 +59,7 @@ class Perception:
         from rt.motion import MotionEstimator
 
         self.motion = MotionEstimator(cfg, self.geom)  # the retina's axial motion (mo_* fields)
+        self.motion_blind = False  # True: no motion measurement (fault injection), the model coasts
 
     def warmup(self) -> None:
         """Compile/run every kernel once on a synthetic frame (numba cache loads take ~0.2 s each)."""
@@ -73,6 +77,9 @@ class Perception:
             validate_volume(vol, self.geom, what="B5-scan")
         except ScanError as e:
             return str(e)
+        if vol.dtype not in INPUT_DTYPES:  # e.g. float64 in [0, 1]: a valid volume, not one the network takes
+            return (f"B5-scan: dtype {vol.dtype} is not taken by the segmenter (uint8, or float32 in [0, 1]; "
+                    "convert with .astype(numpy.float32))")
         if vol.dtype != np.uint8:
             return ""  # float frames in [0,1] are validated above; sanity below is for uint8 streams
         sub = vol[:, ::16, ::16]
@@ -128,7 +135,10 @@ class Perception:
         err = self.check_frame(vol)
         if err:
             return self._reject(out, err, F_BAD_INPUT, frame_seq, t_acq_ns, t0, t0)
-        labels = self.segmenter.segment(vol)
+        try:
+            labels = self.segmenter.segment(vol)
+        except ScanError as e:  # whatever else the segmenter refuses: flagged, never raised
+            return self._reject(out, str(e), F_BAD_INPUT, frame_seq, t_acq_ns, t0, now())
         self.last_labels = labels
         t1 = now()
         if not getattr(self.segmenter, "usable", True):  # the segmenter's own no-signal verdict
@@ -151,7 +161,7 @@ class Perception:
         if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
             out["flags"] = int(out["flags"]) | F_SEG_EMPTY
         self._plausibility(out)
-        if geo_ok is not False and getattr(labels, "ndim", 0) == 3:
+        if geo_ok is not False and getattr(labels, "ndim", 0) == 3 and not self.motion_blind:
             self.motion.update(out, self.geometry, self.segmenter.col_scale, t_acq_ns, labels.shape[-1])
         else:  # labels the geometry rejected: no motion measurement, the model coasts
             self.motion.publish(out)

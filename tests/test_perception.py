@@ -55,6 +55,9 @@ def test_simulated_frame_gives_a_valid_estimate_near_truth(perc, frame):
         (lambda f: np.full_like(f, 255), "saturated"),
         (lambda f: np.concatenate([f[:2], np.zeros_like(f[:1]), f[3:]]), "slice 2"),
         (lambda f: [[1, 2, 3]], "numpy array"),
+        # issue 16: a valid float64 volume in [0, 1] used to raise ScanError out of the segmenter
+        (lambda f: f.astype(np.float64) / 255.0, "dtype float64"),
+        (lambda f: f.astype(np.float32), "[0, 1]"),  # float intensities on the 0..255 scale
     ],
 )
 def test_bad_frames_are_flagged_never_raised(perc, frame, make, why):
@@ -64,6 +67,32 @@ def test_bad_frames_are_flagged_never_raised(perc, frame, make, why):
     assert int(rec["flags"]) == F_BAD_INPUT
     assert why in perc.last_error
     assert int(rec["frame_seq"]) == 3 and np.isnan(float(rec["tip_row"]))
+
+
+def test_a_segmenter_refusal_is_flagged_never_raised(frame):
+    """Whatever the segmenter refuses with ScanError (a check perception's own does not make) becomes a flagged
+    estimate, with the segmenter's reason; the motion model coasts."""
+    from retinject.vocab.scan import ScanError
+    from rt.perception import Perception
+
+    class Refusing:
+        row_scale = col_scale = 4.0
+
+        def segment(self, vol):
+            raise ScanError("segmenter: something about this volume")
+
+    p = Perception(load_config(), segmenter=Refusing())
+    rec = empty_estimate()
+    assert p.process(frame.image, 1, 4, rec, MonotonicClock()) is False
+    assert int(rec["flags"]) == F_BAD_INPUT and "something about this volume" in p.last_error
+    assert int(rec["frame_seq"]) == 4 and np.isnan(float(rec["tip_row"]))
+
+
+def test_float32_frame_in_unit_range_is_processed(perc, frame):
+    rec = empty_estimate()
+    perc.reset()
+    assert perc.process(frame.image.astype(np.float32) / 255.0, frame.t_acq_ns, 8, rec, MonotonicClock())
+    assert estimate_valid(rec) and not int(rec["flags"]) & F_BAD_INPUT
 
 
 def test_rpe_jump_between_frames_is_implausible(perc):
