@@ -97,6 +97,7 @@ class Perception:
         """Forget the temporal reference (a new insertion or a new eye)."""
         self._ref_rpe = np.nan
         self._n_implausible = 0
+        self.motion_blind = False  # a fault of the last insertion is not carried into the next
         self.motion.reset()
 
     def _plausibility(self, out) -> None:

@@ -251,6 +251,8 @@ class ChaosHooks:
                 est.perception_dead = True
             elif k == "perc_slow":
                 est.extra_ns = int(float(f.get("extra_ms", 200.0)) * 1e6)
+            elif k == "perc_motion_blind":
+                est.perception.motion_blind = True
         if self.trig_ctl.items and (self.k & 63) == 0:  # the control process polls its trigger every 64 cycles
             for f in self.trig_ctl.due(t_ns):
                 f = self._fire(f, t_ns)

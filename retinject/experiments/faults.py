@@ -77,6 +77,9 @@ def _p(kind, **kw):
 STALE_MS = 4 * FRAME_MS + 250.0
 #: three consecutive invalid estimates (safety.max_invalid_frames) + segmentation latency
 INVALID_MS = 4 * FRAME_MS + 400.0
+#: the motion model's variance, coasting, passes safety.max_motion_sigma_um^2 within sigma^2 / (2 motion.osc_q)
+#: (20 um, 20 um^2/s: 10 s) of the last motion measurement, + one frame and the reaction
+MOTION_UNCERTAIN_MS = 20.0 ** 2 / (2 * 20.0) * 1e3 + FRAME_MS + 250.0
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # OCT
@@ -108,6 +111,15 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
     Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
              doc="perception takes 600 ms more per frame (beyond its budget)"),
+    # motion compensation: the motion model coasts once the retina's motion is no longer measured; its variance
+    # var + rate dt + pvv dt^2 grows at least 2 motion.osc_q per second (the published rate), so it passes
+    # safety.max_motion_sigma^2 within max_motion_sigma^2 / (2 osc_q) = (20 um)^2 / (2 x 20 um^2/s) = 10 s of the
+    # last measurement (defaults; MOTION_UNCERTAIN_MS), + the reaction; the needle stays image-guided meanwhile
+    Scenario("perc_motion_blind", _p("perc_motion_blind"), bound_ms=MOTION_UNCERTAIN_MS, reasons=("MOTION_UNCERTAIN",),
+             overrides={"control.motion_compensation": True, "control.auto_retract": False,
+                        "sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.3},
+             doc="the retina's motion is no longer measured (needle and layers still are), motion compensation on: "
+                 "the model coasts until its uncertainty passes safety.max_motion_sigma_um"),
     # CAN (the driver quick-stops every axis on its own, the controller then stops too)
     Scenario("drive_fault", _p("drive_fault", node=2, code=0x5530), bound_ms=50.0, stop="quick",
              reasons=("DRIVE_EMCY", "DRIVE_FAULT"), ci=True, doc="drive 2 goes to FAULT with EMCY 0x5530"),

@@ -28,6 +28,8 @@ drives process (the simulated CiA 402 drives and the bus)
     bus_error            the bus reports ``bus_state`` ("passive" | "off") to every participant
 perception process
     perc_crash / perc_hang / perc_slow (``extra_ms`` per frame)
+    perc_motion_blind    the retina's motion is no longer measured (needle and layers still are): the motion
+                         model coasts, its uncertainty grows (MOTION_UNCERTAIN with motion compensation on)
 control process
     overrun_storm        ``extra_ms`` of extra work per cycle for ``duration_s``
 
@@ -56,7 +58,7 @@ WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missi
                "oct_no_needle", "oct_no_layers", "oct_late", "eye_jump"}
 DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump", "drive_bus_off", "drive_delay",
                "drive_stall", "bus_error"}
-PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow"}
+PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow", "perc_motion_blind"}
 CONTROL_KINDS = {"overrun_storm"}
 ALL_KINDS = WORLD_KINDS | DRIVE_KINDS | PERCEPTION_KINDS | CONTROL_KINDS
 PUMP_KINDS = {"pump_stall", "pump_silent", "pump_no_start"}

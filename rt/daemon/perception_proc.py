@@ -68,6 +68,8 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                         time.sleep(1.0)
                 elif f["kind"] == "perc_slow":
                     slow_ns = int(float(f.get("extra_ms", 200.0)) * 1e6)
+                elif f["kind"] == "perc_motion_blind":
+                    perc.motion_blind = True
             v = chans.frame.version()
             if v == last:
                 now = clock.now_ns()
