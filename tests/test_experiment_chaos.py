@@ -35,8 +35,8 @@ def test_draw_is_deterministic_and_covers_every_kind_and_moment():
             a, b = d["plan"]
             assert a["kind"] != b["kind"] and 0.0 <= b["delay_s"] - a["delay_s"] <= 0.3 + 1e-9
     # every OCT, perception, CAN/drive and control fault of the suite, and the lockstep-only pump/operator ones
-    assert kinds == set(chaos.KINDS) == LOCKSTEP_KINDS
-    assert ALL_KINDS | PUMP_KINDS | OPERATOR_KINDS <= kinds
+    assert kinds == set(chaos.KINDS) == LOCKSTEP_KINDS - set(chaos.NOT_DRAWN)
+    assert (ALL_KINDS | PUMP_KINDS | OPERATOR_KINDS) - set(chaos.NOT_DRAWN) <= kinds
     assert moments == set(chaos.MOMENTS)
     assert 0.25 < two / 3000 < 0.35
 

@@ -122,6 +122,13 @@ KINDS = {
     "op_wrong": ("operator", _ALL_M, lambda r: {"cmd": str(r.choice(["START", "RESUME", "INJECT"]))}),
 }
 
+#: kinds a lockstep trial hosts (``ChaosHooks``) that the campaign does not draw, and why (drawing them would also
+#: change every documented seed's draw)
+NOT_DRAWN = {
+    "perc_motion_blind": "its stop needs motion compensation, off in chaos trials (the motion model steers nothing "
+                         "there); the fault suite's row and tests/test_motion_fault.py (lockstep, compensation on) cover it",
+}
+
 #: fault-suite kinds a lockstep trial cannot host, and why (listed in docs/FAULTS.md and the JSON)
 NOT_HOSTED = {
     "sigkill_control": "a process kill: lockstep trials have one process (real-time suite)",
