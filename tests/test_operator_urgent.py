@@ -296,6 +296,9 @@ def test_urgent_stop_and_sigusr1_estop_against_a_running_insertion(tmp_path):
     t.start()
     s = d.run()
     t.join(30)
+    print(f"urgent stop answered after {notes.get('stop_ms', float('nan')):.1f} ms, SIGUSR1 -> ESTOP seen after "
+          f"{notes.get('estop_ms', float('nan')):.1f} ms (status polled on the churned socket), "
+          f"{notes.get('churned_before')} connections churned before")
     assert "error" not in notes, notes
     assert notes["stop"]["ok"] and notes["stop"]["accepted"], notes["stop"]
     assert notes["stop"]["reason"] == "OPERATOR_STOP", notes["stop"]  # the controller's verdict, applied
