@@ -8,7 +8,8 @@ slice, or anything else the segmenter refuses with ``ScanError``) with the reaso
 Retina motion: after the geometry, ``rt.motion.MotionEstimator`` measures the eye's axial offset from the
 observed layers away from the needle and publishes its model in the ``mo_*`` fields (rejected frames: the
 coasting model). Its filter and frequency search run as Numba kernels on preallocated scratch and allocate
-nothing per frame either (~0.4 ms per frame; the frequency acquisition every 4th frame ~5-17 ms).
+nothing per frame either (``tests/test_motion_alloc.py``); the frequency acquisition, every
+``motion.acquire_every`` frames, is its longest step.
 ``motion_blind`` (the fault suite's ``perc_motion_blind``): no motion measurement any more, the model coasts
 while the needle and layers are still estimated.
 
