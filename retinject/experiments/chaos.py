@@ -122,6 +122,13 @@ KINDS = {
     "op_wrong": ("operator", _ALL_M, lambda r: {"cmd": str(r.choice(["START", "RESUME", "INJECT"]))}),
 }
 
+#: kinds a lockstep trial hosts (``ChaosHooks``) that the campaign does not draw, and why (drawing them would also
+#: change every documented seed's draw)
+NOT_DRAWN = {
+    "perc_motion_blind": "its stop needs motion compensation, off in chaos trials (the motion model steers nothing "
+                         "there); the fault suite's row and tests/test_motion_fault.py (lockstep, compensation on) cover it",
+}
+
 #: fault-suite kinds a lockstep trial cannot host, and why (listed in docs/FAULTS.md and the JSON)
 NOT_HOSTED = {
     "sigkill_control": "a process kill: lockstep trials have one process (real-time suite)",
@@ -251,6 +258,8 @@ class ChaosHooks:
                 est.perception_dead = True
             elif k == "perc_slow":
                 est.extra_ns = int(float(f.get("extra_ms", 200.0)) * 1e6)
+            elif k == "perc_motion_blind":
+                est.perception.motion_blind = True
         if self.trig_ctl.items and (self.k & 63) == 0:  # the control process polls its trigger every 64 cycles
             for f in self.trig_ctl.due(t_ns):
                 f = self._fire(f, t_ns)
