@@ -198,7 +198,7 @@ def test_report_of_a_file_with_several_insertions(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- system
 def _status(sock):
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     return send_command(sock, "status", timeout=2.0)
 
@@ -222,7 +222,7 @@ def _wait(sock, want, timeout=180.0, proc=None):
 def _ready(sock, proc=None, timeout=180.0):
     """Wait for IDLE. A fault before anything started (on this loaded 2-core machine the drives' SYNC watchdog
     can trip at start-up: a separate issue) is cleared the way an operator would: ``reset``."""
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     for _ in range(3):
         s = _wait(sock, {"IDLE", "FAULT"}, timeout=timeout, proc=proc)
@@ -234,7 +234,7 @@ def _ready(sock, proc=None, timeout=180.0):
 
 
 def _start_when_ready(sock, proc, **kw):
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     t_end = time.monotonic() + 30.0
     _ready(sock, proc)
@@ -254,7 +254,7 @@ def _start_when_ready(sock, proc, **kw):
 @pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
 @pytest.mark.usefixtures("warm_numba_cache")
 def test_two_insertions_in_one_daemon_via_ctl_reset_and_start(tmp_path):
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
     from rt.daemon.telemetry import read_run
 
     sock = str(tmp_path / "op.sock")
@@ -334,7 +334,7 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
     import threading
 
     from rt.daemon.daemon import Daemon
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     sock = str(tmp_path / "op.sock")
     ov = dict(kv.split("=", 1) for kv in FAST)

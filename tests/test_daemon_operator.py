@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from rt.daemon.operator import MAX_LINE, OperatorError, OperatorServer, send_command
+from rt.daemon.operator import MAX_LINE, OperatorError, OperatorServer
+from rt.daemon.opclient import send_command
 
 
 class Daemonish:

@@ -58,7 +58,7 @@ def test_whole_insertion_end_to_end(tmp_path):
 
 
 def _wait_state(sock, want, timeout=180.0):
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     t_end = time.monotonic() + timeout
     last = None
@@ -108,7 +108,7 @@ def test_sigterm_mid_insertion_is_a_controlled_stop(tmp_path):
 
 
 def test_operator_commands_and_second_daemon(tmp_path):
-    from rt.daemon.operator import send_command
+    from rt.daemon.opclient import send_command
 
     p, sock = _spawn(tmp_path, "--set", "control.auto_start=false")
     try:

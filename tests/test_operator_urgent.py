@@ -14,8 +14,9 @@ import time
 import pytest
 
 from rt.daemon import operator as op
+from rt.daemon.opclient import connect, send_command
 from rt.daemon.operator import (MAX_CLIENTS, URGENT_IDLE_TIMEOUT_S, URGENT_MAX_CLIENTS, OperatorError,
-                                OperatorServer, connect, send_command, urgent_path)
+                                OperatorServer, urgent_path)
 
 #: the fault suite's bound for an e-stop under churn (socket_churn); this test's own client, server and the
 #: churning process share the two loaded cores, so it is held here with the same figure, not a tighter one

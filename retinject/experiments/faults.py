@@ -202,7 +202,7 @@ def _config(work: Path, sc: Scenario, seed: int, overrides: dict | None = None):
 
 
 def _status(sock: str):
-    from rt.daemon.operator import OperatorError, send_command
+    from rt.daemon.opclient import OperatorError, send_command
 
     try:
         return send_command(sock, "status", timeout=1.0)
@@ -277,7 +277,7 @@ class _Actor(threading.Thread):
                                 "s": round(time.monotonic() - t0, 2)}
 
     def _operator_abuse(self, sock):
-        from rt.daemon.operator import send_command
+        from rt.daemon.opclient import send_command
 
         replies = []
         for payload in (b"\xff\xfe\x00garbage\n", b"[1, 2, 3]\n", b'{"cmd": "warp"}\n', b"x" * 100_000 + b"\n",
@@ -341,7 +341,7 @@ def _raw_exchange(sock: str, payload: bytes, timeout: float = 2.0) -> str:
 
 
 def _timed(sock: str, cmd: str, timeout: float = 3.0) -> dict:
-    from rt.daemon.operator import OperatorError, send_command
+    from rt.daemon.opclient import OperatorError, send_command
 
     t0 = time.monotonic()
     try:
