@@ -1,28 +1,91 @@
-"""OCT sources: where B5-scans come from (simulation, a recording; a real scanner driver would be another).
+"""OCT sources: where B5-scans come from (the simulator, a recording, a live scanner, a plugin).
 
-API (template method, after python-can's ``BusABC.recv -> _recv_internal``)::
+The contract every source keeps (template methods, after python-can's ``BusABC.recv -> _recv_internal``)::
 
-    src = SimOctSource(world, tip_of_t, t0_ns=0)      # or ReplaySource(path, loop=False)
-    src.geom, src.frame_period_ns
-    fr = src.next_frame(img_out=None, lab_out=None, t_start_ns=None)   # OctFrame, or None at the end
-    src.close()                                       # also a context manager
+    cls = source_class("sim")                      # by name: entry points "retinject.oct_sources", then built-ins
+    src = cls.from_config(cfg, clock=clock)        # parameters only, no I/O; cfg duck-typed (never imported here)
+    src.open()                                     # connect / open the file; OctSourceError (a UserError) if it can't
+    src.geom                                       # ScanGeometry of its volumes (known after open)
+    src.frame_period_ns                            # the source's own frame period, int ns > 0 (known after open)
+    st = src.read_into(img, timeout_s=0.01)        # img: preallocated C-contiguous uint8 geom.shape, filled in place
+    #   -> FrameStamp(t_acq_ns, frame_seq): a whole new volume is in img (t_acq_ns mid-acquisition, on ``clock``)
+    #   -> None: no volume within timeout_s (img may hold a partial write: use it only after a FrameStamp)
+    #   raises EndOfStream once the source will never deliver again (recording over, closed)
+    src.stats                                      # SourceStats: frames, dropped, last_drop_reason, last_drop_t_ns
+    src.finite                                     # True for a recording (the daemon waits for its consumers first)
+    src.simulator                                  # optional hook (None for real sources): see SimulatorHook
+    src.close()                                    # idempotent; also a context manager (``with src: ...``)
 
-``OctFrame``: ``image`` uint8 (n_slices, n_rows, n_ascans), ``labels`` (or None), ``t_acq_ns`` (mid-acquisition
-time stamp), ``frame_seq``, ``truth`` (``GroundTruth`` or None). With ``img_out``/``lab_out`` the volumes are
-copied into those arrays (preallocated, C-contiguous uint8) and the frame refers to them.
+Rules for a source (what the daemon's OCT process relies on):
+
+* ``read_into`` never returns a partial or mixed volume; a volume it cannot complete (missing B-scan, bad
+  header, wrong size, spans too long) is dropped with ``self._drop(reason)``, and ``read_into`` goes on
+  waiting within its timeout. A lost connection is a state (reconnect, count, return None), not an exception.
+* ``timeout_s`` bounds the wait (0: poll once; None: block until a volume or the end). The OCT process calls it
+  with a few milliseconds and does its other work in between, so a source must not hold the GIL while waiting
+  (block in ``select``/``recv_into``/``sleep``, not in a spin).
+* Time stamps come from the injected ``clock`` (``clock.now_ns()``), mid-acquisition, and never go back;
+  ``frame_seq`` increases (gaps are allowed: they are frames the source dropped).
+* Errors of configuration or the device at ``open`` raise ``OctSourceError`` with one clear line.
+* Subclasses implement ``from_config``, ``_open``, ``_read_internal(img, timeout_s)`` and, if needed, ``_close``.
+
+Offline use (lockstep runs, recordings, tests): ``next_frame(img_out=None, lab_out=None, t_start_ns=None)``
+-> ``OctFrame`` (image, labels or None, t_acq_ns, frame_seq, truth or None) or None at the end; the
+simulator and replay sources implement it (without pacing: a lockstep caller owns the time).
+
+Plugins register a class under the entry-point group ``retinject.oct_sources`` (``name = "module:Class"``);
+``daemon.oct_source = "<name>"`` selects it (see README, "Plugins for other OCT sources").
 """
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from retinject.vocab.errors import UserError
 from retinject.vocab.scan import ScanError, ScanGeometry
+
+ENTRY_POINT_GROUP = "retinject.oct_sources"
+#: the sources this package ships, used when no entry point of that name is installed (e.g. an older editable
+#: install whose metadata predates an entry point)
+BUILTIN_SOURCES = {
+    "sim": "drivers.oct.sim_source:SimOctSource",
+    "replay": "drivers.oct.replay_source:ReplaySource",
+}
+
+
+class OctSourceError(UserError):
+    """A source that cannot be built or opened (unknown name, bad parameters, device/file unusable)."""
+
+
+class EndOfStream(Exception):
+    """Raised by ``read_into`` once a source will never deliver another volume (recording over, closed)."""
+
+
+class FrameStamp(NamedTuple):
+    """What ``read_into`` returns with a volume: mid-acquisition time (ns, the source's clock) and its number."""
+
+    t_acq_ns: int
+    frame_seq: int
+
+
+@dataclass
+class SourceStats:
+    """Counters a source keeps (read by the OCT process for health and telemetry)."""
+
+    frames: int = 0  # volumes delivered by read_into
+    dropped: int = 0  # volumes started but not delivered (incomplete, malformed, too slow, ...)
+    last_drop_reason: str = ""  # one line: why the last one was dropped
+    last_drop_t_ns: int = 0  # when (source clock), 0 never
+    reconnects: int = 0  # live sources: connections (re)established after the first
 
 
 @dataclass
 class OctFrame:
+    """One frame of the offline API (``next_frame``)."""
+
     image: np.ndarray
     labels: np.ndarray | None
     t_acq_ns: int
@@ -30,105 +93,187 @@ class OctFrame:
     truth: object | None  # drivers.sim.tissue.GroundTruth
 
 
+@runtime_checkable
+class SimulatorHook(Protocol):
+    """What a simulated source offers beyond the contract (``src.simulator``; None for every real source).
+    The daemon's OCT process uses it to move the simulated needle, swap eyes and publish the ground truth."""
+
+    def record_tip(self, t_ns: int, axis_pos_m) -> None:
+        """The stage's axis positions (x, y, z m) at ``t_ns``: where the needle is (rendered in later volumes)."""
+
+    def new_eye(self, seed: int, t_ns: int) -> None:
+        """Put in a new eye (``seed``) from ``t_ns`` on: acquisition restarts, no volume mixes two eyes."""
+
+    def last_truth(self):
+        """``GroundTruth`` of the last delivered volume (at its mid-acquisition), or None."""
+
+    def truth_at(self, t_ns: int):
+        """(tip xyz m, ILM z m, RPE z m) under the needle at ``t_ns`` (for the closest approach to the RPE)."""
+
+    @property
+    def eye_seed(self) -> int:
+        """Seed of the eye now rendered."""
+
+    @property
+    def eye_t_ns(self) -> int:
+        """When the current eye's acquisition started (clock ns): frames acquired before belong to another eye."""
+
+
 class OctSource(ABC):
-    """A stream of B5-scans. Subclasses implement ``_next_frame_internal``."""
+    """A stream of B5-scans (the contract is in the module docstring)."""
 
     geom: ScanGeometry
-    frame_period_ns: int | None = None
+    frame_period_ns: int = 0
+    simulator: SimulatorHook | None = None
+    finite: bool = False  # a recording: the OCT process starts reading only when its consumers are ready
 
-    def next_frame(self, img_out: np.ndarray | None = None, lab_out: np.ndarray | None = None,
-                   t_start_ns: int | None = None) -> OctFrame | None:
-        """The next frame, or None when the source has no more."""
-        for name, arr in (("img_out", img_out), ("lab_out", lab_out)):
-            if arr is not None and (not isinstance(arr, np.ndarray) or arr.shape != self.geom.shape
-                                    or arr.dtype != np.uint8 or not arr.flags.c_contiguous or not arr.flags.writeable):
-                raise ScanError(f"{name}: expected a writable C-contiguous uint8 array of shape {self.geom.shape}")
-        fr = self._next_frame_internal(t_start_ns)
-        if fr is None:
-            return None
-        if img_out is not None:
-            img_out[...] = fr.image
-            fr.image = img_out
-        if lab_out is not None and fr.labels is not None:
-            lab_out[...] = fr.labels
-            fr.labels = lab_out
-        return fr
+    def __init__(self, clock=None) -> None:
+        if clock is None:
+            from retinject.vocab.clock import MonotonicClock
+
+            clock = MonotonicClock()
+        self.clock = clock
+        self.stats = SourceStats()
+        self._opened = False
+        self._closed = False
+
+    # -- building ---------------------------------------------------------------------------------
+    @classmethod
+    @abstractmethod
+    def from_config(cls, cfg, *, clock=None) -> "OctSource":
+        """A source with its parameters read from the configuration object (duck-typed)."""
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the source (connect, read headers); afterwards ``geom`` and ``frame_period_ns`` hold."""
+        if self._closed:
+            raise OctSourceError(f"{type(self).__name__}: open() after close()")
+        if self._opened:
+            return
+        self._open()
+        if not isinstance(getattr(self, "geom", None), ScanGeometry):
+            raise OctSourceError(f"{type(self).__name__}: open() left no scan geometry (geom)")
+        if not (isinstance(self.frame_period_ns, (int, np.integer)) and self.frame_period_ns > 0):
+            raise OctSourceError(f"{type(self).__name__}: frame_period_ns must be a positive int after open(), "
+                                 f"got {self.frame_period_ns!r}")
+        self.frame_period_ns = int(self.frame_period_ns)
+        self._opened = True
+
+    def _open(self) -> None:
+        pass
+
+    def read_into(self, img: np.ndarray, timeout_s: float | None = 0.0) -> FrameStamp | None:
+        """Wait up to ``timeout_s`` for the next whole volume and write it into ``img`` (see the module docstring)."""
+        if self._closed:
+            raise EndOfStream(f"{type(self).__name__} is closed")
+        if not self._opened:
+            self.open()
+        g = self.geom
+        if (not isinstance(img, np.ndarray) or img.shape != g.shape or img.dtype != np.uint8
+                or not img.flags.c_contiguous or not img.flags.writeable):
+            raise ScanError(f"read_into: expected a writable C-contiguous uint8 array of shape {g.shape}, got "
+                            f"{getattr(img, 'dtype', type(img).__name__)} {getattr(img, 'shape', '')}")
+        if timeout_s is not None and not (timeout_s >= 0.0):
+            raise ValueError(f"read_into: timeout_s must be >= 0 or None, got {timeout_s!r}")
+        st = self._read_internal(img, timeout_s)
+        if st is not None:
+            self.stats.frames += 1
+        return st
 
     @abstractmethod
-    def _next_frame_internal(self, t_start_ns: int | None) -> OctFrame | None: ...
+    def _read_internal(self, img: np.ndarray, timeout_s: float | None) -> FrameStamp | None:
+        """Fill ``img`` with the next volume within ``timeout_s``; None on timeout; raise EndOfStream at the end."""
+
+    def _drop(self, reason: str) -> None:
+        """Count a volume that is not delivered (for subclasses)."""
+        s = self.stats
+        s.dropped += 1
+        s.last_drop_reason = reason
+        s.last_drop_t_ns = self.clock.now_ns()
 
     def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._close()
+
+    def _close(self) -> None:
         pass
 
     def __enter__(self):
+        self.open()
         return self
 
     def __exit__(self, *exc):
         self.close()
 
+    # -- offline API (sim, replay) ----------------------------------------------------------------
+    def next_frame(self, img_out: np.ndarray | None = None, lab_out: np.ndarray | None = None,
+                   t_start_ns: int | None = None) -> OctFrame | None:
+        """The next frame without pacing, or None at the end (only where a source implements it)."""
+        raise NotImplementedError(f"{type(self).__name__} has no offline next_frame(); use read_into()")
 
-class SimOctSource(OctSource):
-    """Frames from a ``SimWorld``: back-to-back acquisitions from ``t0_ns``, or at ``t_start_ns`` when given
-    (lockstep runners pass their clock). ``tip_of_t(t_ns) -> xyz m`` gives the needle tip."""
-
-    def __init__(self, world, tip_of_t, t0_ns: int = 0, labels: bool = True):
-        self.world = world
-        self.geom = world.geom
-        self.frame_period_ns = world.frame_period_ns
-        self.tip_of_t = tip_of_t
-        self._next_t = int(t0_ns)
-        self.labels = labels
-        self.last_sim_frame = None
-
-    def _next_frame_internal(self, t_start_ns):
-        t = self._next_t if t_start_ns is None else int(t_start_ns)
-        f = self.world.acquire(t, self.tip_of_t, labels=self.labels)
-        self._next_t = t + self.frame_period_ns
-        self.last_sim_frame = f
-        return OctFrame(f.image, f.labels, f.t_acq_ns, f.frame_seq, f.truth)
+    def _check_out(self, img_out, lab_out) -> None:
+        for name, arr in (("img_out", img_out), ("lab_out", lab_out)):
+            if arr is not None and (not isinstance(arr, np.ndarray) or arr.shape != self.geom.shape
+                                    or arr.dtype != np.uint8 or not arr.flags.c_contiguous or not arr.flags.writeable):
+                raise ScanError(f"{name}: expected a writable C-contiguous uint8 array of shape {self.geom.shape}")
 
 
-class ReplaySource(OctSource):
-    """Frames of a recording, exactly as recorded (time stamps included). ``loop`` restarts at the end
-    (time stamps then continue, shifted by the recording's span plus one frame period)."""
+# -- registry -------------------------------------------------------------------------------------------
+def _entry_points() -> dict:
+    from importlib.metadata import entry_points
 
-    def __init__(self, path, *, loop: bool = False, allow_truncated: bool = True):
-        from drivers.oct.recording import RecordingReader
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
-        self.reader = RecordingReader(path, allow_truncated=allow_truncated)
-        self.geom = self.reader.geom
-        self.loop = loop
-        self._it = None
-        self._shift = 0
-        self._first_t = None
-        self._last_t = None
-        self.frame_period_ns = None
-        self._open()
 
-    @property
-    def truncated(self) -> str | None:
-        return self.reader.truncated
+def available_sources() -> list[str]:
+    """Names ``source_class`` accepts: installed entry points and the built-ins."""
+    return sorted(set(_entry_points()) | set(BUILTIN_SOURCES))
 
-    def _open(self):
-        self._it = self.reader.frames()
 
-    def _next_frame_internal(self, t_start_ns):
-        from drivers.oct.recording import ground_truth_from_dict
+def source_class(name: str) -> type[OctSource]:
+    """The ``OctSource`` subclass registered as ``name`` (entry point first, then the built-in table)."""
+    import importlib
 
-        try:
-            r = next(self._it)
-        except StopIteration:
-            if not self.loop or self._first_t is None:
-                return None
-            period = self.frame_period_ns or 0
-            self._shift += self._last_t - self._first_t + period
-            self._open()
-            r = next(self._it)
-        if self._first_t is None:
-            self._first_t = r.t_acq_ns
-        elif self._last_t is not None and self.frame_period_ns is None and self._shift == 0:
-            self.frame_period_ns = r.t_acq_ns - self._last_t
-        if self._shift == 0:
-            self._last_t = r.t_acq_ns
-        truth = ground_truth_from_dict(r.truth) if r.truth is not None else None
-        return OctFrame(r.image, r.labels, r.t_acq_ns + self._shift, r.frame_seq, truth)
+    eps = _entry_points()
+    try:
+        if name in eps:
+            target, cls = eps[name].value, eps[name].load()
+        elif name in BUILTIN_SOURCES:
+            target = BUILTIN_SOURCES[name]
+            mod, _, attr = target.partition(":")
+            cls = getattr(importlib.import_module(mod), attr)
+        else:
+            raise OctSourceError(f"unknown OCT source {name!r}: installed sources are "
+                                 f"{', '.join(available_sources())} (plugins register under the entry-point group "
+                                 f"{ENTRY_POINT_GROUP!r})")
+    except OctSourceError:
+        raise
+    except Exception as e:  # a broken plugin: one line naming it
+        raise OctSourceError(f"OCT source {name!r} could not be loaded: {type(e).__name__}: {e}") from None
+    if not (isinstance(cls, type) and issubclass(cls, OctSource)):
+        raise OctSourceError(f"OCT source {name!r} ({target}) is not an OctSource subclass")
+    return cls
+
+
+def open_source(name: str, cfg, *, clock=None) -> OctSource:
+    """Build the source ``name`` from the configuration and open it."""
+    src = source_class(name).from_config(cfg, clock=clock)
+    try:
+        src.open()
+    except BaseException:
+        src.close()
+        raise
+    return src
+
+
+def __getattr__(name: str):  # the concrete built-ins, imported on first use (``from drivers.oct.sources import ...``)
+    if name == "SimOctSource":
+        from drivers.oct.sim_source import SimOctSource
+
+        return SimOctSource
+    if name == "ReplaySource":
+        from drivers.oct.replay_source import ReplaySource
+
+        return ReplaySource
+    raise AttributeError(name)
