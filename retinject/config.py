@@ -10,6 +10,7 @@ Run ``retinject config --doc`` for the table of all keys.
 """
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -255,9 +256,12 @@ SCHEMA: dict[str, list[Key]] = {
     ],
     "daemon": [
         Key("rt", bool, True, "SCHED_FIFO, CPU pinning and mlockall where the OS allows (warn otherwise)"),
-        Key("oct_source", str, "sim", "where B5-scans come from: the simulated eye and scanner, or a recording (replay_file)",
-            choices=("sim", "replay")),
+        Key("oct_source", str, "sim", "where B5-scans come from: sim (the simulated eye and scanner), replay (a "
+            "recording: replay_file), or the name of an installed OCT source plugin (entry-point group "
+            "retinject.oct_sources)"),
         Key("replay_file", str, "", "recording (MCAP, as written by retinject simulate) for oct_source = replay"),
+        Key("oct_source_options", str, "", "parameters of a plugin OCT source, 'key=value,key=value' (the plugin's "
+            "documentation names them)"),
         Key("sim_drives", bool, True, "start simulated CiA 402 drives on the configured bus (false: real drives on can.interface)"),
         Key("control_cpu", int, 0, "CPU of the control process", 0, 255),
         Key("perception_cpu", int, 1, "CPU of the perception process", 0, 255),
@@ -447,6 +451,9 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
         if not str(c[sec][key]).strip():
             raise ConfigError(f"{sec}.{key} is empty (an empty name would silently mean something else: the current "
                               "directory, the default bus or socket)")
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}", dmn["oct_source"]):
+        raise ConfigError(f"daemon.oct_source {dmn['oct_source']!r} is not a source name (sim, replay, or an installed "
+                          "plugin's entry-point name: letters, digits, _ . -, at most 32)")
     if dmn["oct_source"] == "replay" and not dmn["replay_file"]:
         raise ConfigError("daemon.oct_source = replay needs daemon.replay_file (a recording from retinject simulate)")
     if dmn["oct_source"] == "sim" and not dmn["sim_drives"]:

@@ -4,7 +4,8 @@ import sys
 
 RT_MODULES = [
     "rt.perception", "rt.segmenter", "rt.geometry.pipeline", "rt.control.controller", "rt.daemon.daemon",
-    "rt.daemon.control_proc", "rt.daemon.perception_proc", "rt.daemon.world_proc", "rt.daemon.drives_proc",
+    "rt.daemon.control_proc", "rt.daemon.perception_proc", "rt.daemon.oct_proc", "rt.daemon.drives_proc",
+    "drivers.oct.sources", "drivers.oct.sim_source", "drivers.oct.replay_source",
     "drivers.can.cia402_master", "drivers.can.drive_sim", "drivers.sim.world", "retinject.cli",
     "retinject.commands.run", "retinject.commands.analyze",
 ]

@@ -2,7 +2,7 @@
 
 The contract every source keeps (template methods, after python-can's ``BusABC.recv -> _recv_internal``)::
 
-    cls = source_class("sim")                      # by name: entry points "retinject.oct_sources", then built-ins
+    cls = source_class("sim")                      # by name: register_source(), entry points, built-ins
     src = cls.from_config(cfg, clock=clock)        # parameters only, no I/O; cfg duck-typed (never imported here)
     src.open()                                     # connect / open the file; OctSourceError (a UserError) if it can't
     src.geom                                       # ScanGeometry of its volumes (known after open)
@@ -34,7 +34,9 @@ Offline use (lockstep runs, recordings, tests): ``next_frame(img_out=None, lab_o
 simulator and replay sources implement it (without pacing: a lockstep caller owns the time).
 
 Plugins register a class under the entry-point group ``retinject.oct_sources`` (``name = "module:Class"``);
-``daemon.oct_source = "<name>"`` selects it (see README, "Plugins for other OCT sources").
+``daemon.oct_source = "<name>"`` selects it (see README, "Plugins for other OCT sources"). A script may also
+``register_source(name, cls)`` for its own process. A plugin's own parameters: ``source_options(cfg)`` (the
+``daemon.oct_source_options`` key, ``"key=value,key=value"``) or its own configuration section.
 """
 from __future__ import annotations
 
@@ -220,6 +222,19 @@ class OctSource(ABC):
 
 
 # -- registry -------------------------------------------------------------------------------------------
+_REGISTERED: dict[str, object] = {}  # register_source(): this process only
+
+
+def register_source(name: str, target) -> None:
+    """Register an ``OctSource`` subclass (or ``"module:Class"``) under ``name`` in this process (scripts, tests);
+    it takes precedence over entry points. The daemon's processes are spawned: for them, install an entry point."""
+    if not (isinstance(name, str) and name.strip()):
+        raise OctSourceError(f"register_source: bad name {name!r}")
+    if not (isinstance(target, str) or (isinstance(target, type) and issubclass(target, OctSource))):
+        raise OctSourceError(f"register_source({name!r}): {target!r} is neither an OctSource subclass nor 'module:Class'")
+    _REGISTERED[name] = target
+
+
 def _entry_points() -> dict:
     from importlib.metadata import entry_points
 
@@ -228,21 +243,29 @@ def _entry_points() -> dict:
 
 def available_sources() -> list[str]:
     """Names ``source_class`` accepts: installed entry points and the built-ins."""
-    return sorted(set(_entry_points()) | set(BUILTIN_SOURCES))
+    return sorted(set(_REGISTERED) | set(_entry_points()) | set(BUILTIN_SOURCES))
 
 
 def source_class(name: str) -> type[OctSource]:
-    """The ``OctSource`` subclass registered as ``name`` (entry point first, then the built-in table)."""
+    """The ``OctSource`` subclass registered as ``name``: ``register_source`` first, then an installed entry point,
+    then the built-in table."""
     import importlib
 
-    eps = _entry_points()
     try:
-        if name in eps:
+        eps = _entry_points()
+        reg = _REGISTERED.get(name)
+        if reg is not None and not isinstance(reg, str):
+            target, cls = f"{reg.__module__}:{reg.__qualname__}", reg
+        elif reg is None and name in eps:
             target, cls = eps[name].value, eps[name].load()
-        elif name in BUILTIN_SOURCES:
-            target = BUILTIN_SOURCES[name]
+        elif reg is not None or name in BUILTIN_SOURCES:
+            target = reg if reg is not None else BUILTIN_SOURCES[name]
             mod, _, attr = target.partition(":")
-            cls = getattr(importlib.import_module(mod), attr)
+            if not mod or not attr:
+                raise OctSourceError(f"OCT source {name!r}: {target!r} is not 'module:Class'")
+            cls = importlib.import_module(mod)
+            for part in attr.split("."):
+                cls = getattr(cls, part)
         else:
             raise OctSourceError(f"unknown OCT source {name!r}: installed sources are "
                                  f"{', '.join(available_sources())} (plugins register under the entry-point group "
@@ -254,6 +277,18 @@ def source_class(name: str) -> type[OctSource]:
     if not (isinstance(cls, type) and issubclass(cls, OctSource)):
         raise OctSourceError(f"OCT source {name!r} ({target}) is not an OctSource subclass")
     return cls
+
+
+def source_options(cfg) -> dict[str, str]:
+    """``daemon.oct_source_options`` (``"key=value,key=value"``) as a dict: a plugin's parameters."""
+    text = str(getattr(getattr(cfg, "daemon", None), "oct_source_options", "") or "")
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        k, eq, v = item.partition("=")
+        if not eq or not k.strip():
+            raise OctSourceError(f"daemon.oct_source_options: {item!r} is not key=value")
+        out[k.strip()] = v.strip()
+    return out
 
 
 def open_source(name: str, cfg, *, clock=None) -> OctSource:

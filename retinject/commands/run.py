@@ -82,6 +82,9 @@ def run(args) -> int:
     missing = missing_files(cfg)
     if missing:  # before any process, socket or telemetry file exists
         raise UserError("; ".join(missing))
+    from drivers.oct.sources import source_class
+
+    source_class(cfg.daemon.oct_source)  # an unknown or broken source: OctSourceError (a UserError) before anything starts
     if cfg.daemon.oct_source == "replay":
         from drivers.oct.recording import RecordingReader
 

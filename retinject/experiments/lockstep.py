@@ -355,7 +355,7 @@ class PerceptionEstimates:
 
     def __init__(self, world, perception, *, labels: str = "model", processing_s: float | None = 0.05,
                  inpaint: str = "ours", keep_errors: bool = True) -> None:
-        from rt.daemon.world_proc import TipHistory
+        from drivers.oct.sim_source import TipHistory
 
         if labels not in ("model", "truth"):
             raise TrialError(f"labels={labels!r}: use 'model' (the ONNX segmenter) or 'truth' (renderer labels)")

@@ -5,9 +5,9 @@ names carry the run's prefix so that two daemons on one host never share memory.
 
 | channel    | kind  | writer     | readers            | content |
 |------------|-------|------------|--------------------|---------|
-| frame      | slot  | source/world | perception, parent | the newest B5-scan + its timestamps (a newer frame replaces an unread one) |
-| truth      | slot  | world      | parent             | simulator ground truth, updated every world step |
-| truth_ring | ring  | world      | parent             | ground truth per frame (telemetry) |
+| frame      | slot  | oct        | perception, parent | the newest B5-scan + its timestamps (a newer frame replaces an unread one) |
+| truth      | slot  | oct (sim)  | parent             | simulator ground truth (tip, layers, closest approach to the RPE), 200 Hz |
+| truth_ring | ring  | oct (sim)  | parent             | ground truth per frame (telemetry) |
 | estimate   | slot  | perception | control, parent    | ``ESTIMATE_DTYPE`` |
 | labels     | slot  | perception | parent             | the newest segmentation (for decimated telemetry) |
 | perc_ring  | ring  | perception | parent             | every processed frame (``FRAME_DTYPE``) |
@@ -16,11 +16,12 @@ names carry the run's prefix so that two daemons on one host never share memory.
 | opcmd      | slot  | parent     | control            | operator command with a sequence number (and a STOP's reason) |
 | opack      | slot  | control    | parent             | the controller's answer to the last command: accepted or why refused |
 | pump       | slot  | parent     | control            | pump state and infused volume |
-| axes       | slot  | drives     | world              | simulated stage positions (m), every drive step (1 ms) |
-| go         | slot  | parent     | control            | "every other process is warm": control may configure the drives |
+| axes       | slot  | drives     | oct                | simulated stage positions (m), every drive step (1 ms) |
+| go         | slot  | parent     | control            | "every other process is warm": control may configure the drives; the source's frame period |
 | fault      | slot  | control    | parent             | the facts of the newest fault (``FAULT_DTYPE``): reason, node, axis, code, state it hit |
-| insertion  | slot  | parent     | world, perception, control | the insertion in progress: index, eye seed, target p, armed + epoch |
-| eye        | slot  | world      | parent             | the eye in the world: insertion index, seed, when it was put in |
+| insertion  | slot  | parent     | oct, perception, control | the insertion in progress: index, eye seed, target p, armed + epoch |
+| eye        | slot  | oct (sim)  | parent             | the simulated eye: insertion index, seed, when it was put in |
+| source     | slot  | oct        | parent             | the OCT source: name, frame period, frames, drops and the last drop's reason |
 | health     | slot x4 | each child | parent           | liveness: stage, ready flag, heartbeat time, error text |
 """
 from __future__ import annotations
@@ -99,7 +100,7 @@ ACK_FIELDS = tuple(n for n, _ in _ACK_FIELDS)
 #: acquisition may start then; older frames belong to the last insertion).
 INSERTION_DTYPE = np.dtype([("index", np.int64), ("seed", np.int64), ("p", np.float64), ("armed", np.uint8),
                             ("epoch_ns", np.int64), ("t_ns", np.int64)], align=True)
-#: The eye the simulated world renders (world -> parent): for which insertion, its seed, when it was put in.
+#: The eye the simulated scanner renders (OCT process -> parent): for which insertion, its seed, when it was put in.
 EYE_DTYPE = np.dtype([("index", np.int64), ("seed", np.int64), ("t_swap_ns", np.int64)], align=True)
 PUMP_DTYPE = np.dtype([("state", np.int32), ("volume_ul", np.float64), ("t_ns", np.int64)], align=True)
 HEALTH_DTYPE = np.dtype(
@@ -119,9 +120,16 @@ EXIT_DTYPE = np.dtype([("exit", np.uint8), ("reason", np.int32)], align=True)  #
 EXIT_CONTROL, EXIT_ALL = 1, 2
 
 AXES_DTYPE = np.dtype([("t_ns", np.int64), ("pos_m", np.float64, 8)], align=True)
-#: parent -> control: the processes that feed the control loop (drives, world, perception) are warm, so the
-#: drives may be configured and enabled and the watchdogs armed (``go`` = 1; ``t_ns`` when it was given)
-GO_DTYPE = np.dtype([("go", np.uint8), ("t_ns", np.int64)], align=True)
+#: parent -> control: the processes that feed the control loop (drives, OCT, perception) are warm, so the
+#: drives may be configured and enabled and the watchdogs armed (``go`` = 1; ``t_ns`` when it was given);
+#: ``frame_period_ns``: the OCT source's own frame period (what the estimate-age limit is counted in)
+GO_DTYPE = np.dtype([("go", np.uint8), ("t_ns", np.int64), ("frame_period_ns", np.int64)], align=True)
+#: OCT process -> parent: the source it opened and its counters (``drivers.oct.sources.SourceStats``); written
+#: before READY and whenever a counter changes. ``simulated``: the source has the simulator hook (eyes, truth).
+SOURCE_DTYPE = np.dtype([("frame_period_ns", np.int64), ("simulated", np.uint8), ("ended", np.uint8),
+                         ("frames", np.int64), ("dropped", np.int64), ("reconnects", np.int64),
+                         ("last_drop_t_ns", np.int64), ("t_ns", np.int64), ("name", "S32"),
+                         ("last_drop_reason", "S200")], align=True)
 #: control -> parent: one record per fault the controller entered (``seq`` counts them). ``reason`` a
 #: ``retinject.vocab.states.Reason``; ``state`` the supervisor ``State`` it was in when the fault hit; ``drive_reason``,
 #: ``node`` (0 none), ``axis`` (-1 none), ``code`` (EMCY code, statusword, ...: see ``rt.daemon.faultinfo``)
@@ -130,7 +138,7 @@ FAULT_DTYPE = np.dtype([("seq", np.int64), ("t_ns", np.int64), ("cycle", np.int6
                         ("state", np.int32), ("drive_reason", np.int32), ("node", np.int32), ("axis", np.int32),
                         ("code", np.int64), ("emcy", np.int64, 8)], align=True)
 
-PROCS = ("drives", "world", "perception", "control")
+PROCS = ("drives", "oct", "perception", "control")
 
 
 @dataclass
@@ -168,12 +176,13 @@ class Channels:
         self.fault = mk(FAULT_DTYPE, "fault")
         self.insertion = mk(INSERTION_DTYPE, "ins")
         self.eye = mk(EYE_DTYPE, "eye")
+        self.source = mk(SOURCE_DTYPE, "src")
         self.health = {n: mk(HEALTH_DTYPE, f"h_{n}") for n in PROCS}
         self.cycle_ring = ring(CYCLE_RECORD, "cycles", spec.cycle_capacity)
         self.perc_ring = ring(FRAME_DTYPE, "frames", spec.frame_capacity)
         self.truth_ring = ring(TRUTH_DTYPE, "truths", spec.frame_capacity)
         self._all = [self.frame, self.truth, self.estimate, self.labels, self.status, self.opcmd, self.opack, self.pump,
-                     self.exit, self.axes, self.go, self.fault, self.insertion, self.eye, *self.health.values(),
+                     self.exit, self.axes, self.go, self.fault, self.insertion, self.eye, self.source, *self.health.values(),
                      self.cycle_ring, self.perc_ring, self.truth_ring]
 
     @staticmethod

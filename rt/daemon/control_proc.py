@@ -55,7 +55,6 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         from drivers.can.cia402_master import Cia402Master, Lifecycle
 
         kin = Kinematics.from_config(cfg)
-        ctl = Controller(cfg)
         period_ns = int(round(1e9 / cfg.control.rate_hz))
         sched = FixedRateScheduler(period_ns, clock, spin_ns=min(int(cfg.daemon.spin_us * 1e3), period_ns // 2))
         trig = flt.Trigger(fault_plan or [], flt.CONTROL_KINDS, chans.status)
@@ -99,12 +98,14 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         K.warm()  # load (or compile) the cycle kernel at normal priority: a cold compile must not run at SCHED_FIFO
         rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
         master = Cia402Master(cfg)
-        health.set(info="warm: waiting for the drives, world and perception to be warm")
+        health.set(info="warm: waiting for the drives, OCT and perception to be warm")
         while not chans.go_given(go_rec):
             if chans.exit_requested(exit_rec, ch.EXIT_CONTROL) or stop_signal[0]:
                 health.set(stage=ch.STAGE_EXITED, info="asked to exit before the drives were enabled")
                 return 0
             time.sleep(0.005)
+        # the estimate-age limit counts in the OCT source's own frame period, handed over with the go
+        ctl = Controller(cfg, frame_period_s=int(go_rec["frame_period_ns"]) * 1e-9)
         gc_info = freeze_gc()  # a full collection takes tens of ms: before any watchdog is armed
         master.configure()
         master.activate()

@@ -4,16 +4,18 @@ Process layout (DESIGN.md sec. 4)::
 
     parent (this; unpinned, normal priority)
       |- drives      simulated CiA 402 drives on the CAN bus (simulation only)
-      |- world       simulated eye + OCT scanner, needle placed by the drives (simulation only)
+      |- oct         the OCT source (daemon.oct_source: the simulated eye + scanner with the needle placed by
+      |              the drives, a recording, or a plugin's scanner) -> frame slot
       |- perception  core daemon.perception_cpu: frame -> segmentation -> geometry -> estimate
       '- control     core daemon.control_cpu, SCHED_FIFO: feedback -> Controller -> CAN set-points
 
 Start-up order: operator socket, shared memory -> all four processes start together and warm up (imports,
-Numba kernels - compiled when the cache is cold -, the model) -> drives answering on the bus, world (frames
-flow) and perception (warmed up) READY -> the *go* slot: only now the control process configures the drives
+Numba kernels - compiled when the cache is cold -, the model) -> drives answering on the bus, OCT (source
+open, frames flow) and perception (warmed up) READY -> the *go* slot: only now the control process configures the drives
 to OPERATION ENABLED (arming their heartbeat consumer and, with the first SYNC, their SYNC watchdog) and runs
-its loop -> READY (sd_notify). No watchdog is armed and no drive enabled while a process still compiles. Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
-drives disabled, then perception and world exit; telemetry is drained to the end and the MCAP file closed;
+its loop, its estimate-age limit counted in the OCT source's own frame period (handed over with the go)
+-> READY (sd_notify). No watchdog is armed and no drive enabled while a process still compiles. Shutdown: the controller brings the needle to rest (jerk-limited) and leaves the
+drives disabled, then perception and the OCT process exit; telemetry is drained to the end and the MCAP file closed;
 shared memory is unlinked. SIGTERM / SIGINT: the same controlled stop, exit status 0.
 
 The parent loop (~50 Hz) drains the telemetry rings to MCAP, answers the operator socket, runs the pump
@@ -25,7 +27,7 @@ Many insertions (``daemon.keep_running``, and the soak of ``retinject bench --so
 at DONE/FAULT/ESTOP. ``ctl reset`` (refused with a reason where unsafe, e.g. the needle in the retina) makes
 the controller re-enable faulted drives and bring the needle back to its start pose; the parent then writes
 the next insertion (index, eye seed = ``sim.seed`` + index unless given) into the ``insertion`` slot, the
-world puts in that eye and answers when, and the parent arms the insertion with that time as its epoch
+simulated scanner puts in that eye and answers when, and the parent arms the insertion with that time as its epoch
 (older frames belong to the last eye). ``ctl start --p P`` starts it with a new target. Each insertion is
 bounded on ``/insertion`` in the run's one MCAP file (begin, and end with its outcome); the summary lists
 every insertion's outcome under ``insertions``.
@@ -56,7 +58,7 @@ _RESET_FROM = {int(State.IDLE), int(State.DONE), int(State.FAULT), int(State.EST
 #: states in which an insertion is under way (the per-insertion max_duration_s watchdog counts there)
 _ACTIVE = {int(s) for s in State} - {int(State.INIT), int(State.IDLE), int(State.DONE), int(State.FAULT),
                                       int(State.ESTOP), int(State.STOPPED)}
-ARM_TIMEOUT_S = 10.0  # the world must put in the next eye within this
+ARM_TIMEOUT_S = 10.0  # the simulated scanner must put in the next eye within this
 _TERMINAL = {int(State.DONE), int(State.FAULT), int(State.ESTOP), int(State.STOPPED)}
 _HOLDING = {int(State.HOLD), int(State.INJECT), int(State.INJECTED)}
 PERCEPTION_SILENCE_S = 2.0  # a child that has not beaten its heart for this long is declared dead
@@ -106,6 +108,7 @@ class Daemon:
         self._arm_after_cycle = -1
         self._reset_seed = None
         self._stopping = False
+        self.oct_source: dict = {}  # the OCT process's source: name, frame period, counters (``_read_source``)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
@@ -118,7 +121,7 @@ class Daemon:
         self.events.append(ev)
         if self.tw is not None:
             self.tw.write_event(t, kind, text, state=kw.get("state"), reason=kw.get("reason"))
-        if not self.quiet and kind in ("fault", "process", "signal", "operator", "error", "stop"):
+        if not self.quiet and kind in ("fault", "process", "signal", "operator", "error", "stop", "oct"):
             print(f"retinject: {kind}: {text}", file=sys.stderr, flush=True)
 
     def _send(self, cmd: Command, reason: Reason = Reason.NONE, p: float = math.nan) -> None:
@@ -316,13 +319,13 @@ class Daemon:
             self._arming = (k, seed, now)
             return
         k, seed, t0 = self._arming
-        if self.cfg.daemon.oct_source == "sim":
+        if self.oct_source.get("simulated"):  # the simulator puts in the next eye: its swap time is the epoch
             from rt.daemon.channels import EYE_DTYPE
 
             eye = np.zeros((), EYE_DTYPE)
             if self.ch.eye.read(eye) <= 0 or int(eye["index"]) != k:
                 if now - t0 > ARM_TIMEOUT_S * 1e9:
-                    self._event("fault", f"the simulated world did not put in the eye of insertion {k} within "
+                    self._event("fault", f"the simulated scanner did not put in the eye of insertion {k} within "
                                 f"{ARM_TIMEOUT_S:g} s", reason="WATCHDOG")
                     self._arming = (k, seed, now)  # keep waiting, report again later
                 return
@@ -471,13 +474,10 @@ class Daemon:
             from rt.daemon.control_proc import run_control
             from rt.daemon.drives_proc import run_drives
             from rt.daemon.perception_proc import run_perception
-            from rt.daemon.world_proc import run_world
+            from rt.daemon.oct_proc import run_oct
 
             raw = cfg.as_dict()
-            from rt.daemon.replay_proc import run_replay
-
-            targets = {"drives": run_drives, "world": run_world if cfg.daemon.oct_source == "sim" else run_replay,
-                       "perception": run_perception, "control": run_control}
+            targets = {"drives": run_drives, "oct": run_oct, "perception": run_perception, "control": run_control}
             t_ready = {}
 
             def start(name):
@@ -496,20 +496,22 @@ class Daemon:
             # every process starts together (imports, Numba kernels and model warm-up in parallel); the control
             # process warms up, then waits for the go: it configures and enables the drives (which arms their
             # heartbeat and SYNC watchdogs) only when every process that feeds it is warm (issue 14)
-            for name in ("drives", "world", "perception", "control"):
+            for name in ("drives", "oct", "perception", "control"):
                 if name != "drives" or cfg.daemon.sim_drives:
                     start(name)
             self._startup_drain = drain
-            for name in ("drives", "world", "perception"):
+            for name in ("drives", "oct", "perception"):
                 if name not in procs:
                     continue
                 if not self._wait_ready(name, procs, timeout_s=cfg.daemon.startup_timeout_s):
                     raise RuntimeError(self.stop_reason or f"{name} process did not become ready")
                 t_ready[name] = (time.monotonic_ns() - t_begin) / 1e9
+            self._read_source()  # written before the OCT process said READY: the source's own frame period
             go = np.zeros((), chn.GO_DTYPE)
             go["go"], go["t_ns"] = 1, time.monotonic_ns()
+            go["frame_period_ns"] = self.oct_source["frame_period_ns"]
             self.ch.go.write(go)
-            self._event("info", f"drives, world and perception warm after {(time.monotonic_ns() - t_begin) / 1e9:.2f} s: "
+            self._event("info", f"drives, OCT and perception warm after {(time.monotonic_ns() - t_begin) / 1e9:.2f} s: "
                                 "control enables the drives")
             if not self._wait_ready("control", procs, timeout_s=cfg.daemon.startup_timeout_s):
                 raise RuntimeError(self.stop_reason or "control process did not become ready")
@@ -697,6 +699,7 @@ class Daemon:
                     self.hold_truths.append((st, float(truth["tip_z_m"]), float(truth["ilm_z_m"]), float(truth["rpe_z_m"]),
                                              float(truth["rel_depth"]), int(truth["frame_seq"])))
             self._frames = int(self._read_frames())
+            self._watch_source(now)
             if self.soak is not None:
                 self.soak.sample(now, self._soak_pids(procs))
                 if not stop_sent_ns and self._soak_step(now, st):
@@ -807,6 +810,39 @@ class Daemon:
         self._event(kind, text, state=State(st).name, reason=rname, **extra)
         self._last_sr = (st, rs)
 
+    def _read_source(self) -> dict:
+        """The OCT process's ``source`` slot (name, frame_period_ns, simulated, ended, frames, dropped, reconnects,
+        last_drop_t_ns, last_drop_reason) into ``self.oct_source``."""
+        from rt.daemon.channels import SOURCE_DTYPE
+
+        rec = np.zeros((), SOURCE_DTYPE)
+        if self.ch.source.read(rec) > 0:
+            d = {n: rec[n].item() for n in SOURCE_DTYPE.names}
+            for n in ("name", "last_drop_reason"):
+                d[n] = d[n].decode("utf-8", "replace")
+            d["simulated"], d["ended"] = bool(d["simulated"]), bool(d["ended"])
+            self.oct_source = d
+        return self.oct_source
+
+    def _watch_source(self, now: int) -> None:
+        """One event per change of the source's drops, reconnects or end (at most one a second, with the counts)."""
+        prev = getattr(self, "_src_seen", (0, 0, False))
+        if now - getattr(self, "_src_event_ns", 0) < 1e9:
+            return
+        d = self._read_source()
+        cur = (d.get("dropped", 0), d.get("reconnects", 0), d.get("ended", False))
+        if cur == prev:
+            return
+        self._src_seen, self._src_event_ns = cur, now
+        name = d.get("name", "?")
+        if cur[0] != prev[0]:
+            self._event("oct", f"OCT source {name}: {cur[0] - prev[0]} volume(s) dropped ({cur[0]} in all): "
+                               f"{d.get('last_drop_reason') or 'no reason given'}")
+        if cur[1] != prev[1]:
+            self._event("oct", f"OCT source {name}: reconnected ({cur[1]} reconnection(s) in all)")
+        if cur[2] and not prev[2]:
+            self._event("oct", f"OCT source {name}: no more volumes (end of the stream) after {d.get('frames', 0)} frames")
+
     def _read_frames(self) -> int:
         return self.ch.estimate.version()
 
@@ -828,7 +864,7 @@ class Daemon:
             self._soak_shm1 = shm_bytes(self.ch.spec.prefix)
         ex = np.zeros((), EXIT_DTYPE)
         # control first (it stops the needle and disables the drives), then the others
-        for name in ("control", "perception", "world", "drives"):
+        for name in ("control", "perception", "oct", "drives"):
             ex["exit"] = EXIT_CONTROL if name == "control" else EXIT_ALL
             self.ch.exit.write(ex)
             p = procs.get(name)
@@ -878,7 +914,7 @@ class Daemon:
 
     def _measure_floor(self) -> None:
         """The machine's own timer floor (C clock_nanosleep loop, SCHED_FIFO on the control CPU) measured
-        right after the control loop, with the world and perception still running: the same load."""
+        right after the control loop, with the OCT and perception processes still running: the same load."""
         from rt.daemon.baseline import measure_floor
 
         cfg = self.cfg
@@ -982,6 +1018,10 @@ class Daemon:
             d = [(first[int(s)] - int(td)) / 1e6 for s, td in zip(frm["frame_seq"], frm["t_frame_done_ns"]) if int(s) in first]
             out["frame_to_setpoint_ms"] = _percentiles(d)
         out["processes"] = {n: {"stage": h["stage"], "error": h["error"]} for n, h in health.items()}
+        src = self._read_source() if self.ch is not None else self.oct_source
+        if src:  # the OCT source: what it delivered and dropped (the last drop's reason)
+            out["oct_source"] = {k: src[k] for k in ("name", "frame_period_ns", "frames", "dropped", "reconnects",
+                                                     "last_drop_reason", "ended")}
         if tru is not None and len(tru):
             out["truth_frames"] = int(len(tru))
         self._read_fault()
