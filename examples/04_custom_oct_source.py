@@ -23,6 +23,8 @@ from retinject.vocab.scan import ScanGeometry
 class NpySource(OctSource):
     """Volumes of an (N, slices, rows, A-scans) uint8 .npy file, one per ``period_ms`` of the injected clock."""
 
+    finite = True  # a file: the daemon starts reading once perception and control are ready
+
     @classmethod
     def from_config(cls, cfg, *, clock=None):
         src, opts = cls(clock), source_options(cfg)

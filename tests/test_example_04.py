@@ -43,3 +43,10 @@ def test_example_04_source_refuses_bad_files_with_one_line(tmp_path):
         with pytest.raises(OctSourceError, match=msg) as e:
             src.open()
         assert "\n" not in str(e.value)
+
+
+def test_readme_shows_the_example_source_as_it_runs():
+    ex = EXAMPLE.read_text()
+    cls = ex[ex.index("class NpySource"):ex.index("\n\ndef main")].rstrip()
+    readme = (ROOT / "README.md").read_text()
+    assert "## Plugins for other OCT sources" in readme and cls in readme
