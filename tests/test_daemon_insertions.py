@@ -317,7 +317,7 @@ def test_soak_json_of_a_short_soak(tmp_path):
         assert k in out, k
     assert len(out["insertions"]) >= 2, out["insertions"]
     assert all(set(i) >= {"final_error_um", "success"} for i in out["insertions"])
-    assert set(out["rss_mb_per_h"]) == {"parent", "drives", "world", "perception", "control"}
+    assert set(out["rss_mb_per_h"]) == {"parent", "drives", "oct", "perception", "control"}
     assert all(len(v) == 2 for v in out["fds"].values())
     w = out["windows"][0]
     assert set(w) >= {"t_min", "ratio_p99", "ratio_p999", "perception_p99_ms", "overruns"}

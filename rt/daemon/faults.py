@@ -7,7 +7,7 @@ A fault plan is a list of dicts, given to the daemon (``Daemon(cfg, fault_plan=.
 A fault fires once, ``delay_s`` after the controller first enters ``state`` (default APPROACH, i.e. the
 insertion started), and is applied by the process it belongs to:
 
-world process (the simulated eye and scanner)
+OCT process (any source; the re-rendering kinds and eye_jump need the simulator)
     oct_stop             frames stop arriving
     oct_pause            no frames for ``duration_s``, then they resume (late frames, then a burst)
     oct_zeros / oct_saturated / oct_missing_slice / oct_noise    the next ``frames`` frames are corrupted
@@ -239,7 +239,7 @@ class WorldFaults:
         return img
 
     def delay_frame(self, now_ns: int) -> bool:
-        """True to drop this frame (kept for the world process's hook; late frames use ``hold_ns``)."""
+        """True to drop this frame (kept for the OCT process's hook; late frames use ``hold_ns``)."""
         return False
 
     def hold_ns(self) -> int:
