@@ -122,9 +122,10 @@ class SimOctSource(OctSource):
     def record_tip(self, t_ns: int, axis_pos_m) -> None:
         self.hist.record(int(t_ns), axis_pos_m)
 
-    def new_eye(self, seed: int, t_ns: int) -> None:
-        """A new eye from ``t_ns`` on (its world from ``world_factory``); the needle stays where the history
-        last had it; the acquisition window restarts at ``t_ns``."""
+    def new_eye(self, seed: int, t_ns: int | None = None) -> None:
+        """A new eye (its world from ``world_factory``, warmed up) from ``t_ns`` on (default: the clock once the
+        new world is ready, so that no window overlaps its warm-up); the acquisition window restarts there and
+        ``eye_t_ns`` says when. The needle stays where the history last had it."""
         if self.world_factory is None:
             raise OctSourceError("this simulated source was built without a world factory: no new eye")
         last = self.hist.xyz[(self.hist.head - 1) % self.hist.n] - self.hist.tip0 if self.hist.head else np.zeros(3)
@@ -132,6 +133,8 @@ class SimOctSource(OctSource):
         self._set_world(self.world_factory(int(seed)))
         if self.warm:
             self._warm_world()  # loads the new renderer's kernels
+        if t_ns is None:
+            t_ns = self.clock.now_ns()
         self.hist.record(int(t_ns), last)
         self._next_t = int(t_ns)
         self.eye_t_ns = int(t_ns)

@@ -103,8 +103,9 @@ class SimulatorHook(Protocol):
     def record_tip(self, t_ns: int, axis_pos_m) -> None:
         """The stage's axis positions (x, y, z m) at ``t_ns``: where the needle is (rendered in later volumes)."""
 
-    def new_eye(self, seed: int, t_ns: int) -> None:
-        """Put in a new eye (``seed``) from ``t_ns`` on: acquisition restarts, no volume mixes two eyes."""
+    def new_eye(self, seed: int, t_ns: int | None = None) -> None:
+        """Put in a new eye (``seed``) from ``t_ns`` on (None: as soon as it is ready, ``eye_t_ns`` says when):
+        acquisition restarts, no volume mixes two eyes."""
 
     def last_truth(self):
         """``GroundTruth`` of the last delivered volume (at its mid-acquisition), or None."""

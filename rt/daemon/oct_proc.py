@@ -118,8 +118,8 @@ def run_oct(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 if v != ins_ver and chans.insertion.read(ins) > 0:
                     ins_ver = v
                     if int(ins["index"]) != int(eye["index"]):
-                        t_swap = clock.now_ns()
-                        sim.new_eye(int(ins["seed"]), t_swap)
+                        sim.new_eye(int(ins["seed"]))  # acquisition restarts once the new eye is warm
+                        t_swap = sim.eye_t_ns
                         faults.world = getattr(sim, "world", None)
                         faults.tissue = getattr(faults.world, "tissue", None)
                         late.clear()
