@@ -19,7 +19,22 @@ def _install_plugin(d: Path) -> None:
     info = d / "rj_npy_plugin-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: rj-npy-plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[retinject.oct_sources]\nnpy = rj_npy_plugin:NpySource\n")
+    (info / "entry_points.txt").write_text("[retinject.oct_sources]\nnpy = rj_npy_plugin:NpySource\n"
+                                           "npy_crash = rj_crash_plugin:CrashingSource\n")
+    (d / "rj_crash_plugin.py").write_text(CRASHING)
+
+
+CRASHING = '''
+from rj_npy_plugin import NpySource
+
+class CrashingSource(NpySource):
+    """The numpy source with a bug: its fourth read raises."""
+    def _read_internal(self, img, timeout_s):
+        st = super()._read_internal(img, timeout_s)
+        if st is not None and st.frame_seq == 3:
+            raise RuntimeError("driver bug: lost its buffer")
+        return st
+'''
 
 
 def _volumes(path: Path, n: int) -> None:
@@ -59,6 +74,30 @@ def test_a_plugin_source_runs_the_daemon_and_its_end_stops_the_needle(tmp_path, 
     assert any("no more volumes" in e["text"] for e in d.events if e["kind"] == "oct")
     assert abs(read_run(s["telemetry"])["/control/cycle"]["v_cmd_m_s"][-1]) < 1e-9
     assert s["processes"]["oct"]["error"] == ""
+
+
+def test_a_plugin_that_raises_mid_insertion_ends_in_a_controlled_stop(tmp_path, monkeypatch):
+    """A source that breaks (an exception out of read_into) ends the OCT process with its error; the parent
+    stops the insertion (WATCHDOG) and the needle comes to rest with the drives disabled."""
+    from rt.daemon.daemon import Daemon
+
+    plug = tmp_path / "site"
+    plug.mkdir()
+    _install_plugin(plug)
+    monkeypatch.syspath_prepend(str(plug))
+    npy = tmp_path / "v.npy"
+    _volumes(npy, 10)
+    cfg = load_config().with_overrides({
+        "control.auto_start": True, "daemon.max_duration_s": 90.0, "daemon.socket": str(tmp_path / "op.sock"),
+        "can.channel": f"c{os.getpid()}_{tmp_path.name[-8:]}", "daemon.oct_source": "npy_crash",
+        "daemon.oct_source_options": f"path={npy},period_ms=115"})
+    s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()
+    assert any("oct process died" in e and "driver bug: lost its buffer" in e for e in s["fault_events"]), s["fault_events"]
+    assert s["processes"]["oct"]["stage"] == 5  # FAILED, with its error
+    assert s["frames"] == 3, s  # what it delivered before it broke
+    cyc = read_run(s["telemetry"])["/control/cycle"]
+    assert abs(cyc["v_cmd_m_s"][-1]) < 1e-9
+    assert s["states"][-1].split()[0] in ("STOPPED", "FAULT"), s["states"]
 
 
 def test_an_unknown_plugin_fails_the_start_with_its_name(tmp_path):
