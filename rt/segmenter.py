@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 from retinject.vocab.errors import UserError
-from retinject.vocab.scan import CLASS_NAMES, ScanError, ScanGeometry
+from retinject.vocab.scan import ScanError, ScanGeometry
 
 METADATA_FORMAT = "retinject-segmenter/1"
 
@@ -318,11 +318,14 @@ class Segmenter:
 
     @classmethod
     def from_config(cls, cfg, root: str | Path | None = None) -> "Segmenter":
-        """Build from the ``[segmenter]`` section; relative model paths are taken from ``root`` (default: repo)."""
+        """Build from the ``[segmenter]`` section; relative model paths are taken from ``root`` (default: the
+        resource root, ``retinject.vocab.resources``: the repository in a checkout, the package in a wheel)."""
+        from retinject.vocab.resources import resolve
+
         sec = cfg.segmenter
         p = Path(sec.model)
         if not p.is_absolute():
-            p = (Path(root) if root else Path(__file__).resolve().parent.parent) / p
+            p = Path(root) / p if root else resolve(p)
         return cls(p, cfg.scan_geometry(), sec.threads, min_mean_intensity=sec.min_mean_intensity,
                    max_saturated_fraction=sec.max_saturated_fraction)
 
@@ -384,7 +387,3 @@ class Segmenter:
         for _ in range(max(1, n)):
             self.segment(vol)
         self.usable, self.status, self.reason = False, STATUS_BLACK, "not run yet"
-
-
-def class_map() -> dict[str, str]:
-    return {str(i): n for i, n in enumerate(CLASS_NAMES)}

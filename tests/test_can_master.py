@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -17,8 +18,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.can.cia402 import DS402, state_of_statusword
 from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
-from drivers.can.drive_sim import DEFAULT_EDS, DS402, state_of_statusword
+from drivers.can.drive_sim import DEFAULT_EDS
 from drivers.can.testbus import UdsBus
 from retinject.config import ConfigError, load_config
 from retinject.vocab.states import Reason
@@ -424,7 +426,7 @@ def twin_masters(drives):
     ubus = UdsBus("twin-u")
     utx = UdsBus("twin-u")
     mv, mu = Cia402Master(cfg, bus=vbus), Cia402Master(cfg, bus=ubus)
-    assert mv._raw is None and mu._raw is ubus
+    assert mv._port_io is None and mu._port_io.port.bus is ubus  # the test bus offers its record port
     for m in (mv, mu):
         m.lifecycle = Lifecycle.ACTIVE
     yield mv, vtx, mu, utx, [0]
@@ -462,7 +464,7 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
     m = Cia402Master(cfg_for())
     try:
         m.configure()
-        assert m._raw is m.bus
+        assert m._port_io is not None and m._port_io.port.bus is m.bus
         m.activate()
         fb = run(m, np.zeros(3), 0.1)
         base_peers = m.bus.peers
@@ -479,3 +481,100 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
         assert m.bus.peers == base_peers
     finally:
         m.shutdown()
+
+
+def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
+    """Drivers by role: the real master shares its vocabulary with the simulated drive (``drivers.can.cia402``)
+    and knows no bus type (the record port is asked for, not imported)."""
+    code = ("import sys, drivers.can.cia402_master; "
+            "print(sorted(m for m in sys.modules if m in ('drivers.can.drive_sim', 'drivers.can.sim_axis', "
+            "'drivers.can.testbus', 'drivers.can.localbus') or m.startswith('rt.')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
+@pytest.mark.parametrize("path", ["record port", "python-can messages"])
+def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypatch):
+    """The cycle kernel over preallocated state: 2000 steady cycles (a TPDO in and the set-points out every
+    cycle, faults latched, the probes' tail) leave no allocation behind in the master on either feeder; on the
+    record port a cycle's transient peak is a few hundred bytes (ints, argument boxing), on the python-can path
+    the bus itself copies every frame (freed again)."""
+    import gc
+    import tracemalloc
+
+    from drivers.can.localbus import LocalBus
+
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+    cfg = cfg_for(can__channel="alloc")
+    if path == "record port":
+        bus, peer = UdsBus("alloc"), UdsBus("alloc")
+    else:
+        bus, peer = LocalBus("alloc"), LocalBus("alloc")
+    m = Cia402Master(cfg, bus=bus)
+    assert (m._port_io is not None) == (path == "record port")
+    m.lifecycle = Lifecycle.ACTIVE
+    v = np.array([1e-4, 0.0, -1e-4])
+    tpdo = can.Message(arbitration_id=0x181, data=struct.pack("<ii", 0, 0), is_extended_id=False)
+    t = [0]
+    peaks = []
+    traced = tracemalloc.get_traced_memory
+
+    def cycles(k, measure=False):
+        for _ in range(k):
+            peer.send(tpdo)
+            t[0] += 2_000_000
+            if measure:
+                tracemalloc.reset_peak()
+                cur0 = traced()[0]
+                m.cycle(v, t[0])
+                peaks.append(traced()[1] - cur0)
+            else:
+                m.cycle(v, t[0])
+            while peer.recv(0.0) is not None:
+                pass
+
+    try:
+        cycles(200)  # warm: the faults of a bus without drives latch, the kernel is loaded
+        gc.collect()
+        tracemalloc.start()
+        try:
+            cycles(2000, measure=True)
+            gc.collect()
+            snap = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        mine = [s for s in snap.statistics("filename")
+                if s.traceback[0].filename.endswith(("drivers/can/cia402_master.py", "drivers/can/cycle_io.py",
+                                                     "drivers/can/can_feedback.py"))]
+        assert sum(s.size for s in mine) < 1024, [str(s) for s in mine]
+        if path == "record port":  # (a few int objects and numba's argument boxing, freed in the cycle)
+            assert np.median(peaks) < 256 and max(peaks) < 1024, (np.median(peaks), max(peaks))
+        assert m.fb.rx_frames >= 2000
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+@pytest.mark.parametrize("bad", [{"nodes": ()}, {"nodes": (1, 1)}, {"nodes": (0,)}, {"nodes": (1, 2.5)},
+                                 {"rate_hz": 0.0}, {"rate_hz": float("nan")}, {"axis_v_limit": -1e-3},
+                                 {"heartbeat_producer_ms": 0}, {"probe_ms": -1}, {"master_node_id": 128}])
+def test_master_params_built_by_hand_are_checked(bad):
+    """``CanMasterParams`` (what the example and a daemon hand the master) refuses nonsense with a clear
+    ``ConfigError`` instead of a master that divides by zero or serves no axis."""
+    from drivers.can.master_params import CanMasterParams
+
+    kw = {"nodes": (1, 2, 3), "rate_hz": 500.0} | bad
+    with pytest.raises(ConfigError, match="CAN master: "):
+        CanMasterParams(**kw)
+
+
+def test_master_params_from_the_configuration_match_it():
+    from drivers.can.master_params import CanMasterParams
+
+    cfg = load_config()
+    p = CanMasterParams.from_config(cfg)
+    assert p.nodes == tuple(cfg.can.nodes) and p.rate_hz == cfg.control.rate_hz
+    assert p.v_limit_counts == cfg.robot.axis_v_limit * cfg.robot.counts_per_mm * 1e3
+    assert Cia402Master(p, bus=None).bus_load.load == Cia402Master(cfg, bus=None).bus_load.load

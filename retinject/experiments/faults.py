@@ -77,6 +77,9 @@ def _p(kind, **kw):
 STALE_MS = 4 * FRAME_MS + 250.0
 #: three consecutive invalid estimates (safety.max_invalid_frames) + segmentation latency
 INVALID_MS = 4 * FRAME_MS + 400.0
+#: the motion model's variance, coasting, passes safety.max_motion_sigma_um^2 within sigma^2 / (2 motion.osc_q)
+#: (20 um, 20 um^2/s: 10 s) of the last motion measurement, + one frame and the reaction
+MOTION_UNCERTAIN_MS = 20.0 ** 2 / (2 * 20.0) * 1e3 + FRAME_MS + 250.0
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # OCT
@@ -108,6 +111,15 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     Scenario("perc_hang", _p("perc_hang"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), doc="perception hangs"),
     Scenario("perc_slow", _p("perc_slow", extra_ms=600.0), bound_ms=STALE_MS + 600.0, frames=4, reasons=("ESTIMATE_STALE",),
              doc="perception takes 600 ms more per frame (beyond its budget)"),
+    # motion compensation: the motion model coasts once the retina's motion is no longer measured; its variance
+    # var + rate dt + pvv dt^2 grows at least 2 motion.osc_q per second (the published rate), so it passes
+    # safety.max_motion_sigma^2 within max_motion_sigma^2 / (2 osc_q) = (20 um)^2 / (2 x 20 um^2/s) = 10 s of the
+    # last measurement (defaults; MOTION_UNCERTAIN_MS), + the reaction; the needle stays image-guided meanwhile
+    Scenario("perc_motion_blind", _p("perc_motion_blind"), bound_ms=MOTION_UNCERTAIN_MS, reasons=("MOTION_UNCERTAIN",),
+             overrides={"control.motion_compensation": True, "control.auto_retract": False,
+                        "sim.breathing_amp_um": 50.0, "sim.breathing_hz": 0.3},
+             doc="the retina's motion is no longer measured (needle and layers still are), motion compensation on: "
+                 "the model coasts until its uncertainty passes safety.max_motion_sigma_um"),
     # CAN (the driver quick-stops every axis on its own, the controller then stops too)
     Scenario("drive_fault", _p("drive_fault", node=2, code=0x5530), bound_ms=50.0, stop="quick",
              reasons=("DRIVE_EMCY", "DRIVE_FAULT"), ci=True, doc="drive 2 goes to FAULT with EMCY 0x5530"),
@@ -172,7 +184,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # bound: the attacker keeps one of the two cores busy, the parent (normal priority) shares the other
     Scenario("socket_churn", action="churn", bound_ms=500.0, stop="quick", reasons=("OPERATOR_ESTOP",),
              overrides={"control.auto_retract": False},
-             doc="another process opens and closes connections as fast as it can (idle, 20 held), then `estop`: served"),
+             doc="another process opens and closes connections on the operator socket as fast as it can (idle, 20 "
+                 "held), then `estop`: served through the urgent lane (<socket>.urgent) within the bound"),
 ]}
 
 
@@ -412,6 +425,10 @@ def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "
             time.sleep(0.1)
         out["probes"] = probes
         if final:
+            from rt.daemon.operator import URGENT, urgent_path
+
+            # stop/estop take the urgent lane (send_command); the normal socket is the one under the churn
+            out["urgent_lane"] = final in URGENT and os.path.exists(urgent_path(sock))
             if before_final is not None:
                 before_final()
             out["final"] = _timed(sock, final)
@@ -508,6 +525,8 @@ def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
             bad.append(f"daemon memory grew {a['rss_growth_mb']} MB during the attack")
     if sc.action == "churn" and (a.get("connections") or 0) < 3 * MAX_CLIENTS:
         bad.append(f"only {a.get('connections')} connections churned")
+    if sc.action == "churn" and sc.stop != "none" and not a.get("urgent_lane"):
+        bad.append("the daemon offers no urgent lane for stop/estop")
     fin = notes.get("finish")
     if sc.stop == "none" and fin is not None and not fin.get("ok"):
         bad.append(f"retract after the attack: {fin}")

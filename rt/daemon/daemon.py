@@ -91,9 +91,12 @@ class Daemon:
         self.faults: list[dict] = []  # every fault the controller entered, with its facts (rt.daemon.faultinfo)
         self.stop_reason = ""
         self._signal = 0
+        self._estop_signals = 0  # SIGUSR1s received (each one an e-stop)
+        self._estop_signals_done = 0
         self.summary: dict = {}
         self.truth_last = None
         self.hold_truths = []
+        self._injected_seen = False  # the insertion in progress reached INJECTED (from the cycle telemetry)
         self.floor_seconds = float(floor_seconds)
         self.bench_seconds = float(bench_seconds)
         self.floor: dict | None = None
@@ -285,6 +288,7 @@ class Daemon:
         self.ins = {"index": int(index), "seed": int(seed), "target_p": float(self.cfg.control.target_p),
                     "t_begin_ns": int(t_ns), "epoch_ns": int(epoch_ns), "ev0": len(self.events)}
         self.hold_truths = []
+        self._injected_seen = False
         if self.tw is not None:
             self.tw.write_insertion(t_ns, index, "begin", seed=int(seed), target_p=self.ins["target_p"])
         if index:
@@ -299,7 +303,7 @@ class Daemon:
         evs = self.events[ins["ev0"]:]
         started = any(e["kind"] in ("state", "fault") and e.get("state") not in ("INIT", "IDLE", "HOMING", None)
                       for e in evs)
-        out = self._outcome(self.hold_truths, self.truth_last, evs, ins["target_p"])
+        out = self._outcome(self.hold_truths, self.truth_last, evs, ins["target_p"], self._injected_seen)
         out.update({"index": ins["index"], "seed": ins["seed"], "started": started,
                     "duration_s": round((t_ns - ins["t_begin_ns"]) / 1e9, 3),
                     "faults": [e["text"] for e in evs if e["kind"] == "fault"]})
@@ -347,27 +351,33 @@ class Daemon:
         self._arm_after_cycle = int(self._status_rec["cycle"]) + 25  # the controller clears its flag meanwhile
         self._begin_insertion(k, seed, now, epoch)
 
-    @staticmethod
-    def _outcome(hold_truths, tl, events, p: float) -> dict:
-        """One insertion's result from the ground truth while holding and the world's extremes."""
-        inj = [h for h in hold_truths if h[0] == int(State.INJECT)] or [h for h in hold_truths if h[0] in _HOLDING]
-        final_err = final_rel = None
-        band_ok = False
-        if inj:
-            errs = [abs(h[1] - (h[2] + p * (h[3] - h[2]))) for h in inj]
-            final_err = errs[-1] * 1e6
-            final_rel = inj[-1][4]
-            band_ok = max(errs) <= 30e-6 and all(0.0 < h[4] < 1.0 for h in inj)
-        rpe_breached = bool(tl is not None and float(tl["min_rpe_margin_m"]) < 0.0)
+    def _outcome(self, hold_truths, tl, events, p: float, injected: bool = False) -> dict:
+        """One insertion's result (``rt.scoring.InsertionScore``, the score of the lockstep trials too) from the ground
+        truth of every frame while holding or injecting, whether it reached INJECTED, and the world's extremes."""
+        from rt.scoring import InsertionScore
+
+        sc = InsertionScore(p, float(self.cfg.sim.success_band_um))
+        for h in hold_truths:
+            sc.sample(h[0], h[1], h[2], h[3], h[3] - h[2], h[4])
+        if injected or any(e["kind"] == "state" and str(e.get("state")) == "INJECTED" for e in events):
+            sc.saw(int(State.INJECTED))
+        if tl is not None:
+            sc.extremes(float(tl["min_rpe_margin_m"]), float(tl["max_rel_depth"]))
+        r = sc.result()
         return {
-            "final_error_um": final_err,
+            "final_error_um": r["final_error_um"],
             "target_relative_depth": p,
-            "final_relative_depth": final_rel,
-            "success": bool(final_err is not None and band_ok and not rpe_breached
-                            and any(e["text"].startswith("INJECT") for e in events)),
-            "rpe_breached": rpe_breached,
-            "min_rpe_margin_um": None if tl is None else float(tl["min_rpe_margin_m"]) * 1e6,
-            "max_rel_depth": None if tl is None else float(tl["max_rel_depth"]),
+            "final_relative_depth": r["final_rel_depth"],
+            "success": r["success"],
+            "rpe_breached": bool(tl is not None and r["rpe_breach"]),
+            "min_rpe_margin_um": None if tl is None else r["min_rpe_margin_um"],
+            "max_rel_depth": None if tl is None else r["max_rel_depth"],
+            "injected": r["injected"],
+            "final_error_signed_um": r["final_error_signed_um"],
+            "hold_error_um": r["hold_error_um"],
+            "in_band_during_injection": r["in_band_during_injection"],
+            "inside_during_injection": r["inside_during_injection"],
+            "band_um": r["band_um"],
             "states": [e["text"] for e in events if e["kind"] in ("state", "fault")],
         }
 
@@ -408,7 +418,7 @@ class Daemon:
         from drivers.pump import PumpService
         from retinject.vocab.records import PumpState, empty_command
         from rt.daemon import channels as chn
-        from rt.daemon.operator import OperatorServer
+        from rt.daemon.operator import OperatorServer, urgent_path
         from rt.daemon.sdnotify import SdNotifier
         from rt.daemon.telemetry import TelemetryWriter
 
@@ -434,6 +444,11 @@ class Daemon:
         self._status_ver = 0
         label_shape = self._label_shape()
         srv = OperatorServer(self.socket_path, self._operator)
+        try:  # the urgent lane (stop/estop only), polled first and waited on between loop iterations
+            self._urgent = OperatorServer(urgent_path(self.socket_path), self._operator, urgent=True)
+        except BaseException:
+            srv.close()
+            raise
         self._srv = srv  # answered during start-up too (status; commands refused until READY)
         self._ready = False
         if cfg.daemon.sim_drives:  # a busy bus refuses the start before anything exists: no telemetry file, no summary
@@ -441,6 +456,7 @@ class Daemon:
                 self._refuse_busy_bus()
             except BaseException:
                 srv.close()
+                self._urgent.close()
                 raise
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
@@ -455,12 +471,13 @@ class Daemon:
                                       metadata={"config": json.dumps(cfg.as_dict()), "fault_plan": json.dumps(self.fault_plan)})
             from rt.daemon.telemetry import RingDrain
 
-            drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns"),
+            drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns", chn.CYCLE_RECORD),
                                         "/perception/frame": (self.ch.perc_ring, "t_acq_ns"),
                                         "/sim/truth": (self.ch.truth_ring, "t_ns")}, tap=self._tap)
             self._drain = drain
             for s in (signal.SIGTERM, signal.SIGINT):
                 old_handlers[s] = signal.signal(s, self._on_signal)
+            old_handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self._on_estop_signal)
             pump = PumpService.from_config(cfg)
             self._pump = pump
             pump.configure()
@@ -485,11 +502,14 @@ class Daemon:
                                 daemon=False)
                 # children start with SIGINT ignored (an ignored signal survives exec, and Python then installs
                 # no KeyboardInterrupt handler): Ctrl-C goes to the whole process group, the parent decides
+                # (SIGUSR1, the e-stop signal, too: `systemctl kill -s SIGUSR1` reaches every process of the unit)
                 h = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                hu = signal.signal(signal.SIGUSR1, signal.SIG_IGN)
                 try:
                     p.start()
                 finally:
                     signal.signal(signal.SIGINT, h)
+                    signal.signal(signal.SIGUSR1, hu)
                 procs[name] = p
                 self._event("process", f"{name} started (pid {p.pid})")
 
@@ -540,6 +560,9 @@ class Daemon:
         return self.summary
 
     def _tap(self, topic, recs) -> None:
+        if topic == "/control/cycle" and len(recs) and not self._injected_seen:
+            # INJECTED lasts one cycle with auto-retract: the parent's status polls miss it, the cycle log does not
+            self._injected_seen = bool(np.any(recs["state"] == int(State.INJECTED)))
         if self.soak is not None:
             self.soak.tap(topic, recs)
 
@@ -624,6 +647,10 @@ class Daemon:
     def _on_signal(self, signum, frame) -> None:
         self._signal = signum
 
+    def _on_estop_signal(self, signum, frame) -> None:
+        """SIGUSR1: an e-stop that needs no socket (the loop sends it; every signal is one more ESTOP)."""
+        self._estop_signals += 1
+
     def _wait_ready(self, name: str, procs, timeout_s: float) -> bool:
         from rt.daemon.channels import STAGE_FAILED, STAGE_READY
 
@@ -638,11 +665,17 @@ class Daemon:
             if self._signal:
                 self.stop_reason = f"signal {signal.Signals(self._signal).name} during start-up"
                 return False
+            if self._estop_signals:
+                self.stop_reason = "SIGUSR1 (e-stop) during start-up"
+                return False
             if getattr(self, "_startup_drain", None) is not None:
                 self._startup_drain.drain_once()  # control may already be cycling: its ring must not overflow
             if getattr(self, "_srv", None) is not None:
+                self._urgent.poll(0.0)
                 self._srv.poll(0.0)
-            time.sleep(0.02)
+                self._urgent.wait(0.02)
+            else:
+                time.sleep(0.02)
         h = self._read_health()[name]
         doing = f" (it said: {h['info'][:120]})" if h["info"] else ""
         self.stop_reason = (f"{name} process not ready after {timeout_s:.0f} s{doing}; drives not enabled. A cold Numba "
@@ -671,6 +704,7 @@ class Daemon:
             now = time.monotonic_ns()
             self._status_ver = max(self._status_ver, self.ch.status.read(self._status_rec))
             self._link.service()
+            self._urgent.poll(0.0)  # the urgent lane first (stop/estop only)
             srv.poll(0.0)
             st = int(self._status_rec["state"])
             rs = int(self._status_rec["reason"])
@@ -745,6 +779,10 @@ class Daemon:
                     if not stop_sent_ns:
                         self._send(Command.STOP, Reason.PERCEPTION_DEAD if name == "perception" else Reason.WATCHDOG)
                         stop_sent_ns = now
+            if self._estop_signals != self._estop_signals_done:
+                self._estop_signals_done = self._estop_signals
+                self._event("signal", "SIGUSR1: e-stop", reason="OPERATOR_ESTOP")
+                self._send(Command.ESTOP, Reason.OPERATOR_ESTOP)
             if self._signal and not stop_sent_ns:
                 name = signal.Signals(self._signal).name
                 self._event("signal", f"{name}: controlled stop", reason="SIGNAL_STOP")
@@ -798,7 +836,7 @@ class Daemon:
                                  f"speed {s['v_insert_mm_s']:.3f} mm/s  travel {s['travel_um']:.0f} um  "
                                  f"frames {s['frames']}   ")
                 sys.stderr.flush()
-            time.sleep(0.02)
+            self._urgent.wait(0.02)  # instead of sleeping: a stop/estop on the urgent lane is served at once
 
     def _state_event(self, st: int, rs: int) -> None:
         rname = Reason(rs).name if rs in Reason._value2member_map_ else str(rs)
@@ -854,6 +892,7 @@ class Daemon:
         if self.ch is None:
             if srv is not None:
                 srv.close()
+                self._urgent.close()
             return
         self.rss_mb = {n: rss_mb(p.pid) for n, p in procs.items() if p.is_alive()}
         if self.soak is not None:
@@ -909,6 +948,7 @@ class Daemon:
             self.tw.write_event(time.monotonic_ns(), "summary", json.dumps(self.summary, default=str))
             self.tw.close()
         srv.close()
+        self._urgent.close()
         self.ch.close()
         self.ch.unlink()
 
@@ -924,15 +964,16 @@ class Daemon:
                                    cfg.daemon.fifo_priority if rt else None)
 
     def _final_drain(self) -> None:
-        from rt.daemon.telemetry import CYCLE_DTYPE  # noqa: F401
+        from rt.daemon.channels import CYCLE_RECORD
 
-        for topic, ring, tf in (("/control/cycle", self.ch.cycle_ring, "t_ns"), ("/perception/frame", self.ch.perc_ring, "t_acq_ns"),
-                                ("/sim/truth", self.ch.truth_ring, "t_ns")):
+        for topic, ring, view in (("/control/cycle", self.ch.cycle_ring, CYCLE_RECORD), ("/perception/frame", self.ch.perc_ring, None),
+                                  ("/sim/truth", self.ch.truth_ring, None)):
             buf = np.zeros(ring.capacity, ring.dtype)
             n = ring.drain(buf)
             if n:
-                self.tw.write_records(topic, buf[:n])
-                self._tap(topic, buf[:n])
+                recs = buf[:n] if view is None else buf[:n].view(view)
+                self.tw.write_records(topic, recs)
+                self._tap(topic, recs)
         self.cycle_drops = self.ch.cycle_ring.drops
 
     def _states(self, cyc) -> list[str]:
@@ -975,12 +1016,14 @@ class Daemon:
         cyc = run.get("/control/cycle")
         frm = run.get("/perception/frame")
         tru = run.get("/sim/truth")
-        # the last insertion's outcome (final error: ground truth during the injection, else the last hold
-        # sample); every insertion's under "insertions"
+        # the last insertion's outcome (rt.scoring: final error at the end of the injection, success only when it
+        # ran to the end); every insertion's under "insertions"
         ins = self.insertions
-        last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p))
+        last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p),
+                                                 self._injected_seen)
         out.update({k: last.get(k) for k in ("final_error_um", "target_relative_depth", "final_relative_depth",
-                                             "success", "rpe_breached", "min_rpe_margin_um", "max_rel_depth")})
+                                             "success", "rpe_breached", "min_rpe_margin_um", "max_rel_depth",
+                                             "injected", "band_um")})
         out.update({
             "duration_s": None,
             "startup_s": getattr(self, "startup_s", None),

@@ -5,11 +5,8 @@ encoding ``jsonschema``), the combination Foxglove and every ``mcap`` reader ope
 schema is generated from the record's numpy structured dtype (so any dtype can be logged: the control
 process's command/feedback records, ``ESTIMATE_DTYPE`` ...) and carries the exact dtype
 (``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Flat numeric records are
-encoded with one %-template per dtype (about half the cost of ``json.dumps``). Cost, measured on this
-2-core VM while it was heavily loaded by other work: 40-100 us per 25-field cycle record, about half of
-it the ``mcap`` library's own framing, i.e. 2-5 % of one core in the parent at 500 Hz; ~180 B per
-record on disk after zstd (5 min at 500 Hz ~ 27 MB). A binary flat record would be cheaper to encode
-but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
+encoded with one %-template per dtype (about half the cost of ``json.dumps``). A binary flat record would be
+cheaper to encode but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
 
 Non-finite floats (NaN = "not measured") are written as JSON ``null`` and read back as NaN.
 
@@ -380,7 +377,9 @@ class TelemetryWriter:
 class RingDrain:
     """Moves records from shared-memory rings to a writer: ``drain_once()`` from the parent at >= 10 Hz.
 
-    ``channels`` maps topic -> (Ring, time_field). Buffers are preallocated at the ring's capacity.
+    ``channels`` maps topic -> (Ring, time_field) or (Ring, time_field, record_dtype): a ``record_dtype`` of the
+    ring's item size is the layout written to the file (a view of the ring's records, e.g. ``CYCLE_RECORD`` of the
+    control process's ``CYCLE_SLOT``). Buffers are preallocated at the ring's capacity.
     ``tap(topic, records)``: also called with every drained batch (e.g. the soak's statistics; the records are
     a view of the reused buffer: copy what you keep). ``high_water``: the most records found in each ring at
     one drain (its fill level at the worst moment the parent looked), against ``capacity``."""
@@ -389,30 +388,32 @@ class RingDrain:
         self.writer = writer
         self.tap = tap
         self.high_water: dict[str, int] = {t: 0 for t in channels}
-        self.capacity: dict[str, int] = {t: int(r.capacity) for t, (r, _) in channels.items()}
+        self.capacity: dict[str, int] = {t: int(c[0].capacity) for t, c in channels.items()}
         self._items = []
-        for topic, (ring, tf) in channels.items():
-            writer.add_channel(topic, ring.dtype, time_field=tf)
-            self._items.append((topic, ring, np.zeros(ring.capacity, ring.dtype)))
+        for topic, (ring, tf, *rec) in channels.items():
+            buf = np.zeros(ring.capacity, ring.dtype)
+            view = buf.view(rec[0]) if rec and rec[0] is not None else buf
+            writer.add_channel(topic, view.dtype, time_field=tf)
+            self._items.append((topic, ring, buf, view))
 
     def drain_once(self) -> int:
         """Drain every ring completely; returns the number of records written."""
         total = 0
-        for topic, ring, buf in self._items:
+        for topic, ring, buf, view in self._items:
             n = ring.drain(buf)
             if n:
                 if n > self.high_water[topic]:
                     self.high_water[topic] = n
-                self.writer.write_records(topic, buf[:n])
+                self.writer.write_records(topic, view[:n])
                 if self.tap is not None:
-                    self.tap(topic, buf[:n])
+                    self.tap(topic, view[:n])
                 total += n
         self.writer.tick()
         return total
 
     def drops(self) -> dict:
         """Records each producer could not push (ring full): should stay 0."""
-        return {topic: ring.drops for topic, ring, _ in self._items}
+        return {topic: ring.drops for topic, ring, _, _ in self._items}
 
 
 # -- reading -------------------------------------------------------------------------------------------
