@@ -55,10 +55,6 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         from drivers.can.cia402_master import Cia402Master, Lifecycle
 
         kin = Kinematics.from_config(cfg)
-        # the estimate-age limit counts in the OCT source's frame period where the channel spec carries it
-        ctl = Controller.from_config(cfg, getattr(spec, "frame_period_ns", None))
-        cc = ControlCycle(ctl, kin)
-        est, fb, out = cc.est, cc.fb, cc.out
         period_ns = int(round(1e9 / cfg.control.rate_hz))
         sched = FixedRateScheduler(period_ns, clock, spin_ns=min(int(cfg.daemon.spin_us * 1e3), period_ns // 2))
         storm = _OverrunStorm(flt.Trigger(fault_plan or [], flt.CONTROL_KINDS, chans.status), clock)
@@ -90,12 +86,17 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         K.warm()  # load (or compile) the cycle kernel at normal priority: a cold compile must not run at SCHED_FIFO
         rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
         master = Cia402Master(cfg)
-        health.set(info="warm: waiting for the drives, world and perception to be warm")
+        health.set(info="warm: waiting for the drives, OCT and perception to be warm")
         while not chans.go_given(go_rec):
             if chans.exit_requested(exit_rec, ch.EXIT_CONTROL) or stop_signal[0]:
                 health.set(stage=ch.STAGE_EXITED, info="asked to exit before the drives were enabled")
                 return 0
             time.sleep(0.005)
+        # the estimate-age limit counts in the OCT source's own frame period (drivers.oct.sources.OctSource
+        # .frame_period_ns, e.g. a recording's spacing), handed over with the go once the OCT process has opened it
+        ctl = Controller.from_config(cfg, int(go_rec["frame_period_ns"]))
+        cc = ControlCycle(ctl, kin)
+        est, fb, out = cc.est, cc.fb, cc.out
         gc_info = freeze_gc()  # a full collection takes tens of ms: before any watchdog is armed
         master.configure()
         master.activate()
