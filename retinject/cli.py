@@ -26,6 +26,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("retinject.commands.experiment", "the paper's protocols and the fault suite: accuracy|targeting|faults"),
     "train": ("retinject.commands.train", "train the segmenter on simulated (or Supervisely) data (needs the [train] extra)"),
     "warmup": ("retinject.commands.warmup", "compile every Numba kernel of the daemon ahead of time (first start after an install or update)"),
+    "record": ("retinject.commands.record", "record B5-scans from an OCT source (a Leica scanner, the simulator) to .mcap or .npy"),
+    "leica-sim": ("retinject.commands.leica_sim", "a simulated Leica EnFocus scanner speaking its B-scan stream protocol"),
+    "import-reference": ("retinject.commands.import_reference", "the reference implementation's run directory (oct_volumes/*.npy) as a recording"),
     "config": ("retinject.commands.config", "validate a configuration file, print the effective values or the key table"),
 }
 

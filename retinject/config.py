@@ -254,6 +254,28 @@ SCHEMA: dict[str, list[Key]] = {
         Key("quick_stop_decel_mm_s2", float, 10.0, "drives' quick-stop deceleration (0x6085)", 0.1, 1000.0, "mm/s^2", "quick_stop_decel", _MM),
         Key("insertion_angle_deg", float, 45.0, "needle axis angle to the retina plane (sim: needle direction in x-z)", 10.0, 80.0, "deg"),
     ],
+    "leica": [
+        Key("host", str, "192.168.1.75", "address of the Leica EnFocus scanner PC that streams the B-scans (daemon.oct_source = leica)"),
+        Key("port", int, 2000, "its TCP port", 1, 65535),
+        Key("connect_timeout_s", float, 2.0, "one connection attempt gives up after this", 0.05, 60.0, "s"),
+        Key("stall_timeout_s", float, 1.0, "connected but no byte for this long: the connection is dropped and made anew "
+            "(the estimates have gone stale long before: the envelope has stopped the needle)", 0.05, 60.0, "s"),
+        Key("backoff_min_s", float, 0.1, "first wait before reconnecting after a refused or lost connection (doubles up to backoff_max_s)", 0.01, 60.0, "s"),
+        Key("backoff_max_s", float, 2.0, "longest wait between reconnection attempts", 0.01, 600.0, "s"),
+        Key("bscans_per_volume", int, 5, "B-scans per volume (FRAMECOUNT; must equal scan.n_slices)", 1, 64),
+        Key("frame_period_ms", float, 115.0, "the scanner's volume period (the reference EnFocus B5-scan: ~115 ms); the "
+            "controller's estimate-age limits count in it", 10.0, 2000.0, "ms"),
+        Key("window_lo", int, 0, "intensity window: this uint16 sample maps to 0 (uint8 = round(255 (x - lo) / (hi - lo)), "
+            "clipped; 0..65535 is the reference's x / 65536 * 255)", 0, 65534),
+        Key("window_hi", int, 65535, "intensity window: this uint16 sample maps to 255", 1, 65535),
+        Key("max_span_ms", float, 250.0, "a volume whose first and last B-scans arrived further apart than this is dropped", 1.0, 10000.0, "ms"),
+        Key("latency_ms", float, 0.0, "scanner-side delay from the end of a B-scan's acquisition to its last byte here "
+            "(subtracted from the mid-acquisition stamp; the simulated scanner: half its frame period)", 0.0, 1000.0, "ms"),
+        Key("scan_length_mm", float, 4.0, "length of the B-scans as set on the scanner (checked: scan.lateral_um x scan.n_ascans)", 0.01, 100.0, "mm"),
+        Key("scan_width_mm", float, 0.1, "distance from the first to the last B-scan of a volume as set on the scanner "
+            "(checked: scan.slice_um x (scan.n_slices - 1))", 0.0, 100.0, "mm"),
+        Key("depth_mm", float, 3.379, "depth range of an A-scan (checked: scan.axial_um x scan.n_rows)", 0.01, 100.0, "mm"),
+    ],
     "daemon": [
         Key("rt", bool, True, "SCHED_FIFO, CPU pinning and mlockall where the OS allows (warn otherwise)"),
         Key("oct_source", str, "sim", "where B5-scans come from: sim (the simulated eye and scanner), replay (a "
@@ -454,6 +476,9 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
     if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}", dmn["oct_source"]):
         raise ConfigError(f"daemon.oct_source {dmn['oct_source']!r} is not a source name (sim, replay, or an installed "
                           "plugin's entry-point name: letters, digits, _ . -, at most 32)")
+    if dmn["oct_source"] == "leica":
+        for line in leica_geometry_problems(c):
+            raise ConfigError(line)
     if dmn["oct_source"] == "replay" and not dmn["replay_file"]:
         raise ConfigError("daemon.oct_source = replay needs daemon.replay_file (a recording from retinject simulate)")
     if dmn["oct_source"] == "sim" and not dmn["sim_drives"]:
@@ -461,6 +486,28 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
                           "simulated drives); use oct_source = replay with real drives")
     if can["heartbeat_consumer_ms"] <= can["heartbeat_producer_ms"]:
         raise ConfigError("can.heartbeat_consumer_ms must exceed can.heartbeat_producer_ms")
+
+
+def leica_geometry_problems(c: dict[str, dict[str, Any]]) -> list[str]:
+    """Where the ``leica`` section (what the scanner is set to) disagrees with the ``scan`` section (what the
+    pipeline assumes): B-scans per volume, and spacing within 1 %. Empty when they agree."""
+    lc, sc = c["leica"], c["scan"]
+    out = []
+    if lc["bscans_per_volume"] != sc["n_slices"]:
+        out.append(f"leica.bscans_per_volume={lc['bscans_per_volume']} differs from scan.n_slices={sc['n_slices']}")
+    checks = (("scan_length_mm", lc["scan_length_mm"], sc["lateral_um"] * sc["n_ascans"] / 1e3, "scan.lateral_um x scan.n_ascans"),
+              ("depth_mm", lc["depth_mm"], sc["axial_um"] * sc["n_rows"] / 1e3, "scan.axial_um x scan.n_rows"),
+              ("scan_width_mm", lc["scan_width_mm"], sc["slice_um"] * (sc["n_slices"] - 1) / 1e3,
+               "scan.slice_um x (scan.n_slices - 1)"))
+    for key, have, want, what in checks:
+        if abs(have - want) > 0.01 * max(abs(want), 1e-9) and not (want == 0 and have == 0):
+            out.append(f"leica.{key}={have:g} mm does not match the scan section ({what} = {want:.4g} mm): the "
+                       "spacing the pipeline uses would be wrong")
+    if lc["window_lo"] >= lc["window_hi"]:
+        out.append(f"leica.window_lo={lc['window_lo']} must be below leica.window_hi={lc['window_hi']}")
+    if lc["backoff_min_s"] > lc["backoff_max_s"]:
+        out.append(f"leica.backoff_min_s={lc['backoff_min_s']} exceeds leica.backoff_max_s={lc['backoff_max_s']}")
+    return out
 
 
 def _check_kinematics(c: dict[str, dict[str, Any]]) -> None:

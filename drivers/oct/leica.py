@@ -51,7 +51,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
+from drivers.oct.sources import FrameStamp, OctSource, OctSourceError
 from retinject.vocab.scan import ScanGeometry
 
 log = logging.getLogger("retinject.leica")
@@ -124,36 +126,30 @@ def intensity_lut(lo: int, hi: int) -> np.ndarray:
     return np.clip(np.rint((x - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
 
 
-def _kernel():
-    from numba import njit
-
-    @njit(cache=True, nogil=True, boundscheck=False)
-    def convert_bscan(src, dst, lut, n_ascans, n_rows):  # pragma: no cover - compiled
-        """``src`` flat uint16 (A-scan-major, n_ascans x n_rows) -> ``dst`` flat uint8 (n_rows x n_ascans)
-        through ``lut``; 16 x 16 tiles keep both sides in L1."""
-        t = 16
-        for a0 in range(0, n_ascans, t):
-            a1 = min(a0 + t, n_ascans)
-            for r0 in range(0, n_rows, t):
-                r1 = min(r0 + t, n_rows)
-                for a in range(a0, a1):
-                    base = a * n_rows
-                    for r in range(r0, r1):
-                        dst[r * n_ascans + a] = lut[src[base + r]]
-
-    return convert_bscan
-
-
-_convert = None
+@njit(cache=True, nogil=True, boundscheck=False)
+def _convert_kernel(src, dst, lut, n_ascans, n_rows):  # pragma: no cover - compiled
+    """``src`` flat uint16 (A-scan-major, n_ascans x n_rows) -> ``dst`` flat uint8 (n_rows x n_ascans) through
+    ``lut``; 16 x 16 tiles keep both sides in L1."""
+    t = 16
+    for a0 in range(0, n_ascans, t):
+        a1 = min(a0 + t, n_ascans)
+        for r0 in range(0, n_rows, t):
+            r1 = min(r0 + t, n_rows)
+            for a in range(a0, a1):
+                base = a * n_rows
+                for r in range(r0, r1):
+                    dst[r * n_ascans + a] = lut[src[base + r]]
 
 
 def convert_bscan(src_u16: np.ndarray, dst_u8: np.ndarray, lut: np.ndarray) -> None:
     """One B-scan: ``src_u16`` (n_ascans, n_rows) as sent -> ``dst_u8`` (n_rows, n_ascans) through ``lut``."""
-    global _convert
-    if _convert is None:
-        _convert = _kernel()
     na, nr = src_u16.shape
-    _convert(src_u16.reshape(-1), dst_u8.reshape(-1), lut, na, nr)
+    _convert_kernel(src_u16.reshape(-1), dst_u8.reshape(-1), lut, na, nr)
+
+
+def warm_kernels() -> None:
+    """Compile (or load from the cache) the conversion kernel: before the clock matters."""
+    convert_bscan(np.zeros((2, 2), np.uint16), np.zeros((2, 2), np.uint8), np.zeros(65536, np.uint8))
 
 
 def encode_header(fields: list[tuple[str, float | int | None]]) -> bytes:
@@ -327,8 +323,9 @@ class StreamParser:
 
     _S_HEADER, _S_PAYLOAD, _S_SKIP = 0, 1, 2
 
-    def __init__(self, params: LeicaParams, *, stats: LeicaStats | None = None, on_event=None):
+    def __init__(self, params: LeicaParams, *, stats: LeicaStats | None = None, on_event=None, on_drop=None):
         self.p = params
+        self.on_drop = on_drop  # (reason, text) for every dropped volume (messages are rate-limited, this is not)
         self.stats = stats if stats is not None else LeicaStats()
         self.on_event = on_event or self._log_event
         self.lut = intensity_lut(params.window_lo, params.window_hi)
@@ -375,6 +372,8 @@ class StreamParser:
     def _drop(self, reason: str, text: str) -> None:
         self.stats.dropped[reason] += 1
         self._next_idx = -1
+        if self.on_drop is not None:
+            self.on_drop(reason, text)
         self._event(reason, f"volume dropped: {text}")
 
     # ------------------------------------------------------------------ bytes in
@@ -599,14 +598,14 @@ class LeicaClient:
     exponential backoff after a refused / lost connection or a stall. ``poll`` never raises for network or
     stream faults; they are counted in ``stats`` and reported through ``on_event``."""
 
-    def __init__(self, params: LeicaParams, clock=None, on_event=None):
+    def __init__(self, params: LeicaParams, clock=None, on_event=None, on_drop=None):
         from retinject.vocab.clock import MonotonicClock
 
         self.p = params
         self.clock = clock or MonotonicClock()
         self.stats = LeicaStats()
         self._on_event = on_event
-        self.parser = StreamParser(params, stats=self.stats, on_event=self._emit)
+        self.parser = StreamParser(params, stats=self.stats, on_event=self._emit, on_drop=on_drop)
         self.sock: socket.socket | None = None
         self._backoff = params.backoff_min_s
         self._next_try = 0.0
@@ -724,3 +723,66 @@ class LeicaClient:
             except OSError:
                 pass
             self.sock = None
+
+
+class LeicaSource(OctSource):
+    """The live scanner as an ``OctSource`` (``daemon.oct_source = "leica"``; parameters from the ``leica``
+    and ``scan`` sections). ``open`` builds the client and makes one connection attempt (a scanner that is
+    not up yet is retried in ``read_into``: not an error); ``read_into`` receives within its timeout and
+    copies the newest whole volume into ``img``. Drops and reconnects are counted in ``stats``; the
+    detailed counters are ``client.stats`` (``LeicaStats``)."""
+
+    def __init__(self, params: LeicaParams, geom: ScanGeometry, frame_period_ns: int, *, clock=None,
+                 on_event=None):
+        super().__init__(clock)
+        if geom.shape != (params.n_slices, params.n_rows, params.n_ascans):
+            raise OctSourceError(f"leica: scan geometry {geom.shape} differs from the stream's expected "
+                                 f"{(params.n_slices, params.n_rows, params.n_ascans)}")
+        self.params = params
+        self.geom = geom
+        self.frame_period_ns = int(frame_period_ns)
+        self._user_event = on_event
+        self.client: LeicaClient | None = None
+        self._last_t = -1
+        self.path = f"{params.host}:{params.port}"
+
+    @classmethod
+    def from_config(cls, cfg, *, clock=None, **over) -> "LeicaSource":
+        try:
+            params = LeicaParams.from_config(cfg, **over)
+            intensity_lut(params.window_lo, params.window_hi)
+        except (AttributeError, ValueError, TypeError) as e:
+            raise OctSourceError(f"leica: bad parameters: {e}") from None
+        return cls(params, cfg.scan_geometry(), int(round(float(cfg.leica.frame_period_ms) * 1e6)), clock=clock)
+
+    def _on_drop(self, reason: str, text: str) -> None:
+        self._drop(f"{reason}: {text}"[:190])
+
+    def _event(self, kind: str, text: str) -> None:
+        if self._user_event is not None:
+            self._user_event(kind, text)
+        else:
+            log.warning("leica: %s", text)
+
+    def _open(self) -> None:
+        warm_kernels()
+        self.client = LeicaClient(self.params, clock=self.clock, on_event=self._event, on_drop=self._on_drop)
+        self.client.poll(0.0)  # one attempt now (its failure is reported, and retried while reading)
+
+    def _read_internal(self, img, timeout_s):
+        c = self.client
+        while True:
+            v = c.poll(0.1 if timeout_s is None else timeout_s)
+            self.stats.reconnects = max(0, c.stats.connects - 1)
+            if v is not None or timeout_s is not None or self._closed:
+                break
+        if v is None:
+            return None
+        img[...] = v.image
+        t = max(int(v.t_acq_ns), self._last_t + 1)  # never back (a late first B-scan cannot reorder them)
+        self._last_t = t
+        return FrameStamp(t, int(v.seq))
+
+    def _close(self) -> None:
+        if self.client is not None:
+            self.client.close()

@@ -55,6 +55,7 @@ ENTRY_POINT_GROUP = "retinject.oct_sources"
 BUILTIN_SOURCES = {
     "sim": "drivers.oct.sim_source:SimOctSource",
     "replay": "drivers.oct.replay_source:ReplaySource",
+    "leica": "drivers.oct.leica:LeicaSource",
 }
 
 

@@ -401,6 +401,9 @@ class Daemon:
             "insertion": None if self.ins is None else {k: self.ins[k] for k in ("index", "seed", "target_p")},
             "insertions_done": len(self.insertions),
             "in_tissue": bool(int(r["flags"]) & CF_IN_TISSUE),
+            # the run's shared-memory name prefix: a simulated scanner outside the daemon (retinject leica-sim
+            # --follow) reads the simulated stage positions and publishes the ground truth through it
+            "shm_prefix": self.ch.spec.prefix if getattr(self, "ch", None) is not None else None,
         }
 
     # ------------------------------------------------------------------ run
