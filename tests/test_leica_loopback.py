@@ -187,3 +187,24 @@ def test_wrong_geometry_is_dropped_with_a_clear_reason(server_factory):
         assert "50 A-scans" in src.stats.last_drop_reason and "configured 64 x 49" in src.stats.last_drop_reason
     finally:
         src.close()
+
+
+def test_config_section_and_registry():
+    from drivers.oct.sources import source_class
+    from retinject.config import ConfigError, load_config
+
+    assert source_class("leica") is LeicaSource
+    cfg = load_config(None, ["daemon.oct_source=leica", "leica.host=10.0.0.2", "leica.port=2001",
+                             "leica.window_lo=1000", "leica.window_hi=40000", "leica.latency_ms=20"])
+    src = LeicaSource.from_config(cfg)
+    assert (src.params.host, src.params.port, src.params.window_lo, src.params.window_hi) == ("10.0.0.2", 2001, 1000, 40000)
+    assert src.params.latency_s == pytest.approx(0.02) and src.frame_period_ns == 115_000_000
+    assert src.geom.shape == (5, 1024, 1000)
+    for ov, msg in ((["leica.depth_mm=3.0"], "leica.depth_mm=3 mm does not match"),
+                    (["leica.bscans_per_volume=4"], "differs from scan.n_slices=5"),
+                    (["leica.window_lo=5000", "leica.window_hi=4000"], "must be below leica.window_hi"),
+                    (["leica.port=0"], "out of range")):
+        with pytest.raises(ConfigError, match=msg):
+            load_config(None, ["daemon.oct_source=leica", *ov])
+    # the section is checked only where the scanner is used
+    assert load_config(None, ["leica.depth_mm=3.0"]).leica.depth_mm == 3.0

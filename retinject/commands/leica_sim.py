@@ -6,6 +6,8 @@ that daemon's simulated drives put it (their ``axes`` shared-memory slot, as the
 scanner reads it) and the simulator's ground truth goes into the daemon's ``truth`` slot, so that the run's
 summary reports the outcome as with ``daemon.oct_source = sim``. Without it the needle stays at its start.
 
+SIGUSR1 damages the header of every B-scan from then on (the fault suite's bad-header fault mid-insertion).
+
 Prints ``leica-sim ready: ...`` on stdout once it listens (tests wait for that line) with the
 ``leica.latency_ms`` to configure (half the frame period: its volumes go out when their render is done) and,
 at exit, one JSON summary line.
@@ -95,6 +97,10 @@ class _Follower:
         self.attaches += 1
         self.truth["min_rpe_margin_m"] = float("inf")
         self.truth["max_rel_depth"] = float("-inf")
+        prev = self.truth.copy()
+        if self.truth_slot.read(prev) > 0:  # a scanner before this one followed the run: go on from its extremes
+            self.truth["min_rpe_margin_m"] = prev["min_rpe_margin_m"]
+            self.truth["max_rel_depth"] = prev["max_rel_depth"]
         self.axes_ver = 0
 
     def close_slots(self) -> None:
@@ -173,6 +179,11 @@ def run(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+
+    def bad_headers_from_now(*_):  # the fault suite's "bad header" mid-insertion: every B-scan's header damaged
+        faults.bad_header_every = 1
+
+    signal.signal(signal.SIGUSR1, bad_headers_from_now)
     try:
         src.open()  # warm-up render (Numba kernels) before the clock starts
         if args.follow:

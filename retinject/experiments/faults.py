@@ -175,6 +175,21 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              doc="another process opens and closes connections as fast as it can (idle, 20 held), then `estop`: served"),
 ]}
 
+# -- the Leica stream (issue 17): daemon.oct_source = leica against `retinject leica-sim --follow` over loopback.
+# The scanner is a separate process the scenario starts (run_scenario); the fault is done to that process
+# mid-insertion. Bounds: the estimate age limit, as for the simulator's own OCT faults.
+LEICA_SCENARIOS = [
+    Scenario("leica_scanner_killed", action="leica_kill", bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",),
+             doc="the simulated Leica scanner is SIGKILLed: the connection is gone, the client retries with backoff"),
+    Scenario("leica_bad_header", action="leica_bad_header", bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",),
+             doc="from mid-insertion every B-scan's header is malformed (label length, EXPECTEDBYTES, cut short): "
+                 "every volume dropped and counted"),
+    Scenario("leica_stall", action="leica_stall", bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",),
+             doc="the scanner stops sending (SIGSTOP, connection open) until the run has stopped: the client drops the "
+                 "connection after leica.stall_timeout_s and reconnects"),
+]
+SCENARIOS.update({s.name: s for s in LEICA_SCENARIOS})
+
 
 # ------------------------------------------------------------------------------------------------ running
 def _config(work: Path, sc: Scenario, seed: int, overrides: dict | None = None):
@@ -304,6 +319,22 @@ class _Actor(threading.Thread):
             self.t_fault_ns = time.monotonic_ns()
 
         self.notes["attack"] = attack_churn(sock, final="estop", before_final=mark)
+
+    # the Leica stream: self.scanner is the `retinject leica-sim` process (started by run_scenario)
+    def _leica_kill(self, sock):
+        os.kill(self.scanner.pid, signal.SIGKILL)
+        self.notes["scanner_killed"] = self.scanner.pid
+
+    def _leica_bad_header(self, sock):
+        os.kill(self.scanner.pid, signal.SIGUSR1)
+
+    def _leica_stall(self, sock):
+        os.kill(self.scanner.pid, signal.SIGSTOP)
+        try:  # until the needle is at rest (then the scanner's ground truth sees where it stopped)
+            self.notes["stalled_until_fault"] = _wait_state(sock, "FAULT", 30.0)
+        finally:
+            os.kill(self.scanner.pid, signal.SIGCONT)
+        time.sleep(0.5)
 
 
 # ------------------------------------------------------------------------------------------------ socket abuse
@@ -560,6 +591,45 @@ def _run_cli_signal(sc: Scenario, work: Path, seed: int, overrides: dict | None 
     return summary, notes, t_fault
 
 
+def _start_leica_scanner(work: Path, overrides: dict | None):
+    """``retinject leica-sim`` on a free loopback port following the scenario's daemon socket; (process, port)."""
+    sets = []
+    for k, v in (overrides or {}).items():
+        if k.startswith(("scan.", "sim.")):
+            sets += ["--set", f"{k}={v}"]
+    for _ in range(3):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        p = subprocess.Popen([sys.executable, "-m", "retinject.cli", "leica-sim", "--port", str(port), "--follow",
+                              str(work / "op.sock"), *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             cwd=ROOT)
+        if p.stdout.readline().startswith("leica-sim ready"):
+            return p, port
+        p.kill()
+        p.communicate(timeout=30)
+    raise RuntimeError("retinject leica-sim did not start")
+
+
+def _stop_leica_scanner(p) -> dict:
+    if p.poll() is None:
+        p.send_signal(signal.SIGCONT)
+        p.terminate()
+    try:
+        out, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate(timeout=30)
+    lines = [x for x in (out or "").splitlines() if x.startswith("{")]
+    res = {"rc": p.returncode}
+    if lines:
+        try:
+            res.update(json.loads(lines[-1]))
+        except ValueError:
+            pass
+    return res
+
+
 def run_scenario(sc: Scenario, work_dir, seed: int = 0, overrides: dict | None = None) -> dict:
     """Run one scenario in ``work_dir`` (created); returns the measured result (see the module docstring).
     ``overrides``: configuration overrides (``{"section.key": value}``) on top of the suite's."""
@@ -573,17 +643,28 @@ def run_scenario(sc: Scenario, work_dir, seed: int = 0, overrides: dict | None =
     if sc.action in ("sigterm", "sigint"):
         summary, notes, t_fault_ns = _run_cli_signal(sc, work, seed, overrides)
     else:
+        scanner = None
+        if sc.action.startswith("leica_"):
+            scanner, port = _start_leica_scanner(work, overrides)
+            frame_ms = float((overrides or {}).get("sim.frame_period_ms", FRAME_MS))
+            overrides = {**(overrides or {}), "daemon.oct_source": "leica", "leica.host": "127.0.0.1", "leica.port": port,
+                         "leica.frame_period_ms": frame_ms, "leica.latency_ms": frame_ms / 2}
         cfg = _config(work, sc, seed, overrides)
         d = Daemon(cfg, run_dir=str(work), fault_plan=list(sc.plan), progress=False, quiet=True)
         actor = None
-        if sc.action:
-            actor = _Actor(sc, cfg, d, work)
-            actor.start()
-        summary = d.run()
-        if actor is not None:
-            actor.join(timeout=150.0)
-            notes.update(actor.notes)
-            t_fault_ns = actor.t_fault_ns
+        try:
+            if sc.action:
+                actor = _Actor(sc, cfg, d, work)
+                actor.scanner = scanner
+                actor.start()
+            summary = d.run()
+            if actor is not None:
+                actor.join(timeout=150.0)
+                notes.update(actor.notes)
+                t_fault_ns = actor.t_fault_ns
+        finally:
+            if scanner is not None:
+                notes["scanner"] = _stop_leica_scanner(scanner)
         notes["events"] = [e for e in d.events if e["kind"] in ("fault", "signal", "process", "error", "operator")]
     res = analyse(sc, summary, t_fault_ns, notes.get("events"))
     res["frame_period_ms"] = (overrides or {}).get("sim.frame_period_ms", FRAME_MS)
