@@ -45,6 +45,7 @@ What this module does with it:
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import struct
 import time
@@ -607,6 +608,8 @@ class LeicaClient:
         self._on_event = on_event
         self.parser = StreamParser(params, stats=self.stats, on_event=self._emit, on_drop=on_drop)
         self.sock: socket.socket | None = None
+        self._pending: socket.socket | None = None  # a connection attempt in progress
+        self._pending_t = 0.0
         self._backoff = params.backoff_min_s
         self._next_try = 0.0
         self._last_byte = 0.0
@@ -621,36 +624,75 @@ class LeicaClient:
             log.warning("leica: %s", text)
 
     # ------------------------------------------------------------------ connection
-    def _connect(self) -> bool:
+    def _connect(self, deadline: float) -> bool:
+        """Non-blocking connect: start an attempt when the backoff allows, then wait for it at most until
+        ``deadline`` (a poll's timeout; an unreachable scanner never blocks the caller for the whole
+        ``connect_timeout_s``)."""
+        import errno
+        import select
+
         now = time.monotonic()
-        if now < self._next_try:
-            return False
         p = self.p
+        s = self._pending
+        if s is None:
+            if now < self._next_try:
+                return False
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)  # before connect: window scaling
+            except OSError:
+                pass
+            s.setblocking(False)
+            try:
+                err = s.connect_ex((p.host, p.port))
+            except OSError as e:  # an address that does not resolve
+                err = e.errno or -1
+                self._connect_failed(s, e.strerror or str(e))
+                return False
+            if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
+                self._connect_failed(s, os.strerror(err))
+                return False
+            self._pending, self._pending_t = s, now
         try:
-            s = socket.create_connection((p.host, p.port), timeout=p.connect_timeout_s)
-        except OSError as e:
-            self.stats.connect_failures += 1
-            err = e.strerror or str(e) or type(e).__name__
-            if self.stats.connect_failures == 1 or err != self.last_error:
-                self._emit("connect", f"cannot connect to the scanner at {p.host}:{p.port}: {err}; retrying "
-                                      f"every {self._backoff:.1f} s and less often up to {p.backoff_max_s:.1f} s")
-            self.last_error = err
-            self._next_try = now + self._backoff
-            self._backoff = min(self._backoff * 2, p.backoff_max_s)
+            _, w, _ = select.select([], [s], [], max(0.0, min(deadline - now, 0.05)))
+        except (OSError, ValueError) as e:
+            self._connect_failed(s, str(e))
             return False
+        if not w:
+            if time.monotonic() - self._pending_t > p.connect_timeout_s:
+                self._connect_failed(s, f"no answer within leica.connect_timeout_s = {p.connect_timeout_s:g} s")
+            return False
+        err = s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err:
+            self._connect_failed(s, os.strerror(err))
+            return False
+        self._pending = None
+        s.setblocking(True)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        try:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-        except OSError:
-            pass
         self.sock = s
         self.stats.connects += 1
         self._backoff = p.backoff_min_s
+        now = time.monotonic()
         self._last_byte = now
         self.connected_since = now
         self.last_error = ""
         self._emit("connected", f"connected to the scanner at {p.host}:{p.port}")
         return True
+
+    def _connect_failed(self, s, err: str) -> None:
+        p = self.p
+        try:
+            s.close()
+        except OSError:
+            pass
+        self._pending = None
+        self.stats.connect_failures += 1
+        if self.stats.connect_failures == 1 or err != self.last_error:
+            self._emit("connect", f"cannot connect to the scanner at {p.host}:{p.port}: {err}; retrying "
+                                  f"every {self._backoff:.1f} s and less often up to {p.backoff_max_s:.1f} s")
+        self.last_error = err
+        self._next_try = time.monotonic() + self._backoff
+        self._backoff = min(self._backoff * 2, p.backoff_max_s)
 
     def _lost(self, reason: str, text: str) -> None:
         if self.sock is not None:
@@ -685,10 +727,11 @@ class LeicaClient:
             if now >= deadline and not first:
                 return None
             first = False
-            if self.sock is None and not self._connect():
-                wait = min(deadline, self._next_try) - time.monotonic()
-                if wait > 0:
-                    time.sleep(min(wait, 0.05))
+            if self.sock is None and not self._connect(deadline):
+                if self._pending is None:
+                    wait = min(deadline, self._next_try) - time.monotonic()
+                    if wait > 0:
+                        time.sleep(min(wait, 0.05))
                 continue
             s = self.sock
             s.settimeout(min(max(deadline - time.monotonic(), 0.0005), 0.1))
@@ -717,6 +760,9 @@ class LeicaClient:
 
     def close(self) -> None:
         self._closed = True
+        if self._pending is not None:
+            self._pending.close()
+            self._pending = None
         if self.sock is not None:
             try:
                 self.sock.close()
