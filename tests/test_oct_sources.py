@@ -74,7 +74,10 @@ def test_builtins_resolve_without_entry_points(monkeypatch):
     from drivers.oct.sim_source import SimOctSource
 
     assert S.source_class("sim") is SimOctSource and S.source_class("replay") is ReplaySource
-    assert S.available_sources() == ["replay", "sim"]
+    assert S.available_sources() == ["leica", "replay", "sim"]
+    from drivers.oct.leica import LeicaSource
+
+    assert S.source_class("leica") is LeicaSource
     assert S.SimOctSource is SimOctSource  # the old import path still works
 
 
