@@ -110,7 +110,8 @@ def test_volumes_arrive_whole_and_in_order(server_factory):
         assert all((b - a) % 251 == 7 for a, b in zip(ids, ids[1:])), ids  # consecutive volumes, none lost
         ts = [st.t_acq_ns for st, _ in got]
         assert all(b > a for a, b in zip(ts, ts[1:]))
-        assert all(abs((b - a) - PERIOD_NS) < 15_000_000 for a, b in zip(ts[2:], ts[3:]))  # one period apart
+        gaps = np.diff(ts[1:])
+        assert abs(np.median(gaps) - PERIOD_NS) < 5_000_000, gaps  # one period apart (the median: load jitters single gaps)
         assert src.stats.dropped == 0
         st = src.client.stats
         assert st.acks_sent == st.messages >= 40

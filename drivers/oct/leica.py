@@ -35,7 +35,8 @@ What this module does with it:
   transposed to our (row, A-scan) layout by a Numba kernel as each B-scan completes, so the volume is ready
   one B-scan conversion (~1.5 ms) after its last byte.
 * Time stamp (the middle of the acquisition, on the injected clock): with ``a_0``, ``a_n-1`` the arrival
-  times of the first and last B-scan and ``d = (a_n-1 - a_0) / (n - 1)`` the B-scan period,
+  times of the first and last B-scan (the kernel's receive time stamps, ``SO_TIMESTAMPNS``, moved to the
+  monotonic clock, so that a receiver that was not scheduled when the bytes came does not shift them) and ``d = (a_n-1 - a_0) / (n - 1)`` the B-scan period,
   ``t_acq = (a_0 - d + a_n-1) / 2 - latency`` (each B-scan is taken during the period before it arrives;
   ``latency`` = the scanner's transfer delay, configuration).
 * ``LeicaClient`` owns the socket: connect with retries, reconnect with exponential backoff after a refused
@@ -71,6 +72,8 @@ MAX_HEADER = 4096  # longest header accepted (fields up to and including ENDFRAM
 REQUIRED = ("EXPECTEDBYTES", "FRAMENUMBER", "FRAMECOUNT", "LINECOUNT", "LINELENGTH")
 _U32 = struct.Struct("<I")
 _F64 = struct.Struct("<d")
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux (SO_TIMESTAMPNS_OLD; not in Python 3.11's socket)
+_TIMESPEC = struct.Struct("@qq")
 _HDR_BUF = 1 << 16  # header buffer: a recv in the header phase asks for at most this much
 
 # drop reasons (counter names)
@@ -610,6 +613,7 @@ class LeicaClient:
         self.sock: socket.socket | None = None
         self._pending: socket.socket | None = None  # a connection attempt in progress
         self._pending_t = 0.0
+        self._kts = False  # kernel receive time stamps on
         self._backoff = params.backoff_min_s
         self._next_try = 0.0
         self._last_byte = 0.0
@@ -669,6 +673,13 @@ class LeicaClient:
         self._pending = None
         s.setblocking(True)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._kts = False
+        if not getattr(self.clock, "simulated", False):
+            try:  # the kernel's arrival time of the bytes: right even when this process was not running then
+                s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kts = True
+            except OSError:
+                pass
         self.sock = s
         self.stats.connects += 1
         self._backoff = p.backoff_min_s
@@ -736,7 +747,10 @@ class LeicaClient:
             s = self.sock
             s.settimeout(min(max(deadline - time.monotonic(), 0.0005), 0.1))
             try:
-                n = s.recv_into(pr.recv_buffer())
+                if self._kts:
+                    n, anc, _, _ = s.recvmsg_into([pr.recv_buffer()], 64)
+                else:
+                    n, anc = s.recv_into(pr.recv_buffer()), None
             except (socket.timeout, BlockingIOError, InterruptedError):
                 if time.monotonic() - self._last_byte > self.p.stall_timeout_s:
                     self._lost("stalled", f"no data from the scanner for {self.p.stall_timeout_s:.1f} s")
@@ -747,7 +761,7 @@ class LeicaClient:
             if n == 0:
                 self._lost("disconnected", "the scanner closed the connection")
                 continue
-            t = self.clock.now_ns()
+            t = self._arrival_ns(anc)
             self._last_byte = time.monotonic()
             pr.commit(n, t)
             acks = pr.pop_acks()
@@ -757,6 +771,17 @@ class LeicaClient:
                 except OSError as e:
                     self._lost("disconnected", f"cannot acknowledge to the scanner: {e.strerror or e}")
         return None
+
+    def _arrival_ns(self, anc) -> int:
+        """When the last of the received bytes arrived, on the injected clock: the kernel's time stamp
+        (CLOCK_REALTIME, moved to the monotonic clock) where there is one, else now."""
+        now = self.clock.now_ns()
+        for level, kind, data in anc or ():
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+                sec, nsec = _TIMESPEC.unpack_from(data)
+                t = sec * 1_000_000_000 + nsec - (time.time_ns() - time.monotonic_ns())
+                return t if now - 1_000_000_000 < t <= now else now  # a clock step: trust now
+        return now
 
     def close(self) -> None:
         self._closed = True

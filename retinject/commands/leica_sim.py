@@ -5,6 +5,7 @@ Serves the simulator's B5-scans as the scanner's B-scan stream until Ctrl-C / SI
 that daemon's simulated drives put it (their ``axes`` shared-memory slot, as the daemon's own simulated
 scanner reads it) and the simulator's ground truth goes into the daemon's ``truth`` slot, so that the run's
 summary reports the outcome as with ``daemon.oct_source = sim``. Without it the needle stays at its start.
+One eye per scanner process: a daemon's next insertion (``ctl reset``) gets no new eye from it.
 
 SIGUSR1 damages the header of every B-scan from then on (the fault suite's bad-header fault mid-insertion).
 
