@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.oct.leica import ACK_RECEIVED, ACK_WAITING, encode_message
+from drivers.oct.leica import ACK_RECEIVED, ACK_WAITING, encode_header, encode_message
 
 
 @dataclass
@@ -109,6 +109,8 @@ class LeicaScannerSim:
         self._bscan_count = 0
         self._ack_buf = bytearray()
         self._t0 = 0.0
+        self._vbuf = None  # the fast path's preallocated volume of messages
+        self._vshape = None
 
     # ------------------------------------------------------------------ client handling
     def _accept(self) -> None:
@@ -183,6 +185,9 @@ class LeicaScannerSim:
     def _send_volume(self, img: np.ndarray) -> None:
         f = self.faults
         ns = img.shape[0]
+        if not (f.drop_every or f.bad_header_every):
+            self._send_volume_fast(img)
+            return
         samples = np.empty(img.shape[1:], np.uint16)
         for k in range(ns):
             fn = self._fn
@@ -200,6 +205,32 @@ class LeicaScannerSim:
                 return
             self.stats.bscans += 1
         self.stats.volumes += 1
+
+    def _send_volume_fast(self, img: np.ndarray) -> None:
+        """The whole volume's messages built in one preallocated buffer (samples written transposed, in place)
+        and sent with one ``sendall``: a scanner that is not itself the bottleneck on a loaded machine."""
+        ns, nr, na = img.shape
+        if self._vbuf is None or self._vshape != img.shape:
+            hlen = len(encode_message(0, np.zeros((1, 1), np.uint16))) - 2  # header + pad (fixed-width fields)
+            self._mlen = hlen + nr * na * 2
+            self._hlen = hlen
+            self._vbuf = bytearray(ns * self._mlen)
+            self._vshape = img.shape
+            self._views = [np.frombuffer(self._vbuf, "<u2", nr * na, k * self._mlen + hlen).reshape(na, nr)
+                           for k in range(ns)]
+        for k in range(ns):
+            fn = self._fn
+            self._fn = (self._fn + 1) & 0xFFFFFFFF
+            self._bscan_count += 1
+            head = encode_header([("EXPECTEDBYTES", self._mlen), ("FRAMENUMBER", fn), ("FRAMECOUNT", ns),
+                                  ("LINECOUNT", na), ("LINELENGTH", nr), ("AIMFRAMES", 0), ("ENDFRAMEHEADER", None)])
+            o = k * self._mlen
+            self._vbuf[o:o + len(head)] = head
+            self._vbuf[o + len(head):o + self._hlen] = bytes(self._hlen - len(head))
+            np.multiply(img[k].T, np.uint16(257), out=self._views[k], dtype=np.uint16)
+        if self._send(memoryview(self._vbuf)):
+            self.stats.bscans += ns
+            self.stats.volumes += 1
 
     def serve(self, stop: threading.Event | None = None) -> None:
         """Serve until ``stop`` is set, ``faults.exit_after_s`` has passed or ``max_volumes`` were sent."""
