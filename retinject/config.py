@@ -271,6 +271,9 @@ SCHEMA: dict[str, list[Key]] = {
         Key("max_span_ms", float, 250.0, "a volume whose first and last B-scans arrived further apart than this is dropped", 1.0, 10000.0, "ms"),
         Key("latency_ms", float, 0.0, "scanner-side delay from the end of a B-scan's acquisition to its last byte here "
             "(subtracted from the mid-acquisition stamp; the simulated scanner: half its frame period)", 0.0, 1000.0, "ms"),
+        Key("fifo_priority", int, 30, "SCHED_FIFO priority the Leica source takes in the process that opens it (the daemon's "
+            "OCT process: above the normal-priority load, below perception and control, so the stream is read when it "
+            "arrives; 0 = normal scheduling; where the OS does not allow it, a warning)", 0, 49),
         Key("scan_length_mm", float, 4.0, "length of the B-scans as set on the scanner (checked: scan.lateral_um x scan.n_ascans)", 0.01, 100.0, "mm"),
         Key("scan_width_mm", float, 0.1, "distance from the first to the last B-scan of a volume as set on the scanner "
             "(checked: scan.slice_um x (scan.n_slices - 1))", 0.0, 100.0, "mm"),

@@ -100,6 +100,7 @@ class LeicaParams:
     latency_s: float = 0.0  # scanner-side delay from the end of a B-scan's acquisition to its last byte here
     max_trailing_bytes: int = 1 << 16  # EXPECTEDBYTES may exceed header + samples by at most this
     sndbuf_ack: bool = True  # send the acknowledgements (a read-only tap on a stream would not)
+    fifo_priority: int = 0  # SCHED_FIFO priority taken by LeicaSource.open (0: normal scheduling)
 
     @classmethod
     def from_config(cls, cfg, **over) -> "LeicaParams":
@@ -108,7 +109,8 @@ class LeicaParams:
                   n_ascans=int(sc.n_ascans), window_lo=int(lc.window_lo), window_hi=int(lc.window_hi),
                   connect_timeout_s=float(lc.connect_timeout_s), stall_timeout_s=float(lc.stall_timeout_s),
                   backoff_min_s=float(lc.backoff_min_s), backoff_max_s=float(lc.backoff_max_s),
-                  max_span_s=float(lc.max_span_ms) * 1e-3, latency_s=float(lc.latency_ms) * 1e-3)
+                  max_span_s=float(lc.max_span_ms) * 1e-3, latency_s=float(lc.latency_ms) * 1e-3,
+                  fifo_priority=int(getattr(lc, "fifo_priority", 0)))
         kw.update(over)
         return cls(**kw)
 
@@ -837,6 +839,12 @@ class LeicaSource(OctSource):
 
     def _open(self) -> None:
         warm_kernels()
+        prio = self.params.fifo_priority
+        if prio > 0:  # the stream must be read when it arrives, whatever else runs at normal priority
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (AttributeError, OSError) as e:
+                log.warning("leica: SCHED_FIFO %d not available (%s): reading the stream at normal priority", prio, e)
         self.client = LeicaClient(self.params, clock=self.clock, on_event=self._event, on_drop=self._on_drop)
         self.client.poll(0.0)  # one attempt now (its failure is reported, and retried while reading)
 

@@ -42,7 +42,7 @@ def _open_source(args, cfg, clock, events):
         probs = leica_geometry_problems(cfg.raw)
         if probs:
             raise UserError(probs[0])
-        over = {}
+        over = {"fifo_priority": 0}  # recording is not real-time work: normal scheduling
         if args.host:
             over["host"] = args.host
         if args.port:
