@@ -472,11 +472,10 @@ class StreamParser:
             try:
                 h = parse_header(self._hview, self._hfill, p.max_message_bytes)
             except HeaderError as e:
-                exp = getattr(e, "expected", 0)
+                # a header that does not parse frames nothing: its EXPECTEDBYTES is not trusted (a header cut
+                # short is followed at once by the next message); resynchronise on the next EXPECTEDBYTES label
                 self._drop("bad_header", f"malformed B-scan header: {e}")
-                if exp >= len(MAGIC) + 8:
-                    self._skip_message(exp, t_ns)
-                elif not self._resync(1):
+                if not self._resync(1):
                     return
                 continue
             if h is None:
