@@ -31,6 +31,12 @@ def warm_all(cfg, parts: tuple[str, ...] = ("can", "world", "perception")) -> di
         world.acquire(0, lambda t: tip0, labels=False)
         world.acquire(world.frame_period_ns, lambda t: tip0, labels=True)
         out["world"] = time.monotonic() - t0
+    elif "world" in parts and cfg.daemon.oct_source == "leica":
+        t0 = time.monotonic()
+        from drivers.oct.leica import warm_kernels
+
+        warm_kernels()  # the stream's uint16 -> uint8 conversion kernel
+        out["world"] = time.monotonic() - t0
     if "perception" in parts:
         t0 = time.monotonic()
         from rt.perception import Perception
