@@ -26,6 +26,9 @@ COMMANDS: dict[str, str] = {
     "experiment": "retinject.commands.experiment",
     "train": "retinject.commands.train",
     "warmup": "retinject.commands.warmup",
+    "record": "retinject.commands.record",
+    "leica-sim": "retinject.commands.leica_sim",
+    "import-reference": "retinject.commands.import_reference",
     "config": "retinject.commands.config",
 }
 
