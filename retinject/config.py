@@ -7,6 +7,9 @@ carry their unit in their name (``v_max_mm_s``); the loaded ``Config`` exposes e
 ``ConfigError`` naming the key and the allowed range; ``retinject`` turns it into a one-line message.
 
 Run ``retinject config --doc`` for the table of all keys.
+
+Long because: ``SCHEMA`` declares every key of every section in one table (one line per key), so that the
+configuration has one place; the loader and its checks are the short rest.
 """
 from __future__ import annotations
 

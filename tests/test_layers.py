@@ -38,6 +38,7 @@ ALLOWED_VIOLATIONS: set[tuple[str, str]] = {
     # `retinject warmup` compiles the drivers' kernels from rt/
     ("rt.daemon.warmup", "drivers.can.cycle_kernel"),
     ("rt.daemon.warmup", "drivers.sim.world"),
+    ("rt.daemon.warmup", "drivers.oct.leica"),
 }
 
 #: modules over MAX_LINES without a "Long because:" line in their opening docstring, today. Remove an entry
