@@ -276,6 +276,26 @@ SCHEMA: dict[str, list[Key]] = {
         Key("drain_hz", float, 10.0, "rate at which the parent drains telemetry rings and polls the operator socket", 2.0, 200.0, "Hz"),
         Key("telemetry_compression", str, "zstd", "MCAP chunk compression", choices=("zstd", "lz4", "none")),
     ],
+    "view": [
+        Key("enabled", bool, False, "serve the live view (Foxglove WebSocket and the browser console) from a separate, "
+            "lowest-priority process that only reads the daemon's shared memory (`retinject run --view`)"),
+        Key("host", str, "127.0.0.1", "address both servers bind to (loopback; anything else exposes the view and, "
+            "with the token, the operator commands to the network)"),
+        Key("foxglove", bool, True, "serve the Foxglove WebSocket protocol (foxglove-sdk)"),
+        Key("foxglove_port", int, 8765, "Foxglove WebSocket port (0: a free port, printed)", 0, 65535),
+        Key("console", bool, True, "serve the browser operator console"),
+        Key("console_port", int, 8080, "browser console HTTP/WebSocket port (0: a free port, printed)", 0, 65535),
+        Key("token", str, "", "operator token the console's commands need (empty: one is generated at start and "
+            "printed once); without it the console is read-only"),
+        Key("origins", list, [], "further Origin values the console WebSocket accepts (its own http://host:port always)",
+            item=str, length=(0, 16)),
+        Key("image_hz", float, 10.0, "at most this many B-scan images per second to each client", 0.5, 30.0, "Hz"),
+        Key("status_hz", float, 20.0, "rate of the control status (state, speeds, depths) to each client", 1.0, 100.0, "Hz"),
+        Key("history_s", float, 60.0, "depth history sent to a console when it connects", 5.0, 600.0, "s"),
+        Key("max_clients", int, 8, "console connections held at once (more are refused)", 1, 64),
+        Key("nice", int, 19, "nice value of the view process (19: the lowest priority)", 0, 19),
+        Key("jpeg_quality", int, 80, "JPEG quality of the B-scan images", 30, 95),
+    ],
 }
 
 
@@ -396,6 +416,11 @@ def _check(section: str, key: Key, v: Any) -> Any:
             if not v or not all(isinstance(r, list) and len(r) == len(v[0]) and r for r in v):
                 raise ConfigError(f"{where}: expected a non-empty matrix (list of equal-length lists of numbers)")
             return [[_check_number(f"{where}[{i}][{j}]", key, x, float) for j, x in enumerate(r)] for i, r in enumerate(v)]
+        if key.item is str:
+            for i, x in enumerate(v):
+                if not isinstance(x, str) or not x.strip() or len(x) > 200:
+                    raise ConfigError(f"{where}[{i}]: expected a non-empty string (at most 200 characters), got {x!r}")
+            return list(v)
         return [_check_number(f"{where}[{i}]", key, x, key.item) for i, x in enumerate(v)]
     raise AssertionError(key)
 
@@ -447,6 +472,14 @@ def _cross_checks(c: dict[str, dict[str, Any]]) -> None:
         if not str(c[sec][key]).strip():
             raise ConfigError(f"{sec}.{key} is empty (an empty name would silently mean something else: the current "
                               "directory, the default bus or socket)")
+    vw = c["view"]
+    if vw["enabled"] and vw["foxglove"] and vw["console"] and vw["foxglove_port"] and vw["foxglove_port"] == vw["console_port"]:
+        raise ConfigError(f"view.foxglove_port and view.console_port are both {vw['console_port']}: give each its own port")
+    if not vw["host"].strip():
+        raise ConfigError("view.host is empty (use 127.0.0.1 for loopback)")
+    if vw["token"] and (len(vw["token"]) < 12 or len(vw["token"]) > 256 or not vw["token"].isprintable()
+                        or any(ch.isspace() for ch in vw["token"])):
+        raise ConfigError("view.token: expected 12..256 printable characters without spaces (or empty: one is generated)")
     if dmn["oct_source"] == "replay" and not dmn["replay_file"]:
         raise ConfigError("daemon.oct_source = replay needs daemon.replay_file (a recording from retinject simulate)")
     if dmn["oct_source"] == "sim" and not dmn["sim_drives"]:

@@ -39,6 +39,8 @@ def add_arguments(p) -> None:
     p.add_argument("--socket", type=nonempty("--socket path"), default=None)
     p.add_argument("--soak", type=float, default=None, metavar="MINUTES",
                    help="back-to-back insertions in one daemon for MINUTES (memory, descriptor and timing drift)")
+    p.add_argument("--view", action="store_true",
+                   help="with the live view on (view.*): its process's CPU and RSS are reported under 'view'")
     p.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
 
@@ -57,12 +59,15 @@ def run(args) -> int:
     ov = {"control.auto_start": True, "control.auto_retract": False,
           "daemon.max_duration_s": args.seconds + 120.0}
     cfg = _with_bench_overrides(cfg, ov, args)
+    from retinject.commands.run import check_view
+
+    check_view(cfg)
     d = Daemon(cfg, run_dir=args.run_dir or "runs/bench", socket_path=args.socket, quiet=args.json,
                floor_seconds=0.0 if args.no_floor else args.seconds, bench_seconds=args.seconds)
     s = d.run()
     out = {k: s.get(k) for k in ("stop_reason", "duration_s", "control_cycles", "overruns", "control_lateness_us",
                                   "perception_ms", "frame_to_setpoint_ms", "frames", "startup_s", "telemetry_cycle_gaps",
-                                  "telemetry", "processes")}
+                                  "telemetry", "processes", "view")}
     out["frame_rate_hz"] = 1.0 / cfg.sim.frame_period
     out["children_max_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
     fl = s.get("floor")
@@ -83,6 +88,10 @@ def run(args) -> int:
         print(f"perception (frame complete -> published) p50 {P.get('p50')} p99 {P.get('p99')} ms at "
               f"{out['frame_rate_hz']:.1f} Hz; frame -> first set-point p50 {Q.get('p50')} p99 {Q.get('p99')} ms")
         print(f"start-up {out['startup_s']} s; children max RSS {out['children_max_rss_mb']:.0f} MB")
+        if out.get("view"):
+            vw = out["view"]
+            print(f"view process: CPU {vw.get('cpu_percent')} % of one core over {vw.get('wall_s')} s, RSS {vw.get('rss_mb')} MB, "
+                  f"restarts {vw.get('restarts')}")
     print(json.dumps(out, default=str))
     sys.stdout.flush()
     return 0 if s.get("stop_reason") == "bench done" else 1
@@ -173,6 +182,8 @@ def _with_bench_overrides(cfg, ov: dict, args):
         ov["sim.frame_period_ms"] = 1000.0 / args.frame_rate
     if args.no_rt:
         ov["daemon.rt"] = False
+    if getattr(args, "view", False):
+        ov["view.enabled"] = True
     cfg = cfg.with_overrides(ov)
     if args.set:
         cfg = cfg.with_overrides(args.set)

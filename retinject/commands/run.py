@@ -19,6 +19,9 @@ def add_arguments(p) -> None:
     p.add_argument("--socket", type=nonempty("--socket path"), help="operator socket path (default daemon.socket)")
     p.add_argument("--keep-running", action="store_true",
                    help="serve many insertions: after DONE/FAULT, 'ctl reset' then 'ctl start' (ends on SIGTERM/SIGINT)")
+    p.add_argument("--view", action="store_true",
+                   help="serve the live view: Foxglove ws://127.0.0.1:8765 and the browser console http://127.0.0.1:8080/ "
+                        "(view.* keys; needs the 'view' extra)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on the last line")
 
 
@@ -46,7 +49,23 @@ def load(args):
         cfg = cfg.with_overrides({"daemon.rt": False})
     if getattr(args, "keep_running", False):
         cfg = cfg.with_overrides({"daemon.keep_running": True})
+    if getattr(args, "view", False):
+        cfg = cfg.with_overrides({"view.enabled": True})
     return cfg
+
+
+def check_view(cfg) -> None:
+    """With ``view.enabled``: its packages must be installed (one line, before anything starts)."""
+    if not cfg.view.enabled:
+        return
+    import importlib.util
+
+    from retinject.vocab.errors import UserError
+
+    need = [m for m, on in (("foxglove", cfg.view.foxglove), ("websockets", cfg.view.console), ("PIL", True)) if on]
+    missing = [m for m in need if importlib.util.find_spec(m) is None]
+    if missing:
+        raise UserError(f"the live view needs {', '.join(missing)}: pip install 'retinject[view]'")
 
 
 def print_summary(s: dict, as_json: bool) -> None:
@@ -82,6 +101,7 @@ def run(args) -> int:
     missing = missing_files(cfg)
     if missing:  # before any process, socket or telemetry file exists
         raise UserError("; ".join(missing))
+    check_view(cfg)
     if cfg.daemon.oct_source == "replay":
         from drivers.oct.recording import RecordingReader
 

@@ -106,6 +106,7 @@ class Daemon:
         self._arm_after_cycle = -1
         self._reset_seed = None
         self._stopping = False
+        self._view = None  # rt.daemon.viewlink.ViewLink with view.enabled (issue 18)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
@@ -118,6 +119,8 @@ class Daemon:
         self.events.append(ev)
         if self.tw is not None:
             self.tw.write_event(t, kind, text, state=kw.get("state"), reason=kw.get("reason"))
+        if self._view is not None:
+            self._view.event(ev)
         if not self.quiet and kind in ("fault", "process", "signal", "operator", "error", "stop"):
             print(f"retinject: {kind}: {text}", file=sys.stderr, flush=True)
 
@@ -522,6 +525,12 @@ class Daemon:
             self._ready = True
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")
+            if cfg.view.enabled:  # the live view: its own lowest-priority process, restarted when it dies
+                from rt.daemon.viewlink import ViewLink
+
+                self._view = ViewLink(cfg, spec, self.socket_path, str(self.run_dir))
+                print(f"retinject: {self._view.banner()}", file=sys.stderr, flush=True)
+                self._event("process", self._view.start())
             self._begin_insertion(0, int(cfg.sim.seed), time.monotonic_ns())
             if self.soak_seconds:
                 self._soak_begin(procs)
@@ -540,6 +549,8 @@ class Daemon:
     def _tap(self, topic, recs) -> None:
         if self.soak is not None:
             self.soak.tap(topic, recs)
+        if self._view is not None:
+            self._view.tap(topic, recs)
 
     def _soak_pids(self, procs) -> dict:
         pids = {"parent": os.getpid()}
@@ -707,7 +718,8 @@ class Daemon:
             rec_every = cfg.daemon.record_frames_every
             if rec_every:
                 v = self.ch.labels.version()
-                if v != last_label_ver and self.ch.labels.read(labels_buf) > 0:
+                # (with the live view on, perception writes the labels of every frame: record every n-th)
+                if v != last_label_ver and (not cfg.view.enabled or v % rec_every == 0) and self.ch.labels.read(labels_buf) > 0:
                     last_label_ver = v
                     if frame_buf is None:
                         frame_buf = np.zeros((), self.ch.frame.dtype)
@@ -725,6 +737,8 @@ class Daemon:
                 if not stop_sent_ns:
                     self._send(Command.STOP, Reason.TELEMETRY_FAULT)
                     stop_sent_ns = now
+            if self._view is not None and (m := self._view.service(now)):
+                self._event("process", m)
             # children
             health = self._read_health()
             for name, p in procs.items():
@@ -815,6 +829,8 @@ class Daemon:
 
         if self.progress:
             sys.stderr.write("\n")
+        if self._view is not None:
+            self._view.close()
         if self.ch is None:
             if srv is not None:
                 srv.close()
@@ -992,6 +1008,8 @@ class Daemon:
         out["fault_events"] = [e["text"] for e in self.events if e["kind"] == "fault"]
         out["events"] = len(self.events)
         out["rss_mb"] = getattr(self, "rss_mb", {})
+        if self._view is not None:  # the live view's process: CPU, RSS, restarts
+            out["view"] = self._view.figures
         if self.floor is not None:
             out["floor"] = self.floor
         if self.soak is not None:

@@ -101,7 +101,8 @@ def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
             for n in names:
                 rec[n] = est[n]
             chans.perc_ring.push(rec)
-            if cfg.daemon.record_frames_every and frames % cfg.daemon.record_frames_every == 0:
+            # every n-th frame for telemetry; every frame for the live view (issue 18: it shows each one)
+            if cfg.view.enabled or (cfg.daemon.record_frames_every and frames % cfg.daemon.record_frames_every == 0):
                 labels = perc.last_labels
                 if labels is not None and labels.shape == tuple(spec.label_shape):
                     r = chans.labels.begin()

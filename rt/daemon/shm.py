@@ -289,6 +289,25 @@ class SeqlockSlot(_Block):
             self.torn += 1
         return -1
 
+    def read_with(self, take):
+        """Seqlock read of a part of the record (a reader that needs one slice of a large image, not all of it):
+        ``take(view)`` gets the 0-d record view in shared memory and must return a *copy* of what it needs.
+        Returns ``(version, value)``; ``(0, None)`` never written, ``(-1, None)`` no consistent copy within
+        ``max_retries``. ``take`` may see a torn record (it is then called again): it must not fail on any bytes."""
+        seq = self._seq
+        for _ in range(self.max_retries):
+            s1 = seq[0]
+            if s1 & 1:
+                self.torn += 1
+                continue
+            if s1 == 0:
+                return 0, None
+            v = take(self._rec)
+            if seq[0] == s1:
+                return s1 >> 1, v
+            self.torn += 1
+        return -1, None
+
     def version(self) -> int:
         """Completed writes so far (cheap: reads only the counter)."""
         return self._seq[0] >> 1
