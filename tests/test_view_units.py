@@ -156,3 +156,27 @@ def test_protocol_commands_are_the_operator_sockets():
 
     assert set(protocol.COMMANDS) <= set(COMMANDS) and "status" not in protocol.COMMANDS
     assert set(protocol.URGENT) == {"stop", "estop"} and math.isclose(protocol.P_RANGE[0], 0.05)
+
+
+def test_foxglove_layout_shows_only_published_topics_and_fields():
+    """docs/foxglove-layout.json: every topic it names is published by the view, every plotted field exists."""
+    import re
+    from pathlib import Path
+
+    from retinject.view import foxglove_out as fo
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text()
+    lay = json.loads(text)
+    topics = {"/oct/tip_bscan", "/oct/tip_bscan/annotations", "/scene/ilm", "/scene/rpe", "/scene/needle_points",
+              "/scene/target", "/scene/needle", "/tf", "/events", "/view/depth", "/view/control", "/view/timing"}
+    for t in topics:  # each topic is named in the module's table
+        assert f"``{t}``" in fo.__doc__ or t in fo.__doc__
+    fields = {"/view/depth": fo.DEPTH_SCHEMA, "/view/control": fo.CONTROL_SCHEMA, "/view/timing": fo.TIMING_SCHEMA}
+    named = set(re.findall(r'"(/[a-z_/]+)', text))
+    assert named and named <= topics | {f"{t}.{f}" for t in fields for f in fields[t]["properties"]}, named - topics
+    for path in re.findall(r'"(/view/[a-z]+\.[a-z_0-9]+)"', text):
+        t, f = path.split(".")
+        assert f in fields[t]["properties"], path
+    shown = set(re.findall(r'"(/(?:oct|scene|view|events)[a-z_/]*)', text))
+    assert {"/oct/tip_bscan", "/scene/ilm", "/scene/needle", "/events"} <= {s.split(".")[0] for s in shown}
+    assert {"Image!bscan", "3D!scene", "Plot!depth", "RosOut!events"} <= set(lay["configById"])
