@@ -355,7 +355,7 @@ def test_console_in_a_browser_whole_insertion_to_done_and_frame_latency(tmp_path
         t_end = time.monotonic() + 180
         while time.monotonic() < t_end and "DONE" not in seen:
             seen.add(drv.execute_script("return rj.state;"))
-            assert not seen & {"FAULT", "ESTOP"}, seen
+            assert not seen & {"FAULT", "ESTOP"}, (seen, drv.execute_script("return rj.status.fault;"))
             time.sleep(0.05)
         assert {"HOLD", "DONE"} <= seen, seen
         t = drv.execute_script("return rj.status.timing;")
