@@ -528,9 +528,13 @@ class Daemon:
             if cfg.view.enabled:  # the live view: its own lowest-priority process, restarted when it dies
                 from rt.daemon.viewlink import ViewLink
 
-                self._view = ViewLink(cfg, spec, self.socket_path, str(self.run_dir))
-                print(f"retinject: {self._view.banner()}", file=sys.stderr, flush=True)
-                self._event("process", self._view.start())
+                try:
+                    self._view = ViewLink(cfg, spec, self.socket_path, str(self.run_dir))
+                    print(f"retinject: {self._view.banner()}", file=sys.stderr, flush=True)
+                    self._event("process", self._view.start())
+                except Exception as e:  # no view: the insertion does not depend on it
+                    self._view = None
+                    self._event("error", f"live view not started: {type(e).__name__}: {e}")
             self._begin_insertion(0, int(cfg.sim.seed), time.monotonic_ns())
             if self.soak_seconds:
                 self._soak_begin(procs)
