@@ -180,3 +180,20 @@ def test_foxglove_layout_shows_only_published_topics_and_fields():
     shown = set(re.findall(r'"(/(?:oct|scene|view|events)[a-z_/]*)', text))
     assert {"/oct/tip_bscan", "/scene/ilm", "/scene/needle", "/events"} <= {s.split(".")[0] for s in shown}
     assert {"Image!bscan", "3D!scene", "Plot!depth", "RosOut!events"} <= set(lay["configById"])
+
+
+@pytest.mark.parametrize("stdin,code,part", [
+    (b"not json", 2, "bad start parameters"), (b"[1, 2]", 2, "expected a JSON object"),
+    (json.dumps({"spec": {"prefix": "rjnothere", "shape": [5, 1024, 1000], "label_shape": [5, 256, 250],
+                          "cycle_capacity": 16, "frame_capacity": 16}, "config": {}, "token": "x" * 20, "socket": "/nonexistent",
+                 "run_dir": "/tmp", "parent_pid": 1, "stats_slot": "rjnothere_vstats",
+                 "events_ring": "rjnothere_vevents"}).encode(), 1, "cannot attach to the daemon")])
+def test_view_process_refuses_bad_start_parameters_in_one_line(stdin, code, part):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    r = subprocess.run([sys.executable, "-m", "retinject.view"], input=stdin, capture_output=True, timeout=60,
+                       cwd=Path(__file__).resolve().parents[1])
+    err = r.stderr.decode()
+    assert r.returncode == code and part in err and "Traceback" not in err, err
