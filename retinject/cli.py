@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "analyze": ("retinject.commands.analyze", "geometry (and segmentation) of one B5 volume (.npy)"),
     "drive-sim": ("retinject.commands.drive_sim", "simulated CiA 402 drives on a CAN bus"),
     "report": ("retinject.commands.report", "plots and an HTML page of a recorded run (MCAP)"),
+    "view-export": ("retinject.commands.view_export", "a recorded run in the live view's Foxglove channels (MCAP)"),
     "experiment": ("retinject.commands.experiment", "the paper's protocols and the fault suite: accuracy|targeting|faults"),
     "train": ("retinject.commands.train", "train the segmenter on simulated (or Supervisely) data (needs the [train] extra)"),
     "warmup": ("retinject.commands.warmup", "compile every Numba kernel of the daemon ahead of time (first start after an install or update)"),

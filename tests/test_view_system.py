@@ -222,6 +222,19 @@ def test_foxglove_channels_schemas_rates_and_view_restart(tmp_path):
     assert s["view"]["restarts"] >= 1, s["view"]
     assert "view process exited" in run.err and "Traceback" not in run.err.split("view process exited")[0][-3000:]
     assert not any("view" in (f.get("message") or "") for f in s["faults"]), s["faults"]
+    # the recorded run in the same channels (retinject view-export): what Foxglove shows of it
+    out = tmp_path / "foxglove.mcap"
+    r = subprocess.run([sys.executable, "-m", "retinject.cli", "view-export", s["telemetry"], str(out), "--json"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        summ = make_reader(f).get_summary()
+    got = {c.topic: (summ.schemas[c.schema_id].name, c.message_encoding) for c in summ.channels.values()}
+    n = {summ.channels[k].topic: v for k, v in summ.statistics.channel_message_counts.items()}
+    for t in ("/view/depth", "/view/control", "/view/timing", "/events", "/oct/tip_bscan", "/scene/ilm"):
+        assert got[t] == EXPECTED[t] and n[t] > 0, (t, got.get(t), n.get(t))
 
 
 # ---------------------------------------------------------------------------------------------- browser

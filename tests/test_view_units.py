@@ -197,3 +197,21 @@ def test_view_process_refuses_bad_start_parameters_in_one_line(stdin, code, part
                        cwd=Path(__file__).resolve().parents[1])
     err = r.stderr.decode()
     assert r.returncode == code and part in err and "Traceback" not in err, err
+
+
+def test_view_export_refuses_bad_input_in_one_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100)
+    for args in ([str(tmp_path / "missing.mcap"), str(tmp_path / "o.mcap")], [str(junk), str(tmp_path / "o.mcap")]):
+        r = subprocess.run([sys.executable, "-m", "retinject.cli", "view-export", *args], capture_output=True, text=True,
+                           timeout=120, cwd=root)
+        assert r.returncode == 2 and r.stderr.strip() and "Traceback" not in r.stderr, r.stderr
+    (tmp_path / "exists.mcap").write_bytes(b"x")
+    r = subprocess.run([sys.executable, "-m", "retinject.cli", "view-export", str(junk), str(tmp_path / "exists.mcap")],
+                       capture_output=True, text=True, timeout=120, cwd=root)
+    assert r.returncode == 2 and "--overwrite" in r.stderr

@@ -54,7 +54,8 @@ class FoxglovePublisher:
     """Owns the SDK server and its channels. ``publish_*`` are cheap when nobody subscribes (they return at
     once when a channel has no sink)."""
 
-    def __init__(self, host: str, port: int, geom, angle_deg: float, backlog: int = 64) -> None:
+    def __init__(self, host: str | None, port: int, geom, angle_deg: float, backlog: int = 64, serve: bool = True,
+                 wall_offset_ns: int | None = None) -> None:
         import foxglove
         from foxglove import channels as fc
 
@@ -76,10 +77,11 @@ class FoxglovePublisher:
                                         message_encoding="json", context=c)
         self.timing = foxglove.Channel("/view/timing", schema=_json_schema(foxglove, TIMING_SCHEMA),
                                        message_encoding="json", context=c)
+        # serve=False: no server, the channels only (``retinject.view.export`` records them into an MCAP file)
         self.server = foxglove.start_server(name="retinject", host=host, port=port, context=c,
-                                            message_backlog_size=backlog)
-        self.port = self.server.port
-        self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
+                                            message_backlog_size=backlog) if serve else None
+        self.port = self.server.port if serve else None
+        self.wall_offset_ns = time.time_ns() - time.monotonic_ns() if wall_offset_ns is None else int(wall_offset_ns)
         self._last_tf = 0
 
     def _ts(self, mono_ns: int):
@@ -197,7 +199,8 @@ class FoxglovePublisher:
 
     def close(self) -> None:
         try:
-            self.server.stop()
+            if self.server is not None:
+                self.server.stop()
         except Exception:
             pass
 
