@@ -70,10 +70,15 @@ def _browser(port: int):
     o = webdriver.ChromeOptions()
     o.binary_location = "/usr/bin/chromium"
     for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,1000",
+              "--disable-extensions", "--no-first-run", "--disable-background-networking", "--no-proxy-server",
               "--disable-background-timer-throttling", "--disable-renderer-backgrounding"):
         o.add_argument(a)
     d = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=o)
-    d.get(f"http://127.0.0.1:{port}/")
+    try:
+        d.get(f"http://127.0.0.1:{port}/")
+    except Exception:
+        d.quit()
+        raise
     return d
 
 
@@ -110,8 +115,19 @@ def main() -> int:
                     info = json.loads(Path(f).read_text())
                 time.sleep(0.5)
             if info is None:
-                raise SystemExit(f"the view did not come up: {p.communicate()[1][-2000:]}")
-            drv = _browser(info["console_port"])
+                o, e = p.communicate()
+                raise SystemExit(f"the view did not come up: {e[-2000:]}\n{o[-3000:]}")
+            for _ in range(30):  # the page (the view may have been restarted meanwhile: read its ports again)
+                try:
+                    drv = _browser(info["console_port"])
+                    break
+                except Exception as e:
+                    print(f"bench_view: console {info} not answering yet: {str(e).splitlines()[0]}", file=sys.stderr)
+                    time.sleep(1.0)
+                    for f in glob.glob(str(work / "view-*.json")):
+                        info = json.loads(Path(f).read_text())
+            if drv is None:
+                raise SystemExit("the console did not answer")
             th = threading.Thread(target=_foxglove, args=(info["foxglove_port"], stop, fox), daemon=True)
             th.start()
             cpu0, t0 = _cpu_s(info["pid"]), time.monotonic()
@@ -133,6 +149,7 @@ def main() -> int:
                 drv.quit()
             out, err = p.communicate(timeout=900)
         s = _summary(out)
+        res["bench_stderr_tail"] = err[-1500:]
         res["view"] = {k: s.get(k) for k in ("ratio_to_floor", "control_lateness_us", "perception_ms", "overruns", "view",
                                              "stop_reason")} | {"floor": (s.get("floor") or {}).get("lateness_us")}
         res["foxglove"] = fox

@@ -269,6 +269,7 @@ class ViewApp:
 def main() -> int:
     """``python -m retinject.view``: the parameters as one JSON object on standard input."""
     logging.basicConfig(level=logging.WARNING, format="retinject: view: %(message)s")
+    sys.setswitchinterval(0.001)  # the loop hands the GIL to a stop / e-stop worker within 1 ms
     try:
         init = json.loads(sys.stdin.read(1 << 22))
         if not isinstance(init, dict):

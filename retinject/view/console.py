@@ -43,6 +43,18 @@ MAX_BAD_TOKENS = 5
 COMMAND_TIMEOUT_S = 3.0
 
 
+def _urgent_priority() -> None:
+    """The stop / e-stop workers leave the view's lowest priority where the OS lets them (root: nice 0 for
+    these threads only): a stop from the page must not wait for the machine to have idle time."""
+    import os
+    import threading
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 0)
+    except OSError:
+        pass
+
+
 def page_bytes() -> bytes:
     return resources.files("retinject.view").joinpath("static/console.html").read_bytes()
 
@@ -87,7 +99,7 @@ class ConsoleServer:
         self.on_event = on_event  # (kind, text): a view event for the daemon's operator (logged, shown)
         self.clients: set[_Client] = set()
         self.page = page_bytes()
-        self._urgent = ThreadPoolExecutor(2, thread_name_prefix="view-urgent")
+        self._urgent = ThreadPoolExecutor(2, thread_name_prefix="view-urgent", initializer=_urgent_priority)
         self._normal = ThreadPoolExecutor(2, thread_name_prefix="view-cmd")
         self._server = None
         self._log_window = 0.0
@@ -225,7 +237,7 @@ class ConsoleServer:
         extra = {"p": float(msg["p"])} if msg.get("p") is not None else {}
         pool = self._urgent if cmd in protocol.URGENT else self._normal
         self.commands += 1
-        t0 = time.monotonic_ns()
+        t0, t0_wall = time.monotonic_ns(), time.time_ns()
         self.on_event("operator", f"console command {cmd}" + (f" p={extra['p']:g}" if extra else "") + f" from {c.peer}")
         try:
             reply = await asyncio.get_running_loop().run_in_executor(
@@ -234,7 +246,7 @@ class ConsoleServer:
             reply = {"ok": False, "error": str(e)}
         reply = {k: v for k, v in reply.items() if k != "op"}
         c.put(json.dumps({"op": "reply", "id": id_, "cmd": cmd, "ms": round((time.monotonic_ns() - t0) / 1e6, 1),
-                          **reply}, default=str))
+                          "t_recv_ns": t0, "t_recv_wall_ns": t0_wall, **reply}, default=str))
 
     # ------------------------------------------------------------------ out
     def broadcast(self, msg: dict, kind: str | None = None) -> None:
