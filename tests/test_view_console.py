@@ -65,10 +65,17 @@ def console(tmp_path):
     th = threading.Thread(target=run, daemon=True)
     th.start()
     assert ready.wait(10)
+    async def shutdown():  # the server, then every task left on the loop (no coroutine outlives the loop)
+        await srv.close()
+        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
     try:
         yield srv, d, loop, events
     finally:
-        asyncio.run_coroutine_threadsafe(srv.close(), loop).result(10)
+        asyncio.run_coroutine_threadsafe(shutdown(), loop).result(20)
         loop.call_soon_threadsafe(loop.stop)
         th.join(5)
         loop.close()
