@@ -47,6 +47,7 @@ class _Run:
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         self.summary = None
         self.err = ""
+        self.view_pids: set[int] = set()
 
     def view_info(self, timeout: float = 240.0, not_pid: int | None = None) -> dict:
         t_end = time.monotonic() + timeout
@@ -57,6 +58,7 @@ class _Run:
                 except (OSError, ValueError):
                     continue
                 if info.get("pid") != not_pid and _alive(info["pid"]):
+                    self.view_pids.add(info["pid"])
                     return info
             assert self.p.poll() is None, f"daemon ended: {self.p.communicate()[1][-2000:]}"
             time.sleep(0.2)
@@ -93,9 +95,12 @@ class _Run:
     def close(self) -> None:
         if self.p.poll() is None:
             self.stop()
-        for f in glob.glob(str(self.dir / "view-*.json")):  # a view left behind would be a leak: none may be
-            pid = json.loads(Path(f).read_text()).get("pid")
-            if pid and _alive(pid):
+        assert not glob.glob(str(self.dir / "view-*.json")), "the daemon left its view's port file behind"
+        for pid in self.view_pids:  # a view left behind would be a leak: none may be
+            t_end = time.monotonic() + 5
+            while _alive(pid) and time.monotonic() < t_end:
+                time.sleep(0.1)
+            if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
                 raise AssertionError(f"view process {pid} outlived its daemon")
 
@@ -320,6 +325,7 @@ def test_console_in_a_browser_read_only_then_start_and_estop(tmp_path):
         t_click, t_click_wall = time.monotonic_ns(), time.time_ns()
         drv.find_element("id", "estop").click()
         _js_until(drv, "rj.state === 'ESTOP'", 10, "ESTOP on the page")
+        _js_until(drv, "rj.replies.some(r => r.cmd === 'estop')", 10, "the daemon's answer to the e-stop")
         r = drv.execute_script("return rj.replies.filter(r => r.cmd === 'estop')[0];")
         page_ms = drv.execute_script("return rj.lastSent.wall_ms;") - t_click_wall / 1e6
         assert r["ok"] and r["state"] == "ESTOP", r

@@ -261,3 +261,7 @@ class ViewLink:
                 b.unlink()
             except Exception:
                 pass
+        try:  # where the view listened (written by the view): stale now
+            os.unlink(os.path.join(self.run_dir, f"view-{os.getpid()}.json"))
+        except OSError:
+            pass
