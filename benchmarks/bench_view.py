@@ -150,7 +150,14 @@ def main() -> int:
             out, err = p.communicate(timeout=900)
         s = _summary(out)
         res["bench_stderr_tail"] = err[-1500:]
-        res["view"] = {k: s.get(k) for k in ("ratio_to_floor", "control_lateness_us", "perception_ms", "overruns", "view",
+        try:  # what ended the run, from its telemetry (the work directory goes away with this process)
+            from rt.daemon.telemetry import read_run
+
+            ev = read_run(s["telemetry"], topics={"/events"}).get("/events", [])
+            res["view"] = {"faults": [e["text"] for e in ev if e.get("kind") == "fault"][:5]}
+        except Exception as e:
+            res["view"] = {"faults": f"telemetry not readable: {e}"}
+        res["view"] |= {k: s.get(k) for k in ("ratio_to_floor", "control_lateness_us", "perception_ms", "overruns", "view",
                                              "stop_reason")} | {"floor": (s.get("floor") or {}).get("lateness_us")}
         res["foxglove"] = fox
         res["load_mid"] = os.getloadavg()
