@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "analyze": "retinject.commands.analyze",
     "drive-sim": "retinject.commands.drive_sim",
     "report": "retinject.commands.report",
+    "view-export": "retinject.commands.view_export",
     "experiment": "retinject.commands.experiment",
     "train": "retinject.commands.train",
     "warmup": "retinject.commands.warmup",
