@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import json
 import os
@@ -68,14 +69,17 @@ def add_arguments(p) -> None:
     a.add_argument("--json", action="store_true", help="one JSON object on the last line")
 
     t = sub.add_parser("targeting", help="Table II: virtual layer vs fixed point, closed loop, with ablations")
+    _TARGETING_PARSER[:] = [t]
     t.add_argument("--trials", type=number(int, 1, 10**5), default=5, help="eyes per cell (default 5, as in the paper)")
     t.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=0, help="first eye seed (eye i uses seed + i)")
     t.add_argument("--replay", type=number(int, 0, 2**31 - 1), nargs="+", metavar="SEED", help="run exactly these eye seeds")
     t.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep (simulated clock, deterministic, parallel) or realtime (the whole daemon, one at a time)")
     t.add_argument("--workers", type=number(int, 1, 256), default=None, help="parallel lockstep trials (default: CPU cores)")
-    t.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto",
-                   help="where lockstep trials run: Ray or Dask when installed (auto), else local processes")
+    _engine_arguments(t)
+    t.add_argument("--resume", metavar="OUT_DIR", type=nonempty("--resume directory"), default=None,
+                   help="continue the campaign in OUT_DIR: run only the trials not yet in OUT_DIR/trials.jsonl, with "
+                        "the options recorded in OUT_DIR/campaign.json, and rebuild the tables from the file")
     t.add_argument("--methods", type=_csv(str), default=["virtual_layer", "fixed_point"], help="comma list")
     t.add_argument("--p", type=_csv(float, 0.05, 0.95), default=[0.4, 0.6],
                    help="target relative depths, comma list (0.05 .. 0.95, control.target_p)")
@@ -136,12 +140,67 @@ def add_arguments(p) -> None:
     c.add_argument("--seed", type=int, default=0, help="first trial seed (trial i uses seed + i)")
     c.add_argument("--replay", type=int, nargs="+", metavar="SEED", help="run exactly these trial seeds again")
     c.add_argument("--workers", type=int, default=None, help="parallel trials (default: CPU cores)")
-    c.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="local",
-                   help="where trials run (default local processes)")
+    _engine_arguments(c)
     c.add_argument("--labels", choices=("model", "truth"), default="model",
                    help="segmentation: the ONNX segmenter (default, the real perception) or the renderer's exact labels")
     c.add_argument("--out", default=None, help="output directory (default runs/experiment-chaos)")
     c.add_argument("--json", action="store_true", help="one JSON object on the last line")
+
+
+_RESUMABLE = ("engine", "address", "scheduler", "workers", "progress_every", "json", "no_report", "resume", "out")
+_TARGETING_PARSER = []  # the ``targeting`` parser: its defaults tell which options a --resume call also gave
+
+
+def _engine_arguments(p, default="local") -> None:
+    """--engine, --address, --scheduler, --progress-every (retinject.experiments.campaign)."""
+    p.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default=default,
+                   help="where lockstep trials run: local processes (default), a Ray cluster or a Dask scheduler "
+                        "(joined with --address / --scheduler, else a private instance); auto: the one an address names")
+    p.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="join this running Ray cluster (--engine ray; default $RAY_ADDRESS, else a private instance)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="join this running Dask scheduler (--engine dask; default a private LocalCluster)")
+    p.add_argument("--progress-every", type=int, default=None, metavar="N",
+                   help="without a terminal: a progress line every N trials (default about 20 lines per campaign)")
+
+
+def _engine_choice(args):
+    from retinject.experiments.campaign import EngineChoice
+    from retinject.vocab.errors import UserError
+
+    if args.progress_every is not None and not 1 <= args.progress_every <= 10**6:
+        raise UserError(f"--progress-every {args.progress_every}: use 1..1000000")
+    for opt, v in (("--address", args.address), ("--scheduler", args.scheduler)):
+        if v is not None and not str(v).strip():
+            raise UserError(f"{opt}: give an address")
+    try:
+        return EngineChoice(args.engine, args.address, args.scheduler).resolved()
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def _resumed_args(args):
+    """--resume DIR: the campaign's own options from DIR/campaign.json, with this call's engine options."""
+    from retinject.vocab.errors import UserError
+
+    d = Path(args.resume)
+    try:
+        saved = json.loads((d / "campaign.json").read_text())["meta"]["options"]
+    except FileNotFoundError:
+        raise UserError(f"--resume {d}: no campaign there ({d / 'campaign.json'} does not exist)") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"--resume {d}: {d / 'campaign.json'} is not a targeting campaign's record ({e})") from None
+    if args.out is not None and Path(args.out).resolve() != d.resolve():
+        raise UserError(f"--resume {d} writes to {d}: leave out --out {args.out}")
+    defaults = vars(_TARGETING_PARSER[0].parse_args([])) if _TARGETING_PARSER else {}
+    given = [k for k, v in vars(args).items() if k in defaults and k not in _RESUMABLE and v != defaults[k]]
+    if given:
+        raise UserError(f"--resume takes the campaign's options from {d / 'campaign.json'}; leave out "
+                        + ", ".join("--" + k.replace("_", "-") for k in given)
+                        + " (or start a new campaign in another --out directory)")
+    merged = argparse.Namespace(**{**vars(args), **{k: v for k, v in saved.items() if k not in _RESUMABLE}})
+    merged.out = str(d)
+    return merged
 
 
 def _progress(done, total, r):
@@ -176,9 +235,19 @@ def _targeting(args) -> int:
     from retinject.config import ConfigError, load_config, parse_override
     from retinject.vocab.errors import UserError
     from retinject.experiments import targeting
-    from retinject.experiments.campaign import run_many, stderr_progress
+    from retinject.experiments.campaign import run_many, spec_hash, stderr_progress
     from retinject.experiments.lockstep import TrialError, model_available, model_usable
 
+    options = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("command", "experiment")}
+    if args.resume:
+        args = _resumed_args(args)
+        if args.mode != "lockstep" or args.compare_realtime:
+            raise UserError(f"--resume {args.resume}: only lockstep campaigns are resumable")
+        options = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("command", "experiment")}
+    engine = _engine_choice(args)
+    if engine.name != "local" and (args.mode != "lockstep" or args.compare_realtime):
+        raise UserError(f"--engine {engine.name}: real-time trials run one at a time on this machine (each needs its "
+                        "cores for the daemon's control and perception processes); use --mode lockstep")
     abl = list(targeting.ABLATIONS) if args.ablation == ["all"] else args.ablation
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise UserError(f"--workers {args.workers}: use 1..256")
@@ -242,9 +311,24 @@ def _targeting(args) -> int:
             stderr_progress(i + 1, len(specs), r)
         info = {"engine": "sequential (real time)", "workers": 1}
     else:
-        print(f"running {len(specs)} lockstep trials", file=sys.stderr)
-        results, info = run_many(specs, workers=args.workers, engine=args.engine,
-                                 progress=stderr_progress)
+        plan_sha = hashlib.sha256("".join(spec_hash(s.as_dict()) for s in specs).encode()).hexdigest()[:16]
+        if args.resume:
+            try:
+                was = json.loads((out / "campaign.json").read_text())["meta"].get("plan_sha")
+            except (OSError, ValueError, KeyError, TypeError):
+                was = None
+            if was is not None and was != plan_sha:
+                raise UserError(f"--resume {out}: the recorded options now plan other trials (plan {plan_sha}, "
+                                f"recorded {was}): was the package updated? Start a new campaign in another --out")
+        where = engine.name + (f" at {engine.address or engine.scheduler}" if (engine.address or engine.scheduler) else "")
+        print(f"running {len(specs)} lockstep trials ({where})" + (f", resuming {out}" if args.resume else ""),
+              file=sys.stderr)
+        try:
+            results, info = run_many(specs, workers=args.workers, engine=engine, out_dir=out, resume=bool(args.resume),
+                                     meta={"command": cmd, "options": options, "plan_sha": plan_sha},
+                                     progress_every=args.progress_every)
+        except ValueError as e:  # an engine that cannot be reached or joined
+            raise UserError(str(e)) from None
     wall = time.perf_counter() - t0
     summary = {"command": cmd, "wall_s": wall}
     if comparison is not None:
@@ -261,10 +345,15 @@ def _targeting(args) -> int:
     walls = [r["wall_s"] for r in results if r.get("wall_s")]
     meta = {"command": cmd, "mode": args.mode, "labels": labels, "estimates": args.estimates, "robot": args.robot,
             "processing_ms": args.processing_ms, "band_um": args.band_um, "trials": len(results),
-            "engine": info["engine"], "workers": info["workers"], "wall_s": wall,
+            "engine": info["engine"], "address": info.get("address"), "workers": info["workers"],
+            "nodes": info.get("nodes"), "trials_run": info.get("trials_run", len(results)),
+            "trials_resumed": info.get("trials_resumed", 0), "trials_per_min": info.get("trials_per_min"),
+            "retried": info.get("retried", 0), "wall_s": wall,
             "trial_wall_s_mean": sum(walls) / len(walls) if walls else None, "cpus": os.cpu_count(),
             "ablations": {a: targeting.ABLATIONS[a][0] for a in abl}, "overrides": overrides}
-    files = targeting.write_outputs(out, results, rows, meta)
+    files = targeting.write_outputs(out, results, rows, meta, trials_written=args.mode == "lockstep")
+    if args.mode == "lockstep":
+        files["campaign"] = str(out / "campaign.json")
     if not args.no_report:
         from retinject.experiments.report import write_html
 
@@ -305,9 +394,10 @@ def _chaos(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     n = len(args.replay) if args.replay else args.trials
     print(f"running {n} randomized fault trials (lockstep, {args.labels} labels)", file=sys.stderr)
+    engine = _engine_choice(args)
     try:
         summary, results = chaos.run_campaign(args.trials, args.seed, args.replay, labels=args.labels,
-                                              workers=args.workers, engine=args.engine, out_dir=str(out),
+                                              workers=args.workers, engine=engine, out_dir=str(out),
                                               progress=chaos.progress_line)
     except ValueError as e:
         raise UserError(str(e)) from None

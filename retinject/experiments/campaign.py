@@ -1,27 +1,92 @@
-"""Running many trials: local processes (``concurrent.futures.ProcessPoolExecutor``), or Ray / Dask when one is
-installed and asked for (``engine="ray"|"dask"``, or ``"auto"``: Ray, else Dask, else local). No scheduler of
-our own: the engines only map ``run_trial`` over the trial specifications; results come back in spec order.
+"""Running many trials: on local processes (the default), or on a Ray or Dask cluster, a private one or one that
+already runs (joined by address). No scheduler of our own: the engines only map a trial function over plain
+trial specifications (dicts); results come back in spec order.
 
-Lockstep trials share nothing (each has its own simulated clock, virtual CAN channel, world and perception),
-so they run in parallel without disturbing each other's outcome: a lockstep trial has no deadline, its result
-is a function of its spec alone. Real-time trials (the whole daemon) are never run in parallel: each needs the
-machine's two cores for its own control and perception processes, and a second trial would make the first miss
-its deadlines (see ``targeting.run_realtime``).
+* **Engines.** ``local``: one process per worker (``concurrent.futures.ProcessPoolExecutor``, spawn; one
+  worker runs in this process). ``ray``: ``ray.init(address=ADDR)`` joins a running cluster (``--address`` or
+  ``RAY_ADDRESS``; no ``num_cpus`` when joining), else a private instance with ``num_cpus=workers``.
+  ``dask``: ``Client(tcp://HOST:PORT)`` joins a running scheduler, else a private ``LocalCluster``. Workers need
+  only the installed package: a trial's specification and its result are plain data (the result goes through
+  JSON before it leaves the worker), and the trial finds the shipped model and configuration through the
+  package, never through the working directory. One trial at a time per worker process (a lock: a Dask worker
+  started with ``--nthreads 2`` runs its trials one after the other, because a process shares its perception).
+* **The same results everywhere.** Lockstep trials share nothing (their own simulated clock, CAN channel, world
+  and perception state), so a trial's record is a function of its spec alone, wherever and in whatever order
+  it runs; ``comparable(record)`` drops the fields that are not (``VOLATILE``: wall times, where it ran).
+  Real-time trials (the whole daemon) are never run in parallel (see ``targeting.run_realtime``).
+* **Resumable, append-only.** With ``out_dir``, every finished trial is appended to ``out_dir/trials.jsonl`` as
+  it arrives (one ``write`` of one line, then ``fsync``), with ``spec_hash`` (sha256 of the spec's canonical
+  JSON) naming its trial. ``resume=True`` reads that file, runs only the specs not in it, and returns every
+  spec's record (the file's and the new ones) in spec order, so the tables are rebuilt from the file. A SIGKILL
+  at any moment loses at most the trials in flight; a torn last line (killed inside a ``write``) is skipped and
+  closed with a newline before the next append; nothing already written is ever rewritten.
+* **Failures.** A trial that raises comes back as a record with ``error`` (and the campaign goes on). A lost
+  worker (the process died, the node left, the pool broke) is retried once, alone (nothing else in flight, so
+  that a trial that kills its worker cannot take a bystander's retry with it); lost twice, it is recorded with
+  ``error`` and ``run.lost`` (``resume`` tries those again).
+* **Progress**: a tqdm bar with ETA on a terminal, else one line every N trials (trials/minute, ETA); every
+  trial error is reported when it arrives. ``out_dir/campaign.json``: engine, address, cluster size, wall time,
+  trials per minute, per session (a resumed campaign has several).
 """
 from __future__ import annotations
 
 import concurrent.futures as cf
+import datetime as _dt
+import hashlib
+import json
+import math
 import multiprocessing as mp
 import os
+import socket
 import sys
+import threading
 import time
 import traceback
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
 
 ENGINES = ("auto", "local", "ray", "dask")
+#: record fields that are not a function of the spec: wall times and where / how the trial ran
+VOLATILE = ("wall_s", "perception_wall_ms_p50", "run")
+LOG_NAME = "trials.jsonl"
+META_NAME = "campaign.json"
+_TRIAL_LOCK = threading.Lock()  # one trial at a time per worker process (Dask workers may run several threads)
 
 
+# ---------------------------------------------------------------------------------------------- plain data
+def _plain(o):
+    """``json.dumps`` default: numpy scalars and arrays as Python numbers and lists, anything else as text."""
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    return str(o)
+
+
+def plain(r: dict) -> dict:
+    """The record as plain JSON data (what the log holds: a record read back equals the one returned)."""
+    return json.loads(json.dumps(r, default=_plain))
+
+
+def spec_hash(d: dict) -> str:
+    """The trial's identity: sha256 of the spec's canonical JSON (sorted keys), 16 hex digits."""
+    s = json.dumps(d, sort_keys=True, separators=(",", ":"), default=_plain)
+    return hashlib.sha256(s.encode()).hexdigest()[:16]
+
+
+def comparable(r: dict) -> dict:
+    """The part of a record that is a function of its spec (drops ``VOLATILE``)."""
+    return {k: v for k, v in r.items() if k not in VOLATILE}
+
+
+def _utc() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+# ---------------------------------------------------------------------------------------------- worker side
 def _safe_run_trial(spec_dict: dict) -> dict:
-    """Worker entry: one trial; failures come back as a record with ``error`` instead of killing the campaign."""
+    """Default trial function: one lockstep trial; a trial that raises comes back as a record with ``error``."""
     from retinject.experiments.lockstep import TrialSpec, run_trial
 
     spec = TrialSpec(**spec_dict)
@@ -33,80 +98,588 @@ def _safe_run_trial(spec_dict: dict) -> dict:
                 "traceback": traceback.format_exc(limit=6), "success": False}
 
 
-def _engine(name: str) -> str:
-    if name not in ENGINES:
-        raise ValueError(f"engine {name!r}: use one of {', '.join(ENGINES)}")
-    if name in ("auto", "ray"):
-        try:
-            import ray  # noqa: F401
-
-            return "ray"
-        except ImportError:
-            if name == "ray":
-                raise ValueError("engine 'ray' asked for but Ray is not installed (pip install ray)") from None
-    if name in ("auto", "dask"):
-        try:
-            import dask.distributed  # noqa: F401
-
-            return "dask"
-        except ImportError:
-            if name == "dask":
-                raise ValueError("engine 'dask' asked for but dask.distributed is not installed") from None
-    return "local"
-
-
-def run_many(specs: list, workers: int | None = None, engine: str = "auto", progress=None, fn=None) -> tuple[list[dict], dict]:
-    """Run the trial specs; returns (results in spec order, info: engine, workers, wall_s). ``fn``: the worker,
-    a module-level function of ``spec.as_dict()`` (default: ``run_trial`` of a ``TrialSpec``, errors caught)."""
-    _safe_run = fn or _safe_run_trial
-    eng = _engine(engine)
-    workers = max(1, int(workers or os.cpu_count() or 1))
-    dicts = [s.as_dict() for s in specs]
+def _worker_entry(fn, d: dict) -> dict:
+    """What every engine runs on a worker: ``fn(d)`` (one at a time per process), its result as plain data with
+    ``run.worker`` (host:pid). An exception of ``fn`` itself becomes an error record."""
     t0 = time.perf_counter()
-    results: list[dict | None] = [None] * len(dicts)
-    done = 0
+    with _TRIAL_LOCK:
+        try:
+            r = fn(d)
+        except Exception as e:
+            r = {"spec": d, **{k: d[k] for k in ("seed", "method", "p", "v_max_mm_s", "ablation") if k in d},
+                 "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6), "success": False}
+    r = plain(r)
+    r.setdefault("wall_s", time.perf_counter() - t0)
+    r["run"] = {"worker": f"{socket.gethostname()}:{os.getpid()}"}
+    return r
 
-    def note(i, r):
-        nonlocal done
-        results[i] = r
-        done += 1
-        if progress is not None:
-            progress(done, len(dicts), r)
 
-    if eng == "ray":
+# ---------------------------------------------------------------------------------------------- the log
+class TrialLog:
+    """``trials.jsonl``: one JSON record per finished trial, appended and fsynced as it arrives. Never rewritten:
+    a torn last line (a kill inside a write) is skipped when read and closed with a newline before the next
+    append; a later record of the same spec hash (a retried lost trial) supersedes an earlier one."""
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+        self.torn = 0  # unreadable lines (torn writes of killed sessions)
+        self._fd: int | None = None
+        self._close_line = False
+
+    def load(self) -> dict[str, dict]:
+        """spec hash -> its last record."""
+        self.torn = 0
+        self._close_line = False
+        if not self.path.exists():
+            return {}
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            self._close_line = True
+        out: dict[str, dict] = {}
+        for ln in data.split(b"\n"):
+            if not ln.strip():
+                continue
+            try:
+                r = json.loads(ln)
+                h = r["spec_hash"]
+            except (ValueError, KeyError, TypeError):
+                self.torn += 1
+                continue
+            out[h] = r
+        return out
+
+    def open(self) -> None:
+        new = not self.path.exists()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        if new:  # the directory entry too, so that a crash right after cannot lose the file
+            dfd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        if self._close_line:
+            self._write(b"\n")
+            self._close_line = False
+
+    def _write(self, b: bytes) -> None:
+        mv = memoryview(b)
+        while mv:
+            n = os.write(self._fd, mv)
+            mv = mv[n:]
+        os.fsync(self._fd)
+
+    def append(self, r: dict) -> None:
+        self._write((json.dumps(r, default=_plain) + "\n").encode())
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def load_records(out_dir) -> dict[str, dict]:
+    """The records of a campaign directory's log (spec hash -> record)."""
+    return TrialLog(Path(out_dir) / LOG_NAME).load()
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, default=_plain)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- engines
+@dataclass
+class EngineChoice:
+    """Where a campaign runs: ``name`` local|ray|dask|auto, ``address`` a Ray cluster to join (None: ``RAY_ADDRESS``
+    or a private instance), ``scheduler`` a Dask scheduler to join (None: a private ``LocalCluster``).
+    ``auto``: Ray with an address (or ``RAY_ADDRESS``), Dask with a scheduler, else local."""
+
+    name: str = "local"
+    address: str | None = None
+    scheduler: str | None = None
+
+    def resolved(self) -> "EngineChoice":
+        if self.name not in ENGINES:
+            raise ValueError(f"engine {self.name!r}: use one of {', '.join(ENGINES)}")
+        address = self.address or (os.environ.get("RAY_ADDRESS") or None if self.name in ("ray", "auto") else None)
+        name = self.name
+        if name == "auto":
+            name = "ray" if address else "dask" if self.scheduler else "local"
+        if self.address and name != "ray":
+            raise ValueError(f"--address {self.address} joins a Ray cluster: use it with --engine ray")
+        if self.scheduler and name != "dask":
+            raise ValueError(f"--scheduler {self.scheduler} joins a Dask scheduler: use it with --engine dask")
+        if name == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                raise ValueError("engine 'ray' asked for but Ray is not installed (pip install 'retinject[cluster]')") from None
+        if name == "dask":
+            try:
+                import dask.distributed  # noqa: F401
+            except ImportError:
+                raise ValueError("engine 'dask' asked for but dask.distributed is not installed "
+                                 "(pip install 'retinject[cluster]')") from None
+        return EngineChoice(name, address if name == "ray" else None, self.scheduler if name == "dask" else None)
+
+
+def _check_reachable(hostport: str, what: str, timeout_s: float = 5.0) -> None:
+    """A quick TCP connect, so that a wrong address is a clear error instead of a long retry loop."""
+    hp = hostport.split("://", 1)[-1]
+    host, _, port = hp.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"{what} {hostport!r}: give HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise ValueError(f"{what} {hostport}: cannot connect ({e})") from None
+
+
+class _Lost(Exception):
+    """The engine lost the trial (its worker died); retried once."""
+
+
+class _InProcess:
+    """One worker: the trials run here, one after the other."""
+
+    name = "local"
+
+    def __init__(self, workers: int) -> None:
+        self.size = {"workers": 1, "nodes": 1}
+        self._q: deque = deque()
+
+    def capacity(self) -> int:
+        return 1
+
+    def window(self) -> int:
+        return 1
+
+    def submit(self, key, fn, d) -> None:
+        self._q.append((key, fn, d))
+
+    def next_done(self):
+        key, fn, d = self._q.popleft()
+        return key, _worker_entry(fn, d), None
+
+    def close(self) -> None:
+        self._q.clear()
+
+
+class _LocalPool:
+    """A spawned process pool (no fork of a parent that may hold ONNX Runtime / Numba threads); a broken pool
+    (a worker died) fails its trials in flight as lost and is replaced."""
+
+    name = "local"
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.size = {"workers": workers, "nodes": 1}
+        self._ex: cf.ProcessPoolExecutor | None = None
+        self._futs: dict = {}
+
+    def capacity(self) -> int:
+        return self.workers
+
+    def window(self) -> int:
+        """No more in flight than workers: a broken pool fails every queued trial too, and only trials that
+        ran may spend their retry."""
+        return self.workers
+
+    def submit(self, key, fn, d) -> None:
+        if self._ex is None:
+            self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+        self._futs[self._ex.submit(_worker_entry, fn, d)] = key
+
+    def next_done(self):
+        done, _ = cf.wait(list(self._futs), return_when=cf.FIRST_COMPLETED)
+        f = next(iter(done))
+        key = self._futs.pop(f)
+        try:
+            return key, f.result(), None
+        except cf.process.BrokenProcessPool as e:
+            ex, self._ex = self._ex, None  # the next submission starts a fresh pool
+            if ex is not None:
+                ex.shutdown(wait=False, cancel_futures=True)
+            return key, None, _Lost(f"worker process died ({e})")
+        except Exception as e:  # pickling and the like: a failure of the engine, not of the trial
+            return key, None, _Lost(f"{type(e).__name__}: {e}")
+
+    def close(self) -> None:
+        if self._ex is not None:
+            self._ex.shutdown(wait=False, cancel_futures=True)
+            self._ex = None
+
+
+class _Cluster:
+    def window(self) -> int:
+        """Enough queued to keep every worker busy, few enough that records stream in as trials finish."""
+        return 2 * self.capacity() + 1
+
+
+class _Ray(_Cluster):
+    name = "ray"
+
+    def __init__(self, workers: int, address: str | None) -> None:
         import ray
 
-        if not ray.is_initialized():
+        self.ray = ray
+        self.address = address
+        self._init = False  # whether this driver connected (and so disconnects) itself
+        if address:
+            if address not in ("auto", "local") and not address.startswith("ray://"):
+                _check_reachable(address, "Ray cluster")
+            try:  # joining: the cluster's own resources, no num_cpus
+                ray.init(address=address, log_to_driver=False)
+                self._init = True
+            except Exception as e:
+                raise ValueError(f"cannot join the Ray cluster at {address}: {type(e).__name__}: {e}") from None
+        elif not ray.is_initialized():
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(_safe_run)
-        refs = {remote.remote(d): i for i, d in enumerate(dicts)}
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                note(refs[ref], ray.get(ref))
-    elif eng == "dask":
+            self._init = True
+        self._remote = ray.remote(_worker_entry).options(num_cpus=1, max_retries=0)
+        self._refs: dict = {}
+        self._t_size = 0.0
+        self.capacity()
+
+    def capacity(self) -> int:
+        now = time.monotonic()
+        if now - self._t_size > 30.0:  # a cluster may grow or shrink
+            self._t_size = now
+            cpus = int(self.ray.cluster_resources().get("CPU", 1))
+            nodes = sum(1 for n in self.ray.nodes() if n.get("Alive"))
+            self.size = {"workers": max(1, cpus), "nodes": nodes}
+        return self.size["workers"]
+
+    def submit(self, key, fn, d) -> None:
+        self._refs[self._remote.remote(fn, d)] = key
+
+    def next_done(self):
+        ready, _ = self.ray.wait(list(self._refs), num_returns=1)
+        ref = ready[0]
+        key = self._refs.pop(ref)
+        try:
+            return key, self.ray.get(ref), None
+        except Exception as e:  # WorkerCrashedError, NodeDiedError, ... (trial exceptions never get here)
+            return key, None, _Lost(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+
+    def close(self) -> None:
+        for ref in self._refs:
+            try:
+                self.ray.cancel(ref, force=True)
+            except Exception:
+                pass
+        self._refs.clear()
+        if self._init:
+            self.ray.shutdown()  # joined: disconnects this driver only; private: stops the instance
+
+
+class _Dask(_Cluster):
+    name = "dask"
+
+    def __init__(self, workers: int, scheduler: str | None) -> None:
         from dask.distributed import Client, LocalCluster, as_completed
 
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True) as cl, Client(cl) as client:
-            futs = {client.submit(_safe_run, d, pure=False): i for i, d in enumerate(dicts)}
-            for f in as_completed(futs):
-                note(futs[f], f.result())
-    elif workers == 1 or len(dicts) == 1:
-        for i, d in enumerate(dicts):
-            note(i, _safe_run(d))
+        self.address = scheduler
+        self._cluster = None
+        if scheduler:
+            _check_reachable(scheduler, "Dask scheduler")
+            try:
+                self.client = Client(scheduler, timeout=20)
+            except Exception as e:
+                raise ValueError(f"cannot join the Dask scheduler at {scheduler}: {type(e).__name__}: {e}") from None
+        else:
+            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=None)
+            self.client = Client(self._cluster)
+        self._ac = as_completed()
+        self._futs: dict = {}
+        self._n = 0
+        self._t_size = 0.0
+        if self.capacity() == 0:
+            self.client.wait_for_workers(1, timeout=60)
+            self._t_size = 0.0
+            self.capacity()
+
+    def capacity(self) -> int:
+        now = time.monotonic()
+        if now - self._t_size > 30.0:
+            self._t_size = now
+            ws = self.client.scheduler_info(n_workers=-1).get("workers", {}) if _accepts_n_workers(self.client) \
+                else self.client.scheduler_info().get("workers", {})
+            self.size = {"workers": len(ws), "threads": sum(int(w.get("nthreads", 1)) for w in ws.values()),
+                         "nodes": len({w.get("host") for w in ws.values()})}
+        return self.size["workers"]  # one trial at a time per worker process (_TRIAL_LOCK)
+
+    def submit(self, key, fn, d) -> None:
+        self._n += 1
+        f = self.client.submit(_worker_entry, fn, d, pure=False, key=f"trial-{key}-{os.getpid()}-{self._n}")
+        self._futs[f.key] = key
+        self._ac.add(f)
+
+    def next_done(self):
+        f = next(self._ac)
+        key = self._futs.pop(f.key)
+        try:
+            return key, f.result(), None
+        except Exception as e:  # KilledWorker (the scheduler gave up after its own retries), lost connection ...
+            return key, None, _Lost(f"{type(e).__name__}: {e}")
+        finally:
+            f.release()
+
+    def close(self) -> None:
+        try:
+            self.client.close()
+        finally:
+            if self._cluster is not None:
+                self._cluster.close()
+
+
+def _accepts_n_workers(client) -> bool:
+    import inspect
+
+    try:
+        return "n_workers" in inspect.signature(client.scheduler_info).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _start_engine(choice: EngineChoice, workers: int, n_todo: int):
+    if choice.name == "ray":
+        return _Ray(workers, choice.address)
+    if choice.name == "dask":
+        return _Dask(workers, choice.scheduler)
+    if workers == 1 or n_todo <= 1:
+        return _InProcess(workers)
+    return _LocalPool(min(workers, n_todo))
+
+
+# ---------------------------------------------------------------------------------------------- progress
+def describe(r: dict) -> str:
+    """One trial in a few words (targeting records; other records: seed and state)."""
+    if r.get("error"):
+        tag = "ERROR " + str(r["error"])
+    elif r.get("final_error_um") is not None:
+        tag = f"err {r['final_error_um']:.1f} um"
     else:
-        ctx = mp.get_context("spawn")  # no fork of a parent that may hold ONNX Runtime / Numba threads
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
-            futs = {ex.submit(_safe_run, d): i for i, d in enumerate(dicts)}
-            for f in cf.as_completed(futs):
-                note(futs[f], f.result())
-    return results, {"engine": eng, "workers": workers, "wall_s": time.perf_counter() - t0}
+        tag = str(r.get("final_state"))
+    who = " ".join(str(x) for x in (f"seed {r.get('seed')}", r.get("method"),
+                                    f"p={r['p']}" if "p" in r else None,
+                                    f"v={r['v_max_mm_s']}" if "v_max_mm_s" in r else None) if x)
+    return f"{who}: {'ok ' if r.get('success') else 'FAIL'} {tag} ({r.get('wall_s') or 0:.1f} s)"
+
+
+def _hms(s: float | None) -> str:
+    if s is None or not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class Progress:
+    """tqdm with ETA when ``stream`` is a terminal, else one line every ``every`` trials (default: about 20 lines
+    over the campaign, every trial for up to 20); trial errors are always reported."""
+
+    def __init__(self, total: int, already: int = 0, every: int | None = None, stream=None, tty: bool | None = None) -> None:
+        self.stream = stream or sys.stderr
+        self.total, self.already = total, already
+        self.todo = total - already
+        self.every = max(1, int(every)) if every else max(1, min(50, self.todo // 20))
+        self.n = 0
+        self.errors = 0
+        self.t0 = time.perf_counter()
+        self.bar = None
+        tty = self.stream.isatty() if tty is None and hasattr(self.stream, "isatty") else bool(tty)
+        if tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=already, unit="trial", file=self.stream, dynamic_ncols=True,
+                            smoothing=0.1)
+
+    def rate_per_min(self) -> float | None:
+        dt = time.perf_counter() - self.t0
+        return self.n / dt * 60.0 if self.n and dt > 0 else None
+
+    def update(self, r: dict) -> None:
+        self.n += 1
+        err = bool(r.get("error"))
+        self.errors += err
+        if self.bar is not None:
+            self.bar.update(1)
+            if self.errors:
+                self.bar.set_postfix(errors=self.errors)
+            if err:
+                self.bar.write(f"  trial error: {describe(r)}", file=self.stream)
+            return
+        if err or self.n % self.every == 0 or self.n == self.todo:
+            rate = self.rate_per_min()
+            eta = (self.todo - self.n) / rate * 60.0 if rate else None
+            print(f"  [{self.already + self.n}/{self.total}] {describe(r)} | {rate or 0:.1f} trials/min, "
+                  f"ETA {_hms(eta)}" + (f", {self.errors} errors" if self.errors else ""),
+                  file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ---------------------------------------------------------------------------------------------- the campaign
+def _engine_choice(engine) -> EngineChoice:
+    if isinstance(engine, EngineChoice):
+        return engine.resolved()
+    if isinstance(engine, dict):
+        return EngineChoice(**engine).resolved()
+    return EngineChoice(str(engine)).resolved()
+
+
+def run_many(specs: list, workers: int | None = None, engine="local", progress=None, fn=None, *,
+             out_dir=None, resume: bool = False, meta: dict | None = None, retries: int = 1,
+             progress_every: int | None = None, quiet: bool = False) -> tuple[list[dict], dict]:
+    """Run the trial specs (objects with ``as_dict()``, or dicts); returns (records in spec order, info).
+
+    ``engine``: a name (local|ray|dask|auto) or an ``EngineChoice`` (with the address to join); ``workers``:
+    local processes or the size of a private Ray/Dask instance (default: CPU cores); ``fn``: a module-level
+    function of a spec dict (default: a lockstep ``run_trial``, errors caught). ``out_dir``: append every record
+    to ``out_dir/trials.jsonl`` and write ``out_dir/campaign.json``; ``resume``: run only the specs not yet in
+    the log (without it an earlier log is moved to ``trials.jsonl.old``). ``progress``: an extra callback
+    ``(done, total, record)`` per trial instead of our own ``Progress``; ``quiet``: no progress at all. ``info``: engine, address, workers,
+    nodes, wall_s, trials_run, trials_resumed, trials_per_min, errors, retried, lost."""
+    fn = fn or _safe_run_trial
+    choice = _engine_choice(engine)
+    workers = max(1, int(workers or os.cpu_count() or 1))
+    dicts = [s if isinstance(s, dict) else s.as_dict() for s in specs]
+    hashes = [spec_hash(d) for d in dicts]
+    by_hash: dict[str, dict] = {}
+    for h, d in zip(hashes, dicts):
+        by_hash.setdefault(h, d)  # the same spec twice is the same trial
+    log = None
+    known: dict[str, dict] = {}
+    out = Path(out_dir) if out_dir is not None else None
+    sessions: list = []
+    if out is not None:
+        log = TrialLog(out / LOG_NAME)
+        if resume:
+            known = {h: r for h, r in log.load().items() if h in by_hash}
+            try:
+                sessions = list(json.loads((out / META_NAME).read_text()).get("sessions", []))
+            except (OSError, ValueError, AttributeError):
+                sessions = []
+    # lost twice in an earlier session: try again; trials that raised keep their record (a function of the spec)
+    done = {h: r for h, r in known.items() if not (r.get("run") or {}).get("lost")}
+    todo = [h for h in dict.fromkeys(hashes) if h not in done]
+    # the engine first: a cluster that cannot be joined leaves the output directory as it was
+    eng = _start_engine(choice, workers, len(todo)) if todo else None
+    if out is not None:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            if not resume and log.path.exists():
+                os.replace(log.path, log.path.with_name(LOG_NAME + ".old"))
+                print(f"campaign: a new campaign in {out}: the earlier {LOG_NAME} is now {LOG_NAME}.old "
+                      "(--resume continues a campaign instead)", file=sys.stderr)
+        except BaseException:
+            if eng is not None:
+                eng.close()
+            raise
+    t0 = time.perf_counter()
+    started = _utc()
+    session = {"started_utc": started, "engine": choice.name, "address": choice.address or choice.scheduler,
+               "trials_resumed": len(done), "trials_to_run": len(todo), "torn_lines": log.torn if log else 0}
+    info = {"engine": choice.name, "address": choice.address or choice.scheduler, "workers": 0, "nodes": 0,
+            "trials": len(dicts), "trials_resumed": len(done), "trials_run": 0, "errors": 0, "retried": 0, "lost": 0,
+            "torn_lines": log.torn if log else 0}
+
+    def write_meta(state: str) -> None:
+        if out is None:
+            return
+        wall = time.perf_counter() - t0
+        s = dict(session, wall_s=wall, trials_run=info["trials_run"], state=state,
+                 trials_per_min=info["trials_run"] / wall * 60.0 if wall > 0 and info["trials_run"] else None,
+                 workers=info["workers"], nodes=info["nodes"], cluster=info.get("cluster"))
+        allsess = sessions + [s]
+        _write_json_atomic(out / META_NAME, {
+            "state": state, "engine": choice.name, "address": choice.address or choice.scheduler,
+            "cluster": info.get("cluster"), "workers": info["workers"], "nodes": info["nodes"],
+            "trials": len(dicts), "unique_trials": len(by_hash), "trials_done": len(done),
+            "errors": sum(bool(r.get("error")) for r in done.values()),
+            "wall_s": wall, "trials_per_min": s["trials_per_min"],
+            "wall_s_all_sessions": sum(x.get("wall_s") or 0.0 for x in allsess),
+            "log": LOG_NAME, "meta": meta or {}, "sessions": allsess})
+
+    prog = None if (quiet or progress is not None) else Progress(len(by_hash), len(done), every=progress_every)
+    state = "interrupted"
+    try:
+        if eng is not None:
+            info["workers"] = eng.size.get("workers")
+            info["nodes"] = eng.size.get("nodes")
+            info["cluster"] = dict(eng.size)
+        write_meta("running")
+        if log is not None:
+            log.open()
+        queue = deque(todo)
+        retry_q: deque = deque()
+        attempts = {h: 0 for h in todo}
+        inflight = 0
+        n_done = len(done)
+        while queue or retry_q or inflight:
+            if retry_q:  # a lost trial runs again alone
+                if inflight == 0:
+                    h = retry_q.popleft()
+                    attempts[h] += 1
+                    eng.submit(h, fn, by_hash[h])
+                    inflight += 1
+            else:
+                cap = eng.window()
+                while queue and inflight < cap:
+                    h = queue.popleft()
+                    attempts[h] += 1
+                    eng.submit(h, fn, by_hash[h])
+                    inflight += 1
+            h, r, exc = eng.next_done()
+            inflight -= 1
+            if exc is not None:
+                if attempts[h] <= retries:
+                    info["retried"] += 1
+                    print(f"campaign: trial {h} lost ({exc}); retrying it once", file=sys.stderr, flush=True)
+                    retry_q.append(h)
+                    continue
+                info["lost"] += 1
+                d = by_hash[h]
+                r = plain({"spec": d, **{k: d[k] for k in ("seed", "method", "p", "v_max_mm_s", "ablation") if k in d},
+                           "error": f"worker lost {attempts[h]} times: {exc}", "success": False})
+                r["run"] = {"lost": True}
+            r["spec_hash"] = h
+            r["run"] = dict(r.get("run") or {}, attempts=attempts[h], engine=choice.name, finished_utc=_utc())
+            if log is not None:
+                log.append(r)
+            done[h] = r
+            n_done += 1
+            info["trials_run"] += 1
+            info["errors"] += bool(r.get("error"))
+            if prog is not None:
+                prog.update(r)
+            if progress is not None:
+                progress(n_done, len(by_hash), r)
+        state = "complete"
+    finally:
+        if prog is not None:
+            prog.close()
+        if log is not None:
+            log.close()
+        try:
+            if eng is not None:
+                eng.close()
+        finally:
+            info["wall_s"] = time.perf_counter() - t0
+            info["trials_per_min"] = info["trials_run"] / info["wall_s"] * 60.0 if info["trials_run"] else None
+            write_meta(state)
+    results = [done[h] for h in hashes]
+    return results, info
 
 
 def stderr_progress(done: int, total: int, r: dict) -> None:
     """One line per finished trial on stderr."""
-    tag = "ERROR " + r["error"] if r.get("error") else (
-        f"err {r['final_error_um']:.1f} um" if r.get("final_error_um") is not None else f"{r.get('final_state')}")
-    print(f"  [{done}/{total}] seed {r['seed']} {r['method']} p={r['p']} v={r['v_max_mm_s']}: "
-          f"{'ok ' if r.get('success') else 'FAIL'} {tag} ({r.get('wall_s', 0):.1f} s)", file=sys.stderr, flush=True)
+    print(f"  [{done}/{total}] {describe(r)}", file=sys.stderr, flush=True)

@@ -181,13 +181,15 @@ def table(rows: list[dict], out=None) -> None:
               "(ex-vivo porcine eyes)", file=out)
 
 
-def write_outputs(out_dir: Path, results: list[dict], rows: list[dict], meta: dict) -> dict:
-    """trials.jsonl (every trial with its spec: replayable), cells.csv, summary.json. Returns the paths."""
+def write_outputs(out_dir: Path, results: list[dict], rows: list[dict], meta: dict, trials_written: bool = False) -> dict:
+    """trials.jsonl (every trial with its spec: replayable; unless ``trials_written``: the campaign's append-only
+    log, ``retinject.experiments.campaign``, is already there), cells.csv, summary.json. Returns the paths."""
     out_dir.mkdir(parents=True, exist_ok=True)
     tj = out_dir / "trials.jsonl"
-    with tj.open("w") as f:
-        for r in results:
-            f.write(json.dumps({k: v for k, v in r.items() if k != "trace"}) + "\n")
+    if not trials_written:
+        with tj.open("w") as f:
+            for r in results:
+                f.write(json.dumps({k: v for k, v in r.items() if k != "trace"}) + "\n")
     cc = out_dir / "cells.csv"
     with cc.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
