@@ -285,6 +285,7 @@ def cheap_local(tmp_path_factory):
 
 
 def test_dask_cluster_joined_by_address_gives_the_local_records(tmp_path, cheap_local):
+    pytest.importorskip("distributed")
     local_dir, local = cheap_local
     with clusters.dask_cluster(tmp_path / "dask", n_workers=2) as c:
         assert c.listening() and all(a.startswith("127.0.0.1:") for a in c.listening()), c.listening()
@@ -306,6 +307,7 @@ def test_dask_cluster_joined_by_address_gives_the_local_records(tmp_path, cheap_
 
 @pytest.mark.slow
 def test_ray_cluster_joined_by_address_gives_the_local_records(tmp_path, cheap_local):
+    pytest.importorskip("ray")
     local_dir, _ = cheap_local
     with clusters.ray_cluster(tmp_path / "ray") as c:
         r = _cli([*CHEAP, "--trials", "2", "--engine", "ray", "--address", c.address, "--out", str(tmp_path / "o"),
@@ -332,6 +334,7 @@ def paper_local(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("engine", ["ray", "dask"])
 def test_the_issue_campaign_on_joined_clusters_gives_the_local_records(engine, tmp_path, paper_local):
+    pytest.importorskip(engine if engine == "ray" else "distributed")
     local_dir, local = paper_local
     assert local["labels"] == "model" and local["trials"] == 16
     start = clusters.ray_cluster if engine == "ray" else clusters.dask_cluster
@@ -349,6 +352,7 @@ def test_the_issue_campaign_on_joined_clusters_gives_the_local_records(engine, t
 @pytest.mark.slow
 def test_sigkilled_parallel_campaign_resumed_on_a_dask_cluster(tmp_path):
     """Killed on two local workers with the real perception, resumed on a joined Dask cluster: the same table."""
+    pytest.importorskip("distributed")
     opts = ["--trials", "3", "--methods", "virtual_layer", "--p", "0.6", "--no-report", "--workers", "2"]
     with clusters.dask_cluster(tmp_path / "dask", n_workers=2) as c:
         s = _sigkill_and_resume(tmp_path, opts, kill_after=2, resume_opts=["--engine", "dask", "--scheduler", c.address])

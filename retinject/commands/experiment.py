@@ -140,7 +140,7 @@ def add_arguments(p) -> None:
     c.add_argument("--seed", type=int, default=0, help="first trial seed (trial i uses seed + i)")
     c.add_argument("--replay", type=int, nargs="+", metavar="SEED", help="run exactly these trial seeds again")
     c.add_argument("--workers", type=int, default=None, help="parallel trials (default: CPU cores)")
-    _engine_arguments(c)
+    _engine_arguments(c, progress=False)
     c.add_argument("--labels", choices=("model", "truth"), default="model",
                    help="segmentation: the ONNX segmenter (default, the real perception) or the renderer's exact labels")
     c.add_argument("--out", default=None, help="output directory (default runs/experiment-chaos)")
@@ -151,25 +151,27 @@ _RESUMABLE = ("engine", "address", "scheduler", "workers", "progress_every", "js
 _TARGETING_PARSER = []  # the ``targeting`` parser: its defaults tell which options a --resume call also gave
 
 
-def _engine_arguments(p, default="local") -> None:
-    """--engine, --address, --scheduler, --progress-every (retinject.experiments.campaign)."""
-    p.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default=default,
+def _engine_arguments(p, progress: bool = True) -> None:
+    """--engine, --address, --scheduler (and --progress-every) of retinject.experiments.campaign."""
+    p.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="local",
                    help="where lockstep trials run: local processes (default), a Ray cluster or a Dask scheduler "
                         "(joined with --address / --scheduler, else a private instance); auto: the one an address names")
     p.add_argument("--address", default=None, metavar="HOST:PORT",
                    help="join this running Ray cluster (--engine ray; default $RAY_ADDRESS, else a private instance)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="join this running Dask scheduler (--engine dask; default a private LocalCluster)")
-    p.add_argument("--progress-every", type=int, default=None, metavar="N",
-                   help="without a terminal: a progress line every N trials (default about 20 lines per campaign)")
+    if progress:
+        p.add_argument("--progress-every", type=int, default=None, metavar="N",
+                       help="without a terminal: a progress line every N trials (default about 20 lines per campaign)")
 
 
 def _engine_choice(args):
     from retinject.experiments.campaign import EngineChoice
     from retinject.vocab.errors import UserError
 
-    if args.progress_every is not None and not 1 <= args.progress_every <= 10**6:
-        raise UserError(f"--progress-every {args.progress_every}: use 1..1000000")
+    pe = getattr(args, "progress_every", None)
+    if pe is not None and not 1 <= pe <= 10**6:
+        raise UserError(f"--progress-every {pe}: use 1..1000000")
     for opt, v in (("--address", args.address), ("--scheduler", args.scheduler)):
         if v is not None and not str(v).strip():
             raise UserError(f"{opt}: give an address")

@@ -571,6 +571,8 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
     # lost twice in an earlier session: try again; trials that raised keep their record (a function of the spec)
     done = {h: r for h, r in known.items() if not (r.get("run") or {}).get("lost")}
     todo = [h for h in dict.fromkeys(hashes) if h not in done]
+    t0 = time.perf_counter()  # the session's wall time includes the engine's start (and joining)
+    started = _utc()
     # the engine first: a cluster that cannot be joined leaves the output directory as it was
     eng = _start_engine(choice, workers, len(todo)) if todo else None
     if out is not None:
@@ -584,8 +586,6 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
             if eng is not None:
                 eng.close()
             raise
-    t0 = time.perf_counter()
-    started = _utc()
     session = {"started_utc": started, "engine": choice.name, "address": choice.address or choice.scheduler,
                "trials_resumed": len(done), "trials_to_run": len(todo), "torn_lines": log.torn if log else 0}
     info = {"engine": choice.name, "address": choice.address or choice.scheduler, "workers": 0, "nodes": 0,
