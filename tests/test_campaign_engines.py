@@ -121,6 +121,16 @@ def test_a_new_campaign_keeps_the_old_log_aside(tmp_path):
     assert [json.loads(x)["seed"] for x in (tmp_path / "trials.jsonl").read_text().splitlines()] == [2]
 
 
+def test_two_campaigns_cannot_write_one_directory(tmp_path):
+    fd = campaign._lock_dir(tmp_path)
+    try:
+        with pytest.raises(ValueError, match="another campaign is running"):
+            run_many([{"seed": 1}], workers=1, fn=_double, out_dir=tmp_path, quiet=True)
+    finally:
+        campaign._unlock(fd)
+    run_many([{"seed": 1}], workers=1, fn=_double, out_dir=tmp_path, quiet=True)  # released: fine now
+
+
 def test_the_same_spec_twice_is_one_trial():
     res, info = run_many([{"seed": 3}, {"seed": 3}], workers=1, fn=_double, quiet=True)
     assert info["trials_run"] == 1 and res[0] is res[1] and res[0]["value"] == 6
@@ -196,6 +206,7 @@ def test_an_unreachable_cluster_is_a_clear_error_and_leaves_the_directory_alone(
     assert time.monotonic() - t0 < 30.0
     assert (tmp_path / "trials.jsonl").read_text() == '{"spec_hash": "x"}\n'
     assert not (tmp_path / "campaign.json").exists()
+    run_many([{"seed": 1}], workers=1, fn=_double, out_dir=tmp_path, quiet=True)  # and the lock was released
 
 
 @pytest.mark.parametrize("argv, msg", [

@@ -192,6 +192,24 @@ def _write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _lock_dir(out: Path) -> int:
+    """An exclusive lock on ``out/.campaign.lock`` for this session (two campaigns must not append to one log)."""
+    import fcntl
+
+    fd = os.open(out / ".campaign.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise ValueError(f"another campaign is running in {out} (it holds {out / '.campaign.lock'})") from None
+    return fd
+
+
+def _unlock(fd) -> None:
+    if fd is not None:
+        os.close(fd)  # closing releases the flock
+
+
 # ---------------------------------------------------------------------------------------------- engines
 @dataclass
 class EngineChoice:
@@ -560,7 +578,10 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
     known: dict[str, dict] = {}
     out = Path(out_dir) if out_dir is not None else None
     sessions: list = []
+    lock_fd = None
     if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        lock_fd = _lock_dir(out)
         log = TrialLog(out / LOG_NAME)
         if resume:
             known = {h: r for h, r in log.load().items() if h in by_hash}
@@ -574,18 +595,15 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
     t0 = time.perf_counter()  # the session's wall time includes the engine's start (and joining)
     started = _utc()
     # the engine first: a cluster that cannot be joined leaves the output directory as it was
-    eng = _start_engine(choice, workers, len(todo)) if todo else None
-    if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            if not resume and log.path.exists():
-                os.replace(log.path, log.path.with_name(LOG_NAME + ".old"))
-                print(f"campaign: a new campaign in {out}: the earlier {LOG_NAME} is now {LOG_NAME}.old "
-                      "(--resume continues a campaign instead)", file=sys.stderr)
-        except BaseException:
-            if eng is not None:
-                eng.close()
-            raise
+    try:
+        eng = _start_engine(choice, workers, len(todo)) if todo else None
+    except BaseException:
+        _unlock(lock_fd)
+        raise
+    if out is not None and not resume and log.path.exists():
+        os.replace(log.path, log.path.with_name(LOG_NAME + ".old"))
+        print(f"campaign: a new campaign in {out}: the earlier {LOG_NAME} is now {LOG_NAME}.old "
+              "(--resume continues a campaign instead)", file=sys.stderr)
     session = {"started_utc": started, "engine": choice.name, "address": choice.address or choice.scheduler,
                "trials_resumed": len(done), "trials_to_run": len(todo), "torn_lines": log.torn if log else 0}
     info = {"engine": choice.name, "address": choice.address or choice.scheduler, "workers": 0, "nodes": 0,
@@ -675,7 +693,10 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
         finally:
             info["wall_s"] = time.perf_counter() - t0
             info["trials_per_min"] = info["trials_run"] / info["wall_s"] * 60.0 if info["trials_run"] else None
-            write_meta(state)
+            try:
+                write_meta(state)
+            finally:
+                _unlock(lock_fd)
     results = [done[h] for h in hashes]
     return results, info
 
