@@ -19,7 +19,8 @@ trial specifications (dicts); results come back in spec order.
   JSON) naming its trial. ``resume=True`` reads that file, runs only the specs not in it, and returns every
   spec's record (the file's and the new ones) in spec order, so the tables are rebuilt from the file. A SIGKILL
   at any moment loses at most the trials in flight; a torn last line (killed inside a ``write``) is skipped and
-  closed with a newline before the next append; nothing already written is ever rewritten.
+  closed with a newline before the next append; nothing already written is ever rewritten. One session at a
+  time writes a directory (``flock`` on ``out_dir/.campaign.lock``).
 * **Failures.** A trial that raises comes back as a record with ``error`` (and the campaign goes on). A lost
   worker (the process died, the node left, the pool broke) is retried once, alone (nothing else in flight, so
   that a trial that kills its worker cannot take a bystander's retry with it); lost twice, it is recorded with
