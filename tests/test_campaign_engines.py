@@ -152,7 +152,7 @@ def test_a_lost_worker_is_retried_once_alone(tmp_path):
              {"seed": 3, "crash": "twice", "marker": str(tmp_path / "m3")}, {"seed": 4}, {"seed": 5}]
     res, info = run_many(specs, workers=2, fn=_crashy, out_dir=tmp_path / "c", quiet=True)
     by = {r["seed"]: r for r in res}
-    assert by[1]["value"] == 2 and by[1]["run"]["attempts"] == 2
+    assert by[1].get("value") == 2 and by[1]["run"]["attempts"] == 2, [(r["seed"], r.get("value"), r["run"]) for r in res]
     assert "worker lost 2 times" in by[3]["error"] and by[3]["run"]["lost"]
     for s in (0, 2, 4, 5):  # bystanders of a crash get their retry and succeed
         assert by[s]["value"] == 2 * s and not by[s].get("error")

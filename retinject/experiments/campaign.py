@@ -260,7 +260,10 @@ def _check_reachable(hostport: str, what: str, timeout_s: float = 5.0) -> None:
 
 
 class _Lost(Exception):
-    """The engine lost the trial (its worker died); retried once."""
+    """The engine lost the trial (its worker died); retried once. ``started`` False: it never ran (it was
+    still queued in a local pool that broke), which costs no attempt."""
+
+    started = True
 
 
 class _InProcess:
@@ -278,7 +281,7 @@ class _InProcess:
     def window(self) -> int:
         return 1
 
-    def submit(self, key, fn, d) -> None:
+    def submit(self, key, fn, d, alone: bool = False) -> None:
         self._q.append((key, fn, d))
 
     def next_done(self):
@@ -287,6 +290,26 @@ class _InProcess:
 
     def close(self) -> None:
         self._q.clear()
+
+
+_START_Q = None  # in a local pool's worker: where it says which trial it starts
+
+
+def _pool_init(q) -> None:
+    global _START_Q
+    _START_Q = q
+
+
+def _pool_entry(key, fn, d) -> dict:
+    if _START_Q is not None:
+        _START_Q.put(key)
+    return _worker_entry(fn, d)
+
+
+def _one_trial_child(fn, d, conn) -> None:
+    """A retry's own process: one trial, its record back through the pipe."""
+    conn.send(_worker_entry(fn, d))
+    conn.close()
 
 
 class _LocalPool:
@@ -300,6 +323,9 @@ class _LocalPool:
         self.size = {"workers": workers, "nodes": 1}
         self._ex: cf.ProcessPoolExecutor | None = None
         self._futs: dict = {}
+        self._one = None  # (key, process, pipe) of a retry running alone
+        self._startq = None
+        self._started: set = set()  # keys whose trial a pool worker began
 
     def capacity(self) -> int:
         return self.workers
@@ -309,12 +335,34 @@ class _LocalPool:
         ran may spend their retry."""
         return self.workers
 
-    def submit(self, key, fn, d) -> None:
+    def submit(self, key, fn, d, alone: bool = False) -> None:
+        if alone:  # a retry: its own process, not a pool (a pool just rebuilt after a break may fail it unrun)
+            ctx = mp.get_context("spawn")
+            r, w = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_one_trial_child, args=(fn, d, w), daemon=True)
+            proc.start()
+            w.close()
+            self._one = (key, proc, r)
+            return
         if self._ex is None:
-            self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
-        self._futs[self._ex.submit(_worker_entry, fn, d)] = key
+            ctx = mp.get_context("spawn")
+            self._startq = ctx.SimpleQueue()
+            self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pool_init,
+                                              initargs=(self._startq,))
+        self._futs[self._ex.submit(_pool_entry, key, fn, d)] = key
 
     def next_done(self):
+        if self._one is not None:
+            key, proc, r = self._one
+            self._one = None
+            try:
+                return key, r.recv(), None
+            except (EOFError, OSError) as e:
+                proc.join(5)
+                return key, None, _Lost(f"worker process died (exit code {proc.exitcode}; {type(e).__name__})")
+            finally:
+                r.close()
+                proc.join(5)
         done, _ = cf.wait(list(self._futs), return_when=cf.FIRST_COMPLETED)
         f = next(iter(done))
         key = self._futs.pop(f)
@@ -322,13 +370,21 @@ class _LocalPool:
             return key, f.result(), None
         except cf.process.BrokenProcessPool as e:
             ex, self._ex = self._ex, None  # the next submission starts a fresh pool
-            if ex is not None:
-                ex.shutdown(wait=False, cancel_futures=True)
-            return key, None, _Lost(f"worker process died ({e})")
+            if ex is not None:  # joined first: a new pool must not overlap the broken one's clean-up
+                ex.shutdown(wait=True, cancel_futures=True)
+            while self._startq is not None and not self._startq.empty():
+                self._started.add(self._startq.get())
+            lost = _Lost(f"worker process died ({e})")
+            lost.started = key in self._started  # a trial still queued in the broken pool did not run
+            return key, None, lost
         except Exception as e:  # pickling and the like: a failure of the engine, not of the trial
             return key, None, _Lost(f"{type(e).__name__}: {e}")
 
     def close(self) -> None:
+        if self._one is not None:
+            self._one[1].kill()
+            self._one[1].join(5)
+            self._one = None
         if self._ex is not None:
             self._ex.shutdown(wait=False, cancel_futures=True)
             self._ex = None
@@ -374,7 +430,7 @@ class _Ray(_Cluster):
             self.size = {"workers": max(1, cpus), "nodes": nodes}
         return self.size["workers"]
 
-    def submit(self, key, fn, d) -> None:
+    def submit(self, key, fn, d, alone: bool = False) -> None:
         self._refs[self._remote.remote(fn, d)] = key
 
     def next_done(self):
@@ -434,7 +490,7 @@ class _Dask(_Cluster):
                          "nodes": len({w.get("host") for w in ws.values()})}
         return self.size["workers"]  # one trial at a time per worker process (_TRIAL_LOCK)
 
-    def submit(self, key, fn, d) -> None:
+    def submit(self, key, fn, d, alone: bool = False) -> None:
         self._n += 1
         f = self.client.submit(_worker_entry, fn, d, pure=False, key=f"trial-{key}-{os.getpid()}-{self._n}")
         self._futs[f.key] = key
@@ -641,6 +697,7 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
         queue = deque(todo)
         retry_q: deque = deque()
         attempts = {h: 0 for h in todo}
+        unrun = {h: 0 for h in todo}
         inflight = 0
         n_done = len(done)
         while queue or retry_q or inflight:
@@ -648,7 +705,7 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
                 if inflight == 0:
                     h = retry_q.popleft()
                     attempts[h] += 1
-                    eng.submit(h, fn, by_hash[h])
+                    eng.submit(h, fn, by_hash[h], alone=True)
                     inflight += 1
             else:
                 cap = eng.window()
@@ -660,6 +717,11 @@ def run_many(specs: list, workers: int | None = None, engine="local", progress=N
             h, r, exc = eng.next_done()
             inflight -= 1
             if exc is not None:
+                if not exc.started and unrun[h] < 3:  # never ran: queued again, no attempt spent
+                    unrun[h] += 1
+                    attempts[h] -= 1
+                    queue.appendleft(h)
+                    continue
                 if attempts[h] <= retries:
                     info["retried"] += 1
                     print(f"campaign: trial {h} lost ({exc}); retrying it once", file=sys.stderr, flush=True)
