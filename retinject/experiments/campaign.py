@@ -326,6 +326,7 @@ class _LocalPool:
         self._one = None  # (key, process, pipe) of a retry running alone
         self._startq = None
         self._started: set = set()  # keys whose trial a pool worker began
+        self._pool_futs: set = set()  # the futures of the current pool
 
     def capacity(self) -> int:
         return self.workers
@@ -344,12 +345,27 @@ class _LocalPool:
             w.close()
             self._one = (key, proc, r)
             return
-        if self._ex is None:
-            ctx = mp.get_context("spawn")
-            self._startq = ctx.SimpleQueue()
-            self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pool_init,
-                                              initargs=(self._startq,))
-        self._futs[self._ex.submit(_pool_entry, key, fn, d)] = key
+        for _ in range(2):
+            if self._ex is None:
+                ctx = mp.get_context("spawn")
+                self._startq = ctx.SimpleQueue()
+                self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pool_init,
+                                                  initargs=(self._startq,))
+                self._pool_futs = set()
+            try:
+                fut = self._ex.submit(_pool_entry, key, fn, d)
+                self._futs[fut] = key
+                self._pool_futs.add(fut)
+                return
+            except cf.process.BrokenProcessPool:  # it broke after its last result came back: a fresh pool
+                self._drop_pool()
+        raise cf.process.BrokenProcessPool("a fresh process pool broke at once")
+
+    def _drop_pool(self) -> None:
+        ex, self._ex = self._ex, None  # the next submission starts a fresh pool
+        if ex is not None:  # joined first: a new pool must not overlap the broken one's clean-up
+            ex.shutdown(wait=True, cancel_futures=True)
+        self._drain_started()
 
     def next_done(self):
         if self._one is not None:
@@ -366,19 +382,26 @@ class _LocalPool:
         done, _ = cf.wait(list(self._futs), return_when=cf.FIRST_COMPLETED)
         f = next(iter(done))
         key = self._futs.pop(f)
+        in_pool = f in self._pool_futs  # of the current pool (not of one already replaced)
+        self._pool_futs.discard(f)
         try:
-            return key, f.result(), None
+            r = f.result()
+            self._drain_started()  # at most a window's worth between two drains: the pipe never fills
+            self._started.discard(key)
+            return key, r, None
         except cf.process.BrokenProcessPool as e:
-            ex, self._ex = self._ex, None  # the next submission starts a fresh pool
-            if ex is not None:  # joined first: a new pool must not overlap the broken one's clean-up
-                ex.shutdown(wait=True, cancel_futures=True)
-            while self._startq is not None and not self._startq.empty():
-                self._started.add(self._startq.get())
+            if self._ex is not None and in_pool:
+                self._drop_pool()
+            self._drain_started()
             lost = _Lost(f"worker process died ({e})")
             lost.started = key in self._started  # a trial still queued in the broken pool did not run
             return key, None, lost
         except Exception as e:  # pickling and the like: a failure of the engine, not of the trial
             return key, None, _Lost(f"{type(e).__name__}: {e}")
+
+    def _drain_started(self) -> None:
+        while self._startq is not None and not self._startq.empty():
+            self._started.add(self._startq.get())
 
     def close(self) -> None:
         if self._one is not None:
