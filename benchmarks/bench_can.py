@@ -81,7 +81,7 @@ def main() -> int:
     os.environ.setdefault("RETINJECT_CAN_DIR", tempfile.mkdtemp(prefix="retinject-can-bench-"))
     ch = f"bench{os.getpid()}"
 
-    from drivers.can.cia402_master import Cia402Master
+    from retinject.drivers.can.cia402_master import Cia402Master
     from retinject.config import load_config
 
     drives = subprocess.Popen([sys.executable, "-m", "retinject.cli", "drive-sim", "--channel", ch, "--nodes", "1,2,3",

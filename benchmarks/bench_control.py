@@ -63,7 +63,7 @@ def replay_steps(trials: int = 2, sleep_s: float = 0.0):
     commands), then replay them through a fresh Controller, timing only ``step`` (the control process's
     situation: no simulation in the same process). ``sleep_s`` between steps lets caches cool as in a
     real fixed-rate loop."""
-    from rt.control.controller import Controller
+    from retinject.rt.control.controller import Controller
     from retinject.vocab.records import FEEDBACK_DTYPE, empty_command, empty_feedback
     from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate
 

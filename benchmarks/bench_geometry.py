@@ -6,7 +6,7 @@ against the simulator's ground truth by phase.
 Timing: whole chain (``Geometry.run``) on (5, 1024, 1000) simulated label volumes (needle outside, at the
 border and inside), after warm-up, pinned to one CPU; wall-clock and thread-CPU per run, median / p99 / max.
 Also 4x-coarser labels (5, 256, 250) with full-resolution uint8 intensities (the segmenter's output). The
-reference is ``rt.geometry.reference.chain_ref`` run in the same process: the same steps in plain NumPy
+reference is ``retinject.rt.geometry.reference.chain_ref`` run in the same process: the same steps in plain NumPy
 with the layers filled the paper's way (OpenCV Navier-Stokes, if ``opencv-python-headless`` is installed;
 a benchmark-only dependency) and, separately, with the NumPy version of our spline fill.
 
@@ -43,7 +43,7 @@ def _stats(ts_ns):
 
 def _insertion(cfg, seed, n_frames):
     """Yield (frame, world) along one insertion from tip0 to ~0.85 relative depth."""
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
 
     c = cfg.with_overrides({"sim.randomize_eye": True, "sim.randomize_appearance": True})
     w = SimWorld(c, seed=seed)
@@ -88,9 +88,9 @@ def main(argv=None) -> int:
 
     from retinject.config import load_config
     from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
-    from rt.geometry import reference as R
-    from rt.geometry.pipeline import Geometry
-    from tools.train.data import coarse_labels
+    from retinject.rt.geometry import reference as R
+    from retinject.rt.geometry.pipeline import Geometry
+    from retinject.tools.train.data import coarse_labels
 
     try:
         import cv2  # noqa: F401

@@ -1,4 +1,4 @@
-"""Leica stream benchmark: the client (``drivers.oct.leica.LeicaClient``) receiving reference-size B5-scans
+"""Leica stream benchmark: the client (``retinject.drivers.oct.leica.LeicaClient``) receiving reference-size B5-scans
 (5 x 1024 x 1000 uint16, 10 MB) over loopback from a sender process.
 
 Prints, per B5-scan, the client's own CPU time (thread CPU time spent in ``poll``: the ``recv_into`` copies
@@ -41,7 +41,7 @@ def _pin(cpu: int) -> None:
 
 
 def sender(port: int, rate: float, seconds: float, ready, result) -> None:
-    from drivers.oct.leica import encode_message
+    from retinject.drivers.oct.leica import encode_message
 
     _pin(1)
     rng = np.random.default_rng(0)
@@ -95,7 +95,7 @@ def sender(port: int, rate: float, seconds: float, ready, result) -> None:
 
 
 def run(rate: float, seconds: float) -> dict:
-    import drivers.oct.leica as L
+    import retinject.drivers.oct.leica as L
 
     _pin(0)
     with socket.socket() as s:
@@ -157,7 +157,7 @@ def latency_from_run(path: str) -> dict:
     """From a daemon run's telemetry (``daemon.oct_source = leica``): for every frame, its publication by the OCT
     process (``t_frame_done_ns``: the volume complete and copied into the frame slot) -> the first control cycle
     whose set-point used its estimate (``est_frame_seq``): median / p99 / max in ms."""
-    from rt.daemon.telemetry import read_run
+    from retinject.rt.daemon.telemetry import read_run
 
     run = read_run(path)
     fr, cyc = run["/perception/frame"], run["/control/cycle"]

@@ -35,8 +35,8 @@ def main(argv=None) -> int:
         except OSError as e:
             print(f"warning: cannot pin to CPU {a.cpu}: {e}", file=sys.stderr)
 
-    from drivers.sim.oct_render import OctRenderer
-    from drivers.sim.tissue import EyeParams, Tissue
+    from retinject.drivers.sim.oct_render import OctRenderer
+    from retinject.drivers.sim.tissue import EyeParams, Tissue
     from retinject.vocab.scan import ScanGeometry
 
     g = ScanGeometry()

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/bench_scheduler.py --seconds 5 --json --no-rt   # unprivileged
 
 The loop (a child process: pinned to --cpu, SCHED_FIFO --prio when root, mlockall, gc frozen) runs
-rt.daemon.scheduler.FixedRateScheduler at --rate Hz doing the control process's shared-memory work per
+retinject.rt.daemon.scheduler.FixedRateScheduler at --rate Hz doing the control process's shared-memory work per
 cycle (one seqlock read of an estimate, one telemetry record into a ring, drained every 50 cycles).
 The floor is benchmarks/cyclic_baseline.c (clock_nanosleep TIMER_ABSTIME, same CPU/priority/mlockall,
 same lateness definition and skip policy), compiled with cc at run time, or cyclictest if cc is
@@ -27,11 +27,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from retinject.vocab.clock import MonotonicClock  # noqa: E402
-from rt.daemon.baseline import FloorTool, measure_floor, summarize_lateness  # noqa: E402
-from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc  # noqa: E402
-from rt.daemon.scheduler import FixedRateScheduler  # noqa: E402
-from rt.daemon.shm import Ring, SeqlockSlot  # noqa: E402
-from rt.daemon.telemetry import CYCLE_DTYPE  # noqa: E402
+from retinject.rt.daemon.baseline import FloorTool, measure_floor, summarize_lateness  # noqa: E402
+from retinject.rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc  # noqa: E402
+from retinject.rt.daemon.scheduler import FixedRateScheduler  # noqa: E402
+from retinject.rt.daemon.shm import Ring, SeqlockSlot  # noqa: E402
+from retinject.rt.daemon.telemetry import CYCLE_DTYPE  # noqa: E402
 from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate  # noqa: E402
 
 

@@ -14,7 +14,7 @@ kernel; ``--candidates`` times the other architectures that were considered (ran
 
 Accuracy (``--accuracy N`` frames from the training validation seed, never trained on): per-class Dice of
 the coarse labels; surface errors at the tip A-scan by phase from the labels alone (first occurrence) and,
-when ``rt.geometry.pipeline.Geometry`` is available, after its refinement on the full-resolution
+when ``retinject.rt.geometry.pipeline.Geometry`` is available, after its refinement on the full-resolution
 intensities; plus the floor that the coarse ground-truth labels themselves give through the same chain.
 
 Timings depend on what else runs on the machine: the 2-core development box is shared, so state the load.
@@ -52,7 +52,7 @@ def stats_ms(ts) -> dict:
 
 
 def sim_frames(geom, n, seed):
-    from tools.train.data import SimFrames
+    from retinject.tools.train.data import SimFrames
 
     src = SimFrames(geom, seed)
     return [tuple(v.copy() if isinstance(v, np.ndarray) else v for v in src.next()) for _ in range(n)]
@@ -60,7 +60,7 @@ def sim_frames(geom, n, seed):
 
 def bench_segmenter(seg, frames, iters):
     """End-to-end and split timings of ``seg.segment`` cycling over ``frames``."""
-    from rt.segmenter import argmax_d2s
+    from retinject.rt.segmenter import argmax_d2s
 
     seg.warmup()
     for i in range(10):
@@ -179,7 +179,7 @@ def bench_candidates():
     import onnxruntime as ort
     import torch
 
-    from tools.train.model import SegCore, macs_per_slice
+    from retinject.tools.train.model import SegCore, macs_per_slice
 
     rows = []
     for k, ch, dec0 in [(1, (8, 16, 24, 32), True), (2, (8, 16, 32, 32), False), (2, (16, 16, 32, 32), True),
@@ -209,8 +209,8 @@ def bench_candidates():
 
 
 def accuracy(seg, frames, geom, overrides=()):
-    from tools.train.data import coarse_labels
-    from tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
+    from retinject.tools.train.data import coarse_labels
+    from retinject.tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
 
     S, hv, wv = seg.label_shape
     ax_um, lat_um = geom.spacing.axial_m * 1e6, geom.spacing.lateral_m * 1e6
@@ -222,7 +222,7 @@ def accuracy(seg, frames, geom, overrides=()):
     cfg = load_config(overrides=list(overrides))  # a bad override is the caller's error, not "geometry unavailable"
     try:
         from retinject.vocab.estimate import ESTIMATE_DTYPE, F_NEEDLE_FOUND
-        from rt.geometry.pipeline import Geometry
+        from retinject.rt.geometry.pipeline import Geometry
 
         geo = Geometry(geom, cfg)
         geo.warmup()
@@ -292,7 +292,7 @@ def main(argv=None) -> int:
 
     cpu = pin(args.cpu)
     from retinject.vocab.scan import ScanGeometry
-    from rt.segmenter import ModelError, Segmenter
+    from retinject.rt.segmenter import ModelError, Segmenter
 
     geom = ScanGeometry()
     try:
@@ -341,8 +341,8 @@ def main(argv=None) -> int:
             res["reference"] = f"skipped: {e}"
             print(f"reference skipped ({e}); install the [train] extra for it")
     if args.accuracy:
-        from tools.train.metrics import format_surface_table
-        from tools.train.train import VAL_SEED
+        from retinject.tools.train.metrics import format_surface_table
+        from retinject.tools.train.train import VAL_SEED
 
         acc = accuracy(seg, sim_frames(geom, args.accuracy, VAL_SEED), geom, args.set)
         res["accuracy"] = acc
@@ -353,7 +353,7 @@ def main(argv=None) -> int:
         print(format_surface_table(acc["labels_only"]))
         gr = acc["geometry_refined"]
         if isinstance(gr, dict):
-            print("after rt.geometry (refined on full-res intensities), um mean / p95  [net labels | ground-truth coarse labels]:")
+            print("after retinject.rt.geometry (refined on full-res intensities), um mean / p95  [net labels | ground-truth coarse labels]:")
             for ph in ("outside", "border", "inside"):
                 a, b = gr["net"].get(ph), gr["gt_labels"].get(ph)
                 if not a:

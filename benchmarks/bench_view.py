@@ -151,7 +151,7 @@ def main() -> int:
         s = _summary(out)
         res["bench_stderr_tail"] = err[-1500:]
         try:  # what ended the run, from its telemetry (the work directory goes away with this process)
-            from rt.daemon.telemetry import read_run
+            from retinject.rt.daemon.telemetry import read_run
 
             ev = read_run(s["telemetry"], topics={"/events"}).get("/events", [])
             res["view"] = {"faults": [e["text"] for e in ev if e.get("kind") == "fault"][:5]}

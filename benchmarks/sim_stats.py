@@ -35,8 +35,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    from drivers.sim.oct_render import NO_NEEDLE
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.oct_render import NO_NEEDLE
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
 
     cfg = load_config(overrides=["sim.randomize_eye=true", "sim.randomize_appearance=true"])

@@ -3,7 +3,7 @@
     python examples/01_analyze_a_recording.py [RECORDING.mcap] [--json]
 
 With no file it first records a short simulated insertion (``retinject simulate`` does the same at length) into
-a temporary directory. Each frame goes through ``rt.perception.Perception``: the shipped ONNX segmenter, the
+a temporary directory. Each frame goes through ``retinject.rt.perception.Perception``: the shipped ONNX segmenter, the
 Numba geometry, and the virtual target layer at ``control.target_p``. Printed per frame: the tip's depth, its
 distance to the target layer and its relative depth between ILM (0) and RPE (1), the latter next to the
 simulator's ground truth when the recording has it. ``--json``: the same as one JSON object on the last line.
@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.oct.recording import RecordingReader, RecordingWriter
-from drivers.sim.world import SimWorld
+from retinject.drivers.oct.recording import RecordingReader, RecordingWriter
+from retinject.drivers.sim.world import SimWorld
 from retinject.config import load_config
 from retinject.vocab.errors import UserError
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
-from rt.perception import Perception
+from retinject.rt.perception import Perception
 
 
 def make_recording(path: Path, frames: int = 6, final_rel_depth: float = 0.6) -> None:

@@ -3,7 +3,7 @@
 The loop is ``retinject.harness.Lockstep``: per control period it runs the daemon's control cycle (read drive
 feedback -> ``Controller.step`` -> write set-points) against an eye, a robot and an estimate source, each an
 object that follows a ``typing.Protocol`` (``retinject.harness.protocols``). Every trial is scored by the one
-score the daemon also uses (``rt.scoring``). Runs in a few seconds:
+score the daemon also uses (``retinject.rt.scoring``). Runs in a few seconds:
 
     python examples/02_closed_loop_in_lockstep.py [--p 0.6] [--seed 0] [--json]
 """
@@ -16,7 +16,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.sim.tissue import EyeParams, Tissue  # noqa: E402
+from retinject.drivers.sim.tissue import EyeParams, Tissue  # noqa: E402
 from retinject.harness import LagAxes, Lockstep, ScoreObserver, TruthEstimates, sim_config  # noqa: E402
 
 

@@ -10,10 +10,10 @@ reads the position the drive reported (TPDO). The master takes its parameters as
 """
 from __future__ import annotations
 
-from drivers.can.cia402 import DS402
-from drivers.can.cia402_master import CanMasterParams, Cia402Master
-from drivers.can.drive_sim import DriveSimRunner, SimDrive
-from drivers.can.localbus import LocalBus
+from retinject.drivers.can.cia402 import DS402
+from retinject.drivers.can.cia402_master import CanMasterParams, Cia402Master
+from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
+from retinject.drivers.can.localbus import LocalBus
 from retinject.vocab.clock import SimClock
 
 VELOCITY = 0.5e-3  # m/s

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from drivers.oct.sources import (EndOfStream, FrameStamp, OctSource, OctSourceError, open_source, register_source,
+from retinject.drivers.oct.sources import (EndOfStream, FrameStamp, OctSource, OctSourceError, open_source, register_source,
                                  source_options)
 from retinject.vocab.scan import ScanGeometry
 
@@ -61,10 +61,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--out", default="volumes.npy", help="where the example writes its volumes (default: %(default)s)")
     args = ap.parse_args(argv)
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
     from retinject.vocab.estimate import empty_estimate
-    from rt.perception import Perception
+    from retinject.rt.perception import Perception
 
     # the "file": a few simulated B5-scans with the needle going from above the ILM to relative depth 0.5
     world = SimWorld(load_config())

@@ -55,13 +55,13 @@ SCHEMA: dict[str, list[Key]] = {
         Key("seed", int, 0, "seed of the simulated eye, OCT noise and faults", 0, 2**31 - 1),
         Key("randomize_eye", bool, False, "draw the eye's parameters from their ranges (False: the default eye)"),
         Key("frame_period_ms", float, 115.0, "OCT frame period (B5-scan acquisition)", 10.0, 2000.0, "ms", "frame_period", _MS),
-        Key("success_band_um", float, 30.0, "scoring (rt.scoring): an insertion succeeds when the true tip stays within this of "
+        Key("success_band_um", float, 30.0, "scoring (retinject.rt.scoring): an insertion succeeds when the true tip stays within this of "
             "L_target during the whole injection (the anatomical target band, paper: 25-30 um)", 1.0, 500.0, "um"),
         Key("breathing_amp_um", float, 0.0, "axial breathing motion amplitude (0 = off)", 0.0, 500.0, "um", "breathing_amp", _UM),
         Key("breathing_hz", float, 0.25, "breathing frequency", 0.05, 2.0, "Hz"),
         Key("heartbeat_amp_um", float, 0.0, "axial heartbeat motion amplitude (0 = off)", 0.0, 200.0, "um", "heartbeat_amp", _UM),
         Key("heartbeat_hz", float, 1.2, "heartbeat frequency", 0.3, 4.0, "Hz"),
-        Key("randomize_motion", bool, False, "draw a physiological eye motion per eye (drivers.sim.eye_motion: breathing and heartbeat "
+        Key("randomize_motion", bool, False, "draw a physiological eye motion per eye (retinject.drivers.sim.eye_motion: breathing and heartbeat "
             "around the amplitudes above, varying frequency and amplitude, drift, jumps)"),
         Key("motion_freq_var", float, 0.0, "relative slow swing of the breathing and heartbeat frequencies", 0.0, 0.5),
         Key("motion_amp_var", float, 0.0, "relative slow swing of their amplitudes", 0.0, 0.9),
@@ -89,7 +89,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("refine", bool, True, "refine the needle (and tip end) on full-resolution intensities when the labels are coarser"),
         Key("refine_ilm", bool, True, "also refine the ILM on the intensities (else: label pixel centre + slope correction; the RPE never)"),
         Key("ilm_edge_offset_rows", float, 1.45, "ILM refinement: the strongest dark-to-bright edge lies this far below the surface "
-            "(the median lag measured by python -m tools.calibrate.ilm_edge)", -10.0, 10.0, "rows"),
+            "(the median lag measured by python -m retinject.tools.calibrate.ilm_edge)", -10.0, 10.0, "rows"),
         Key("ilm_refine_halfwidth_um", float, 600.0, "ILM refinement: label columns within this lateral distance of the tip "
             "(the spline fit's support there), in every slice", 0.0, 1e5, "um"),
         Key("drop_shadowed_layers", bool, True, "ILM/RPE labels below the needle top in the same A-scan (in its shadow) are "
@@ -155,7 +155,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("auto_inject", bool, True, "start the injection after the hold without an operator command"),
         Key("retract_mm", float, 1.0, "retraction distance along the needle axis", 0.0, 20.0, "mm", "retract", _MM),
         Key("retract_speed_mm_s", float, 0.5, "retraction speed", 0.01, 2.0, "mm/s", "retract_speed", _MM),
-        Key("motion_compensation", bool, False, "follow the retina's predicted axial motion (rt.motion model) with a Z-only motion"),
+        Key("motion_compensation", bool, False, "follow the retina's predicted axial motion (retinject.rt.motion model) with a Z-only motion"),
         Key("auto_start", bool, False, "start the insertion without an operator command (simulation default run sets it)"),
         Key("auto_retract", bool, False, "retract automatically after the injection (simulation); otherwise wait for the operator"),
         Key("hold_tolerance_um", float, 8.0, "hold: axial error to the layer within which the tip counts as settled", 0.5, 200.0, "um", "hold_tolerance", _UM),
@@ -190,7 +190,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("backoff_um", float, 100.0, "after a depth or RPE stop, back off this far along the needle axis", 0.0, 2000.0, "um", "backoff", _UM),
     ],
     "motion": [
-        Key("enabled", bool, True, "estimate the retina's axial motion from every B5-scan (rt.motion; used when control.motion_compensation is on)"),
+        Key("enabled", bool, True, "estimate the retina's axial motion from every B5-scan (retinject.rt.motion; used when control.motion_compensation is on)"),
         Key("exclude_um", float, 1200.0, "motion measurement leaves out the A-scans within this of the tip (and back to the needle's ILM crossing)", 0.0, 4000.0, "um", "exclude", _UM),
         Key("tolerance_rows", float, 8.0, "a column's offset counts toward the slice's mean within this of the slice's median offset", 0.5, 200.0, "rows"),
         Key("min_columns", int, 12, "fewest usable label columns for a slice's motion measurement", 1, 10000),
@@ -585,7 +585,7 @@ def _check_kinematics(c: dict[str, dict[str, Any]]) -> None:
 
 def missing_files(cfg: "Config") -> list[str]:
     """Files the configuration refers to that are not there (one line each; empty when all exist): the
-    segmenter model (relative paths from the repository / package root, as ``rt.segmenter`` takes them) and,
+    segmenter model (relative paths from the repository / package root, as ``retinject.rt.segmenter`` takes them) and,
     with ``daemon.oct_source = replay``, the recording (relative to the working directory). Checked by
     ``retinject config`` and before ``retinject run`` starts anything."""
     out = []

@@ -43,7 +43,7 @@ import numpy as np
 from numba import njit
 
 from retinject.vocab.estimate import F_NEEDLE_FOUND, MO_JUMP, MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID
-from rt.geometry.inpaint import quickselect_median
+from retinject.rt.geometry.inpaint import quickselect_median
 
 _TWO_PI = 2.0 * math.pi
 

@@ -5,7 +5,7 @@ per frame after ``warmup()``. Bad frames never raise: they produce an estimate f
 (wrong shape/dtype - the segmenter takes uint8, or float32 in [0, 1] - NaN/inf, blank, saturated, a missing
 slice, or anything else the segmenter refuses with ``ScanError``) with the reason in ``last_error``.
 
-Retina motion: after the geometry, ``rt.motion.MotionEstimator`` measures the eye's axial offset from the
+Retina motion: after the geometry, ``retinject.rt.motion.MotionEstimator`` measures the eye's axial offset from the
 observed layers away from the needle and publishes its model in the ``mo_*`` fields (rejected frames: the
 coasting model). Its filter and frequency search run as Numba kernels on preallocated scratch and allocate
 nothing per frame either (``tests/test_motion_alloc.py``); the frequency acquisition, every
@@ -39,12 +39,12 @@ class Perception:
     """Segmenter + geometry for one configured scan geometry. ``process`` fills ``out`` in place."""
 
     def __init__(self, cfg, geom: ScanGeometry | None = None, segmenter=None, geometry=None) -> None:
-        from rt.geometry.pipeline import Geometry
+        from retinject.rt.geometry.pipeline import Geometry
 
         self.cfg = cfg
         self.geom = geom or cfg.scan_geometry()
         if segmenter is None:
-            from rt.segmenter import Segmenter
+            from retinject.rt.segmenter import Segmenter
 
             segmenter = Segmenter.from_config(cfg)
         self.segmenter = segmenter
@@ -57,7 +57,7 @@ class Perception:
         self._ref_rpe = np.nan  # last plausible (rpe_z - median ilm_z), m
         self._n_implausible = 0
         self.implausible = 0  # frames rejected so far
-        from rt.motion import MotionEstimator
+        from retinject.rt.motion import MotionEstimator
 
         self.motion = MotionEstimator(cfg, self.geom)  # the retina's axial motion (mo_* fields)
         self.motion_blind = False  # True: no motion measurement (fault injection), the model coasts

@@ -11,7 +11,7 @@ def warm_numba_cache():
     The kernels are ``cache=True``: compiling here writes the on-disk cache, so that the daemon's spawned
     processes load them in ~0.2 s each instead of compiling for tens of seconds on a fresh clone."""
     from retinject.config import load_config
-    from rt.daemon.warmup import warm_all
+    from retinject.rt.daemon.warmup import warm_all
 
     warm_all(load_config())  # what `retinject warmup` does (tests/test_daemon_coldstart.py starts cold instead)
     return True

@@ -1,9 +1,9 @@
-"""tools.calibrate.ilm_edge: the ILM edge lag that geometry.ilm_edge_offset_rows is set from."""
+"""retinject.tools.calibrate.ilm_edge: the ILM edge lag that geometry.ilm_edge_offset_rows is set from."""
 import json
 
 import pytest
 
-from tools.calibrate import ilm_edge
+from retinject.tools.calibrate import ilm_edge
 
 
 def test_edge_lag_measured_on_simulated_frames():

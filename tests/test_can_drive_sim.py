@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can.cia402 import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
+from retinject.drivers.can.cia402 import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
                                 EMCY_VELOCITY, state_of_statusword)
-from drivers.can.drive_sim import DriveSimRunner, SimDrive
+from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
 
 NID = 5
 
@@ -331,7 +331,7 @@ def test_garbage_frames_never_crash_the_drive(msgs):
 
 def _lockstep(seconds: float, vel_mm_s):
     """Master and drives in one process on python-can's virtual bus, simulated clock, no threads."""
-    from drivers.can.cia402_master import Cia402Master
+    from retinject.drivers.can.cia402_master import Cia402Master
     from retinject.config import load_config
     from retinject.vocab.clock import SimClock
 

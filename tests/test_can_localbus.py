@@ -4,7 +4,7 @@ from __future__ import annotations
 import can
 import pytest
 
-from drivers.can.localbus import LocalBus
+from retinject.drivers.can.localbus import LocalBus
 
 
 def test_every_other_participant_gets_every_frame_in_order_and_a_reused_message_is_copied():

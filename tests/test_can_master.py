@@ -18,10 +18,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can.cia402 import DS402, state_of_statusword
-from drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
-from drivers.can.drive_sim import DEFAULT_EDS
-from drivers.can.testbus import UdsBus
+from retinject.drivers.can.cia402 import DS402, state_of_statusword
+from retinject.drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
+from retinject.drivers.can.drive_sim import DEFAULT_EDS
+from retinject.drivers.can.testbus import UdsBus
 from retinject.config import ConfigError, load_config
 from retinject.vocab.states import Reason
 
@@ -33,7 +33,7 @@ TPDO_N = 25
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory):
-    from drivers.can import cycle_kernel
+    from retinject.drivers.can import cycle_kernel
 
     cycle_kernel.warm()  # compile (fresh clone) or load the kernel before start-up is timed
     d = tmp_path_factory.mktemp("can")
@@ -285,7 +285,7 @@ def test_startup_resets_a_drive_found_in_fault_and_logs_its_code(inj, caplog):
     assert state_of_statusword(inj.read(3, 0x6041, 0, "<H")) is DS402.FAULT
     m = Cia402Master(cfg_for())
     try:
-        with caplog.at_level(logging.WARNING, logger="drivers.can.cia402_master"):
+        with caplog.at_level(logging.WARNING, logger="retinject.drivers.can.cia402_master"):
             m.configure()
         assert "node 3: in FAULT at start-up, error code 0x603F = 0x5530; fault reset" in caplog.text
         assert list(m.fb.state) == [DS402.OPERATION_ENABLED] * 3
@@ -320,7 +320,7 @@ def test_bus_load_is_computed_and_refused_above_half():
 _KILLED = textwrap.dedent("""
     import time, numpy as np
     from retinject.config import load_config
-    from drivers.can.cia402_master import Cia402Master
+    from retinject.drivers.can.cia402_master import Cia402Master
     m = Cia402Master(load_config(overrides={"can.channel": "%s"}))
     m.configure(); m.activate()
     v = np.array([0.5e-3, 0.3e-3, 0.2e-3]); nxt = time.monotonic(); k = 0
@@ -484,11 +484,11 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
 
 
 def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
-    """Drivers by role: the real master shares its vocabulary with the simulated drive (``drivers.can.cia402``)
+    """Drivers by role: the real master shares its vocabulary with the simulated drive (``retinject.drivers.can.cia402``)
     and knows no bus type (the record port is asked for, not imported)."""
-    code = ("import sys, drivers.can.cia402_master; "
-            "print(sorted(m for m in sys.modules if m in ('drivers.can.drive_sim', 'drivers.can.sim_axis', "
-            "'drivers.can.testbus', 'drivers.can.localbus') or m.startswith('rt.')))")
+    code = ("import sys, retinject.drivers.can.cia402_master; "
+            "print(sorted(m for m in sys.modules if m in ('retinject.drivers.can.drive_sim', 'retinject.drivers.can.sim_axis', "
+            "'retinject.drivers.can.testbus', 'retinject.drivers.can.localbus') or m.startswith('rt.')))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr
@@ -504,7 +504,7 @@ def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypa
     import gc
     import tracemalloc
 
-    from drivers.can.localbus import LocalBus
+    from retinject.drivers.can.localbus import LocalBus
 
     monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
     cfg = cfg_for(can__channel="alloc")
@@ -563,7 +563,7 @@ def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypa
 def test_master_params_built_by_hand_are_checked(bad):
     """``CanMasterParams`` (what the example and a daemon hand the master) refuses nonsense with a clear
     ``ConfigError`` instead of a master that divides by zero or serves no axis."""
-    from drivers.can.master_params import CanMasterParams
+    from retinject.drivers.can.master_params import CanMasterParams
 
     kw = {"nodes": (1, 2, 3), "rate_hz": 500.0} | bad
     with pytest.raises(ConfigError, match="CAN master: "):
@@ -571,7 +571,7 @@ def test_master_params_built_by_hand_are_checked(bad):
 
 
 def test_master_params_from_the_configuration_match_it():
-    from drivers.can.master_params import CanMasterParams
+    from retinject.drivers.can.master_params import CanMasterParams
 
     cfg = load_config()
     p = CanMasterParams.from_config(cfg)

@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can.testbus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, UdsBus, channel_dir
+from retinject.drivers.can.testbus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, UdsBus, channel_dir
 
 
 @pytest.fixture(autouse=True)
@@ -281,7 +281,7 @@ def test_a_blocked_recv_wakes_up_for_a_signal(tmp_path):
     (KeyboardInterrupt reaches its loop) and on SIGTERM within seconds, and the test ends it in any case."""
     code = textwrap.dedent("""
         import can, sys
-        import drivers.can.testbus  # noqa: F401  (registers the interface)
+        import retinject.drivers.can.testbus  # noqa: F401  (registers the interface)
         bus = can.Bus(interface="retinject_uds", channel="sig")
         print("ready", flush=True)
         try:
@@ -311,9 +311,9 @@ def test_a_blocked_recv_wakes_up_for_a_signal(tmp_path):
 def test_record_port_is_an_optional_interface_that_only_the_test_bus_offers():
     """The master asks a bus for its record port once: python-can buses have none; the test bus's port sends whole
     wire records to its peers, refuses anything else clearly, and hands back what a reader found."""
-    from drivers.can.localbus import LocalBus
-    from drivers.can.record_port import RecordPort, record_port
-    from drivers.can.wire import KIND_FRAME, REC, RECORD, STATE_CODE
+    from retinject.drivers.can.localbus import LocalBus
+    from retinject.drivers.can.record_port import RecordPort, record_port
+    from retinject.drivers.can.wire import KIND_FRAME, REC, RECORD, STATE_CODE
 
     v, lb = can.Bus(interface="virtual", channel="rp"), LocalBus("rp")
     a, b = _bus("rp"), _bus("rp")

@@ -2,7 +2,7 @@
 
 The attack: a crafted ``.pt`` (a pickle whose ``__reduce__`` runs a command) ran that command in
 ``tools/export/export.py`` and in ``retinject train --init`` before either said it was not a checkpoint. Both
-now read through ``tools.train.checkpoint.read_checkpoint`` (``torch.load(weights_only=True)``): refused,
+now read through ``retinject.tools.train.checkpoint.read_checkpoint`` (``torch.load(weights_only=True)``): refused,
 the command never runs. Hypothesis fuzzes the reader with damaged files and wrong layouts."""
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ torch = pytest.importorskip("torch")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from tools.train.checkpoint import FORMAT, CheckpointError, build_core, read_checkpoint  # noqa: E402
+from retinject.tools.train.checkpoint import FORMAT, CheckpointError, build_core, read_checkpoint  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "onnx" / "segmenter.pt"
@@ -51,7 +51,7 @@ def test_the_crafted_pickle_really_would_run_code(tmp_path):
 
 def test_export_refuses_a_checkpoint_that_runs_code(tmp_path):
     path, marker = _evil_checkpoint(tmp_path)
-    p = subprocess.run([sys.executable, "-m", "tools.export.export", str(path), "--out", str(tmp_path / "x.onnx")],
+    p = subprocess.run([sys.executable, "-m", "retinject.tools.export.export", str(path), "--out", str(tmp_path / "x.onnx")],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 2, p
     assert "refused" in p.stderr and "run code" in p.stderr and "Traceback" not in p.stderr, p.stderr
@@ -79,7 +79,7 @@ def test_the_shipped_checkpoint_loads_as_plain_weights():
 
 
 def _valid(tmp_path):
-    from tools.train.model import DEFAULT_ARCH, SegNet
+    from retinject.tools.train.model import DEFAULT_ARCH, SegNet
 
     core = SegNet(DEFAULT_ARCH).core
     return {"format": FORMAT, "arch": dict(DEFAULT_ARCH), "state_dict": core.state_dict(), "norm": {"mean": 0.2, "std": 0.2},
@@ -97,7 +97,7 @@ def _valid(tmp_path):
     (lambda ck: ck.update(norm={"mean": float("nan"), "std": 1.0}), "norm"),
 ])
 def test_malformed_checkpoints_are_one_line_each(tmp_path, mutate, match):
-    from tools.export.export import main
+    from retinject.tools.export.export import main
 
     ck = _valid(tmp_path)
     mutate(ck)
@@ -124,7 +124,7 @@ def _base_bytes(tmp_path_factory=None):
         import io
 
         buf = io.BytesIO()
-        from tools.train.model import DEFAULT_ARCH, SegNet
+        from retinject.tools.train.model import DEFAULT_ARCH, SegNet
 
         torch.save({"format": FORMAT, "arch": dict(DEFAULT_ARCH), "state_dict": SegNet(DEFAULT_ARCH).core.state_dict()}, buf)
         _BASE = buf.getvalue()

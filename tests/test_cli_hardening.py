@@ -54,7 +54,7 @@ def test_analyze_header_claiming_a_huge_volume_allocates_nothing(tmp_path, capsy
 
 
 def _labels(tmp_path):
-    from rt.geometry.synth import synth_case
+    from retinject.rt.geometry.synth import synth_case
     from retinject.vocab.scan import ScanGeometry
 
     case = synth_case(ScanGeometry(5, 256, 250), seed=3)

@@ -4,7 +4,7 @@ import gc
 import tracemalloc
 
 from retinject.harness import sim_config
-from rt.control.controller import Controller
+from retinject.rt.control.controller import Controller
 from retinject.vocab.records import PumpState, empty_command, empty_feedback
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID, empty_estimate
 from retinject.vocab.states import State

@@ -1,4 +1,4 @@
-"""The control cycle as read / update / write (rt.control.cycle.ControlCycle), and the cycle's telemetry slot:
+"""The control cycle as read / update / write (retinject.rt.control.cycle.ControlCycle), and the cycle's telemetry slot:
 the command and feedback records copied whole, read back under the flat /control/cycle names."""
 import math
 
@@ -8,9 +8,9 @@ import pytest
 from retinject.harness import sim_config
 from retinject.vocab.records import PumpState
 from retinject.vocab.states import Command, State
-from rt.control.controller import Controller
-from rt.control.cycle import ControlCycle
-from rt.kinematics import Kinematics
+from retinject.rt.control.controller import Controller
+from retinject.rt.control.cycle import ControlCycle
+from retinject.rt.kinematics import Kinematics
 
 
 def _cycle():
@@ -53,8 +53,8 @@ def test_update_and_write():
 
 def test_the_cycle_slot_reads_as_the_flat_telemetry_record():
     from retinject.vocab.records import empty_command, empty_feedback
-    from rt.daemon.channels import CYCLE_RECORD, CYCLE_SLOT
-    from rt.daemon.telemetry import CYCLE_DTYPE
+    from retinject.rt.daemon.channels import CYCLE_RECORD, CYCLE_SLOT
+    from retinject.rt.daemon.telemetry import CYCLE_DTYPE
 
     assert CYCLE_RECORD.itemsize == CYCLE_SLOT.itemsize
     assert set(CYCLE_DTYPE.names) <= set(CYCLE_RECORD.names)

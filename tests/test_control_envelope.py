@@ -6,9 +6,9 @@ import pytest
 
 from retinject.config import load_config
 from retinject.harness import rigid_trial, sim_config
-from rt.control.controller import Controller
-from rt.control.envelope import Envelope
-from rt.control.params import ControllerParams, EnvelopeParams
+from retinject.rt.control.controller import Controller
+from retinject.rt.control.envelope import Envelope
+from retinject.rt.control.params import ControllerParams, EnvelopeParams
 from retinject.vocab.records import CF_BACKOFF, CF_SPEED_CLAMPED, empty_command, empty_feedback
 from retinject.vocab.estimate import empty_estimate
 from retinject.vocab.states import Reason as R

@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from rt.control import law
-from rt.control.latency import FeedbackRing
-from rt.control.smoothing import VelocitySmoother
+from retinject.rt.control import law
+from retinject.rt.control.latency import FeedbackRing
+from retinject.rt.control.smoothing import VelocitySmoother
 
 V_MAX, V_MIN, ALPHA = 0.3e-3, 0.03e-3, 0.1
 TH = 490e-6

@@ -3,7 +3,7 @@ import pytest
 
 from retinject.harness import rigid_trial, sim_config
 from retinject.vocab.records import CF_REFUSED
-from rt.control.supervisor import Supervisor, command_allowed, transition_allowed
+from retinject.rt.control.supervisor import Supervisor, command_allowed, transition_allowed
 from retinject.vocab.states import Command as C
 from retinject.vocab.states import Reason as R
 from retinject.vocab.states import Refusal

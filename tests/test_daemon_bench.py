@@ -11,7 +11,7 @@ import pytest
 
 import numpy as np
 
-from rt.daemon.baseline import SOURCE, FloorTool, measure_floor, summarize_lateness
+from retinject.rt.daemon.baseline import SOURCE, FloorTool, measure_floor, summarize_lateness
 
 ROOT = Path(__file__).resolve().parents[1]
 

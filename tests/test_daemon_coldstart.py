@@ -50,7 +50,7 @@ def _stop(p: subprocess.Popen) -> tuple[str, str]:
 
 
 def _status(sock):
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     try:
         return send_command(sock, "status", timeout=1.0)

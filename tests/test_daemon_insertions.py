@@ -27,13 +27,13 @@ FAST = ["pump.volume_ul=1", "control.hold_s=0.2", "daemon.keep_running=true", "c
 
 # ---------------------------------------------------------------------------------------------- controller
 def _ctl():
-    from rt.control.controller import Controller
+    from retinject.rt.control.controller import Controller
 
     return Controller.from_config(load_config())
 
 
 def test_reset_is_refused_with_a_reason_where_unsafe():
-    from rt.control.supervisor import command_allowed
+    from retinject.rt.control.supervisor import command_allowed
 
     c = _ctl()
     for st in (State.APPROACH, State.INSERT, State.HOLD, State.INJECT, State.INJECTED, State.RETRACT, State.PAUSED,
@@ -130,7 +130,7 @@ def test_ctl_bad_input_is_a_clear_error(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- soak figures
 def test_soak_monitor_windows_ratios_and_slopes():
-    from rt.daemon.soak import LogHist, SoakMonitor
+    from retinject.rt.daemon.soak import LogHist, SoakMonitor
 
     h = LogHist()
     x = np.random.default_rng(0).exponential(50_000, 20_000).astype(np.int64)
@@ -161,8 +161,8 @@ def test_soak_monitor_windows_ratios_and_slopes():
 
 # ---------------------------------------------------------------------------------------------- report
 def test_report_of_a_file_with_several_insertions(tmp_path):
-    from rt.daemon.report import make_report
-    from rt.daemon.telemetry import CYCLE_DTYPE, TelemetryWriter
+    from retinject.rt.daemon.report import make_report
+    from retinject.rt.daemon.telemetry import CYCLE_DTYPE, TelemetryWriter
 
     path = tmp_path / "run.mcap"
     tw = TelemetryWriter(path, fsync=False)
@@ -190,7 +190,7 @@ def test_report_of_a_file_with_several_insertions(tmp_path):
         assert sub.is_file() and f"insertion {k}" in sub.read_text()
     one = make_report(path, tmp_path / "one", max_bscans=0, insertion=2)
     assert one["summary"]["cycles"] == 500
-    from rt.daemon.telemetry import TelemetryError
+    from retinject.rt.daemon.telemetry import TelemetryError
 
     with pytest.raises(TelemetryError, match="no insertion 7"):
         make_report(path, tmp_path / "x", insertion=7)
@@ -198,7 +198,7 @@ def test_report_of_a_file_with_several_insertions(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- system
 def _status(sock):
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     return send_command(sock, "status", timeout=2.0)
 
@@ -222,7 +222,7 @@ def _wait(sock, want, timeout=180.0, proc=None):
 def _ready(sock, proc=None, timeout=180.0):
     """Wait for IDLE. A fault before anything started (on this loaded 2-core machine the drives' SYNC watchdog
     can trip at start-up: a separate issue) is cleared the way an operator would: ``reset``."""
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     for _ in range(3):
         s = _wait(sock, {"IDLE", "FAULT"}, timeout=timeout, proc=proc)
@@ -234,7 +234,7 @@ def _ready(sock, proc=None, timeout=180.0):
 
 
 def _start_when_ready(sock, proc, **kw):
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     t_end = time.monotonic() + 30.0
     _ready(sock, proc)
@@ -254,8 +254,8 @@ def _start_when_ready(sock, proc, **kw):
 @pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter model missing")
 @pytest.mark.usefixtures("warm_numba_cache")
 def test_two_insertions_in_one_daemon_via_ctl_reset_and_start(tmp_path):
-    from rt.daemon.opclient import send_command
-    from rt.daemon.telemetry import read_run
+    from retinject.rt.daemon.opclient import send_command
+    from retinject.rt.daemon.telemetry import read_run
 
     sock = str(tmp_path / "op.sock")
     cmd = [sys.executable, "-m", "retinject.cli", "run", "--json", "--run-dir", str(tmp_path), "--socket", sock,
@@ -333,8 +333,8 @@ def test_reset_after_a_drive_fault_re_enables_the_drives_and_the_next_insertion_
     next insertion succeeds."""
     import threading
 
-    from rt.daemon.daemon import Daemon
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.opclient import send_command
 
     sock = str(tmp_path / "op.sock")
     ov = dict(kv.split("=", 1) for kv in FAST)

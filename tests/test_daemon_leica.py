@@ -63,7 +63,7 @@ def leica_cfg(tmp_path, port, **ov):
 
 
 def test_whole_insertion_over_the_leica_stream(tmp_path):
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     sock = str(tmp_path / "op.sock")
     scanner, port = start_scanner(sock)

@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from rt.daemon.operator import MAX_LINE, OperatorError, OperatorServer
-from rt.daemon.opclient import send_command
+from retinject.rt.daemon.operator import MAX_LINE, OperatorError, OperatorServer
+from retinject.rt.daemon.opclient import send_command
 
 
 class Daemonish:
@@ -172,7 +172,7 @@ def _hold_idle(path, n):
 def test_idle_clients_cannot_lock_out_estop(daemon):
     """Issue 20 item 2: sixteen (or more) idle connections used to refuse every command, e-stop included, for
     the 60 s idle timeout. Now a new client is always served and the longest-idle connection makes room."""
-    from rt.daemon.operator import IDLE_TIMEOUT_S, MAX_CLIENTS
+    from retinject.rt.daemon.operator import IDLE_TIMEOUT_S, MAX_CLIENTS
 
     p = daemon.srv.path
     held = _hold_idle(p, MAX_CLIENTS + 4)
@@ -202,7 +202,7 @@ def test_idle_clients_cannot_lock_out_estop(daemon):
 def test_connection_churn_does_not_lock_out_estop(daemon):
     """A client reconnecting idle connections in a loop (the old lock-out: reconnect every 59 s) cannot keep an
     e-stop from being answered."""
-    from rt.daemon.operator import MAX_CLIENTS
+    from retinject.rt.daemon.operator import MAX_CLIENTS
 
     p = daemon.srv.path
     stop = threading.Event()
@@ -241,7 +241,7 @@ def test_connection_churn_does_not_lock_out_estop(daemon):
 def test_client_that_never_reads_is_dropped_with_bounded_memory(daemon):
     """Issue 20 item 3: a client sending status requests without reading the replies grew the daemon's memory
     without bound. Its output is bounded; it is dropped once it makes no progress; others are served."""
-    from rt.daemon.operator import MAX_LINE, MAX_OUTPUT, WRITE_TIMEOUT_S
+    from retinject.rt.daemon.operator import MAX_LINE, MAX_OUTPUT, WRITE_TIMEOUT_S
 
     p = daemon.srv.path
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -326,8 +326,8 @@ def test_socket_attacks_against_a_running_insertion(tmp_path):
 
     from retinject.config import load_config
     from retinject.experiments import faults as fx
-    from rt.daemon.daemon import Daemon
-    from rt.daemon.telemetry import read_run
+    from retinject.rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.telemetry import read_run
 
     sock = str(tmp_path / "op.sock")
     cfg = load_config().with_overrides({

@@ -1,10 +1,10 @@
-"""rt.daemon.oplink: operator commands to the controller one at a time, each answered with its verdict."""
+"""retinject.rt.daemon.oplink: operator commands to the controller one at a time, each answered with its verdict."""
 from __future__ import annotations
 
 import numpy as np
 
-from rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE, OPCMD_DTYPE
-from rt.daemon.oplink import CommandItem, CommandLink
+from retinject.rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE, OPCMD_DTYPE
+from retinject.rt.daemon.oplink import CommandItem, CommandLink
 from retinject.vocab.states import Command as C
 from retinject.vocab.states import Reason as R
 from retinject.vocab.states import Refusal

@@ -9,8 +9,8 @@ import uuid
 
 import pytest
 
-from rt.daemon import rtutil
-from rt.daemon.sdnotify import SdNotifier
+from retinject.rt.daemon import rtutil
+from retinject.rt.daemon.sdnotify import SdNotifier
 
 CTX = mp.get_context("fork")
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from retinject.vocab.clock import MonotonicClock, SimClock
-from rt.daemon.scheduler import FixedRateScheduler, percentiles_us
+from retinject.rt.daemon.scheduler import FixedRateScheduler, percentiles_us
 
 P = 2_000_000  # 2 ms
 

@@ -9,7 +9,7 @@ import uuid
 import numpy as np
 import pytest
 
-from rt.daemon.shm import Ring, SeqlockSlot, ShmError
+from retinject.rt.daemon.shm import Ring, SeqlockSlot, ShmError
 from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate
 
 BIG = np.dtype([("k", np.int64), ("a", np.float64, (1024,)), ("z", np.int64)])

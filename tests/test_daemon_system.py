@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from retinject.config import load_config
-from rt.daemon.telemetry import read_run
+from retinject.rt.daemon.telemetry import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
@@ -32,7 +32,7 @@ def _cfg(tmp_path, **ov):
 
 
 def test_whole_insertion_end_to_end(tmp_path):
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     cfg = _cfg(tmp_path)
     s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()
@@ -58,7 +58,7 @@ def test_whole_insertion_end_to_end(tmp_path):
 
 
 def _wait_state(sock, want, timeout=180.0):
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     t_end = time.monotonic() + timeout
     last = None
@@ -108,7 +108,7 @@ def test_sigterm_mid_insertion_is_a_controlled_stop(tmp_path):
 
 
 def test_operator_commands_and_second_daemon(tmp_path):
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     p, sock = _spawn(tmp_path, "--set", "control.auto_start=false")
     try:
@@ -160,8 +160,8 @@ def test_operator_commands_and_second_daemon(tmp_path):
 def test_replay_source_runs_the_chain_on_a_recording_and_stops_when_it_ends(tmp_path):
     """daemon.oct_source = replay: perception and control on recorded B5-scans; the end of the recording
     is a scanner that stops sending: the estimate goes stale and the controller stops the needle."""
-    from drivers.oct.recording import RecordingReader
-    from rt.daemon.daemon import Daemon
+    from retinject.drivers.oct.recording import RecordingReader
+    from retinject.rt.daemon.daemon import Daemon
 
     rec = tmp_path / "rec"
     r = subprocess.run([sys.executable, "-m", "retinject.cli", "simulate", "--out", str(rec), "--frames", "12", "--seed", "2"],
@@ -222,7 +222,7 @@ def test_children_stop_and_exit_when_the_daemon_is_killed(tmp_path):
 def test_max_duration_is_a_controlled_stop_with_its_own_reason(tmp_path):
     """Issue 20 item 12: the time limit used to end as FAULT (OPERATOR_STOP) with a WATCHDOG fault event;
     nothing failed, so it ends STOPPED (MAX_DURATION), with no faults."""
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     cfg = _cfg(tmp_path, **{"daemon.max_duration_s": 2.0, "sim.frame_period_ms": 300.0})
     s = Daemon(cfg, run_dir=str(tmp_path), progress=False, quiet=True).run()

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from rt.daemon.shm import Ring
-from rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, RingDrain,
+from retinject.rt.daemon.shm import Ring
+from retinject.rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, RingDrain,
                                  TelemetryError, TelemetryWriter, read_run, schema_for)
 
 CTX = mp.get_context("fork")

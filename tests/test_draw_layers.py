@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tools.docs import draw_layers as dl
+from retinject.tools.docs import draw_layers as dl
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -11,11 +11,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_graph_has_every_layer_and_points_down_mostly():
     nodes, edges = dl.graph(ROOT)
     assert {dl.layer(n) for n in nodes} == {"vocab", "config", "drivers", "rt", "top"}
-    # (graph names are the folders' short names: rt.daemon, also once installed as retinject.rt.daemon)
-    want = {dl.short(n) for n in ("retinject.vocab", "retinject.config", "rt.daemon", "drivers.can", "retinject.commands")}
+    # (graph names are the folders' short names: retinject.rt.daemon, also once installed as retinject.rt.daemon)
+    want = {dl.short(n) for n in ("retinject.vocab", "retinject.config", "retinject.rt.daemon", "retinject.drivers.can", "retinject.commands")}
     assert want <= nodes
-    assert (dl.short("rt.daemon"), dl.short("drivers.can")) in edges and dl.kind("rt.daemon", "drivers.can") == "entry"
-    assert dl.kind("drivers.can", "rt.kinematics") == "breaks" and dl.kind("rt.control", "retinject.vocab") == "ok"
+    assert (dl.short("retinject.rt.daemon"), dl.short("retinject.drivers.can")) in edges and dl.kind("retinject.rt.daemon", "retinject.drivers.can") == "entry"
+    assert dl.kind("retinject.drivers.can", "retinject.rt.kinematics") == "breaks" and dl.kind("retinject.rt.control", "retinject.vocab") == "ok"
     ok = sum(1 for e in edges if dl.kind(*e) == "ok")
     assert ok > len(edges) // 2
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.can.cia402_master import Cia402Master
+from retinject.drivers.can.cia402_master import Cia402Master
 from retinject.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,7 +115,7 @@ def test_a_daemon_refused_on_a_busy_bus_leaves_no_telemetry_and_no_summary(tmp_p
     """Issue 20 item 13: the refusal printed a UserError plus a whole summary and left an MCAP."""
     import can
 
-    from drivers.can.testbus import UdsBus
+    from retinject.drivers.can.testbus import UdsBus
 
     bus = UdsBus("adm3")
     stop = threading.Event()

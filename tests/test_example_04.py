@@ -33,7 +33,7 @@ def _example():
 
 
 def test_example_04_source_refuses_bad_files_with_one_line(tmp_path):
-    from drivers.oct.sources import OctSourceError
+    from retinject.drivers.oct.sources import OctSourceError
     from retinject.config import load_config
 
     NpySource = _example().NpySource

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from retinject.experiments import chaos
-from rt.daemon.faults import ALL_KINDS, LOCKSTEP_KINDS, OPERATOR_KINDS, PUMP_KINDS
+from retinject.rt.daemon.faults import ALL_KINDS, LOCKSTEP_KINDS, OPERATOR_KINDS, PUMP_KINDS
 from retinject.vocab.states import Reason, State
 
 ROOT = Path(__file__).resolve().parents[1]

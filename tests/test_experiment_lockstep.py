@@ -16,7 +16,7 @@ from retinject.experiments.lockstep import (
 )
 from retinject.harness import CanRobot
 from retinject.vocab.estimate import empty_estimate
-from rt.kinematics import Kinematics
+from retinject.rt.kinematics import Kinematics
 
 # a short insertion: small injection volume and hold, so a whole trial takes a few simulated seconds
 SHORT = {"pump.volume_ul": 5.0, "control.hold_s": 0.5}

@@ -13,7 +13,7 @@ SHIPPED_CKPT = ROOT / "models" / "onnx" / "segmenter.pt"
 
 def random_checkpoint(path):
     """A checkpoint in the trainer's format with random weights and non-trivial BatchNorm statistics."""
-    from tools.train.model import DEFAULT_ARCH, SegNet
+    from retinject.tools.train.model import DEFAULT_ARCH, SegNet
 
     torch.manual_seed(3)
     core = SegNet(DEFAULT_ARCH).core
@@ -32,7 +32,7 @@ def random_checkpoint(path):
 
 
 def test_export_random_checkpoint_parity_and_metadata(tmp_path, capsys):
-    from tools.export.export import main
+    from retinject.tools.export.export import main
 
     ck = random_checkpoint(tmp_path / "c.pt")
     out = tmp_path / "m" / "seg.onnx"
@@ -53,7 +53,7 @@ def test_export_random_checkpoint_parity_and_metadata(tmp_path, capsys):
     m = onnx.load(str(out))
     assert not [n for n in m.graph.node if n.op_type == "BatchNormalization"]  # folded
     assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17
-    from rt.segmenter import Segmenter
+    from retinject.rt.segmenter import Segmenter
 
     assert Segmenter(out).label_shape == (5, 256, 250)
 
@@ -61,9 +61,9 @@ def test_export_random_checkpoint_parity_and_metadata(tmp_path, capsys):
 @pytest.mark.skipif(not SHIPPED_CKPT.is_file(), reason="no shipped checkpoint")
 def test_shipped_checkpoint_reexports_to_the_shipped_model(tmp_path, capsys):
     """Re-export the shipped checkpoint: parity >= 99.9 % on validation frames, same labels as the shipped ONNX."""
-    from rt.segmenter import Segmenter
-    from tools.export.export import main, sim_frames
-    from tools.train.train import VAL_SEED
+    from retinject.rt.segmenter import Segmenter
+    from retinject.tools.export.export import main, sim_frames
+    from retinject.tools.train.train import VAL_SEED
 
     out = tmp_path / "seg.onnx"
     assert main([str(SHIPPED_CKPT), "--out", str(out), "--val-frames", "3"]) == 0
@@ -76,7 +76,7 @@ def test_shipped_checkpoint_reexports_to_the_shipped_model(tmp_path, capsys):
 
 
 def test_export_errors(tmp_path, capsys):
-    from tools.export.export import main
+    from retinject.tools.export.export import main
 
     assert main([str(tmp_path / "none.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err

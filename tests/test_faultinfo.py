@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.can.cia402 import abort_description, axis_name, drive_fact, emcy_text, sdo_abort_text
-from drivers.can.drive_sim import DriveSimRunner, SimDrive
-from drivers.can.localbus import LocalBus
-from rt.daemon import faultinfo
-from rt.daemon.channels import FAULT_DTYPE
+from retinject.drivers.can.cia402 import abort_description, axis_name, drive_fact, emcy_text, sdo_abort_text
+from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
+from retinject.drivers.can.localbus import LocalBus
+from retinject.rt.daemon import faultinfo
+from retinject.rt.daemon.channels import FAULT_DTYPE
 
 
 @pytest.mark.parametrize("code, words", [(0x8700, "SYNC"), (0x8130, "heartbeat"), (0x8611, "following error"),
@@ -20,7 +20,7 @@ def test_every_emcy_code_has_a_meaning_specific_or_its_class(code, words):
 
 
 def test_sdo_abort_texts_come_from_one_table_and_unknown_codes_say_so():
-    from drivers.can import sdo_client
+    from retinject.drivers.can import sdo_client
 
     assert sdo_abort_text(0x06020000) == "Object does not exist"
     assert abort_description(0x06090011) == "SDO abort 0x06090011 (Subindex does not exist)"
@@ -58,7 +58,7 @@ def test_fault_facts_and_message_for_a_drive_fault_and_a_controller_fault():
 
 def test_master_describes_an_injected_emcy_with_node_axis_and_meaning():
     """Lockstep: a drive raises a fault with EMCY 0x8611; the master's feedback names node, axis, code, meaning."""
-    from drivers.can.cia402_master import Cia402Master
+    from retinject.drivers.can.cia402_master import Cia402Master
     from retinject.config import load_config
     from retinject.vocab.clock import SimClock
 

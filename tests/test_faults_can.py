@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.can.cia402_master import Cia402Master, Cia402StartupError
+from retinject.drivers.can.cia402_master import Cia402Master, Cia402StartupError
 from retinject.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]

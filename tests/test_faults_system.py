@@ -44,7 +44,7 @@ def test_every_scenario_is_in_the_docs_table():
 
 
 def test_every_fault_kind_has_a_scenario():
-    from rt.daemon.faults import ALL_KINDS
+    from retinject.rt.daemon.faults import ALL_KINDS
 
     used = {f["kind"] for sc in SCENARIOS.values() for f in sc.plan}
     assert ALL_KINDS <= used, f"fault kinds without a whole-system scenario: {sorted(ALL_KINDS - used)}"
@@ -69,8 +69,8 @@ def test_enospc_is_judged_from_what_survives_the_full_disk(tmp_path):
     import numpy as np
 
     from retinject.experiments.faults import analyse
-    from rt.daemon.channels import CYCLE_RECORD
-    from rt.daemon.telemetry import TelemetryWriter
+    from retinject.rt.daemon.channels import CYCLE_RECORD
+    from retinject.rt.daemon.telemetry import TelemetryWriter
     from retinject.vocab.states import State
 
     path = tmp_path / "run.mcap"

@@ -21,7 +21,7 @@ _T = itertools.count(20)  # frame slots of the shared world (time never goes bac
 
 @pytest.fixture(scope="module")
 def setup():
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
 
     cfg = load_config()
@@ -42,7 +42,7 @@ def setup():
 
 def _perceive(cfg, img):
     from retinject.vocab.clock import MonotonicClock
-    from rt.perception import Perception
+    from retinject.rt.perception import Perception
 
     p = _perceive.p = getattr(_perceive, "p", None) or Perception(cfg)
     p.reset()
@@ -52,7 +52,7 @@ def _perceive(cfg, img):
 
 
 def _faults(w, kind, **kw):
-    from rt.daemon.faults import WorldFaults
+    from retinject.rt.daemon.faults import WorldFaults
 
     wf = WorldFaults([{"kind": kind, **kw}], None, w.tissue, world=w)
     wf._apply({"kind": kind, **kw}, 0)
@@ -92,7 +92,7 @@ def test_blank_and_saturated_frames_are_bad_input(setup, kind):
 
 
 def test_corruption_lasts_the_given_number_of_frames_and_late_frames_are_held():
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
 
     w = SimWorld(load_config())
@@ -106,7 +106,7 @@ def test_corruption_lasts_the_given_number_of_frames_and_late_frames_are_held():
 
 
 def test_eye_jump_moves_the_whole_retina_in_the_truth():
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
 
     w = SimWorld(load_config())

@@ -1,5 +1,5 @@
-"""Fuzzing CAN frames into the CiA 402 master (``drivers.can.cia402_master.Cia402Master.cycle``) and into the
-simulated drive (``drivers.can.drive_sim.SimDrive.handle``).
+"""Fuzzing CAN frames into the CiA 402 master (``retinject.drivers.can.cia402_master.Cia402Master.cycle``) and into the
+simulated drive (``retinject.drivers.can.drive_sim.SimDrive.handle``).
 
 Lockstep on python-can's in-process ``virtual`` bus with a simulated clock (deterministic, no threads): the
 master is configured against three simulated drives, then random frames (any COB-ID, our own COB-IDs with
@@ -18,7 +18,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.can.drive_sim import DriveSimRunner, SimDrive
+from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
 from retinject.config import load_config
 from retinject.vocab.clock import SimClock
 from retinject.vocab.states import Reason
@@ -52,7 +52,7 @@ class Lockstep:
         self.runner = DriveSimRunner(can.Bus(interface="virtual", channel=ch), self.drives,
                                      clock=lambda: self.clock.now_ns() * 1e-9)
         self.inject = can.Bus(interface="virtual", channel=ch)
-        from drivers.can.cia402_master import Cia402Master
+        from retinject.drivers.can.cia402_master import Cia402Master
 
         self.master = Cia402Master(self.cfg, bus=can.Bus(interface="virtual", channel=ch), clock=self.clock)
 

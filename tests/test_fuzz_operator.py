@@ -1,4 +1,4 @@
-"""Fuzzing the operator socket (``rt.daemon.operator.OperatorServer``): random bytes, random JSON, valid and
+"""Fuzzing the operator socket (``retinject.rt.daemon.operator.OperatorServer``): random bytes, random JSON, valid and
 invalid commands with random arguments, huge lines, partial lines, several clients at once, clients that
 vanish mid-line. The server is polled in this thread (as in the daemon), clients are non-blocking.
 
@@ -17,7 +17,7 @@ import time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rt.daemon.operator import COMMANDS, MAX_LINE, OperatorServer
+from retinject.rt.daemon.operator import COMMANDS, MAX_LINE, OperatorServer
 
 SETTINGS = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 READ_CHUNK = 65536
@@ -165,7 +165,7 @@ def test_operator_socket_fuzz(payloads, vanish):
 
 
 def test_many_clients_beyond_the_limit_are_evicted_not_fatal():
-    from rt.daemon.operator import MAX_CLIENTS
+    from retinject.rt.daemon.operator import MAX_CLIENTS
 
     h = Harness()
     try:
@@ -184,7 +184,7 @@ def test_many_clients_beyond_the_limit_are_evicted_not_fatal():
 
 
 # ------------------------------------------------------------------------------------------------ framing, nesting
-from rt.daemon.operator import MAX_DEPTH, MAX_OUTPUT, Pending, nesting_depth  # noqa: E402
+from retinject.rt.daemon.operator import MAX_DEPTH, MAX_OUTPUT, Pending, nesting_depth  # noqa: E402
 
 
 def _depth(v) -> int:

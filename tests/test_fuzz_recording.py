@@ -1,4 +1,4 @@
-"""Fuzzing the recorded-scan reader (``drivers.oct.recording.RecordingReader`` and ``ReplaySource``) with
+"""Fuzzing the recorded-scan reader (``retinject.drivers.oct.recording.RecordingReader`` and ``ReplaySource``) with
 random bytes, truncations, byte flips and overwritten runs of a small valid recording.
 
 Property: opening and iterating either yields well-formed frames (uint8 of the recording's shape, labels
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
+from retinject.drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
 from retinject.vocab.scan import ScanGeometry, Spacing
 
 SETTINGS = settings(max_examples=120, deadline=None,
@@ -103,7 +103,7 @@ def test_random_bytes(tmp_path, data, magic):
 @SETTINGS
 @given(cut=st.integers(min_value=0, max_value=10 ** 6))
 def test_replay_source_on_truncated_files(good, tmp_path, cut):
-    from drivers.oct.sources import ReplaySource
+    from retinject.drivers.oct.sources import ReplaySource
 
     p = tmp_path / "t.mcap"
     p.write_bytes(good[: cut % (len(good) + 1)])

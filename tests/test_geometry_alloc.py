@@ -13,8 +13,8 @@ import json, tracemalloc, numpy as np
 from numba.core.runtime import rtsys
 from retinject.config import load_config
 from retinject.vocab.estimate import ESTIMATE_DTYPE
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import synth_case
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import synth_case
 geo = Geometry(None, load_config())
 geo.warmup()
 c = synth_case(seed=3)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from retinject.cli import main
-from rt.geometry.synth import synth_case
+from retinject.rt.geometry.synth import synth_case
 
 REQUIRED = ("needle_found", "tip", "ilm_row", "rpe_row", "relative_depth", "inpainted")
 
@@ -126,7 +126,7 @@ def _write_supervisely(root, ns=5):
 
 
 def test_supervisely_rasterised_labels(tmp_path, capsys):
-    sup = pytest.importorskip("tools.train.supervisely")
+    sup = pytest.importorskip("retinject.tools.train.supervisely")
     tips = _write_supervisely(tmp_path / "sup")
     items = sup.load_supervisely(tmp_path / "sup")
     vol = np.stack([lab for _, _, lab in sorted(items)])

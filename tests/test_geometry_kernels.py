@@ -1,12 +1,12 @@
-"""Each geometry kernel against its slow NumPy reference (rt.geometry.reference)."""
+"""Each geometry kernel against its slow NumPy reference (retinject.rt.geometry.reference)."""
 import numpy as np
 import pytest
 
 from retinject.config import load_config
 from retinject.vocab.estimate import ESTIMATE_DTYPE
-from rt.geometry import inpaint, ransac, reference as R, surfaces, tip
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import synth_case
+from retinject.rt.geometry import inpaint, ransac, reference as R, surfaces, tip
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import synth_case
 from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()

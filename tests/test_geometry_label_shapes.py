@@ -1,7 +1,7 @@
 """The geometry on label volumes with the shapes of real annotations (issue 15): polylines rasterised 3 rows
 thick as the Supervisely loader does, classes 1 needle / 2 ILM / 3 RPE, (5, 1024, 1000), the needle entering
 from the top edge down and to the right at 45 deg. Drawn by hand here (the failure shapes), plus a property
-test over random deep-needle shapes from ``rt.geometry.synth.annotation_case`` and the evaluation command."""
+test over random deep-needle shapes from ``retinject.rt.geometry.synth.annotation_case`` and the evaluation command."""
 import json
 
 import numpy as np
@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from retinject.config import load_config
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_RPE_INPAINTED, F_TIP_EXTENDED, empty_estimate
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import annotation_case, draw_polyline
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import annotation_case, draw_polyline
 from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
@@ -227,7 +227,7 @@ def test_annotation_case_shapes():
 
 
 def test_label_shapes_evaluation_meets_the_targets():
-    from tools.eval.label_shapes import evaluate
+    from retinject.tools.eval.label_shapes import evaluate
 
     res = evaluate(n=16, seed=1000)
     assert res["n"] == 16 and res["targets_met"], res["all"]

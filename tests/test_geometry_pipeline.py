@@ -13,8 +13,8 @@ from retinject.vocab.estimate import (
     F_TIP_ABOVE_ILM,
     empty_estimate,
 )
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import pool_labels, synth_case
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import pool_labels, synth_case
 from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
@@ -156,7 +156,7 @@ def test_flipped_scene_and_outliers(geo):
 
 def test_inpainting_beats_navier_stokes_under_the_shadow(geo):
     pytest.importorskip("cv2")
-    from rt.geometry.reference import ns_inpaint_ref
+    from retinject.rt.geometry.reference import ns_inpaint_ref
 
     mine, ns = [], []
     for seed in range(4):

@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from retinject.config import load_config
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, F_TIP_ABOVE_ILM, empty_estimate
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import synth_case
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import synth_case
 from retinject.vocab.scan import ScanGeometry
 
 CFG = load_config()
@@ -126,8 +126,8 @@ BOUNDS_SCRIPT = r"""
 import json, numpy as np
 from retinject.config import load_config
 from retinject.vocab.estimate import empty_estimate
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import synth_case
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import synth_case
 from retinject.vocab.scan import ScanGeometry
 g = ScanGeometry(5, 128, 96)
 geo = Geometry(g, load_config())
@@ -144,7 +144,7 @@ for seed in range(6):
             rec = empty_estimate()
             geo.run(l2, rec, intensities=img, row_scale=scale, col_scale=scale)
             n += 1
-from rt.geometry.synth import ANNOTATION_KINDS, annotation_case, pool_labels
+from retinject.rt.geometry.synth import ANNOTATION_KINDS, annotation_case, pool_labels
 geo2 = Geometry(g, load_config(None, ["geometry.thin_end_um=60"]))
 for i, kind in enumerate(ANNOTATION_KINDS):  # annotation shapes: extent from other slices, offset slices, hooks
     a = annotation_case(g, seed=i, kind=kind, truncate=True)

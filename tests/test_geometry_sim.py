@@ -7,10 +7,10 @@ import pytest
 
 from retinject.config import load_config
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
-from rt.geometry.pipeline import Geometry
-from rt.geometry.synth import pool_labels
+from retinject.rt.geometry.pipeline import Geometry
+from retinject.rt.geometry.synth import pool_labels
 
-sim_world = pytest.importorskip("drivers.sim.world")
+sim_world = pytest.importorskip("retinject.drivers.sim.world")
 
 
 def _frames(seed, n=24, keep=(3, 9, 13, 17, 20, 23)):

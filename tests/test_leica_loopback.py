@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from drivers.oct.leica import LeicaParams, LeicaSource
-from drivers.oct.sources import FrameStamp, OctSource
-from drivers.sim.leica_scanner import LeicaScannerSim, ScannerFaults
+from retinject.drivers.oct.leica import LeicaParams, LeicaSource
+from retinject.drivers.oct.sources import FrameStamp, OctSource
+from retinject.drivers.sim.leica_scanner import LeicaScannerSim, ScannerFaults
 from retinject.vocab.scan import ScanGeometry, Spacing
 
 GEOM = ScanGeometry(5, 64, 50, Spacing())
@@ -191,7 +191,7 @@ def test_wrong_geometry_is_dropped_with_a_clear_reason(server_factory):
 
 
 def test_config_section_and_registry():
-    from drivers.oct.sources import source_class
+    from retinject.drivers.oct.sources import source_class
     from retinject.config import ConfigError, load_config
 
     assert source_class("leica") is LeicaSource

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.oct.leica import (ACK_RECEIVED, ACK_WAITING, END_PAD, LeicaParams, StreamParser, convert_bscan,
+from retinject.drivers.oct.leica import (ACK_RECEIVED, ACK_WAITING, END_PAD, LeicaParams, StreamParser, convert_bscan,
                                encode_header, encode_message, intensity_lut)
 
 NS, NR, NA = 5, 8, 6  # a tiny geometry for the fuzzing (the layout does not depend on the size)

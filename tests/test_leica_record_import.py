@@ -64,7 +64,7 @@ def test_record_mcap_from_the_simulated_scanner_and_replay_it(tmp_path, scanner)
     assert r.returncode == 0, r.stderr
     assert s["volumes"] == 6 and s["dropped"] == 0 and s["stream"]["connects"] == 1
     assert 30 < s["period_ms"]["median"] < 50  # the scanner's 40 ms
-    from drivers.oct.replay_source import ReplaySource
+    from retinject.drivers.oct.replay_source import ReplaySource
     from retinject.config import load_config
 
     cfg = load_config(None, [x for x in SMALL if x != "--set"] + ["daemon.oct_source=replay", f"daemon.replay_file={out}"])
@@ -129,7 +129,7 @@ def test_import_reference_detects_scale_and_removes_padding(tmp_path, scale, cap
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert s["volumes"] == 3 and s["scale"] == ("0..1" if scale == 1.0 else "0..255")
     assert s["skipped_files"] == ["notes.txt"]
-    from drivers.oct.recording import RecordingReader
+    from retinject.drivers.oct.recording import RecordingReader
 
     rec = RecordingReader(out)
     frames = rec.read_all()

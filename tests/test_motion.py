@@ -10,7 +10,7 @@ import pytest
 from retinject.cli import main
 from retinject.config import load_config
 from retinject.vocab.estimate import MO_LOCK1, MO_LOCK2, MO_READY, MO_REJECTED, MO_VALID, empty_estimate
-from rt.motion import MotionEstimator, predict, sigma2, slice_offsets
+from retinject.rt.motion import MotionEstimator, predict, sigma2, slice_offsets
 
 T = 0.115
 
@@ -66,7 +66,7 @@ def test_breathing_and_heartbeat_converge():
 
 
 def test_slowly_varying_frequency_and_drift_still_tracked():
-    from drivers.sim.eye_motion import EyeMotion, MotionParams
+    from retinject.drivers.sim.eye_motion import EyeMotion, MotionParams
 
     m = EyeMotion(MotionParams(breathing_amp_m=50e-6, breathing_hz=0.25, heartbeat_amp_m=10e-6, heartbeat_hz=1.3,
                                freq_var=0.06, amp_var=0.2, var_period_s=25.0, drift_m_s=1e-6, wander_m=8e-6, seed=3))
@@ -139,7 +139,7 @@ def test_estimator_on_bad_input():
 
 
 def test_eye_motion_model():
-    from drivers.sim.eye_motion import EyeMotion, MotionParams
+    from retinject.drivers.sim.eye_motion import EyeMotion, MotionParams
 
     p = MotionParams(breathing_amp_m=50e-6, breathing_hz=0.25, heartbeat_amp_m=10e-6, jump_rate_hz=0.2,
                      jump_amp_m=15e-6, seed=1)
@@ -160,7 +160,7 @@ def test_eye_motion_model():
 
 
 def test_world_randomize_motion_draws_per_eye():
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
 
     cfg = load_config(overrides=["sim.randomize_motion=true"])
     w0, w1 = SimWorld(cfg, seed=0), SimWorld(cfg, seed=1)

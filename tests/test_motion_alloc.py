@@ -1,4 +1,4 @@
-"""The perception side of the motion estimator (``rt.motion.MotionEstimator.update``: per-slice measurement,
+"""The perception side of the motion estimator (``retinject.rt.motion.MotionEstimator.update``: per-slice measurement,
 Kalman filter, and every few frames the frequency search) allocates nothing after warm-up: the Numba runtime
 (NRT) counters move only by the dispatcher's one argument wrapper per array argument (each kernel call is
 counted through a wrapper around the module's dispatchers), and tracemalloc sees nothing retained and at most
@@ -14,7 +14,7 @@ import json, math, tracemalloc
 import numpy as np
 from numba.core.registry import CPUDispatcher
 from numba.core.runtime import rtsys
-import rt.motion as mo
+import retinject.rt.motion as mo
 from retinject.config import load_config
 from retinject.vocab.estimate import F_NEEDLE_FOUND, MO_LOCK1, MO_LOCK2, empty_estimate
 

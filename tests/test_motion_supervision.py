@@ -17,8 +17,8 @@ import pytest
 
 from retinject.config import ConfigError, load_config
 from retinject.harness import sim_config
-from rt.control.controller import Controller
-from rt.control.following import MotionSupervisor
+from retinject.rt.control.controller import Controller
+from retinject.rt.control.following import MotionSupervisor
 from retinject.vocab.records import PumpState, empty_command, empty_feedback
 from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate
 from retinject.vocab.states import Command, Reason, State

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from retinject.config import load_config
-from rt.daemon.telemetry import read_run
+from retinject.rt.daemon.telemetry import read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,7 +38,7 @@ class CrashingSource(NpySource):
 
 
 def _volumes(path: Path, n: int) -> None:
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
 
     w = SimWorld(load_config(), seed=5)
     T, tip0, a = w.frame_period_ns, w.tip0_xyz_m, w.tissue.angle_rad
@@ -51,8 +51,8 @@ def _volumes(path: Path, n: int) -> None:
 
 
 def test_a_plugin_source_runs_the_daemon_and_its_end_stops_the_needle(tmp_path, monkeypatch):
-    from drivers.oct.sources import available_sources
-    from rt.daemon.daemon import Daemon
+    from retinject.drivers.oct.sources import available_sources
+    from retinject.rt.daemon.daemon import Daemon
 
     plug = tmp_path / "site"
     plug.mkdir()
@@ -79,7 +79,7 @@ def test_a_plugin_source_runs_the_daemon_and_its_end_stops_the_needle(tmp_path, 
 def test_a_plugin_that_raises_mid_insertion_ends_in_a_controlled_stop(tmp_path, monkeypatch):
     """A source that breaks (an exception out of read_into) ends the OCT process with its error; the parent
     stops the insertion (WATCHDOG) and the needle comes to rest with the drives disabled."""
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     plug = tmp_path / "site"
     plug.mkdir()
@@ -101,7 +101,7 @@ def test_a_plugin_that_raises_mid_insertion_ends_in_a_controlled_stop(tmp_path, 
 
 
 def test_an_unknown_plugin_fails_the_start_with_its_name(tmp_path):
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     cfg = load_config().with_overrides({
         "daemon.socket": str(tmp_path / "op.sock"), "can.channel": f"u{os.getpid()}_{tmp_path.name[-8:]}",

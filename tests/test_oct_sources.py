@@ -1,4 +1,4 @@
-"""The ``OctSource`` contract (``drivers.oct.sources``): the registry (built-ins, entry points, bad names and
+"""The ``OctSource`` contract (``retinject.drivers.oct.sources``): the registry (built-ins, entry points, bad names and
 broken plugins), ``read_into`` on the simulator and a recording with an injected clock, drops, bad input."""
 import importlib.metadata as md
 import math
@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from drivers.oct import sources as S
-from drivers.oct.recording import RecordingWriter
-from drivers.sim.world import SimWorld
+from retinject.drivers.oct import sources as S
+from retinject.drivers.oct.recording import RecordingWriter
+from retinject.drivers.sim.world import SimWorld
 from retinject.config import load_config
 from retinject.vocab.clock import SimClock
 from retinject.vocab.scan import ScanError, ScanGeometry
@@ -19,7 +19,7 @@ U45 = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4)])
 
 PLUGIN = '''
 import numpy as np
-from drivers.oct.sources import FrameStamp, OctSource
+from retinject.drivers.oct.sources import FrameStamp, OctSource
 from retinject.vocab.scan import ScanGeometry
 
 class Toy(OctSource):
@@ -70,12 +70,12 @@ def plugin(tmp_path, monkeypatch):
 
 def test_builtins_resolve_without_entry_points(monkeypatch):
     monkeypatch.setattr(md, "entry_points", lambda **kw: md.EntryPoints([]))
-    from drivers.oct.replay_source import ReplaySource
-    from drivers.oct.sim_source import SimOctSource
+    from retinject.drivers.oct.replay_source import ReplaySource
+    from retinject.drivers.oct.sim_source import SimOctSource
 
     assert S.source_class("sim") is SimOctSource and S.source_class("replay") is ReplaySource
     assert S.available_sources() == ["leica", "replay", "sim"]
-    from drivers.oct.leica import LeicaSource
+    from retinject.drivers.oct.leica import LeicaSource
 
     assert S.source_class("leica") is LeicaSource
     assert S.SimOctSource is SimOctSource  # the old import path still works

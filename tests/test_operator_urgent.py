@@ -13,9 +13,9 @@ import time
 
 import pytest
 
-from rt.daemon import operator as op
-from rt.daemon.opclient import connect, send_command
-from rt.daemon.operator import (MAX_CLIENTS, URGENT_IDLE_TIMEOUT_S, URGENT_MAX_CLIENTS, OperatorError,
+from retinject.rt.daemon import operator as op
+from retinject.rt.daemon.opclient import connect, send_command
+from retinject.rt.daemon.operator import (MAX_CLIENTS, URGENT_IDLE_TIMEOUT_S, URGENT_MAX_CLIENTS, OperatorError,
                                 OperatorServer, urgent_path)
 
 #: the fault suite's bound for an e-stop under churn (socket_churn); this test's own client, server and the
@@ -244,7 +244,7 @@ def test_urgent_stop_and_sigusr1_estop_against_a_running_insertion(tmp_path):
     served through the urgent lane (STOPPING at once), then SIGUSR1 (no socket at all) e-stops it."""
     from retinject.config import load_config
     from retinject.experiments import faults as fx
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     sock = str(tmp_path / "op.sock")
     cfg = load_config().with_overrides({

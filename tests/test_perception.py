@@ -1,4 +1,4 @@
-"""rt.perception: one frame -> one estimate, never raising on bad input; temporal plausibility of the RPE."""
+"""retinject.rt.perception: one frame -> one estimate, never raising on bad input; temporal plausibility of the RPE."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,7 +16,7 @@ pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter mo
 
 @pytest.fixture(scope="module")
 def perc():
-    from rt.perception import Perception
+    from retinject.rt.perception import Perception
 
     p = Perception(load_config())
     p.warmup()
@@ -25,7 +25,7 @@ def perc():
 
 @pytest.fixture(scope="module")
 def frame():
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
 
     w = SimWorld(load_config())
     tip0 = w.tip0_xyz_m
@@ -73,7 +73,7 @@ def test_a_segmenter_refusal_is_flagged_never_raised(frame):
     """Whatever the segmenter refuses with ScanError (a check perception's own does not make) becomes a flagged
     estimate, with the segmenter's reason; the motion model coasts."""
     from retinject.vocab.scan import ScanError
-    from rt.perception import Perception
+    from retinject.rt.perception import Perception
 
     class Refusing:
         row_scale = col_scale = 4.0

@@ -5,7 +5,7 @@ import threading
 import pytest
 import serial
 
-from drivers.pump import (PumpError, PumpService, SimPumpDevice, SimPumpSerial, SyringePump, ne_number, open_port)
+from retinject.drivers.pump import (PumpError, PumpService, SimPumpDevice, SimPumpSerial, SyringePump, ne_number, open_port)
 from retinject.vocab.errors import UserError
 from retinject.vocab.records import PumpCmd, PumpState
 

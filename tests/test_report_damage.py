@@ -16,8 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rt.daemon.report import make_report, summarize
-from rt.daemon.telemetry import CYCLE_DTYPE, TOPIC_CYCLE, TelemetryError, TelemetryWriter, read_run
+from retinject.rt.daemon.report import make_report, summarize
+from retinject.rt.daemon.telemetry import CYCLE_DTYPE, TOPIC_CYCLE, TelemetryError, TelemetryWriter, read_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

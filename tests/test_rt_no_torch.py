@@ -3,10 +3,10 @@ import subprocess
 import sys
 
 RT_MODULES = [
-    "rt.perception", "rt.segmenter", "rt.geometry.pipeline", "rt.control.controller", "rt.daemon.daemon",
-    "rt.daemon.control_proc", "rt.daemon.perception_proc", "rt.daemon.oct_proc", "rt.daemon.drives_proc",
-    "drivers.oct.sources", "drivers.oct.sim_source", "drivers.oct.replay_source",
-    "drivers.can.cia402_master", "drivers.can.drive_sim", "drivers.sim.world", "retinject.cli",
+    "retinject.rt.perception", "retinject.rt.segmenter", "retinject.rt.geometry.pipeline", "retinject.rt.control.controller", "retinject.rt.daemon.daemon",
+    "retinject.rt.daemon.control_proc", "retinject.rt.daemon.perception_proc", "retinject.rt.daemon.oct_proc", "retinject.rt.daemon.drives_proc",
+    "retinject.drivers.oct.sources", "retinject.drivers.oct.sim_source", "retinject.drivers.oct.replay_source",
+    "retinject.drivers.can.cia402_master", "retinject.drivers.can.drive_sim", "retinject.drivers.sim.world", "retinject.cli",
     "retinject.commands.run", "retinject.commands.analyze",
 ]
 

@@ -1,11 +1,11 @@
-"""The one score (rt.scoring.InsertionScore): success needs the injection to run to the end, stay inside the
+"""The one score (retinject.rt.scoring.InsertionScore): success needs the injection to run to the end, stay inside the
 retina and within the band, and never reach the RPE; the daemon's summary and the lockstep trials share it."""
 import math
 
 import pytest
 
 from retinject.vocab.states import State as S
-from rt.scoring import BAND_UM, InsertionScore
+from retinject.rt.scoring import BAND_UM, InsertionScore
 
 ILM, RPE = 1.0e-3, 1.45e-3  # m; thickness 450 um
 P = 0.6
@@ -75,7 +75,7 @@ def test_the_daemon_scores_with_the_same_rule():
     """The daemon's outcome: the same score over its truth frames; success needs INJECTED (entering INJECT is not
     enough, as it was), and the band is the configured sim.success_band_um."""
     from retinject.config import load_config
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     truths = [(int(S.INJECT), L + 4e-6, ILM, RPE, P, k) for k in range(5)]
     tl = {"min_rpe_margin_m": 200e-6, "max_rel_depth": 0.62}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from retinject.vocab.scan import ScanError, ScanGeometry
-from rt.segmenter import (STATUS_BLACK, STATUS_OK, STATUS_SATURATED, ModelError, Segmenter, argmax_d2s,
+from retinject.rt.segmenter import (STATUS_BLACK, STATUS_OK, STATUS_SATURATED, ModelError, Segmenter, argmax_d2s,
                           label_first_occurrence, pool_s2d)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +25,7 @@ def seg():
 
 @pytest.fixture(scope="module")
 def frame():
-    from tools.train.data import SimFrames
+    from retinject.tools.train.data import SimFrames
 
     src = SimFrames(GEOM, seed=31)
     img, lab, truth = src.next("inside")
@@ -70,7 +70,7 @@ def test_argmax_d2s_matches_numpy_reference():
 
 
 def test_shipped_model_segments_a_simulated_frame(seg, frame):
-    from tools.train.data import coarse_labels
+    from retinject.tools.train.data import coarse_labels
 
     img, lab, truth = frame
     labels = seg.segment(img)

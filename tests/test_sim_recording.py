@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
-from drivers.oct.sources import ReplaySource, SimOctSource
-from drivers.sim.world import SimWorld
+from retinject.drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
+from retinject.drivers.oct.sources import ReplaySource, SimOctSource
+from retinject.drivers.sim.world import SimWorld
 from retinject.cli import main
 from retinject.config import load_config
 

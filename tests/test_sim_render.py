@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.sim.oct_render import NO_NEEDLE, Appearance, OctRenderer
-from drivers.sim.tissue import EyeParams, Tissue
+from retinject.drivers.sim.oct_render import NO_NEEDLE, Appearance, OctRenderer
+from retinject.drivers.sim.tissue import EyeParams, Tissue
 from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanError, ScanGeometry, validate_volume
 
 G = ScanGeometry()
@@ -205,7 +205,7 @@ def test_weak_shadow_shows_and_labels_the_layers_under_the_needle():
 
 
 def test_speckle_textures_are_heavy_tailed():
-    from drivers.sim.oct_render import texture
+    from retinject.drivers.sim.oct_render import texture
 
     for i in range(3):
         inten = 10 ** (texture(i).astype(float) / 40.0)  # 0.25 dB units -> linear intensity

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.oct_render import NO_NEEDLE, Appearance, OctRenderer, _profile
-from drivers.sim.tissue import EyeParams, Tissue
+from retinject.drivers.sim.oct_render import NO_NEEDLE, Appearance, OctRenderer, _profile
+from retinject.drivers.sim.tissue import EyeParams, Tissue
 from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
 
 G = ScanGeometry()
@@ -101,7 +101,7 @@ def test_deep_needle_with_the_ilm_hooked_onto_the_shaft():
 def test_training_frames_hold_the_real_shapes():
     """Over simulated training frames: deep needles, layers split on both sides of the shadow, layers labelled
     below the needle's end, thin retina under the tip."""
-    from tools.train.data import SimFrames
+    from retinject.tools.train.data import SimFrames
 
     sf = SimFrames(G, 21)
     deep = split = below_end = thin = n = 0

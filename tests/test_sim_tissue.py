@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.tissue import EyeParams, Tissue
+from retinject.drivers.sim.tissue import EyeParams, Tissue
 from retinject.vocab.scan import ScanGeometry
 
 G = ScanGeometry()

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.world import SimWorld
+from retinject.drivers.sim.world import SimWorld
 from retinject.config import ConfigError, load_config
 from retinject.vocab.scan import LABEL_NEEDLE
 
@@ -114,8 +114,8 @@ def test_config_reaches_the_world():
 
 
 def test_random_scene_for_training_is_deterministic_and_varied():
-    from drivers.sim.oct_render import OctRenderer
-    from drivers.sim.world import random_scene
+    from retinject.drivers.sim.oct_render import OctRenderer
+    from retinject.drivers.sim.world import random_scene
     from retinject.vocab.scan import ScanGeometry, validate_volume
 
     g = ScanGeometry()

@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 
 
 def _args(tmp_path, **kw):
-    from tools.train.train import build_parser
+    from retinject.tools.train.train import build_parser
 
     a = build_parser().parse_args(["--out", str(tmp_path / "run")])
     a.steps, a.train_frames, a.val_frames, a.batch, a.eval_every, a.crop_cols = 4, 1, 1, 2, 2, 8
@@ -19,7 +19,7 @@ def _args(tmp_path, **kw):
 
 
 def test_training_smoke_run_writes_checkpoints_and_metrics(tmp_path):
-    from tools.train.train import train
+    from retinject.tools.train.train import train
 
     res = train(_args(tmp_path))
     out = tmp_path / "run"
@@ -37,7 +37,7 @@ def test_training_smoke_run_writes_checkpoints_and_metrics(tmp_path):
 
 def test_training_with_a_supervisely_set(tmp_path):
     from test_train_supervisely import write_dataset
-    from tools.train.train import train
+    from retinject.tools.train.train import train
 
     root = write_dataset(tmp_path / "sup", n=1)
     train(_args(tmp_path, supervisely=str(root), supervisely_weight=1.0, steps=2, needle_weight=4.0))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tools.train.supervisely import (SuperviselyError, annotation_to_labels, load_supervisely, load_supervisely_set,
+from retinject.tools.train.supervisely import (SuperviselyError, annotation_to_labels, load_supervisely, load_supervisely_set,
                                      rasterize_polyline)
 
 H, W = 1024, 1000

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("websockets")
 
-from rt.daemon.operator import OperatorServer  # noqa: E402
+from retinject.rt.daemon.operator import OperatorServer  # noqa: E402
 from retinject.view.console import QUEUE, ConsoleServer  # noqa: E402
 
 TOKEN = "console-test-token-123"

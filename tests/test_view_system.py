@@ -24,7 +24,7 @@ import pytest
 pytest.importorskip("websockets")
 pytest.importorskip("foxglove")
 
-from rt.daemon.opclient import send_command  # noqa: E402
+from retinject.rt.daemon.opclient import send_command  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "onnx" / "segmenter.onnx"
@@ -290,7 +290,7 @@ def _page_sees_frames_and_plot(drv) -> None:
 def test_console_in_a_browser_read_only_then_start_and_estop(tmp_path):
     """CI: the page updates; without the token Start is refused; with it Start moves the needle and E-stop stops
     the drives within the bound."""
-    from rt.daemon.telemetry import read_run
+    from retinject.rt.daemon.telemetry import read_run
 
     drv = None
     run = _Run(tmp_path, "--set", "control.auto_start=false")

@@ -123,7 +123,7 @@ def test_jpeg_encoding():
 
 # ------------------------------------------------------------------ partial seqlock read
 def test_read_with_takes_a_consistent_slice():
-    from rt.daemon.shm import SeqlockSlot
+    from retinject.rt.daemon.shm import SeqlockSlot
 
     dt = np.dtype([("frame_seq", np.int64), ("image", np.uint8, (5, 64, 50))], align=True)
     s = SeqlockSlot(dt, name=None, create=True)
@@ -152,7 +152,7 @@ def test_view_configuration_checks():
 
 
 def test_protocol_commands_are_the_operator_sockets():
-    from rt.daemon.operator import COMMANDS
+    from retinject.rt.daemon.operator import COMMANDS
 
     assert set(protocol.COMMANDS) <= set(COMMANDS) and "status" not in protocol.COMMANDS
     assert set(protocol.URGENT) == {"stop", "estop"} and math.isclose(protocol.P_RANGE[0], 0.05)

@@ -1,13 +1,13 @@
 """What one cycle of the CiA 402 master learned: ``CanFeedback`` (views of the cycle kernel's preallocated
-state, ``drivers.can.cycle_kernel``) and the master's ``Lifecycle`` (ros2_control style)."""
+state, ``retinject.drivers.can.cycle_kernel``) and the master's ``Lifecycle`` (ros2_control style)."""
 from __future__ import annotations
 
 from enum import IntEnum
 
 import numpy as np
 
-from drivers.can import cycle_kernel as K
-from drivers.can.cia402 import drive_fact
+from retinject.drivers.can import cycle_kernel as K
+from retinject.drivers.can.cia402 import drive_fact
 from retinject.vocab.states import Reason
 
 
@@ -21,7 +21,7 @@ class Lifecycle(IntEnum):
 
 class CanFeedback:
     """What one cycle learned (index = axis, in ``can.nodes`` order); every array is a view of the cycle kernel's
-    preallocated state (``drivers.can.cycle_kernel``), so nothing is copied per cycle.
+    preallocated state (``retinject.drivers.can.cycle_kernel``), so nothing is copied per cycle.
 
     Arrays: ``pos_m`` (m), ``vel_m_s`` (m/s), ``pos_counts``, ``vel_counts`` (counts, counts/s), ``statusword``,
     ``state`` (``DS402``), ``nmt`` (last heartbeat state), ``fresh`` (cycles since the axis's last TPDO1),

@@ -1,6 +1,6 @@
 """The CANopen vocabulary (CiA 301 communication, CiA 402 drive profile) shared by the master
-(``drivers.can.cia402_master``), its cycle kernel (``drivers.can.cycle_kernel``) and the simulated drive
-(``drivers.can.drive_sim``): every constant and every table is defined here once.
+(``retinject.drivers.can.cia402_master``), its cycle kernel (``retinject.drivers.can.cycle_kernel``) and the simulated drive
+(``retinject.drivers.can.drive_sim``): every constant and every table is defined here once.
 
 - CiA 402 power states ``DS402``, their statusword patterns ``SW_PATTERN`` and ``state_of_statusword(sw)``;
   statusword bits ``SW_*``; controlword commands ``CW_*`` and bits; mode ``MODE_CSV``.
@@ -134,7 +134,7 @@ EMCY_POSITION_LIMIT = 0x8612
 EMCY_SYNC_LOST = 0x8700
 
 #: EMCY error codes (CiA 301 sec. 7.2.7.1 table 21, CiA 402 / IEC 61800-7-201 annex) with their meaning;
-#: the simulated drives (``drivers.can.drive_sim``) send 0x8130, 0x8140, 0x8210, 0x8400, 0x8611, 0x8612, 0x8700.
+#: the simulated drives (``retinject.drivers.can.drive_sim``) send 0x8130, 0x8140, 0x8210, 0x8400, 0x8611, 0x8612, 0x8700.
 EMCY_CODES: dict[int, str] = {
     0x0000: "error reset or no error",
     0x1000: "generic error",

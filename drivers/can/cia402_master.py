@@ -1,7 +1,7 @@
 """CiA 402 master for the robot axes: start-up over SDO/NMT, then a cyclic CSV exchange of plain CAN frames.
 
 ``Cia402Master(cfg, bus=None, clock=None)`` (``cfg``: a configuration, or its ``CanMasterParams`` record,
-``drivers.can.master_params``): the bus comes from ``cfg.can`` (``interface``, ``channel``, ``bitrate``) through
+``retinject.drivers.can.master_params``): the bus comes from ``cfg.can`` (``interface``, ``channel``, ``bitrate``) through
 python-can, so a SocketCAN/PEAK/Kvaser adapter, ``virtual`` or the test bus ``retinject_uds`` need no code
 change; or pass an open ``can.BusABC``. Lifecycle (ros2_control style):
 
@@ -14,10 +14,10 @@ change; or pass an open ``can.BusABC``. Lifecycle (ros2_control style):
   if the process is SIGKILLed the drives stop themselves: their heartbeat consumer / SYNC watchdog fires).
 
 ``configure(pump=None)`` (outside the real-time loop): NMT reset communication, wait for every boot-up, set up
-every drive over SDO (``drivers.can.cia402_startup``: device type, identity, CSV support, PDO mapping,
+every drive over SDO (``retinject.drivers.can.cia402_startup``: device type, identity, CSV support, PDO mapping,
 heartbeats, SYNC period, quick-stop and abort-connection options, mode 9, fault reset when a drive starts in
 FAULT, the 402 walk to OPERATION ENABLED), NMT start. All nodes advance in parallel through one small SDO client
-(``drivers.can.sdo_client``: no threads, no canopen notifier), so 3 drives are up in well under a second. Every failure raises
+(``retinject.drivers.can.sdo_client``: no threads, no canopen notifier), so 3 drives are up in well under a second. Every failure raises
 ``Cia402StartupError`` naming the node, the object and what the drive answered. In a lockstep run, give
 ``pump`` (called while waiting for answers, e.g. ``lambda: runner.poll_once(clock.now_s())``) and a simulated
 ``clock``.
@@ -26,10 +26,10 @@ FAULT, the 402 walk to OPERATION ENABLED), NMT start. All nodes advance in paral
 received frames without blocking (TPDOs, EMCY, heartbeats, error frames), updates the feedback, checks limits,
 then sends one RPDO per axis (preallocated messages, data rewritten in place) and the SYNC (so the set-points act
 at this SYNC; the TPDOs answering it are read by the next cycle: feedback is one period old), plus the master
-heartbeat. The work is one Numba kernel (``drivers.can.cycle_kernel``) over preallocated state; on a bus that
-offers a record port (``drivers.can.record_port``; the test bus ``retinject_uds`` does) it also reads and writes
+heartbeat. The work is one Numba kernel (``retinject.drivers.can.cycle_kernel``) over preallocated state; on a bus that
+offers a record port (``retinject.drivers.can.record_port``; the test bus ``retinject_uds`` does) it also reads and writes
 the sockets itself (no python-can ``Message`` objects, one ``send`` per peer); on any other python-can bus Python
-feeds it the received messages and sends the preallocated ones (``drivers.can.cycle_io``). It never raises: faults are facts in the feedback
+feeds it the received messages and sends the preallocated ones (``retinject.drivers.can.cycle_io``). It never raises: faults are facts in the feedback
 (``reason`` a ``retinject.vocab.states.Reason``, ``fault_node``,
 ``fault_code``), latched until ``recover()``. Facts: drive left OPERATION ENABLED (DRIVE_FAULT, code = statusword,
 or the NMT state if the heartbeat says not operational), EMCY (DRIVE_EMCY, code), heartbeat lost
@@ -58,17 +58,17 @@ import time
 import can
 import numpy as np
 
-from drivers.can import cycle_kernel as K
-from drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
-from drivers.can.can_feedback import CanFeedback, Lifecycle
-from drivers.can.cia402 import (COB_EMCY, COB_HEARTBEAT, COB_NMT, COB_SDO_TX, COB_SYNC, COB_TPDO1, COB_TPDO2,
+from retinject.drivers.can import cycle_kernel as K
+from retinject.drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
+from retinject.drivers.can.can_feedback import CanFeedback, Lifecycle
+from retinject.drivers.can.cia402 import (COB_EMCY, COB_HEARTBEAT, COB_NMT, COB_SDO_TX, COB_SYNC, COB_TPDO1, COB_TPDO2,
                                 CW_QUICK_STOP, DS402, NMT_CMD_PREOP, NMT_CMD_RESET_COMM, NMT_CMD_START,
                                 NMT_OPERATIONAL, emcy_text, state_of_statusword)
-from drivers.can.cia402_startup import TPDO2_EVENT_MS, DriveJobs
-from drivers.can.cycle_io import MessageIO, PortIO, init_records
-from drivers.can.master_params import CanMasterParams
-from drivers.can.record_port import record_port
-from drivers.can.sdo_client import Cia402StartupError, run_jobs
+from retinject.drivers.can.cia402_startup import TPDO2_EVENT_MS, DriveJobs
+from retinject.drivers.can.cycle_io import MessageIO, PortIO, init_records
+from retinject.drivers.can.master_params import CanMasterParams
+from retinject.drivers.can.record_port import record_port
+from retinject.drivers.can.sdo_client import Cia402StartupError, run_jobs
 from retinject.vocab.errors import ConfigError
 from retinject.vocab.states import Reason
 
@@ -285,7 +285,7 @@ class Cia402Master:
             self._st[i] = int(state_of_statusword(sw))
 
     def _run_jobs(self, jobs: dict, what: str, timeout: float | None = None, isolate: bool = False) -> dict:
-        """Run one start-up / shutdown job per node (``drivers.can.sdo_client.run_jobs``) on this bus."""
+        """Run one start-up / shutdown job per node (``retinject.drivers.can.sdo_client.run_jobs``) on this bus."""
         timeout = self.params.startup_timeout_s if timeout is None else timeout
         return run_jobs(jobs, what, timeout, send=self._send, recv=self._recv_wait, now_s=self._now_s,
                         other=self._note_startup_frame, isolate=isolate)
@@ -476,7 +476,7 @@ class Cia402Master:
     def cycle(self, axis_vel_m_s, now_ns: int | None = None) -> CanFeedback:
         """One control period: read feedback, check, send set-points + SYNC. Never raises for faults.
         ``axis_vel_m_s``: (n_axes,) axis velocities in m/s (ignored unless ACTIVE); ``now_ns``: the loop's clock.
-        The work is ``drivers.can.cycle_kernel.run_cycle``; on a record port (the test bus) it also does the I/O."""
+        The work is ``retinject.drivers.can.cycle_kernel.run_cycle``; on a record port (the test bus) it also does the I/O."""
         fb = self.fb
         if not self._configured:
             fb.ok = False

@@ -1,5 +1,5 @@
 """CiA 402 start-up and shutdown of one drive, over SDO: the jobs the master runs for every node in parallel
-(``drivers.can.sdo_client.run_jobs``).
+(``retinject.drivers.can.sdo_client.run_jobs``).
 
 - ``setup_node(nid)``: device type 0x1000 (profile 402), identity 0x1018 (``vendor_id`` / ``product_code`` when
   set), CSV support 0x6502, the PDO mapping (RPDO1 = controlword + target velocity, synchronous; TPDO1 =
@@ -19,12 +19,12 @@ from __future__ import annotations
 import logging
 from typing import Callable
 
-from drivers.can.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
+from retinject.drivers.can.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
                                 CW_SWITCH_ON, DS402, MODE_CSV, SUPPORTS_CSV, state_of_statusword)
-from drivers.can.master_params import CanMasterParams
-from drivers.can.sdo_client import Cia402StartupError, sdo_read, sdo_write
+from retinject.drivers.can.master_params import CanMasterParams
+from retinject.drivers.can.sdo_client import Cia402StartupError, sdo_read, sdo_write
 
-log = logging.getLogger("drivers.can.cia402_master")
+log = logging.getLogger("retinject.drivers.can.cia402_master")
 
 TPDO2_EVENT_MS = 100  # statusword TPDO event timer (it is also sent on every change)
 

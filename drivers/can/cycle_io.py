@@ -1,10 +1,10 @@
-"""The two feeders of the cycle kernel (``drivers.can.cycle_kernel``): how its wire records meet a bus.
+"""The two feeders of the cycle kernel (``retinject.drivers.can.cycle_kernel``): how its wire records meet a bus.
 
 - ``MessageIO``: any python-can bus. ``feed()`` drains the received ``Message`` objects (non-blocking) into the
   kernel's receive region; ``send()`` copies the kernel's set-points into preallocated messages (RPDOs, SYNC,
   master heartbeat, response probes; data rewritten in place) and sends them (``send_many`` where the bus offers
   it). Also the messages ``Cia402Master.quick_stop`` sends.
-- ``PortIO``: a bus's optional ``RecordPort`` (``drivers.can.record_port``; the test bus has one). ``ready()``
+- ``PortIO``: a bus's optional ``RecordPort`` (``retinject.drivers.can.record_port``; the test bus has one). ``ready()``
   says whether the kernel may do this cycle's I/O itself (and loads the port's fds into the kernel state when
   they changed); ``events(ev)`` hands what the kernel found (end of file, failed sends, injected bus states,
   dropped frames, a participant waiting to join) back to the port, outside the hot path.
@@ -20,10 +20,10 @@ from typing import Callable
 import can
 import numpy as np
 
-from drivers.can import cycle_kernel as K
-from drivers.can.cia402 import COB_HEARTBEAT, COB_RPDO1, COB_SDO_RX, COB_SYNC, NMT_OPERATIONAL
-from drivers.can.record_port import RecordPort
-from drivers.can.wire import F_ERR, F_EXT, F_RTR, KIND_FRAME, RECORD
+from retinject.drivers.can import cycle_kernel as K
+from retinject.drivers.can.cia402 import COB_HEARTBEAT, COB_RPDO1, COB_SDO_RX, COB_SYNC, NMT_OPERATIONAL
+from retinject.drivers.can.record_port import RecordPort
+from retinject.drivers.can.wire import F_ERR, F_EXT, F_RTR, KIND_FRAME, RECORD
 from retinject.vocab.states import Reason
 
 _CAN_ERROR = Reason.CAN_ERROR

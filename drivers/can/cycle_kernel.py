@@ -19,15 +19,15 @@ for every empty socket, cost several times as much per cycle (most of it cold-ca
 for the python-can path).
 
 Two feeders, one logic:
-- raw port (a bus's ``drivers.can.record_port.RecordPort``, e.g. the ``retinject_uds`` test bus): the kernel
+- raw port (a bus's ``retinject.drivers.can.record_port.RecordPort``, e.g. the ``retinject_uds`` test bus): the kernel
   reads the peers' sockets itself into the receive region and sends the transmit region to every peer (one
   ``send`` per peer). Membership changes, injected bus states and end-of-file are reported back as events that
-  ``drivers.can.cycle_io.PortIO`` hands to the port outside the hot path.
-- any other python-can bus (SocketCAN, PEAK, Kvaser, ``virtual``): ``drivers.can.cycle_io.MessageIO`` packs the
+  ``retinject.drivers.can.cycle_io.PortIO`` hands to the port outside the hot path.
+- any other python-can bus (SocketCAN, PEAK, Kvaser, ``virtual``): ``retinject.drivers.can.cycle_io.MessageIO`` packs the
   received ``Message`` objects into the same records, the kernel runs without I/O, then copies the set-points
   into the preallocated messages and sends them.
 
-Records: the 80-byte wire records of ``drivers.can.wire`` (kind, flags, dlc, state, arbitration id, timestamp,
+Records: the 80-byte wire records of ``retinject.drivers.can.wire`` (kind, flags, dlc, state, arbitration id, timestamp,
 data); kind 0 = frame, 1 = bus state injection. All memory is preallocated by the master:
 - ``buf`` (uint8): receive region ``[0, rx_cap + RX_CHUNK)``, transmit region at ``tx0`` (one record per axis,
   then SYNC if the master produces it, then the master heartbeat), 8 bytes of ``struct pollfd`` at ``poll0``;
@@ -42,8 +42,8 @@ import numba as nb
 import numpy as np
 from numba.core import types
 
-from drivers.can.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, DS402, NMT_OPERATIONAL, state_of_statusword
-from drivers.can.wire import DATA, F_ERR, F_EXT, F_RTR, KIND_FRAME, KIND_STATE, MAX_BATCH, REC, STATE_BUS_OFF
+from retinject.drivers.can.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, DS402, NMT_OPERATIONAL, state_of_statusword
+from retinject.drivers.can.wire import DATA, F_ERR, F_EXT, F_RTR, KIND_FRAME, KIND_STATE, MAX_BATCH, REC, STATE_BUS_OFF
 from retinject.vocab.states import Reason
 
 RX_CHUNK = MAX_BATCH * REC  # one recv offers room for the largest packet (MAX_BATCH records): never truncated

@@ -1,11 +1,11 @@
-"""Serving simulated drives (``drivers.can.drive_sim.SimDrive``) on a python-can bus.
+"""Serving simulated drives (``retinject.drivers.can.drive_sim.SimDrive``) on a python-can bus.
 
 ``DriveSimRunner(bus, drives)``: ``start()`` a real-time thread (used by ``retinject drive-sim`` in its own
 process), or ``poll_once(now_s)`` for deterministic lockstep runs (no threads, no sleeps: drain the bus, hand
 every frame to every drive, step them, send their frames). ``nodes_in_use(bus, nodes)``: which node ids another
 device already serves on a bus (a simulated drive must never join as a duplicate).
 
-Lockstep with python-can's ``virtual`` interface (or ``drivers.can.localbus.LocalBus``) in one process:
+Lockstep with python-can's ``virtual`` interface (or ``retinject.drivers.can.localbus.LocalBus``) in one process:
 ``master_bus = can.Bus(interface="virtual", channel="x")``, ``runner = DriveSimRunner(can.Bus(interface="virtual",
 channel="x"), drives)``, then per period ``master.cycle(...); runner.poll_once(t)``; pass
 ``pump=lambda: runner.poll_once(clock())`` to ``Cia402Master.configure``. The simulated world reads axis
@@ -21,10 +21,10 @@ from typing import TYPE_CHECKING
 
 import can
 
-from drivers.can.cia402 import COB_SDO_RX, COB_SDO_TX, PRODUCED_BASES
+from retinject.drivers.can.cia402 import COB_SDO_RX, COB_SDO_TX, PRODUCED_BASES
 
 if TYPE_CHECKING:
-    from drivers.can.drive_sim import SimDrive
+    from retinject.drivers.can.drive_sim import SimDrive
 
 
 def nodes_in_use(bus: can.BusABC, nodes, listen_s: float = 0.3, probe_s: float = 0.05) -> dict[int, str]:

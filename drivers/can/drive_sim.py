@@ -11,7 +11,7 @@ What it models (object dictionary from ``retinject_drive.eds``, shipped next to 
   Loss of the master's heartbeat or SYNC: EMCY 0x8130 / 0x8700 and the reaction of 0x6007 (abort connection
   option code: 1 fault, 2 disable voltage, 3 quick stop; default 3), so a drive stops itself when the control
   process dies.
-- SDO server (``drivers.can.sdo_server``): expedited and segmented upload/download, standard abort codes
+- SDO server (``retinject.drivers.can.sdo_server``): expedited and segmented upload/download, standard abort codes
   (0x06020000 no object, 0x06090011 no sub-index, 0x06010002 read only, 0x06090030..32 value range, 0x06070010
   length, 0x06040041/42/43 PDO mapping).
 - 4 RPDOs / 4 TPDOs, configurable by SDO (0x1400/0x1600/0x1800/0x1A00; COB-ID bit 31 = not valid, mapping
@@ -22,7 +22,7 @@ What it models (object dictionary from ``retinject_drive.eds``, shipped next to 
   statusword 0x6041 (on change, event timer 100 ms). Statusword travels on change, not on every SYNC, because
   statusword + position + velocity (10 bytes) do not fit one classic frame and a second synchronous TPDO per
   axis would take the 500 Hz / 1 Mbit/s bus over 50 %.
-- The drive's application, ``drivers.can.sim_axis.SimAxis`` (``drive.axis``): the CiA 402 state machine, CSV
+- The drive's application, ``retinject.drivers.can.sim_axis.SimAxis`` (``drive.axis``): the CiA 402 state machine, CSV
   dynamics with its limits, fault reaction and the axis's faults. Mode 9 (CSV) only (0x6502); 0x6060 = other
   modes is refused (0x06090030). Short RPDO -> EMCY 0x8210 (PDO length error, no fault).
 - Fault injection, as Python calls or by SDO to the simulation-only object 0x2F00 (so any process can inject
@@ -32,7 +32,7 @@ What it models (object dictionary from ``retinject_drive.eds``, shipped next to 
   every command and reports OPERATION ENABLED but its axis does not move: a jammed or decoupled motor, velocity
   and position actual stay where they are; only the master's motion supervision can see it).
 
-``DriveSimRunner(bus, drives)`` (``drivers.can.drive_runner``) serves drives on a python-can bus, in real time or
+``DriveSimRunner(bus, drives)`` (``retinject.drivers.can.drive_runner``) serves drives on a python-can bus, in real time or
 in lockstep (``poll_once(now_s)``); ``drive.position_counts`` (the encoder's reading, as 0x6064 reports it) /
 ``drive.position_m`` (where the motor really is) give the axis positions; they differ only after an injected
 encoder glitch (``jump_position``).
@@ -46,13 +46,13 @@ from pathlib import Path
 
 import can
 
-from drivers.can.cia402 import (ABORT_HIGH, ABORT_LOW, ABORT_NOT_MAPPABLE, ABORT_PARAM_INCOMPATIBLE, ABORT_PDO_LENGTH,
+from retinject.drivers.can.cia402 import (ABORT_HIGH, ABORT_LOW, ABORT_NOT_MAPPABLE, ABORT_PARAM_INCOMPATIBLE, ABORT_PDO_LENGTH,
                                 ABORT_RANGE, COB_HEARTBEAT, COB_SDO_TX, DS402, EMCY_BUS_OFF_RECOVERED, EMCY_HEARTBEAT,
                                 EMCY_PDO_LENGTH, EMCY_SYNC_LOST, MODE_CSV, NMT_BOOT, NMT_CMD_PREOP, NMT_CMD_RESET_COMM,
                                 NMT_CMD_RESET_NODE, NMT_CMD_START, NMT_CMD_STOP, NMT_OPERATIONAL, NMT_PREOP,
                                 NMT_STOPPED)
-from drivers.can.sdo_server import ODVar, SdoServer, load_object_dictionary
-from drivers.can.sim_axis import SimAxis
+from retinject.drivers.can.sdo_server import ODVar, SdoServer, load_object_dictionary
+from retinject.drivers.can.sim_axis import SimAxis
 
 log = logging.getLogger(__name__)
 
@@ -471,7 +471,7 @@ class SimDrive:
         if not cob & 0x80000000:
             self._emit(cob & 0x7FF, struct.pack("<HB5x", code, reg), self.axis.t)
 
-    # ---- internals: SDO server (drivers.can.sdo_server) ----------------------------------------------------
+    # ---- internals: SDO server (retinject.drivers.can.sdo_server) ----------------------------------------------------
     def _sdo_write(self, var: ODVar, val) -> int:
         return self._write_local(var, val, self.axis.t)
 
@@ -496,4 +496,4 @@ class SimDrive:
         return out
 
 
-from drivers.can.drive_runner import DriveSimRunner, nodes_in_use  # noqa: E402,F401  (their home before the split)
+from retinject.drivers.can.drive_runner import DriveSimRunner, nodes_in_use  # noqa: E402,F401  (their home before the split)

@@ -23,7 +23,7 @@ import time
 import can
 from can import BusState, Message
 
-from drivers.can.testbus import rx_message
+from retinject.drivers.can.testbus import rx_message
 
 _CHANNELS: dict[str, list["LocalBus"]] = {}
 

@@ -1,6 +1,6 @@
 """Record port: an optional, zero-copy interface a python-can bus may offer next to ``send``/``recv``.
 
-A bus that carries frames as the fixed wire records of ``drivers.can.wire`` over file descriptors (the test bus
+A bus that carries frames as the fixed wire records of ``retinject.drivers.can.wire`` over file descriptors (the test bus
 ``retinject_uds``: one seqpacket connection per peer) can let a caller do the I/O itself: read the records from
 the receive fds and write them to the send fds with plain system calls, without a python-can ``Message`` per
 frame. The CiA 402 master's cycle kernel does exactly that when the bus offers a port (``record_port(bus)``);
@@ -52,7 +52,7 @@ class RecordPort(ABC):
 
     @abstractmethod
     def apply_state(self, code: int) -> None:
-        """A read found a bus-state record with ``code`` (``drivers.can.wire.STATE_CODE``)."""
+        """A read found a bus-state record with ``code`` (``retinject.drivers.can.wire.STATE_CODE``)."""
 
     @abstractmethod
     def send_records(self, pkt: bytes) -> None:

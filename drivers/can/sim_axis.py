@@ -2,7 +2,7 @@
 machine, its dynamics and limits, and its faults (raised by a limit, injected, or the reaction to a lost master).
 
 ``SimAxis(values, emcy, has_error_register)`` works on the drive's object dictionary values (``values``: the
-dict of ``(index, sub) -> value`` that the protocol part, ``drivers.can.drive_sim.SimDrive``, serves over SDO
+dict of ``(index, sub) -> value`` that the protocol part, ``retinject.drivers.can.drive_sim.SimDrive``, serves over SDO
 and PDOs) and reports EMCY codes through ``emcy(code)``; it knows nothing of CAN frames. Units: counts, counts/s,
 counts/s^2, seconds.
 
@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from drivers.can.cia402 import (CW_BIT_FAULT_RESET, DS402, EMCY_HEARTBEAT, EMCY_NO_ERROR, EMCY_POSITION_LIMIT,
+from retinject.drivers.can.cia402 import (CW_BIT_FAULT_RESET, DS402, EMCY_HEARTBEAT, EMCY_NO_ERROR, EMCY_POSITION_LIMIT,
                                 EMCY_VELOCITY, MODE_CSV, SW_FOLLOWS_COMMAND, SW_INTERNAL_LIMIT, SW_PATTERN,
                                 SW_REMOTE, SW_TARGET_REACHED)
 

@@ -26,12 +26,12 @@ Design (why not datagrams or a broker):
   channel (from any process), ``bus.state = ...`` on one. In ``BusState.ERROR`` (bus-off) ``send`` raises
   ``can.CanOperationError`` and received frames are discarded, as a controller that left the bus would.
 
-Wire format: one fixed 80-byte record per frame (``drivers.can.wire``); kind 0 = CAN frame, kind 1 = state
+Wire format: one fixed 80-byte record per frame (``retinject.drivers.can.wire``); kind 0 = CAN frame, kind 1 = state
 injection. A packet carries one record, or up to ``MAX_BATCH`` records from ``send_many`` (an extension of this
 bus: one system call for all frames of a control cycle; a system call after a sleep is most of the driver's cost
 per cycle, see ``benchmarks/bench_can.py``). Receivers see the frames one by one, in order.
 
-Record port: ``bus.record_port()`` gives a ``drivers.can.record_port.RecordPort`` over this participant's
+Record port: ``bus.record_port()`` gives a ``retinject.drivers.can.record_port.RecordPort`` over this participant's
 sockets, for a caller that reads and writes the wire records itself (the CiA 402 master's cycle kernel: one
 ``recv`` per packet and one ``send`` per peer, no ``Message`` objects).
 """
@@ -48,8 +48,8 @@ from pathlib import Path
 import can
 from can import BusState, CanOperationError, Message
 
-from drivers.can.record_port import RecordPort
-from drivers.can.wire import (CODE_STATE as _CODE_STATE, F_BRS as _F_BRS, F_ERR as _F_ERR, F_ESI as _F_ESI,
+from retinject.drivers.can.record_port import RecordPort
+from retinject.drivers.can.wire import (CODE_STATE as _CODE_STATE, F_BRS as _F_BRS, F_ERR as _F_ERR, F_ESI as _F_ESI,
                               F_EXT as _F_EXT, F_FD as _F_FD, F_RTR as _F_RTR, KIND_FRAME as _KIND_FRAME,
                               KIND_STATE as _KIND_STATE, MAX_BATCH, MAX_DATA, RECORD as _PKT,
                               STATE_CODE as _STATE_CODE)
@@ -441,7 +441,7 @@ class UdsBus(can.BusABC):
         return self._ep.fileno()
 
     def record_port(self) -> "UdsRecordPort":
-        """This participant's sockets as a ``RecordPort`` (see ``drivers.can.record_port``)."""
+        """This participant's sockets as a ``RecordPort`` (see ``retinject.drivers.can.record_port``)."""
         return UdsRecordPort(self)
 
     def shutdown(self) -> None:

@@ -1,8 +1,8 @@
-"""The 80-byte wire record of the test bus ``retinject_uds`` (``drivers.can.testbus``), defined once.
+"""The 80-byte wire record of the test bus ``retinject_uds`` (``retinject.drivers.can.testbus``), defined once.
 
 One record per CAN frame (or bus-state injection); a packet on the bus carries 1..``MAX_BATCH`` records. The
-same records are what the CiA 402 master's cycle kernel (``drivers.can.cycle_kernel``) reads and writes, on the
-test bus's record port (``drivers.can.record_port``) or filled from python-can ``Message`` objects.
+same records are what the CiA 402 master's cycle kernel (``retinject.drivers.can.cycle_kernel``) reads and writes, on the
+test bus's record port (``retinject.drivers.can.record_port``) or filled from python-can ``Message`` objects.
 
 Layout ``RECORD = struct.Struct("<BBBBId64s")`` (little-endian, no padding):
 

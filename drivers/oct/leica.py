@@ -1,6 +1,6 @@
 """The Leica EnFocus B-scan stream (the scanner of the paper's Leica Proveo 8 set-up) as an OCT source.
 
-``drivers.oct.leica_protocol`` holds the protocol (message format, header parsing, B5 assembly, the uint16 ->
+``retinject.drivers.oct.leica_protocol`` holds the protocol (message format, header parsing, B5 assembly, the uint16 ->
 uint8 window, the time stamps) and its parser; this module the TCP side and the source:
 
 * ``LeicaClient`` owns the socket: connect with retries, reconnect with exponential backoff after a refused
@@ -14,15 +14,15 @@ import os
 import socket
 import time
 
-from drivers.oct.leica_protocol import (_SO_TIMESTAMPNS, _TIMESPEC, ACK_RECEIVED, ACK_WAITING, END_PAD, LeicaParams,
+from retinject.drivers.oct.leica_protocol import (_SO_TIMESTAMPNS, _TIMESPEC, ACK_RECEIVED, ACK_WAITING, END_PAD, LeicaParams,
                                         LeicaStats, StreamParser, Volume, convert_bscan, encode_header,
                                         encode_message, intensity_lut, warm_kernels)
-from drivers.oct.sources import FrameStamp, OctSource, OctSourceError
+from retinject.drivers.oct.sources import FrameStamp, OctSource, OctSourceError
 from retinject.vocab.scan import ScanGeometry
 
 log = logging.getLogger("retinject.leica")
 
-#: the protocol's names are re-exported: ``drivers.oct.leica`` is the one module a user of the source imports
+#: the protocol's names are re-exported: ``retinject.drivers.oct.leica`` is the one module a user of the source imports
 __all__ = ["LeicaClient", "LeicaSource", "ACK_RECEIVED", "ACK_WAITING", "END_PAD", "LeicaParams", "LeicaStats",
            "StreamParser", "Volume", "convert_bscan", "encode_header", "encode_message", "intensity_lut", "warm_kernels"]
 

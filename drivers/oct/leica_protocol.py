@@ -1,6 +1,6 @@
 """The Leica EnFocus B-scan stream protocol: message format, header parsing, B5 assembly, uint16 -> uint8.
 
-The TCP client and the ``OctSource`` on top of it are in ``drivers.oct.leica``.
+The TCP client and the ``OctSource`` on top of it are in ``retinject.drivers.oct.leica``.
 
 Protocol (as the authors' public client reads it; this is an independent implementation):
 

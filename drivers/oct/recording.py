@@ -337,8 +337,8 @@ class RecordingReader:
 
 
 def ground_truth_from_dict(d: dict):
-    """A ``drivers.sim.tissue.GroundTruth`` from a recorded ground-truth object (extra keys ignored)."""
-    from drivers.sim.tissue import GroundTruth
+    """A ``retinject.drivers.sim.tissue.GroundTruth`` from a recorded ground-truth object (extra keys ignored)."""
+    from retinject.drivers.sim.tissue import GroundTruth
 
     names = {f.name for f in fields(GroundTruth)}
     kw = {k: v for k, v in d.items() if k in names}

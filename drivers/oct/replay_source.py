@@ -21,7 +21,7 @@ import collections
 
 import numpy as np
 
-from drivers.oct.sources import EndOfStream, FrameStamp, OctFrame, OctSource, OctSourceError
+from retinject.drivers.oct.sources import EndOfStream, FrameStamp, OctFrame, OctSource, OctSourceError
 
 
 class ReplaySource(OctSource):
@@ -32,7 +32,7 @@ class ReplaySource(OctSource):
     def __init__(self, path, *, loop: bool = False, allow_truncated: bool = True, clock=None,
                  fallback_period_ns: int = 115_000_000) -> None:
         super().__init__(clock)
-        from drivers.oct.recording import RecordingReader
+        from retinject.drivers.oct.recording import RecordingReader
 
         self.path = str(path)
         self.reader = RecordingReader(path, allow_truncated=allow_truncated)
@@ -125,7 +125,7 @@ class ReplaySource(OctSource):
 
     # -- offline ------------------------------------------------------------------------------------
     def next_frame(self, img_out=None, lab_out=None, t_start_ns=None) -> OctFrame | None:
-        from drivers.oct.recording import ground_truth_from_dict
+        from retinject.drivers.oct.recording import ground_truth_from_dict
 
         self._check_out(img_out, lab_out)
         r = self._take()

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.oct.sources import FrameStamp, OctFrame, OctSource, OctSourceError
+from retinject.drivers.oct.sources import FrameStamp, OctFrame, OctSource, OctSourceError
 
 
 class TipHistory:
@@ -84,7 +84,7 @@ class SimOctSource(OctSource):
 
     @classmethod
     def from_config(cls, cfg, *, clock=None) -> "SimOctSource":
-        from drivers.sim.world import SimWorld
+        from retinject.drivers.sim.world import SimWorld
 
         if len(cfg.can.nodes) != 3:
             raise OctSourceError("the simulated scanner needs 3 axes (x, y, z stage); can.nodes has "

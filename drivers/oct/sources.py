@@ -53,9 +53,9 @@ ENTRY_POINT_GROUP = "retinject.oct_sources"
 #: the sources this package ships, used when no entry point of that name is installed (e.g. an older editable
 #: install whose metadata predates an entry point)
 BUILTIN_SOURCES = {
-    "sim": "drivers.oct.sim_source:SimOctSource",
-    "replay": "drivers.oct.replay_source:ReplaySource",
-    "leica": "drivers.oct.leica:LeicaSource",
+    "sim": "retinject.drivers.oct.sim_source:SimOctSource",
+    "replay": "retinject.drivers.oct.replay_source:ReplaySource",
+    "leica": "retinject.drivers.oct.leica:LeicaSource",
 }
 
 
@@ -93,7 +93,7 @@ class OctFrame:
     labels: np.ndarray | None
     t_acq_ns: int
     frame_seq: int
-    truth: object | None  # drivers.sim.tissue.GroundTruth
+    truth: object | None  # retinject.drivers.sim.tissue.GroundTruth
 
 
 @runtime_checkable
@@ -304,13 +304,13 @@ def open_source(name: str, cfg, *, clock=None) -> OctSource:
     return src
 
 
-def __getattr__(name: str):  # the concrete built-ins, imported on first use (``from drivers.oct.sources import ...``)
+def __getattr__(name: str):  # the concrete built-ins, imported on first use (``from retinject.drivers.oct.sources import ...``)
     if name == "SimOctSource":
-        from drivers.oct.sim_source import SimOctSource
+        from retinject.drivers.oct.sim_source import SimOctSource
 
         return SimOctSource
     if name == "ReplaySource":
-        from drivers.oct.replay_source import ReplaySource
+        from retinject.drivers.oct.replay_source import ReplaySource
 
         return ReplaySource
     raise AttributeError(name)

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.oct.leica import ACK_RECEIVED, ACK_WAITING, encode_header, encode_message
+from retinject.drivers.oct.leica import ACK_RECEIVED, ACK_WAITING, encode_header, encode_message
 
 
 @dataclass

@@ -353,7 +353,7 @@ class Tissue:
 
     #: additive whole-eye axial offset in m (fault injection: a sudden eye jump, ``rt/daemon/faults.py``)
     jump_m = 0.0
-    #: richer motion (``drivers.sim.eye_motion.EyeMotion``: varying breathing/heartbeat, drift, jumps) in place
+    #: richer motion (``retinject.drivers.sim.eye_motion.EyeMotion``: varying breathing/heartbeat, drift, jumps) in place
     #: of the params' two sinusoids when set
     motion = None
 

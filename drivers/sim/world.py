@@ -16,7 +16,7 @@ shows up as it does on a real scanner. The frame is time-stamped at mid-acquisit
 ``t_acq_ns = t_start_ns + period // 2``, and its ground truth is the state at that instant.
 Consecutive acquisitions must not go back in time (the tissue is stateful).
 
-Motion: ``w.motion`` (``drivers.sim.eye_motion.EyeMotion`` or None) when ``sim.randomize_motion`` or the
+Motion: ``w.motion`` (``retinject.drivers.sim.eye_motion.EyeMotion`` or None) when ``sim.randomize_motion`` or the
 varying-motion keys are set; the tissue (and any evaluation tissue: ``tissue.motion = w.motion``) uses it.
 
 Eye: ``cfg.sim.randomize_eye`` false -> ``EyeParams.default()``, true -> ``EyeParams.sample`` from the seed;
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.sim.oct_render import OctRenderer
-from drivers.sim.tissue import EyeParams, GroundTruth, Tissue
+from retinject.drivers.sim.oct_render import OctRenderer
+from retinject.drivers.sim.tissue import EyeParams, GroundTruth, Tissue
 
 
 @dataclass
@@ -165,7 +165,7 @@ class SimWorld:
 def make_motion(sim, params: EyeParams, rng: np.random.Generator):
     """The eye's ``EyeMotion`` from ``cfg.sim`` (None: the params' plain sinusoids, as before). Drawn per eye
     with ``sim.randomize_motion`` (from ``rng``, after the eye's parameters)."""
-    from drivers.sim.eye_motion import EyeMotion, MotionParams
+    from retinject.drivers.sim.eye_motion import EyeMotion, MotionParams
 
     base = MotionParams(breathing_amp_m=params.breathing_amp_m, breathing_hz=params.breathing_hz,
                         breathing_phase_rad=params.breathing_phase_rad, heartbeat_amp_m=params.heartbeat_amp_m,

@@ -235,7 +235,7 @@ def run(args) -> int:
     from retinject.config import load_config
     from retinject.vocab.errors import UserError
     from retinject.vocab.estimate import empty_estimate
-    from rt.geometry.pipeline import Geometry
+    from retinject.rt.geometry.pipeline import Geometry
     from retinject.vocab.scan import ScanGeometry, validate_volume
 
     cfg = load_config(args.config, args.set)
@@ -273,7 +273,7 @@ def run(args) -> int:
     out["input"] = "labels" if args.labels else "intensities"
     out["label_scale"] = [rs, cs]
     if png is not None:
-        from rt.geometry.plot import plot_analysis
+        from retinject.rt.geometry.plot import plot_analysis
 
         try:
             plot_analysis(png, vol if not args.labels else None, labels, rec, geo, rs, cs)
@@ -295,7 +295,7 @@ def _segment(cfg, geom, vol):
     from retinject.vocab.errors import UserError
 
     try:
-        from rt.segmenter import ModelError, Segmenter
+        from retinject.rt.segmenter import ModelError, Segmenter
     except ImportError as e:
         raise UserError(f"the segmenter is not available in this build ({e}); analyze a label volume with --labels") from None
     c = cfg.with_overrides({"scan.n_slices": geom.n_slices, "scan.n_rows": geom.n_rows, "scan.n_ascans": geom.n_ascans,

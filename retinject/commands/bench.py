@@ -49,7 +49,7 @@ def run(args) -> int:
 
     from retinject.config import load_config
     from retinject.vocab.errors import UserError
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     if args.soak is not None:
         return _soak(args)
@@ -105,7 +105,7 @@ SOAK_RATIO_P999 = 2.0
 def _soak(args) -> int:
     from retinject.config import load_config
     from retinject.vocab.errors import UserError
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     if not (0.5 <= args.soak <= 24 * 60):
         raise UserError(f"--soak {args.soak:g}: expected 0.5 .. 1440 minutes")

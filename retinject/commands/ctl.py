@@ -27,7 +27,7 @@ def run(args) -> int:
     import sys
 
     from retinject.vocab.errors import UserError
-    from rt.daemon.opclient import send_command
+    from retinject.rt.daemon.opclient import send_command
 
     if not (0 < args.timeout <= 600):
         raise UserError(f"--timeout {args.timeout}: expected 0 < seconds <= 600")

@@ -2,7 +2,7 @@
 
 Prints ``drive-sim ready: ...`` on stdout once the drives are on the bus (tests wait for that line) and, at
 exit, one JSON summary line. Refuses (exit 2, nothing sent but an SDO probe on a silent bus) a bus on which a
-device with one of its node ids is already heard (``drivers.can.drive_sim.nodes_in_use``). Faults are injected
+device with one of its node ids is already heard (``retinject.drivers.can.drive_sim.nodes_in_use``). Faults are injected
 from any process by SDO to object 0x2F00 of a drive (see ``drivers/can/drive_sim.py``).
 """
 from __future__ import annotations
@@ -51,7 +51,7 @@ def run(args) -> int:
 
     import can
 
-    from drivers.can.drive_sim import DriveSimRunner, SimDrive, nodes_in_use
+    from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive, nodes_in_use
     from retinject.config import load_config
     from retinject.vocab.errors import UserError
 

@@ -53,7 +53,7 @@ def run(args) -> int:
 
     import numpy as np
 
-    from drivers.oct.recording import RecordingWriter
+    from retinject.drivers.oct.recording import RecordingWriter
     from retinject.config import load_config
     from retinject.vocab.errors import UserError
 

@@ -51,7 +51,7 @@ class _Follower:
 
         import numpy as np
 
-        from rt.daemon import channels as ch
+        from retinject.rt.daemon import channels as ch
 
         self.sock_path = sock_path
         self.src = src
@@ -72,7 +72,7 @@ class _Follower:
         self._t.start()
 
     def _watch(self) -> None:
-        from rt.daemon.operator import send_command
+        from retinject.rt.daemon.operator import send_command
 
         while not self._stop.is_set():
             try:
@@ -85,7 +85,7 @@ class _Follower:
             self._stop.wait(0.5)
 
     def _attach(self, prefix: str) -> None:
-        from rt.daemon.shm import SeqlockSlot
+        from retinject.rt.daemon.shm import SeqlockSlot
 
         self.close_slots()
         try:
@@ -160,8 +160,8 @@ def run(args) -> int:
     import signal
     import threading
 
-    from drivers.oct.sim_source import SimOctSource
-    from drivers.sim.leica_scanner import LeicaScannerSim, ScannerFaults
+    from retinject.drivers.oct.sim_source import SimOctSource
+    from retinject.drivers.sim.leica_scanner import LeicaScannerSim, ScannerFaults
     from retinject.config import load_config
     from retinject.vocab.clock import MonotonicClock
     from retinject.vocab.errors import UserError

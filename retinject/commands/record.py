@@ -31,11 +31,11 @@ def add_arguments(p) -> None:
 
 def _open_source(args, cfg, clock, events):
     if args.source == "sim":
-        from drivers.oct.sim_source import SimOctSource
+        from retinject.drivers.oct.sim_source import SimOctSource
 
         src = SimOctSource.from_config(cfg, clock=clock)
     else:
-        from drivers.oct.leica import LeicaSource
+        from retinject.drivers.oct.leica import LeicaSource
         from retinject.config import leica_geometry_problems
         from retinject.vocab.errors import UserError
 
@@ -88,7 +88,7 @@ def run(args) -> int:
     why_stopped = "done"
     try:
         if kind == ".mcap":
-            from drivers.oct.recording import RecordingWriter
+            from retinject.drivers.oct.recording import RecordingWriter
 
             info = {"source": args.source, "command": "retinject record"}
             if args.source == "leica":

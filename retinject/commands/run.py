@@ -90,7 +90,7 @@ def print_summary(s: dict, as_json: bool) -> None:
 
 
 def run(args) -> int:
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     import sys
 
@@ -101,12 +101,12 @@ def run(args) -> int:
     missing = missing_files(cfg)
     if missing:  # before any process, socket or telemetry file exists
         raise UserError("; ".join(missing))
-    from drivers.oct.sources import source_class
+    from retinject.drivers.oct.sources import source_class
 
     source_class(cfg.daemon.oct_source)  # an unknown or broken source: OctSourceError (a UserError) before anything starts
     check_view(cfg)
     if cfg.daemon.oct_source == "replay":
-        from drivers.oct.recording import RecordingReader
+        from retinject.drivers.oct.recording import RecordingReader
 
         g = RecordingReader(cfg.daemon.replay_file).geom  # RecordingError (a UserError) for a bad file
         if tuple(g.shape) != tuple(cfg.scan_geometry().shape):

@@ -76,8 +76,8 @@ def run(args) -> int:
 
     from tqdm import tqdm
 
-    from drivers.oct.recording import RecordingWriter
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.oct.recording import RecordingWriter
+    from retinject.drivers.sim.world import SimWorld
 
     world = SimWorld(cfg)
     tissue = world.tissue

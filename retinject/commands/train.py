@@ -1,7 +1,7 @@
 """``retinject train``: train the segmenter on simulated (and optionally Supervisely) data.
 
 Needs the ``[train]`` extra (torch, monai, onnx); torch is imported only inside ``run``. Then export with
-``python -m tools.export.export OUT/best.pt``.
+``python -m retinject.tools.export.export OUT/best.pt``.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def run(args) -> int:
         raise UserError("training needs torch: pip install -e '.[train]'") from None
     if args.steps < 1 or args.train_frames < 1 or args.val_frames < 1 or args.batch < 1:
         raise UserError("--steps, --train-frames, --val-frames and --batch must be >= 1")
-    from tools.train import train as tr
+    from retinject.tools.train import train as tr
 
     targs = tr.build_parser().parse_args(["--out", args.out])
     for k in ("steps", "seed", "supervisely", "train_frames", "val_frames", "batch", "eval_every", "threads", "cache",
@@ -45,9 +45,9 @@ def run(args) -> int:
     try:
         res = tr.train(targs)
     except Exception as e:  # data errors (Supervisely layout, checkpoint) reach the operator as one line
-        from tools.train.supervisely import SuperviselyError
+        from retinject.tools.train.supervisely import SuperviselyError
 
-        from tools.train.checkpoint import CheckpointError
+        from retinject.tools.train.checkpoint import CheckpointError
 
         if isinstance(e, (SuperviselyError, FileNotFoundError, CheckpointError)):
             raise UserError(str(e)) from None

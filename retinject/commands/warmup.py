@@ -17,7 +17,7 @@ def run(args) -> int:
     import time
 
     from retinject.config import load_config
-    from rt.daemon.warmup import warm_all
+    from retinject.rt.daemon.warmup import warm_all
 
     cfg = load_config(args.config)
     if args.set:

@@ -11,7 +11,7 @@ tissue model stepping every 5 ms, until a randomly drawn state of one phase is r
   shaft where the needle entered, 30-60 A-scans behind the tip),
 
 then one B5-scan is acquired while the needle keeps moving (as during an insertion) and goes through the real
-perception (``rt.perception.Perception``: the ONNX segmenter, or the renderer's exact labels with
+perception (``retinject.rt.perception.Perception``: the ONNX segmenter, or the renderer's exact labels with
 ``labels="truth"``, then the Numba geometry). The phase of a sample is the simulator's ground-truth phase at
 the frame's mid-acquisition (``GroundTruth.phase``), not the drawn one; the "deep" row holds every punctured sample
 whose true relative depth is >= ``DEEP_REL_DEPTH`` (0.7), whatever was drawn (they are also in "inside").
@@ -126,7 +126,7 @@ def _stats(v) -> dict:
 def run(frames: int = 150, seed: int = 0, labels: str = "auto", out_dir: Path | None = None, progress=None,
         cfg=None) -> dict:
     """Run the protocol; returns the result dict (per phase and overall statistics, per-sample rows)."""
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.world import SimWorld
     from retinject.config import load_config
     from retinject.experiments.lockstep import _perception
 

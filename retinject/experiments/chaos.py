@@ -5,8 +5,8 @@ master over an in-process CAN bus to simulated drives, the real perception: ONNX
 rendered B5-scans) with one fault, or two overlapping ones (30 % of the trials), drawn from the trial's seed:
 
 * the kind, uniformly from ``KINDS``: every OCT, perception, CAN/drive and control fault of the fault suite
-  (``rt.daemon.faults``), applied by ``LoopHooks`` at the points where the daemon's processes apply them, plus
-  the pump and operator faults that only lockstep trials host (``rt.daemon.faults.PUMP_KINDS``,
+  (``retinject.rt.daemon.faults``), applied by ``LoopHooks`` at the points where the daemon's processes apply them, plus
+  the pump and operator faults that only lockstep trials host (``retinject.rt.daemon.faults.PUMP_KINDS``,
   ``OPERATOR_KINDS``);
 * its parameters (node, EMCY code, durations, delays, amplitudes, number of corrupted frames ...);
 * its moment (``MOMENTS``): approach, ILM contact, inside the retina, hold, injection, retraction, i.e. a
@@ -146,7 +146,7 @@ _NOT_IMAGE = (int(State.RETRACT), int(State.DONE), int(State.STOPPING), int(Stat
 
 
 def draw(seed: int) -> dict:
-    """The trial of ``seed``: eye, target, v_max and the fault plan (entries of ``rt.daemon.faults``)."""
+    """The trial of ``seed``: eye, target, v_max and the fault plan (entries of ``retinject.rt.daemon.faults``)."""
     rng = np.random.default_rng([int(seed), _SALT])
     kinds = sorted(KINDS)
     n = 2 if rng.random() < TWO_FAULTS_P else 1
@@ -199,8 +199,8 @@ class ChaosHooks:
 
     # -- set-up
     def begin(self, t) -> None:
-        from drivers.can.localbus import LocalBus
-        from rt.daemon import faults as flt
+        from retinject.drivers.can.localbus import LocalBus
+        from retinject.rt.daemon import faults as flt
 
         self.t = t
         self.dt_ns = t.controller.dt_ns
@@ -288,7 +288,7 @@ class ChaosHooks:
             dev._handle = no_run
 
     def _operator(self, f: dict, t_ns: int) -> None:
-        from rt.control.supervisor import command_allowed
+        from retinject.rt.control.supervisor import command_allowed
 
         k = f["kind"]
         if k == "op_stop":
@@ -375,7 +375,7 @@ class ChaosHooks:
 
     def end(self, t_ns: int) -> None:
         """Drives at the end: at rest, holding or quick-stopped; then shut down and disabled."""
-        from drivers.can.cia402 import DS402
+        from retinject.drivers.can.cia402 import DS402
 
         self.ctl_cycles = int(self.t.controller.cycle)
         rob = self.t.robot
@@ -482,8 +482,8 @@ def _name(v, enum):
 
 def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
     """Every invariant the trial violates (see the module docstring); fills the per-fault outcome in ``res``."""
-    from drivers.can.drive_sim import SYNC_WATCHDOG_MIN_S
-    from rt.control import law
+    from retinject.drivers.can.drive_sim import SYNC_WATCHDOG_MIN_S
+    from retinject.rt.control import law
 
     seed = res["seed"]
     v: list[dict] = []

@@ -217,7 +217,7 @@ def _config(work: Path, sc: Scenario, seed: int, overrides: dict | None = None):
 
 
 def _status(sock: str):
-    from rt.daemon.opclient import OperatorError, send_command
+    from retinject.rt.daemon.opclient import OperatorError, send_command
 
     try:
         return send_command(sock, "status", timeout=1.0)
@@ -292,7 +292,7 @@ class _Actor(threading.Thread):
                                 "s": round(time.monotonic() - t0, 2)}
 
     def _operator_abuse(self, sock):
-        from rt.daemon.opclient import send_command
+        from retinject.rt.daemon.opclient import send_command
 
         replies = []
         for payload in (b"\xff\xfe\x00garbage\n", b"[1, 2, 3]\n", b'{"cmd": "warp"}\n', b"x" * 100_000 + b"\n",
@@ -372,7 +372,7 @@ def _raw_exchange(sock: str, payload: bytes, timeout: float = 2.0) -> str:
 
 
 def _timed(sock: str, cmd: str, timeout: float = 3.0) -> dict:
-    from rt.daemon.opclient import OperatorError, send_command
+    from retinject.rt.daemon.opclient import OperatorError, send_command
 
     t0 = time.monotonic()
     try:
@@ -394,7 +394,7 @@ def attack_nested_json(sock: str) -> dict:
 def attack_idle_flood(sock: str, n: int = 0, hold_s: float = 1.0, probes: int = 5, final: str = "",
                       before_final=None) -> dict:
     """Hold ``n`` idle connections (default 3x MAX_CLIENTS), probe with status, then send ``final``."""
-    from rt.daemon.operator import MAX_CLIENTS
+    from retinject.rt.daemon.operator import MAX_CLIENTS
 
     n = n or 3 * MAX_CLIENTS
     held = []
@@ -456,7 +456,7 @@ def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "
             time.sleep(0.1)
         out["probes"] = probes
         if final:
-            from rt.daemon.operator import URGENT, urgent_path
+            from retinject.rt.daemon.operator import URGENT, urgent_path
 
             # stop/estop take the urgent lane (send_command); the normal socket is the one under the churn
             out["urgent_lane"] = final in URGENT and os.path.exists(urgent_path(sock))
@@ -480,7 +480,7 @@ def attack_churn(sock: str, seconds: float = 2.0, keep: int = 20, final: str = "
 
 
 def _rss_mb(pid: int) -> float | None:
-    from rt.daemon.rtutil import rss_mb
+    from retinject.rt.daemon.rtutil import rss_mb
 
     return rss_mb(pid)
 
@@ -527,7 +527,7 @@ def _finish_insertion(sock: str, timeout_s: float = 150.0) -> dict:
 
 def _socket_checks(sc: Scenario, notes: dict) -> list[str]:
     """What each socket-abuse row must show besides the insertion's outcome."""
-    from rt.daemon.operator import MAX_CLIENTS
+    from retinject.rt.daemon.operator import MAX_CLIENTS
 
     bad = []
     a = notes.get("attack") or {}
@@ -652,7 +652,7 @@ def _stop_leica_scanner(p) -> dict:
 def run_scenario(sc: Scenario, work_dir, seed: int = 0, overrides: dict | None = None) -> dict:
     """Run one scenario in ``work_dir`` (created); returns the measured result (see the module docstring).
     ``overrides``: configuration overrides (``{"section.key": value}``) on top of the suite's."""
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -697,7 +697,7 @@ def analyse(sc: Scenario, summary: dict, t_fault_ns: int | None, daemon_events: 
     event list (used when the telemetry itself is the casualty: disk full)."""
     import numpy as np
 
-    from rt.daemon.telemetry import read_run
+    from retinject.rt.daemon.telemetry import read_run
     from retinject.vocab.states import Reason, State
 
     res: dict = {"name": sc.name, "stop_reason": summary.get("stop_reason"), "summary_states": summary.get("states"),

@@ -8,7 +8,7 @@ control cycle per control period, in the daemon's order); this module chooses it
   drives on the same simulated clock (start-up included); ``LagAxes`` is the cheap alternative (``robot="lag"``).
 * estimates ``PerceptionEstimates``: the scanner acquires back-to-back B5-scans (``SimWorld.acquire`` with the
   recorded tip history, so needle motion during the 115 ms acquisition is in the image); when a window has
-  passed, the frame goes through the real ``rt.perception.Perception`` (ONNX segmenter + Numba geometry) and
+  passed, the frame goes through the real ``retinject.rt.perception.Perception`` (ONNX segmenter + Numba geometry) and
   the estimate is published ``processing_s`` after the frame was complete (fixed: deterministic; or the
   measured wall time of ``Perception.process`` with ``processing_s=None``). A frame that completes while the
   previous one is still being processed waits; a newer one replaces it (never queue up), as in the daemon.
@@ -19,7 +19,7 @@ The evaluation eye is a second ``Tissue`` with the world's parameters, advanced 
 scores use the exact state at 500 Hz while the world's own tissue is only sampled at the slices' times.
 
 Outcome (``run_trial`` -> dict; lengths um, times s), the definitions used by ``retinject experiment targeting``:
-final error, success, RPE breach and band are the one score ``rt.scoring.InsertionScore`` (the daemon's summary
+final error, success, RPE breach and band are the one score ``retinject.rt.scoring.InsertionScore`` (the daemon's summary
 uses it too), fed at every control period; ``insertion_time_s``: START (leaving IDLE) -> arrival (HOLD).
 """
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 from retinject.harness.lockstep import Lockstep, LoopHooks, Observer, ScoreObserver  # noqa: F401 (LoopHooks: for chaos)
 from retinject.vocab.estimate import F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, empty_estimate, target_layer_z
 from retinject.vocab.states import Reason, State
-from rt.scoring import BAND_UM
+from retinject.rt.scoring import BAND_UM
 
 
 
@@ -215,7 +215,7 @@ class PerceptionEstimates:
 
     def __init__(self, world, perception, *, labels: str = "model", processing_s: float | None = 0.05,
                  inpaint: str = "ours", keep_errors: bool = True) -> None:
-        from drivers.oct.sim_source import TipHistory
+        from retinject.drivers.oct.sim_source import TipHistory
 
         if labels not in ("model", "truth"):
             raise TrialError(f"labels={labels!r}: use 'model' (the ONNX segmenter) or 'truth' (renderer labels)")
@@ -235,7 +235,7 @@ class PerceptionEstimates:
         self._rec = empty_estimate()
         # fault hooks (``retinject.experiments.chaos``): off in ordinary trials
         self.faulted = False  # use the fault-aware poll (set before the trial starts)
-        self.world_faults = None  # rt.daemon.faults.WorldFaults
+        self.world_faults = None  # retinject.rt.daemon.faults.WorldFaults
         self.perception_dead = False  # perc_hang / perc_crash: nothing is processed any more
         self.extra_ns = 0  # perc_slow: extra processing time per frame (ns)
         self.reset()
@@ -319,7 +319,7 @@ class PerceptionEstimates:
     def _poll_faulted(self, t_ns: int, est_rec) -> bool:
         """``poll`` with the fault hooks, in the daemon's order: the scanner renders every frame when its window
         has passed (unless frames are stopped), the world's faults corrupt or hold it back (``world_faults``,
-        ``rt.daemon.faults.WorldFaults``), and the perception takes the newest frame available whenever it is
+        ``retinject.rt.daemon.faults.WorldFaults``), and the perception takes the newest frame available whenever it is
         idle (older ones are replaced), unless it is dead (``perception_dead``) or slowed (``extra_ns``)."""
         wf = self.world_faults
         t_done = self.next_start_ns + self.T_ns
@@ -434,7 +434,7 @@ _PERCEPTION_CACHE: dict = {}
 
 def _perception(cfg, labels: str):
     """One Perception per process and configuration (the ONNX session and Numba caches are the costly part)."""
-    from rt.perception import Perception
+    from retinject.rt.perception import Perception
 
     key = (labels, repr(sorted(cfg.raw["geometry"].items())), repr(sorted(cfg.raw["segmenter"].items())),
            repr(sorted(cfg.raw["scan"].items())))
@@ -451,8 +451,8 @@ def _perception(cfg, labels: str):
 def run_trial(spec: TrialSpec, hooks=None) -> dict:
     """Run one lockstep trial; returns the outcome dict (see the module docstring) with the spec and timings.
     ``hooks``: a ``LoopHooks`` (fault campaigns) or None."""
-    from drivers.sim.tissue import Tissue
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.tissue import Tissue
+    from retinject.drivers.sim.world import SimWorld
     from retinject.harness import CanRobot, LagAxes, RobotError, TruthEstimates
 
     wall0 = time.perf_counter()

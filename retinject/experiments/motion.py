@@ -31,9 +31,9 @@ DEFAULT_AMPS_UM = (10.0, 50.0)
 def sweep_point(f_hz: float, amp_um: float, seed: int = 0, labels: str = "auto", estimates: str = "perception",
                 robot: str = "can", overrides: dict | None = None) -> dict:
     """One point of the sweep (see the module docstring); lengths in um."""
-    from drivers.sim.eye_motion import EyeMotion, MotionParams
-    from drivers.sim.tissue import Tissue
-    from drivers.sim.world import SimWorld
+    from retinject.drivers.sim.eye_motion import EyeMotion, MotionParams
+    from retinject.drivers.sim.tissue import Tissue
+    from retinject.drivers.sim.world import SimWorld
     from retinject.harness import CanRobot, LagAxes, Lockstep, RobotError, TruthEstimates
     from retinject.vocab.states import State
 

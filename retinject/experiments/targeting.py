@@ -2,7 +2,7 @@
 
 Grid: ``control.method`` {virtual_layer, fixed_point} x ``p`` {0.4, 0.6} x ``v_max`` {0.3, 0.4 mm/s} x N eyes
 (seeds ``seed0 .. seed0 + N - 1``; the same eyes in every cell, so cells are paired). Eyes are drawn by
-``drivers.sim.tissue.EyeParams.sample`` from the seed (thickness, tilt, curvature, stiffness = dent width and
+``retinject.drivers.sim.tissue.EyeParams.sample`` from the seed (thickness, tilt, curvature, stiffness = dent width and
 RPE coupling, puncture threshold, bounce-back strength and time constants, start height ...); breathing is an
 ablation (``--ablation breathing``). Each trial is replayable from its seed and spec (``--replay SEED``).
 
@@ -11,7 +11,7 @@ RPE breach and insertion time are in that module's docstring). Per cell: final e
 thickness (mean +/- std, p95), thickness, successes, RPE breaches, insertion time.
 
 Modes: ``lockstep`` (simulated clock, deterministic, parallel processes) and ``realtime`` (the whole daemon
-``rt.daemon.daemon.Daemon``, one trial at a time because its control and perception processes each need a core
+``retinject.rt.daemon.daemon.Daemon``, one trial at a time because its control and perception processes each need a core
 of the two and a second trial would make them miss deadlines).
 """
 from __future__ import annotations
@@ -203,11 +203,11 @@ def write_outputs(out_dir: Path, results: list[dict], rows: list[dict], meta: di
 # ---------------------------------------------------------------------------------------------- real time
 def run_realtime(spec: TrialSpec, run_dir: Path, band_um: float | None = None) -> dict:
     """One trial through the whole daemon (processes, CAN test bus, real-time loop). One at a time. Scored by the
-    daemon with the one score (``rt.scoring``) and the success band ``band_um`` (default the spec's)."""
+    daemon with the one score (``retinject.rt.scoring``) and the success band ``band_um`` (default the spec's)."""
     import os
 
     from retinject.experiments.lockstep import trial_config
-    from rt.daemon.daemon import Daemon
+    from retinject.rt.daemon.daemon import Daemon
 
     band = float(spec.band_um if band_um is None else band_um)
     cfg = trial_config(spec).with_overrides({"sim.success_band_um": band})

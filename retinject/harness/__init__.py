@@ -4,7 +4,7 @@
 experiments (``retinject.experiments``) and the tests; its parts follow the ``typing.Protocol``s in
 ``protocols.py`` (``Robot``, ``Estimates``, ``Eye``). Ready parts: ``robots.LagAxes``, ``robots.CanRobot``,
 ``estimates.TruthEstimates``, ``eyes.RigidEye``; ``trials.make_trial`` / ``rigid_trial`` build the control
-tests' trial. Every trial is scored by ``rt.scoring.InsertionScore`` (the daemon's score too).
+tests' trial. Every trial is scored by ``retinject.rt.scoring.InsertionScore`` (the daemon's score too).
 See ``examples/02_closed_loop_in_lockstep.py``.
 """
 from .estimates import TruthEstimates

@@ -1,7 +1,7 @@
 """Estimate sources for the lockstep harness (``protocols.Estimates``) that need no renderer.
 
 ``TruthEstimates``: the eye's ground truth sampled at each frame's acquisition mid-point, with noise, published
-a latency later; optionally with the retina motion model (``rt.motion``) of the eye's true axial motion. The
+a latency later; optionally with the retina motion model (``retinject.rt.motion``) of the eye's true axial motion. The
 renderer + perception source is ``retinject.experiments.lockstep.PerceptionEstimates``.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ class TruthEstimates:
     acquisition mid-point, published after a latency drawn uniformly from ``latency_s`` (s), with Gaussian
     noise (std, m) on the tip, ILM and RPE depths; ``dropout`` is the probability that a frame is published
     invalid (no needle found). With ``motion_cfg`` (a Config) the records also carry the retina motion model
-    (``rt.motion.MotionEstimator`` fed with the eye's true axial offset at the slice times already acquired
+    (``retinject.rt.motion.MotionEstimator`` fed with the eye's true axial offset at the slice times already acquired
     when the frame is sampled, plus the ILM noise)."""
 
     def __init__(self, geom, target_p: float, frame_period_s: float = 0.115, latency_s=(0.020, 0.040),
@@ -40,7 +40,7 @@ class TruthEstimates:
         self._rpe = np.zeros((geom.n_slices, geom.n_ascans))
         self.motion = None
         if motion_cfg is not None:
-            from rt.motion import MotionEstimator
+            from retinject.rt.motion import MotionEstimator
 
             self.motion = MotionEstimator(motion_cfg, geom)
             self._moff = np.full(geom.n_slices, np.nan)

@@ -1,4 +1,4 @@
-"""Eyes for the lockstep harness (``protocols.Eye``) besides the simulated one (``drivers.sim.tissue.Tissue``).
+"""Eyes for the lockstep harness (``protocols.Eye``) besides the simulated one (``retinject.drivers.sim.tissue.Tissue``).
 
 ``RigidEye``: flat rigid layers (no dent, no puncture), optionally moving axially: fast and deterministic, for
 control tests.
@@ -11,7 +11,7 @@ import numpy as np
 
 
 class RigidEye:
-    """A stand-in for ``drivers.sim.tissue.Tissue`` with flat, rigid layers (no dent, no puncture):
+    """A stand-in for ``retinject.drivers.sim.tissue.Tissue`` with flat, rigid layers (no dent, no puncture):
     ILM at ``ilm_z_m + offset(t)``, RPE ``thickness_m`` below. ``offset_m`` (a float or a function of t in s)
     moves both layers, for envelope and hold tests. Same duck interface as Tissue."""
 

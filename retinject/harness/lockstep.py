@@ -1,4 +1,4 @@
-"""The one lockstep loop: the daemon's control cycle (``rt.control.cycle.ControlCycle``: read -> update -> write
+"""The one lockstep loop: the daemon's control cycle (``retinject.rt.control.cycle.ControlCycle``: read -> update -> write
 around the real ``Controller``) against a simulated eye, robot and estimate source on a ``SimClock``,
 deterministic for a seed and as fast as the CPU allows.
 
@@ -9,7 +9,7 @@ the robot) -> the robot and the clock advance by one period (more while a hook s
 
 Parts: any ``protocols.Robot``, ``protocols.Estimates``, ``protocols.Eye``; ``hooks`` (``LoopHooks``) let faults
 in where the daemon's processes apply them; ``observers`` see every cycle (``Observer``: the score
-``rt.scoring.InsertionScore`` is fed by ``ScoreObserver``; the experiments add their own).
+``retinject.rt.scoring.InsertionScore`` is fed by ``ScoreObserver``; the experiments add their own).
 """
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ import numpy as np
 
 from retinject.vocab.clock import SimClock
 from retinject.vocab.states import State
-from rt.control.controller import Controller
-from rt.control.cycle import ControlCycle
-from rt.kinematics import Kinematics
-from rt.scoring import BAND_UM, InsertionScore
+from retinject.rt.control.controller import Controller
+from retinject.rt.control.cycle import ControlCycle
+from retinject.rt.kinematics import Kinematics
+from retinject.rt.scoring import BAND_UM, InsertionScore
 
 _IDLE = int(State.IDLE)
 #: the states that end a trial by default
@@ -29,7 +29,7 @@ TERMINAL = frozenset({int(State.INJECTED), int(State.DONE), int(State.FAULT), in
 
 class LoopHooks:
     """Where a lockstep trial lets faults in: the points of the one loop that correspond to where the daemon's
-    processes apply a fault plan (``rt.daemon.faults``). The default methods do nothing; a fault campaign
+    processes apply a fault plan (``retinject.rt.daemon.faults``). The default methods do nothing; a fault campaign
     (``retinject.experiments.chaos``) overrides them.
 
     * ``begin(trial)``: once, before the first cycle; ``trial`` is the ``Lockstep`` (``cfg``, ``eye``, ``tissue``
@@ -82,7 +82,7 @@ class Observer:
 
 
 class ScoreObserver(Observer):
-    """Feeds the one score (``rt.scoring.InsertionScore``) with the eye's truth at every control period."""
+    """Feeds the one score (``retinject.rt.scoring.InsertionScore``) with the eye's truth at every control period."""
 
     def __init__(self, p: float, band_um: float = BAND_UM) -> None:
         self.p = float(p)
@@ -99,7 +99,7 @@ class ScoreObserver(Observer):
 class Lockstep:
     """The loop over its parts. ``frame_period_s``: the OCT frame period the controller's estimate-age limit is
     counted in (default: the source's ``T_ns``, else ``sim.frame_period_ms``). ``controller``: a ready one
-    (default ``Controller.from_config(cfg, frame period)``); ``pump``: a ``drivers.pump.PumpService`` (default: the
+    (default ``Controller.from_config(cfg, frame period)``); ``pump``: a ``retinject.drivers.pump.PumpService`` (default: the
     configured syringe pump over the simulated pump device on this loop's clock).
 
     ``begin()`` / ``cycle(op_cmd)`` / ``finish()`` drive it step by step (tests send operator commands);
@@ -127,7 +127,7 @@ class Lockstep:
         self.clock = SimClock(0)
         self.pump_device = None
         if pump is None:
-            from drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
+            from retinject.drivers.pump import PumpService, SimPumpDevice, SimPumpSerial, SyringePump
 
             self.pump_device = SimPumpDevice(now_s=lambda: self.clock.now_ns() * 1e-9)
             p = cfg.pump

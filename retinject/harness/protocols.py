@@ -3,7 +3,7 @@
 * ``Robot``: the drives and the stage that carries the needle (``robots.LagAxes``, ``robots.CanRobot``);
 * ``Estimates``: where the estimates come from (``estimates.TruthEstimates``, and the renderer + perception
   source ``retinject.experiments.lockstep.PerceptionEstimates``);
-* ``Eye``: the tissue the needle goes into (``drivers.sim.tissue.Tissue``, ``eyes.RigidEye``).
+* ``Eye``: the tissue the needle goes into (``retinject.drivers.sim.tissue.Tissue``, ``eyes.RigidEye``).
 
 Units: m, m/s, s; times in ns of the harness's ``SimClock``.
 """
@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 
 class DriveFeedback(Protocol):
-    """One cycle's drive feedback (the shape of ``drivers.can.cia402_master.CanFeedback``)."""
+    """One cycle's drive feedback (the shape of ``retinject.drivers.can.cia402_master.CanFeedback``)."""
 
     pos_m: object  # axis positions (n_axes,), m
     vel_m_s: object  # axis velocities (n_axes,), m/s

@@ -2,12 +2,12 @@
 
 * ``LagAxes``: a Cartesian 3-axis stage with a first-order velocity lag and an acceleration limit per axis
   (cheap, for control tests);
-* ``CanRobot``: the real ``drivers.can.cia402_master.Cia402Master`` over an in-process python-can bus
-  (``drivers.can.localbus.LocalBus``, a channel of its own per robot) to ``drivers.can.drive_sim.SimDrive`` axes
+* ``CanRobot``: the real ``retinject.drivers.can.cia402_master.Cia402Master`` over an in-process python-can bus
+  (``retinject.drivers.can.localbus.LocalBus``, a channel of its own per robot) to ``retinject.drivers.can.drive_sim.SimDrive`` axes
   served by ``DriveSimRunner.poll_once`` on the same simulated clock (start-up included).
 
-The harness's ``rt.control.cycle.ControlCycle`` turns the feedback into travel and Z and the command into axis
-velocities (``rt.kinematics``), as the daemon's control process does.
+The harness's ``retinject.rt.control.cycle.ControlCycle`` turns the feedback into travel and Z and the command into axis
+velocities (``retinject.rt.kinematics``), as the daemon's control process does.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 from retinject.vocab.clock import SimClock
-from rt.kinematics import Kinematics
+from retinject.rt.kinematics import Kinematics
 
 _CH = itertools.count()
 
@@ -111,9 +111,9 @@ class CanRobot:
     the master read from the bus."""
 
     def __init__(self, cfg) -> None:
-        from drivers.can.cia402_master import Cia402Master
-        from drivers.can.drive_sim import DriveSimRunner, SimDrive
-        from drivers.can.localbus import LocalBus
+        from retinject.drivers.can.cia402_master import Cia402Master
+        from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
+        from retinject.drivers.can.localbus import LocalBus
 
         n_k = Kinematics.from_config(cfg).n_axes
         n = len(cfg.can.nodes)

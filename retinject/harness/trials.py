@@ -17,7 +17,7 @@ import numpy as np
 
 from retinject.vocab.estimate import target_layer_z
 from retinject.vocab.states import Reason, State
-from rt.scoring import InsertionScore
+from retinject.rt.scoring import InsertionScore
 
 from .estimates import TruthEstimates
 from .eyes import RigidEye
@@ -52,7 +52,7 @@ _GUIDED = (int(State.APPROACH), int(State.INSERT), int(State.HOLD), int(State.IN
 
 class ControlRecorder(Observer):
     """The control tests' view of a trial: transitions, arrival, the error at and during the injection, the
-    overshoot before it (against ``p``'s true layer, through ``rt.scoring.InsertionScore``), one log row per cycle."""
+    overshoot before it (against ``p``'s true layer, through ``retinject.rt.scoring.InsertionScore``), one log row per cycle."""
 
     log_cols = ("t", "state", "v", "a", "vz", "tip_z", "target_z", "ilm_z", "rpe_z", "pred_dist", "true_dist", "flags", "s", "reason")
 
@@ -139,8 +139,8 @@ class ControlTrial(Lockstep):
 
 def make_trial(cfg, frame_period_s: float = 0.115, latency_s=(0.020, 0.040), seed: int = 0, eye=None,
                noise_m=(3e-6, 4e-6, 6e-6), dropout: float = 0.0) -> ControlTrial:
-    """The default closed loop: the simulated eye (``drivers.sim.tissue``), LagAxes, TruthEstimates."""
-    from drivers.sim.tissue import EyeParams, Tissue
+    """The default closed loop: the simulated eye (``retinject.drivers.sim.tissue``), LagAxes, TruthEstimates."""
+    from retinject.drivers.sim.tissue import EyeParams, Tissue
 
     geom = cfg.scan_geometry()
     if eye is None:

@@ -1,6 +1,6 @@
 """The view process's loop: read the daemon's slots (~50 Hz), publish to Foxglove and to the consoles.
 
-Started by the daemon (``rt.daemon.viewlink``) as ``python -m retinject.view`` with its parameters on
+Started by the daemon (``retinject.rt.daemon.viewlink``) as ``python -m retinject.view`` with its parameters on
 standard input; lowers its own priority first. It exits when the daemon is gone, on SIGTERM, or when its
 servers cannot start (the daemon notes it and tries again later). Work is done only for what someone
 watches: no console and no Foxglove subscriber, no JPEG, no point clouds.
@@ -38,7 +38,7 @@ def _fin(x, k: float = 1.0, nd: int = 3):
 class ViewApp:
     def __init__(self, init: dict) -> None:
         from retinject.config import Config
-        from rt.daemon.channels import ChannelSpec
+        from retinject.rt.daemon.channels import ChannelSpec
         from retinject.view.source import DaemonSource
 
         self.init = init
@@ -97,7 +97,7 @@ class ViewApp:
             self.shown_ms.append((time.monotonic_ns() - t) / 1e6)
 
     def status_msg(self) -> dict:
-        from rt.daemon import faultinfo
+        from retinject.rt.daemon import faultinfo
 
         s = self.src
         r = s.status

@@ -17,7 +17,7 @@ Security (issue 18):
   ``QUEUE`` other messages (the oldest dropped); a client that has not taken a message for ``SEND_TIMEOUT_S``
   is closed; at most ``view.max_clients`` connections.
 
-Commands go through ``rt.daemon.operator.send_command`` on the daemon's operator socket - the path
+Commands go through ``retinject.rt.daemon.operator.send_command`` on the daemon's operator socket - the path
 ``retinject ctl`` takes - in worker threads: stop and e-stop on their own, so they never wait behind another
 command. The reply is the daemon's (accepted, or refused with the controller's reason).
 """
@@ -231,7 +231,7 @@ class ConsoleServer:
             asyncio.get_running_loop().create_task(self._command(c, msg))
 
     async def _command(self, c: _Client, msg: dict) -> None:
-        from rt.daemon.opclient import send_command
+        from retinject.rt.daemon.opclient import send_command
 
         cmd, id_ = msg["cmd"], msg["id"]
         extra = {"p": float(msg["p"])} if msg.get("p") is not None else {}

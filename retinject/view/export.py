@@ -1,6 +1,6 @@
 """A recorded run in the live view's Foxglove channels: ``retinject view-export RUN.mcap OUT.mcap``.
 
-The daemon's telemetry (``rt.daemon.telemetry``) is written for analysis (every control cycle and frame as
+The daemon's telemetry (``retinject.rt.daemon.telemetry``) is written for analysis (every control cycle and frame as
 JSON records). This reads it back (``read_run``) and writes, with the same code and schemas the live view
 publishes (``retinject.view.foxglove_out``), an MCAP file that ``docs/foxglove-layout.json`` shows as it shows
 a live run: ``/view/depth`` per frame, ``/view/control`` and ``/view/timing`` at ``view.status_hz``,
@@ -36,7 +36,7 @@ def export(run_path: str, out_path: str, overwrite: bool = False) -> dict:
     from retinject.config import Config
     from retinject.view import scene
     from retinject.view.foxglove_out import FoxglovePublisher
-    from rt.daemon.telemetry import TelemetryError, read_run
+    from retinject.rt.daemon.telemetry import TelemetryError, read_run
 
     if Path(out_path).exists() and not overwrite:
         raise UserError(f"{out_path} exists (--overwrite to replace it)")

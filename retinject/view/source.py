@@ -1,7 +1,7 @@
 """What the view reads from a running daemon: seqlock reads of its latest-value slots, nothing else.
 
-``DaemonSource`` attaches the run's channels (``rt.daemon.channels``) and the two blocks the parent made for
-the view (``rt.daemon.viewlink``). It never consumes a ring the parent drains, never writes a slot and never
+``DaemonSource`` attaches the run's channels (``retinject.rt.daemon.channels``) and the two blocks the parent made for
+the view (``retinject.rt.daemon.viewlink``). It never consumes a ring the parent drains, never writes a slot and never
 waits for a writer: a read that keeps meeting a write in progress gives up (the view then shows the previous
 value). The tip slice's B-scan is read as one decimated slice (``SeqlockSlot.read_with``), not the whole
 volume. Units as in the records: SI (m, s, ns).
@@ -14,9 +14,9 @@ import numpy as np
 
 from retinject.vocab.estimate import ESTIMATE_DTYPE, empty_estimate
 from retinject.vocab.records import empty_command
-from rt.daemon import channels as chn
-from rt.daemon.shm import Ring, SeqlockSlot
-from rt.daemon.viewlink import VIEW_EVENT_DTYPE, VIEW_STATS_DTYPE
+from retinject.rt.daemon import channels as chn
+from retinject.rt.daemon.shm import Ring, SeqlockSlot
+from retinject.rt.daemon.viewlink import VIEW_EVENT_DTYPE, VIEW_STATS_DTYPE
 
 
 class DaemonSource:

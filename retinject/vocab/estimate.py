@@ -26,7 +26,7 @@ F_TIP_EXTENDED = 1 << 8  # the tip's end rests on other slices' needle evidence 
 #: safety envelope treats an estimate whose tip or layer confidence is below its limit like a stale one.
 CONFIDENCE_FIELDS = ("tip_conf", "ilm_conf", "rpe_conf")
 
-# motion model bits (``mo_flags``, see ``rt.motion``)
+# motion model bits (``mo_flags``, see ``retinject.rt.motion``)
 MO_VALID = 1 << 0  # the mo_* model fields hold a model
 MO_READY = 1 << 1  # warmed up: frequencies acquired over motion.warmup_s, variance within bounds
 MO_LOCK1 = 1 << 2  # oscillator 1 locked onto a significant component
@@ -65,7 +65,7 @@ ESTIMATE_DTYPE = np.dtype(
         ("tip_conf", np.float64),  # 0..1, see CONFIDENCE_FIELDS
         ("ilm_conf", np.float64),
         ("rpe_conf", np.float64),
-        # retina axial motion model (``rt.motion``): eye offset m(t) relative to the estimator's reference,
+        # retina axial motion model (``retinject.rt.motion``): eye offset m(t) relative to the estimator's reference,
         # m(t) = z + v (t - t_ref) + sum_k g_k Re((a_k + i b_k) exp(i w_k (t - t_ref))), variance var + rate (t - t_ref)
         ("mo_flags", np.uint32),  # MO_* bits
         ("mo_n_slices", np.int32),  # slices of this frame that gave a motion measurement

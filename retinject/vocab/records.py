@@ -6,7 +6,7 @@ telemetry rings. The controller reads and writes *0-d* records (``np.zeros((), F
 
 Feedback (filled by the CAN master / simulated drives, and by the daemon for the pump):
     t_ns            time the drive feedback was sampled
-    s_m, v_s_m_s    insertion travel along the needle axis and its velocity (``rt.kinematics``)
+    s_m, v_s_m_s    insertion travel along the needle axis and its velocity (``retinject.rt.kinematics``)
     z_m, v_z_m_s    axial (Z-only, motion compensation) coordinate and its velocity
     drives_ok       1 when every drive is in OPERATION ENABLED without fault
     drive_reason    a ``retinject.vocab.states.Reason`` of a drive/CAN fault (0 none)

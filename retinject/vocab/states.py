@@ -100,7 +100,7 @@ class Refusal(IntEnum):
     """Why the controller refused an operator command (its acknowledgement to the daemon)."""
 
     NONE = 0
-    WRONG_STATE = 1  # the command is not accepted in the current state (rt.control.supervisor.COMMAND_FROM)
+    WRONG_STATE = 1  # the command is not accepted in the current state (retinject.rt.control.supervisor.COMMAND_FROM)
     DRIVES_NOT_READY = 2  # the drives are not enabled / their feedback is not valid
     NO_FRESH_ESTIMATE = 3  # start needs a fresh valid estimate (a first B5-scan within the age limit)
     TRANSITION = 4  # the transition table refused the jump

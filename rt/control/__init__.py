@@ -1,6 +1,6 @@
 """Control: velocity law, safety envelope, supervisor, Ruckig smoothing, latency compensation.
 
-``Controller`` (``rt.control.controller``) is the one object the control process uses; the records it
+``Controller`` (``retinject.rt.control.controller``) is the one object the control process uses; the records it
 reads and writes are in ``retinject.vocab.records``.
 """
 from .controller import Controller

@@ -18,12 +18,12 @@ far the needle moved: ``tip_now = tip_z + (s_now - s(t_acq)) sin(angle) + (z_now
 With ``control.compression_prediction`` the layer is also predicted to follow a fraction ``k`` of that
 motion (``k`` learnt from consecutive frames, 0..1: how much the retina is dented with the tip).
 
-Motion supervision (``rt.control.following``): the set-points sent are integrated and compared with the measured
+Motion supervision (``retinject.rt.control.following``): the set-points sent are integrated and compared with the measured
 travel every cycle; a needle that does not move as commanded (or moves uncommanded) stops with
 MOTION_MISMATCH (no back-off: the axes are not to be trusted).
 
 Motion compensation (``control.motion_compensation``): perception publishes a model of the retina's axial
-motion with every estimate (``rt.motion``: drift + two oscillators with never-amplify gains, at ``mo_t_ref_ns``).
+motion with every estimate (``retinject.rt.motion``: drift + two oscillators with never-amplify gains, at ``mo_t_ref_ns``).
 Each cycle the model is evaluated at now (+ ``motion.lead_ms``): the Z axis gets the predicted retina velocity
 plus ``mc_gain`` times the error between the predicted retina offset since START and the Z travel since START
 (Ruckig-limited like every command). Each oscillator's gain is lowered further so that its predicted
@@ -140,7 +140,7 @@ class _Cycle:
 
 
 class Controller:
-    """One insertion's control, from its own parameter record (``rt.control.params.ControllerParams``,
+    """One insertion's control, from its own parameter record (``retinject.rt.control.params.ControllerParams``,
     ``ControllerParams.from_config(cfg, frame_period_ns)``); ``Controller.from_config(cfg)`` for short."""
 
     def __init__(self, params: ControllerParams) -> None:
@@ -259,7 +259,7 @@ class Controller:
         self.z_mc0 = 0.0
         self.med0 = _NAN
         self.pump_seen = False
-        # motion model (rt.motion), from the newest estimate record that carried one
+        # motion model (retinject.rt.motion), from the newest estimate record that carried one
         self.m_valid = False
         self.m_ready = False
         self.m_tref = 0

@@ -1,11 +1,11 @@
 """One control cycle as ``read -> update -> write`` (the ros2_control pattern), around a ``Controller``.
 
-The same object runs in the daemon's control process (``rt.daemon.control_proc``: drive feedback from the CAN
+The same object runs in the daemon's control process (``retinject.rt.daemon.control_proc``: drive feedback from the CAN
 master, set-points back to it) and in the lockstep harness (``retinject.harness``: a simulated robot), so the
 feedback record is assembled in one place and the set-points are turned into axis velocities in one place:
 
 * ``read(t_ns, pos_m, vel_m_s, drives_ok, drive_reason, overruns)``: axis positions and velocities (m, m/s)
-  -> insertion travel and Z (``rt.kinematics``) -> the ``FEEDBACK_DTYPE`` record, in one ``struct`` write;
+  -> insertion travel and Z (``retinject.rt.kinematics``) -> the ``FEEDBACK_DTYPE`` record, in one ``struct`` write;
   the pump's state and volume are set with ``pump(state, volume_ul)`` when they change;
 * ``update(now_ns, op_cmd, op_reason, op_p)``: ``Controller.step`` on the feedback, the newest estimate
   (``self.est``, filled by the caller from its source) and an operator command -> the ``COMMAND_DTYPE`` record
@@ -28,7 +28,7 @@ _NAN = float("nan")
 
 
 class ControlCycle:
-    """``controller``: a ``rt.control.controller.Controller``; ``kinematics``: a ``rt.kinematics.Kinematics``.
+    """``controller``: a ``retinject.rt.control.controller.Controller``; ``kinematics``: a ``retinject.rt.kinematics.Kinematics``.
     ``est`` / ``fb`` / ``out``: preallocated 0-d records (pass your own, e.g. a shared-memory view, to use it)."""
 
     def __init__(self, controller, kinematics, est=None, fb=None, out=None) -> None:

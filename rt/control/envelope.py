@@ -42,7 +42,7 @@ _INIT = int(State.INIT)
 
 
 class Envelope:
-    """Limits from an ``EnvelopeParams`` record (``rt.control.params``, SI) and the frame period (s) that the
+    """Limits from an ``EnvelopeParams`` record (``retinject.rt.control.params``, SI) and the frame period (s) that the
     estimate-age limit is counted in."""
 
     def __init__(self, params: EnvelopeParams, frame_period_s: float) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 @dataclass(frozen=True)
 class EnvelopeParams:
-    """The safety envelope's limits (``rt.control.envelope``), SI: m, m/s; counts; confidences 0..1."""
+    """The safety envelope's limits (``retinject.rt.control.envelope``), SI: m, m/s; counts; confidences 0..1."""
 
     max_estimate_age_frames: float = 4.0  # frame periods (the period is the controller's frame_period_ns)
     max_invalid_frames: int = 3
@@ -37,7 +37,7 @@ class EnvelopeParams:
 
 @dataclass(frozen=True)
 class ControllerParams:
-    """Everything ``rt.control.controller.Controller`` needs, SI (m, m/s, m/s^2, m/s^3, s, ns).
+    """Everything ``retinject.rt.control.controller.Controller`` needs, SI (m, m/s, m/s^2, m/s^3, s, ns).
 
     ``frame_period_ns`` is the OCT frame period that the estimate-age limit (``safety.max_estimate_age_frames``)
     and the motion model's start margin are counted in: the OCT source's own period where the daemon knows it,

@@ -2,7 +2,7 @@
 
 ``benchmarks/cyclic_baseline.c`` is a cyclictest-like C loop (``clock_nanosleep`` TIMER_ABSTIME,
 pinned, SCHED_FIFO, mlockall) with the same lateness definition and skip policy as
-``rt.daemon.scheduler``. ``FloorTool`` compiles it once with the system ``cc`` into a temporary
+``retinject.rt.daemon.scheduler``. ``FloorTool`` compiles it once with the system ``cc`` into a temporary
 directory and runs it as often as needed (``run(seconds)`` returns every cycle's lateness), so a
 benchmark can interleave floor and Python slices under the same load. ``measure_floor`` is the one-shot
 form; without a compiler it runs ``cyclictest`` (rt-tests) when installed; otherwise it says why there
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rt.daemon.scheduler import percentiles_us
+from retinject.rt.daemon.scheduler import percentiles_us
 
 SOURCE = Path(__file__).resolve().parents[2] / "benchmarks" / "cyclic_baseline.c"
 

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from retinject.vocab.records import COMMAND_DTYPE, FEEDBACK_DTYPE
-from rt.daemon.shm import Ring, SeqlockSlot
-from rt.daemon.telemetry import CYCLE_DTYPE, FRAME_DTYPE
+from retinject.rt.daemon.shm import Ring, SeqlockSlot
+from retinject.rt.daemon.telemetry import CYCLE_DTYPE, FRAME_DTYPE
 from retinject.vocab.estimate import ESTIMATE_DTYPE
 
 
@@ -161,7 +161,7 @@ AXES_DTYPE = np.dtype([("t_ns", np.int64), ("pos_m", np.float64, 8)], align=True
 #: drives may be configured and enabled and the watchdogs armed (``go`` = 1; ``t_ns`` when it was given);
 #: ``frame_period_ns``: the OCT source's own frame period (what the estimate-age limit is counted in)
 GO_DTYPE = np.dtype([("go", np.uint8), ("t_ns", np.int64), ("frame_period_ns", np.int64)], align=True)
-#: OCT process -> parent: the source it opened and its counters (``drivers.oct.sources.SourceStats``); written
+#: OCT process -> parent: the source it opened and its counters (``retinject.drivers.oct.sources.SourceStats``); written
 #: before READY and whenever a counter changes. ``simulated``: the source has the simulator hook (eyes, truth).
 SOURCE_DTYPE = np.dtype([("frame_period_ns", np.int64), ("simulated", np.uint8), ("ended", np.uint8),
                          ("frames", np.int64), ("dropped", np.int64), ("reconnects", np.int64),
@@ -169,7 +169,7 @@ SOURCE_DTYPE = np.dtype([("frame_period_ns", np.int64), ("simulated", np.uint8),
                          ("last_drop_reason", "S200")], align=True)
 #: control -> parent: one record per fault the controller entered (``seq`` counts them). ``reason`` a
 #: ``retinject.vocab.states.Reason``; ``state`` the supervisor ``State`` it was in when the fault hit; ``drive_reason``,
-#: ``node`` (0 none), ``axis`` (-1 none), ``code`` (EMCY code, statusword, ...: see ``rt.daemon.faultinfo``)
+#: ``node`` (0 none), ``axis`` (-1 none), ``code`` (EMCY code, statusword, ...: see ``retinject.rt.daemon.faultinfo``)
 #: the CAN master's latched facts at that moment; ``emcy`` the last EMCY code of every axis.
 FAULT_DTYPE = np.dtype([("seq", np.int64), ("t_ns", np.int64), ("cycle", np.int64), ("reason", np.int32),
                         ("state", np.int32), ("drive_reason", np.int32), ("node", np.int32), ("axis", np.int32),

@@ -6,7 +6,7 @@ loop. Per cycle (``control.rate_hz``, default 500 Hz), with no allocation that s
 logging, no locks, no blocking call:
 
 1. wait for the deadline (``FixedRateScheduler``: sleep, then spin the last ``daemon.spin_us``);
-2. read (``rt.control.cycle.ControlCycle.read``): the CAN master's last drained TPDOs -> insertion travel and Z;
+2. read (``retinject.rt.control.cycle.ControlCycle.read``): the CAN master's last drained TPDOs -> insertion travel and Z;
    pump state and the newest operator command from their slots; the newest estimate when its version changed;
 3. update: ``Controller.step`` (supervisor + law + envelope + Ruckig);
 4. write: the axis velocities to ``Cia402Master.cycle`` (RPDOs + SYNC; quick stop on ESTOP);
@@ -33,13 +33,13 @@ import numpy as np
 
 
 def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
-    from rt.control.controller import Controller
-    from rt.control.cycle import ControlCycle
-    from rt.daemon import channels as ch
-    from rt.daemon import faults as flt
-    from rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc
-    from rt.daemon.scheduler import FixedRateScheduler
-    from rt.kinematics import Kinematics
+    from retinject.rt.control.controller import Controller
+    from retinject.rt.control.cycle import ControlCycle
+    from retinject.rt.daemon import channels as ch
+    from retinject.rt.daemon import faults as flt
+    from retinject.rt.daemon.rtutil import apply_rt, freeze_gc, unfreeze_gc
+    from retinject.rt.daemon.scheduler import FixedRateScheduler
+    from retinject.rt.kinematics import Kinematics
     from retinject.vocab.states import Command, Reason, State
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "control")
@@ -52,7 +52,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group: the parent decides
     master = None
     try:
-        from drivers.can.cia402_master import Cia402Master, Lifecycle
+        from retinject.drivers.can.cia402_master import Cia402Master, Lifecycle
 
         kin = Kinematics.from_config(cfg)
         period_ns = int(round(1e9 / cfg.control.rate_hz))
@@ -81,7 +81,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         # process is warm (a cold Numba cache compiles for tens of seconds on these 2 cores). Configuring arms
         # the drives' heartbeat consumer, the first SYNC their SYNC watchdog (100 ms): from then on the loop
         # must run without a gap, so nothing but a few shared-memory writes lies between the two.
-        from drivers.can import cycle_kernel as K
+        from retinject.drivers.can import cycle_kernel as K
 
         K.warm()  # load (or compile) the cycle kernel at normal priority: a cold compile must not run at SCHED_FIFO
         rt_info = apply_rt(cfg.daemon.control_cpu, cfg.daemon.fifo_priority, lock_memory=True, want_rt=cfg.daemon.rt)
@@ -92,7 +92,7 @@ def run_control(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
                 health.set(stage=ch.STAGE_EXITED, info="asked to exit before the drives were enabled")
                 return 0
             time.sleep(0.005)
-        # the estimate-age limit counts in the OCT source's own frame period (drivers.oct.sources.OctSource
+        # the estimate-age limit counts in the OCT source's own frame period (retinject.drivers.oct.sources.OctSource
         # .frame_period_ns, e.g. a recording's spacing), handed over with the go once the OCT process has opened it
         ctl = Controller.from_config(cfg, int(go_rec["frame_period_ns"]))
         cc = ControlCycle(ctl, kin)
@@ -261,7 +261,7 @@ class _Acks:
     is repeated in the ``prev_*`` fields."""
 
     def __init__(self, slot) -> None:
-        from rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE
+        from retinject.rt.daemon.channels import ACK_FIELDS, OPACK_DTYPE
 
         self.slot = slot
         self.rec = np.zeros((), OPACK_DTYPE)
@@ -290,7 +290,7 @@ class _FaultFacts:
     hit, and the drive's node, axis, code and EMCY codes from the CAN master's feedback."""
 
     def __init__(self, slot, n_axes: int) -> None:
-        from rt.daemon.channels import FAULT_DTYPE
+        from retinject.rt.daemon.channels import FAULT_DTYPE
 
         self.slot = slot
         self.rec = np.zeros((), FAULT_DTYPE)
@@ -314,7 +314,7 @@ class _FaultFacts:
 
 
 class _OverrunStorm:
-    """Fault ``overrun_storm`` (``rt.daemon.faults``): from its time on, every cycle works ``extra_ms`` longer
+    """Fault ``overrun_storm`` (``retinject.rt.daemon.faults``): from its time on, every cycle works ``extra_ms`` longer
     (a busy wait, so the scheduler sees real overruns) for ``duration_s``."""
 
     def __init__(self, trigger, clock) -> None:

@@ -48,7 +48,7 @@ import numpy as np
 
 from retinject.vocab.states import Command, Reason, State
 from retinject.vocab.records import CF_AWAIT_ARM, CF_IN_TISSUE
-from rt.daemon.rtutil import rss_mb
+from retinject.rt.daemon.rtutil import rss_mb
 
 log = logging.getLogger("retinject.daemon")
 
@@ -78,7 +78,7 @@ class Daemon:
     def __init__(self, cfg, *, run_dir: str | None = None, fault_plan: list | None = None, progress: bool | None = None,
                  socket_path: str | None = None, quiet: bool = False, floor_seconds: float = 0.0,
                  bench_seconds: float = 0.0, keep_running: bool | None = None, soak_seconds: float = 0.0) -> None:
-        from rt.daemon.faults import validate_plan
+        from retinject.rt.daemon.faults import validate_plan
 
         self.cfg = cfg
         self.geom = cfg.scan_geometry()
@@ -88,7 +88,7 @@ class Daemon:
         self.progress = sys.stderr.isatty() if progress is None else progress
         self.quiet = quiet
         self.events: list[dict] = []
-        self.faults: list[dict] = []  # every fault the controller entered, with its facts (rt.daemon.faultinfo)
+        self.faults: list[dict] = []  # every fault the controller entered, with its facts (retinject.rt.daemon.faultinfo)
         self.stop_reason = ""
         self._signal = 0
         self._estop_signals = 0  # SIGUSR1s received (each one an e-stop)
@@ -104,7 +104,7 @@ class Daemon:
         self.tw = None
         self.keep_running = bool(cfg.daemon.keep_running if keep_running is None else keep_running) or soak_seconds > 0
         self.soak_seconds = float(soak_seconds)
-        self.soak = None  # rt.daemon.soak.SoakMonitor during a soak
+        self.soak = None  # retinject.rt.daemon.soak.SoakMonitor during a soak
         self.insertions: list[dict] = []  # outcome of every finished insertion
         self.ins: dict | None = None  # the insertion in progress
         self._arming = None  # (index, seed, t_ns) while the next insertion is being set up
@@ -112,7 +112,7 @@ class Daemon:
         self._reset_seed = None
         self._stopping = False
         self.oct_source: dict = {}  # the OCT process's source: name, frame period, counters (``_read_source``)
-        self._view = None  # rt.daemon.viewlink.ViewLink with view.enabled (issue 18)
+        self._view = None  # retinject.rt.daemon.viewlink.ViewLink with view.enabled (issue 18)
 
     # ------------------------------------------------------------------ helpers
     def _event(self, kind: str, text: str, t_ns: int | None = None, **kw) -> None:
@@ -141,7 +141,7 @@ class Daemon:
                     f"{it.origin} command {Command(it.cmd).name.lower()}: {verdict}", state=r.get("state"))
 
     def _read_health(self) -> dict:
-        from rt.daemon.channels import HEALTH_DTYPE
+        from retinject.rt.daemon.channels import HEALTH_DTYPE
 
         out = {}
         rec = np.zeros((), HEALTH_DTYPE)
@@ -152,10 +152,10 @@ class Daemon:
         return out
 
     def _read_fault(self) -> dict | None:
-        """The newest fault the control process recorded (``rt.daemon.faultinfo.facts`` + ``message``), or None;
+        """The newest fault the control process recorded (``retinject.rt.daemon.faultinfo.facts`` + ``message``), or None;
         every new one is kept in ``self.faults``."""
-        from rt.daemon import faultinfo
-        from rt.daemon.channels import FAULT_DTYPE
+        from retinject.rt.daemon import faultinfo
+        from retinject.rt.daemon.channels import FAULT_DTYPE
 
         rec = np.zeros((), FAULT_DTYPE)
         if self.ch is None or self.ch.fault.read(rec) <= 0:
@@ -175,9 +175,9 @@ class Daemon:
 
     def _operator(self, req: dict, wait: bool = True):
         """One operator request: ``status`` at once; a command goes to the controller and is answered with its
-        verdict (``rt.daemon.oplink``): ``{"ok": true, "accepted": true, "from_state", "state", "reason"}`` or
+        verdict (``retinject.rt.daemon.oplink``): ``{"ok": true, "accepted": true, "from_state", "state", "reason"}`` or
         ``{"ok": false, "accepted": false, "refusal", "state", "error"}``."""
-        from rt.daemon.operator import Pending
+        from retinject.rt.daemon.operator import Pending
 
         cmd = req.get("cmd")
         if cmd == "status":
@@ -280,7 +280,7 @@ class Daemon:
         return (self.ins["index"] + 1) if self.ins is not None else 0
 
     def _write_insertion(self, index: int, seed: int, armed: bool, epoch_ns: int, p: float = math.nan) -> None:
-        from rt.daemon.channels import INSERTION_DTYPE
+        from retinject.rt.daemon.channels import INSERTION_DTYPE
 
         rec = np.zeros((), INSERTION_DTYPE)
         rec["index"], rec["seed"], rec["p"] = index, seed, p
@@ -327,7 +327,7 @@ class Daemon:
             return
         k, seed, t0 = self._arming
         if self.oct_source.get("simulated"):  # the simulator puts in the next eye: its swap time is the epoch
-            from rt.daemon.channels import EYE_DTYPE
+            from retinject.rt.daemon.channels import EYE_DTYPE
 
             eye = np.zeros((), EYE_DTYPE)
             if self.ch.eye.read(eye) <= 0 or int(eye["index"]) != k:
@@ -355,9 +355,9 @@ class Daemon:
         self._begin_insertion(k, seed, now, epoch)
 
     def _outcome(self, hold_truths, tl, events, p: float, injected: bool = False) -> dict:
-        """One insertion's result (``rt.scoring.InsertionScore``, the score of the lockstep trials too) from the ground
+        """One insertion's result (``retinject.rt.scoring.InsertionScore``, the score of the lockstep trials too) from the ground
         truth of every frame while holding or injecting, whether it reached INJECTED, and the world's extremes."""
-        from rt.scoring import InsertionScore
+        from retinject.rt.scoring import InsertionScore
 
         sc = InsertionScore(p, float(self.cfg.sim.success_band_um))
         for h in hold_truths:
@@ -421,12 +421,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict:
-        from drivers.pump import PumpService
+        from retinject.drivers.pump import PumpService
         from retinject.vocab.records import PumpState, empty_command
-        from rt.daemon import channels as chn
-        from rt.daemon.operator import OperatorServer, urgent_path
-        from rt.daemon.sdnotify import SdNotifier
-        from rt.daemon.telemetry import TelemetryWriter
+        from retinject.rt.daemon import channels as chn
+        from retinject.rt.daemon.operator import OperatorServer, urgent_path
+        from retinject.rt.daemon.sdnotify import SdNotifier
+        from retinject.rt.daemon.telemetry import TelemetryWriter
 
         cfg = self.cfg
         self.tw = None
@@ -466,7 +466,7 @@ class Daemon:
                 raise
         spec = chn.Channels.new_spec(self.geom, label_shape, cfg.control.rate_hz, 1.0 / cfg.sim.frame_period)
         self.ch = chn.Channels(spec, create=True)
-        from rt.daemon.oplink import CommandLink
+        from retinject.rt.daemon.oplink import CommandLink
 
         self._link = CommandLink(self.ch.opcmd, self.ch.opack, on_result=self._on_command_result)
         self._status_ver = 0
@@ -475,7 +475,7 @@ class Daemon:
         try:
             self.tw = TelemetryWriter(self.mcap_path, flush_interval_s=0.5,
                                       metadata={"config": json.dumps(cfg.as_dict()), "fault_plan": json.dumps(self.fault_plan)})
-            from rt.daemon.telemetry import RingDrain
+            from retinject.rt.daemon.telemetry import RingDrain
 
             drain = RingDrain(self.tw, {"/control/cycle": (self.ch.cycle_ring, "t_ns", chn.CYCLE_RECORD),
                                         "/perception/frame": (self.ch.perc_ring, "t_acq_ns"),
@@ -494,10 +494,10 @@ class Daemon:
             for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
                 os.environ.setdefault(var, "1")
             ctx = mp.get_context("spawn")
-            from rt.daemon.control_proc import run_control
-            from rt.daemon.drives_proc import run_drives
-            from rt.daemon.perception_proc import run_perception
-            from rt.daemon.oct_proc import run_oct
+            from retinject.rt.daemon.control_proc import run_control
+            from retinject.rt.daemon.drives_proc import run_drives
+            from retinject.rt.daemon.perception_proc import run_perception
+            from retinject.rt.daemon.oct_proc import run_oct
 
             raw = cfg.as_dict()
             targets = {"drives": run_drives, "oct": run_oct, "perception": run_perception, "control": run_control}
@@ -551,7 +551,7 @@ class Daemon:
             self.sd.ready(f"ready in {self.startup_s:.2f} s")
             self._event("info", f"ready in {self.startup_s:.2f} s")
             if cfg.view.enabled:  # the live view: its own lowest-priority process, restarted when it dies
-                from rt.daemon.viewlink import ViewLink
+                from retinject.rt.daemon.viewlink import ViewLink
 
                 try:
                     self._view = ViewLink(cfg, spec, self.socket_path, str(self.run_dir))
@@ -590,7 +590,7 @@ class Daemon:
         return pids
 
     def _soak_begin(self, procs) -> None:
-        from rt.daemon.soak import FloorSampler, SoakMonitor, shm_bytes
+        from retinject.rt.daemon.soak import FloorSampler, SoakMonitor, shm_bytes
 
         cfg = self.cfg
         now = time.monotonic_ns()
@@ -633,7 +633,7 @@ class Daemon:
 
     def _label_shape(self):
         """Loads the model once here too: a missing/corrupt/wrong-size model fails before anything starts."""
-        from rt.segmenter import Segmenter
+        from retinject.rt.segmenter import Segmenter
 
         seg = Segmenter.from_config(self.cfg)
         shp = tuple(int(x) for x in seg.label_shape)
@@ -670,7 +670,7 @@ class Daemon:
         self._estop_signals += 1
 
     def _wait_ready(self, name: str, procs, timeout_s: float) -> bool:
-        from rt.daemon.channels import STAGE_FAILED, STAGE_READY
+        from retinject.rt.daemon.channels import STAGE_FAILED, STAGE_READY
 
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
@@ -702,7 +702,7 @@ class Daemon:
         return False
 
     def _loop(self, procs, drain, pump, srv, t_begin) -> None:
-        from rt.daemon.channels import STAGE_FAILED, TRUTH_DTYPE, labels_dtype
+        from retinject.rt.daemon.channels import STAGE_FAILED, TRUTH_DTYPE, labels_dtype
 
         cfg = self.cfg
         t_limit = time.monotonic_ns() + int(cfg.daemon.max_duration_s * 1e9)
@@ -872,7 +872,7 @@ class Daemon:
     def _read_source(self) -> dict:
         """The OCT process's ``source`` slot (name, frame_period_ns, simulated, ended, frames, dropped, reconnects,
         last_drop_t_ns, last_drop_reason) into ``self.oct_source``."""
-        from rt.daemon.channels import SOURCE_DTYPE
+        from retinject.rt.daemon.channels import SOURCE_DTYPE
 
         rec = np.zeros((), SOURCE_DTYPE)
         if self.ch.source.read(rec) > 0:
@@ -906,7 +906,7 @@ class Daemon:
         return self.ch.estimate.version()
 
     def _shutdown(self, procs, srv) -> None:
-        from rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
+        from retinject.rt.daemon.channels import EXIT_ALL, EXIT_CONTROL, EXIT_DTYPE
 
         if self.progress:
             sys.stderr.write("\n")
@@ -921,7 +921,7 @@ class Daemon:
         if self.soak is not None:
             self._soak_t_end = time.monotonic_ns()
             self.soak.sample(self._soak_t_end, self._soak_pids(procs), force=True)
-            from rt.daemon.soak import shm_bytes
+            from retinject.rt.daemon.soak import shm_bytes
 
             self._soak_shm1 = shm_bytes(self.ch.spec.prefix)
         ex = np.zeros((), EXIT_DTYPE)
@@ -950,13 +950,13 @@ class Daemon:
             sr = (int(self._status_rec["state"]), int(self._status_rec["reason"]))
             if sr != getattr(self, "_last_sr", None):
                 self._state_event(*sr)
-        from rt.daemon.channels import TRUTH_DTYPE
+        from retinject.rt.daemon.channels import TRUTH_DTYPE
 
         tr = np.zeros((), TRUTH_DTYPE)
         if self.ch.truth.read(tr) > 0:
             self.truth_last = tr
         try:
-            from rt.daemon.telemetry import RingDrain  # noqa: F401
+            from retinject.rt.daemon.telemetry import RingDrain  # noqa: F401
 
             if self.tw is not None:
                 # final drain: everything the children pushed before exiting
@@ -978,7 +978,7 @@ class Daemon:
     def _measure_floor(self) -> None:
         """The machine's own timer floor (C clock_nanosleep loop, SCHED_FIFO on the control CPU) measured
         right after the control loop, with the OCT and perception processes still running: the same load."""
-        from rt.daemon.baseline import measure_floor
+        from retinject.rt.daemon.baseline import measure_floor
 
         cfg = self.cfg
         period_us = int(round(1e6 / cfg.control.rate_hz))
@@ -987,7 +987,7 @@ class Daemon:
                                    cfg.daemon.fifo_priority if rt else None)
 
     def _final_drain(self) -> None:
-        from rt.daemon.channels import CYCLE_RECORD
+        from retinject.rt.daemon.channels import CYCLE_RECORD
 
         for topic, ring, view in (("/control/cycle", self.ch.cycle_ring, CYCLE_RECORD), ("/perception/frame", self.ch.perc_ring, None),
                                   ("/sim/truth", self.ch.truth_ring, None)):
@@ -1025,7 +1025,7 @@ class Daemon:
 
     def _summarise(self, health: dict) -> dict:
         """The run summary (what ``retinject sim --json`` prints)."""
-        from rt.daemon.telemetry import read_run
+        from retinject.rt.daemon.telemetry import read_run
 
         cfg = self.cfg
         out: dict = {"stop_reason": self.stop_reason, "telemetry": str(self.mcap_path)}
@@ -1039,7 +1039,7 @@ class Daemon:
         cyc = run.get("/control/cycle")
         frm = run.get("/perception/frame")
         tru = run.get("/sim/truth")
-        # the last insertion's outcome (rt.scoring: final error at the end of the injection, success only when it
+        # the last insertion's outcome (retinject.rt.scoring: final error at the end of the injection, success only when it
         # ran to the end); every insertion's under "insertions"
         ins = self.insertions
         last = ins[-1] if ins else self._outcome([], self.truth_last, self.events, float(cfg.control.target_p),

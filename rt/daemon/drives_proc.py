@@ -19,10 +19,10 @@ import numpy as np
 def run_drives(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     import can
 
-    from drivers.can.drive_sim import DriveSimRunner, SimDrive
-    from rt.daemon import channels as ch
-    from rt.daemon import faults as flt
-    from rt.daemon.rtutil import apply_rt
+    from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
+    from retinject.rt.daemon import channels as ch
+    from retinject.rt.daemon import faults as flt
+    from retinject.rt.daemon.rtutil import apply_rt
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "drives")
     bus = None

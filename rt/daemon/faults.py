@@ -37,7 +37,7 @@ Lockstep trials (``retinject.experiments.lockstep`` hooks, ``retinject experimen
 entries at the same points of their single loop, on the simulated clock, and also host two groups that the
 daemon's plan does not carry (``LOCKSTEP_KINDS``):
 
-pump (the simulated syringe pump behind ``drivers.pump.PumpService``)
+pump (the simulated syringe pump behind ``retinject.drivers.pump.PumpService``)
     pump_stall           the motor stalls: the pump stops and answers with alarm ``?S``
     pump_silent          the pump stops answering (cable pulled): every command times out
     pump_no_start        the pump acknowledges ``RUN`` but never infuses
@@ -121,7 +121,7 @@ class DriveFaults:
     """Applies drive and bus faults to the simulated drives (in the drives process, or a lockstep trial's loop).
 
     ``bus``: the bus class whose ``inject_state(channel, state)`` reaches every participant (default the
-    cross-process test bus; lockstep trials pass ``drivers.can.localbus.LocalBus``)."""
+    cross-process test bus; lockstep trials pass ``retinject.drivers.can.localbus.LocalBus``)."""
 
     def __init__(self, plan: list, drives, status_slot=None, channel: str = "", bus=None) -> None:
         self.trigger = Trigger(plan, DRIVE_KINDS, status_slot) if (plan and status_slot is not None) else None
@@ -163,7 +163,7 @@ class DriveFaults:
 
             bus = self.bus
             if bus is None:
-                from drivers.can.testbus import UdsBus as bus
+                from retinject.drivers.can.testbus import UdsBus as bus
 
             st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
             bus.inject_state(self.channel, st)
@@ -174,7 +174,7 @@ class WorldFaults:
 
     def __init__(self, plan: list, status_slot=None, tissue=None, world=None) -> None:
         self.trigger = Trigger(plan, WORLD_KINDS, status_slot) if (plan and status_slot is not None) else None
-        self.world = world  # drivers.sim.world.SimWorld: re-renders frames without needle / layers
+        self.world = world  # retinject.drivers.sim.world.SimWorld: re-renders frames without needle / layers
         self.tissue = tissue if tissue is not None or world is None else world.tissue
         self.late_ns = 0
         self._late_left = 0

@@ -1,4 +1,4 @@
-"""The OCT process: one ``drivers.oct.sources.OctSource`` (``daemon.oct_source``: ``sim``, ``replay`` or a plugin's
+"""The OCT process: one ``retinject.drivers.oct.sources.OctSource`` (``daemon.oct_source``: ``sim``, ``replay`` or a plugin's
 name) -> the ``frame`` slot, as a scanner delivers them (a newer frame replaces an unread one).
 
 Runs unpinned at normal priority, so that it never starves the control loop. It opens the source (the
@@ -6,7 +6,7 @@ simulator's warm-up render happens there), checks its geometry against the confi
 source's own frame period in the ``source`` slot (the parent hands it to the controller with the go) and
 becomes READY. Then, every millisecond or so: ``read_into`` with a short timeout; each whole volume is
 published with its mid-acquisition stamp; the source's counters (frames, drops and the last drop's reason)
-are mirrored into the ``source`` slot; the fault plan's OCT faults (``rt.daemon.faults.WorldFaults``) are
+are mirrored into the ``source`` slot; the fault plan's OCT faults (``retinject.rt.daemon.faults.WorldFaults``) are
 applied to what is published. A recording (``src.finite``) is read only once control and perception are
 ready, so that none of it goes unseen; at its end (``EndOfStream``) frames stop and the process keeps beating
 (the controller sees the estimates go stale and stops the needle, as with a scanner that stops sending).
@@ -43,9 +43,9 @@ def _source_info(src) -> dict:
 
 def run_oct(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
     """Process entry point (spawned by the daemon)."""
-    from drivers.oct.sources import EndOfStream, OctSourceError, open_source
-    from rt.daemon import channels as ch
-    from rt.daemon import faults as flt
+    from retinject.drivers.oct.sources import EndOfStream, OctSourceError, open_source
+    from retinject.rt.daemon import channels as ch
+    from retinject.rt.daemon import faults as flt
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "oct")
     src = None

@@ -1,6 +1,6 @@
 """The operator socket's client: the one path by which every front end (``retinject ctl``, the fault suite, the
 browser console) sends a command to the daemon. ``stop`` and ``estop`` go to the urgent lane first
-(``rt.daemon.operator`` describes the protocol, its limits and the lane)."""
+(``retinject.rt.daemon.operator`` describes the protocol, its limits and the lane)."""
 from __future__ import annotations
 
 import errno
@@ -8,7 +8,7 @@ import json
 import socket
 import time
 
-from rt.daemon.operator import COMMANDS, URGENT, OperatorError, urgent_path
+from retinject.rt.daemon.operator import COMMANDS, URGENT, OperatorError, urgent_path
 
 __all__ = ["OperatorError", "connect", "send_command"]
 

@@ -28,9 +28,9 @@ daemon listens on a second socket, ``urgent_path(path)`` = ``<path>.urgent`` (sa
 takes only ``stop`` and ``estop`` (anything else: an error reply, closed), holds ``URGENT_MAX_CLIENTS``
 connections, closes one without a complete request after ``URGENT_IDLE_TIMEOUT_S``, and that the daemon
 polls first and waits on between its loop iterations (``wait``): a connection there wakes the parent at
-once. ``rt.daemon.opclient.send_command`` (``retinject ctl`` and every other client) sends ``stop``/``estop`` there first and
+once. ``retinject.rt.daemon.opclient.send_command`` (``retinject ctl`` and every other client) sends ``stop``/``estop`` there first and
 falls back to the normal socket, alternating between the two while both backlogs are full. A third path
-that needs no socket at all: SIGUSR1 to the daemon's main process is an e-stop (``rt.daemon.daemon``).
+that needs no socket at all: SIGUSR1 to the daemon's main process is an e-stop (``retinject.rt.daemon.daemon``).
 
 The server runs in the daemon's (parent's) supervision loop: ``poll(timeout_s)`` is non-blocking
 (``selectors``), handles whatever is ready and returns. Start-up refuses to take over a socket another

@@ -2,7 +2,7 @@
 the controller's own verdict (accepted, or refused and why), never a blind "ok".
 
 The parent writes ``(seq, cmd, reason)`` into the ``opcmd`` slot; the control process applies it in its next
-cycle and writes ``(seq, accepted, refusal, state before/after)`` into ``opack`` (``rt.daemon.channels``).
+cycle and writes ``(seq, accepted, refusal, state before/after)`` into ``opack`` (``retinject.rt.daemon.channels``).
 Commands are queued (at most ``max_queued``) and sent one after the other, so that none overwrites another
 in the single slot before the controller has read it. ``stop`` and ``estop`` never wait: they are sent at
 once; a command they overtake before the controller read it is answered ``superseded``. A command without an
@@ -18,8 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from rt.control.supervisor import COMMAND_FROM
-from rt.daemon.channels import OPACK_DTYPE, OPCMD_DTYPE
+from retinject.rt.control.supervisor import COMMAND_FROM
+from retinject.rt.daemon.channels import OPACK_DTYPE, OPCMD_DTYPE
 from retinject.vocab.states import Command, Reason, Refusal, State
 
 URGENT = (int(Command.STOP), int(Command.ESTOP))

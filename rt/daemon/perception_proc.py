@@ -2,7 +2,7 @@
 
 Pinned to its own core (``daemon.perception_cpu``), ONNX Runtime with one intra-op thread. It waits for a
 new version of the ``frame`` slot (polling every 0.5 ms: a newer frame replaces an unprocessed one, frames
-never queue), copies it, runs ``rt.perception.Perception`` and publishes the estimate into the ``estimate``
+never queue), copies it, runs ``retinject.rt.perception.Perception`` and publishes the estimate into the ``estimate``
 slot with every timestamp (acquisition, frame complete, segmentation, geometry, publication), then pushes
 the same record to the telemetry ring. A bad frame gives an estimate flagged ``F_BAD_INPUT``; it never
 stops the process. An exception inside the loop is reported in the health slot and ends the process: the
@@ -20,17 +20,17 @@ import numpy as np
 
 
 def run_perception(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
-    from rt.daemon import channels as ch
-    from rt.daemon import faults as flt
-    from rt.daemon.rtutil import apply_rt, freeze_gc
-    from rt.daemon.telemetry import FRAME_DTYPE
+    from retinject.rt.daemon import channels as ch
+    from retinject.rt.daemon import faults as flt
+    from retinject.rt.daemon.rtutil import apply_rt, freeze_gc
+    from retinject.rt.daemon.telemetry import FRAME_DTYPE
 
     cfg, clock, chans, health = ch.attach_child(cfg_raw, spec, "perception")
     try:
         # pin now, but SCHED_FIFO only after the warm-up: a CPU-bound FIFO task (Numba compiling a cold cache)
         # would eat the CPU's RT budget and get the simulated drives on the same CPU throttled
         apply_rt(cfg.daemon.perception_cpu, None, lock_memory=False, want_rt=cfg.daemon.rt)
-        from rt.perception import Perception
+        from retinject.rt.perception import Perception
 
         perc = Perception(cfg)
         perc.warmup()

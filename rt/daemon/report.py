@@ -1,4 +1,4 @@
-"""Report of a recorded run (MCAP from ``rt.daemon.telemetry``): PNG plots and one HTML page.
+"""Report of a recorded run (MCAP from ``retinject.rt.daemon.telemetry``): PNG plots and one HTML page.
 
 Plots: depth of the tip / ILM / RPE / target layer over time (with simulator ground truth when
 recorded), commanded and measured speed with the supervisor state, the state changes, histograms of
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rt.daemon.scheduler import percentiles_us
-from rt.daemon.telemetry import (TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_INSERTION, TOPIC_LABELS,
+from retinject.rt.daemon.scheduler import percentiles_us
+from retinject.rt.daemon.telemetry import (TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAME, TOPIC_INSERTION, TOPIC_LABELS,
                                  TelemetryError, describe_damage, read_run)
 
 MAX_FULL_READ_BYTES = 64 << 20  # larger files: index page only, one insertion at a time on request
@@ -410,7 +410,7 @@ def _damage_html(summary: dict) -> str:
 
 
 def make_recording_report(path, out_dir=None, max_bscans: int = 4) -> dict:
-    """Page of a B5-scan recording (``drivers.oct.recording``): the scan geometry and source, the ground-truth
+    """Page of a B5-scan recording (``retinject.drivers.oct.recording``): the scan geometry and source, the ground-truth
     tip / ILM / RPE depth over the frames (when recorded), and ``max_bscans`` B-scans (middle slice) with their
     labels. Returns ``{"html", "images", "summary"}`` like ``make_report`` (``summary["kind"] = "recording"``)."""
     import matplotlib
@@ -418,7 +418,7 @@ def make_recording_report(path, out_dir=None, max_bscans: int = 4) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from drivers.oct.recording import RecordingError, RecordingReader
+    from retinject.drivers.oct.recording import RecordingError, RecordingReader
 
     path = Path(path)
     try:

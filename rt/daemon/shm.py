@@ -77,7 +77,7 @@ def _open(name: str | None, create: bool, size: int, what: str) -> shared_memory
     global _warned
     if not STRONG_ORDERING and not _warned:
         _warned = True
-        warnings.warn(f"rt.daemon.shm: CPU {platform.machine()} is weakly ordered; seqlock/ring need fences here")
+        warnings.warn(f"retinject.rt.daemon.shm: CPU {platform.machine()} is weakly ordered; seqlock/ring need fences here")
     _check_name(name)
     if create:
         try:

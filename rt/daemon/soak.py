@@ -76,7 +76,7 @@ class LogHist:
 
 def proc_sample(pid: int) -> tuple[float | None, int | None]:
     """(RSS in MB, number of open file descriptors) of ``pid``; None where /proc cannot tell."""
-    from rt.daemon.rtutil import rss_mb
+    from retinject.rt.daemon.rtutil import rss_mb
 
     rss = rss_mb(pid)
     try:
@@ -106,7 +106,7 @@ class FloorSampler:
     ``finish()`` -> (deadlines_ns, lateness_ns) arrays, or None with ``error`` set."""
 
     def __init__(self, seconds: float, period_us: int, cpu: int | None, prio: int | None):
-        from rt.daemon.baseline import FloorTool
+        from retinject.rt.daemon.baseline import FloorTool
 
         self.tool = FloorTool(period_us, cpu, prio)
         self.seconds = float(seconds)

@@ -35,7 +35,7 @@ from dataclasses import asdict
 
 import numpy as np
 
-from rt.daemon.shm import Ring, SeqlockSlot
+from retinject.rt.daemon.shm import Ring, SeqlockSlot
 
 VIEW_MODULE = "retinject.view"  # started as ``python -m``: the daemon does not import it
 
@@ -218,7 +218,7 @@ class ViewLink:
 
     def sample(self) -> dict:
         """The view process's CPU (s and % of one core since it started), RSS (MB) and restarts."""
-        from rt.daemon.rtutil import rss_mb
+        from retinject.rt.daemon.rtutil import rss_mb
 
         out = {"restarts": self.restarts, "events_dropped": int(self.events.drops)}
         p = self.proc

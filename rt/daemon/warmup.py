@@ -18,13 +18,13 @@ def warm_all(cfg, parts: tuple[str, ...] = ("can", "world", "perception")) -> di
     out: dict[str, float] = {}
     if "can" in parts:
         t0 = time.monotonic()
-        from drivers.can import cycle_kernel as K
+        from retinject.drivers.can import cycle_kernel as K
 
         K.warm()
         out["can"] = time.monotonic() - t0
     if "world" in parts and cfg.daemon.oct_source == "sim":
         t0 = time.monotonic()
-        from drivers.sim.world import SimWorld
+        from retinject.drivers.sim.world import SimWorld
 
         world = SimWorld(cfg)
         tip0 = world.tip0_xyz_m
@@ -33,13 +33,13 @@ def warm_all(cfg, parts: tuple[str, ...] = ("can", "world", "perception")) -> di
         out["world"] = time.monotonic() - t0
     elif "world" in parts and cfg.daemon.oct_source == "leica":
         t0 = time.monotonic()
-        from drivers.oct.leica import warm_kernels
+        from retinject.drivers.oct.leica import warm_kernels
 
         warm_kernels()  # the stream's uint16 -> uint8 conversion kernel
         out["world"] = time.monotonic() - t0
     if "perception" in parts:
         t0 = time.monotonic()
-        from rt.perception import Perception
+        from retinject.rt.perception import Perception
 
         Perception(cfg).warmup()
         out["perception"] = time.monotonic() - t0

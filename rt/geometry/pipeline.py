@@ -44,10 +44,10 @@ from retinject.vocab.estimate import (
     F_TIP_ABOVE_ILM,
     F_TIP_EXTENDED,
 )
-from rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
-from rt.geometry.ransac import ransac_line
-from rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
-from rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
+from retinject.rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
+from retinject.rt.geometry.ransac import ransac_line
+from retinject.rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
+from retinject.rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
 from retinject.vocab.scan import ScanGeometry
 
 _KERNEL_FILES = ("surfaces.py", "ransac.py", "tip.py", "inpaint.py")
@@ -603,7 +603,7 @@ class Geometry:
     def warmup(self) -> None:
         """Compile (or load from the numba cache) every specialisation the daemon uses, on synthetic frames:
         full-resolution labels alone, and 4x-coarser labels with uint8 and float32 intensities."""
-        from rt.geometry.synth import pool_labels, synth_case
+        from retinject.rt.geometry.synth import pool_labels, synth_case
 
         rec = np.zeros((), ESTIMATE_DTYPE)
         case = synth_case(self.geom, seed=1)

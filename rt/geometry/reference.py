@@ -4,7 +4,7 @@ Each function computes the same quantity as its Numba kernel, written the obviou
 (no shared code with the kernels beyond the constants), so the tests can compare the two. ``chain_ref``
 runs the whole chain like ``Geometry.run`` and returns a dict; with ``inpaint="ns"`` it fills the layers
 the paper's way (OpenCV Navier-Stokes inpainting of the depth maps, needs ``opencv-python-headless``, a
-benchmark-only dependency) instead of the spline fit. Units as in ``rt.geometry.pipeline``.
+benchmark-only dependency) instead of the spline fit. Units as in ``retinject.rt.geometry.pipeline``.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from rt.geometry.inpaint import RIDGE_Y  # the one model constant shared with the kernel
+from retinject.rt.geometry.inpaint import RIDGE_Y  # the one model constant shared with the kernel
 
 M64 = (1 << 64) - 1
 
@@ -70,7 +70,7 @@ def refine_rows_ref(intens, coarse, row_scale, col_scale, half_window, smooth, m
 
 # ----------------------------------------------------------------------------------------------- RANSAC
 class XorShift:
-    """Same generator as ``rt.geometry.ransac`` (xorshift64*), in Python integers."""
+    """Same generator as ``retinject.rt.geometry.ransac`` (xorshift64*), in Python integers."""
 
     def __init__(self, seed: int):
         x = (seed * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) & M64

@@ -170,7 +170,7 @@ class AnnotationCase:
 
 def draw_polyline(lab, s, xs, ys, value, thickness=3, keep=()):
     """Rasterise the polyline (xs, ys) (A-scan, row; continuous) into lab[s] the way the Supervisely loader does
-    (``tools.train.supervisely.rasterize_polyline``): samples every 0.25 px, at each the pixels of column
+    (``retinject.tools.train.supervisely.rasterize_polyline``): samples every 0.25 px, at each the pixels of column
     round(x), rows round(y) .. round(y) + thickness - 1 (the band starts at the line). ``keep``: label values
     not to overwrite (empty: the later line wins)."""
     _, nr, na = lab.shape

@@ -1,15 +1,15 @@
 """Calibrate ``geometry.ilm_edge_offset_rows``: how far below the ILM the refinement's edge lies.
 
-The ILM refinement (``rt.geometry.surfaces.refine_rows``) puts a surface at the strongest dark-to-bright step
+The ILM refinement (``retinject.rt.geometry.surfaces.refine_rows``) puts a surface at the strongest dark-to-bright step
 of the full-resolution A-scans of a label column. At the ILM that step lags the surface: the first rows of the
 nerve-fibre layer are blurred by the axial PSF and often speckle-dark. This tool measures the lag the way the
 pipeline meets it: randomised eyes and OCT appearances (no needle, a seed apart from the segmenter's training
 and validation seeds), the renderer's labels pooled to the network's 4 x 4 label pixels, the refinement
-searching around each label pixel with the parameters of ``rt.geometry.pipeline.Geometry`` (window,
+searching around each label pixel with the parameters of ``retinject.rt.geometry.pipeline.Geometry`` (window,
 smoothing, contrast, A-scans per column), and the result compared with the exact ILM row the renderer drew (mean over the
 label column's A-scans). It prints the lag's median (the value to configure), mean and spread, in rows and um.
 
-    python -m tools.calibrate.ilm_edge [--frames 400] [--seed 777] [--json]
+    python -m retinject.tools.calibrate.ilm_edge [--frames 400] [--seed 777] [--json]
 """
 from __future__ import annotations
 
@@ -24,12 +24,12 @@ CAL_SEED = 777  # apart from training (0, 1) and validation (90001) seeds
 
 def measure(frames: int = 400, seed: int = CAL_SEED, cfg=None, pool: int = 4) -> dict:
     """Edge lag statistics (rows) over every label column with an ILM label, ``frames`` B5-scans."""
-    from drivers.sim.oct_render import OctRenderer
-    from drivers.sim.tissue import EyeParams, Tissue
+    from retinject.drivers.sim.oct_render import OctRenderer
+    from retinject.drivers.sim.tissue import EyeParams, Tissue
     from retinject.config import load_config
-    from rt.geometry.pipeline import FP_REF_CONTRAST, FP_REF_HW, IP_MAX_ASCANS, IP_SMOOTH, Geometry
-    from rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
-    from tools.train.data import coarse_labels
+    from retinject.rt.geometry.pipeline import FP_REF_CONTRAST, FP_REF_HW, IP_MAX_ASCANS, IP_SMOOTH, Geometry
+    from retinject.rt.geometry.surfaces import coarse_rows, first_occurrence, refine_rows
+    from retinject.tools.train.data import coarse_labels
 
     if frames < 1:
         raise ValueError(f"--frames {frames}: need at least one frame")

@@ -1,13 +1,13 @@
 """Draw the layer / package import graph from the code's imports (docs/ARCHITECTURE.md's picture).
 
-    python -m tools.docs.draw_layers [--out docs/layers.svg] [--root .]
+    python -m retinject.tools.docs.draw_layers [--out docs/layers.svg] [--root .]
 
 Every module of ``retinject/``, ``rt/``, ``drivers/`` and ``tools/`` is parsed with ``ast`` (function-level
-imports included; nothing is imported), its imports are summed per package (``rt.daemon``, ``drivers.can``,
+imports included; nothing is imported), its imports are summed per package (``retinject.rt.daemon``, ``retinject.drivers.can``,
 ``retinject.commands`` ...), and the packages are drawn in their layer's band, bottom to top: vocabulary,
 drivers and configuration, rt, the top (CLI, commands, experiments, tools). An arrow points from importer to
 imported, its width grows with the number of module-to-module imports; a red arrow breaks the layer rule
-(upward, drivers -> configuration, rt -> drivers outside ``rt.daemon``), a dashed one is ``rt.daemon`` -> drivers,
+(upward, drivers -> configuration, rt -> drivers outside ``retinject.rt.daemon``), a dashed one is ``retinject.rt.daemon`` -> drivers,
 which only the daemon's process entry points may do (``tests/test_layers.py`` checks that per module). matplotlib only; the SVG is deterministic.
 """
 from __future__ import annotations
@@ -65,7 +65,7 @@ def imports(name: str, path: Path, known: set[str]) -> set[str]:
 
 
 def node_of(mod: str) -> str:
-    """The package a module is drawn in: two name parts (``rt.daemon``, ``retinject.vocab``)."""
+    """The package a module is drawn in: two name parts (``retinject.rt.daemon``, ``retinject.vocab``)."""
     parts = mod.split(".")
     return ".".join(parts[:2]) if len(parts) > 1 else parts[0]
 
@@ -96,11 +96,11 @@ def graph(root: Path) -> tuple[set[str], Counter]:
 
 
 def kind(a: str, b: str) -> str:
-    """ok | breaks (against the layers) | entry (rt.daemon -> drivers: allowed from the process entry points)."""
+    """ok | breaks (against the layers) | entry (retinject.rt.daemon -> drivers: allowed from the process entry points)."""
     a, b = short(a), short(b)
     la, lb = layer(a), layer(b)
     if (la, lb) == ("rt", "drivers"):
-        return "entry" if a == short("rt.daemon") else "breaks"  # short(): the same after the mapping
+        return "entry" if a == short("retinject.rt.daemon") else "breaks"  # short(): the same after the mapping
     if LAYERS[lb][0] > LAYERS[la][0] or (la, lb) in (("drivers", "config"), ("config", "drivers")):
         return "breaks"
     return "ok"
@@ -162,9 +162,9 @@ def draw(root: Path, out: Path) -> dict:
         ax.text(x, y, n, ha="center", va="center", fontsize=8.5, zorder=3,
                 bbox=dict(boxstyle="round,pad=0.35", fc=COLORS[layer(n)], ec="#444444", lw=0.8))
     ax.text(0.5, -0.5, f"{len(nodes)} packages, {len(edges)} package-to-package imports (arrow: importer -> imported; "
-            f"width ~ number of module imports).\nRed: against the layers ({counts['breaks']}); dashed blue: rt.daemon -> "
+            f"width ~ number of module imports).\nRed: against the layers ({counts['breaks']}); dashed blue: retinject.rt.daemon -> "
             f"drivers ({counts['entry']}), allowed only from its process entry points (tests/test_layers.py checks "
-            "each module).\nDrawn from the code's imports by: python -m tools.docs.draw_layers",
+            "each module).\nDrawn from the code's imports by: python -m retinject.tools.docs.draw_layers",
             ha="center", va="top", fontsize=8.5, color="#333333", linespacing=1.5)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, format=out.suffix.lstrip(".") or "svg", bbox_inches="tight", metadata={"Date": None})
@@ -173,7 +173,7 @@ def draw(root: Path, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.docs.draw_layers", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m retinject.tools.docs.draw_layers", description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(Path(__file__).resolve().parents[2]), help="repository root")
     ap.add_argument("--out", default=None, help="SVG (or PNG) to write (default: ROOT/docs/layers.svg)")
     a = ap.parse_args(argv)
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     res = draw(root, Path(a.out) if a.out else root / "docs" / "layers.svg")
     print(f"{res['out']}: {res['packages']} packages, {res['edges']} imports between them "
-          f"({res['breaks']} against the layers, {res['entry']} rt.daemon -> drivers)")
+          f"({res['breaks']} against the layers, {res['entry']} retinject.rt.daemon -> drivers)")
     return 0
 
 

@@ -1,8 +1,8 @@
 """The geometry on label volumes shaped like real annotations: tip, ILM, RPE and relative-depth errors.
 
-    python -m tools.eval.label_shapes [--n 200] [--seed 0] [--kinds deep,shallow,split,partial] [--json]
+    python -m retinject.tools.eval.label_shapes [--n 200] [--seed 0] [--kinds deep,shallow,split,partial] [--json]
 
-Generates ``--n`` label volumes with ``rt.geometry.synth.annotation_case`` (seeds ``seed .. seed + n - 1``, the
+Generates ``--n`` label volumes with ``retinject.rt.geometry.synth.annotation_case`` (seeds ``seed .. seed + n - 1``, the
 kinds in turn), runs each through the same path as ``retinject analyze FILE --labels --json`` (``Geometry.run``
 on the labels alone, full resolution, embedded configuration plus ``--set`` overrides) and prints median / p90 /
 max of the errors against the polylines: tip row (in the slice nearest the needle's axis), ILM and RPE row at
@@ -52,8 +52,8 @@ def case_errors(case, rec) -> dict:
 def evaluate(n: int = 200, seed: int = 0, kinds=None, overrides=()) -> dict:
     from retinject.config import load_config
     from retinject.vocab.estimate import empty_estimate
-    from rt.geometry.pipeline import Geometry
-    from rt.geometry.synth import ANNOTATION_KINDS, annotation_case
+    from retinject.rt.geometry.pipeline import Geometry
+    from retinject.rt.geometry.synth import ANNOTATION_KINDS, annotation_case
 
     kinds = list(kinds or ANNOTATION_KINDS)
     cfg = load_config(None, list(overrides))
@@ -111,7 +111,7 @@ def _fmt(st):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.eval.label_shapes", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m retinject.tools.eval.label_shapes", description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="label volumes (default 200)")
     ap.add_argument("--seed", type=int, default=0, help="first seed")
     ap.add_argument("--kinds", default=None, help="comma list of deep,shallow,split,partial (default all)")

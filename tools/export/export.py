@@ -1,13 +1,13 @@
 """Export a segmenter checkpoint to ONNX, verify it against torch, optionally quantise it, write its metadata.
 
-    python -m tools.export.export CHECKPOINT [--out models/onnx/segmenter.onnx] [--opset 17]
+    python -m retinject.tools.export.export CHECKPOINT [--out models/onnx/segmenter.onnx] [--opset 17]
                                   [--val-frames 120] [--quantize] [--calib-frames 24] [--json]
 
 Steps:
 1. Build the network core from the checkpoint (``tools/train/model.py``), fold every BatchNorm into its
    convolution, export with a static input ``(n_slices, k*k, Gh, Gw)`` (batch = the B5-scan's slices).
 2. ``onnx.checker``; then run ``--val-frames`` held-out simulated B5-scans (the training validation seed)
-   through ``rt.segmenter.Segmenter`` (the production path: Numba pre-processing, ONNX Runtime on one thread,
+   through ``retinject.rt.segmenter.Segmenter`` (the production path: Numba pre-processing, ONNX Runtime on one thread,
    Numba argmax) and through torch on the identical network input; print the max abs logit difference and
    the label agreement (must be >= 99.9 %, else the export fails with exit status 1).
 3. Validation metrics of the ONNX model on those frames: per-class Dice, surface errors at the tip A-scan by
@@ -39,7 +39,7 @@ PARITY_MIN = 0.999
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m tools.export.export", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m retinject.tools.export.export", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="training checkpoint (.pt) written by tools/train/train.py")
     p.add_argument("--out", default="models/onnx/segmenter.onnx", help="ONNX file to write (metadata beside it, .json)")
@@ -71,9 +71,9 @@ def fold_bn(core):
 
 
 def load_checkpoint(path: str):
-    """(checkpoint dict, SegCore in eval mode); ``tools.train.checkpoint``: plain data only
+    """(checkpoint dict, SegCore in eval mode); ``retinject.tools.train.checkpoint``: plain data only
     (``torch.load(weights_only=True)``), every defect a ``ValueError`` (``CheckpointError``) with one line."""
-    from tools.train.checkpoint import build_core, read_checkpoint
+    from retinject.tools.train.checkpoint import build_core, read_checkpoint
 
     ck = read_checkpoint(path)
     return ck, build_core(ck, str(path))
@@ -103,7 +103,7 @@ def export_onnx(core, ck, out: Path, opset: int) -> None:
 
 def metadata(ck, onnx_path: Path, opset: int, argv) -> dict:
     from retinject.vocab.scan import CLASS_NAMES
-    from rt.segmenter import METADATA_FORMAT
+    from retinject.rt.segmenter import METADATA_FORMAT
 
     S, R, A = ck["scan_shape"]
     k = ck["k"]
@@ -133,7 +133,7 @@ def metadata(ck, onnx_path: Path, opset: int, argv) -> dict:
             "git_revision": ck["git_revision"], "command": ck.get("command", ""),
             "val_metrics_torch": ck.get("val_metrics"),
         },
-        "export": {"command": " ".join(["python -m tools.export.export"] + list(argv)), "opset": opset},
+        "export": {"command": " ".join(["python -m retinject.tools.export.export"] + list(argv)), "opset": opset},
     }
 
 
@@ -161,13 +161,13 @@ def verify(core, seg, frames, ck):
     import torch
     import torch.nn.functional as F
 
-    from tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
+    from retinject.tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
 
     pool, k = ck["pool"], ck["k"]
     S, R, A = ck["scan_shape"]
     hv, wv = R // pool[0], A // pool[1]
     coarse = np.zeros((S, ck["grid"][0] * k, ck["grid"][1] * k), np.uint8)
-    from tools.train.data import coarse_labels
+    from retinject.tools.train.data import coarse_labels
 
     agree = total = 0
     maxdiff = 0.0
@@ -194,7 +194,7 @@ def verify(core, seg, frames, ck):
 
 
 def sim_frames(geom, n, seed):
-    from tools.train.data import SimFrames
+    from retinject.tools.train.data import SimFrames
 
     src = SimFrames(geom, seed)
     out = []
@@ -207,8 +207,8 @@ def sim_frames(geom, n, seed):
 def quantize(onnx_path: Path, meta: dict, seg_fp32, frames, calib, argv) -> dict:
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quant_pre_process, quantize_static
 
-    from rt.segmenter import Segmenter
-    from tools.train.metrics import dice_counts, dice_from_counts
+    from retinject.rt.segmenter import Segmenter
+    from retinject.tools.train.metrics import dice_counts, dice_from_counts
 
     class Reader(CalibrationDataReader):
         def __init__(self):
@@ -239,7 +239,7 @@ def quantize(onnx_path: Path, meta: dict, seg_fp32, frames, calib, argv) -> dict
     seg_q = Segmenter(q_path, seg_fp32.geom, threads=1)
     agree = total = 0
     counts = np.zeros((4, 3), np.int64)
-    from tools.train.data import coarse_labels
+    from retinject.tools.train.data import coarse_labels
 
     S = seg_fp32.geom.n_slices
     coarse = np.zeros((S,) + tuple(v * meta["preprocess"]["k"] for v in meta["input"]["shape"][2:]), np.uint8)
@@ -276,8 +276,8 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(2)
     from retinject.vocab.scan import ScanGeometry, Spacing
-    from rt.segmenter import Segmenter
-    from tools.train.metrics import format_surface_table
+    from retinject.rt.segmenter import Segmenter
+    from retinject.tools.train.metrics import format_surface_table
 
     S, R, A = ck["scan_shape"]
     geom = ScanGeometry(S, R, A, Spacing.from_um(*ck["spacing_um"]))
@@ -292,7 +292,7 @@ def main(argv=None) -> int:
     except (AttributeError, OSError):
         pass
     seg = Segmenter(out, geom, threads=1)
-    from tools.train.train import VAL_SEED
+    from retinject.tools.train.train import VAL_SEED
 
     frames = sim_frames(geom, args.val_frames, VAL_SEED)
     parity, val, _ = verify(core, seg, frames, ck)

@@ -94,7 +94,7 @@ def check_checkpoint(ck, where: str = "checkpoint") -> None:
 def build_core(ck: dict, where: str = "checkpoint"):
     """``SegCore`` of the checkpoint's architecture with its weights, in eval mode (``CheckpointError`` when the
     weights do not fit)."""
-    from tools.train.model import SegCore
+    from retinject.tools.train.model import SegCore
 
     a = ck["arch"]
     core = SegCore(a["k"], a["channels"], a.get("dec0", False), a["n_classes"])

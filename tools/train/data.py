@@ -1,6 +1,6 @@
 """Training data for the segmenter from the simulated OCT, with domain randomisation.
 
-Each sample frame is one B5-scan rendered by ``drivers.sim.oct_render.OctRenderer`` (appearance randomised
+Each sample frame is one B5-scan rendered by ``retinject.drivers.sim.oct_render.OctRenderer`` (appearance randomised
 per frame: gain, display range, contrast, speckle, noise floor, blur, needle brightness, shadow) of a random
 eye (``EyeParams.sample``) with the needle in one of four poses:
 
@@ -12,7 +12,7 @@ eye (``EyeParams.sample``) with the needle in one of four poses:
   axis through the final tip crosses the dented ILM, so the ILM's hook sits on the shaft,
 * ``deep``     — as ``inside`` at relative depth 0.7 .. 0.98 (the shapes of deep real insertions: the ILM
   hooked onto the shaft 30-60 A-scans behind the tip, the RPE visible under the needle's end),
-* ``trajectory`` — ``drivers.sim.world.random_scene``: the needle driven along its axis at 0.3 mm/s from its
+* ``trajectory`` — ``retinject.drivers.sim.world.random_scene``: the needle driven along its axis at 0.3 mm/s from its
   start to a random point between 60 um above the ILM and relative depth 0.98 (physically consistent dent,
   puncture, bounce-back and shaft friction).
 
@@ -20,7 +20,7 @@ The tip's lateral position is uniform over 15 .. 85 % of the B-scan width and it
 +/- 60 um (the needle radius is 55 um), so the needle is missing in some slices.
 
 Frames are reduced at once to what the network sees, with the same kernel as inference
-(``rt.segmenter.pool_s2d``, normalisation applied later): ``x`` (n, k*k, Gh, Gw) float16 pooled intensities
+(``retinject.rt.segmenter.pool_s2d``, normalisation applied later): ``x`` (n, k*k, Gh, Gw) float16 pooled intensities
 in [0, 1] (0 in the padding), and coarse labels ``y`` (n, Gh*k, Gw*k) uint8 from ``coarse_labels``.
 
 Coarse labels keep thin bands: a coarse pixel (pool_r x pool_c full-resolution pixels) takes the class of
@@ -37,7 +37,7 @@ import numba as nb
 import numpy as np
 
 from retinject.vocab.scan import LABEL_ILM, LABEL_NEEDLE, LABEL_RPE, ScanGeometry
-from rt.segmenter import pool_s2d
+from retinject.rt.segmenter import pool_s2d
 
 KINDS = ("none", "above", "pressing", "inside", "deep", "trajectory")
 KIND_P = (0.10, 0.15, 0.13, 0.14, 0.10, 0.38)
@@ -127,7 +127,7 @@ class SimFrames:
     """Random simulated B5-scans with labels and ground truth (deterministic for a seed)."""
 
     def __init__(self, geom: ScanGeometry, seed: int, *, kinds=KINDS, kind_p=KIND_P):
-        from drivers.sim.oct_render import OctRenderer
+        from retinject.drivers.sim.oct_render import OctRenderer
 
         self.geom = geom
         self.seed = int(seed)
@@ -140,12 +140,12 @@ class SimFrames:
 
     def next(self, kind: str | None = None) -> tuple[np.ndarray, np.ndarray, FrameTruth]:
         """Render one frame into the reused buffers ``img``, ``lab``; returns (img, lab, truth)."""
-        from drivers.sim.tissue import EyeParams, Tissue
+        from retinject.drivers.sim.tissue import EyeParams, Tissue
 
         rng = self.rng
         kind = self.kinds[rng.choice(len(self.kinds), p=self.kind_p)] if kind is None else kind
         if kind == "trajectory":
-            from drivers.sim.world import random_scene
+            from retinject.drivers.sim.world import random_scene
 
             _, _, gt = random_scene(self.geom, rng, self.renderer, self.img, self.lab)
             vis = bool((self.lab == LABEL_NEEDLE).any())

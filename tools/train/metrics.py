@@ -10,7 +10,7 @@ tip's slice (ground truth):
   as depth error (rows) and lateral error (A-scans);
 * ILM / RPE — the first row of the class in that column; where the needle shadows it, linear interpolation
   between the nearest columns on either side that show the class (a simple stand-in for the geometry's
-  inpainting; ``rt.geometry`` refines both on full-resolution intensities).
+  inpainting; ``retinject.rt.geometry`` refines both on full-resolution intensities).
 
 Errors are absolute, in um (rows times the axial spacing), grouped by the ground-truth phase
 (outside / border / inside; ``none`` frames have no needle and only count for Dice and false needles).

@@ -1,6 +1,6 @@
 """The segmenter network: a very small UNet on a space-to-depth view of the pooled B-scan.
 
-Data flow (all but the core is done by Numba kernels in ``rt.segmenter`` at inference):
+Data flow (all but the core is done by Numba kernels in ``retinject.rt.segmenter`` at inference):
 
     B-scan (1024, 1000) uint8
       -> area mean over pool = (4, 4) full-resolution pixels, normalised  -> pooled (256, 250), padded (256, 256)

@@ -167,9 +167,9 @@ def load_supervisely(root: str | Path, shape=(1024, 1000), thickness: int = DEFA
 
 def load_supervisely_set(root, pool=(4, 4), k: int = 4, grid=(64, 64), shape=(1024, 1000),
                          thickness: int = DEFAULT_THICKNESS):
-    """The dataset reduced to the network view (as ``tools.train.data.make_sim_set``): x (n, k*k, Gh, Gw)
+    """The dataset reduced to the network view (as ``retinject.tools.train.data.make_sim_set``): x (n, k*k, Gh, Gw)
     float16 pooled intensities in [0, 1], y (n, Gh*k, Gw*k) uint8 coarse labels."""
-    from tools.train.data import reduce_frame
+    from retinject.tools.train.data import reduce_frame
 
     items = load_supervisely(root, shape, thickness)
     gh, gw = grid

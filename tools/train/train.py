@@ -1,6 +1,6 @@
 """Train the segmenter (torch) on simulated B5-scans, optionally mixed with a Supervisely dataset.
 
-    python -m tools.train.train --out runs/seg --steps 3000 --seed 0        (or: retinject train ...)
+    python -m retinject.tools.train.train --out runs/seg --steps 3000 --seed 0        (or: retinject train ...)
 
 Writes into ``--out``: ``last.pt`` (every ``--eval-every`` steps and at the end), ``best.pt`` (best mean
 foreground Dice on the validation set), ``metrics.json`` (per evaluation: step, loss, per-class Dice,
@@ -44,7 +44,7 @@ def git_revision() -> str:
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     from retinject.commands._args import number
 
-    p = p or argparse.ArgumentParser(prog="python -m tools.train.train", description=__doc__.split("\n\n")[0])
+    p = p or argparse.ArgumentParser(prog="python -m retinject.tools.train.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output directory (checkpoints, metrics)")
     p.add_argument("--steps", type=number(int, 1, 10**7), default=3000, help="optimiser steps (default 3000)")
     p.add_argument("--seed", type=number(int, 0, 2**31 - 1), default=0, help="seed of the training data and the initial weights")
@@ -69,7 +69,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 
 def _sim_set(geom, n, seed, pool, k, progress, cache):
-    from tools.train.data import FrameTruth, make_sim_set
+    from retinject.tools.train.data import FrameTruth, make_sim_set
 
     if cache:
         f = Path(cache) / f"sim_{geom.n_slices}x{geom.n_rows}x{geom.n_ascans}_{n}_{seed}_{pool[0]}x{pool[1]}_k{k}.npz"
@@ -91,7 +91,7 @@ def evaluate(core, x16, y, truths, norm, k, geom, pool, batch=20):
     import torch
     import torch.nn.functional as F
 
-    from tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
+    from retinject.tools.train.metrics import SurfaceErrors, dice_counts, dice_from_counts
 
     S = geom.n_slices
     hv, wv = geom.n_rows // pool[0], geom.n_ascans // pool[1]
@@ -118,19 +118,19 @@ def evaluate(core, x16, y, truths, norm, k, geom, pool, batch=20):
 def train(args) -> dict:
     import torch
 
-    from tools.train.checkpoint import FORMAT, plain
+    from retinject.tools.train.checkpoint import FORMAT, plain
     import torch.nn.functional as F
     from tqdm import tqdm
 
     from retinject.vocab.scan import ScanGeometry
-    from tools.train.data import class_counts, grid_for
-    from tools.train.metrics import format_surface_table
-    from tools.train.model import DEFAULT_ARCH, SegNet, macs_per_slice
+    from retinject.tools.train.data import class_counts, grid_for
+    from retinject.tools.train.metrics import format_surface_table
+    from retinject.tools.train.model import DEFAULT_ARCH, SegNet, macs_per_slice
 
     t_start = time.monotonic()
     init_ck = None
     if args.init:  # checked before any work: plain weights only (a crafted pickle is refused, nothing of it runs)
-        from tools.train.checkpoint import read_checkpoint
+        from retinject.tools.train.checkpoint import read_checkpoint
 
         init_ck = read_checkpoint(args.init)
     out = Path(args.out)
@@ -159,7 +159,7 @@ def train(args) -> dict:
     n_sim = len(tr["x"])
     sup_n = 0
     if args.supervisely:
-        from tools.train.supervisely import load_supervisely_set
+        from retinject.tools.train.supervisely import load_supervisely_set
 
         sx, sy = load_supervisely_set(args.supervisely, pool, k, grid)
         sup_n = len(sx)
@@ -182,7 +182,7 @@ def train(args) -> dict:
     model = SegNet(arch)
     core = model.core
     if init_ck is not None:
-        from tools.train.checkpoint import load_weights
+        from retinject.tools.train.checkpoint import load_weights
 
         load_weights(core, init_ck, str(args.init))
         say(f"init from {args.init}")

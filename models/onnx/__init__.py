@@ -1,0 +1,1 @@
+"""The shipped ONNX segmenter and its metadata (package data of ``retinject.models.onnx``)."""
