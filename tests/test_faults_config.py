@@ -27,7 +27,7 @@ def _wrong_type_values(k):
     if k.type is str:
         return [1, 2.5, True, ["a"], {"a": 1}]
     if k.type is list:
-        return ["1,2,3", 3, {"a": 1}, [["x"]] if k.item is list else ["x"]]
+        return ["1,2,3", 3, {"a": 1}, [["x"]] if k.item is list else ([1] if k.item is str else ["x"])]
     return ["1", True, [1], {"v": 1}] + ([1.5] if k.type is int else [])
 
 
@@ -109,8 +109,8 @@ def test_eds_without_csv_is_refused_by_the_master_naming_node_and_object(tmp_pat
     import re
     import time
 
-    from drivers.can.cia402_master import Cia402Master, Cia402StartupError
-    from drivers.can.drive_sim import DEFAULT_EDS
+    from retinject.drivers.can.cia402_master import Cia402Master, Cia402StartupError
+    from retinject.drivers.can.drive_sim import DEFAULT_EDS
 
     text = DEFAULT_EDS.read_text()
     m = re.search(r"(\[6502\][^\[]*?DefaultValue=)([^\n]*)", text)
