@@ -52,7 +52,11 @@ class _Follower:
         import numpy as np
 
         from retinject.rt.daemon import channels as ch
+        from retinject.rt.daemon.opclient import OperatorError, send_command
 
+        # imported here, in the caller's thread: a broken import fails the command at start instead of killing
+        # the watcher thread silently (the needle would then never move in the images)
+        self._send_command, self._operator_error = send_command, OperatorError
         self.sock_path = sock_path
         self.src = src
         self.clock = clock
@@ -67,21 +71,27 @@ class _Follower:
         self.next_truth = 0
         self.last_seq = -1
         self.attaches = 0
+        self.watch_error = None  # the first unexpected error of the watcher (reported once on stderr, kept trying)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._watch, daemon=True)
         self._t.start()
 
     def _watch(self) -> None:
-        from retinject.rt.daemon.operator import send_command
+        import sys
 
         while not self._stop.is_set():
             try:
-                r = send_command(self.sock_path, "status", timeout=1.0)
+                r = self._send_command(self.sock_path, "status", timeout=1.0)
                 p = r.get("shm_prefix") if isinstance(r, dict) else None
                 if p:
                     self.prefix = p
-            except Exception:  # noqa: BLE001 - no daemon (yet / any more): keep the needle where it is
+            except self._operator_error:  # no daemon (yet / any more): keep the needle where it is
                 pass
+            except Exception as e:  # noqa: BLE001 - never silently: a follower that cannot follow is a broken run
+                if self.watch_error is None:
+                    self.watch_error = f"{type(e).__name__}: {e}"
+                    print(f"leica-sim: cannot follow the daemon at {self.sock_path}: {self.watch_error}",
+                          file=sys.stderr, flush=True)
             self._stop.wait(0.5)
 
     def _attach(self, prefix: str) -> None:
@@ -202,6 +212,8 @@ def run(args) -> int:
         out = srv.stats.as_dict()
         if follow is not None:
             out["daemon_attaches"] = follow.attaches
+            if follow.watch_error is not None:
+                out["follow_error"] = follow.watch_error
             follow.close()
         g = src.last_truth()
         if g is not None:
