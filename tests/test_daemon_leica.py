@@ -72,7 +72,10 @@ def test_whole_insertion_over_the_leica_stream(tmp_path):
     finally:
         sim = stop_scanner(scanner)
     states = " ".join(s["states"])
-    assert s["stop_reason"] == "done", s
+    # first: did the scanner follow the daemon's drives? (if not, the needle never moves in the images and
+    # APPROACH runs to a drive's position limit: say so rather than only "fault")
+    assert sim.get("daemon_attaches", 0) >= 1 and "follow_error" not in sim, ("the scanner never followed the daemon", sim)
+    assert s["stop_reason"] == "done", (s, sim)
     for st in ("APPROACH", "INSERT", "HOLD", "INJECT", "RETRACT", "DONE"):
         assert st in states, states
     # the same outcome checks as the in-process simulator's end-to-end test
