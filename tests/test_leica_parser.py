@@ -260,19 +260,25 @@ def test_reference_geometry_message_round_trip():
 # ---------------------------------------------------------------------------------------------- fuzzing
 
 def _fuzz_check(data: bytes, pieces: list[int]):
-    """Every volume that comes out is whole: B-scans 0..n-1 of one source volume, in order. Mutations inside
-    a payload (a flipped bit, junk written over samples) are content the protocol cannot check (it has no
-    checksum), and so is a last B-scan cut short or lengthened (its samples then shift; the bytes after it
-    show the damage only once the volume is out): so each slice but the last must match its B-scan on most
-    of its samples, which a slice of another volume never does; the last one had a valid header with the
-    next frame number."""
+    """Every volume that comes out is whole: B-scans 0..n-1 of one source volume, in order. The protocol has no
+    checksum, so damage inside a payload that keeps its length (a flipped bit, junk written over samples, an
+    insertion and a deletion in the same B-scan) is content the parser cannot see, and neither is a last B-scan
+    cut short or lengthened (its samples shift; the bytes after it show the damage only once the volume is
+    out). What must never happen is a volume that mixes B-scans of two source volumes or has them out of
+    order: every slice but the last that is recognisably some B-scan (it matches one on most of its samples)
+    must be B-scan k of the same source volume. (The fuzzed streams number their volumes 0..4; over 0..7 no
+    B-scan j of one volume equals B-scan k != j of another, so the match names both.)"""
     p = StreamParser(SMALL, on_event=lambda k, t: None)
     vols, _ = feed(p, data, pieces)
     for _, img in vols:
-        votes = [v for v in range(250) if np.mean(img[0] == pattern(v, 0)) >= 0.5]
-        assert len(votes) == 1, "slice 0 is no volume's first B-scan"
-        for k in range(1, NS - 1):
-            assert np.mean(img[k] == pattern(votes[0], k)) >= 0.5, f"slice {k} is not from volume {votes[0]}"
+        seen = set()
+        for k in range(NS - 1):
+            for v in range(8):
+                for j in range(NS):
+                    if np.mean(img[k] == pattern(v, j)) >= 0.5:
+                        assert j == k, f"slice {k} is B-scan {j} of volume {v}"
+                        seen.add(v)
+        assert len(seen) <= 1, f"one volume holds B-scans of source volumes {sorted(seen)}"
     return p, vols
 
 
