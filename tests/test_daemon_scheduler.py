@@ -1,6 +1,7 @@
 """Fixed-rate scheduler: deadlines, skip-on-overrun policy, lockstep with SimClock, no allocation."""
 from __future__ import annotations
 
+import sys
 import time
 import tracemalloc
 
@@ -87,7 +88,12 @@ def test_no_allocation_in_the_loop():
     for _ in range(200):  # warm up
         s.wait()
         s.end_cycle()
+    # tracemalloc counts every thread of the process: threads that earlier tests left running (bus readers,
+    # log pumps) must not allocate into this measurement, so no other thread gets the GIL while it runs (the
+    # simulated clock never blocks, so this thread never gives it up)
+    interval = sys.getswitchinterval()
     tracemalloc.start()
+    sys.setswitchinterval(100.0)
     try:
         base, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
@@ -96,6 +102,7 @@ def test_no_allocation_in_the_loop():
             s.end_cycle()
         cur, peak = tracemalloc.get_traced_memory()
     finally:
+        sys.setswitchinterval(interval)
         tracemalloc.stop()
     assert cur - base < 512, f"memory grew by {cur - base} B over 20000 cycles"
     assert peak - base < 2048, f"transient allocations peaked at {peak - base} B"
