@@ -184,10 +184,25 @@ def test_engine_choices_that_make_no_sense_are_refused(choice, msg):
         choice.resolved()
 
 
+def _have_ray() -> bool:
+    """Ray comes with the ``cluster`` extra, not with ``test`` (CI installs ``test``)."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("ray") is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def test_auto_and_ray_address_from_the_environment(monkeypatch):
     monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:6379")
-    assert EngineChoice("ray").resolved().address == "127.0.0.1:6379"
-    assert EngineChoice("auto").resolved().name == "ray"
+    if _have_ray():
+        assert EngineChoice("ray").resolved().address == "127.0.0.1:6379"
+        assert EngineChoice("auto").resolved().name == "ray"
+    else:  # without Ray, asking for it is a clear error that names the extra
+        for name in ("ray", "auto"):
+            with pytest.raises(ValueError, match=r"Ray is not installed \(pip install 'retinject\[cluster\]'\)"):
+                EngineChoice(name).resolved()
     monkeypatch.delenv("RAY_ADDRESS")
     assert EngineChoice("auto").resolved().name == "local"
     assert EngineChoice("auto", scheduler="tcp://127.0.0.1:1").resolved().name == "dask"
@@ -200,7 +215,7 @@ def test_an_unreachable_cluster_is_a_clear_error_and_leaves_the_directory_alone(
     with pytest.raises(ValueError, match="cannot connect"):
         run_many([{"seed": 1}], fn=_double, engine=EngineChoice("dask", scheduler=f"tcp://127.0.0.1:{port}"),
                  out_dir=tmp_path, quiet=True)
-    with pytest.raises(ValueError, match="cannot connect"):
+    with pytest.raises(ValueError, match="cannot connect" if _have_ray() else "Ray is not installed"):
         run_many([{"seed": 1}], fn=_double, engine=EngineChoice("ray", address=f"127.0.0.1:{port}"),
                  out_dir=tmp_path, quiet=True)
     assert time.monotonic() - t0 < 30.0
