@@ -114,6 +114,8 @@ def test_motion_update_allocates_nothing_after_warmup():
     # the kernels allocate nothing: the only NRT allocations are the argument wrappers, all freed
     assert d["nrt_alloc"] == d["array_args"] and d["mi_alloc"] == d["array_args"], d
     assert d["nrt_free"] == d["nrt_alloc"], d
-    # nothing kept on the Python side but the scalar attributes each frame replaces (200 frames measured)
-    assert d["py_retained"] < 256, d
+    # nothing kept per frame on the Python side (200 frames measured): retaining even one 8-byte pointer per frame
+    # would pass 1600 B; what stays is the scalar attributes each frame replaces and one-time cache entries
+    # (a fresh clone with an empty Numba cache, as CI runs it, retained 272 B once)
+    assert d["py_retained"] < 1024, d
     assert d["py_peak_above"] < 2048, d  # a few transient scalar boxes per frame at most (no arrays)
