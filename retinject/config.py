@@ -103,6 +103,10 @@ SCHEMA: dict[str, list[Key]] = {
         Key("rpe_outlier_rows", float, 12.0, "observed RPE points further than this from the robust RPE fit are treated as missing (0 = keep all)", 0.0, 500.0, "rows"),
         Key("ilm_outlier_rows", float, 12.0, "observed ILM points more than this ABOVE the robust ILM fit are "
             "segmentation outliers, treated as missing (the needle only drags the ILM down; 0 = off)", 0.0, 1000.0, "rows"),
+        Key("deform_halfwidth_um", float, 160.0, "within this lateral distance of the tip the needle deforms the layers (the ILM's "
+            "hook and dent, the RPE pressed down) more sharply than the smooth fit follows: observed points there that the "
+            "outlier tests dropped but that continue the layer kept beside them (steps <= despike_rows, gaps <= "
+            "tip_max_gap_ascans) are kept (0 = off)", 0.0, 2000.0, "um"),
         Key("max_rpe_jump_um", float, 60.0, "perception: the RPE at the tip (relative to the median ILM) may move at most this much between frames", 5.0, 1000.0, "um"),
         Key("ransac_min_sep_ascans", float, 10.0, "RANSAC: the two sampled points are at least this far apart", 0.0, 1000.0, "A-scans"),
         Key("ransac_max_score_points", int, 256, "RANSAC: score each trial on at most this many points (strided)", 16, 100000),

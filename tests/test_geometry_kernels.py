@@ -306,3 +306,64 @@ def test_refine_tip_end_longer_smoothing_resists_speckle():
     e2, e8 = np.array(err[2]), np.array(err[8])
     assert np.median(e8) < 1.5 and (e8 > 5).sum() <= 4, e8
     assert (e2 > 5).sum() >= 15, e2  # the short step is fooled on many of the same frames
+
+
+def test_restore_continuous_gives_back_runs_that_continue_the_layer_only():
+    """A dropped run that continues the kept layer (steps <= step rows) is restored inside the window; a run
+    entered by a jump, one outside the window, one across a gap wider than max_gap, and one on the needle line
+    stay dropped."""
+    nc = 60
+    snap = np.full((2, nc), np.nan)
+    snap[0, :] = 100.0 + 0.5 * np.arange(nc)  # a smooth layer
+    snap[0, 30:40] += np.linspace(0.0, 18.0, 10)  # pressed down near the tip: steps of 2 rows
+    snap[0, 40:45] = 180.0  # a false band entered by a 50-row jump
+    snap[1, :] = 50.0
+    snap[1, 20:26] = np.nan  # a gap of 6 columns
+    rows = snap.copy()
+    rows[0, 30:45] = np.nan  # what an outlier test dropped
+    rows[0, 5:8] = np.nan  # dropped outside the window
+    rows[1, 26:32] = np.nan  # dropped beyond the gap (the kept run on its right starts at 32)
+    rows[1, 32:] = np.nan
+    line_c0, line_dr = 0.0, 0.0  # a needle line far above everything
+    n = inpaint.restore_continuous(rows, snap, 2, nc, 10, 50, 15.0, 3, line_c0, line_dr, 5.0, 45.0)
+    assert np.array_equal(rows[0, 30:40], snap[0, 30:40])  # the press: back
+    assert np.isnan(rows[0, 40:45]).all() and np.isnan(rows[0, 5:8]).all()
+    assert np.isnan(rows[1, 26:]).all()  # nothing kept within 3 columns of them
+    assert n == 10
+    # on the needle line (row = 100 + 0.5 c, the layer itself here): a label there is the needle, not restored
+    rows2 = snap.copy()
+    rows2[0, 30:40] = np.nan
+    assert inpaint.restore_continuous(rows2, snap, 1, nc, 10, 50, 15.0, 3, 100.0, 0.5, 5.0, 45.0) == 0
+    # an empty window or NaN-only input restores nothing and does not fail
+    assert inpaint.restore_continuous(rows.copy(), snap, 2, nc, 50, 10, 15.0, 3, 0.0, 0.0, 5.0, 45.0) == 0
+    nan = np.full((2, nc), np.nan)
+    assert inpaint.restore_continuous(nan.copy(), nan, 2, nc, 0, nc, 15.0, 3, 0.0, 0.0, 5.0, 45.0) == 0
+
+
+def test_direction_by_slice_is_not_tilted_by_slices_at_different_heights():
+    """Two slices see parallel generators 10 um apart; the lower one runs 200 um further (the other stops at the
+    ILM crossing). Pooled about one centroid the direction tilts; about each slice's own centroid it is exact."""
+    ang = np.deg2rad(45.0)
+    u = np.array([np.cos(ang), 0.0, np.sin(ang)])
+    nrm = np.array([-np.sin(ang), 0.0, np.cos(ang)])
+    t0 = np.linspace(0.0, 400e-6, 80)
+    t1 = np.linspace(0.0, 600e-6, 120)
+    pts = np.vstack([t0[:, None] * u, t1[:, None] * u + 10e-6 * nrm])
+    pt_s = np.r_[np.zeros(80, np.int32), np.ones(120, np.int32)]
+    mask = np.ones(len(pts), np.uint8)
+    line = np.zeros(6)
+    assert ransac.fit_line_lsq(pts, len(pts), mask, line) >= 2
+    pooled = np.degrees(np.arctan2(line[5], line[3]))
+    acc = np.zeros((2, 8))
+    assert ransac.refit_direction_by_slice(pts, pt_s, len(pts), mask, 2, line, acc) == 2
+    assert abs(pooled - 45.0) > 0.3
+    assert np.degrees(np.arctan2(line[5], line[3])) == pytest.approx(45.0, abs=1e-9)
+    assert line[4] == 0.0 and line[3] > 0.0
+    d = R.slice_direction_ref(pts, pt_s, np.array([1.0, 0.0, 1.0]))
+    assert d == pytest.approx(line[3:6], abs=1e-12)
+    # no slice with two inliers: the direction is left alone
+    line2 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    one = np.zeros(len(pts), np.uint8)
+    one[0] = 1
+    assert ransac.refit_direction_by_slice(pts, pt_s, len(pts), one, 2, line2, acc) == 0
+    assert line2[3] == 1.0 and line2[5] == 0.0

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from retinject.config import load_config
@@ -56,7 +56,8 @@ def _deep_volume(tip_a=600.0, rel=0.9, run_past=45.0, slice_ends=None, slice_dro
     the ILM hooked onto the shaft at the crossing and not labelled left of it; the RPE labelled outside the shadow
     and under the needle's last ``thin_end`` A-scans, from ``rpe_from`` (default: left edge) to ``rpe_to``.
     ``slice_ends``: {slice: A-scan where that slice's needle label stops}; ``slice_drop``: {slice: rows lower}
-    (slices not in it have no needle). Returns (labels, truth dict)."""
+    (slices not in it have no needle; a lower slice ends at the same axial station as the top one).
+    Returns (labels, truth dict)."""
     slice_drop = {1: 3.0, 2: 0.0, 3: 3.0} if slice_drop is None else slice_drop
     slice_ends = slice_ends or {}
     rpe_t = _rpe(tip_a)
@@ -80,7 +81,9 @@ def _deep_volume(tip_a=600.0, rel=0.9, run_past=45.0, slice_ends=None, slice_dro
         if not ilm_last:
             draw_polyline(lab, s, hx, hy, 2, keep=[1])
         if drop is not None:
-            end = min(slice_ends.get(s, tip_a), tip_a)
+            # a slice lower by `drop` sees the cylinder's generator that ends at the same axial station as the top one
+            # (a blunt cannula's flat end): back by drop/2 in metres at 45 deg
+            end = min(slice_ends.get(s, tip_a), tip_a - 0.5 * drop / SLOPE)
             draw_polyline(lab, s, np.array([x0, end]), np.array([0.0, SLOPE * (end - x0)]) + drop, 1)
         if ilm_last:  # the later line wins where they overlap
             draw_polyline(lab, s, hx, hy, 2)
@@ -191,9 +194,22 @@ deep_shape = st.fixed_dictionaries({
 })
 
 
+def _corner(seed, kind="split", truncate=False):
+    return {"seed": seed, "rel_depth": 1.0, "run_past_crossing": 30.0, "truncate": truncate, "priority": False,
+            "kind": kind}
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(p=deep_shape)
+# found by CI (2026-12-17): the RPE pressed down 18 rows under the tip, and the ILM's hook beside it, dropped as
+# outliers from a fit that cannot follow them (4.5-5.7 rows off)
+@example(p=_corner(100000, truncate=True))
+@example(p=_corner(160))
+# the tip extended only by a slice far off the axis (4.2-5.7 rows short before the extent was taken along the axis)
+@example(p=_corner(279, truncate=True))
+@example(p=_corner(3, "deep", truncate=True))
 def test_random_deep_needle_shapes(geo, p):
+    p = dict(p)
     kind = p.pop("kind")
     c = annotation_case(GEOM, kind=kind, **p)
     rec = _run(geo, c.labels)

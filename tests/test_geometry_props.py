@@ -95,10 +95,10 @@ def test_chain_never_crashes_and_reports_validity(p, gap_frac, n_out, drop, scal
         assert abs(rec["tip_row"] - c.tip_row) < 6 and abs(rec["tip_ascan"] - c.tip_ascan) < 6
 
 
-@pytest.mark.xfail(strict=True, reason="known geometry defect (found by the property test above on 2026-12-16, "
-                   "present since before issue 15): a needle at 25 degrees whose tip sits on the ILM 20 A-scans from "
-                   "the left edge (dent 0, 2-row bands) is found 12 A-scans short")
 def test_tip_on_the_ilm_near_the_left_edge_at_a_shallow_angle():
+    """Found by the property test above (2026-12-16): a needle at 25 degrees whose tip sits on the ILM 20 A-scans
+    from the left edge (dent 0, 2-row bands) was found 12 A-scans short; it holds since 2026-12-17 (the line's
+    direction from each slice's own scatter; the synthetic off-axis slices ending at the axis's axial station)."""
     c = synth_case(G, noise=0.2, seed=0, needle=True, depth_rows=0.0, flip=False, centre_slice_offset=0.0,
                    radius_um=51.0, angle_deg=25.0, band=2, ilm_visible_under_shaft=1.0, dent_rows=0.0, tip_ascan=20.0)
     rec = empty_estimate()

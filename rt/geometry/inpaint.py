@@ -37,6 +37,45 @@ def despike(rows, ns, nc, spike):
 
 
 @njit(cache=True, nogil=True)
+def restore_continuous(rows, snap, ns, nc, c0, c1, step, max_gap, line_c0, line_dr, line_hw, line_c_end):
+    """Put back observed points that an outlier test dropped (finite in ``snap``, NaN in ``rows``) in label
+    columns [c0, c1) where they continue the layer kept beside them: walking along each slice, both ways, a
+    dropped point is restored when the last kept or restored point is at most ``max_gap`` columns away and at
+    most ``step`` rows from it. Near the tip the needle deforms the layers (the ILM's hook and dent, the RPE
+    pressed down) more sharply than the smooth fit can follow, and the observations there are the anatomy; a
+    segmentation outlier (a bright band taken for the layer, speckle) is a separate run, entered by a jump.
+    Points within ``line_hw`` rows of the needle line (row = line_c0 + line_dr * column) at columns up to
+    ``line_c_end`` (the shaft) are not restored: there a layer label is the needle taken for the layer.
+    Returns the number restored."""
+    n = 0
+    if c0 < 0:
+        c0 = 0
+    if c1 > nc:
+        c1 = nc
+    for s in range(ns):
+        for d in (1, -1):
+            c = 0 if d == 1 else nc - 1
+            last_c = -1
+            last_v = 0.0
+            while 0 <= c < nc:
+                v = snap[s, c]
+                if np.isfinite(v):
+                    if np.isfinite(rows[s, c]):
+                        last_c = c
+                        last_v = v
+                    elif (c0 <= c < c1 and last_c >= 0 and abs(c - last_c) <= max_gap and abs(v - last_v) <= step
+                          and not (c <= line_c_end and abs(v - (line_c0 + line_dr * c)) <= line_hw)):
+                        rows[s, c] = v
+                        n += 1
+                        last_c = c
+                        last_v = v
+                    else:
+                        last_c = -1  # a dropped point that does not continue the layer breaks the chain
+                c += d
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _basis(x, h, n_int, b):
     """Uniform cubic B-spline values at x (knot spacing h, n_int intervals) -> b[0:4]; returns first index."""
     u = x / h

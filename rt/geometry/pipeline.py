@@ -44,8 +44,9 @@ from retinject.vocab.estimate import (
     F_TIP_ABOVE_ILM,
     F_TIP_EXTENDED,
 )
-from retinject.rt.geometry.inpaint import despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median
-from retinject.rt.geometry.ransac import ransac_line
+from retinject.rt.geometry.inpaint import (despike, fill_gaps, fit_surface, nearest_observed_m, quickselect_median,
+                                           restore_continuous)
+from retinject.rt.geometry.ransac import ransac_line, refit_direction_by_slice
 from retinject.rt.geometry.surfaces import coarse_rows, edge_visible, first_occurrence, refine_rows, refine_rows_range
 from retinject.rt.geometry.tip import N_CAND, extension_m, refine_tip_end, select_tip, tip_candidates
 from retinject.vocab.scan import ScanGeometry
@@ -81,7 +82,8 @@ FP_RPE_OUTLIER, FP_TIP_SHADOW_W, FP_ILM_CONTACT, FP_ILM_OUTLIER, FP_ILM_CONTACT_
 FP_ILM_REFINE_HW_M, FP_SLICE_OFFSET_ROWS, FP_THIN_END_M = 20, 21, 22
 FP_MIN_THICK_M = 23  # thinner than this at the tip is no retina (random or broken labels): layers not found
 FP_TIP_CLEAR_M, FP_TIP_RISE_FRAC, FP_TIP_FIRST_FRAC = 24, 25, 26
-N_FP = 27
+FP_DEFORM_HW_M = 27  # around the tip the needle deforms the layers: observed runs there that continue the layer stand
+N_FP = 28
 # int parameters ip[...]
 IP_TRIALS, IP_SEED, IP_MIN_NEEDLE, IP_MIN_LAYER, IP_KNOTS, IP_REFINE, IP_MAX_SCORE = 0, 1, 2, 3, 4, 5, 6
 IP_MIN_SLICE_PTS, IP_SMOOTH, IP_TIP_BAND, IP_IRLS, IP_TIP_SEARCH, IP_MAX_ASCANS, IP_REFINE_ILM = 7, 8, 9, 10, 11, 12, 13
@@ -196,6 +198,8 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     if n >= ip[IP_MIN_NEEDLE]:
         n_in = ransac_line(pts, n, ip[IP_TRIALS], thr, fp[FP_MIN_SEP_PX] * lat, ip[IP_SEED], ip[IP_MAX_SCORE],
                            state, mask, line)
+        if n_in >= 2:
+            refit_direction_by_slice(pts, pt_s, n, mask, ns, line, cand)  # (cand: scratch until the tip)
     for j in range(6):
         dg[DG_LINE0 + j] = line[j] if n_in > 0 else np.nan
 
@@ -293,8 +297,34 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     layers_ok = True
     n_obs_ilm = 0
     n_obs_rpe = 0
+    # the tip's neighbourhood (label columns [dc0, dc1)), where the needle's deformation of the layers is sharper
+    # than the smooth fit: an outlier test there gives back the points that continue the layer kept beside them.
+    # Full-resolution labels only (annotations, the simulator's truth: they say what was seen); a segmenter's
+    # coarse labels near the tip carry a local bias of their own (a continuous run 10-14 um off), which the
+    # outlier tests are right to drop
+    dc0 = 0
+    dc1 = 0
+    lc0 = 0.0
+    ldr = 0.0
+    lce = -1.0
+    if tip_s >= 0 and fp[FP_DEFORM_HW_M] > 0.0 and line[3] != 0.0 and row_scale == 1.0 and col_scale == 1.0:
+        cft = (a_tip + 0.5) / col_scale - 0.5
+        hw_d = fp[FP_DEFORM_HW_M] / (col_scale * lat)
+        dc0 = int(np.floor(cft - hw_d))
+        dc1 = int(np.ceil(cft + hw_d)) + 1
+        dzdx = line[5] / line[3]
+        ldr = col_scale * lat * dzdx / ax  # the needle line: row = lc0 + ldr * label column
+        lc0 = (line[2] + ((0.5 * col_scale - 0.5) * lat - line[0]) * dzdx) / ax
+        lce = cft
+    d_gap = int(fp[FP_GAP_ASCANS] / col_scale + 0.5)
+    if d_gap < 1:
+        d_gap = 1
     for k in range(1, 3):
         src = rows[k]
+        snap = raw[k]  # the observations before the outlier tests (raw[k] is free after step 1)
+        for s in range(ns):
+            for c in range(nc):
+                snap[s, c] = src[s, c]
         nobs = 0
         for s in range(ns):
             for c in range(nc):
@@ -334,6 +364,8 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
                     continue
             else:
                 _drop_outliers(src, fitbuf[0], ns, nc, fp[FP_ILM_OUTLIER], np.inf)
+        if dc1 > dc0:
+            restore_continuous(src, snap, ns, nc, dc0, dc1, fp[FP_SPIKE], d_gap, lc0, ldr, 2.0 * thr / ax, lce)
         fill_gaps(src, fitbuf[k - 1], ns, nc, col_scale * lat, slm, fp[FP_DECAY_M], 3, filled[k - 1])
     dg[DG_N_ILM_OBS] = n_obs_ilm
     dg[DG_N_RPE_OBS] = n_obs_rpe
@@ -494,6 +526,7 @@ class Geometry:
         self.fp[FP_TIP_CLEAR_M] = g.tip_clear_um * 1e-6
         self.fp[FP_TIP_RISE_FRAC] = g.tip_rise_fraction
         self.fp[FP_TIP_FIRST_FRAC] = g.tip_first_step_fraction
+        self.fp[FP_DEFORM_HW_M] = g.deform_halfwidth_um * 1e-6
         self.ip = np.zeros(N_IP, np.int64)
         self.ip[IP_TRIALS] = g.ransac_trials
         self.ip[IP_SEED] = g.ransac_seed

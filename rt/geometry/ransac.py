@@ -218,3 +218,58 @@ def ransac_line(pts, n, trials, thr, min_sep, seed, max_score_points, state, mas
     if k < 2:
         return 0
     return k
+
+
+@njit(cache=True, nogil=True)
+def refit_direction_by_slice(pts, pt_s, n, mask, n_slices, line, acc):
+    """Re-estimate the line's direction (x-z plane) from the inliers' scatter about their OWN slice's centroid.
+
+    Each slice sees its own generator of the needle's cylinder: parallel to the axis, at its own height. Pooled
+    about one centroid (``fit_line_lsq``), slices at different heights with different extents - one labelled to
+    the tip, the others stopping at the ILM crossing - tilt the line, and the tip extrapolated along it lands
+    rows off. The within-slice scatter has no such term. Slices with fewer than 2 inliers do not count. The
+    line's point is kept, the direction keeps its sense. ``acc``: float64 scratch (n_slices, >= 3). Returns the
+    number of slices used (0: direction unchanged)."""
+    for s in range(n_slices):
+        acc[s, 0] = 0.0
+        acc[s, 1] = 0.0
+        acc[s, 2] = 0.0
+    for k in range(n):
+        if mask[k]:
+            s = pt_s[k]
+            acc[s, 0] += 1.0
+            acc[s, 1] += pts[k, 0]
+            acc[s, 2] += pts[k, 2]
+    used = 0
+    for s in range(n_slices):
+        if acc[s, 0] >= 2.0:
+            used += 1
+            acc[s, 1] /= acc[s, 0]
+            acc[s, 2] /= acc[s, 0]
+    if used == 0:
+        return 0
+    sxx = 0.0
+    sxz = 0.0
+    szz = 0.0
+    for k in range(n):
+        if mask[k]:
+            s = pt_s[k]
+            if acc[s, 0] >= 2.0:
+                u = pts[k, 0] - acc[s, 1]
+                w = pts[k, 2] - acc[s, 2]
+                sxx += u * u
+                sxz += u * w
+                szz += w * w
+    if sxx + szz <= 0.0:
+        return 0
+    th = 0.5 * np.arctan2(2.0 * sxz, sxx - szz)  # principal axis of the pooled within-slice scatter
+    ux = np.cos(th)
+    uz = np.sin(th)
+    if ux * line[3] + uz * line[5] < 0.0:
+        ux = -ux
+        uz = -uz
+    line[3] = ux
+    line[4] = 0.0
+    line[5] = uz
+    return used
+

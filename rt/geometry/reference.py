@@ -327,6 +327,24 @@ def ns_inpaint_ref(rows, radius=5):
 
 
 # ----------------------------------------------------------------------------------------------- chain
+def slice_direction_ref(pts, slices, d):
+    """The line direction from the points' scatter about their own slice's centroid (x-z plane; see
+    ``ransac.refit_direction_by_slice``), in the sense of ``d``."""
+    xz = pts[:, [0, 2]].copy()
+    keep = np.zeros(len(xz), bool)
+    for s in np.unique(slices):
+        m = slices == s
+        if m.sum() >= 2:
+            xz[m] -= xz[m].mean(axis=0)
+            keep |= m
+    if not keep.any():
+        return d
+    w, v = np.linalg.eigh(xz[keep].T @ xz[keep])
+    u = v[:, np.argmax(w)]
+    out = np.array([u[0], 0.0, u[1]])
+    return out if out @ d >= 0 else -out
+
+
 def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0, target_p=0.6, inpaint="spline"):
     """The whole chain in NumPy. ``gcfg``: the ``[geometry]`` config section. Returns a dict of results."""
     sp = geom.spacing
@@ -350,6 +368,8 @@ def chain_ref(labels, geom, gcfg, intensities=None, row_scale=1.0, col_scale=1.0
         k, mask, c, d = ransac_line_ref(pts, gcfg.ransac_trials, thr, gcfg.ransac_min_sep_ascans * lat,
                                         gcfg.ransac_seed, gcfg.ransac_max_score_points)
         res["n_inliers"] = k
+        if k >= 2:
+            d = slice_direction_ref(pts[mask], S[mask], d)
         if k >= gcfg.min_needle_points:
             gap = max(1, int(gcfg.tip_max_gap_ascans / col_scale + 0.5))
             tip_s, tip = tip_ref(pts, S, C, mask, c, d, ns, gap, gcfg.tip_min_slice_points, thr=thr,

@@ -86,7 +86,9 @@ def synth_case(
             if abs(dy_m) >= radius_um * 1e-6:
                 continue
             drop = (r_rows - np.sqrt(max(r_rows**2 - (dy_m / sp.axial_m) ** 2, 0.0))) / np.cos(ang)  # off-centre: lower
-            end = ta - 0.2 * drop  # and ends a little earlier
+            # ... and ends at the same axial station (a blunt cannula's flat end, as the renderer draws it): the
+            # end point moved along the normal, back by drop cos(a) sin(a) (m, axially scaled) laterally
+            end = ta - drop * np.cos(ang) * np.sin(ang) * sp.axial_m / sp.lateral_m
             cols = a <= end
             z = tr_top + drop + slope * (a - ta)
             ok = cols & (z >= 0) & (z < nr - band)
@@ -209,8 +211,8 @@ def annotation_case(geom: ScanGeometry = ScanGeometry(), seed: int = 0, kind: st
     The needle (top-surface polyline of a 42 gauge needle, 100 um across) enters from the top edge running down
     and to the right at 45 deg and ends at the tip; the slices its cross-section does not reach (0 and/or 4,
     the axis lies within +/- 0.6 slices of the middle) have no needle, the others see its top lower and ending
-    a little earlier. The ILM is pushed down where the needle enters and hooks onto the shaft there (the ILM
-    polyline ends at the needle). Under the shaft the layers are labelled in random runs (ILM ~25 %, RPE ~20 %
+    earlier, at the same axial station (a blunt cannula's flat end, as the renderer draws it). The ILM is pushed
+    down where the needle enters and hooks onto the shaft there (the ILM polyline ends at the needle). Under the shaft the layers are labelled in random runs (ILM ~25 %, RPE ~20 %
     of the A-scans); under the needle's thin end (its last 5-20 A-scans) and beyond the tip they are labelled.
     Layers: ILM around row 174 +/- 40, tilted up to ~250 rows over the scan, curved; thickness 133-172 rows,
     thinner under the tip; the RPE pressed down locally (up to ~18 rows) by a needle close to it. Rows/A-scans are full-res (sizes scale with the scan).
@@ -289,7 +291,7 @@ def annotation_case(geom: ScanGeometry = ScanGeometry(), seed: int = 0, kind: st
         if abs(dyr) >= radius * 0.95:
             continue
         drop = (radius - np.sqrt(radius**2 - dyr**2)) * np.sqrt(2.0)  # off the axis: lower, ending earlier
-        end = ta - 0.2 * drop
+        end = ta - 0.5 * drop * sp.axial_m / sp.lateral_m  # the same axial station (45 deg: back drop/2, in metres)
         z = tip + drop + slope * (a - ta)
         ok = (a <= end) & (z >= 0)
         top[s, ok] = z[ok]

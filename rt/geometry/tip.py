@@ -200,7 +200,7 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz, min_ext_m=0.0):
         xb = cand[best, C_XEND]
         for s in range(n_slices):
             if s != best and cand[s, C_COUNT] >= min_pts:
-                e = (cand[s, C_XEND] - xb) / dx  # this slice's lateral end beyond the chosen one's, as line length
+                e = cand[s, C_TEND] - cand[best, C_TEND]  # along the needle's axis (a blunt cannula's flat end)
                 if e > ext:
                     ext = e
         if ext * abs(dx) > min_ext_m:  # (slices a few A-scans apart: the needle moved while they were acquired)
