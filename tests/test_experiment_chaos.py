@@ -183,3 +183,32 @@ def test_detection_bound_of_an_image_fault_starts_when_the_insertion_resumes(pau
     h.plan, h.fired = [f], [f]
     v = chaos.check({"seed": 9}, h, _cfg())
     assert ("detected" in {x["invariant"] for x in v}) is late, v
+
+
+def test_a_cycle_counted_bound_is_read_in_the_records_cycles():
+    """Found by a 500-trial campaign (seed 112): a drive off the bus during an overrun storm (each cycle 7.6 ms
+    late) was stopped 144 ms after it, within the 50 cycles its 100 ms bound is at the 2 ms period; cycles on
+    time keep the bound in ms, and too few cycles recorded leave it as documented."""
+    dt = 2_000_000
+    t = np.arange(0, 400) * dt
+    assert chaos._bound_in_cycles(t, int(t[100]), 100.0, dt) == pytest.approx(100.0)
+    late = np.r_[np.arange(0, 100) * dt, 100 * dt + np.arange(1, 301) * (dt + 7_600_000)]
+    b = chaos._bound_in_cycles(late, int(late[100]), 100.0, dt)
+    assert b == pytest.approx(50 * 9.6, rel=1e-6) and b > 144.0
+    assert chaos._bound_in_cycles(t[:120], int(t[100]), 100.0, dt) == 100.0
+    assert set(chaos.CYCLE_COUNTED) <= set(chaos.KINDS)
+
+
+def test_a_drive_off_the_bus_stopped_late_on_time_cycles_is_still_a_violation():
+    """The same 144 ms with the cycles on time (no storm) is beyond the bound."""
+    n = 2500
+    st = np.full(n, int(State.INSERT))
+    i_f, i_stop = 500, 500 + 72  # 72 cycles of 2 ms = 144 ms
+    st[i_stop:] = int(State.FAULT)
+    reasons = np.where(st == int(State.FAULT), int(Reason.TPDO_TIMEOUT), 0)
+    h = _FakeHooks(st, np.full(n, 1e-3), np.full(n, 2e-3), np.zeros(n), reasons)
+    f = {"kind": "drive_bus_off", "state": "INSERT", "delay_s": 0.5, "moment": "inside", "idx": 0, "node": 2,
+         "duration_s": 1.0, "fired_ns": int(h.rec["t_ns"][i_f]), "state_at_fire": State(int(st[i_f])).name}
+    h.plan, h.fired = [f], [f]
+    v = chaos.check({"seed": 9}, h, _cfg())
+    assert any(x["invariant"] == "detected" and "drive_bus_off" in x["detail"] for x in v), v

@@ -25,7 +25,9 @@ operator command, drive status, missed periods). Invariants checked on every tri
                    by its own SYNC watchdog: + the distance of that window (100 ms) at the speed of the moment;
 ``detected``       every fault that must be detected (``expectation``) is: the first stop comes within its
                    documented bound (``docs/FAULTS.md``, from the fault or, for pump faults, from the start of
-                   the injection), with one of its documented reasons;
+                   the injection), with one of its documented reasons; a bound of a watchdog that counts control
+                   cycles (``CYCLE_COUNTED``) is that many cycles of the trial's record (longer in time where
+                   an overlapping overrun storm makes the cycles late);
 ``safe_state``     the trial ends in a documented safe state (FAULT or ESTOP after a fault that must stop the
                    needle; else FAULT, ESTOP or DONE) held at rest for ``HOLD_S``;
 ``drives``         at the end, the stage is at rest; after a jerk-limited stop the drives hold (OPERATION
@@ -471,6 +473,23 @@ def expectation(f: dict, cfg, t_inject_ns: int | None) -> dict:
     return {**e, "detect": "none", "reaction": "pause"}
 
 
+#: faults the master detects by counting control cycles (TPDO_TIMEOUT: SYNCs sent without the drive's
+#: synchronous TPDO answering, ``can.tpdo_timeout_cycles``); their documented bound is that count at the
+#: nominal period
+CYCLE_COUNTED = ("drive_bus_off", "drive_drop_tpdo")
+
+
+def _bound_in_cycles(t, t_from_ns: int, bound_ms: float, dt_ns: int) -> float:
+    """A bound documented in ms at the nominal period, read as that many control cycles of the record ``t``
+    (ns) from ``t_from_ns``: where an overlapping control fault (an overrun storm) makes the cycles late, a
+    watchdog counted in cycles takes longer in time, and the stop for it comes within the same cycles."""
+    n = int(np.ceil(bound_ms * 1e6 / dt_ns))
+    j = np.nonzero(t >= t_from_ns)[0]
+    if len(j) == 0 or j[0] + n >= len(t):
+        return bound_ms
+    return max(bound_ms, (int(t[j[0] + n]) - t_from_ns) / 1e6)
+
+
 def _deaf(f: dict) -> bool:
     """The fault takes a drive off the bus (it hears neither the stop nor the quick stop)."""
     return f["kind"] == "drive_bus_off" or (f["kind"] == "bus_error" and f.get("bus_state", "off") == "off")
@@ -580,6 +599,9 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
                 i = int(hit[0])
                 o["detected_ms"] = max(0.0, (int(t[i]) - ex["t_from_ns"]) / 1e6)
                 o["reason"] = _name(r["reason"][i], Reason)
+                if f["kind"] in CYCLE_COUNTED and ex["bound_ms"] is not None:
+                    ex["bound_ms"] = _bound_in_cycles(t, ex["t_from_ns"], ex["bound_ms"], hooks.dt_ns)
+                    o["bound_ms"] = ex["bound_ms"]
                 if ex["detect"] == "must" and o["detected_ms"] > ex["bound_ms"]:
                     bad(f["kind"], "detected", f"{f['kind']} at {f.get('moment')} ({f['state_at_fire']}) detected after "
                                                f"{o['detected_ms']:.0f} ms, bound {ex['bound_ms']:.0f} ms")
