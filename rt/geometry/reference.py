@@ -198,7 +198,7 @@ def tip_ref(pts, pt_s, pt_c, mask, c, d, n_slices, max_gap, min_pts, min_run=Non
     best = min(heights, key=lambda cd: cd[1])
     t_tip = best[2]
     if abs(d[0]) > 1e-3:
-        ext = max([0.0] + [(cd[3] - best[3]) / d[0] for cd in cands if cd[0] != best[0]])
+        ext = max([0.0] + [cd[2] - best[2] for cd in cands if cd[0] != best[0]])  # along the axis
         if ext * abs(d[0]) > min_ext_m:
             t_tip += ext
     return best[0], c + t_tip * d + best[4]

@@ -9,7 +9,7 @@ The needle's cross-section is a circle, so the slice nearest its centre sees the
 line-inlier slices with at least ``min_pts`` run points, the one whose run lies highest relative to the fitted
 line (most negative mean z residual) is chosen, and the tip is on the line shifted by that slice's mean
 residual - at the slice's own end, or further where another candidate slice's needle reaches further
-laterally (the extent is decided by all the needle evidence: a slice labelled only part of the way does not cut
+along the axis (the extent is decided by all the needle evidence: a slice labelled only part of the way does not cut
 the tip short). Slices where the needle is not visible simply have no candidate.
 ``@njit(cache=True, nogil=True)``, no allocation.
 """
@@ -25,7 +25,7 @@ C_RX = 2  # mean residual vector of the run (m)
 C_RY = 3
 C_RZ = 4
 C_NSL = 5  # inliers in the slice
-C_XEND = 6  # x (m) of the tip-end point (the lateral end of the slice's needle evidence)
+C_XEND = 6  # x (m) of the tip-end point (the lateral end of the slice's needle evidence; diagnostics)
 C_OFFSET = 7  # 1: a slice parallel to the line but off it (its points are not RANSAC inliers): extent only
 N_CAND = 8
 
@@ -174,11 +174,12 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz, min_ext_m=0.0):
     """The paper's rule: the highest candidate (relative to the line) is nearest the needle's centre.
 
     The tip's height is the chosen slice's; its extent along the line is decided by the needle evidence of
-    every candidate slice: the needle ends where the furthest of them ends laterally (an off-centre slice sees
-    the needle's end no further out than the centre does, so this never overshoots a whole needle; a slice in
-    which the needle is labelled only part of its way - an annotator stopping at the ILM, a segmenter missing the
-    needle in tissue - no longer cuts the tip short) when that is more than ``min_ext_m`` (m, laterally) beyond
-    the chosen slice's own end (less is the needle's motion between the slices' acquisitions, or label
+    every candidate slice: the needle ends where the furthest of them ends along the axis (the line parameter of
+    its end: an off-centre slice sees a lower generator of the cylinder, which a blunt cannula's flat end cuts at
+    the same axial station - laterally it ends earlier - and a bevel or a rounded end earlier still, so this does
+    not overshoot; a slice in which the needle is labelled only part of its way - an annotator stopping at the
+    ILM, a segmenter missing the needle in tissue - no longer cuts the tip short) when that is more than
+    ``min_ext_m`` (m, laterally) beyond the chosen slice's own end (less is the needle's motion between the slices' acquisitions, or label
     quantisation). Returns the chosen slice (-1: no slice has >= min_pts
     inliers) and fills tip_xyz (m); ``extension_m`` says how far the other slices carried the tip.
     """
@@ -197,7 +198,6 @@ def select_tip(cand, line, n_slices, min_pts, tip_xyz, min_ext_m=0.0):
     dx = line[3]
     if dx > 1e-3 or dx < -1e-3:  # (a needle along the A-scans has no lateral extent to compare)
         ext = 0.0  # along the line, past the chosen slice's own end
-        xb = cand[best, C_XEND]
         for s in range(n_slices):
             if s != best and cand[s, C_COUNT] >= min_pts:
                 e = cand[s, C_TEND] - cand[best, C_TEND]  # along the needle's axis (a blunt cannula's flat end)
