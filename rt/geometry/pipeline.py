@@ -322,9 +322,10 @@ def _chain(labels, intens, has_int, row_scale, col_scale, target_p, fp, ip,
     for k in range(1, 3):
         src = rows[k]
         snap = raw[k]  # the observations before the outlier tests (raw[k] is free after step 1)
-        for s in range(ns):
-            for c in range(nc):
-                snap[s, c] = src[s, c]
+        if dc1 > dc0:  # (only where they may be given back: full-resolution labels with a tip)
+            for s in range(ns):
+                for c in range(nc):
+                    snap[s, c] = src[s, c]
         nobs = 0
         for s in range(ns):
             for c in range(nc):
