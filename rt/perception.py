@@ -15,17 +15,24 @@ while the needle and layers are still estimated.
 
 Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
 whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
-the frame's median ILM depth (which cancels eye motion), may change by at most
-``geometry.max_rpe_jump_um`` between consecutive frames; a frame that breaks this (a segmentation
+the eye's axial position (which cancels eye motion), may change by at most ``geometry.max_rpe_jump_um``
+between consecutive frames. The eye's position is the motion model's (``mo_*``: per-column offsets of each
+slice's layers against a reference profile, away from the needle); only without a model (``motion.enabled``
+off, or before its first measurement) is it the frame's median ILM depth. The median alone is not a position:
+with a tilted ILM it moves with the columns the segmentation happens to label (26 rows between two frames of
+one still eye with ``sim.randomize_appearance``, where a real jump is 60 um); a frame that breaks this (a segmentation
 outlier, e.g. a bright band taken for the RPE) has ``F_LAYERS_FOUND`` cleared and ``F_IMPLAUSIBLE`` set, so
 that the controller skips it (and stops after ``safety.max_invalid_frames`` of them). After three
 implausible frames in a row the new value becomes the reference (the controller has stopped by then).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from retinject.vocab.estimate import ESTIMATE_DTYPE, F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_SEG_EMPTY, empty_estimate
+from retinject.vocab.estimate import (ESTIMATE_DTYPE, F_BAD_INPUT, F_IMPLAUSIBLE, F_LAYERS_FOUND, F_SEG_EMPTY, MO_VALID,
+                                      empty_estimate)
 from retinject.vocab.scan import ScanError, ScanGeometry, validate_volume
 
 # Frame-level sanity thresholds on the mean intensity of a subsample (uint8 scale).
@@ -54,7 +61,8 @@ class Perception:
         self.last_labels = None
         self._blank = empty_estimate()
         self.max_rpe_jump = float(cfg.geometry.max_rpe_jump_um) * 1e-6
-        self._ref_rpe = np.nan  # last plausible (rpe_z - median ilm_z), m
+        self._ref_rpe = np.nan  # last plausible (rpe_z - eye position), m
+        self._ref_src = 0  # what that eye position was: 1 the motion model, 2 the median ILM
         self._n_implausible = 0
         self.implausible = 0  # frames rejected so far
         from retinject.rt.motion import MotionEstimator
@@ -97,19 +105,34 @@ class Perception:
     def reset(self) -> None:
         """Forget the temporal reference (a new insertion or a new eye)."""
         self._ref_rpe = np.nan
+        self._ref_src = 0
         self._n_implausible = 0
         self.motion_blind = False  # a fault of the last insertion is not carried into the next
         self.motion.reset()
+
+    @staticmethod
+    def _eye_position(out) -> tuple[float, int]:
+        """(the eye's axial position for this frame (m), its source: 1 the motion model, 2 the median ILM, 0 none)."""
+        if int(out["mo_flags"]) & MO_VALID:
+            z = float(out["mo_z_m"]) + float(out["mo_a1_m"]) + float(out["mo_a2_m"])  # the model at its t_ref
+            if math.isfinite(z):
+                return z, 1
+        z = float(out["ilm_median_z_m"])
+        return (z, 2) if math.isfinite(z) else (math.nan, 0)
 
     def _plausibility(self, out) -> None:
         f = int(out["flags"])
         if not f & F_LAYERS_FOUND:
             return
-        rel = float(out["rpe_z_m"]) - float(out["ilm_median_z_m"])
-        if not np.isfinite(rel):
+        eye, src = self._eye_position(out)
+        rel = float(out["rpe_z_m"]) - eye
+        if not math.isfinite(rel):
             return
+        if src != self._ref_src:  # positions from different sources do not compare: a new reference
+            self._ref_src = src
+            self._ref_rpe = math.nan
         ref = self._ref_rpe
-        if np.isfinite(ref) and abs(rel - ref) > self.max_rpe_jump and self._n_implausible < 3:
+        if math.isfinite(ref) and abs(rel - ref) > self.max_rpe_jump and self._n_implausible < 3:
             self._n_implausible += 1
             self.implausible += 1
             out["flags"] = (f & ~F_LAYERS_FOUND) | F_IMPLAUSIBLE
@@ -162,10 +185,10 @@ class Perception:
         out["t_geom_done_ns"] = t2
         if int(out["n_needle_points"]) == 0 and not (int(out["flags"]) & 0x3):
             out["flags"] = int(out["flags"]) | F_SEG_EMPTY
-        self._plausibility(out)
         if geo_ok is not False and getattr(labels, "ndim", 0) == 3 and not self.motion_blind:
             self.motion.update(out, self.geometry, self.segmenter.col_scale, t_acq_ns, labels.shape[-1])
         else:  # labels the geometry rejected: no motion measurement, the model coasts
             self.motion.publish(out)
+        self._plausibility(out)  # (after the motion model: it gives the eye's position)
         self.last_error = ""
         return True

@@ -110,3 +110,36 @@ def test_rpe_jump_between_frames_is_implausible(perc):
     # one outlier rejected, the good value accepted again; a persistent change re-seeds after three frames
     assert seen == [False, False, True, False, True, True, True, False]
     perc.reset()
+
+
+def test_rpe_plausibility_takes_the_eye_position_from_the_motion_model(perc):
+    """The median ILM of a tilted retina moves with the columns the segmentation labels (26 rows between two frames
+    of one still eye with ``sim.randomize_appearance``): with a motion model the eye's position is the model's, so a
+    still RPE under a jumping median is plausible, and an RPE that jumps while the eye stays is not; a whole-eye
+    motion (model and RPE together) is plausible."""
+    from retinject.vocab.estimate import MO_VALID
+
+    um = 1e-6
+    perc.reset()
+    rec = empty_estimate()
+    seen = []
+    # (median ILM um, RPE um, eye position in the model um)
+    for med, rpe, eye in ((590, 1050, 0), (680, 1050, 0), (560, 1050, 0),  # the median jumps +-90 um, the eye is still
+                          (590, 1140, 0),  # the RPE jumps 90 um, the eye does not: implausible
+                          (590, 1090, 40), (590, 1120, 70)):  # the whole eye moves 40 then 30 um more
+        rec["flags"] = F_LAYERS_FOUND | F_NEEDLE_FOUND
+        rec["ilm_median_z_m"] = med * um
+        rec["rpe_z_m"] = rpe * um
+        rec["mo_flags"] = MO_VALID
+        rec["mo_z_m"], rec["mo_a1_m"], rec["mo_a2_m"] = (eye - 5) * um, 3 * um, 2 * um
+        perc._plausibility(rec)
+        seen.append(bool(int(rec["flags"]) & F_IMPLAUSIBLE))
+    assert seen == [False, False, False, True, False, False]
+    # without a model (motion.enabled off): the median ILM again, from a new reference
+    rec["mo_flags"] = 0
+    for med, rpe, want in ((590, 1050, False), (590, 1140, True)):
+        rec["flags"] = F_LAYERS_FOUND | F_NEEDLE_FOUND
+        rec["ilm_median_z_m"], rec["rpe_z_m"] = med * um, rpe * um
+        perc._plausibility(rec)
+        assert bool(int(rec["flags"]) & F_IMPLAUSIBLE) is want
+    perc.reset()

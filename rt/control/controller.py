@@ -239,8 +239,8 @@ class Controller:
         self.e_tip = self.e_ilm = self.e_rpe = self.e_thick = _NAN
         self.e_target = _NAN  # L_target of the estimate in use (target_layer_z with p; kept when p changes)
         self.e_sacq = self.e_zacq = 0.0
-        self.e_med = _NAN
-        self.e_med_vel = 0.0
+        self.e_eye = _NAN
+        self.e_eye_src = 0  # e_eye from 1 the motion model, 2 the median ILM
         self.prev_tip = _NAN
         self.prev_L = _NAN
         self.k_comp = 0.0
@@ -257,7 +257,6 @@ class Controller:
         self.stop_reason = 0
         self.resume_state = _APPROACH
         self.z_mc0 = 0.0
-        self.med0 = _NAN
         self.pump_seen = False
         # motion model (retinject.rt.motion), from the newest estimate record that carried one
         self.m_valid = False
@@ -350,14 +349,23 @@ class Controller:
                     k = (L - self.prev_L) / dtip
                     k = 0.0 if k < 0.0 else (1.0 if k > 1.0 else k)
                     self.k_comp = 0.7 * self.k_comp + 0.3 * k
-            med = t[_EI["ilm_median_z_m"]]
-            if med == med:
-                if self.e_med == self.e_med and tacq > self.e_tacq:
-                    d = med - self.e_med
+            # the eye's axial position: the motion model's (per-column offsets of the layers against a reference,
+            # away from the needle) where the record has one, else the frame's median ILM depth (which, with a
+            # tilted ILM, moves with the columns the segmentation labels; rt/perception.py); positions from
+            # different sources are not compared
+            src = 2
+            eye = t[_EI["ilm_median_z_m"]]
+            if t[_EI["mo_flags"]] & _MO_VALID:
+                pos = t[_EI["mo_z_m"]] + t[_EI["mo_a1_m"]] + t[_EI["mo_a2_m"]]
+                if pos == pos:
+                    eye, src = pos, 1
+            if eye == eye:
+                if self.e_eye == self.e_eye and tacq > self.e_tacq and src == self.e_eye_src:
+                    d = eye - self.e_eye
                     if d > self.max_eye_jump or d < -self.max_eye_jump:
                         self.eye_jump = True
-                    self.e_med_vel = d / ((tacq - self.e_tacq) * 1e-9)
-                self.e_med = med
+                self.e_eye = eye
+                self.e_eye_src = src
             self.prev_tip = tip
             self.prev_L = L
             self.e_seq = t[_EI["frame_seq"]]
@@ -507,7 +515,6 @@ class Controller:
             L = target_layer_z(self.e_ilm, self.e_thick, self.p)
             self.s_goal = self.e_sacq + (L - self.e_tip) / self.sin_a
         self.z_mc0 = z
-        self.med0 = self.e_med
         self.m_start = self._motion_at(now_ns) if self.m_valid else _NAN
         return self.sup.go(_APPROACH, reason, now_ns)
 
