@@ -280,3 +280,38 @@ def test_controller_takes_its_own_parameter_record():
     slow = Controller(p.with_frame_period(250_000_000))  # a 4 Hz source
     assert slow.env.max_age_ns == int(round(cfg.safety.max_estimate_age_frames * 0.25e9))
     assert Controller(p).env.max_age_ns == int(round(cfg.safety.max_estimate_age_frames * 0.115e9))
+
+
+def test_eye_jump_reads_the_motion_models_position_not_the_median_ilm():
+    """With a motion model in the records, EYE_JUMP compares its eye positions (the median ILM of a tilted retina
+    moves with the columns the segmentation labels, 26 rows = 86 um between frames of a still eye under random
+    appearance); without one, the median ILM; a change of source is not a jump."""
+    from retinject.vocab.estimate import F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_VALID
+
+    c = Controller.from_config(sim_config({}))
+    c.reset(0)
+    rec = empty_estimate()
+
+    def take(k, med_um, eye_um=None):
+        rec["flags"] = F_NEEDLE_FOUND | F_LAYERS_FOUND
+        rec["tip_z_m"], rec["ilm_z_m"], rec["rpe_z_m"] = 0.9e-3, 0.6e-3, 1.05e-3
+        rec["confidence"] = rec["tip_conf"] = rec["ilm_conf"] = rec["rpe_conf"] = 1.0
+        rec["t_acq_ns"] = (k + 1) * 115_000_000
+        rec["frame_seq"] = k
+        rec["ilm_median_z_m"] = med_um * 1e-6
+        rec["mo_flags"] = MO_VALID if eye_um is not None else 0
+        rec["mo_z_m"], rec["mo_a1_m"], rec["mo_a2_m"] = ((eye_um or 0.0) - 3.0) * 1e-6, 2e-6, 1e-6
+        t = rec.reshape(1).view(np.recarray)[0]
+        assert c._take_estimate(t, (k + 2) * 115_000_000)
+        return c.eye_jump
+
+    assert not take(0, 590, 0.0)
+    assert not take(1, 680, 0.0)  # the median jumps 90 um, the model's eye stays: no jump
+    assert not take(2, 420, 5.0)  # 260 um: still the model's 5 um
+    assert take(3, 590, 305.0)  # the model's eye moves 300 um: a jump
+    c._forget_insertion()
+    assert not take(4, 590)  # no model: the median
+    assert take(5, 760)  # 170 um > safety.max_eye_jump_um (150)
+    c._forget_insertion()
+    assert not take(6, 590, 0.0)
+    assert not take(7, 900)  # the source changed (model -> median): a new reference, not a jump
