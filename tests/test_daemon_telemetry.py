@@ -200,3 +200,36 @@ def test_flat_records_fast_path_exact(tmp_path):
     with open(p, "rb") as f:
         msgs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
     assert len(msgs) == 300 and msgs[7]["dist_m"] is None and msgs[11]["ilm_z_m"] is None
+
+
+def test_memory_per_flush_is_bounded_and_indexed_reads_still_work(tmp_path):
+    """A daemon flushes a chunk every 0.5 s for hours: the writer's in-memory index may grow by a few hundred
+    bytes per chunk at most (with per-chunk message indexes, one offset per channel, a soak grew ~18 MB/h),
+    and the file stays readable by topic through the mcap package's indexed reader."""
+    import tracemalloc
+
+    from mcap.reader import make_reader
+
+    p = tmp_path / "long.mcap"
+    rec = np.zeros(1, ODD)
+    with TelemetryWriter(p, fsync=False) as w:
+        for k in range(12):
+            w.add_channel(f"/c{k}", ODD, time_field="t")
+        w.flush()
+        tracemalloc.start()
+        m0 = tracemalloc.get_traced_memory()[0]
+        n = 1500
+        for i in range(n):
+            rec["t"] = i
+            for k in range(12):
+                w.write_records(f"/c{k}", rec)
+            w.flush()
+        grown = tracemalloc.get_traced_memory()[0] - m0
+        tracemalloc.stop()
+    print(f"writer index growth: {grown / n:.0f} B per flush")
+    assert grown / n < 450, f"{grown / n:.0f} B per flush"  # 7200 flushes/h -> < 3.3 MB/h
+    with open(p, "rb") as f:
+        r = make_reader(f)
+        assert len(r.get_summary().chunk_indexes) >= n
+        got = [m.log_time for _, _, m in r.iter_messages(topics=["/c7"])]
+    assert len(got) == n and got == sorted(got)

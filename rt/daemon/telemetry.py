@@ -184,7 +184,7 @@ class TelemetryWriter:
 
     def __init__(self, path, flush_interval_s: float = 0.5, compression: str = "zstd", fsync: bool = True,
                  time_offset_ns: int | None = None, metadata: dict | None = None):
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         self.path = Path(path)
         self.flush_interval_ns = int(flush_interval_s * 1e9)
@@ -205,7 +205,11 @@ class TelemetryWriter:
             self._f = open(self.path, "wb")
         except OSError as e:
             raise TelemetryError(f"cannot create telemetry file {self.path}: {e.strerror or e}") from None
-        self._w = Writer(self._f, chunk_size=4 << 20, compression=comp)
+        # no per-chunk message indexes: the mcap writer keeps every chunk's index in memory until close, and
+        # with a chunk per flush (0.5 s) and one message-index offset per channel in each, that grew the daemon
+        # by ~18 MB/h over a soak; the chunk index (time ranges, seeking) stays, and readers (read_run, the
+        # mcap readers, Foxglove) scan a chunk for its topics (tests/test_daemon_telemetry.py bounds the growth)
+        self._w = Writer(self._f, chunk_size=4 << 20, compression=comp, index_types=IndexType.ALL & ~IndexType.MESSAGE)
         self._guard(self._w.start, "retinject", "retinject telemetry")
         meta = {"host": socket.gethostname(), "started_wall": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "time_offset_ns": str(self.time_offset_ns)}
