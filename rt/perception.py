@@ -15,15 +15,17 @@ while the needle and layers are still estimated.
 
 Temporal plausibility: the RPE barely moves under the needle (it is the stiff bottom of the retina), and
 whole-eye motion moves it together with the rest of the retina. So the RPE depth at the tip, measured from
-the eye's axial position (which cancels eye motion), may change by at most ``geometry.max_rpe_jump_um``
-between consecutive frames. The eye's position is the motion model's (``mo_*``: per-column offsets of each
-slice's layers against a reference profile, away from the needle); only without a model (``motion.enabled``
-off, or before its first measurement) is it the frame's median ILM depth. The median alone is not a position:
-with a tilted ILM it moves with the columns the segmentation happens to label (26 rows between two frames of
-one still eye with ``sim.randomize_appearance``, where a real jump is 60 um); a frame that breaks this (a segmentation
-outlier, e.g. a bright band taken for the RPE) has ``F_LAYERS_FOUND`` cleared and ``F_IMPLAUSIBLE`` set, so
-that the controller skips it (and stops after ``safety.max_invalid_frames`` of them). After three
-implausible frames in a row the new value becomes the reference (the controller has stopped by then).
+the eye's axial position (which cancels eye motion), may differ by at most ``geometry.max_rpe_jump_um`` from
+the median of the last ``RPE_REF_FRAMES`` plausible frames (a median, so that one wrong value that passed
+does not judge the next right ones). The eye's position is the motion model's (``mo_*``: per-column offsets
+of each slice's layers against a reference profile, away from the needle); only without a model
+(``motion.enabled`` off, or before its first measurement) is it the frame's median ILM depth. The median
+alone is not a position: with a tilted ILM it moves with the columns the segmentation happens to label (26
+rows between two frames of one still eye with ``sim.randomize_appearance``, where a real jump is 60 um). A
+frame that breaks the rule (a segmentation outlier, e.g. a bright band taken for the RPE) has
+``F_LAYERS_FOUND`` cleared and ``F_IMPLAUSIBLE`` set, so that the controller skips it (and stops after
+``safety.max_invalid_frames`` of them). After three implausible frames in a row the new value becomes the
+reference (the controller has stopped by then).
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ from retinject.vocab.scan import ScanError, ScanGeometry, validate_volume
 BLANK_MEAN = 1.0  # all (or nearly all) zeros
 SATURATED_MEAN = 250.0  # nearly all 255
 SLICE_BLANK_STD = 0.5  # a slice with no structure at all (dropped slice)
+RPE_REF_FRAMES = 5  # the RPE plausibility reference: the median of this many last plausible frames
 INPUT_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))  # what the segmenter takes (floats in [0, 1])
 
 
@@ -61,7 +64,10 @@ class Perception:
         self.last_labels = None
         self._blank = empty_estimate()
         self.max_rpe_jump = float(cfg.geometry.max_rpe_jump_um) * 1e-6
-        self._ref_rpe = np.nan  # last plausible (rpe_z - eye position), m
+        self._ref_hist = np.full(RPE_REF_FRAMES, np.nan)  # the last plausible (rpe_z - eye position) values, m
+        self._ref_n = 0  # how many of them are held
+        self._ref_k = 0  # where the next one goes
+        self._ref_scratch = np.zeros(RPE_REF_FRAMES)
         self._ref_src = 0  # what that eye position was: 1 the motion model, 2 the median ILM
         self._n_implausible = 0
         self.implausible = 0  # frames rejected so far
@@ -104,7 +110,7 @@ class Perception:
 
     def reset(self) -> None:
         """Forget the temporal reference (a new insertion or a new eye)."""
-        self._ref_rpe = np.nan
+        self._ref_n = self._ref_k = 0
         self._ref_src = 0
         self._n_implausible = 0
         self.motion_blind = False  # a fault of the last insertion is not carried into the next
@@ -130,15 +136,32 @@ class Perception:
             return
         if src != self._ref_src:  # positions from different sources do not compare: a new reference
             self._ref_src = src
-            self._ref_rpe = math.nan
-        ref = self._ref_rpe
+            self._ref_n = self._ref_k = 0
+        ref = self._ref_median()
         if math.isfinite(ref) and abs(rel - ref) > self.max_rpe_jump and self._n_implausible < 3:
             self._n_implausible += 1
             self.implausible += 1
             out["flags"] = (f & ~F_LAYERS_FOUND) | F_IMPLAUSIBLE
             return
+        if self._n_implausible >= 3:  # a persistent change: it becomes the reference
+            self._ref_n = self._ref_k = 0
         self._n_implausible = 0
-        self._ref_rpe = rel
+        self._ref_hist[self._ref_k] = rel
+        self._ref_k = (self._ref_k + 1) % RPE_REF_FRAMES
+        self._ref_n = min(self._ref_n + 1, RPE_REF_FRAMES)
+
+    def _ref_median(self) -> float:
+        """The median of the plausible values held (NaN: none): one wrong value that passed (a band taken for
+        the RPE, 17 rows off, inside ``max_rpe_jump``) does not become the reference that the next right
+        ones are judged by."""
+        n = self._ref_n
+        if n == 0:
+            return math.nan
+        a = self._ref_scratch
+        a[:n] = self._ref_hist[:n]
+        a[:n].sort()
+        m = n // 2
+        return float(a[m]) if n % 2 else 0.5 * float(a[m - 1] + a[m])
 
     def _reject(self, out, why: str, flags: int, frame_seq: int, t_acq_ns: int, t0: int, t1: int) -> bool:
         """A frame that gives no estimate: NaN record with ``flags`` and the times, reason in ``last_error``."""

@@ -143,3 +143,21 @@ def test_rpe_plausibility_takes_the_eye_position_from_the_motion_model(perc):
         perc._plausibility(rec)
         assert bool(int(rec["flags"]) & F_IMPLAUSIBLE) is want
     perc.reset()
+
+
+def test_one_wrong_rpe_that_passes_does_not_become_the_reference(perc):
+    """A band taken for the RPE 17 rows (56 um) above it passes the 60 um rule once; the right RPE of the next
+    frames is then judged against the median of the last plausible frames, not against that wrong value (one
+    eye of the breathing + heartbeat campaign stopped on NO_LAYERS so: three right frames flagged in a row)."""
+    um = 3.3
+    perc.reset()
+    rec = empty_estimate()
+    seen = []
+    for rpe_row in (345.4, 343.8, 346.1, 345.4, 328.5, 346.9, 349.1, 347.2):
+        rec["flags"] = F_LAYERS_FOUND | F_NEEDLE_FOUND
+        rec["ilm_median_z_m"] = 141.5 * um * 1e-6
+        rec["rpe_z_m"] = rpe_row * um * 1e-6
+        perc._plausibility(rec)
+        seen.append(bool(int(rec["flags"]) & F_IMPLAUSIBLE))
+    assert seen == [False] * 8
+    perc.reset()
