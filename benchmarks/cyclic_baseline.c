@@ -95,6 +95,13 @@ int main(int argc, char **argv) {
         }
         next += period;
     }
+    /* the measurement is over: leave SCHED_FIFO before writing and sorting (a 60-minute soak's 3.6 M samples
+     * take ~0.3 s to sort; at the control loop's own FIFO priority on its CPU that stalled the loop it runs
+     * beside by 361 ms) */
+    if (fifo) {
+        struct sched_param sp0 = {.sched_priority = 0};
+        sched_setscheduler(0, SCHED_OTHER, &sp0);
+    }
     if (argc >= 6) {
         FILE *f = fopen(argv[5], "wb");
         if (!f || fwrite(lat, sizeof *lat, n, f) != n) {
