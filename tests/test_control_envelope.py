@@ -215,7 +215,7 @@ def test_envelope_unit_rules():
              ({"rpe_gap_m": 29e-6}, R.RPE_PROXIMITY, True), ({"travel_m": 801e-6}, R.MAX_INSERTION, False),
              ({"drives_ok": 0}, R.DRIVE_FAULT, False), ({"drives_ok": 0, "drive_reason": int(R.BUS_OFF)}, R.BUS_OFF, False),
              ({"fb_finite": False}, R.DRIVE_FAULT, False), ({"overruns": 51}, R.OVERRUN, False),
-             ({"eye_jump": True}, R.EYE_JUMP, False)]
+             ({"eye_jump": True}, R.EYE_JUMP, False), ({"image_stuck": True}, R.IMAGE_NOT_FOLLOWING, False)]
     for change, reason, back in cases:
         assert env.check(**{**ok, **change}) == (int(reason), back), change
     # estimate rules do not apply while retracting; depth rules do not either

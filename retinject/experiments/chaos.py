@@ -127,6 +127,8 @@ KINDS = {
 #: kinds a lockstep trial hosts (``ChaosHooks``) that the campaign does not draw, and why (drawing them would also
 #: change every documented seed's draw)
 NOT_DRAWN = {
+    "oct_freeze": "seen only while the robot moves the tip safety.image_follow_um, so its bound depends on the "
+                  "speed at the moment it fires; the fault suite's row (APPROACH) and tests/test_image_follow.py cover it",
     "perc_motion_blind": "its stop needs motion compensation, off in chaos trials (the motion model steers nothing "
                          "there); the fault suite's row and tests/test_motion_fault.py (lockstep, compensation on) cover it",
 }

@@ -29,6 +29,7 @@ JSON object on the last line. Whole-system runs take ~20-60 s each on the loaded
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -81,6 +82,11 @@ INVALID_MS = 4 * FRAME_MS + 400.0
 #: (20 um, 20 um^2/s: 10 s) of the last motion measurement, + one frame and the reaction
 MOTION_UNCERTAIN_MS = 20.0 ** 2 / (2 * 20.0) * 1e3 + FRAME_MS + 250.0
 
+#: a frozen image in APPROACH: the robot moves the tip safety.image_follow_um (100 um) axially at control.v_max
+#: (0.3 mm/s along a 45 degree axis: 0.21 mm/s, 471 ms), then the next estimate acquired after that is published
+#: (up to a frame and a half + processing) and the reaction; the bound scales with the frame period (2 frames)
+IMAGE_FOLLOW_MS = 100.0 / (0.3 * math.sin(math.radians(45.0))) + 2 * FRAME_MS + 250.0
+
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
     # OCT
     Scenario("oct_stop", _p("oct_stop"), bound_ms=STALE_MS, frames=4, reasons=("ESTIMATE_STALE",), ci=True,
@@ -102,6 +108,10 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              ci=True, doc="the needle not visible"),
     Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "NO_LAYERS", "ESTIMATE_INVALID"),
              doc="ILM and RPE not visible (retina out of the depth range)"),
+    Scenario("oct_freeze", ({"kind": "oct_freeze", "state": "APPROACH", "delay_s": 0.2},), bound_ms=IMAGE_FOLLOW_MS,
+             frames=2, reasons=("IMAGE_NOT_FOLLOWING",),
+             doc="the image freezes in APPROACH (the same pixels with new frame numbers): estimates stay fresh and "
+                 "valid while the needle advances unseen"),
     Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0, frames=2,
              reasons=("EYE_JUMP", "ESTIMATE_INVALID", "NO_LAYERS"), doc="the retina jumps 300 um deeper at once"),
     # perception

@@ -79,6 +79,7 @@ class Reason(IntEnum):
     FOLLOWING_ERROR = 58  # driver: an axis's measured position does not follow its commanded velocity
     MOTION_MISMATCH = 59  # controller: the measured needle travel does not follow the commanded insertion
     MOTION_UNCERTAIN = 60  # motion compensation: the retina motion prediction's uncertainty beyond safety.max_motion_sigma_um
+    IMAGE_NOT_FOLLOWING = 61  # controller: the needle tip in the B5-scans did not move as the robot moved it (a frozen image)
     # non-fault reasons added after the first release (values below 32 that were free)
     OPERATOR_INJECT = 16  # operator started the injection (control.auto_inject off)
     DRIVES_READY = 17  # drives enabled: INIT -> IDLE

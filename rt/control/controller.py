@@ -20,7 +20,9 @@ motion (``k`` learnt from consecutive frames, 0..1: how much the retina is dente
 
 Motion supervision (``retinject.rt.control.following``): the set-points sent are integrated and compared with the measured
 travel every cycle; a needle that does not move as commanded (or moves uncommanded) stops with
-MOTION_MISMATCH (no back-off: the axes are not to be trusted).
+MOTION_MISMATCH (no back-off: the axes are not to be trusted). The images are supervised the same way: the tip
+they show must move as the robot moves it (``_follow_check``; a frozen image stream, whose estimates stay
+fresh and valid while the needle advances unseen, stops with IMAGE_NOT_FOLLOWING).
 
 Motion compensation (``control.motion_compensation``): perception publishes a model of the retina's axial
 motion with every estimate (``retinject.rt.motion``: drift + two oscillators with never-amplify gains, at ``mo_t_ref_ns``).
@@ -181,6 +183,7 @@ class Controller:
         self.min_conf = float(c.min_confidence)
         self.backoff_dist = float(c.backoff_m)
         self.max_eye_jump = float(c.max_eye_jump_m)
+        self.image_follow = float(c.image_follow_m)
         self.sin_a = math.sin(math.radians(c.insertion_angle_deg))
         fp = c.frame_period_ns * 1e-9
         self.frame_period_s = fp
@@ -247,6 +250,9 @@ class Controller:
         self.invalid_count = 0
         self.invalid_reason = int(Reason.ESTIMATE_INVALID)
         self.eye_jump = False
+        self.image_stuck = False  # the tip in the images did not follow the robot (IMAGE_NOT_FOLLOWING)
+        self.f_ok = False  # a reference estimate for that check: its tip, travel and Z at its acquisition (m)
+        self.f_tip = self.f_s = self.f_z = 0.0
         self.contacted = False
         self.s_contact = 0.0
         self.s_start = 0.0
@@ -366,6 +372,8 @@ class Controller:
                         self.eye_jump = True
                 self.e_eye = eye
                 self.e_eye_src = src
+            if s_acq == s_acq and z_acq == z_acq:
+                self._follow_check(tip, s_acq, z_acq)
             self.prev_tip = tip
             self.prev_L = L
             self.e_seq = t[_EI["frame_seq"]]
@@ -381,6 +389,25 @@ class Controller:
             return True
         self.invalid_count += 1
         return False
+
+    def _follow_check(self, tip: float, s_acq: float, z_acq: float) -> None:
+        """The tip in the images moves as the robot moves it (the needle is rigid and held by the robot; eye motion
+        and the tissue's deformation move the layers, not the tip). Each time the robot has moved the tip
+        ``image_follow`` (safety.image_follow_um) axially since the reference estimate (travel x sin(angle) + Z,
+        at the two acquisition times), the estimated tip must have moved by that within half of it; else
+        ``image_stuck`` (IMAGE_NOT_FOLLOWING in an image-guided state): a frozen image stream, whose estimates
+        stay fresh and valid while the needle advances unseen. Then this estimate becomes the reference."""
+        if not self.f_ok:
+            self.f_tip, self.f_s, self.f_z, self.f_ok = tip, s_acq, z_acq, True
+            return
+        exp = (s_acq - self.f_s) * self.sin_a + (z_acq - self.f_z)
+        if exp < self.image_follow and exp > -self.image_follow:
+            return
+        err = (tip - self.f_tip) - exp
+        lim = 0.5 * (exp if exp > 0.0 else -exp)
+        if err > lim or err < -lim:
+            self.image_stuck = True
+        self.f_tip, self.f_s, self.f_z = tip, s_acq, z_acq
 
     def _take_motion(self, t) -> None:
         """The motion model of a new estimate record (any record, valid for targeting or not)."""
@@ -511,6 +538,7 @@ class Controller:
         self.s_start = s
         self.contacted = False
         self.eye_jump = False
+        self.image_stuck = False
         if self.fixed_point:
             L = target_layer_z(self.e_ilm, self.e_thick, self.p)
             self.s_goal = self.e_sacq + (L - self.e_tip) / self.sin_a
@@ -815,7 +843,7 @@ class Controller:
             flags = CF_CONTACTED
         reason, back = env.check(st, drives_ok, c.drive_reason, fb_finite, c.overruns, self.has_est,
                                  c.age_ns, self.invalid_count, self.invalid_reason, self.eye_jump, rel, rpe_gap,
-                                 self.contacted, travel)
+                                 self.contacted, travel, self.image_stuck)
         if not reason and c.not_following:
             reason, back = _R_MOTION, False
         m_var = _NAN

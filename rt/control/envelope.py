@@ -9,7 +9,8 @@ the controller turns a non-zero reason into a jerk-limited stop (STOPPING -> FAU
 3. image-guided states only: no estimate, or the estimate in use older than
    ``max_estimate_age_frames`` frame periods -> ESTIMATE_STALE; ``max_invalid_frames`` consecutive
    invalid estimates -> the invalidity's reason (NO_NEEDLE, NO_LAYERS, BAD_FRAME, ESTIMATE_INVALID);
-   the retina jumped more than ``max_eye_jump`` between frames -> EYE_JUMP. An estimate whose tip or layer
+   the retina jumped more than ``max_eye_jump`` between frames -> EYE_JUMP; the tip in the images did not
+   move as the robot moved it (the controller's ``image_stuck``: a frozen image stream) -> IMAGE_NOT_FOLLOWING. An estimate whose tip or layer
    confidence is below ``min_tip_confidence`` / ``min_layer_confidence`` (``trusted``) is treated like a stale
    one: the controller does not take it, so the last trusted estimate ages into ESTIMATE_STALE;
 4. in tissue: predicted relative depth beyond ``max_rel_depth`` -> MAX_REL_DEPTH, or predicted tip within
@@ -38,6 +39,7 @@ _R_DEPTH = int(Reason.MAX_REL_DEPTH)
 _R_RPE = int(Reason.RPE_PROXIMITY)
 _R_INS = int(Reason.MAX_INSERTION)
 _R_MOTION = int(Reason.MOTION_UNCERTAIN)
+_R_IMAGE = int(Reason.IMAGE_NOT_FOLLOWING)
 _INIT = int(State.INIT)
 
 
@@ -70,7 +72,7 @@ class Envelope:
 
     def check(self, state: int, drives_ok: int, drive_reason: int, fb_finite: bool, overruns: int,
               has_est: bool, age_ns: int, invalid_count: int, invalid_reason: int, eye_jump: bool,
-              rel_depth: float, rpe_gap_m: float, contacted: bool, travel_m: float):
+              rel_depth: float, rpe_gap_m: float, contacted: bool, travel_m: float, image_stuck: bool = False):
         """(reason, back_off) for this cycle; reason 0 when every rule holds."""
         if state != _INIT:
             if not drives_ok:
@@ -86,6 +88,8 @@ class Envelope:
                 return invalid_reason, False
             if eye_jump:
                 return _R_EYE, False
+            if image_stuck:
+                return _R_IMAGE, False
         if state in IN_TISSUE and has_est:
             if rel_depth > self.max_rel_depth:
                 return _R_DEPTH, True

@@ -16,6 +16,8 @@ OCT process (any source; the re-rendering kinds and eye_jump need the simulator)
     oct_no_layers        ILM and RPE out of view for ``frames`` frames (re-rendered with the layers below the
                          image's depth range: the scanner lost the retina; the needle is still seen)
     oct_late             every frame is published ``delay_ms`` after its acquisition, for ``frames`` frames
+    oct_freeze           the image freezes: the next ``frames`` frames repeat the first one's pixels with new
+                         frame numbers and times (a frame grabber re-sending its last buffer)
     eye_jump             the whole retina jumps by ``amplitude_um`` (eye motion beyond plausible)
 drives process (the simulated CiA 402 drives and the bus)
     drive_fault          drive ``node`` goes to FAULT and sends EMCY ``code``
@@ -55,7 +57,7 @@ import numpy as np
 from retinject.vocab.states import State
 
 WORLD_KINDS = {"oct_stop", "oct_pause", "oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise",
-               "oct_no_needle", "oct_no_layers", "oct_late", "eye_jump"}
+               "oct_no_needle", "oct_no_layers", "oct_late", "oct_freeze", "eye_jump"}
 DRIVE_KINDS = {"drive_fault", "drive_drop_tpdo", "drive_hb_stop", "drive_pos_jump", "drive_bus_off", "drive_delay",
                "drive_stall", "bus_error"}
 PERCEPTION_KINDS = {"perc_crash", "perc_hang", "perc_slow", "perc_motion_blind"}
@@ -181,6 +183,7 @@ class WorldFaults:
         self.frames_stopped = False
         self._pause_until = 0
         self._corrupt: list[tuple[str, int]] = []  # (kind, frames left)
+        self._frozen: np.ndarray | None = None  # oct_freeze: the image that is repeated
         self.fired: list[dict] = []
 
     def poll(self, now_ns: int) -> None:
@@ -203,7 +206,8 @@ class WorldFaults:
         elif k == "oct_late":
             self.late_ns = int(float(f.get("delay_ms", 500.0)) * 1e6)
             self._late_left = int(f.get("frames", 1000000))
-        elif k in ("oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise", "oct_no_needle", "oct_no_layers"):
+        elif k in ("oct_zeros", "oct_saturated", "oct_missing_slice", "oct_noise", "oct_no_needle", "oct_no_layers",
+                   "oct_freeze"):
             self._corrupt.append((k, int(f.get("frames", 1000000))))
         elif k == "eye_jump" and self.tissue is not None:
             self.tissue.jump_m = getattr(self.tissue, "jump_m", 0.0) + float(f.get("amplitude_um", 300.0)) * 1e-6
@@ -229,6 +233,11 @@ class WorldFaults:
                 w.renderer.render_layers(w._ilm, w._rpe, tips, img)
             else:  # no world to re-render with: blank the rows above the ILM (crude)
                 img[:, : img.shape[1] // 8] = img[:, : img.shape[1] // 8].min()
+        elif k == "oct_freeze":
+            if self._frozen is None or self._frozen.shape != img.shape:
+                self._frozen = img.copy()  # (once: the frame the stream freezes on)
+            else:
+                img[...] = self._frozen
         elif k == "oct_no_layers" and self.world is not None:  # retina below the depth range, needle seen
             w = self.world
             below = float(img.shape[1] + 200) - w._ilm.min()

@@ -1,0 +1,50 @@
+"""The images must follow the needle: a frozen image stream (the same pixels, new frame numbers and times)
+stops the insertion with IMAGE_NOT_FOLLOWING (lockstep, real perception), and the check never fires on a
+normal insertion."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from retinject.experiments.chaos import ChaosHooks
+from retinject.experiments.lockstep import TrialSpec, model_usable, run_trial
+from retinject.config import load_config
+from retinject.vocab.states import Reason, State
+
+pytestmark = pytest.mark.skipif(not model_usable(load_config())[0], reason="shipped segmenter model missing")
+
+
+def _trial(plan, seed=3):
+    spec = TrialSpec(seed=seed, method="virtual_layer", p=0.6, v_max_mm_s=0.3, labels="model", max_s=25.0)
+    hooks = ChaosHooks(plan, int(25.0 * 500) + 10)
+    res = run_trial(spec, hooks=hooks)
+    return res, hooks
+
+
+def test_a_frozen_image_in_approach_stops_before_the_retina_is_reached():
+    res, hooks = _trial([{"kind": "oct_freeze", "state": "APPROACH", "delay_s": 0.2}])
+    assert res["final_reason"] == "IMAGE_NOT_FOLLOWING", res["transitions"]
+    r = hooks.rec[:hooks.n]
+    fired = hooks.fired[0]["fired_ns"]
+    i_stop = int(np.argmax(r["reason"] == int(Reason.IMAGE_NOT_FOLLOWING)))
+    from retinject.experiments.faults import SCENARIOS
+
+    assert (r["t_ns"][i_stop] - fired) * 1e-6 <= SCENARIOS["oct_freeze"].bound_ms
+    assert not res["rpe_breach"]
+    # the stop is jerk-limited and ends at rest, in FAULT
+    assert r["state"][-1] == int(State.FAULT) and abs(float(r["v_cmd"][-1])) < 1e-9
+
+
+def test_a_frozen_image_while_the_robot_holds_still_is_not_a_fault_by_itself():
+    """In HOLD the robot barely moves: nothing to judge (the estimates' age and validity still are)."""
+    res, _ = _trial([{"kind": "oct_freeze", "state": "HOLD", "delay_s": 0.1, "frames": 4}])
+    assert res["final_reason"] != "IMAGE_NOT_FOLLOWING", res["transitions"]
+
+
+def test_the_check_is_silent_on_normal_insertions():
+    for seed in (0, 1):
+        res, _ = _trial([], seed=seed)
+        assert res["final_state"] in ("INJECTED", "DONE"), res["transitions"]
+        assert res["success"], (seed, res["final_error_um"])
