@@ -180,7 +180,7 @@ SCHEMA: dict[str, list[Key]] = {
         Key("max_overruns_per_s", int, 50, "overrun storm: stop when more control periods than this are missed in one second", 1, 1000),
         Key("max_eye_jump_um", float, 150.0, "stop when the retina moves more than this between two frames", 10.0, 2000.0, "um", "max_eye_jump", _UM),
         Key("image_follow_um", float, 100.0, "each time the robot has moved the tip this far axially (travel x sin(angle) + Z) "
-            "between two estimates, the tip in the images must have moved with it within half of that, else "
+            "between two estimates, the tip in the images must have moved at least half of that with it, else "
             "IMAGE_NOT_FOLLOWING (a frozen image stream)", 20.0, 2000.0, "um", "image_follow", _UM),
         Key("min_confidence", float, 0.3, "an estimate below this confidence counts as invalid", 0.0, 1.0),
         Key("min_tip_confidence", float, 0.2, "an estimate whose tip confidence is below this is not used: it is "

@@ -394,7 +394,7 @@ class Controller:
         """The tip in the images moves as the robot moves it (the needle is rigid and held by the robot; eye motion
         and the tissue's deformation move the layers, not the tip). Each time the robot has moved the tip
         ``image_follow`` (safety.image_follow_um) axially since the reference estimate (travel x sin(angle) + Z,
-        at the two acquisition times), the estimated tip must have moved by that within half of it; else
+        at the two acquisition times), the estimated tip must have moved at least half of that with it; else
         ``image_stuck`` (IMAGE_NOT_FOLLOWING in an image-guided state): a frozen image stream, whose estimates
         stay fresh and valid while the needle advances unseen. Then this estimate becomes the reference."""
         if not self.f_ok:
@@ -403,9 +403,11 @@ class Controller:
         exp = (s_acq - self.f_s) * self.sin_a + (z_acq - self.f_z)
         if exp < self.image_follow and exp > -self.image_follow:
             return
+        # only the side where the image shows less motion than the robot made: the needle is then further on
+        # than the images say (a frozen stream, or a tip estimate lagging behind); one that runs ahead errs
+        # towards stopping early and is not this check's business
         err = (tip - self.f_tip) - exp
-        lim = 0.5 * (exp if exp > 0.0 else -exp)
-        if err > lim or err < -lim:
+        if (exp > 0.0 and err < -0.5 * exp) or (exp < 0.0 and err > -0.5 * exp):
             self.image_stuck = True
         self.f_tip, self.f_s, self.f_z = tip, s_acq, z_acq
 

@@ -34,8 +34,8 @@ _REASON_TEXT = {
     "TELEMETRY_FAULT": "the telemetry could not be written",
     "WATCHDOG": "a process or the run exceeded its time",
     "BAD_FRAME": "B5-scans refused by perception (blank, saturated or a slice without signal)",
-    "IMAGE_NOT_FOLLOWING": ("the needle tip in the B5-scans did not move as the robot moved it (by more than half of "
-                            "safety.image_follow_um of travel): a frozen or replayed image stream"),
+    "IMAGE_NOT_FOLLOWING": ("the needle tip in the B5-scans moved less than half as far as the robot moved it "
+                            "(judged every safety.image_follow_um of axial travel): a frozen or replayed image stream"),
     "MOTION_UNCERTAIN": ("the retina motion prediction's standard deviation passed safety.max_motion_sigma_um "
                          "(no motion measurement for too long: the model coasted)"),
 }
