@@ -21,7 +21,7 @@ does not judge the next right ones). The eye's position is the motion model's (`
 of each slice's layers against a reference profile, away from the needle); only without a model
 (``motion.enabled`` off, or before its first measurement) is it the frame's median ILM depth. The median
 alone is not a position: with a tilted ILM it moves with the columns the segmentation happens to label (26
-rows between two frames of one still eye with ``sim.randomize_appearance``, where a real jump is 60 um). A
+rows, 86 um, between two frames of one still eye with ``sim.randomize_appearance``, against a 60 um bound). A
 frame that breaks the rule (a segmentation outlier, e.g. a bright band taken for the RPE) has
 ``F_LAYERS_FOUND`` cleared and ``F_IMPLAUSIBLE`` set, so that the controller skips it (and stops after
 ``safety.max_invalid_frames`` of them). After three implausible frames in a row the new value becomes the
