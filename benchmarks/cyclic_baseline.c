@@ -22,6 +22,7 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <time.h>
+#include <unistd.h>
 
 static int64_t now_ns(void) {
     struct timespec t;
@@ -95,12 +96,23 @@ int main(int argc, char **argv) {
         }
         next += period;
     }
-    /* the measurement is over: leave SCHED_FIFO before writing and sorting (a 60-minute soak's 3.6 M samples
-     * take ~0.3 s to sort; at the control loop's own FIFO priority on its CPU that stalled the loop it runs
-     * beside by 361 ms) */
+    /* the measurement is over: leave SCHED_FIFO and the measured CPU before writing and sorting. A 60-minute
+     * soak's 3.6 M samples take ~0.3 s to sort: at the control loop's own FIFO priority on its CPU that stalled
+     * the loop it runs beside by 361 ms; at SCHED_OTHER on that CPU, writing the 29 MB still delayed it 5 ms
+     * (one long write() in the kernel) */
     if (fifo) {
         struct sched_param sp0 = {.sched_priority = 0};
         sched_setscheduler(0, SCHED_OTHER, &sp0);
+    }
+    if (pinned) {
+        cpu_set_t rest;
+        CPU_ZERO(&rest);
+        long ncpu = sysconf(_SC_NPROCESSORS_ONLN);
+        for (long c = 0; c < ncpu && c < CPU_SETSIZE; c++)
+            if (c != cpu)
+                CPU_SET(c, &rest);
+        if (CPU_COUNT(&rest) > 0)
+            sched_setaffinity(0, sizeof rest, &rest);
     }
     if (argc >= 6) {
         FILE *f = fopen(argv[5], "wb");
