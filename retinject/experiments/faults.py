@@ -108,8 +108,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
              ci=True, doc="the needle not visible"),
     Scenario("oct_no_layers", _p("oct_no_layers"), bound_ms=INVALID_MS, frames=4, reasons=("ESTIMATE_STALE", "NO_LAYERS", "ESTIMATE_INVALID"),
              doc="ILM and RPE not visible (retina out of the depth range)"),
-    Scenario("oct_freeze", ({"kind": "oct_freeze", "state": "APPROACH", "delay_s": 0.2},), bound_ms=IMAGE_FOLLOW_MS,
-             frames=2, reasons=("IMAGE_NOT_FOLLOWING",),
+    Scenario("oct_freeze", ({"kind": "oct_freeze", "state": "APPROACH", "delay_s": 0.2},), state="APPROACH",
+             delay_s=0.2, bound_ms=IMAGE_FOLLOW_MS, frames=2, reasons=("IMAGE_NOT_FOLLOWING",),
              doc="the image freezes in APPROACH (the same pixels with new frame numbers): estimates stay fresh and "
                  "valid while the needle advances unseen"),
     Scenario("eye_jump", _p("eye_jump", amplitude_um=300.0), bound_ms=2 * FRAME_MS + 400.0, frames=2,
