@@ -205,10 +205,7 @@ class TelemetryWriter:
             self._f = open(self.path, "wb")
         except OSError as e:
             raise TelemetryError(f"cannot create telemetry file {self.path}: {e.strerror or e}") from None
-        # no per-chunk message indexes: the mcap writer keeps every chunk's index in memory until close, and
-        # with a chunk per flush (0.5 s) and one message-index offset per channel in each, that grew the daemon
-        # by ~18 MB/h over a soak; the chunk index (time ranges, seeking) stays, and readers (read_run, the
-        # mcap readers, Foxglove) scan a chunk for its topics (tests/test_daemon_telemetry.py bounds the growth)
+        # no per-chunk message indexes: mcap keeps each chunk's index in memory until close (test_daemon_telemetry.py)
         self._w = Writer(self._f, chunk_size=4 << 20, compression=comp, index_types=IndexType.ALL & ~IndexType.MESSAGE)
         self._guard(self._w.start, "retinject", "retinject telemetry")
         meta = {"host": socket.gethostname(), "started_wall": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
