@@ -3,8 +3,6 @@ stops the insertion with IMAGE_NOT_FOLLOWING (lockstep, real perception), and th
 normal insertion."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
