@@ -10,7 +10,7 @@ reads the position the drive reported (TPDO). The master takes its parameters as
 """
 from __future__ import annotations
 
-from retinject.drivers.can.cia402 import DS402
+from retinject.vocab.cia402 import DS402
 from retinject.drivers.can.cia402_master import CanMasterParams, Cia402Master
 from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
 from retinject.drivers.can.localbus import LocalBus

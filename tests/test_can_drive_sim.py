@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from retinject.drivers.can.cia402 import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
+from retinject.vocab.cia402 import (DS402, EMCY_FOLLOWING, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_SYNC_LOST,
                                 EMCY_VELOCITY, state_of_statusword)
 from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from retinject.drivers.can.cia402 import abort_description, axis_name, drive_fact, emcy_text, sdo_abort_text
+from retinject.drivers.can.sdo_abort import abort_description, sdo_abort_text
+from retinject.vocab.cia402 import axis_name, drive_fact, emcy_text
 from retinject.drivers.can.drive_sim import DriveSimRunner, SimDrive
 from retinject.drivers.can.localbus import LocalBus
 from retinject.rt.daemon import faultinfo

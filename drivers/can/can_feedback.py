@@ -7,7 +7,7 @@ from enum import IntEnum
 import numpy as np
 
 from retinject.drivers.can import cycle_kernel as K
-from retinject.drivers.can.cia402 import drive_fact
+from retinject.vocab.cia402 import drive_fact
 from retinject.vocab.states import Reason
 
 

@@ -61,7 +61,7 @@ import numpy as np
 from retinject.drivers.can import cycle_kernel as K
 from retinject.drivers.can.busload import MAX_LOAD, BusLoad, cyclic_load
 from retinject.drivers.can.can_feedback import CanFeedback, Lifecycle
-from retinject.drivers.can.cia402 import (COB_EMCY, COB_HEARTBEAT, COB_NMT, COB_SDO_TX, COB_SYNC, COB_TPDO1, COB_TPDO2,
+from retinject.vocab.cia402 import (COB_EMCY, COB_HEARTBEAT, COB_NMT, COB_SDO_TX, COB_SYNC, COB_TPDO1, COB_TPDO2,
                                 CW_QUICK_STOP, DS402, NMT_CMD_PREOP, NMT_CMD_RESET_COMM, NMT_CMD_START,
                                 NMT_OPERATIONAL, emcy_text, state_of_statusword)
 from retinject.drivers.can.cia402_startup import TPDO2_EVENT_MS, DriveJobs

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 from typing import Callable
 
-from retinject.drivers.can.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
+from retinject.vocab.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
                                 CW_SWITCH_ON, DS402, MODE_CSV, SUPPORTS_CSV, state_of_statusword)
 from retinject.drivers.can.master_params import CanMasterParams
 from retinject.drivers.can.sdo_client import Cia402StartupError, sdo_read, sdo_write

@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from retinject.drivers.can import cycle_kernel as K
-from retinject.drivers.can.cia402 import COB_HEARTBEAT, COB_RPDO1, COB_SDO_RX, COB_SYNC, NMT_OPERATIONAL
+from retinject.vocab.cia402 import COB_HEARTBEAT, COB_RPDO1, COB_SDO_RX, COB_SYNC, NMT_OPERATIONAL
 from retinject.drivers.can.record_port import RecordPort
 from retinject.drivers.can.wire import F_ERR, F_EXT, F_RTR, KIND_FRAME, RECORD
 from retinject.vocab.states import Reason

@@ -42,7 +42,7 @@ import numba as nb
 import numpy as np
 from numba.core import types
 
-from retinject.drivers.can.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, DS402, NMT_OPERATIONAL, state_of_statusword
+from retinject.vocab.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, DS402, NMT_OPERATIONAL, state_of_statusword
 from retinject.drivers.can.wire import DATA, F_ERR, F_EXT, F_RTR, KIND_FRAME, KIND_STATE, MAX_BATCH, REC, STATE_BUS_OFF
 from retinject.vocab.states import Reason
 

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import can
 
-from retinject.drivers.can.cia402 import COB_SDO_RX, COB_SDO_TX, PRODUCED_BASES
+from retinject.vocab.cia402 import COB_SDO_RX, COB_SDO_TX, PRODUCED_BASES
 
 if TYPE_CHECKING:
     from retinject.drivers.can.drive_sim import SimDrive

@@ -7,14 +7,15 @@ upload), to be used with ``yield from``; ``run_jobs`` drives one job per node on
 ``send`` / ``recv`` / clock (no threads, no canopen notifier), so several drives are set up in parallel.
 
 Every failure raises ``Cia402StartupError`` naming the node, the object and what the drive answered (its SDO
-abort code with the CiA 301 text, ``retinject.drivers.can.cia402.abort_description``).
+abort code with the CiA 301 text, ``retinject.drivers.can.sdo_abort.abort_description``).
 """
 from __future__ import annotations
 
 import struct
 from typing import Callable, Generator
 
-from retinject.drivers.can.cia402 import ABORT_NO_OBJECT, ABORT_NO_SUB, COB_SDO_RX, COB_SDO_TX, abort_description
+from retinject.drivers.can.sdo_abort import abort_description
+from retinject.vocab.cia402 import ABORT_NO_OBJECT, ABORT_NO_SUB, COB_SDO_RX, COB_SDO_TX
 from retinject.vocab.errors import UserError
 
 Job = Generator

@@ -1,6 +1,6 @@
 """The simulated drive's object dictionary entries (``ODVar``, from the EDS through ``canopen``) and its SDO
 server (``SdoServer``): expedited and segmented upload / download over the drive's values, with the standard
-abort codes of ``retinject.drivers.can.cia402`` (0x06020000 no object, 0x06090011 no sub-index, 0x06010002 read only,
+abort codes of ``retinject.vocab.cia402`` (0x06020000 no object, 0x06090011 no sub-index, 0x06010002 read only,
 0x06010001 write only, 0x06070010 length, 0x05030000 toggle bit, 0x05040001 command; the drive's own checks add
 value range and PDO mapping codes). Block transfers are not supported (answered with 0x05040001).
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 import struct
 from typing import Callable
 
-from retinject.drivers.can.cia402 import (ABORT_COMMAND, ABORT_LENGTH, ABORT_NO_OBJECT, ABORT_NO_SUB, ABORT_READ_WO,
+from retinject.vocab.cia402 import (ABORT_COMMAND, ABORT_LENGTH, ABORT_NO_OBJECT, ABORT_NO_SUB, ABORT_READ_WO,
                                 ABORT_TOGGLE, ABORT_WRITE_RO)
 
 # data type -> struct format (CiA 301 basic types used here)

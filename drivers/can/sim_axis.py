@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from retinject.drivers.can.cia402 import (CW_BIT_FAULT_RESET, DS402, EMCY_HEARTBEAT, EMCY_NO_ERROR, EMCY_POSITION_LIMIT,
+from retinject.vocab.cia402 import (CW_BIT_FAULT_RESET, DS402, EMCY_HEARTBEAT, EMCY_NO_ERROR, EMCY_POSITION_LIMIT,
                                 EMCY_VELOCITY, MODE_CSV, SW_FOLLOWS_COMMAND, SW_INTERNAL_LIMIT, SW_PATTERN,
                                 SW_REMOTE, SW_TARGET_REACHED)
 

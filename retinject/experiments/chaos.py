@@ -379,7 +379,7 @@ class ChaosHooks:
 
     def end(self, t_ns: int) -> None:
         """Drives at the end: at rest, holding or quick-stopped; then shut down and disabled."""
-        from retinject.drivers.can.cia402 import DS402
+        from retinject.vocab.cia402 import DS402
 
         self.ctl_cycles = int(self.t.controller.cycle)
         rob = self.t.robot

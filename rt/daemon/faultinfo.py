@@ -9,7 +9,7 @@ events) and ``message(facts, state)`` into the line a fault event prints, e.g.::
 """
 from __future__ import annotations
 
-from retinject.drivers.can.cia402 import axis_name, drive_fact, emcy_text
+from retinject.vocab.cia402 import axis_name, drive_fact, emcy_text
 from retinject.vocab.states import Reason, State
 
 #: Reasons that come from the CAN master (a drive or the bus); the others are the controller's own.

@@ -1,6 +1,7 @@
 """The CANopen vocabulary (CiA 301 communication, CiA 402 drive profile) shared by the master
-(``retinject.drivers.can.cia402_master``), its cycle kernel (``retinject.drivers.can.cycle_kernel``) and the simulated drive
-(``retinject.drivers.can.drive_sim``): every constant and every table is defined here once.
+(``retinject.drivers.can.cia402_master``), its cycle kernel (``retinject.drivers.can.cycle_kernel``), the simulated drive
+(``retinject.drivers.can.drive_sim``) and the daemon's fault texts (``retinject.rt.daemon.faultinfo``): every constant
+and every table is defined here once, apart from any node (as canopen keeps its vocabulary apart from its nodes).
 
 - CiA 402 power states ``DS402``, their statusword patterns ``SW_PATTERN`` and ``state_of_statusword(sw)``;
   statusword bits ``SW_*``; controlword commands ``CW_*`` and bits; mode ``MODE_CSV``.
@@ -10,8 +11,8 @@
   the specific CiA 301 / CiA 402 (IEC 61800-7-201) entry when there is one, else its class (the high byte, then
   the high nibble), e.g. ``0x8700`` -> "sync controller (the drive lost the master's SYNC)"; ``EMCY_*`` names
   the codes the simulated drives send.
-- ``ABORT_*`` SDO abort codes; ``sdo_abort_text(code)``: their CiA 301 text, from the ``canopen`` package's table
-  (``canopen.sdo.exceptions.SdoAbortedError.CODES``), the one table both the master and the tests use.
+- ``ABORT_*`` SDO abort codes (their CiA 301 texts: ``retinject.drivers.can.sdo_abort``, from the ``canopen``
+  package's table, which the vocabulary may not import).
 - ``axis_name(i)``: "x", "y", "z" for the axes in ``can.nodes`` order (the Cartesian stage), else "axis <i>".
 - ``drive_fact(reason, node, axis, code)``: what the CAN master's latched fault says, in words (the meaning
   of ``code`` depends on the reason: an EMCY code, a statusword, an NMT state, a position step in counts ...).
@@ -220,18 +221,6 @@ def emcy_text(code: int) -> str:
         if t is not None:
             return f"{t} (class of 0x{key:04X})"
     return f"{_EMCY_CLASSES.get(code >> 12, 'unknown')} (class)"
-
-
-def sdo_abort_text(code: int) -> str:
-    """CiA 301 text of an SDO abort code (``canopen``'s table), e.g. 0x06020000 -> 'Object does not exist'."""
-    from canopen.sdo.exceptions import SdoAbortedError
-
-    return SdoAbortedError.CODES.get(int(code) & 0xFFFFFFFF, "unknown abort code")
-
-
-def abort_description(code: int) -> str:
-    """``SDO abort 0x06020000 (Object does not exist)``."""
-    return f"SDO abort 0x{int(code) & 0xFFFFFFFF:08X} ({sdo_abort_text(code)})"
 
 
 def axis_name(axis: int) -> str:
