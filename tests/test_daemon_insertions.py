@@ -161,7 +161,7 @@ def test_soak_monitor_windows_ratios_and_slopes():
 
 # ---------------------------------------------------------------------------------------------- report
 def test_report_of_a_file_with_several_insertions(tmp_path):
-    from retinject.rt.daemon.report import make_report
+    from retinject.run_report import make_report
     from retinject.rt.daemon.telemetry import CYCLE_DTYPE, TelemetryWriter
 
     path = tmp_path / "run.mcap"

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from retinject.rt.daemon.report import make_report
+from retinject.run_report import make_report
 from retinject.rt.daemon.telemetry import (CYCLE_DTYPE, FRAME_DTYPE, TOPIC_BSCAN, TOPIC_CYCLE, TOPIC_FRAME, TOPIC_LABELS,
                                  TelemetryError, TelemetryWriter)
 from retinject.vocab.states import Reason, State

@@ -28,18 +28,7 @@ PACKAGES = ("retinject", "rt", "drivers", "tools")
 MAPPED = ("rt", "drivers", "tools")  # installed as retinject.rt, retinject.drivers, retinject.tools
 
 #: (importer, imported) pairs that break a layer rule today. Remove an entry when its import goes.
-ALLOWED_VIOLATIONS: set[tuple[str, str]] = {
-    # fault texts for the daemon's status come from the CiA 402 vocabulary in drivers/
-    ("rt.daemon.faultinfo", "drivers.can.cia402"),
-    # the fault plan opens the test bus to inject bus faults
-    ("rt.daemon.faults", "drivers.can.testbus"),
-    # the run report (a command's helper) reads recordings
-    ("rt.daemon.report", "drivers.oct.recording"),
-    # `retinject warmup` compiles the drivers' kernels from rt/
-    ("rt.daemon.warmup", "drivers.can.cycle_kernel"),
-    ("rt.daemon.warmup", "drivers.sim.world"),
-    ("rt.daemon.warmup", "drivers.oct.leica"),
-}
+ALLOWED_VIOLATIONS: set[tuple[str, str]] = set()
 
 #: modules over MAX_LINES without a "Long because:" line in their opening docstring, today. Remove an entry
 #: when its module is split (or says why it is long).

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from retinject.rt.daemon.report import make_report, summarize
+from retinject.run_report import make_report, summarize
 from retinject.rt.daemon.telemetry import CYCLE_DTYPE, TOPIC_CYCLE, TelemetryError, TelemetryWriter, read_run
 
 ROOT = Path(__file__).resolve().parents[1]

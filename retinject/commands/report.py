@@ -22,7 +22,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from retinject.vocab.errors import UserError
-    from retinject.rt.daemon.report import make_report
+    from retinject.run_report import make_report
 
     import sys
 

@@ -30,7 +30,7 @@ def run_drives(cfg_raw: dict, spec, fault_plan: list | None = None) -> int:
         nodes = list(cfg.can.nodes)
         bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, bitrate=cfg.can.bitrate)
         drives = [SimDrive(n, counts_per_mm=cfg.robot.counts_per_mm, start_s=time.monotonic()) for n in nodes]
-        faults = flt.DriveFaults(fault_plan or [], drives, chans.status, cfg.can.channel)
+        faults = flt.DriveFaults(fault_plan or [], drives, chans.status, cfg.can.channel, bus=type(bus))
         pos = np.zeros(len(nodes), np.float64)
         axes = np.zeros((), ch.AXES_DTYPE)
         exit_rec = np.zeros((), ch.EXIT_DTYPE)

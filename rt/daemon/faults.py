@@ -122,8 +122,9 @@ class Trigger:
 class DriveFaults:
     """Applies drive and bus faults to the simulated drives (in the drives process, or a lockstep trial's loop).
 
-    ``bus``: the bus class whose ``inject_state(channel, state)`` reaches every participant (default the
-    cross-process test bus; lockstep trials pass ``retinject.drivers.can.localbus.LocalBus``)."""
+    ``bus``: the bus class whose ``inject_state(channel, state)`` reaches every participant (the drives
+    process passes the class of the bus it opened, the cross-process test bus; lockstep trials pass
+    ``retinject.drivers.can.localbus.LocalBus``). A bus without it cannot host ``bus_error``."""
 
     def __init__(self, plan: list, drives, status_slot=None, channel: str = "", bus=None) -> None:
         self.trigger = Trigger(plan, DRIVE_KINDS, status_slot) if (plan and status_slot is not None) else None
@@ -163,12 +164,12 @@ class DriveFaults:
         elif k == "bus_error":
             from can import BusState
 
-            bus = self.bus
-            if bus is None:
-                from retinject.drivers.can.testbus import UdsBus as bus
-
+            inject = getattr(self.bus, "inject_state", None)
+            if inject is None:
+                raise ValueError(f"fault bus_error: the bus {getattr(self.bus, '__name__', self.bus)!r} cannot "
+                                 "inject a bus state (only the test buses can)")
             st = BusState.ERROR if f.get("bus_state", "off") == "off" else BusState.PASSIVE
-            bus.inject_state(self.channel, st)
+            inject(self.channel, st)
 
 
 class WorldFaults:
