@@ -108,14 +108,16 @@ def run(rate: float, seconds: float) -> dict:
     ready.wait(60)
     L.warm_kernels()
     conv_ns = [0]
-    orig = L.convert_bscan
+    import retinject.drivers.oct.leica_protocol as LP  # where the parser looks the kernel up
 
-    def timed(src, dst, lut):
+    orig = LP.convert_bscan
+
+    def timed(src, dst, lut, scratch=None):
         t = time.thread_time_ns()
-        orig(src, dst, lut)
+        orig(src, dst, lut, scratch)
         conv_ns[0] += time.thread_time_ns() - t
 
-    L.convert_bscan = timed
+    LP.convert_bscan = timed
     params = L.LeicaParams(host="127.0.0.1", port=port, stall_timeout_s=3.0, max_span_s=2.0)
     cli = L.LeicaClient(params, on_event=lambda k, t: None)
     per_total, per_conv = [], []
@@ -136,7 +138,7 @@ def run(rate: float, seconds: float) -> dict:
             if cli.stats.disconnects:
                 break
     finally:
-        L.convert_bscan = orig
+        LP.convert_bscan = orig
         cli.close()
     p.join(30)
     sent = result.get(timeout=10) if not result.empty() else None

@@ -72,13 +72,17 @@ def test_intensity_window_and_reference_scaling():
         intensity_lut(5, 5)
 
 
-def test_convert_transposes_ascan_major_samples():
-    rng = np.random.default_rng(0)
-    src = rng.integers(0, 65536, (37, 53), dtype=np.uint16)  # (A-scans, rows) as sent
-    dst = np.zeros((53, 37), np.uint8)
-    lut = intensity_lut(0, 65535)
-    convert_bscan(src, dst, lut)
-    assert np.array_equal(dst, lut[src.T])
+@pytest.mark.parametrize("na,nr", [(37, 53), (8, 8), (16, 24), (1000, 1024), (40, 12), (1000, 1020)])
+def test_convert_transposes_ascan_major_samples(na, nr):
+    """Both kernels (the 8 x 8 word transpose for multiples of 8, the tiled one otherwise), with and without
+    the parser's scratch buffer, against numpy's gather + transpose."""
+    rng = np.random.default_rng(na * nr)
+    src = rng.integers(0, 65536, (na, nr), dtype=np.uint16)  # (A-scans, rows) as sent
+    lut = intensity_lut(1000, 60000)
+    for scratch in (None, np.full(na * nr + 8, 77, np.uint8)):
+        dst = np.zeros((nr, na), np.uint8)
+        convert_bscan(src, dst, lut, scratch)
+        assert np.array_equal(dst, lut[src.T])
 
 
 @pytest.mark.parametrize("pieces", [[1], [3, 7, 1, 50], [9], [200], [331]])

@@ -14,9 +14,9 @@ import os
 import socket
 import time
 
+from retinject.drivers.oct.leica_convert import convert_bscan, intensity_lut, warm_kernels
 from retinject.drivers.oct.leica_protocol import (_SO_TIMESTAMPNS, _TIMESPEC, ACK_RECEIVED, ACK_WAITING, END_PAD, LeicaParams,
-                                        LeicaStats, StreamParser, Volume, convert_bscan, encode_header,
-                                        encode_message, intensity_lut, warm_kernels)
+                                                  LeicaStats, StreamParser, Volume, encode_header, encode_message)
 from retinject.drivers.oct.sources import FrameStamp, OctSource, OctSourceError
 from retinject.vocab.scan import ScanGeometry
 

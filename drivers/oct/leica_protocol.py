@@ -34,8 +34,8 @@ What this module does with it:
   damage to it that only the following bytes reveal is reported (``bad_header`` / resync) but not undone.
 * Samples -> ``uint8``: ``round(255 * (x - window_lo) / (window_hi - window_lo))`` clipped to 0..255 (a
   lookup table; the default window 0..65535 is the reference's scaling ``x / 65536 * 255`` up to rounding),
-  transposed to our (row, A-scan) layout by a Numba kernel as each B-scan completes, so the volume is ready
-  one B-scan conversion (~1.5 ms) after its last byte.
+  transposed to our (row, A-scan) layout by a Numba kernel as each B-scan completes
+  (``retinject.drivers.oct.leica_convert``), so the volume is ready one B-scan conversion after its last byte.
 * Time stamp (the middle of the acquisition, on the injected clock): with ``a_0``, ``a_n-1`` the arrival
   times of the first and last B-scan (the kernel's receive time stamps, ``SO_TIMESTAMPNS``, moved to the
   monotonic clock, so that a receiver that was not scheduled when the bytes came does not shift them) and ``d = (a_n-1 - a_0) / (n - 1)`` the B-scan period,
@@ -51,7 +51,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+
+from retinject.drivers.oct.leica_convert import convert_bscan, intensity_lut
 
 log = logging.getLogger("retinject.leica")
 
@@ -116,41 +117,6 @@ class LeicaParams:
     @property
     def max_message_bytes(self) -> int:
         return MAX_HEADER + self.payload_bytes + self.max_trailing_bytes
-
-
-def intensity_lut(lo: int, hi: int) -> np.ndarray:
-    """uint16 sample -> uint8: ``round(255 * (x - lo) / (hi - lo))`` clipped to 0..255 (65536 entries)."""
-    lo, hi = int(lo), int(hi)
-    if not 0 <= lo < hi <= 65535:
-        raise ValueError(f"intensity window {lo}..{hi}: expected 0 <= lo < hi <= 65535")
-    x = np.arange(65536, dtype=np.float64)
-    return np.clip(np.rint((x - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
-
-
-@njit(cache=True, nogil=True, boundscheck=False)
-def _convert_kernel(src, dst, lut, n_ascans, n_rows):  # pragma: no cover - compiled
-    """``src`` flat uint16 (A-scan-major, n_ascans x n_rows) -> ``dst`` flat uint8 (n_rows x n_ascans) through
-    ``lut``; 16 x 16 tiles keep both sides in L1."""
-    t = 16
-    for a0 in range(0, n_ascans, t):
-        a1 = min(a0 + t, n_ascans)
-        for r0 in range(0, n_rows, t):
-            r1 = min(r0 + t, n_rows)
-            for a in range(a0, a1):
-                base = a * n_rows
-                for r in range(r0, r1):
-                    dst[r * n_ascans + a] = lut[src[base + r]]
-
-
-def convert_bscan(src_u16: np.ndarray, dst_u8: np.ndarray, lut: np.ndarray) -> None:
-    """One B-scan: ``src_u16`` (n_ascans, n_rows) as sent -> ``dst_u8`` (n_rows, n_ascans) through ``lut``."""
-    na, nr = src_u16.shape
-    _convert_kernel(src_u16.reshape(-1), dst_u8.reshape(-1), lut, na, nr)
-
-
-def warm_kernels() -> None:
-    """Compile (or load from the cache) the conversion kernel: before the clock matters."""
-    convert_bscan(np.zeros((2, 2), np.uint16), np.zeros((2, 2), np.uint8), np.zeros(65536, np.uint8))
 
 
 def encode_header(fields: list[tuple[str, float | int | None]]) -> bytes:
@@ -336,6 +302,7 @@ class StreamParser:
         self._hfill = 0
         self._stage = np.zeros((ns, na, nr), np.uint16)  # as sent: A-scan-major
         self._stage_bytes = memoryview(self._stage.reshape(-1).view(np.uint8))
+        self._scratch = np.zeros(na * nr, np.uint8)  # convert_bscan's window pass, before the transpose
         self._out = [np.zeros((ns, nr, na), np.uint8), np.zeros((ns, nr, na), np.uint8)]
         self._out_i = 0
         self._state = self._S_HEADER
@@ -571,7 +538,7 @@ class StreamParser:
         self._last_fn = fn
         self._t_last = t_ns
         out = self._out[self._out_i]
-        convert_bscan(self._stage[idx], out[idx], self.lut)
+        convert_bscan(self._stage[idx], out[idx], self.lut, self._scratch)
         self.stats.bscans += 1
         if idx < n - 1:
             self._next_idx = idx + 1
