@@ -28,11 +28,14 @@ the pump's firmware model (byte stream in, replies out, infusion over an injecte
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from retinject.vocab.errors import UserError
 from retinject.vocab.records import PumpCmd, PumpState
 
+#: command lines the simulated pump keeps (``SimPumpDevice.commands``)
+COMMAND_LOG = 256
 STX = b"\x02"
 ETX = b"\x03"
 _STATUS = {"I": "infusing", "W": "withdrawing", "S": "stopped", "P": "paused", "T": "timed pause",
@@ -78,7 +81,8 @@ class SimPumpDevice:
         self._t_run = 0.0
         self._infused_before = 0.0  # infused up to the last start
         self.alarm = ""  # "" or one of _ALARMS keys
-        self.commands: list[str] = []  # every command line received (for tests)
+        # the last command lines received (for tests); bounded: the daemon polls the pump for as long as it runs
+        self.commands: deque[str] = deque(maxlen=COMMAND_LOG)
         self._buf = b""
 
     # state

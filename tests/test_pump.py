@@ -35,7 +35,7 @@ def test_numbers_have_at_most_four_digits():
 def test_configure_and_infuse_volume_at_rate():
     pump, dev, clk = sim()
     pump.configure(4.61, 1000.0, 100.0)  # paper: 0.1 ml at 1 ml/min
-    assert dev.commands == ["0STP", "0DIA 4.610", "0RAT 1000 UM", "0VOL UL", "0VOL 100.0", "0DIR INF", "0CLD INF"]
+    assert list(dev.commands) == ["0STP", "0DIA 4.610", "0RAT 1000 UM", "0VOL UL", "0VOL 100.0", "0DIR INF", "0CLD INF"]
     assert dev.diameter_mm == 4.61 and dev.rate_ul_min == 1000.0 and dev.volume_target_ul == 100.0
     pump.start()
     clk.t = 3.0
@@ -169,3 +169,14 @@ def test_over_a_real_serial_port():
         th.join(1.0)
         os.close(master)
         os.close(slave)
+
+
+def test_the_simulated_pump_keeps_a_bounded_command_log():
+    """The daemon polls the pump for as long as it runs (a soak: hours): the simulated device keeps the last
+    ``COMMAND_LOG`` lines, not all of them (it grew the daemon's RSS by ~2.7 MB/h)."""
+    from retinject.drivers.pump import COMMAND_LOG
+
+    dev = SimPumpDevice()
+    for i in range(3 * COMMAND_LOG):
+        dev.feed(f"0VOL {i}\r".encode())
+    assert len(dev.commands) == COMMAND_LOG and dev.commands[-1] == f"0VOL {3 * COMMAND_LOG - 1}"
