@@ -227,7 +227,7 @@ def test_memory_per_flush_is_bounded_and_indexed_reads_still_work(tmp_path):
         grown = tracemalloc.get_traced_memory()[0] - m0
         tracemalloc.stop()
     print(f"writer index growth: {grown / n:.0f} B per flush")
-    assert grown / n < 450, f"{grown / n:.0f} B per flush"  # 7200 flushes/h -> < 3.3 MB/h
+    assert grown / n < 150, f"{grown / n:.0f} B per flush"  # 7200 flushes/h -> < 1.1 MB/h
     with open(p, "rb") as f:
         r = make_reader(f)
         assert len(r.get_summary().chunk_indexes) >= n

@@ -5,9 +5,8 @@ encoding ``jsonschema``), the combination Foxglove and every ``mcap`` reader ope
 schema is generated from the record's numpy structured dtype (so any dtype can be logged: the control
 process's command/feedback records, ``ESTIMATE_DTYPE`` ...) and carries the exact dtype
 (``x-numpy-dtype``), so :func:`read_run` rebuilds identical numpy arrays. Flat numeric records are
-encoded with one %-template per dtype (about half the cost of ``json.dumps``). A binary flat record would be
-cheaper to encode but needs a custom decoder in Foxglove; JSON is fast enough here and opens everywhere.
-
+encoded with one %-template per dtype (about half the cost of ``json.dumps``). A binary record would be cheaper
+but needs a custom decoder in Foxglove. The chunk index is kept packed (``retinject.rt.daemon.mcap_index``).
 Non-finite floats (NaN = "not measured") are written as JSON ``null`` and read back as NaN.
 
 Crash safety: the current chunk is closed, written, flushed and ``fsync``-ed every ``flush_interval_s``
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from retinject.rt.daemon.mcap_index import pack_chunk_indexes
 from retinject.vocab.errors import UserError
 from retinject.vocab.estimate import ESTIMATE_DTYPE
 
@@ -205,8 +205,8 @@ class TelemetryWriter:
             self._f = open(self.path, "wb")
         except OSError as e:
             raise TelemetryError(f"cannot create telemetry file {self.path}: {e.strerror or e}") from None
-        # no per-chunk message indexes: mcap keeps each chunk's index in memory until close (test_daemon_telemetry.py)
         self._w = Writer(self._f, chunk_size=4 << 20, compression=comp, index_types=IndexType.ALL & ~IndexType.MESSAGE)
+        pack_chunk_indexes(self._w)  # no per-chunk message indexes; each chunk's index kept as its record bytes
         self._guard(self._w.start, "retinject", "retinject telemetry")
         meta = {"host": socket.gethostname(), "started_wall": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "time_offset_ns": str(self.time_offset_ns)}
