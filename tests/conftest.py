@@ -1,7 +1,21 @@
 """Shared fixtures."""
 from __future__ import annotations
 
+import shutil
+import tempfile
+from pathlib import Path
+
 import pytest
+
+
+@pytest.fixture
+def short_tmp():
+    """A fresh directory with a short path under /tmp, removed afterwards: AF_UNIX socket paths (the CAN test
+    bus's sockets) are limited to 107 bytes, and pytest's ``tmp_path`` under xdist
+    (``/tmp/pytest-of-root/pytest-N/popen-gw0/<test name>/``) leaves too little of them."""
+    d = Path(tempfile.mkdtemp(prefix="rj-", dir="/tmp"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
@@ -18,9 +32,9 @@ def warm_numba_cache():
 
 
 #: test modules that start the whole daemon (its control loop at SCHED_FIFO on the control CPU, the CAN test
-#: bus, shared memory): under ``pytest -n 2`` they all run in one worker, one daemon at a time, so two control
-#: loops never compete at the same priority on the same CPU; every other test runs beside them in the other
-#: worker (the load these tests must hold under anyway)
+#: bus, shared memory): marked ``daemon``. The README's test command runs the other tests in two workers first
+#: (``-m "not slow and not daemon" -n 2``), then these alone, one daemon at a time, as they always ran: beside a
+#: busy second worker they stopped on OVERRUN (once in a 2-worker run with them in one worker, 2026-12-17)
 WHOLE_DAEMON_MODULES = frozenset({
     "test_cli_hardening", "test_daemon_coldstart", "test_daemon_insertions", "test_daemon_leica",
     "test_daemon_operator", "test_daemon_system", "test_drive_sim_admission", "test_faults_config",
@@ -29,7 +43,8 @@ WHOLE_DAEMON_MODULES = frozenset({
 })
 
 
+@pytest.hookimpl(tryfirst=True)  # before the marks are used to select (-m)
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in WHOLE_DAEMON_MODULES:
-            item.add_marker(pytest.mark.xdist_group("daemon"))
+            item.add_marker(pytest.mark.daemon)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -18,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from retinject.drivers.can.cia402 import DS402, state_of_statusword
+from retinject.vocab.cia402 import DS402, state_of_statusword
 from retinject.drivers.can.cia402_master import Cia402Master, Cia402StartupError, Lifecycle
 from retinject.drivers.can.drive_sim import DEFAULT_EDS
 from retinject.drivers.can.testbus import UdsBus
@@ -32,11 +34,11 @@ TPDO_N = 25
 
 
 @pytest.fixture(scope="module")
-def drives(tmp_path_factory):
+def drives():
     from retinject.drivers.can import cycle_kernel
 
     cycle_kernel.warm()  # compile (fresh clone) or load the kernel before start-up is timed
-    d = tmp_path_factory.mktemp("can")
+    d = tempfile.mkdtemp(prefix="rj-can-", dir="/tmp")  # short: AF_UNIX paths (conftest.short_tmp)
     old = os.environ.get("RETINJECT_CAN_DIR")
     os.environ["RETINJECT_CAN_DIR"] = str(d)
     p = subprocess.Popen([sys.executable, "-m", "retinject.cli", "drive-sim", "--channel", CH, "--nodes", "1,2,3",
@@ -53,6 +55,7 @@ def drives(tmp_path_factory):
             os.environ.pop("RETINJECT_CAN_DIR", None)
         else:
             os.environ["RETINJECT_CAN_DIR"] = old
+        shutil.rmtree(d, ignore_errors=True)
 
 
 class Injector:
@@ -216,8 +219,11 @@ FAULTS = [
 
 @pytest.mark.parametrize("name,inject,reasons,window", FAULTS, ids=[f[0] for f in FAULTS])
 def test_injected_fault_is_detected_in_time_and_ends_in_quick_stop(inj, name, inject, reasons, window):
-    # TPDO timeout 25 cycles (50 ms): shorter windows flake on a loaded 2-core VM (host pauses of ~20 ms)
-    m = Cia402Master(cfg_for(can__tpdo_timeout_cycles=TPDO_N, can__heartbeat_consumer_ms=250))
+    # TPDO timeout 25 cycles (50 ms): shorter windows flake on a loaded 2-core VM (host pauses of ~20 ms). The
+    # 30 ms delay's subject is the response probes: its onset gap (30 ms) plus such a pause passed 50 ms under
+    # load and the TPDO timeout fired first (3 of 6 loaded runs), so that case gets 60 cycles (120 ms)
+    tpdo_n = 60 if name == "drive_delay_30ms" else TPDO_N
+    m = Cia402Master(cfg_for(can__tpdo_timeout_cycles=tpdo_n, can__heartbeat_consumer_ms=250))
     try:
         m.configure()
         m.activate()
@@ -484,7 +490,7 @@ def test_raw_port_serves_a_participant_joining_and_leaving_mid_run(inj):
 
 
 def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
-    """Drivers by role: the real master shares its vocabulary with the simulated drive (``retinject.drivers.can.cia402``)
+    """Drivers by role: the real master shares its vocabulary with the simulated drive (``retinject.vocab.cia402``)
     and knows no bus type (the record port is asked for, not imported)."""
     code = ("import sys, retinject.drivers.can.cia402_master; "
             "print(sorted(m for m in sys.modules if m in ('retinject.drivers.can.drive_sim', 'retinject.drivers.can.sim_axis', "
@@ -496,7 +502,7 @@ def test_the_master_imports_neither_the_simulated_drive_nor_the_test_bus():
 
 
 @pytest.mark.parametrize("path", ["record port", "python-can messages"])
-def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypatch):
+def test_a_steady_cycle_allocates_nothing_in_the_master(path, short_tmp, monkeypatch):
     """The cycle kernel over preallocated state: 2000 steady cycles (a TPDO in and the set-points out every
     cycle, faults latched, the probes' tail) leave no allocation behind in the master on either feeder; on the
     record port a cycle's transient peak is a few hundred bytes (ints, argument boxing), on the python-can path
@@ -506,7 +512,7 @@ def test_a_steady_cycle_allocates_nothing_in_the_master(path, tmp_path, monkeypa
 
     from retinject.drivers.can.localbus import LocalBus
 
-    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(short_tmp / "can"))
     cfg = cfg_for(can__channel="alloc")
     if path == "record port":
         bus, peer = UdsBus("alloc"), UdsBus("alloc")

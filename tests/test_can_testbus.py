@@ -16,9 +16,9 @@ from retinject.drivers.can.testbus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, UdsBus, 
 
 
 @pytest.fixture(autouse=True)
-def can_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
-    return tmp_path / "can"
+def can_dir(short_tmp, monkeypatch):
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(short_tmp / "can"))
+    return short_tmp / "can"
 
 
 def _bus(ch="t", **kw):

@@ -57,7 +57,7 @@ def leica_cfg(tmp_path, port, **ov):
     base = {"control.auto_start": True, "control.auto_retract": True, "daemon.max_duration_s": 90.0,
             "can.channel": f"t{os.getpid()}_{tmp_path.name[-8:]}", "daemon.socket": str(tmp_path / "op.sock"),
             "daemon.oct_source": "leica", "leica.host": "127.0.0.1", "leica.port": port,
-            "leica.frame_period_ms": 115.0, "leica.latency_ms": 57.5}
+            "leica.frame_period_ms": 115.0, "leica.latency_ms": 57.5, "pump.volume_ul": 10.0}
     base.update(ov)
     return load_config().with_overrides(base)
 

@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
-def can_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+def can_dir(short_tmp, monkeypatch):
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(short_tmp / "can"))
 
 
 def _drive_sim(ch, nodes, *extra):

@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
-def can_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
-    return tmp_path / "can"
+def can_dir(short_tmp, monkeypatch):
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(short_tmp / "can"))
+    return short_tmp / "can"
 
 
 def _cfg(ch):
@@ -35,7 +35,10 @@ def test_a_second_master_is_refused_and_the_first_keeps_its_drives(tmp_path):
     first = None
     stop = threading.Event()
     try:
-        assert srv.stdout.readline().startswith("drive-sim ready")
+        line = srv.stdout.readline()
+        if not line.startswith("drive-sim ready"):
+            srv.kill()
+            raise AssertionError(f"drive-sim did not start: {line!r}; stderr: {srv.communicate(timeout=30)[1][-2000:]}")
         first = Cia402Master(_cfg(ch))
         first.configure()
         first.activate()

@@ -104,7 +104,7 @@ def test_daemon_refuses_an_unwritable_telemetry_directory(tmp_path):
     _assert_refused(p, str(f / "runs"))
 
 
-def test_eds_without_csv_is_refused_by_the_master_naming_node_and_object(tmp_path, monkeypatch):
+def test_eds_without_csv_is_refused_by_the_master_naming_node_and_object(tmp_path, short_tmp, monkeypatch):
     """Drives served from another process with an EDS whose 0x6502 lacks CSV (bit 8): start-up refuses."""
     import re
     import time
@@ -117,11 +117,11 @@ def test_eds_without_csv_is_refused_by_the_master_naming_node_and_object(tmp_pat
     assert m, "shipped EDS has no 0x6502 default"
     eds = tmp_path / "no_csv.eds"
     eds.write_text(text[:m.start(2)] + "0x00000001" + text[m.end(2):])
-    monkeypatch.setenv("RETINJECT_CAN_DIR", str(tmp_path / "can"))
+    monkeypatch.setenv("RETINJECT_CAN_DIR", str(short_tmp / "can"))
     ch = "edsx"
     srv = subprocess.Popen([sys.executable, "-m", "retinject.cli", "drive-sim", "--channel", ch, "--nodes", "1,2,3",
                             "--eds", str(eds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                           env=os.environ | {"RETINJECT_CAN_DIR": str(tmp_path / "can")})
+                           env=os.environ | {"RETINJECT_CAN_DIR": str(short_tmp / "can")})
     try:
         line = srv.stdout.readline()
         assert line.startswith("drive-sim ready"), (line, srv.stderr.read() if srv.poll() is not None else "")

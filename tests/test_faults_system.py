@@ -24,7 +24,8 @@ pytestmark = [pytest.mark.skipif(not MODEL.exists(), reason="shipped segmenter m
 #: the shared 2-core CI box is loaded (perception then lags beyond 4 frames of 115 ms and no insertion starts);
 #: the suite's subject is the reaction to faults, so the tests run at a 300 ms OCT frame period (bounds that
 #: contain frame periods scale with it). ``retinject experiment faults`` runs the real 115 ms by default.
-OVERRIDES = {"sim.frame_period_ms": float(os.environ.get("RETINJECT_FAULTS_FRAME_MS", "300"))}
+#: Every row's fault comes before INJECT, so the injection is 10 ul (0.6 s at 1 ml/min) instead of 6 s.
+OVERRIDES = {"sim.frame_period_ms": float(os.environ.get("RETINJECT_FAULTS_FRAME_MS", "300")), "pump.volume_ul": 10.0}
 
 PARAMS = [pytest.param(n, id=n, marks=() if sc.ci else (pytest.mark.slow,)) for n, sc in SCENARIOS.items()]
 
@@ -32,6 +33,7 @@ PARAMS = [pytest.param(n, id=n, marks=() if sc.ci else (pytest.mark.slow,)) for 
 @pytest.mark.parametrize("name", PARAMS)
 def test_fault_mid_insertion_ends_in_a_safe_stop(name, tmp_path):
     sc = SCENARIOS[name]
+    assert {sc.state} | {f.get("state") for f in sc.plan} <= {"APPROACH", "INSERT"}, "the short injection (OVERRIDES)"
     r = run_scenario(sc, tmp_path / name, overrides=OVERRIDES)
     bad = check(sc, r)
     assert not bad, f"{name}: {bad}\n{ {k: v for k, v in r.items() if k != 'notes'} }\nnotes: {r.get('notes')}"

@@ -62,3 +62,19 @@ def test_the_wheel_holds_one_top_level_name(tmp_path):
                  "retinject/models/onnx/segmenter.onnx", "retinject/models/onnx/segmenter.json",
                  "retinject/tools/export/export.py"):
         assert need in names, need
+
+
+def test_every_module_that_starts_the_daemon_is_marked_daemon():
+    """The README's test command runs the tests that start the whole daemon apart from the 2-worker part (two
+    control loops at SCHED_FIFO on one CPU, or one beside a busy worker, make each other late): a test module
+    that starts the whole daemon must be in ``conftest.WHOLE_DAEMON_MODULES``."""
+    import importlib.util
+    import re
+
+    spec = importlib.util.spec_from_file_location("_conftest_read", ROOT / "tests" / "conftest.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+    WHOLE_DAEMON_MODULES = conf.WHOLE_DAEMON_MODULES
+    starts = re.compile(r"\bDaemon\(|run_scenario\(|retinject\.cli\", \"(run|sim)\"|_cli\(\"(run|sim)\"")
+    found = {p.stem for p in (ROOT / "tests").glob("test_*.py") if starts.search(p.read_text())}
+    assert found - WHOLE_DAEMON_MODULES == set(), sorted(found - WHOLE_DAEMON_MODULES)
