@@ -57,12 +57,16 @@ def test_whole_insertion_end_to_end(tmp_path):
     assert s["control_lateness_us"]["p50"] < 2000.0
 
 
-def _wait_state(sock, want, timeout=180.0):
+def _wait_state(sock, want, timeout=180.0, proc=None):
+    """Poll ``status`` until the state is one of ``want``; ``proc``: the daemon's process (its exit ends the wait
+    with its stderr, instead of polling a socket nobody will open)."""
     from retinject.rt.daemon.opclient import send_command
 
     t_end = time.monotonic() + timeout
     last = None
     while time.monotonic() < t_end:
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the daemon exited (rc {proc.returncode}) before {want}: {proc.stderr.read()[-3000:]}")
         try:
             last = send_command(sock, "status", timeout=1.0)
             if last.get("state") in want:
@@ -84,7 +88,7 @@ def _spawn(tmp_path, *extra):
 def test_sigterm_mid_insertion_is_a_controlled_stop(tmp_path):
     p, sock = _spawn(tmp_path)
     try:
-        _wait_state(sock, {"INSERT", "HOLD"})
+        _wait_state(sock, {"INSERT", "HOLD"}, proc=p)
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=40)
     finally:
@@ -204,7 +208,7 @@ def test_children_stop_and_exit_when_the_daemon_is_killed(tmp_path):
     needle to rest, disables the drives and exits, and every other child exits too (no orphaned loops)."""
     p, sock = _spawn(tmp_path)
     try:
-        _wait_state(sock, {"INSERT", "HOLD"})
+        _wait_state(sock, {"INSERT", "HOLD"}, proc=p)
         kids = _children(p.pid)
         kids = [k for k in kids if "resource_tracker" not in open(f"/proc/{k}/cmdline").read()]
         assert len(kids) >= 4, kids
