@@ -34,7 +34,7 @@ class PackedChunkIndexes:
         yield self
 
     def write(self, stream) -> None:
-        stream.write(bytes(self._bytes))
+        stream.write(self._bytes)
 
 
 def pack_chunk_indexes(writer) -> bool:
