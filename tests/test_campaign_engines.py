@@ -33,7 +33,18 @@ def _double(d: dict) -> dict:
 
 
 def _crashy(d: dict) -> dict:
-    """Kills its worker process: always, or the first one or two times (a marker file counts them)."""
+    """Kills its worker process: always, or the first one or two times (a marker file counts them).
+    ``started``: a file it creates when it starts, and ``first_sleep_s`` how long it then takes if the file was
+    not there yet (its first run); ``after``: a file it waits for (up to 60 s) first."""
+    if d.get("started"):
+        first = not Path(d["started"]).exists()
+        Path(d["started"]).write_text("1")
+        if first:
+            time.sleep(d.get("first_sleep_s", 0.0))
+    if d.get("after"):
+        t_end = time.monotonic() + 60.0
+        while not Path(d["after"]).exists() and time.monotonic() < t_end:
+            time.sleep(0.01)
     if d.get("crash") == "always":
         os._exit(3)
     if d.get("crash") in ("once", "twice"):
@@ -161,6 +172,18 @@ def test_a_lost_worker_is_retried_once_alone(tmp_path):
     res2, info2 = run_many(specs, workers=2, fn=_crashy, out_dir=tmp_path / "c", resume=True, quiet=True)
     assert info2["trials_run"] == 1 and res2[3]["value"] == 6 and not res2[3].get("error")
     assert [r["value"] for r in res2] == [0, 2, 4, 6, 8, 10]
+
+
+def test_a_trial_whose_worker_the_broken_pool_terminated_spends_no_attempt(tmp_path):
+    """Seed 0 is running when seed 1 kills its own worker; the pool then terminates seed 0's worker. Seed 0
+    did not break the pool: it runs again with no attempt spent (so a bystander keeps its own retry)."""
+    s0 = str(tmp_path / "s0")
+    specs = [{"seed": 0, "started": s0, "first_sleep_s": 30.0}, {"seed": 1, "crash": "always", "after": s0}]
+    res, info = run_many(specs, workers=2, fn=_crashy, out_dir=tmp_path / "c", quiet=True)
+    by = {r["seed"]: r for r in res}
+    assert by[0]["value"] == 0 and not by[0].get("error") and by[0]["run"]["attempts"] == 1, by[0]
+    assert by[1]["run"]["lost"] and "worker lost 2 times" in by[1]["error"]
+    assert info["lost"] == 1 and info["retried"] == 1
 
 
 def test_progress_without_a_terminal_prints_every_n_trials_and_every_error():

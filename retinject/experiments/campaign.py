@@ -24,7 +24,9 @@ trial specifications (dicts); results come back in spec order.
 * **Failures.** A trial that raises comes back as a record with ``error`` (and the campaign goes on). A lost
   worker (the process died, the node left, the pool broke) is retried once, alone (nothing else in flight, so
   that a trial that kills its worker cannot take a bystander's retry with it); lost twice, it is recorded with
-  ``error`` and ``run.lost`` (``resume`` tries those again).
+  ``error`` and ``run.lost`` (``resume`` tries those again). In the local pool, a trial that was still queued
+  when the pool broke, or whose worker the broken pool terminated (SIGTERM: it did not die by itself), spends
+  no attempt and goes back in the queue.
 * **Progress**: a tqdm bar with ETA on a terminal, else one line every N trials (trials/minute, ETA); every
   trial error is reported when it arrives. ``out_dir/campaign.json``: engine, address, cluster size, wall time,
   trials per minute, per session (a resumed campaign has several).

@@ -117,8 +117,9 @@ def _check_reachable(hostport: str, what: str, timeout_s: float = 5.0) -> None:
 
 
 class _Lost(Exception):
-    """The engine lost the trial (its worker died); retried once. ``started`` False: it never ran (it was
-    still queued in a local pool that broke), which costs no attempt."""
+    """The engine lost the trial (its worker died); retried once. ``started`` False: it costs no attempt,
+    because it never ran (it was still queued in a local pool that broke) or because its worker was
+    terminated by the pool's clean-up after another worker died (a bystander)."""
 
     started = True
 
@@ -150,17 +151,45 @@ class _InProcess:
 
 
 _START_Q = None  # in a local pool's worker: where it says which trial it starts
+_BYSTANDER = None  # in a local pool's worker: the pipe end where it says which trial SIGTERM cut short
+_CURRENT = None  # in a local pool's worker: the key of the trial it runs
 
 
-def _pool_init(q) -> None:
-    global _START_Q
+def _on_pool_sigterm(signum, frame) -> None:
+    """A broken pool terminates its surviving workers (SIGTERM): the trial running here did not kill the
+    pool, so say which it was (one small write on a pipe of its own: no lock that the interrupted code may
+    hold) and exit."""
+    key = _CURRENT
+    if key is not None and _BYSTANDER is not None:
+        try:
+            _BYSTANDER.send(key)
+        except Exception:  # the parent is gone: nobody to tell
+            pass
+    os._exit(128 + signum)
+
+
+def _pool_init(q, bystander=None) -> None:
+    global _START_Q, _BYSTANDER
     _START_Q = q
+    _BYSTANDER = bystander
+    if bystander is not None:
+        import signal
+        signal.signal(signal.SIGTERM, _on_pool_sigterm)
+
+
+def _pool_noop() -> int:
+    return os.getpid()
 
 
 def _pool_entry(key, fn, d) -> dict:
-    if _START_Q is not None:
-        _START_Q.put(key)
-    return _worker_entry(fn, d)
+    global _CURRENT
+    _CURRENT = key
+    try:
+        if _START_Q is not None:
+            _START_Q.put(key)
+        return _worker_entry(fn, d)
+    finally:
+        _CURRENT = None
 
 
 def _one_trial_child(fn, d, conn) -> None:
@@ -183,6 +212,8 @@ class _LocalPool:
         self._one = None  # (key, process, pipe) of a retry running alone
         self._startq = None
         self._started: set = set()  # keys whose trial a pool worker began
+        self._bystanders: set = set()  # keys whose worker the pool terminated after another worker died
+        self._bystander_r = self._bystander_w = None  # the pipe the pool's workers report bystanders on
         self._pool_futs: set = set()  # the futures of the current pool
 
     def capacity(self) -> int:
@@ -206,9 +237,16 @@ class _LocalPool:
             if self._ex is None:
                 ctx = mp.get_context("spawn")
                 self._startq = ctx.SimpleQueue()
+                self._close_bystander_pipe()
+                self._bystander_r, self._bystander_w = ctx.Pipe(duplex=False)
                 self._ex = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pool_init,
-                                                  initargs=(self._startq,))
+                                                  initargs=(self._startq, self._bystander_w))
                 self._pool_futs = set()
+                # every worker started now, and one result from each: a spawn pool starts its workers one per
+                # submission, and CPython 3.11's manager thread may wait on the sentinels of those it had
+                # before the newest (it is woken before the worker is added), so a worker that dies could go
+                # unnoticed until another trial ends. After these results it watches all of them.
+                cf.wait([self._ex.submit(_pool_noop) for _ in range(self.workers)])
             try:
                 fut = self._ex.submit(_pool_entry, key, fn, d)
                 self._futs[fut] = key
@@ -221,8 +259,23 @@ class _LocalPool:
     def _drop_pool(self) -> None:
         ex, self._ex = self._ex, None  # the next submission starts a fresh pool
         if ex is not None:  # joined first: a new pool must not overlap the broken one's clean-up
-            ex.shutdown(wait=True, cancel_futures=True)
+            ex.shutdown(wait=True, cancel_futures=True)  # its workers have exited: their reports are in
         self._drain_started()
+        self._drain_bystanders()
+
+    def _drain_bystanders(self) -> None:
+        r = self._bystander_r
+        try:
+            while r is not None and r.poll(0):
+                self._bystanders.add(r.recv())
+        except (EOFError, OSError):
+            pass
+
+    def _close_bystander_pipe(self) -> None:
+        for c in (self._bystander_r, self._bystander_w):
+            if c is not None:
+                c.close()
+        self._bystander_r = self._bystander_w = None
 
     def next_done(self):
         if self._one is not None:
@@ -250,8 +303,12 @@ class _LocalPool:
             if self._ex is not None and in_pool:
                 self._drop_pool()
             self._drain_started()
-            lost = _Lost(f"worker process died ({e})")
-            lost.started = key in self._started  # a trial still queued in the broken pool did not run
+            bystander = key in self._bystanders
+            self._bystanders.discard(key)
+            lost = _Lost(f"worker process {'terminated after another died' if bystander else 'died'} ({e})")
+            # a trial still queued in the broken pool did not run; a bystander did not break it
+            lost.started = key in self._started and not bystander
+            self._started.discard(key)
             return key, None, lost
         except Exception as e:  # pickling and the like: a failure of the engine, not of the trial
             return key, None, _Lost(f"{type(e).__name__}: {e}")
@@ -268,6 +325,7 @@ class _LocalPool:
         if self._ex is not None:
             self._ex.shutdown(wait=False, cancel_futures=True)
             self._ex = None
+        self._close_bystander_pipe()
 
 
 class _Cluster:
