@@ -20,9 +20,11 @@ The frequencies are acquired online every ``motion.acquire_every`` frames from t
 a sinusoid scanned over each band (breathing ``motion.band1_hz``, then heartbeat ``motion.band2_hz`` with the
 breathing in the model); a peak locks its oscillator only when inside the band, at least
 ``motion.min_amplitude_um`` and ``motion.min_snr`` times what the fit leaves, with one period in the window; a
-new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise adapts
-to the innovations (up to 2.5 x ``motion.meas_noise_um``). An innovation beyond the gate twice in a row is an
-abrupt eye jump: absorbed into the drift at once; a single one is an outlier and rejected.
+new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise is
+``motion.meas_noise_um``. The gate works on whole frames (the five slices of a B5-scan share its appearance and
+its segmentation, so a wrong frame is wrong in most of them): a frame whose slices lie mostly beyond the gate
+is an outlier and rejected whole; two such frames in a row, consistent, are an abrupt eye jump, absorbed into
+the drift at once; a single slice beyond the gate in a frame that agrees is rejected alone.
 
 Never amplify: every oscillator carries a gain ``g_k`` in [0, 1], the least-squares gain of its prediction
 ``p_k`` (made two frames earlier, i.e. across more than the control's horizon) against what the measurements
@@ -410,7 +412,6 @@ class MotionEstimator:
         self.tol_rows = float(mc.tolerance_rows)
         self.min_pts = int(mc.min_columns)
         self.r = float(mc.meas_noise) ** 2
-        self.r_cap = 6.25 * self.r  # the adapted measurement noise stays within 2.5 x the configured one
         self.q_drift = float(mc.drift_q_um2_s3) * 1e-12
         self.q_osc = float(mc.osc_q_um2_s) * 1e-12
         self.gate = float(mc.gate_sigma)
@@ -489,6 +490,7 @@ class MotionEstimator:
         self.rejected = 0
         self._miss = [0, 0]  # failed acquisitions in a row per oscillator
         self._pending = None  # an innovation beyond the gate waiting for confirmation (jump vs outlier)
+        self._pending_frame = -1  # the frame it came from
         self.sbias = np.zeros(self.ns)  # per-slice measurement bias (m), mean zero
         self.bias_rate = 0.05
         self._nsnap = 0  # model snapshots held (``_snap_*``, at most 2)
@@ -512,30 +514,68 @@ class MotionEstimator:
                        self._F, self._T, self._v6)
             self.t_ref_ns = t_ns
 
-    def _update(self, y):
-        """Measurement update; returns 'ok', 'outlier' or 'jump'."""
+    def _gate(self, hph: float) -> tuple[float, float]:
+        """(measurement noise r, gate threshold) at the filter's innovation variance ``hph`` (m^2). The noise is
+        the configured one: innovations larger than the filter expects come from its model (a wandering
+        frequency or amplitude) far more than from the measurement, whose wrong frames the gate rejects, and
+        a noise raised to them made the filter lag the eye by 10-20 um while its covariance said 2 um."""
+        r = self.r
+        # the gate scales with the innovations actually seen (a model still acquiring its frequencies
+        # predicts worse than its covariance says)
+        return r, max(self.gate * math.sqrt(max(hph + r, self.inn2)), self.jump_min)
+
+    def _frame_verdict(self, off, t_acq_ns: int) -> str:
+        """'ok', 'outlier' or 'jump' for a whole frame, before any of its slices updates the filter. The slices
+        of one frame share its appearance and its segmentation: a wrong frame is wrong in most of them, and
+        only the next frame can tell a jump of the eye from a wrong frame. A frame whose slices lie mostly
+        beyond the gate is an outlier, unless the frame before was one too and consistent with it: a jump. A
+        frame that mostly agrees with the model is 'ok' (a single slice beyond the gate is rejected alone)."""
+        if self.n_upd == 0:
+            return "ok"
+        ns, x = self.ns, self.x
+        dts = self.acq_s / ns
+        _, thr = self._gate(kf_hph(self._H, self.P))
+        buf = self._buf
+        m = beyond = 0
+        for s in range(ns):
+            o = off[s]
+            if not math.isfinite(o):
+                continue
+            dt = (t_acq_ns - self.t_ref_ns) * 1e-9 + (s - 0.5 * (ns - 1)) * dts
+            inn = o - self.sbias[s] - predict(x[0], x[1], x[2], x[3], self.w[0], 1.0, x[4], x[5], self.w[1], 1.0, dt)
+            buf[m] = inn
+            m += 1
+            beyond += abs(inn) > thr
+        if m == 0:
+            return "ok"
+        if 2 * beyond <= m:
+            self._pending = None
+            return "ok"
+        fi = quickselect_median(buf, m)
+        p = self._pending
+        if p is not None and self._pending_frame == self.frames - 1 and abs(fi - p) <= max(thr, 0.5 * abs(p)):
+            self._pending = None
+            return "jump"
+        self._pending = fi
+        self._pending_frame = self.frames
+        return "outlier"
+
+    def _update(self, y, jump: bool = False):
+        """Measurement update of one slice; returns 'ok', 'outlier' (beyond the gate: not used) or 'jump'
+        (``jump``: the frame is an abrupt jump of the eye, confirmed by ``_frame_verdict``)."""
         H = self._H
         hph = kf_hph(H, self.P)
-        # measurement noise adapted to the innovations (what the model does not explain, e.g. a component above
-        # the bands, is noise to it: the drift must not chase it with a lag)
-        r = min(max(self.r, self.inn2 - hph), self.r_cap)
+        r, thr = self._gate(hph)
         S = hph + r
         inn = y - kf_hx(H, self.x)
         status = "ok"
-        # the gate scales with the innovations actually seen (a model still acquiring its frequencies
-        # predicts worse than its covariance says)
-        thr = max(self.gate * math.sqrt(max(S, self.inn2)), self.jump_min)
-        if self.n_upd > 0 and abs(inn) > thr:
-            p = self._pending
-            if p is None or abs(inn - p) > max(thr, 0.5 * abs(p)):
-                self._pending = inn
-                return "outlier"
-            # two in a row, consistent: an abrupt jump of the whole eye -> into the drift at once
+        if jump:  # into the drift at once
             self.P[0, 0] += inn * inn
             self.jumps += 1
             S = kf_hph(H, self.P) + r
             status = "jump"
-        self._pending = None
+        elif self.n_upd > 0 and abs(inn) > thr:
+            return "outlier"
         if status == "ok":
             self.inn2 = 0.98 * self.inn2 + 0.02 * inn * inn
         kf_update(self.x, self.P, H, inn, S, r, self._K, self._T, self._U)
@@ -770,9 +810,10 @@ class MotionEstimator:
         err_acc = 0.0
         jump = False
         prev = self._nsnap - 1 if self._nsnap else None
+        verdict = self._frame_verdict(off, t_acq_ns)
         for s in range(ns):
             o = off[s]
-            if not math.isfinite(o):
+            if verdict == "outlier" or not math.isfinite(o):
                 continue
             y = o
             t_s = int(t_acq_ns + round((s - 0.5 * (ns - 1)) * dts * 1e9))
@@ -791,7 +832,7 @@ class MotionEstimator:
             self._gain_stats(t_s, y, dts)
             self._predict_to(t_s)
             pred = kf_hx(self._H, self.x)
-            st = self._update(y)
+            st = self._update(y, jump=verdict == "jump" and n_ok == 0)
             if st == "outlier":
                 continue
             if st == "ok" and self.n_upd > 1:
@@ -808,7 +849,9 @@ class MotionEstimator:
             e = err_acc / n_ok
             self.last_err = e
             if not jump:
-                self.err2 = 0.8 * self.err2 + 0.2 * e * e
+                # one wrong frame that passed the gate must not make the whole model uncertain: the error is
+                # clipped at 3 x its running RMS (errors that stay large still raise it ~2.6 x per frame)
+                self.err2 = 0.8 * self.err2 + 0.2 * min(e * e, 9.0 * self.err2)
         else:
             self.last_err = math.nan
         if self.frames % self.acquire_every == 0:

@@ -97,6 +97,41 @@ def test_outlier_rejected_and_jump_absorbed():
     assert abs(predict(*_model(rec), 0.0) - (30e-6 * math.sin(2 * math.pi * 0.3 * t) + 30e-6)) < 4e-6
 
 
+def _sigma_after(rec, dt=0.17):
+    return math.sqrt(sigma2(float(rec["mo_var_m2"]), float(rec["mo_var_rate_m2_s"]), float(rec["mo_pvv_m2_s2"]), dt))
+
+
+@pytest.mark.parametrize("wrong_um, slices", [(80.0, 5), (25.0, 3)])
+def test_one_wrong_frame_is_not_a_jump_and_does_not_make_the_model_uncertain(wrong_um, slices):
+    """The five slices of a frame share its appearance: a frame segmented wrong is off in all (or most) of its
+    slices. Whole (80 um in all five): rejected as one outlier, not taken for an eye jump (which the old per-slice
+    rule did: two consistent slices in a row). Partly (25 um in three, inside the gate): it passes and moves the
+    model for a few frames, but the uncertainty over the control's horizon stays far from
+    ``safety.max_motion_sigma_um`` (20 um): one wrong frame is not a wrong model."""
+    t_bad = (70 + 0.5) * T  # frame 70's acquisition
+    bad = lambda t: wrong_um * 1e-6 if -0.05 < t - t_bad < -0.05 + slices * T / 5 else 0.0  # noqa: E731
+    clean = lambda t: 40e-6 * math.sin(2 * math.pi * 0.3 * t) + 8e-6 * math.sin(2 * math.pi * 1.2 * t)  # noqa: E731
+    cfg = load_config()
+    me = MotionEstimator(cfg, cfg.scan_geometry())
+    rec = empty_estimate()
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for n in range(100):
+        t_acq = int((n + 0.5) * T * 1e9)
+        ts = [(t_acq + (s - 2) * T / 5 * 1e9) * 1e-9 for s in range(5)]
+        me.ingest(np.array([clean(t) + bad(t) + rng.normal(0, 0.5e-6) for t in ts]), t_acq, rec)
+        if n == 69:
+            rejected0 = me.rejected
+        if n >= 70:  # a partly wrong frame moves the model (< 15 um), which is back within 6 um in 0.6 s
+            worst = max(worst, _sigma_after(rec))
+            e = abs(predict(*_model(rec), 0.0) - clean(rec["mo_t_ref_ns"] * 1e-9))
+            assert e < (6e-6 if n >= 75 or slices == 5 else 15e-6), (n, e)
+    assert me.jumps == 0
+    if slices == 5:
+        assert me.rejected == rejected0 + 1
+    assert worst < 12e-6, worst
+
+
 def test_untrackable_frequency_is_left_alone():
     # 6 Hz: beyond the heartbeat band and above the frame rate's Nyquist limit: no oscillator locks, gains 0,
     # and the prediction leaves the motion alone (ratio ~1: not amplified)
