@@ -471,6 +471,7 @@ class MotionEstimator:
         slice_offsets(cur, cur.copy(), self.ns, 8, 2, 3, 1.0, 2, np.zeros(8), np.zeros(self.ns), np.zeros(self.ns, np.int64))
         extend_reference(cur, np.full((self.ns, 8), np.nan), self.ns, 8, 2, 3, np.zeros(self.ns))
         ref_any_finite(cur, self.ns, 8)
+        quickselect_median(self._buf, self.ns)  # (the frame gate calls it from Python on a wrong frame)
         self.reset()
 
     def reset(self) -> None:
