@@ -499,6 +499,8 @@ class MotionEstimator:
         self._hh = 0
         self.inn2 = (5e-6) ** 2  # EWMA of accepted innovations^2 (m^2)
         self.err2 = (3e-6) ** 2  # EWMA of the one-frame prediction error^2 (m^2)
+        self.err2_white = 0.0  # the part of err2 that is white from frame to frame (m^2): the frames' own noise
+        self._e_prev = math.nan  # the previous frame's one-frame error (m)
         self.last_meas = math.nan
         self.last_err = math.nan
         self._ref_set = False  # the reference profiles hold a first frame
@@ -853,8 +855,17 @@ class MotionEstimator:
                 # one wrong frame that passed the gate must not make the whole model uncertain: the error is
                 # clipped at 3 x its running RMS (errors that stay large still raise it ~2.6 x per frame)
                 self.err2 = 0.8 * self.err2 + 0.2 * min(e * e, 9.0 * self.err2)
+                # the frames' own noise: white from frame to frame, so it shows in e^2 but not in e * e_prev,
+                # while a prediction error that the model makes persists over frames and shows in both
+                if math.isfinite(self._e_prev):
+                    lim = 3.0 * math.sqrt(self.err2)
+                    ec = max(-lim, min(e, lim))
+                    pc = max(-lim, min(self._e_prev, lim))
+                    self.err2_white = 0.95 * self.err2_white + 0.05 * max(0.0, ec * ec - ec * pc)
+            self._e_prev = e if not jump else math.nan
         else:
             self.last_err = math.nan
+            self._e_prev = math.nan
         if self.frames % self.acquire_every == 0:
             self._acquire()
         if self.n_upd:
@@ -862,9 +873,16 @@ class MotionEstimator:
         if out is not None:
             self._publish(out, n_ok, jump)
 
-    def ready(self, var: float) -> bool:
-        return (self.n_upd > 0 and (self.t_ref_ns - self.t_first_ns) * 1e-9 >= self.warmup_s
-                and var <= self.max_sigma ** 2)
+    def ready(self, var: float, pvv: float = 0.0) -> bool:
+        """Ready to start an insertion: observed for ``motion.warmup_s``, and the model's uncertainty three frame
+        periods ahead (START's look-ahead of two frames, plus a frame's age) within ``safety.max_motion_sigma_um``
+        with *all* of the one-frame error counted as the model's. Strict on purpose: once started, the frames'
+        own noise does not count (``_publish``), but a start needs a model that predicts the frames it has seen
+        (a drift alone before the oscillators lock, erring by 20-40 um a frame, is not ready)."""
+        if not (self.n_upd > 0 and (self.t_ref_ns - self.t_first_ns) * 1e-9 >= self.warmup_s):
+            return False
+        dt = 3.0 * self.acq_s
+        return sigma2(var, 2.0 * self.q_osc + self.err2 / self.acq_s, pvv, dt) <= self.max_sigma ** 2
 
     def _publish_none(self, out) -> None:
         out["mo_flags"] = 0
@@ -891,9 +909,12 @@ class MotionEstimator:
         x, P = self.x, self.P
         H = self._H
         var = kf_hph(H, P)
-        rate = 2.0 * self.q_osc + self.err2 / self.acq_s
+        # coasting: the model's own one-frame error grows the variance, not the frames' noise (which a frame
+        # that comes brings with it; counted, a noisy eye's model looks uncertain while it predicts within
+        # 6 um); at least a quarter of err2 counts, whatever the split
+        rate = 2.0 * self.q_osc + max(self.err2 - self.err2_white, 0.25 * self.err2) / self.acq_s
         flags = MO_VALID
-        if self.ready(var):
+        if self.ready(var, float(P[1, 1])):
             flags |= MO_READY
         if self.lock[0]:
             flags |= MO_LOCK1

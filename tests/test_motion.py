@@ -132,6 +132,29 @@ def test_one_wrong_frame_is_not_a_jump_and_does_not_make_the_model_uncertain(wro
     assert worst < 12e-6, worst
 
 
+def test_a_noisy_eye_is_not_an_uncertain_model():
+    """Frames whose five slices share an error of 10 um RMS, white from frame to frame (a random appearance that
+    segments badly): the one-frame error is mostly that noise, which the next frame brings again, so the
+    coasting uncertainty over the control's horizon stays below ``safety.max_motion_sigma_um`` (20 um; counted
+    as the model's own error it reached 26 um). (The prediction itself follows that noise: ~15 um RMS 0.17 s
+    ahead here, with the configured 2 um slice noise; a model of the frame-common error is not built yet.)"""
+    sig = lambda t: 50e-6 * math.sin(2 * math.pi * 0.27 * t) + 10e-6 * math.sin(2 * math.pi * 1.2 * t + 1.0)  # noqa: E731
+    cfg = load_config()
+    me = MotionEstimator(cfg, cfg.scan_geometry())
+    rec = empty_estimate()
+    rng = np.random.default_rng(0)
+    sigmas = []
+    for n in range(int(30.0 / T)):
+        t_acq = int((n + 0.5) * T * 1e9)
+        c = rng.normal(0, 10e-6)
+        ts = [(t_acq + (s - 2) * T / 5 * 1e9) * 1e-9 for s in range(5)]
+        me.ingest(np.array([sig(t) + c + rng.normal(0, 0.5e-6) for t in ts]), t_acq, rec)
+        if n * T > 15.0:
+            sigmas.append(_sigma_after(rec))
+    assert int(rec["mo_flags"]) & MO_LOCK1  # the breathing (the 10 um heartbeat is within the noise)
+    assert max(sigmas) < 18e-6, max(sigmas)
+
+
 def test_untrackable_frequency_is_left_alone():
     # 6 Hz: beyond the heartbeat band and above the frame rate's Nyquist limit: no oscillator locks, gains 0,
     # and the prediction leaves the motion alone (ratio ~1: not amplified)
