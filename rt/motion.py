@@ -35,7 +35,8 @@ sampling tracks, a frequency not locked) gets ``g ~ 0`` and is left alone. ``g =
 Published per frame in the ``mo_*`` fields of the estimate (``retinject.vocab.estimate``), the model at ``t_ref`` (the last
 measurement used); ``predict`` / ``predict_velocity`` / ``sigma2`` evaluate it at any time (the controller does
 this every cycle: scalar math, no allocation). Without new measurements the model coasts and its variance
-grows (``var + rate dt + pvv dt^2``). SI units: m, s, rad/s; times in ns of the injected clock.
+grows (``var + rate dt + pvv dt^2``; the rate counts the one-frame error that persists from frame to frame, not
+the frames' own white noise, while the readiness for START counts all of it). SI units: m, s, rad/s; times in ns of the injected clock.
 """
 from __future__ import annotations
 
@@ -517,15 +518,14 @@ class MotionEstimator:
                        self._F, self._T, self._v6)
             self.t_ref_ns = t_ns
 
-    def _gate(self, hph: float) -> tuple[float, float]:
-        """(measurement noise r, gate threshold) at the filter's innovation variance ``hph`` (m^2). The noise is
-        the configured one: innovations larger than the filter expects come from its model (a wandering
-        frequency or amplitude) far more than from the measurement, whose wrong frames the gate rejects, and
-        a noise raised to them made the filter lag the eye by 10-20 um while its covariance said 2 um."""
-        r = self.r
-        # the gate scales with the innovations actually seen (a model still acquiring its frequencies
-        # predicts worse than its covariance says)
-        return r, max(self.gate * math.sqrt(max(hph + r, self.inn2)), self.jump_min)
+    def _gate(self, hph: float) -> float:
+        """The gate threshold (m) at the filter's innovation variance ``hph`` (m^2): it scales with the
+        innovations actually seen (a model still acquiring its frequencies predicts worse than its covariance
+        says). The measurement noise ``self.r`` is the configured one: innovations larger than the filter expects
+        come from its model (a wandering frequency or amplitude) far more than from the measurement, whose wrong
+        frames the gate rejects; a noise raised to them made the filter lag the eye by 10-20 um while its
+        covariance said 2 um."""
+        return max(self.gate * math.sqrt(max(hph + self.r, self.inn2)), self.jump_min)
 
     def _frame_verdict(self, off, t_acq_ns: int) -> str:
         """'ok', 'outlier' or 'jump' for a whole frame, before any of its slices updates the filter. The slices
@@ -537,7 +537,7 @@ class MotionEstimator:
             return "ok"
         ns, x = self.ns, self.x
         dts = self.acq_s / ns
-        _, thr = self._gate(kf_hph(self._H, self.P))
+        thr = self._gate(kf_hph(self._H, self.P))
         buf = self._buf
         m = beyond = 0
         for s in range(ns):
@@ -568,7 +568,8 @@ class MotionEstimator:
         (``jump``: the frame is an abrupt jump of the eye, confirmed by ``_frame_verdict``)."""
         H = self._H
         hph = kf_hph(H, self.P)
-        r, thr = self._gate(hph)
+        r = self.r
+        thr = self._gate(hph)
         S = hph + r
         inn = y - kf_hx(H, self.x)
         status = "ok"
