@@ -1,9 +1,18 @@
-"""The view process's loop: read the daemon's slots (~50 Hz), publish to Foxglove and to the consoles.
+"""The view process: read the daemon's slots (~50 Hz), publish to Foxglove and to the consoles.
 
 Started by the daemon (``retinject.rt.daemon.viewlink``) as ``python -m retinject.view`` with its parameters on
-standard input; lowers its own priority first. It exits when the daemon is gone, on SIGTERM, or when its
-servers cannot start (the daemon notes it and tries again later). Work is done only for what someone
-watches: no console and no Foxglove subscriber, no JPEG, no point clouds.
+standard input. Two threads:
+
+* the **publisher** (``view-publish``, at ``view.nice``, 19 by default: the lowest priority) polls the slots,
+  encodes the JPEGs, builds the plot samples and status messages and runs the Foxglove server (whose threads
+  inherit its priority);
+* the **main thread** (the priority the daemon gave the process) runs only the consoles' asyncio loop: the
+  WebSockets' reads and writes and the commands. A stop or e-stop from a page so never waits for the bulk work,
+  which on a busy machine gets almost no CPU at nice 19 (the console's own e-stop bound holds under load).
+
+It exits when the daemon is gone, on SIGTERM, or when its servers cannot start (the daemon notes it and tries
+again later). Work is done only for what someone watches: no console and no Foxglove subscriber, no JPEG, no
+point clouds.
 """
 from __future__ import annotations
 
@@ -15,6 +24,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -64,6 +74,11 @@ class ViewApp:
         self._last_status = 0
         self._last_fault_seq = 0
         self._last_sr = None
+        self._status = None  # the newest status message, built by the publisher (read by hello() on the loop)
+        self._p = float(self.cfg.control.target_p)  # the target p, as the publisher last read it
+        self._stop_ev: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._start_error: BaseException | None = None
 
     # ------------------------------------------------------------------ helpers
     def target_p(self) -> float:
@@ -71,14 +86,16 @@ class ViewApp:
         return p if math.isfinite(p) and self.src.ch.insertion.version() else float(self.cfg.control.target_p)
 
     def hello(self, operator: bool) -> dict:
+        """A new console client's first message. Called on the loop thread: it reads only what the publisher
+        has already built (the history and events are copied whole, the status is its newest message)."""
         g = self.geom
         return {"op": "hello", "version": 1, "operator": operator, "t0_ns": self.t0_ns,
                 "geometry": {"n_slices": g.n_slices, "n_rows": g.n_rows, "n_ascans": g.n_ascans,
                              "axial_um": g.spacing.axial_m * 1e6, "lateral_um": g.spacing.lateral_m * 1e6,
                              "image_step": self.step},
-                "config": {"target_p": self.target_p(), "v_max_mm_s": self.cfg.control.v_max_mm_s,
+                "config": {"target_p": self._p, "v_max_mm_s": self.cfg.control.v_max_mm_s,
                            "max_rel_depth": self.cfg.safety.max_rel_depth, "history_s": self.cfg.view.history_s},
-                "history": list(self.history), "events": list(self.events), "status": self.status_msg()}
+                "history": list(self.history), "events": list(self.events), "status": self._status}
 
     def view_event(self, kind: str, text: str) -> None:
         self._emit_event(time.monotonic_ns(), kind, text)
@@ -146,7 +163,7 @@ class ViewApp:
         for t, kind, text in s.new_events():
             self._emit_event(t, kind, text)
         now = time.monotonic_ns()
-        p = self.target_p()
+        p = self._p = self.target_p()
         watching = (self.console is not None and self.console.clients) or self.fox is not None
         if new.get("estimate") and int(s.estimate["frame_seq"]) >= 0:
             from retinject.view.scene import depth_sample
@@ -154,8 +171,8 @@ class ViewApp:
             d = depth_sample(s.estimate, p, self.t0_ns)
             self.history.append(d)
             self._pub[int(s.estimate["frame_seq"])] = int(s.estimate["t_pub_ns"])
-            while len(self._pub) > 32:
-                self._pub.pop(next(iter(self._pub)))
+            while len(self._pub) > 32:  # the loop thread pops shown frames: a key may be gone already
+                self._pub.pop(next(iter(self._pub)), None)
             if self.console is not None:
                 self.console.broadcast({"op": "estimate", **d})
             if self.fox is not None:
@@ -166,7 +183,7 @@ class ViewApp:
             self._publish_frame(labels, p)
         if now - self._last_status >= 1e9 / self.cfg.view.status_hz:
             self._last_status = now
-            m = self.status_msg()
+            m = self._status = self.status_msg()
             if self.console is not None:
                 self.console.broadcast(m, "status")
             if self.fox is not None:
@@ -214,41 +231,71 @@ class ViewApp:
     # ------------------------------------------------------------------ run
     async def run(self) -> int:
         v = self.cfg.view
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
+        self._stop_ev = asyncio.Event()
         for sg in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sg, self._request_stop)
-        urls = []
-        if v.foxglove:
-            from retinject.view.foxglove_out import FoxglovePublisher
+        pub = None
+        try:
+            ready = threading.Event()
+            pub = threading.Thread(target=self._publisher, args=(ready,), name="view-publish", daemon=True)
+            pub.start()
+            await loop.run_in_executor(None, ready.wait)
+            if self._start_error is not None:
+                raise self._start_error
+            if v.console:
+                from retinject.view.console import ConsoleServer
 
-            self.fox = FoxglovePublisher(v.host, v.foxglove_port, self.geom, self.cfg.robot.insertion_angle_deg)
-            urls.append(f"Foxglove ws://{v.host}:{self.fox.port}")
-        if v.console:
-            from retinject.view.console import ConsoleServer
+                self.console = ConsoleServer(v.host, v.console_port, self.init["token"], self.init["socket"],
+                                             v.max_clients, v.origins, self.hello, self.on_shown, self.view_event)
+                await self.console.start()
+            urls = [f"Foxglove ws://{v.host}:{self.fox.port}"] if self.fox is not None else []
+            if self.console is not None:
+                urls.append(f"console http://{v.host}:{self.console.port}/")
+            print(f"retinject: view (pid {os.getpid()}): {', '.join(urls) or 'nothing enabled'}", file=sys.stderr,
+                  flush=True)
+            self._write_ports()
+            await self._stop_ev.wait()
+        finally:
+            self._stop = True
+            if pub is not None:
+                await loop.run_in_executor(None, pub.join, 10.0)
+            if self.console is not None:
+                await self.console.close()
+        return 0
 
-            self.console = ConsoleServer(v.host, v.console_port, self.init["token"], self.init["socket"], v.max_clients,
-                                         v.origins, self.hello, self.on_shown, self.view_event)
-            await self.console.start()
-            urls.append(f"console http://{v.host}:{self.console.port}/")
-        print(f"retinject: view (pid {os.getpid()}): {', '.join(urls) or 'nothing enabled'}", file=sys.stderr, flush=True)
-        self._write_ports()
+    def _publisher(self, ready: threading.Event) -> None:
+        """The publisher thread: its own priority first (so the Foxglove server's threads inherit it), then
+        the poll loop until the daemon is gone or the process stops."""
+        v = self.cfg.view
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, max(0, int(v.nice))))
+        except OSError:
+            pass
+        try:
+            if v.foxglove:
+                from retinject.view.foxglove_out import FoxglovePublisher
+
+                self.fox = FoxglovePublisher(v.host, v.foxglove_port, self.geom, self.cfg.robot.insertion_angle_deg)
+            self._p, self._status = self.target_p(), self.status_msg()  # what a first client's hello shows
+        except BaseException as e:  # a port in use: said by main() in one line
+            self._start_error = e
+        ready.set()
         parent = int(self.init["parent_pid"])
         try:
-            while not self._stop:
+            while self._start_error is None and not self._stop:
                 if not self.src.parent_alive(parent):
                     break
                 try:
                     self.step_once()
                 except Exception as e:  # one bad poll is logged, the view goes on
                     log.warning("view: %s: %s", type(e).__name__, e)
-                await asyncio.sleep(POLL_S)
+                time.sleep(POLL_S)
         finally:
-            if self.console is not None:
-                await self.console.close()
             if self.fox is not None:
                 self.fox.close()
             self.src.close()
-        return 0
+            self._request_stop_threadsafe()
 
     def _write_ports(self) -> None:
         """``view.json`` in the run directory: where the servers listen (for tools and tests; no token)."""
@@ -264,6 +311,14 @@ class ViewApp:
 
     def _request_stop(self) -> None:
         self._stop = True
+        if self._stop_ev is not None:
+            self._stop_ev.set()
+
+    def _request_stop_threadsafe(self) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self._request_stop)
+        except RuntimeError:  # the loop is closed already
+            self._stop = True
 
 
 def main() -> int:
@@ -277,11 +332,6 @@ def main() -> int:
     except ValueError as e:
         print(f"retinject view: bad start parameters on standard input: {e}", file=sys.stderr)
         return 2
-    try:  # first of all: the lowest priority (view.nice, 19 by default)
-        want = int((init.get("config") or {}).get("view", {}).get("nice", 19))
-        os.nice(min(19, max(0, want)) - os.nice(0))
-    except (OSError, TypeError, ValueError):
-        pass
     try:
         app = ViewApp(init)
     except Exception as e:

@@ -28,6 +28,7 @@ import collections
 import hmac
 import json
 import logging
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from importlib import resources
@@ -44,8 +45,8 @@ COMMAND_TIMEOUT_S = 3.0
 
 
 def _urgent_priority() -> None:
-    """The stop / e-stop workers leave the view's lowest priority where the OS lets them (root: nice 0 for
-    these threads only): a stop from the page must not wait for the machine to have idle time."""
+    """The stop / e-stop workers run at nice 0 where the OS lets them (root), whatever the process was started
+    at: a stop from the page must not wait for the machine to have idle time."""
     import os
     import threading
 
@@ -85,7 +86,8 @@ class _Client:
 
 
 class ConsoleServer:
-    """``await start()`` then ``broadcast*`` from the loop; ``hello()`` builds a new client's first message."""
+    """``await start()`` then ``broadcast*`` from any thread; ``hello()`` builds a new client's first message (on
+    the loop thread: it must not wait for anything)."""
 
     def __init__(self, host: str, port: int, token: str, socket_path: str, max_clients: int, origins: list[str],
                  hello, on_shown, on_event) -> None:
@@ -102,6 +104,8 @@ class ConsoleServer:
         self._urgent = ThreadPoolExecutor(2, thread_name_prefix="view-urgent", initializer=_urgent_priority)
         self._normal = ThreadPoolExecutor(2, thread_name_prefix="view-cmd")
         self._server = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
         self._log_window = 0.0
         self._log_count = 0
         self.bad_messages = 0
@@ -110,6 +114,7 @@ class ConsoleServer:
     async def start(self) -> None:
         from websockets.asyncio.server import serve
 
+        self._loop, self._loop_thread = asyncio.get_running_loop(), threading.get_ident()
         self._server = await serve(self._handle, self.host, self.port, process_request=self._http,
                                    origins=None, max_size=64 * 1024, max_queue=8, write_limit=256 * 1024,
                                    compression=None, ping_interval=10, ping_timeout=20, open_timeout=5)
@@ -250,19 +255,28 @@ class ConsoleServer:
 
     # ------------------------------------------------------------------ out
     def broadcast(self, msg: dict, kind: str | None = None) -> None:
+        """To every client (``kind``: only the newest of that kind waits). From any thread: the message is
+        encoded in the caller's, the clients' queues are touched only on the loop's."""
         if not self.clients:
             return
-        s = json.dumps(msg, default=str)
-        for c in list(self.clients):
-            c.put(s, kind)
+        self._fan_out(json.dumps(msg, default=str), kind)
 
     def broadcast_frame(self, header: dict, jpeg: bytes) -> None:
+        """A B-scan frame: 4-byte big-endian header length, the JSON header, the JPEG. From any thread."""
         if not self.clients:
             return
         h = json.dumps(header).encode()
-        data = len(h).to_bytes(4, "big") + h + jpeg
-        for c in list(self.clients):
-            c.put(data, "frame")
+        self._fan_out(len(h).to_bytes(4, "big") + h + jpeg, "frame")
+
+    def _fan_out(self, data, kind: str | None) -> None:
+        if threading.get_ident() == self._loop_thread:
+            for c in list(self.clients):
+                c.put(data, kind)
+        elif self._loop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._fan_out, data, kind)
+            except RuntimeError:  # the loop is closed: nobody to send to
+                pass
 
     async def close(self) -> None:
         if self._server is not None:
