@@ -135,8 +135,12 @@ def _proto_class(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-def _foxglove_session(port: int, seconds: float) -> tuple[dict, dict, dict]:
-    """Subscribe to every channel for ``seconds``: (channels by topic, message counts, last payload by topic)."""
+def _foxglove_session(port: int, seconds: float, until=(), max_s: float = 40.0,
+                      on_subscribed=None) -> tuple[dict, dict, dict]:
+    """Subscribe to every channel for ``seconds``: (channels by topic, message counts, last payload by topic).
+    Then on until every topic in ``until`` has had a message, at most ``max_s`` in all: the view's publisher runs
+    at nice 19 and gets almost no CPU while both cores are busy (it drops data then, as it should).
+    ``on_subscribed()``: called once, after the first subscription was sent."""
     from websockets.sync.client import connect
 
     chans, counts, last = {}, {}, {}
@@ -147,7 +151,9 @@ def _foxglove_session(port: int, seconds: float) -> tuple[dict, dict, dict]:
         assert info["op"] == "serverInfo" and info["name"] == "retinject"
         assert "clientPublish" not in info.get("capabilities", [])  # read-only
         by_id, t0, t_end = {}, None, None
-        while t_end is None or time.monotonic() < t_end:
+        t_max = time.monotonic() + max_s
+        while (t_end is None or time.monotonic() < t_end
+               or any(counts.get(t, 0) < 1 for t in until)) and time.monotonic() < t_max:
             try:
                 m = ws.recv(timeout=1.0)
             except TimeoutError:
@@ -164,6 +170,8 @@ def _foxglove_session(port: int, seconds: float) -> tuple[dict, dict, dict]:
                     if t0 is None:
                         t0 = time.monotonic()
                         t_end = t0 + seconds
+                        if on_subscribed is not None:
+                            on_subscribed()
                 continue
             assert m[0] == 1  # message data
             sub, _log_ns = struct.unpack_from("<IQ", m, 1)
@@ -180,11 +188,11 @@ def test_foxglove_channels_schemas_rates_and_view_restart(tmp_path):
         info = run.view_info()
         run.wait_state({"IDLE"}, 120)
         secs = 6.0
-        chans, counts, last = _foxglove_session(info["foxglove_port"], secs)
+        chans, counts, last = _foxglove_session(info["foxglove_port"], secs, [t for t in EXPECTED if t != "/events"])
         for topic, (schema, enc) in EXPECTED.items():
             assert topic in chans, f"{topic} not advertised: {sorted(chans)}"
             assert chans[topic]["schemaName"] == schema and chans[topic]["encoding"] == enc, chans[topic]
-        rates = {t: counts.get(t, 0) / secs for t in EXPECTED}
+        rates = {t: counts.get(t, 0) / secs for t in EXPECTED}  # over 6 s or more: a lower bound
         print("foxglove rates (Hz):", json.dumps({k: round(v, 2) for k, v in rates.items()}))
         # every data channel delivers (the rates themselves: the slow browser test, which watches them together
         # with a page; the view runs at nice 19 and drops data when the machine is busy, as it should)
@@ -214,8 +222,10 @@ def test_foxglove_channels_schemas_rates_and_view_restart(tmp_path):
         assert info2["pid"] != info["pid"]
         import threading
 
-        threading.Timer(1.0, lambda: send_command(run.sock, "pause", timeout=3.0)).start()  # an event to log
-        _, counts2, last2 = _foxglove_session(info2["foxglove_port"], 4.0)
+        pause = threading.Timer(1.0, lambda: send_command(run.sock, "pause", timeout=3.0))  # an event to log,
+        _, counts2, last2 = _foxglove_session(info2["foxglove_port"], 4.0, ["/view/control", "/events"],
+                                              on_subscribed=pause.start)  # once Foxglove is subscribed to it
+        pause.join(5)
         assert counts2.get("/view/control", 0) >= 1 and counts2.get("/events", 0) >= 1, counts2
         assert json.loads(last2["/view/control"])["state_name"] not in ("IDLE", "INIT")  # the insertion went on
         log = _proto_class(chans["/events"]).FromString(last2["/events"])
