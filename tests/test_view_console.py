@@ -46,14 +46,21 @@ class _Daemon:
 
 
 @pytest.fixture
-def console(tmp_path):
+def console(tmp_path, request):
+    """A console server on its own loop thread; ``indirect`` parameter ``"raising"``: its event callback raises."""
     sock = str(tmp_path / "op.sock")
     d = _Daemon(sock)
     loop = asyncio.new_event_loop()
     events = []
+
+    def on_event(k, t):
+        events.append((k, t))
+        if getattr(request, "param", None) == "raising":
+            raise RuntimeError("the event sink is gone")
+
     srv = ConsoleServer("127.0.0.1", 0, TOKEN, sock, 4, ["http://trusted.example"],
                         hello=lambda op: {"op": "hello", "operator": op, "history": []}, on_shown=lambda s: None,
-                        on_event=lambda k, t: events.append((k, t)))
+                        on_event=on_event)
     ready = threading.Event()
 
     def run():
@@ -149,6 +156,50 @@ def test_commands_need_the_token_and_go_through_the_operator_socket(console):
         assert r["id"] == 3 and r["state"] == "ESTOP"
     assert [q["cmd"] for q in d.requests] == ["start", "estop"] and d.requests[0]["p"] == 0.4
     assert any("wrong operator token" in t for _, t in events) and any("console command estop" in t for _, t in events)
+
+
+@pytest.mark.parametrize("console", ["raising"], indirect=True)
+def test_an_event_sink_that_raises_keeps_no_command_from_the_daemon(console):
+    srv, d, _, events = console
+    with _ws(srv) as ws:
+        _until(ws, "hello")
+        ws.send(json.dumps({"op": "auth", "token": TOKEN}))
+        assert _until(ws, "auth")["operator"] is True
+        ws.send(json.dumps({"op": "command", "id": 7, "cmd": "estop"}))
+        r = _until(ws, "reply")
+        assert r["id"] == 7 and r["ok"] and r["state"] == "ESTOP", r
+    assert [q["cmd"] for q in d.requests] == ["estop"] and any("console command estop" in t for _, t in events)
+
+
+def test_broadcasts_from_another_thread_reach_every_client_in_order(console):
+    """The view's publisher thread broadcasts; the clients' queues are touched on the loop's thread only."""
+    srv, *_ = console
+    with _ws(srv) as a, _ws(srv) as b:
+        _until(a, "hello")
+        _until(b, "hello")
+        t_end = time.monotonic() + 5
+        while len(srv.clients) < 2 and time.monotonic() < t_end:
+            time.sleep(0.01)
+
+        def publish():
+            for i in range(50):
+                srv.broadcast({"op": "estimate", "i": i})
+            srv.broadcast_frame({"op": "frame", "seq": 1}, b"\xff\xd8jpeg")
+
+        th = threading.Thread(target=publish)
+        th.start()
+        th.join(10)
+        for ws in (a, b):
+            got, frame = [], None
+            while len(got) < 50 or frame is None:
+                m = ws.recv(timeout=5)
+                if isinstance(m, str):
+                    got.append(json.loads(m)["i"])
+                else:
+                    frame = m
+            assert got == list(range(50))
+            n = int.from_bytes(frame[:4], "big")
+            assert json.loads(frame[4:4 + n]) == {"op": "frame", "seq": 1} and frame[4 + n:] == b"\xff\xd8jpeg"
 
 
 def test_bad_messages_are_answered_and_logged_never_fatal(console):

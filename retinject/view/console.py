@@ -198,7 +198,14 @@ class ConsoleServer:
         self._log_count += 1
         if self._log_count <= 5:  # a flood is not logged line by line
             log.warning("%s", text)
-            self.on_event("view", text)
+            self._note("view", text)
+
+    def _note(self, kind: str, text: str) -> None:
+        """A view event for the daemon's operator; nothing it raises keeps a command from being sent."""
+        try:
+            self.on_event(kind, text)
+        except Exception as e:
+            log.debug("event not noted: %s: %s", type(e).__name__, e)
 
     async def _message(self, c: _Client, raw) -> None:
         now = time.monotonic()
@@ -243,7 +250,7 @@ class ConsoleServer:
         pool = self._urgent if cmd in protocol.URGENT else self._normal
         self.commands += 1
         t0, t0_wall = time.monotonic_ns(), time.time_ns()
-        self.on_event("operator", f"console command {cmd}" + (f" p={extra['p']:g}" if extra else "") + f" from {c.peer}")
+        self._note("operator", f"console command {cmd}" + (f" p={extra['p']:g}" if extra else "") + f" from {c.peer}")
         try:
             reply = await asyncio.get_running_loop().run_in_executor(
                 pool, lambda: send_command(self.socket_path, cmd, timeout=COMMAND_TIMEOUT_S, **extra))
