@@ -10,7 +10,6 @@ import base64
 import glob
 import json
 import os
-import shutil
 import signal
 import struct
 import subprocess
