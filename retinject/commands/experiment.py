@@ -108,6 +108,14 @@ def add_arguments(p) -> None:
 
     m = sub.add_parser("motion", help="motion compensation: residual / disturbance over frequency (--sweep)")
     m.add_argument("--sweep", action="store_true", help="sinusoidal eye motion over --freqs x --amps, closed loop in lockstep")
+    m.add_argument("--trace", type=_csv(int), default=None, metavar="SEEDS",
+                   help="per eye (comma list of seeds): the motion estimator's input and errors against the truth, "
+                        "recorded to --out (retinject.experiments.motion_trace)")
+    m.add_argument("--replay", nargs="+", default=None, metavar="TRACE",
+                   help="rerun only the estimator (with --set) on recorded traces (trace-*.npz files or their directory)")
+    m.add_argument("--ablation", default="motion_random_mc", help="--trace: the targeting cell of the eyes")
+    m.add_argument("--p", type=float, default=0.6, help="--trace: target relative depth")
+    m.add_argument("--vmax", type=float, default=0.3, help="--trace: insertion speed, mm/s")
     m.add_argument("--freqs", type=_csv(float), default=None, help="frequencies in Hz, comma list (default 0.05 .. 3)")
     m.add_argument("--amps", type=_csv(float), default=None, help="amplitudes in um, comma list (default 10,50)")
     m.add_argument("--seed", type=int, default=0, help="eye seed")
@@ -442,13 +450,66 @@ def run(args) -> int:
     raise UserError("choose an experiment: accuracy, targeting, motion, faults or chaos (retinject experiment --help)")
 
 
+def _motion_trace(args) -> int:
+    """``experiment motion --trace SEEDS`` / ``--replay TRACE...``: per-eye motion diagnosis."""
+    from retinject.config import ConfigError, load_config, parse_override
+    from retinject.experiments import motion_trace as mt
+    from retinject.experiments.targeting import ABLATIONS
+    from retinject.vocab.errors import UserError
+
+    if args.trace is not None and args.replay is not None:
+        raise UserError("--trace and --replay: one at a time")
+    try:
+        overrides = dict(parse_override(o) for o in args.set)
+        load_config().with_overrides(overrides)
+    except ConfigError as e:
+        raise UserError(str(e)) from None
+    rows = []
+    if args.trace is not None:
+        if args.ablation not in ABLATIONS:
+            raise UserError(f"--ablation {args.ablation!r}: use one of {', '.join(ABLATIONS)}")
+        if not args.trace or any(not 0 <= s < 2**31 for s in args.trace):
+            raise UserError(f"--trace {args.trace}: seeds within 0..2^31-1")
+        if not (0.05 <= args.p <= 0.95 and 0.01 <= args.vmax <= 1.0):
+            raise UserError(f"--p {args.p} / --vmax {args.vmax}: p within 0.05..0.95, v_max within 0.01..1 mm/s")
+        out = Path(args.out or "runs/experiment-motion-trace")
+        out.mkdir(parents=True, exist_ok=True)
+        for seed in args.trace:
+            rec, res = mt.trace_eye(seed, args.ablation, args.p, args.vmax, overrides)
+            mt.save(rec, out / f"trace-{seed}.npz")
+            a, o = mt.analyse(rec), mt.outcome(res)
+            print(mt.row_text(seed, a, o), flush=True)
+            rows.append({"seed": seed, "trace": str(out / f"trace-{seed}.npz"), **a, "outcome": o})
+    else:
+        files = []
+        for p in args.replay:
+            pp = Path(p)
+            files += sorted(pp.glob("trace-*.npz")) if pp.is_dir() else [pp] if pp.is_file() else []
+        if not files:
+            raise UserError(f"--replay {' '.join(args.replay)}: no trace-*.npz there")
+        for f in files:
+            try:
+                rec = mt.load(f)
+                live = mt.replay(rec, overrides)
+            except (OSError, ValueError, ConfigError) as e:
+                raise UserError(f"--replay: {e}") from None
+            a, r = mt.analyse(rec), mt.analyse(rec, live)
+            print(mt.row_text(f.stem.removeprefix("trace-"), a, r=r), flush=True)
+            rows.append({"trace": str(f), **a, "replayed": r})
+    if args.json:
+        print(mt.dumps({"rows": rows}))
+    return 0
+
+
 def _motion(args) -> int:
     from retinject.config import ConfigError, load_config, parse_override
     from retinject.vocab.errors import UserError
     from retinject.experiments import motion
 
+    if args.trace is not None or args.replay is not None:
+        return _motion_trace(args)
     if not args.sweep:
-        raise UserError("retinject experiment motion: say --sweep (the only protocol so far)")
+        raise UserError("retinject experiment motion: say --sweep, --trace SEEDS or --replay TRACE")
     freqs = args.freqs or list(motion.DEFAULT_FREQS)
     amps = args.amps or list(motion.DEFAULT_AMPS_UM)
     if not freqs or any(not 0.0 < f <= 20.0 for f in freqs):
