@@ -18,10 +18,15 @@ per slice (each slice's reference was taken at its own instant). Unlocked oscill
 The frequencies are acquired online every ``motion.acquire_every`` frames from the recent samples (the last
 ``motion.window_s``, or 2.5 breathing periods once breathing is found): least squares of a quadratic trend plus
 a sinusoid scanned over each band (breathing ``motion.band1_hz``, then heartbeat ``motion.band2_hz`` with the
-breathing in the model); a peak locks its oscillator only when inside the band, at least
+breathing in the model, over the last ``motion.heartbeat_periods`` of its periods when set: a heartbeat's
+frequency wanders by several percent within seconds, and a fixed-frequency fit over the breathing's window,
+several times longer, loses its phase); a peak locks its oscillator only when inside the band, at least
 ``motion.min_amplitude_um`` and ``motion.min_snr`` times what the fit leaves, with one period in the window; a
-new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise is
-``motion.meas_noise_um``. The gate works on whole frames (the five slices of a B5-scan share its appearance and
+new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise of a
+slice is its own (``motion.meas_noise_um``) plus the frame's (``motion.frame_noise_um``): one appearance and one
+segmentation shift all five slices of a B5-scan alike (measured: 2-5 um per frame, white from frame to frame,
+against 0.7 um within a frame). The updates take the slices one after the other as if independent and so
+count the frame's part five times: a frame brings the information of one measurement of it, not five. The gate works on whole frames (the five slices of a B5-scan share its appearance and
 its segmentation, so a wrong frame is wrong in most of them): a frame whose slices lie mostly beyond the gate
 is an outlier and rejected whole; two such frames in a row, consistent, are an abrupt eye jump, absorbed into
 the drift at once; a single slice beyond the gate in a frame that agrees is rejected alone.
@@ -370,6 +375,47 @@ def kf_update(x, P, H, inn, S, r, K, T, U):
             P[i, j] = acc + r * K[i] * K[j]
 
 
+@njit(cache=True, nogil=True)
+def kf_common_predict(F, pxc, v):
+    """The state's covariance with a frame's common error (``pxc``, (6)) through a time update whose transition
+    ``F`` (``kf_predict``'s scratch) moved the state: ``pxc = F pxc`` (the error itself is constant over the
+    frame). ``v``: (6) scratch."""
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += F[i, j] * pxc[j]
+        v[i] = acc
+    for i in range(6):
+        pxc[i] = v[i]
+
+
+@njit(cache=True, nogil=True)
+def kf_common_update(x, P, pxc, cc, H, inn, S, K):
+    """Measurement update of the state augmented by the frame's common error ``c`` (``cc = [c, var c]``,
+    ``pxc = cov(x, c)``), measurement ``y = H x + c + e``: ``inn = y - H x - c``, ``S = H P H' + 2 H pxc +
+    var c + r``; the gains ``K = (P H' + pxc) / S`` and ``k_c = (H pxc + var c) / S``, and the covariances less
+    ``S K K'``, ``S K k_c``, ``S k_c^2``. ``K``: (6) scratch."""
+    hpx = 0.0
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += P[i, j] * H[j]
+        K[i] = (acc + pxc[i]) / S
+        hpx += H[i] * pxc[i]
+    kc = (hpx + cc[1]) / S
+    for i in range(6):
+        x[i] += K[i] * inn
+    cc[0] += kc * inn
+    for i in range(6):
+        for j in range(6):
+            P[i, j] -= S * K[i] * K[j]
+    for i in range(6):
+        pxc[i] -= S * K[i] * kc
+    cc[1] -= S * kc * kc
+    if cc[1] < 0.0:
+        cc[1] = 0.0
+
+
 # ---------------------------------------------------------------------------------------------- model evaluation
 def predict(d, v, a1, b1, w1, g1, a2, b2, w2, g2, dt_s):
     """m(t_ref + dt) (m) of a published model (see the module docstring)."""
@@ -412,7 +458,16 @@ class MotionEstimator:
         self.exclude_m = float(mc.exclude)
         self.tol_rows = float(mc.tolerance_rows)
         self.min_pts = int(mc.min_columns)
-        self.r = float(mc.meas_noise) ** 2
+        # a slice's error is its own (meas_noise) plus the frame's (frame_noise), which all ns slices of the frame
+        # share: the gate judges a slice against both; the updates, one slice after the other as if
+        # independent, count the frame's part ns times, so that a frame brings the information of one
+        # measurement of it (not ns)
+        self.r_gate = float(mc.meas_noise) ** 2 + float(mc.frame_noise) ** 2
+        self.r_frame = float(mc.frame_noise) ** 2
+        self.frame_state = str(mc.frame_model) == "state" and self.r_frame > 0.0
+        self.r = float(mc.meas_noise) ** 2 + (0.0 if self.frame_state else self.ns * self.r_frame)
+        self._pxc = np.zeros(6)  # the frame's common error in the filter (frame_model "state"): cov(x, c)
+        self._cc = np.zeros(2)  # [c, var c]
         self.q_drift = float(mc.drift_q_um2_s3) * 1e-12
         self.q_osc = float(mc.osc_q_um2_s) * 1e-12
         self.gate = float(mc.gate_sigma)
@@ -423,6 +478,7 @@ class MotionEstimator:
         self.min_window_s = min(8.0, self.window_s)
         self.warmup_s = float(mc.warmup_s)
         self.acquire_every = int(mc.acquire_every)
+        self.hb_periods = float(mc.heartbeat_periods)
         self.min_amp = float(mc.min_amplitude)
         self.snr = float(mc.min_snr)
         self.gain_tau = float(mc.gain_tau_s)
@@ -516,6 +572,8 @@ class MotionEstimator:
             kf_predict(self.x, self.P, dt, self.w[0], self.w[1], self.q_drift,
                        self.q_osc if self.lock[0] else 0.0, 0.25 * self.q_osc if self.lock[1] else 0.0,
                        self._F, self._T, self._v6)
+            if self.frame_state:
+                kf_common_predict(self._F, self._pxc, self._v6)
             self.t_ref_ns = t_ns
 
     def _gate(self, hph: float) -> float:
@@ -525,7 +583,7 @@ class MotionEstimator:
         come from its model (a wandering frequency or amplitude) far more than from the measurement, whose wrong
         frames the gate rejects; a noise raised to them made the filter lag the eye by 10-20 um while its
         covariance said 2 um."""
-        return max(self.gate * math.sqrt(max(hph + self.r, self.inn2)), self.jump_min)
+        return max(self.gate * math.sqrt(max(hph + self.r_gate, self.inn2)), self.jump_min)
 
     def _frame_verdict(self, off, t_acq_ns: int) -> str:
         """'ok', 'outlier' or 'jump' for a whole frame, before any of its slices updates the filter. The slices
@@ -582,7 +640,12 @@ class MotionEstimator:
             return "outlier"
         if status == "ok":
             self.inn2 = 0.98 * self.inn2 + 0.02 * inn * inn
-        kf_update(self.x, self.P, H, inn, S, r, self._K, self._T, self._U)
+        if self.frame_state and self.n_upd > 0:
+            pxc, cc = self._pxc, self._cc
+            S += 2.0 * float(H @ pxc) + cc[1]
+            kf_common_update(self.x, self.P, pxc, cc, H, inn - cc[0], S, self._K)
+        else:
+            kf_update(self.x, self.P, H, inn, S, r, self._K, self._T, self._U)
         self.n_upd += 1
         return status
 
@@ -642,10 +705,23 @@ class MotionEstimator:
         # the full-rate samples from k0 on: moved to the front of the scratch (the kernels index from 0)
         shift_front(tt, ty, k0, n)
         t, y = tt, ty
-        f2, r2, in2 = band_search(t, y, m, t0, sc, w1, l2, h2, 2.0 * df, A, coef, bas, rs)
+        # the heartbeat over its own, shorter window (``motion.heartbeat_periods`` of the locked frequency, or
+        # of the initial one): its frequency wanders by several percent within seconds, and a fixed-frequency
+        # fit over the breathing's window loses it (views of the scratch; the kernels index from 0)
+        k2 = 0
+        if self.hb_periods > 0.0:
+            k2 = first_at_or_after(t, 0, m, t[m - 1] - self.hb_periods * _TWO_PI / self.w[1])
+            if m - k2 < 16:
+                k2 = 0
+        t2, y2, m2 = (t[k2:], y[k2:], m - k2) if k2 else (t, y, m)
+        span2 = float(t2[m2 - 1] - t2[0])
+        t02 = mean_of(t2, 0, m2) if k2 else t0
+        sc2 = max(0.5 * span2, 1e-3) if k2 else sc
+        df2 = min(0.04, 0.8 / span2) if k2 else 2.0 * df
+        f2, r2, in2 = band_search(t2, y2, m2, t02, sc2, w1, l2, h2, df2, A, coef, bas, rs)
         amp2 = math.hypot(coef[5], coef[6]) if ok1 else math.hypot(coef[3], coef[4])
-        base2 = lsq_fit(t, y, m, t0, sc, w1, 0.0, A, coef, bas)
-        ok2 = self._significant(in2, amp2, r2, base2, m, f2, span)
+        base2 = lsq_fit(t2, y2, m2, t02, sc2, w1, 0.0, A, coef, bas)
+        ok2 = self._significant(in2, amp2, r2, base2, m2, f2, span2)
         # hysteresis: a locked oscillator keeps its lock (and frequency) through a few failed acquisitions
         # (a component whose amplitude or frequency wanders makes the test flicker; each unlock costs a transient)
         for k, ok in ((0, ok1), (1, ok2)):
@@ -665,6 +741,15 @@ class MotionEstimator:
         wa = _TWO_PI * f1 if ok1 else 0.0
         wb = _TWO_PI * f2 if ok2 else 0.0
         lsq_fit(t, y, m, t0, sc, wa, wb, A, coef, bas)
+        if k2 and ok2 and not self.lock[1]:
+            # a new heartbeat lock starts from the phasor of its own window (the trend and the breathing: the
+            # long window's)
+            c0, c1, c2, ca, cb = coef[0], coef[1], coef[2], coef[3], coef[4]
+            lsq_fit(t2, y2, m2, t02, sc2, wa, wb, A, coef, bas)
+            jb = 5 if ok1 else 3
+            hb_a, hb_b = coef[jb], coef[jb + 1]
+            coef[0], coef[1], coef[2], coef[3], coef[4] = c0, c1, c2, ca, cb
+            coef[jb], coef[jb + 1] = hb_a, hb_b
         t_ref = (self.t_ref_ns - self.t_first_ns) * 1e-9
         if (ok1 and not self.lock[0]) or (ok2 and not self.lock[1]):
             # a new lock: drift from the joint fit's trend at t_ref (what the oscillators do not explain)
@@ -815,6 +900,8 @@ class MotionEstimator:
         jump = False
         prev = self._nsnap - 1 if self._nsnap else None
         verdict = self._frame_verdict(off, t_acq_ns)
+        self._cc[0], self._cc[1] = 0.0, self.r_frame  # a new frame, a new common error
+        self._pxc[:] = 0.0
         for s in range(ns):
             o = off[s]
             if verdict == "outlier" or not math.isfinite(o):

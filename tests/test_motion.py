@@ -155,6 +155,61 @@ def test_a_noisy_eye_is_not_an_uncertain_model():
     assert max(sigmas) < 18e-6, max(sigmas)
 
 
+def _frames(sig, seconds, frame_sd, overrides=(), seed=0):
+    """Frames whose five slices share one error (SD ``frame_sd``, white from frame to frame) plus 0.5 um each;
+    after 12 s: the RMS error of the prediction 0.1-0.22 s ahead (m) and the heartbeat locks lost."""
+    cfg = load_config(overrides=list(overrides))
+    me = MotionEstimator(cfg, cfg.scan_geometry())
+    rec = empty_estimate()
+    rng = np.random.default_rng(seed)
+    errs, locks = [], []
+    for n in range(int(seconds / T)):
+        t_acq = int((n + 0.5) * T * 1e9)
+        c = rng.normal(0, frame_sd)
+        me.ingest(np.array([sig((t_acq + (s - 2) * T / 5 * 1e9) * 1e-9) + c + rng.normal(0, 0.5e-6) for s in range(5)]),
+                  t_acq, rec)
+        if n * T > 12.0:
+            locks.append(bool(int(rec["mo_flags"]) & MO_LOCK2))
+            for u in (0.0, 0.04, 0.08, 0.115):
+                t = t_acq * 1e-9 + 0.107 + u
+                errs.append(sig(t) - predict(*_model(rec), t - rec["mo_t_ref_ns"] * 1e-9))
+    lk = np.array(locks)
+    return rms(errs), int(np.sum(lk[:-1] & ~lk[1:]))
+
+
+OLD_MODEL = ("motion.frame_noise_um=0", "motion.heartbeat_periods=0")  # the estimator before both (2026-12-17)
+NEW_MODEL = ("motion.frame_noise_um=3", "motion.frame_model=state", "motion.heartbeat_periods=5")
+
+
+def test_a_frame_common_error_is_not_followed():
+    """Each frame's five slices off by one shared 4 um error: counted as five independent measurements, the
+    filter follows it (5.3 um RMS 0.1-0.22 s ahead); with the frame's error in the filter it does not (2.9)."""
+    sig = lambda t: 50e-6 * math.sin(2 * math.pi * 0.27 * t) + 10e-6 * math.sin(2 * math.pi * 1.2 * t + 1.0)  # noqa: E731
+    new, _ = _frames(sig, 45.0, 4e-6, NEW_MODEL)
+    old, _ = _frames(sig, 45.0, 4e-6, OLD_MODEL)
+    assert new < 3.6e-6 and new < 0.75 * old, (new, old)
+    # inflating each slice's noise instead (a frame counts once) helps less: the slices' differences, which the
+    # frame's error does not touch, then count for little
+    infl, _ = _frames(sig, 45.0, 4e-6, NEW_MODEL + ("motion.frame_model=inflate",))
+    assert new < infl, (new, infl)
+    quiet, _ = _frames(sig, 45.0, 0.3e-6, NEW_MODEL)  # a clean eye loses nothing by the model
+    assert quiet < 1.2e-6, quiet
+
+
+def test_a_wandering_heartbeat_keeps_its_lock():
+    """A heartbeat whose frequency swings 8 % over 12 s: fitted over the breathing's window (~10 s) its phase
+    is lost, the lock flips (6 losses in 33 s) and the prediction errs by 9.7 um; over its own last five periods
+    it is followed."""
+    from retinject.drivers.sim.eye_motion import EyeMotion, MotionParams
+
+    m = EyeMotion(MotionParams(breathing_amp_m=50e-6, breathing_hz=0.25, heartbeat_amp_m=12e-6, heartbeat_hz=1.4,
+                               freq_var=0.08, amp_var=0.2, var_period_s=12.0, seed=3))
+    err, lost = _frames(m.z, 45.0, 0.5e-6, NEW_MODEL)
+    err_old, lost_old = _frames(m.z, 45.0, 0.5e-6, OLD_MODEL)
+    assert lost == 0 and err < 6e-6, (err, lost)
+    assert lost_old >= 2 and err < 0.6 * err_old, (err_old, lost_old)
+
+
 def test_untrackable_frequency_is_left_alone():
     # 6 Hz: beyond the heartbeat band and above the frame rate's Nyquist limit: no oscillator locks, gains 0,
     # and the prediction leaves the motion alone (ratio ~1: not amplified)

@@ -23,6 +23,25 @@ from pathlib import Path
 HELP = "the paper's protocols, the motion sweep, the fault suite and randomized fault campaigns: accuracy|targeting|motion|faults|chaos"
 
 
+def _seeds(s: str) -> list[int]:
+    """Seeds as a comma list of integers and ``A-B`` ranges (inclusive): ``0-99``, ``6,64,78-80``."""
+    out = []
+    for part in (x.strip() for x in s.split(",")):
+        if not part:
+            continue
+        a, sep, b = part.partition("-")
+        try:
+            lo, hi = (int(a), int(b)) if sep else (int(a), int(a))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r}: a seed (integer) or a range A-B") from None
+        if hi < lo or hi - lo > 100000:
+            raise argparse.ArgumentTypeError(f"{part!r}: a range A-B with A <= B")
+        out += range(lo, hi + 1)
+    if not out:
+        raise argparse.ArgumentTypeError(f"{s!r}: no seed")
+    return out
+
+
 def _csv(kind, lo=None, hi=None):
     """A comma list of ``kind``: at least one item, numbers finite and within [lo, hi] (``--p ,`` and ``--p nan``
     are usage errors)."""
@@ -108,8 +127,8 @@ def add_arguments(p) -> None:
 
     m = sub.add_parser("motion", help="motion compensation: residual / disturbance over frequency (--sweep)")
     m.add_argument("--sweep", action="store_true", help="sinusoidal eye motion over --freqs x --amps, closed loop in lockstep")
-    m.add_argument("--trace", type=_csv(int), default=None, metavar="SEEDS",
-                   help="per eye (comma list of seeds): the motion estimator's input and errors against the truth, "
+    m.add_argument("--trace", type=_seeds, default=None, metavar="SEEDS",
+                   help="per eye (seeds: a comma list, A-B ranges): the motion estimator's input and errors against the truth, "
                         "recorded to --out (retinject.experiments.motion_trace)")
     m.add_argument("--replay", nargs="+", default=None, metavar="TRACE",
                    help="rerun only the estimator (with --set) on recorded traces (trace-*.npz files or their directory)")
@@ -474,12 +493,16 @@ def _motion_trace(args) -> int:
             raise UserError(f"--p {args.p} / --vmax {args.vmax}: p within 0.05..0.95, v_max within 0.01..1 mm/s")
         out = Path(args.out or "runs/experiment-motion-trace")
         out.mkdir(parents=True, exist_ok=True)
-        for seed in args.trace:
-            rec, res = mt.trace_eye(seed, args.ablation, args.p, args.vmax, overrides)
+        if not 1 <= args.workers <= 64:
+            raise UserError(f"--workers {args.workers}: use 1..64")
+        for seed, rec, o in mt.trace_eyes(args.trace, args.ablation, args.p, args.vmax, overrides, args.workers):
             mt.save(rec, out / f"trace-{seed}.npz")
-            a, o = mt.analyse(rec), mt.outcome(res)
+            a = mt.analyse(rec)
             print(mt.row_text(seed, a, o), flush=True)
             rows.append({"seed": seed, "trace": str(out / f"trace-{seed}.npz"), **a, "outcome": o})
+        rows.sort(key=lambda r: r["seed"])
+        summ_o = {"success": sum(r["outcome"]["success"] for r in rows), "eyes": len(rows)}
+        print(f"success {summ_o['success']}/{summ_o['eyes']}", flush=True)
     else:
         files = []
         for p in args.replay:
@@ -496,8 +519,10 @@ def _motion_trace(args) -> int:
             a, r = mt.analyse(rec), mt.analyse(rec, live)
             print(mt.row_text(f.stem.removeprefix("trace-"), a, r=r), flush=True)
             rows.append({"trace": str(f), **a, "replayed": r})
+    summ = mt.summary(rows)
+    print(" ".join(f"{k} {v}" for k, v in summ.items()))
     if args.json:
-        print(mt.dumps({"rows": rows}))
+        print(mt.dumps({"rows": rows, "summary": summ}))
     return 0
 
 

@@ -116,6 +116,13 @@ def analyse(rec: dict, live: np.ndarray | None = None) -> dict:
             a -= np.nanmedian(a)
     out["model_1f"] = _stats(own_a)
     out["controller_1f"] = _stats(ctl_a)
+    # locks lost after START (an oscillator leaving the model mid-insertion: a transient each time)
+    from retinject.vocab.estimate import MO_LOCK1, MO_LOCK2
+
+    fl = np.nan_to_num(live[:, LIVE_FIELDS.index("mo_flags")]).astype(np.int64)
+    for name, bit in (("lock1_losses", MO_LOCK1), ("lock2_losses", MO_LOCK2)):
+        on = (fl & bit) > 0
+        out[name] = int(np.sum(on[:-1] & ~on[1:] & started[1:])) if len(on) > 1 else 0
     return out
 
 
@@ -170,6 +177,28 @@ def trace_eye(seed: int, ablation: str = "motion_random_mc", p: float = 0.6, vma
     return rec, res
 
 
+def _trace_job(job: tuple) -> tuple:
+    seed, ablation, p, vmax, overrides = job
+    rec, res = trace_eye(seed, ablation, p, vmax, overrides)
+    return seed, rec, outcome(res)
+
+
+def trace_eyes(seeds, ablation: str = "motion_random_mc", p: float = 0.6, vmax: float = 0.3,
+               overrides: dict | None = None, workers: int = 1):
+    """``trace_eye`` of each seed, in ``workers`` processes: yields (seed, recording, outcome) as they end."""
+    jobs = [(int(s), ablation, float(p), float(vmax), dict(overrides or {})) for s in seeds]
+    if workers <= 1 or len(jobs) <= 1:
+        for j in jobs:
+            yield _trace_job(j)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as ex:
+        for fut in as_completed([ex.submit(_trace_job, j) for j in jobs]):
+            yield fut.result()
+
+
 def outcome(res: dict) -> dict:
     """The trial's verdict in a few fields (um)."""
     return {"success": bool(res.get("success")), "final_error_um": res.get("final_error_um"),
@@ -202,14 +231,32 @@ def row_text(seed, a: dict, o: dict | None = None, r: dict | None = None) -> str
     s = (f"eye {seed}: meas SD {f(a['meas_sd_um'])} (frame-common {f(a['frame_common_sd_um'])}, lag-1 "
          f"{f(a['frame_lag1'])}, within {f(a['within_frame_sd_um'])}), wrong frames {a['wrong_frames']}/{a['frames']}; "
          f"1 frame ahead: model {f(a['model_1f']['rms_um'])} RMS / p95 {f(a['model_1f']['p95_um'])}, controller "
-         f"{f(a['controller_1f']['rms_um'])} / {f(a['controller_1f']['p95_um'])}")
+         f"{f(a['controller_1f']['rms_um'])} / {f(a['controller_1f']['p95_um'])}, locks lost {a['lock1_losses']}+"
+         f"{a['lock2_losses']}")
     if r is not None:
         s += f"; replayed: model {f(r['model_1f']['rms_um'])} / {f(r['model_1f']['p95_um'])}, controller " \
-             f"{f(r['controller_1f']['rms_um'])} / {f(r['controller_1f']['p95_um'])}"
+             f"{f(r['controller_1f']['rms_um'])} / {f(r['controller_1f']['p95_um'])}, locks lost " \
+             f"{r['lock1_losses']}+{r['lock2_losses']}"
     if o is not None:
         s += (f"; {'success' if o['success'] else 'FAILED'} {f(o['final_error_um'])} um, ended {o['final'][0]} "
               f"({o['final'][1]}), hold RMS {f(o['hold_rms_um'])}, injection RMS {f(o['inject_rms_um'])}")
     return s
+
+
+def summary(rows: list[dict]) -> dict:
+    """Over eyes: the mean and worst of the one-frame errors (um) and the locks lost, recorded and replayed."""
+    out = {"eyes": len(rows)}
+    for tag, key in (("recorded", None), ("replayed", "replayed")):
+        rs = [r if key is None else r.get(key) for r in rows]
+        rs = [r for r in rs if r]
+        if not rs:
+            continue
+        for part in ("model_1f", "controller_1f"):
+            v = np.array([r[part]["rms_um"] for r in rs if r[part]["rms_um"] is not None], float)
+            out[f"{tag}_{part}_rms_mean_um"] = round(float(v.mean()), 2) if v.size else None
+            out[f"{tag}_{part}_rms_worst_um"] = round(float(v.max()), 2) if v.size else None
+        out[f"{tag}_locks_lost"] = [int(sum(r["lock1_losses"] for r in rs)), int(sum(r["lock2_losses"] for r in rs))]
+    return out
 
 
 def dumps(obj) -> str:
