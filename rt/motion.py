@@ -634,6 +634,10 @@ class MotionEstimator:
         if jump:  # into the drift at once
             self.P[0, 0] += inn * inn
             self.jumps += 1
+            # the frequency acquisition fits sinusoids and a smooth trend: the samples before the step are moved
+            # by it, so that the history holds the motion without the step (a 60 um step inside the
+            # heartbeat's few-second window once fitted as a 10 um heartbeat)
+            self._hy += inn
             S = kf_hph(H, self.P) + r
             status = "jump"
         elif self.n_upd > 0 and abs(inn) > thr:

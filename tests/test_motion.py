@@ -87,14 +87,19 @@ def test_coasting_uncertainty_grows_on_dropped_frames():
     assert abs(p - sig(19.0)) < 8e-6
 
 
-def test_outlier_rejected_and_jump_absorbed():
-    jump = lambda t: 30e-6 if t > 12.0 else 0.0  # noqa: E731
+@pytest.mark.parametrize("jump_um", [30.0, 60.0])
+def test_outlier_rejected_and_jump_absorbed(jump_um):
+    """One wrong slice is rejected; a step of the eye is absorbed. 60 um lies far beyond the gate (6 sigma of a
+    slice's noise, its own 2 um and the frame's 4 um: ~27 um), so two frames confirm it as a jump and the drift
+    takes it at once; 30 um lies at the gate, and the filter may take it either way."""
+    jump = lambda t: jump_um * 1e-6 if t > 12.0 else 0.0  # noqa: E731
     outl = lambda t: 60e-6 if abs(t - 8.0) < 0.012 else 0.0  # noqa: E731 (one slice)
     sig = lambda t: 30e-6 * math.sin(2 * math.pi * 0.3 * t) + jump(t) + outl(t)  # noqa: E731
     me, rec, err, s = feed(sig, 16.0, overrides=["motion.warmup_s=4"])
-    assert me.jumps >= 1
+    if jump_um > 50.0:
+        assert me.jumps >= 1
     t = rec["mo_t_ref_ns"] * 1e-9
-    assert abs(predict(*_model(rec), 0.0) - (30e-6 * math.sin(2 * math.pi * 0.3 * t) + 30e-6)) < 4e-6
+    assert abs(predict(*_model(rec), 0.0) - (30e-6 * math.sin(2 * math.pi * 0.3 * t) + jump_um * 1e-6)) < 4e-6
 
 
 def _sigma_after(rec, dt=0.17):
@@ -136,8 +141,8 @@ def test_a_noisy_eye_is_not_an_uncertain_model():
     """Frames whose five slices share an error of 10 um RMS, white from frame to frame (a random appearance that
     segments badly): the one-frame error is mostly that noise, which the next frame brings again, so the
     coasting uncertainty over the control's horizon stays below ``safety.max_motion_sigma_um`` (20 um; counted
-    as the model's own error it reached 26 um). (The prediction itself follows that noise: ~15 um RMS 0.17 s
-    ahead here, with the configured 2 um slice noise; a model of the frame-common error is not built yet.)"""
+    as the model's own error it reached 26 um). (How well the prediction ignores that noise:
+    ``test_a_frame_common_error_is_not_followed``.)"""
     sig = lambda t: 50e-6 * math.sin(2 * math.pi * 0.27 * t) + 10e-6 * math.sin(2 * math.pi * 1.2 * t + 1.0)  # noqa: E731
     cfg = load_config()
     me = MotionEstimator(cfg, cfg.scan_geometry())
