@@ -29,7 +29,7 @@ against 0.7 um within a frame). The updates take the slices one after the other 
 count the frame's part five times: a frame brings the information of one measurement of it, not five. The gate works on whole frames (the five slices of a B5-scan share its appearance and
 its segmentation, so a wrong frame is wrong in most of them): a frame whose slices lie mostly beyond the gate
 is an outlier and rejected whole; two such frames in a row, consistent, are an abrupt eye jump, absorbed into
-the drift at once; a single slice beyond the gate in a frame that agrees is rejected alone.
+the drift at once (and the acquisition's history moved by it, so that no fit sees the step); a single slice beyond the gate in a frame that agrees is rejected alone.
 
 Never amplify: every oscillator carries a gain ``g_k`` in [0, 1], the least-squares gain of its prediction
 ``p_k`` (made two frames earlier, i.e. across more than the control's horizon) against what the measurements
