@@ -88,14 +88,15 @@ def test_coasting_uncertainty_grows_on_dropped_frames():
 
 
 @pytest.mark.parametrize("jump_um", [30.0, 60.0])
-def test_outlier_rejected_and_jump_absorbed(jump_um):
+@pytest.mark.parametrize("model", ["default", "frame_noise"])
+def test_outlier_rejected_and_jump_absorbed(jump_um, model):
     """One wrong slice is rejected; a step of the eye is absorbed. 60 um lies far beyond the gate (6 sigma of a
-    slice's noise, its own 2 um and the frame's 4 um: ~27 um), so two frames confirm it as a jump and the drift
-    takes it at once; 30 um lies at the gate, and the filter may take it either way."""
+    slice's noise: 12 um with its own 2 um, ~27 um with a frame's 4 um too), so two frames confirm it as a jump
+    and the drift takes it at once; 30 um may lie at the gate, and the filter may take it either way."""
     jump = lambda t: jump_um * 1e-6 if t > 12.0 else 0.0  # noqa: E731
     outl = lambda t: 60e-6 if abs(t - 8.0) < 0.012 else 0.0  # noqa: E731 (one slice)
     sig = lambda t: 30e-6 * math.sin(2 * math.pi * 0.3 * t) + jump(t) + outl(t)  # noqa: E731
-    me, rec, err, s = feed(sig, 16.0, overrides=["motion.warmup_s=4"])
+    me, rec, err, s = feed(sig, 16.0, overrides=["motion.warmup_s=4"] + (list(NEW_MODEL) if model != "default" else []))
     if jump_um > 50.0:
         assert me.jumps >= 1
     t = rec["mo_t_ref_ns"] * 1e-9
