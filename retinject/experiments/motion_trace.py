@@ -117,12 +117,14 @@ def analyse(rec: dict, live: np.ndarray | None = None) -> dict:
     out["model_1f"] = _stats(own_a)
     out["controller_1f"] = _stats(ctl_a)
     # locks lost after START (an oscillator leaving the model mid-insertion: a transient each time)
-    from retinject.vocab.estimate import MO_LOCK1, MO_LOCK2
+    from retinject.vocab.estimate import MO_LOCK1, MO_LOCK2, MO_READY
 
     fl = np.nan_to_num(live[:, LIVE_FIELDS.index("mo_flags")]).astype(np.int64)
     for name, bit in (("lock1_losses", MO_LOCK1), ("lock2_losses", MO_LOCK2)):
         on = (fl & bit) > 0
         out[name] = int(np.sum(on[:-1] & ~on[1:] & started[1:])) if len(on) > 1 else 0
+    ready = np.nonzero((fl & MO_READY) > 0)[0]  # when the model first let START go (s from the first frame)
+    out["t_ready_s"] = round(float(rec["t_acq_ns"][ready[0]] - rec["t_acq_ns"][0]) * 1e-9, 2) if ready.size else None
     return out
 
 
@@ -256,6 +258,9 @@ def summary(rows: list[dict]) -> dict:
             out[f"{tag}_{part}_rms_mean_um"] = round(float(v.mean()), 2) if v.size else None
             out[f"{tag}_{part}_rms_worst_um"] = round(float(v.max()), 2) if v.size else None
         out[f"{tag}_locks_lost"] = [int(sum(r["lock1_losses"] for r in rs)), int(sum(r["lock2_losses"] for r in rs))]
+        tr = [r.get("t_ready_s") for r in rs]
+        out[f"{tag}_never_ready"] = sum(t is None for t in tr)
+        out[f"{tag}_ready_worst_s"] = max((t for t in tr if t is not None), default=None)
     return out
 
 
