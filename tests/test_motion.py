@@ -183,8 +183,8 @@ def _frames(sig, seconds, frame_sd, overrides=(), seed=0):
     return rms(errs), int(np.sum(lk[:-1] & ~lk[1:]))
 
 
-OLD_MODEL = ("motion.frame_noise_um=0", "motion.heartbeat_periods=0")  # the estimator before both (2026-12-17)
-NEW_MODEL = ("motion.frame_noise_um=3", "motion.frame_model=state", "motion.heartbeat_periods=5")
+OLD_MODEL = ("motion.frame_noise_um=0", "motion.heartbeat_periods=0", "motion.drift_q_um2_s3=0.3")  # before (2026-12-17)
+NEW_MODEL = ("motion.frame_noise_um=3", "motion.frame_model=state", "motion.heartbeat_periods=5", "motion.drift_q_um2_s3=3")
 
 
 def test_a_frame_common_error_is_not_followed():

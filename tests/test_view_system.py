@@ -290,9 +290,9 @@ def _canvas_lit(drv, cid: str) -> int:
 def _page_sees_frames_and_plot(drv) -> None:
     _js_until(drv, "rj.connected && rj.frames >= 2 && rj.estimates >= 2 && rj.statuses >= 2", 60, "first frames")
     f0, e0 = drv.execute_script("return [rj.frames, rj.estimates];")
-    time.sleep(2.0)
-    f1, e1 = drv.execute_script("return [rj.frames, rj.estimates];")
-    assert f1 > f0 and e1 > e0, "B-scan / plot not updating"
+    # updating: a new frame and a new estimate (at 9 Hz when the machine has time; the view's publisher runs at
+    # nice 19 and, with every core busy, delivers a frame every few seconds: it drops data, as it should)
+    _js_until(drv, f"rj.frames > {int(f0)} && rj.estimates > {int(e0)}", 30, "B-scan / plot updating")
     assert _canvas_lit(drv, "bscan") > 500 and _canvas_lit(drv, "plot") > 50
 
 
