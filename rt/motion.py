@@ -24,9 +24,13 @@ several times longer, loses its phase); a peak locks its oscillator only when in
 ``motion.min_amplitude_um`` and ``motion.min_snr`` times what the fit leaves, with one period in the window; a
 new lock starts from the fitted phasor; a lock survives two failed acquisitions. The measurement noise of a
 slice is its own (``motion.meas_noise_um``) plus the frame's (``motion.frame_noise_um``): one appearance and one
-segmentation shift all five slices of a B5-scan alike (measured: 2-5 um per frame, white from frame to frame,
-against 0.7 um within a frame). The updates take the slices one after the other as if independent and so
-count the frame's part five times: a frame brings the information of one measurement of it, not five. The gate works on whole frames (the five slices of a B5-scan share its appearance and
+segmentation shift all five slices of a B5-scan alike (100 recorded eyes of the randomized cell: 3.8 um per
+frame, median, white from frame to frame, against 0.8 um within a frame). With ``motion.frame_model =
+"state"`` the frame's error ``c`` is a state of the filter for the length of the frame (prior variance
+``frame_noise^2``, reset at each frame, marginalised after it: ``kf_common_update``), so a frame counts as one
+measurement of the eye's level while the slices' differences keep their own precision; ``"inflate"`` instead
+raises each slice's noise by ``ns x frame_noise^2`` (a frame counts once; the differences count for little).
+The gate judges a slice against both noises. The gate works on whole frames (the five slices of a B5-scan share its appearance and
 its segmentation, so a wrong frame is wrong in most of them): a frame whose slices lie mostly beyond the gate
 is an outlier and rejected whole; two such frames in a row, consistent, are an abrupt eye jump, absorbed into
 the drift at once (and the acquisition's history moved by it, so that no fit sees the step); a single slice beyond the gate in a frame that agrees is rejected alone.
@@ -459,9 +463,9 @@ class MotionEstimator:
         self.tol_rows = float(mc.tolerance_rows)
         self.min_pts = int(mc.min_columns)
         # a slice's error is its own (meas_noise) plus the frame's (frame_noise), which all ns slices of the frame
-        # share: the gate judges a slice against both; the updates, one slice after the other as if
-        # independent, count the frame's part ns times, so that a frame brings the information of one
-        # measurement of it (not ns)
+        # share: the gate judges a slice against both; the updates carry the frame's part as a state ("state")
+        # or count it ns times in each slice's noise ("inflate"), so that a frame brings the information of one
+        # measurement of the eye's level (not ns)
         self.r_gate = float(mc.meas_noise) ** 2 + float(mc.frame_noise) ** 2
         self.r_frame = float(mc.frame_noise) ** 2
         self.frame_state = str(mc.frame_model) == "state" and self.r_frame > 0.0
