@@ -501,8 +501,7 @@ def _motion_trace(args) -> int:
             print(mt.row_text(seed, a, o), flush=True)
             rows.append({"seed": seed, "trace": str(out / f"trace-{seed}.npz"), **a, "outcome": o})
         rows.sort(key=lambda r: r["seed"])
-        summ_o = {"success": sum(r["outcome"]["success"] for r in rows), "eyes": len(rows)}
-        print(f"success {summ_o['success']}/{summ_o['eyes']}", flush=True)
+        print(f"success {sum(r['outcome']['success'] for r in rows)}/{len(rows)}", flush=True)
     else:
         files = []
         for p in args.replay:

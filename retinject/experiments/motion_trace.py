@@ -89,7 +89,7 @@ def analyse(rec: dict, live: np.ndarray | None = None) -> dict:
     err = off - truth
     c = np.nanmedian(err, axis=0)  # per slice: its reference's own offset
     e = err - c[None, :]
-    fm = np.nanmean(np.where(np.isfinite(e), e, np.nan), axis=1) if e.size else np.zeros(0)
+    fm = np.nanmean(e, axis=1) if e.size else np.zeros(0)  # each frame's common error
     ok = np.isfinite(fm)
     fsd = float(np.std(fm[ok])) if ok.sum() > 2 else math.nan
     lag1 = float(np.corrcoef(fm[ok][:-1], fm[ok][1:])[0, 1]) if ok.sum() > 3 else math.nan
