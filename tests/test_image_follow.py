@@ -46,3 +46,26 @@ def test_the_check_is_silent_on_normal_insertions():
         res, _ = _trial([], seed=seed)
         assert res["final_state"] in ("INJECTED", "DONE"), res["transitions"]
         assert res["success"], (seed, res["final_error_um"])
+
+
+def test_single_wrong_tips_stop_nothing(monkeypatch):
+    """One wrong tip (100 um off, either way) every third frame while the robot advances: the check judges the
+    median of three estimates, so none of them stops the insertion (the reference of a frame-to-frame check
+    taken at a wrong tip stopped good insertions with randomized appearance, seeds 78 and 92)."""
+    from retinject.experiments import lockstep as L
+
+    orig = L.PerceptionEstimates._perceive
+    n = {"k": 0}
+
+    def perceive(self, fr, t_done_ns, t_start, layers=None):
+        orig(self, fr, t_done_ns, t_start, layers)
+        n["k"] += 1
+        k = n["k"] - 3  # APPROACH at 0.17 s, INSERT from 1.5 s to HOLD at 3.4 s (115 ms frames)
+        if 0 <= k < 27 and k % 3 == 0:
+            r = self.pending[-1][1]
+            r["tip_z_m"] = float(r["tip_z_m"]) + (100e-6 if k % 6 else -100e-6)
+
+    monkeypatch.setattr(L.PerceptionEstimates, "_perceive", perceive)
+    res, _ = _trial([], seed=0)
+    assert res["final_reason"] != "IMAGE_NOT_FOLLOWING", res["transitions"]
+    assert res["final_state"] in ("INJECTED", "DONE"), res["transitions"]

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import math
 import struct
+from array import array
 
 from retinject.vocab.estimate import (ESTIMATE_DTYPE, F_BAD_INPUT, F_LAYERS_FOUND, F_NEEDLE_FOUND, MO_READY, MO_VALID,
                                       target_layer_z)
@@ -93,6 +94,9 @@ RESET_CLEARANCE_M = 50e-6
 HOME_TOL_M = 5e-6
 
 _NAN = float("nan")
+#: the image-follow check's history: the last this many estimates taken (~7 s at 9 Hz); a reference further
+#: back is not looked for (in HOLD the robot barely moves; a 100 um step takes 0.5 s in APPROACH)
+FOLLOW_HISTORY = 64
 _EI = {n: i for i, n in enumerate(ESTIMATE_DTYPE.names)}
 _EST_STRUCT = record_struct(ESTIMATE_DTYPE)
 _FB_STRUCT = record_struct(FEEDBACK_DTYPE)
@@ -194,6 +198,8 @@ class Controller:
         self.pump_start_timeout_ns = int(2.0 * c.pump_timeout_s * 1e9 + 0.5e9)
         n = int(math.ceil((sf.max_estimate_age_frames + 2.0) * fp * self.rate_hz)) + 16
         self.ring = FeedbackRing(n)
+        self.f_hr = array("d", bytes(8 * FOLLOW_HISTORY))  # the image-follow check's ring (_forget_insertion;
+        self.f_hm = array("d", bytes(8 * FOLLOW_HISTORY))  # raw doubles: storing one keeps no object alive)
         self.smoother = VelocitySmoother(self.dt, float(sf.v_limit_m_s), self.a_max, self.j_max)
         self.sup = Supervisor()
         self.motion = MotionSupervisor(float(c.max_motion_error_m), float(c.motion_lag_s))
@@ -251,8 +257,13 @@ class Controller:
         self.invalid_reason = int(Reason.ESTIMATE_INVALID)
         self.eye_jump = False
         self.image_stuck = False  # the tip in the images did not follow the robot (IMAGE_NOT_FOLLOWING)
-        self.f_ok = False  # a reference estimate for that check: its tip, travel and Z at its acquisition (m)
-        self.f_tip = self.f_s = self.f_z = 0.0
+        # that check's inputs (m): the tip's offset against the robot (tip - travel x sin(angle) - Z, at
+        # acquisition) of the last three estimates taken; per estimate since, the robot's axial position and the
+        # median of those offsets (a ring of FOLLOW_HISTORY, newest at f_k - 1)
+        self.f_o0 = self.f_o1 = self.f_o2 = 0.0
+        self.f_n = 0  # offsets held (up to 3)
+        self.f_k = 0
+        self.f_len = 0
         self.contacted = False
         self.s_contact = 0.0
         self.s_start = 0.0
@@ -392,24 +403,40 @@ class Controller:
 
     def _follow_check(self, tip: float, s_acq: float, z_acq: float) -> None:
         """The tip in the images moves as the robot moves it (the needle is rigid and held by the robot; eye motion
-        and the tissue's deformation move the layers, not the tip). Each time the robot has moved the tip
-        ``image_follow`` (safety.image_follow_um) axially since the reference estimate (travel x sin(angle) + Z,
-        at the two acquisition times), the estimated tip must have moved at least half of that with it; else
-        ``image_stuck`` (IMAGE_NOT_FOLLOWING in an image-guided state): a frozen image stream, whose estimates
-        stay fresh and valid while the needle advances unseen. Then this estimate becomes the reference."""
-        if not self.f_ok:
-            self.f_tip, self.f_s, self.f_z, self.f_ok = tip, s_acq, z_acq, True
-            return
-        exp = (s_acq - self.f_s) * self.sin_a + (z_acq - self.f_z)
-        if exp < self.image_follow and exp > -self.image_follow:
-            return
-        # only the side where the image shows less motion than the robot made: the needle is then further on
-        # than the images say (a frozen stream, or a tip estimate lagging behind); one that runs ahead errs
-        # towards stopping early and is not this check's business
-        err = (tip - self.f_tip) - exp
-        if (exp > 0.0 and err < -0.5 * exp) or (exp < 0.0 and err > -0.5 * exp):
-            self.image_stuck = True
-        self.f_tip, self.f_s, self.f_z = tip, s_acq, z_acq
+        and the tissue's deformation move the layers, not the tip), so the tip's offset against the robot's axial
+        position (travel x sin(angle) + Z, at the acquisition) stays put. Against the newest estimate since which
+        the robot has moved the tip at least ``image_follow`` (safety.image_follow_um) axially, the offset must
+        not have fallen behind by more than half of that motion; else ``image_stuck`` (IMAGE_NOT_FOLLOWING in an
+        image-guided state): a frozen image stream, whose estimates stay fresh and valid while the needle advances
+        unseen. The offset judged is the median of the last three estimates', at both ends, so that one wrong tip
+        judges nothing (a tip 100-270 um off in one frame of a randomized appearance stopped good insertions)."""
+        r = s_acq * self.sin_a + z_acq
+        self.f_o0, self.f_o1, self.f_o2 = self.f_o1, self.f_o2, tip - r
+        if self.f_n < 3:
+            self.f_n += 1
+            if self.f_n < 3:
+                return
+        a, b, c = self.f_o0, self.f_o1, self.f_o2
+        med = max(min(a, b), min(max(a, b), c))
+        n = FOLLOW_HISTORY
+        k = self.f_k
+        for i in range(self.f_len):
+            k = k - 1 if k > 0 else n - 1
+            exp = r - self.f_hr[k]
+            if exp >= self.image_follow or exp <= -self.image_follow:
+                # only the side where the image shows less motion than the robot made: the needle is then
+                # further on than the images say (a frozen stream, or a tip estimate lagging behind); one that
+                # runs ahead errs towards stopping early and is not this check's business
+                err = med - self.f_hm[k]
+                if (exp > 0.0 and err < -0.5 * exp) or (exp < 0.0 and err > -0.5 * exp):
+                    self.image_stuck = True
+                break
+        k = self.f_k
+        self.f_hr[k] = r
+        self.f_hm[k] = med
+        self.f_k = k + 1 if k + 1 < n else 0
+        if self.f_len < n:
+            self.f_len += 1
 
     def _take_motion(self, t) -> None:
         """The motion model of a new estimate record (any record, valid for targeting or not)."""
