@@ -179,9 +179,13 @@ SCHEMA: dict[str, list[Key]] = {
         Key("v_limit_mm_s", float, 0.5, "absolute speed limit of any commanded motion", 0.01, 2.0, "mm/s", "v_limit", _MM),
         Key("max_overruns_per_s", int, 50, "overrun storm: stop when more control periods than this are missed in one second", 1, 1000),
         Key("max_eye_jump_um", float, 150.0, "stop when the retina moves more than this between two frames", 10.0, 2000.0, "um", "max_eye_jump", _UM),
-        Key("image_follow_um", float, 100.0, "each time the robot has moved the tip this far axially (travel x sin(angle) + Z) "
-            "between two estimates, the tip in the images must have moved at least half of that with it, else "
-            "IMAGE_NOT_FOLLOWING (a frozen image stream)", 20.0, 2000.0, "um", "image_follow", _UM),
+        Key("image_follow_um", float, 100.0, "once the robot has moved the tip this far axially (travel x sin(angle) + Z) "
+            "since an estimate, the tip in the images must have moved at least half of that with it (median of three "
+            "frames), else IMAGE_NOT_FOLLOWING (a frozen image stream)", 20.0, 2000.0, "um", "image_follow", _UM),
+        Key("max_tip_jump_um", float, 60.0, "an estimate whose tip, against the robot's axial position at its acquisition "
+            "(tip - travel x sin(angle) - Z: constant for a rigid needle), is further than this from the median of the "
+            "last three estimates taken is not taken (a tip the segmentation cut short or put on a wrong end); it ages "
+            "like a low-confidence one (ESTIMATE_STALE if it persists)", 10.0, 2000.0, "um", "max_tip_jump", _UM),
         Key("min_confidence", float, 0.3, "an estimate below this confidence counts as invalid", 0.0, 1.0),
         Key("min_tip_confidence", float, 0.2, "an estimate whose tip confidence is below this is not used: it is "
             "treated like a stale one (the last trusted estimate ages until ESTIMATE_STALE)", 0.0, 1.0),

@@ -111,7 +111,8 @@ def test_envelope_trusts_by_each_confidence():
 
 
 def test_depth_limit_stops_and_backs_off():
-    lp = loop()
+    # (the tip-jump gate off: it would not take a tip that jumps 460 um against the robot; next test)
+    lp = loop(**{"safety.max_tip_jump_um": 2000.0})
     lp.begin(30.0)
     lp.run_until(S.INSERT, 10.0)
     lp.estimates.tip_bias_m = 0.46e-3  # estimates now say the tip is 460 um deeper than it is
@@ -126,6 +127,26 @@ def test_depth_limit_stops_and_backs_off():
     assert lp.out["state"] == S.FAULT and saw_backoff
     backed = s0 - lp.fb["s_m"].item()
     assert backed == pytest.approx(lp.controller.backoff_dist, abs=15e-6)
+    lp.finish()
+    assert_jerk_limited(lp)
+
+
+def test_a_tip_that_jumps_against_the_robot_is_not_taken():
+    """The same 460 um jump with the gate on (safety.max_tip_jump_um 60): a rigid needle held by the robot cannot
+    jump, so the estimates are not taken; the one in use ages and the insertion stops (ESTIMATE_STALE) without
+    moving on the wrong tip."""
+    lp = loop()
+    lp.begin(30.0)
+    lp.run_until(S.INSERT, 10.0)
+    n0 = lp.controller.tip_jumps
+    lp.estimates.tip_bias_m = 0.46e-3
+    while lp.out["state"] in (S.INSERT, S.HOLD):
+        lp.cycle()
+    assert lp.out["state"] == S.STOPPING and lp.out["reason"] == R.ESTIMATE_STALE
+    assert lp.controller.tip_jumps - n0 >= 3
+    while lp.out["state"] == S.STOPPING:
+        lp.cycle()
+    assert lp.out["state"] == S.FAULT
     lp.finish()
     assert_jerk_limited(lp)
 

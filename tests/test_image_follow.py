@@ -60,7 +60,7 @@ def test_single_wrong_tips_stop_nothing(monkeypatch):
     def perceive(self, fr, t_done_ns, t_start, layers=None):
         orig(self, fr, t_done_ns, t_start, layers)
         n["k"] += 1
-        k = n["k"] - 3  # APPROACH at 0.17 s, INSERT from 1.5 s to HOLD at 3.4 s (115 ms frames)
+        k = n["k"] - 6  # APPROACH at 0.17 s, INSERT from 1.5 s to HOLD at 3.4 s (115 ms frames)
         if 0 <= k < 27 and k % 3 == 0:
             r = self.pending[-1][1]
             r["tip_z_m"] = float(r["tip_z_m"]) + (100e-6 if k % 6 else -100e-6)
@@ -69,3 +69,42 @@ def test_single_wrong_tips_stop_nothing(monkeypatch):
     res, _ = _trial([], seed=0)
     assert res["final_reason"] != "IMAGE_NOT_FOLLOWING", res["transitions"]
     assert res["final_state"] in ("INJECTED", "DONE"), res["transitions"]
+    # and none of them was steered by (safety.max_tip_jump_um 60: the tip against the robot)
+    assert res["tip_jumps"] == 9, res["tip_jumps"]
+    assert res["success"], res["final_error_um"]
+
+
+def _shift_tips_from(monkeypatch, state: str, shift_m: float):
+    """From the first frame acquired in ``state`` on, every tip estimate is ``shift_m`` off (+ deeper)."""
+    from retinject.experiments import lockstep as L
+    from retinject.vocab.states import State as S
+
+    orig = L.PerceptionEstimates._perceive
+    on = {"t": None}
+
+    def perceive(self, fr, t_done_ns, t_start, layers=None):
+        orig(self, fr, t_done_ns, t_start, layers)
+        if on["t"] is not None and fr.t_acq_ns >= on["t"]:
+            r = self.pending[-1][1]
+            r["tip_z_m"] = float(r["tip_z_m"]) + shift_m
+
+    monkeypatch.setattr(L.PerceptionEstimates, "_perceive", perceive)
+    orig_step = L.TrialRecorder.cycle
+
+    def cycle(self, loop, t_ns, st, gt, new):
+        if on["t"] is None and st == int(S[state]):
+            on["t"] = t_ns
+        orig_step(self, loop, t_ns, st, gt, new)
+
+    monkeypatch.setattr(L.TrialRecorder, "cycle", cycle)
+
+
+def test_a_tip_cut_short_for_good_in_hold_is_never_steered_by(monkeypatch):
+    """The tip cut short at the ILM in every frame from HOLD on (250 um shallower: the needle inside a saturated
+    retina is invisible): steering by it would drive the needle 250 um deeper. It is never taken, the estimate
+    in use ages, and the insertion stops (ESTIMATE_STALE) where it was."""
+    _shift_tips_from(monkeypatch, "HOLD", -250e-6)
+    res, _ = _trial([], seed=0)
+    assert res["final_reason"] == "ESTIMATE_STALE", res["transitions"]
+    assert res["tip_jumps"] >= 3
+    assert not res["rpe_breach"] and res["max_rel_depth"] < 0.75, res["max_rel_depth"]

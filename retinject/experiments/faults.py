@@ -84,7 +84,10 @@ MOTION_UNCERTAIN_MS = 20.0 ** 2 / (2 * 20.0) * 1e3 + FRAME_MS + 250.0
 
 #: a frozen image in APPROACH: the robot moves the tip safety.image_follow_um (100 um) axially at control.v_max
 #: (0.3 mm/s along a 45 degree axis: 0.21 mm/s, 471 ms), then the next estimate acquired after that is published
-#: (up to a frame and a half + processing) and the reaction; the bound scales with the frame period (2 frames)
+#: (up to a frame and a half + processing) and the reaction; the bound scales with the frame period (2 frames).
+#: The check judges the median of three estimates against the newest one 100 um of travel back, so it fires
+#: once that median lags by half of 100-124 um: 62 um (295 ms) + the median's frame + a frame's quantisation,
+#: inside the same bound
 IMAGE_FOLLOW_MS = 100.0 / (0.3 * math.sin(math.radians(45.0))) + 2 * FRAME_MS + 250.0
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in [

@@ -585,6 +585,7 @@ class TrialRecorder(Observer):
             "t_inject_s": None if math.isnan(self.t_inj0) else self.t_inj0,
             "sim_s": loop.clock.now_ns() * 1e-9,
             "transitions": self.transitions,
+            "tip_jumps": int(loop.controller.tip_jumps),  # estimates not taken: tip against the robot
         }
         # ILM tracking residual: change of the needle-to-ILM axial distance not caused by insertion (about its mean
         # over the phase), and the motion predictor's error (control rate, about its mean; one frame ahead)

@@ -188,6 +188,7 @@ class Controller:
         self.backoff_dist = float(c.backoff_m)
         self.max_eye_jump = float(c.max_eye_jump_m)
         self.image_follow = float(c.image_follow_m)
+        self.max_tip_jump = float(c.max_tip_jump_m)
         self.sin_a = math.sin(math.radians(c.insertion_angle_deg))
         fp = c.frame_period_ns * 1e-9
         self.frame_period_s = fp
@@ -226,6 +227,7 @@ class Controller:
         self._forget_insertion()
         self.refused_count = 0
         self.clamp_count = 0
+        self.tip_jumps = 0  # estimates not taken: the tip jumped against the robot (safety.max_tip_jump_um)
         self.ruckig_errors = 0
         self.last_refused = 0
         self.refusal = 0  # retinject.vocab.states.Refusal of the last refused command (why), 0 after an accepted one
@@ -356,8 +358,17 @@ class Controller:
             # ages (ESTIMATE_STALE after safety.max_estimate_age_frames), not counted as invalid
             return False
         else:
-            self.invalid_count = 0
             s_acq, z_acq, _ = self.ring.interp(tacq)
+            if self.f_n >= 3 and s_acq == s_acq and z_acq == z_acq:
+                # the tip against the robot: a rigid needle's offset stays put, so one far from the last three
+                # taken is the segmentation's error (a tip cut short at the ILM in a saturated frame: 270 um), not
+                # the needle's; not taken, it ages like an untrusted estimate (ESTIMATE_STALE if it persists)
+                a, b, c3 = self.f_o0, self.f_o1, self.f_o2
+                d = tip - s_acq * self.sin_a - z_acq - max(min(a, b), min(max(a, b), c3))
+                if d > self.max_tip_jump or d < -self.max_tip_jump:
+                    self.tip_jumps += 1
+                    return False
+            self.invalid_count = 0
             thick = rpe - ilm
             L = target_layer_z(ilm, thick, self.p)
             if self.compression and self.has_est:

@@ -71,6 +71,7 @@ class ControllerParams:
     backoff_m: float = 100e-6
     max_eye_jump_m: float = 150e-6
     image_follow_m: float = 100e-6
+    max_tip_jump_m: float = 60e-6
     max_motion_error_m: float = 30e-6
     motion_lag_s: float = 0.1
     insertion_angle_deg: float = 45.0
@@ -101,7 +102,7 @@ class ControllerParams:
             auto_retract=bool(c.auto_retract), retract_m=float(c.retract), retract_speed_m_s=float(c.retract_speed),
             motion_compensation=bool(c.motion_compensation), mc_gain=float(c.mc_gain), mc_lead_s=float(cfg.motion.lead),
             min_confidence=float(sf.min_confidence), backoff_m=float(sf.backoff), max_eye_jump_m=float(sf.max_eye_jump),
-            image_follow_m=float(sf.image_follow),
+            image_follow_m=float(sf.image_follow), max_tip_jump_m=float(sf.max_tip_jump),
             max_motion_error_m=float(sf.max_motion_error), motion_lag_s=float(sf.motion_lag_ms) * 1e-3,
             insertion_angle_deg=float(cfg.robot.insertion_angle_deg), pump_volume_ul=float(pump.volume_ul),
             pump_rate_ul_min=float(pump.rate_ul_min), pump_timeout_s=float(pump.timeout_s),

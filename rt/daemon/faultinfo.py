@@ -35,7 +35,8 @@ _REASON_TEXT = {
     "WATCHDOG": "a process or the run exceeded its time",
     "BAD_FRAME": "B5-scans refused by perception (blank, saturated or a slice without signal)",
     "IMAGE_NOT_FOLLOWING": ("the needle tip in the B5-scans moved less than half as far as the robot moved it "
-                            "(judged every safety.image_follow_um of axial travel): a frozen or replayed image stream"),
+                            "(judged over the last safety.image_follow_um of axial travel, median of three frames): a frozen or "
+                            "replayed image stream"),
     "MOTION_UNCERTAIN": ("the retina motion prediction's standard deviation passed safety.max_motion_sigma_um "
                          "(no motion measurement for too long: the model coasted)"),
 }
