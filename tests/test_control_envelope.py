@@ -151,6 +151,27 @@ def test_a_tip_that_jumps_against_the_robot_is_not_taken():
     assert_jerk_limited(lp)
 
 
+def test_the_tip_reference_is_built_anew_at_rest_but_not_in_an_insertion():
+    """In IDLE (the robot at rest, no insertion) three estimates in a row that the gate refuses mean the reference
+    is what is wrong (built from wrong estimates, or the needle moved by hand): it is built anew from the next
+    ones, so the insertion can start; in an insertion they are never taken (test above)."""
+    lp = loop(**{"control.auto_start": False})
+    lp.begin(30.0)
+    for _ in range(500):  # 1 s in IDLE: estimates taken, the reference built
+        lp.cycle()
+    assert lp.out["state"] == S.IDLE and lp.controller.f_n == 3
+    lp.estimates.tip_bias_m = 0.2e-3  # from now on every tip is 200 um off (as if the needle had been moved)
+    n0 = lp.controller.tip_jumps
+    for _ in range(1000):
+        lp.cycle()
+    assert lp.out["state"] == S.IDLE
+    assert lp.controller.tip_jumps - n0 == 3  # three refused, then the reference was rebuilt from the next three
+    assert lp.controller.f_n == 3 and lp.controller.has_est
+    age = (lp.clock.now_ns() - lp.controller.e_tacq) * 1e-9
+    assert age < 0.5, age  # the estimate in use is fresh again: START is possible
+    lp.finish()
+
+
 def test_rpe_proximity_stops_and_backs_off():
     # min RPE distance 250 um: the p=0.6 layer (196 um above the RPE) cannot be reached
     lp = loop(**{"safety.min_rpe_distance_um": 250.0})

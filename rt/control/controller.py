@@ -85,7 +85,7 @@ from retinject.vocab.records import (
     record_struct,
 )
 from .smoothing import VelocitySmoother
-from .supervisor import Supervisor, command_allowed
+from .supervisor import IMAGE_GUIDED, Supervisor, command_allowed
 
 #: the needle counts as out of the tissue once its travel is this far (m, along the axis) behind the point
 #: where it crossed the ILM; RESET is refused before that
@@ -266,6 +266,7 @@ class Controller:
         self.f_n = 0  # offsets held (up to 3)
         self.f_k = 0
         self.f_len = 0
+        self.tip_jump_run = 0  # estimates not taken in a row by the tip-jump gate
         self.contacted = False
         self.s_contact = 0.0
         self.s_start = 0.0
@@ -367,7 +368,13 @@ class Controller:
                 d = tip - s_acq * self.sin_a - z_acq - max(min(a, b), min(max(a, b), c3))
                 if d > self.max_tip_jump or d < -self.max_tip_jump:
                     self.tip_jumps += 1
+                    self.tip_jump_run += 1
+                    if self.tip_jump_run >= 3 and self.sup.state not in IMAGE_GUIDED:
+                        # at rest, outside an insertion: the reference is what is wrong (taken from wrong
+                        # estimates, or the needle was moved by hand); build it anew from the next ones
+                        self.f_n = self.f_len = self.tip_jump_run = 0
                     return False
+            self.tip_jump_run = 0
             self.invalid_count = 0
             thick = rpe - ilm
             L = target_layer_z(ilm, thick, self.p)
