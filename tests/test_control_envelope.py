@@ -172,6 +172,23 @@ def test_the_tip_reference_is_built_anew_at_rest_but_not_in_an_insertion():
     lp.finish()
 
 
+def test_the_tip_reference_is_kept_while_paused_in_the_tissue():
+    from retinject.vocab.states import Command
+
+    lp = loop()
+    lp.begin(30.0)
+    lp.run_until(S.INSERT, 10.0)
+    lp.cycle(int(Command.PAUSE))
+    lp.run_until(S.PAUSED, 2.0)
+    assert lp.out["state"] == S.PAUSED
+    n0 = lp.controller.tip_jumps
+    lp.estimates.tip_bias_m = -0.2e-3  # the tip cut short from now on: steering by it would go deeper
+    for _ in range(1000):  # 2 s, ~17 frames
+        lp.cycle()
+    assert lp.controller.tip_jumps - n0 >= 12  # every one refused: no rebuild in the tissue
+    lp.finish()
+
+
 def test_rpe_proximity_stops_and_backs_off():
     # min RPE distance 250 um: the p=0.6 layer (196 um above the RPE) cannot be reached
     lp = loop(**{"safety.min_rpe_distance_um": 250.0})

@@ -85,7 +85,7 @@ from retinject.vocab.records import (
     record_struct,
 )
 from .smoothing import VelocitySmoother
-from .supervisor import IMAGE_GUIDED, Supervisor, command_allowed
+from .supervisor import IMAGE_GUIDED, IN_TISSUE, Supervisor, command_allowed
 
 #: the needle counts as out of the tissue once its travel is this far (m, along the axis) behind the point
 #: where it crossed the ILM; RESET is refused before that
@@ -97,6 +97,8 @@ _NAN = float("nan")
 #: the image-follow check's history: the last this many estimates taken (~7 s at 9 Hz); a reference further
 #: back is not looked for (in HOLD the robot barely moves; a 100 um step takes 0.5 s in APPROACH)
 FOLLOW_HISTORY = 64
+#: states in which the tip-jump gate's reference is never rebuilt (refused tips stay refused: ESTIMATE_STALE)
+_GATE_KEPT = frozenset(int(x) for x in IMAGE_GUIDED | IN_TISSUE)
 _EI = {n: i for i, n in enumerate(ESTIMATE_DTYPE.names)}
 _EST_STRUCT = record_struct(ESTIMATE_DTYPE)
 _FB_STRUCT = record_struct(FEEDBACK_DTYPE)
@@ -369,9 +371,10 @@ class Controller:
                 if d > self.max_tip_jump or d < -self.max_tip_jump:
                     self.tip_jumps += 1
                     self.tip_jump_run += 1
-                    if self.tip_jump_run >= 3 and self.sup.state not in IMAGE_GUIDED:
-                        # at rest, outside an insertion: the reference is what is wrong (taken from wrong
-                        # estimates, or the needle was moved by hand); build it anew from the next ones
+                    if self.tip_jump_run >= 3 and self.sup.state not in _GATE_KEPT:
+                        # outside an insertion (not image-guided, not possibly in the tissue): the reference is
+                        # what is wrong (taken from wrong estimates, or the needle was moved by hand); build it
+                        # anew from the next ones
                         self.f_n = self.f_len = self.tip_jump_run = 0
                     return False
             self.tip_jump_run = 0
