@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from retinject.drivers.oct.recording import RecordingError, RecordingReader, RecordingWriter
@@ -80,6 +80,9 @@ def test_truncated_recordings(good, tmp_path, cut):
 @SETTINGS
 @given(edits=st.lists(st.tuples(st.integers(min_value=0, max_value=10 ** 6), st.binary(min_size=1, max_size=16)),
                       min_size=1, max_size=6))
+# found by this test in a fresh-clone run of .ci/run (2026-12-25): a chunk's uncompressed size of 2^63 made the decompressor raise
+# OverflowError, which escaped as a traceback
+@example(edits=[(294, b"\x00" * 15 + b"\x80")])
 def test_corrupted_recordings(good, tmp_path, edits):
     rss0 = _maxrss_mb()
     b = bytearray(good)

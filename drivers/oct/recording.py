@@ -265,7 +265,9 @@ class RecordingReader:
             except Exception as e:  # decompression and decoding errors of damaged chunks
                 if type(e).__name__ in ("ZstdError", "LZ4FrameError") or "compress" in str(e).lower():
                     raise RecordingError(f"{self.path}: corrupt compressed chunk: {e}") from None
-                if isinstance(e, (ValueError, OSError, RuntimeError)):
+                # (OverflowError, MemoryError: a damaged chunk header's uncompressed size of 2^63 or 2^40 bytes,
+                # given to the decompressor)
+                if isinstance(e, (ValueError, OSError, RuntimeError, OverflowError, MemoryError)):
                     raise RecordingError(f"{self.path}: corrupt MCAP data: {e}") from None
                 raise
         finally:
