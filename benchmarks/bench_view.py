@@ -26,11 +26,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _bench(seconds: float, view: bool, work: Path, tag: str) -> subprocess.Popen:
+def _bench(seconds: float, view: bool, work: Path, tag: str, sets=()) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "retinject.cli", "bench", "--seconds", str(seconds), "--json", "--run-dir", str(work),
            "--socket", str(work / "op.sock"), "--set", f"can.channel=bv{os.getpid()}{tag}"]
     if view:
         cmd += ["--view", "--set", "view.foxglove_port=0", "--set", "view.console_port=0"]
+    for kv in sets:
+        cmd += ["--set", kv]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
 
 
@@ -100,12 +102,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=300.0)
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a configuration override for both benches (e.g. view.cpus=[1])")
     a = ap.parse_args()
     res = {"seconds": a.seconds, "load_before": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="bench-view-") as tmp:
         work = Path(tmp) / "view"
         work.mkdir()
-        p = _bench(a.seconds, True, work, "v")
+        p = _bench(a.seconds, True, work, "v", a.set)
         drv, stop, fox, chrome_pids = None, threading.Event(), {}, []
         try:
             t_end = time.monotonic() + 600
@@ -164,7 +168,7 @@ def main() -> int:
         if not a.no_baseline:
             w2 = Path(tmp) / "base"
             w2.mkdir()
-            p2 = _bench(a.seconds, False, w2, "b")
+            p2 = _bench(a.seconds, False, w2, "b", a.set)
             out2, _ = p2.communicate(timeout=3 * a.seconds + 600)
             s2 = _summary(out2)
             res["baseline"] = {k: s2.get(k) for k in ("ratio_to_floor", "control_lateness_us", "perception_ms", "overruns",

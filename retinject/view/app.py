@@ -337,6 +337,12 @@ def main() -> int:
     except Exception as e:
         print(f"retinject view: cannot attach to the daemon: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+    cpus = set(app.cfg.view.cpus) & os.sched_getaffinity(0) if app.cfg.view.cpus else None
+    if cpus:  # before any thread starts: they inherit it (the publisher's, Foxglove's, the executor's)
+        os.sched_setaffinity(0, cpus)
+    elif cpus is not None:
+        print(f"retinject view: view.cpus {sorted(app.cfg.view.cpus)}: none of them is available; running on every CPU",
+              file=sys.stderr)
     try:
         return asyncio.run(app.run())
     except OSError as e:  # a port in use: said in one line; the daemon tries again later
