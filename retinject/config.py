@@ -342,7 +342,8 @@ SCHEMA: dict[str, list[Key]] = {
         Key("history_s", float, 60.0, "depth history sent to a console when it connects", 5.0, 600.0, "s"),
         Key("max_clients", int, 8, "console connections held at once (more are refused)", 1, 64),
         Key("cpus", list, [], "CPUs the view process may run on (empty: every CPU); e.g. [1] keeps its JPEG, network "
-            "and Foxglove work off daemon.control_cpu", 0, 255, item=int, length=(0, 256)),
+            "and Foxglove work off daemon.control_cpu (no effect on missed periods measured: benchmarks/bench_view.py "
+            "--set view.cpus=[1], README)", 0, 255, item=int, length=(0, 256)),
         Key("nice", int, 19, "nice value of the view's publisher thread - slot polling, JPEG, Foxglove (19: the lowest priority); the consoles' WebSocket loop keeps the process's", 0, 19),
         Key("jpeg_quality", int, 80, "JPEG quality of the B-scan images", 30, 95),
     ],

@@ -182,9 +182,12 @@ def _foxglove_session(port: int, seconds: float, until=(), max_s: float = 40.0,
 
 def test_foxglove_channels_schemas_rates_and_view_restart(tmp_path):
     # the daemon waits in IDLE (frames, estimates and status flow; no insertion to be faulted by the load)
-    run = _Run(tmp_path, "--set", "control.auto_start=false")
+    pin = {0, 1} <= os.sched_getaffinity(0)  # view.cpus: the view kept off the control loop's CPU (0)
+    run = _Run(tmp_path, "--set", "control.auto_start=false", *(("--set", "view.cpus=[1]") if pin else ()))
     try:
         info = run.view_info()
+        if pin:
+            assert os.sched_getaffinity(info["pid"]) == {1}, os.sched_getaffinity(info["pid"])
         run.wait_state({"IDLE"}, 120)
         secs = 6.0
         chans, counts, last = _foxglove_session(info["foxglove_port"], secs, [t for t in EXPECTED if t != "/events"])

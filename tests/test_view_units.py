@@ -215,3 +215,14 @@ def test_view_export_refuses_bad_input_in_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "retinject.cli", "view-export", str(junk), str(tmp_path / "exists.mcap")],
                        capture_output=True, text=True, timeout=120, cwd=root)
     assert r.returncode == 2 and "--overwrite" in r.stderr
+
+
+def test_view_cpus_where_asked_else_every_cpu():
+    from retinject.view.app import view_cpus
+
+    assert view_cpus(load_config(), {0, 1}) == {0, 1}  # (default: every CPU)
+    assert view_cpus(load_config(overrides={"view.cpus": [1]}), {0, 1}) == {1}
+    assert view_cpus(load_config(overrides={"view.cpus": [1, 3]}), {0, 1, 2, 3}) == {1, 3}
+    assert view_cpus(load_config(overrides={"view.cpus": [7]}), {0, 1}) == {0, 1}  # none available: all
+    with pytest.raises(ConfigError):
+        load_config(overrides={"view.cpus": [-1]})

@@ -10,6 +10,10 @@ standard input. Two threads:
   WebSockets' reads and writes and the commands. A stop or e-stop from a page so never waits for the bulk work,
   which on a busy machine gets almost no CPU at nice 19 (the console's own e-stop bound holds under load).
 
+Both run on every CPU, or on ``view.cpus`` (e.g. to keep the view's kernel work - loopback sends, page faults,
+the caches its JPEG encoding sweeps - off the control loop's CPU; a nice-19 process never preempts the
+SCHED_FIFO loop itself).
+
 It exits when the daemon is gone, on SIGTERM, or when its servers cannot start (the daemon notes it and tries
 again later). Work is done only for what someone watches: no console and no Foxglove subscriber, no JPEG, no
 point clouds.
@@ -321,6 +325,27 @@ class ViewApp:
             self._stop = True
 
 
+def view_cpus(cfg, available: set[int]) -> set[int]:
+    """The CPUs the view runs on: those of ``view.cpus`` that are available, else (none given, or none of them
+    available) every CPU it has."""
+    want = set(cfg.view.cpus) if cfg.view.cpus else set(available)
+    return (want & available) or set(available)
+
+
+def _pin(cfg) -> None:
+    """Before any thread starts, so that they inherit it (the publisher's, Foxglove's, the executor's)."""
+    try:
+        avail = os.sched_getaffinity(0)
+        cpus = view_cpus(cfg, avail)
+        if cfg.view.cpus and not set(cfg.view.cpus) & avail:
+            print(f"retinject view: view.cpus {sorted(cfg.view.cpus)}: none of them is available; running on "
+                  f"{sorted(cpus)}", file=sys.stderr)
+        if cpus != avail:
+            os.sched_setaffinity(0, cpus)
+    except (AttributeError, OSError) as e:  # (not Linux, or not allowed: the view runs where it is)
+        print(f"retinject view: cannot set the view's CPUs: {e}", file=sys.stderr)
+
+
 def main() -> int:
     """``python -m retinject.view``: the parameters as one JSON object on standard input."""
     logging.basicConfig(level=logging.WARNING, format="retinject: view: %(message)s")
@@ -337,12 +362,7 @@ def main() -> int:
     except Exception as e:
         print(f"retinject view: cannot attach to the daemon: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    cpus = set(app.cfg.view.cpus) & os.sched_getaffinity(0) if app.cfg.view.cpus else None
-    if cpus:  # before any thread starts: they inherit it (the publisher's, Foxglove's, the executor's)
-        os.sched_setaffinity(0, cpus)
-    elif cpus is not None:
-        print(f"retinject view: view.cpus {sorted(app.cfg.view.cpus)}: none of them is available; running on every CPU",
-              file=sys.stderr)
+    _pin(app.cfg)
     try:
         return asyncio.run(app.run())
     except OSError as e:  # a port in use: said in one line; the daemon tries again later

@@ -2,7 +2,7 @@
 it when it dies, and hand it the few things only the parent knows.
 
 The view (``python -m retinject.view``: an upper layer, started by module path so that ``rt`` never imports
-it) is a separate, lowest-priority, unpinned process. It attaches the run's channels and only *reads* them
+it) is a separate, lowest-priority process. It attaches the run's channels and only *reads* them
 (seqlock reads of the latest-value slots: it never consumes a ring, never writes a slot the real-time
 processes read, never makes a producer wait). Its death never stops the insertion: the parent notes it as an
 event and starts it again after a back-off (1 s, doubling to 30 s, reset after a minute of good running).
@@ -17,7 +17,8 @@ The parent adds two blocks of its own for it, named with the run's prefix (creat
   changes, faults with their messages, processes). A full ring drops the event (counted): the daemon never
   waits for the view.
 
-The view lowers its own priority first (``view.nice``, 19 by default) and runs on every CPU. It gets its
+The view lowers its own priority first (``view.nice``, 19 by default) and runs on every CPU (or on
+``view.cpus``). It gets its
 start parameters (channel spec, configuration, operator token, socket path, the two block
 names) as one JSON object on its standard input, so the token never appears on a command line. The token
 (``view.token``, or one generated here) is printed once, by the daemon, on standard error.
