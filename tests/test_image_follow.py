@@ -50,8 +50,8 @@ def test_the_check_is_silent_on_normal_insertions():
 
 def test_single_wrong_tips_stop_nothing(monkeypatch):
     """One wrong tip (100 um off, either way) every third frame while the robot advances: the check judges the
-    median of three estimates, so none of them stops the insertion (the reference of a frame-to-frame check
-    taken at a wrong tip stopped good insertions with randomized appearance, seeds 78 and 92)."""
+    median of three estimates, so none of them stops the insertion (a frame-to-frame check stopped good
+    insertions on one wrong tip with randomized appearance: seeds 78 and 92 of motion_random_mc)."""
     from retinject.experiments import lockstep as L
 
     orig = L.PerceptionEstimates._perceive
