@@ -170,8 +170,5 @@ class SdoServer:
             val = bytes(raw)
         return self._write(var, val)
 
-    def _sdo_tx(self, data: bytes) -> None:
-        self._emit(COB_SDO_TX + self.node_id, data, self.axis.t)
-
     def _abort(self, idx: int, sub: int, code: int) -> None:
         self._tx(struct.pack("<BHBI", 0x80, idx, sub, code))

@@ -127,7 +127,7 @@ def run(args) -> int:
         src.close()
         if writer is not None:
             writer.close()
-        del arr
+        arr = None  # drop the memmap before its file is removed
         tmp.unlink(missing_ok=True)
         raise
     src.close()

@@ -13,8 +13,6 @@ in where the daemon's processes apply them; ``observers`` see every cycle (``Obs
 """
 from __future__ import annotations
 
-import numpy as np
-
 from retinject.vocab.clock import SimClock
 from retinject.vocab.states import State
 from retinject.rt.control.controller import Controller
