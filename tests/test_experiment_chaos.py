@@ -212,3 +212,35 @@ def test_a_drive_off_the_bus_stopped_late_on_time_cycles_is_still_a_violation():
     h.plan, h.fired = [f], [f]
     v = chaos.check({"seed": 9}, h, _cfg())
     assert any(x["invariant"] == "detected" and "drive_bus_off" in x["detail"] for x in v), v
+
+
+def test_a_drive_that_goes_deaf_during_the_stop_may_run_on_for_its_watchdog_but_no_longer():
+    """Found by a 500-trial campaign (seed 294, eye_jump + bus_error): the master went bus-off 50 ms into an
+    eye-jump stop, and the drives ran on at that moment's speed (0.10 mm/s axially) until their SYNC watchdog
+    stopped them 100 ms later: 17.7 um deeper, against a braking distance of 13.8 um. That is the drive's last
+    line working; running on for three watchdog periods is not."""
+    from retinject.drivers.can.drive_sim import SYNC_WATCHDOG_MIN_S
+
+    dt = 2_000_000
+    n, i_stop, i_f = 1500, 400, 425
+    st = np.full(n, int(State.INSERT))
+    st[i_stop:] = int(State.STOPPING)
+    st[i_stop + 150:] = int(State.FAULT)
+    v_z = 0.1e-3  # m/s, axial
+    runs_on = int(SYNC_WATCHDOG_MIN_S * 1e9 / dt)
+
+    def deeper(cycles_on, deaf=True):
+        tip = 1.0e-3 + v_z * np.arange(n) * dt * 1e-9
+        stop_at = i_f + cycles_on
+        tip[stop_at:] = tip[stop_at]  # runs on at the fault's speed, then stands
+        h = _FakeHooks(st, tip, np.full(n, 2.0e-3), np.zeros(n),
+                       np.where(st == int(State.INSERT), 0, int(Reason.EYE_JUMP)))
+        f = {"kind": "bus_error", "state": "INSERT", "delay_s": 0.29, "moment": "ilm_contact",
+             "bus_state": "off" if deaf else "passive", "fired_ns": int(h.rec["t_ns"][i_f]),
+             "state_at_fire": "STOPPING", "detect": "none"}
+        h.plan, h.fired = [f], [f]
+        return "deeper" in {x["invariant"] for x in chaos.check({"seed": 294}, h, _cfg())}
+
+    assert not deeper(runs_on)
+    assert deeper(runs_on, deaf=False)  # a drive that hears the stop has no such excuse
+    assert deeper(3 * runs_on)

@@ -557,9 +557,16 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
         allow = sin_a * max(law.braking_distance(max(vi, 0.0), a_max, j_max, ai if vi > 0 else 0.0),
                             max(v_true, 0.0) ** 2 / (2 * qs), law.braking_distance(max(v_true, 0.0), a_max, j_max, 0.0))
         allow += DEEPER_MARGIN_M
-        if what == "stop" and any(_deaf(f) and f["fired_ns"] <= t[i0] for f in hooks.fired):
-            # nothing reaches a drive off the bus: it runs on until its own SYNC watchdog stops it
-            allow += max(v_true, 0.0) * sin_a * (SYNC_WATCHDOG_MIN_S + 2 * hooks.dt_ns * 1e-9)
+        if what == "stop":
+            # nothing reaches a drive off the bus: it runs on at the speed it had when it went deaf until its own
+            # SYNC watchdog stops it (before the stop: the stop's speed; during it: the speed at that moment)
+            v_deaf = 0.0
+            for f in hooks.fired:
+                if _deaf(f) and f["fired_ns"] <= t[i1 - 1]:
+                    j = max(int(np.searchsorted(t, f["fired_ns"])), i0)
+                    v_deaf = max(v_deaf, v_true if j == i0 else (r["tip_z"][j] - r["tip_z"][j - 1])
+                                 / ((t[j] - t[j - 1]) * 1e-9) / sin_a)
+            allow += v_deaf * sin_a * (SYNC_WATCHDOG_MIN_S + 2 * hooks.dt_ns * 1e-9)
         deeper = float(r["tip_z"][i0:i1].max() - r["tip_z"][i0])
         if what == "stop":
             res["deeper_after_stop_um"] = deeper * 1e6
