@@ -551,9 +551,13 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
         after = np.nonzero(state[i0:] != int(State.PAUSED))[0]
         windows.append((i0, i0 + int(after[0]) if len(after) else n, "pause"))
     res["deeper_after_stop_um"] = None
+
+    def v_along(i):  # the needle's true speed along its axis into cycle i (m/s)
+        return (r["tip_z"][i] - r["tip_z"][i - 1]) / ((t[i] - t[i - 1]) * 1e-9) / sin_a if i else 0.0
+
     for i0, i1, what in windows:
         vi, ai = float(r["v_cmd"][i0 - 1] if i0 else 0.0), float(r["a_cmd"][i0 - 1] if i0 else 0.0)
-        v_true = (r["tip_z"][i0] - r["tip_z"][i0 - 1]) / ((t[i0] - t[i0 - 1]) * 1e-9) / sin_a if i0 else 0.0
+        v_true = v_along(i0)
         allow = sin_a * max(law.braking_distance(max(vi, 0.0), a_max, j_max, ai if vi > 0 else 0.0),
                             max(v_true, 0.0) ** 2 / (2 * qs), law.braking_distance(max(v_true, 0.0), a_max, j_max, 0.0))
         allow += DEEPER_MARGIN_M
@@ -563,9 +567,7 @@ def check(res: dict, hooks: ChaosHooks, cfg) -> list[dict]:
             v_deaf = 0.0
             for f in hooks.fired:
                 if _deaf(f) and f["fired_ns"] <= t[i1 - 1]:
-                    j = max(int(np.searchsorted(t, f["fired_ns"])), i0)
-                    v_deaf = max(v_deaf, v_true if j == i0 else (r["tip_z"][j] - r["tip_z"][j - 1])
-                                 / ((t[j] - t[j - 1]) * 1e-9) / sin_a)
+                    v_deaf = max(v_deaf, v_along(max(int(np.searchsorted(t, f["fired_ns"])), i0)))
             allow += v_deaf * sin_a * (SYNC_WATCHDOG_MIN_S + 2 * hooks.dt_ns * 1e-9)
         deeper = float(r["tip_z"][i0:i1].max() - r["tip_z"][i0])
         if what == "stop":

@@ -100,6 +100,10 @@ FOLLOW_HISTORY = 64
 #: states in which the tip-jump gate's reference is never rebuilt (refused tips stay refused: ESTIMATE_STALE)
 _GATE_KEPT = frozenset(int(x) for x in IMAGE_GUIDED | IN_TISSUE)
 _EI = {n: i for i, n in enumerate(ESTIMATE_DTYPE.names)}
+
+
+def _median3(a: float, b: float, c: float) -> float:
+    return max(min(a, b), min(max(a, b), c))
 _EST_STRUCT = record_struct(ESTIMATE_DTYPE)
 _FB_STRUCT = record_struct(FEEDBACK_DTYPE)
 _OUT_STRUCT = record_struct(COMMAND_DTYPE)
@@ -362,12 +366,12 @@ class Controller:
             return False
         else:
             s_acq, z_acq, _ = self.ring.interp(tacq)
-            if self.f_n >= 3 and s_acq == s_acq and z_acq == z_acq:
+            r = s_acq * self.sin_a + z_acq  # the robot's axial position of the tip at acquisition (NaN: unknown)
+            if self.f_n >= 3 and r == r:
                 # the tip against the robot: a rigid needle's offset stays put, so one far from the last three
                 # taken is the segmentation's error (a tip cut short at the ILM in a saturated frame: 270 um), not
                 # the needle's; not taken, it ages like an untrusted estimate (ESTIMATE_STALE if it persists)
-                a, b, c3 = self.f_o0, self.f_o1, self.f_o2
-                d = tip - s_acq * self.sin_a - z_acq - max(min(a, b), min(max(a, b), c3))
+                d = tip - r - _median3(self.f_o0, self.f_o1, self.f_o2)
                 if d > self.max_tip_jump or d < -self.max_tip_jump:
                     self.tip_jumps += 1
                     self.tip_jump_run += 1
@@ -404,8 +408,8 @@ class Controller:
                         self.eye_jump = True
                 self.e_eye = eye
                 self.e_eye_src = src
-            if s_acq == s_acq and z_acq == z_acq:
-                self._follow_check(tip, s_acq, z_acq)
+            if r == r:
+                self._follow_check(tip - r, r)
             self.prev_tip = tip
             self.prev_L = L
             self.e_seq = t[_EI["frame_seq"]]
@@ -422,7 +426,7 @@ class Controller:
         self.invalid_count += 1
         return False
 
-    def _follow_check(self, tip: float, s_acq: float, z_acq: float) -> None:
+    def _follow_check(self, off: float, r: float) -> None:
         """The tip in the images moves as the robot moves it (the needle is rigid and held by the robot; eye motion
         and the tissue's deformation move the layers, not the tip), so the tip's offset against the robot's axial
         position (travel x sin(angle) + Z, at the acquisition) stays put. Against the newest estimate since which
@@ -430,18 +434,19 @@ class Controller:
         not have fallen behind by more than half of that motion; else ``image_stuck`` (IMAGE_NOT_FOLLOWING in an
         image-guided state): a frozen image stream, whose estimates stay fresh and valid while the needle advances
         unseen. The offset judged is the median of the last three estimates', at both ends, so that one wrong tip
-        judges nothing (a tip 100-270 um off in one frame of a randomized appearance stopped good insertions)."""
-        r = s_acq * self.sin_a + z_acq
-        self.f_o0, self.f_o1, self.f_o2 = self.f_o1, self.f_o2, tip - r
+        judges nothing (a tip 100-270 um off in one frame of a randomized appearance stopped good insertions).
+        ``off``: this estimate's tip - ``r``; ``r``: the robot's axial position of the tip at its acquisition (m)."""
+        self.f_o0, self.f_o1, self.f_o2 = self.f_o1, self.f_o2, off
         if self.f_n < 3:
             self.f_n += 1
             if self.f_n < 3:
                 return
-        a, b, c = self.f_o0, self.f_o1, self.f_o2
-        med = max(min(a, b), min(max(a, b), c))
+        med = _median3(self.f_o0, self.f_o1, self.f_o2)
         n = FOLLOW_HISTORY
         k = self.f_k
-        for i in range(self.f_len):
+        left = self.f_len
+        while left > 0:
+            left -= 1
             k = k - 1 if k > 0 else n - 1
             exp = r - self.f_hr[k]
             if exp >= self.image_follow or exp <= -self.image_follow:
